@@ -1,0 +1,3 @@
+from qpsfly.cli import main
+
+raise SystemExit(main())
