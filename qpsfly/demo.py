@@ -1,0 +1,321 @@
+"""``qpsfly demo``: the paper's campus mission end to end, as a new user runs it.
+
+Terrain (synthetic campus LAS, cached) -> elevation map -> plan (A* + bisection) -> SITL in a
+separate process -> MAVLink 2 over UDP loopback: upload, arm, AUTO (or an offboard setpoint
+stream) -> MCAP log -> ``qpsfly check`` -> report figures -> a table beside the paper's
+Table 3. Exit 0 only if the flight completed and every check passed.
+
+The same function :func:`run_demo` serves the CLI and the end-to-end test (which passes a
+shortened mission).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from qpsfly.errors import QpsflyError
+
+__all__ = ["DemoResult", "register", "run_demo", "PAPER_TABLE3", "DEFAULT_MISSION"]
+
+#: The campus mission shipped with the repository.
+DEFAULT_MISSION = Path(__file__).resolve().parents[1] / "missions" / "ua_campus.toml"
+
+#: The paper's Table 3: lat, lon, AMSL, utm x, utm y, t_n.
+PAPER_TABLE3 = (
+    (32.2318344, -110.9543101, 753, -368, -162, 0.0),
+    (32.2320113, -110.9540943, 756, -348, -143, 9.6),
+    (32.2320203, -110.9540836, 757, -347, -142, 13.0),
+    (32.2320293, -110.9540730, 758, -346, -141, 16.3),
+    (32.2320383, -110.9540624, 759, -345, -140, 23.1),
+    (32.2330393, -110.9528838, 759, -234, -29, 48.7),
+    (32.2330483, -110.9528731, 760, -233, -28, 52.0),
+    (32.2336525, -110.9521617, 762, -166, 39, 69.6),
+    (32.2342206, -110.9514927, 762, -103, 102, 88.0),
+    (32.2380538, -110.9486297, 758, 166, 527, 150.4),
+)
+
+
+class DemoError(QpsflyError):
+    """The demo could not run one of its steps."""
+
+
+@dataclass
+class DemoResult:
+    """What one demo run produced and whether every check held."""
+
+    out_dir: Path
+    outputs: dict[str, Path] = field(default_factory=dict)
+    fly_status: str = ""
+    check_passed: bool = False
+    plan_total_s: float = float("nan")
+    n_legs: int = 0
+    path_length_m: float = float("nan")
+    wall_s: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.fly_status == "completed" and self.check_passed
+
+
+# -- small helpers ------------------------------------------------------------------------
+
+
+class _Progress:
+    """Stage progress on stderr: a live line on a terminal, sparse lines otherwise."""
+
+    def __init__(self, prefix: str) -> None:
+        self.prefix = prefix
+        self.tty = sys.stderr.isatty()
+        self._last: tuple[str, int] | None = None
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        pct = int(100 * fraction) if fraction == fraction else -1
+        key = (stage.split(" ")[0], pct // 25)
+        if not self.tty and key == self._last and fraction < 1.0:
+            return
+        self._last = key
+        text = f"  {self.prefix}: {stage}" + (f" [{pct:3d}%]" if pct >= 0 else "")
+        if self.tty:
+            sys.stderr.write("\r\033[K" + text[:150] + ("\n" if fraction >= 1.0 else ""))
+        else:
+            sys.stderr.write(text + "\n")
+        sys.stderr.flush()
+
+
+def _say(text: str) -> None:
+    print(text, flush=True)
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 nobody is bound to right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def paper_path_length_m() -> float:
+    pts = np.array([[r[3], r[4], r[2]] for r in PAPER_TABLE3], dtype=float)
+    return float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+
+
+def format_comparison(plan) -> str:
+    """Our waypoints and t_n beside the paper's Table 3, then the totals."""
+    geo = plan.geodetic()
+    ours = [
+        (g[0], g[1], g[2], p[0], p[1], t)
+        for g, p, t in zip(geo, plan.positions_enu, plan.arrival_times_s)
+    ]
+    head = f"{'':>3} {'lat':>11} {'lon':>12} {'AMSL':>6} {'utm x':>8} {'utm y':>8} {'t_n s':>7}"
+
+    def rows(table):
+        return [
+            f"{n + 1:>3} {r[0]:11.7f} {r[1]:12.7f} {r[2]:6.1f} {r[3]:8.1f} {r[4]:8.1f} {r[5]:7.1f}"
+            for n, r in enumerate(table)
+        ]
+
+    left, right = [head, *rows(ours)], [head, *rows(PAPER_TABLE3)]
+    width = max(len(s) for s in left)
+    lines = [f"{'qpsfly (this run)':<{width}}   paper, Table 3"]
+    for i in range(max(len(left), len(right))):
+        a = left[i] if i < len(left) else ""
+        b = right[i] if i < len(right) else ""
+        lines.append(f"{a:<{width}}   {b}")
+    lines.append("")
+    lines.append(f"{'':24}{'qpsfly':>12}{'paper':>12}")
+    lines.append(f"{'total mission time (s)':24}{plan.total_time_s:12.1f}{PAPER_TABLE3[-1][5]:12.1f}")
+    lines.append(f"{'legs':24}{plan.n_waypoints - 1:12d}{len(PAPER_TABLE3) - 1:12d}")
+    lines.append(f"{'path length (m)':24}{plan.path_length_m:12.1f}{paper_path_length_m():12.1f}")
+    lines.append(
+        "(the terrain here is the synthetic campus, not the USGS tiles the paper used, so the "
+        "route differs; the timing method is the same)"
+    )
+    return "\n".join(lines)
+
+
+# -- the run ------------------------------------------------------------------------------
+
+
+def run_demo(
+    *,
+    mission_path: Path = DEFAULT_MISSION,
+    out_dir: Path = Path("qpsfly-demo"),
+    offboard: bool = False,
+    speedup: str = "max",
+    report: bool = True,
+    quiet_progress: bool = False,
+    timeout_s: float | None = None,
+) -> DemoResult:
+    """Run the whole pipeline; see the module docstring. Raises QpsflyError on a failed step."""
+    from qpsfly.mission import load_mission
+    from qpsfly.planning.export import format_table3
+    from qpsfly.planning.planner import plan_mission_detailed
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    result = DemoResult(out_dir=out_dir)
+    mission = load_mission(mission_path)
+    _say(f"qpsfly demo: mission {mission.name!r} ({mission_path})")
+
+    # 1-2. terrain + plan
+    t0 = time.perf_counter()
+    from qpsfly.terrain import build_mission_map
+
+    progress = None if quiet_progress else _Progress("terrain")
+    emap = build_mission_map(mission, progress=progress)
+    map_path = out_dir / "map.npz"
+    emap.save(map_path)
+    result.outputs["map"] = map_path
+    result.wall_s["terrain"] = time.perf_counter() - t0
+    ny, nx = emap.shape
+    _say(f"[1/5] terrain: {nx} x {ny} cells at {emap.resolution:g} m, expanded by "
+         f"{emap.clearance:g} m -> {map_path}  ({result.wall_s['terrain']:.1f} s)")
+
+    t0 = time.perf_counter()
+    progress = None if quiet_progress else _Progress("plan")
+    planning = plan_mission_detailed(mission, elevation_map=emap, progress=progress)
+    plan = planning.plan
+    plan_path = out_dir / "plan.json"
+    plan.to_json(plan_path)
+    result.outputs["plan"] = plan_path
+    from qpsfly.mavlink.mission_codec import write_qgc_plan, write_wpl
+
+    wpl_path, qgc_path = out_dir / "plan.waypoints", out_dir / "plan.plan"
+    write_wpl(plan, wpl_path, acceptance_radius_m=mission.safety.delta_m)
+    write_qgc_plan(plan, qgc_path, acceptance_radius_m=mission.safety.delta_m)
+    result.outputs["wpl"], result.outputs["qgc_plan"] = wpl_path, qgc_path
+    result.wall_s["plan"] = time.perf_counter() - t0
+    result.plan_total_s, result.n_legs = plan.total_time_s, plan.n_waypoints - 1
+    result.path_length_m = plan.path_length_m
+    _say(f"[2/5] plan: {plan.n_waypoints} waypoints, {plan.total_time_s:.1f} s, "
+         f"{plan.path_length_m:.1f} m, {plan.expansions} A* expansions, control law "
+         f"{plan.control_law} -> {plan_path}  ({result.wall_s['plan']:.1f} s)")
+    _say(format_table3(plan))
+
+    # 3. SITL in its own process, ground link over UDP loopback
+    port = free_udp_port()
+    log_path = out_dir / "run.mcap"
+    sitl_out = out_dir / "sitl.txt"
+    cmd = [
+        sys.executable, "-m", "qpsfly", "sitl",
+        "--mission", str(Path(mission_path).resolve()),
+        "--out", f"udp:127.0.0.1:{port}",
+        "--speedup", speedup,
+        "--log", str(log_path),
+    ]
+    result.outputs["log"], result.outputs["sitl_output"] = log_path, sitl_out
+    mode = "offboard" if offboard else "auto"
+    _say(f"[3/5] SITL: {' '.join(cmd[2:])}  (pid below; output -> {sitl_out})")
+    t0 = time.perf_counter()
+    with open(sitl_out, "wb") as sitl_file:
+        proc = subprocess.Popen(cmd, stdout=sitl_file, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL)
+        try:
+            fly_result = _fly(plan, port, mode, timeout_s, quiet_progress)
+        finally:
+            _stop(proc)
+    result.wall_s["flight"] = time.perf_counter() - t0
+    result.fly_status = fly_result.status.value
+    _say(f"      pid {proc.pid} exited {proc.returncode}; flight {fly_result.status.value}: "
+         f"{fly_result.message} ({fly_result.vehicle_time_s:.1f} s vehicle time in "
+         f"{fly_result.wall_s:.1f} s wall)")
+    if proc.returncode not in (0, -signal.SIGINT):
+        tail = sitl_out.read_text(errors="replace").strip().splitlines()[-3:]
+        raise DemoError(f"SITL exited with {proc.returncode}: {' | '.join(tail)}")
+
+    # 4. the log proves the safety conditions
+    from qpsfly.telemetry import open_log
+    from qpsfly.telemetry.check import TerrainBoxes, check_log
+
+    log = open_log(log_path)
+    terrain = TerrainBoxes.from_map(emap, str(map_path))
+    check = check_log(log, plan=plan, terrain=terrain)
+    result.check_passed = bool(check.passed)
+    _say(f"[4/5] qpsfly check {log_path} --plan {plan_path} --map {map_path}")
+    _say(check.format_table())
+
+    # 5. figures
+    if report:
+        from qpsfly.telemetry.report import write_report
+
+        rep = write_report(log, out_dir / "report", plan=plan, terrain=terrain)
+        result.outputs["report"] = out_dir / "report"
+        _say(f"[5/5] report -> {out_dir / 'report'} ({len(getattr(rep, 'files', ()) or ())} files)")
+
+    _say("")
+    _say(format_comparison(plan))
+    _say("")
+    _say("outputs:")
+    for name, path in result.outputs.items():
+        _say(f"  {name:<12} {path}")
+    verdict = "PASS" if result.ok else "FAIL"
+    _say(f"demo {verdict}: flight {result.fly_status}, checks "
+         f"{'passed' if result.check_passed else 'FAILED'}")
+    return result
+
+
+def _fly(plan, port: int, mode: str, timeout_s: float | None, quiet: bool):
+    from qpsfly.mavlink.fly import FlyMode, fly
+    from qpsfly.mavlink.link import MavlinkLink
+
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}")
+    try:
+        link.connect(30.0)
+        return fly(link, plan, mode=FlyMode(mode), timeout_s=timeout_s, progress=not quiet)
+    finally:
+        link.close()
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    """SIGINT (the SITL finishes its log), then SIGKILL if it does not exit."""
+    if proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+# -- CLI ----------------------------------------------------------------------------------
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "demo",
+        help="the paper's campus mission end to end (terrain, plan, SITL, MAVLink, log, check)",
+        description=__doc__.split("\n\n")[1],
+    )
+    p.add_argument("--out", type=Path, default=Path("qpsfly-demo"),
+                   help="output directory (default ./qpsfly-demo)")
+    p.add_argument("--mission", type=Path, default=DEFAULT_MISSION,
+                   help="mission TOML (default: the paper's campus mission)")
+    p.add_argument("--offboard", action="store_true",
+                   help="stream the plan as GUIDED setpoints instead of uploading a mission")
+    p.add_argument("--speedup", default="max", help="SITL speed-up: a number or 'max' (default)")
+    p.add_argument("--no-report", action="store_true", help="skip the report figures")
+    p.set_defaults(func=_cmd_demo)
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    t0 = time.perf_counter()
+    result = run_demo(
+        mission_path=args.mission,
+        out_dir=args.out,
+        offboard=args.offboard,
+        speedup=args.speedup,
+        report=not args.no_report,
+    )
+    _say(f"demo wall time {time.perf_counter() - t0:.1f} s")
+    return 0 if result.ok else 1

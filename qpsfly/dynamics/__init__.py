@@ -1,0 +1,31 @@
+"""The QPS dynamics core: parameters, reference trajectories, FL controller, plant, monitor.
+
+Pure numpy / numba, no I/O. :func:`simulate` runs one leg (the planner's ``test(T)``);
+:class:`Simulator` steps the same kernel for the SITL.
+"""
+
+from qpsfly.dynamics.controller import ControlLaw, ControllerGains
+from qpsfly.dynamics.monitor import ExitStatus, SafetyLimits, Violation, ViolationKind
+from qpsfly.dynamics.params import PayloadParams, QPSParams, QuadcopterParams
+from qpsfly.dynamics.plant import PlantOptions
+from qpsfly.dynamics.simulate import SimResult, Simulator, VehicleState, simulate
+from qpsfly.dynamics.trajectory import PiecewisePolynomial, sigma3
+
+__all__ = [
+    "QPSParams",
+    "QuadcopterParams",
+    "PayloadParams",
+    "ControlLaw",
+    "ControllerGains",
+    "PlantOptions",
+    "SafetyLimits",
+    "PiecewisePolynomial",
+    "sigma3",
+    "VehicleState",
+    "ExitStatus",
+    "Violation",
+    "ViolationKind",
+    "SimResult",
+    "simulate",
+    "Simulator",
+]

@@ -1,0 +1,480 @@
+"""The numba inner loop: reference + FL controller + RK4 plant + monitor over n steps.
+
+Everything here works on flat float64 arrays so that one call runs a whole leg (planner) or
+a block of steps (SITL) without returning to Python. The maths is the scalar form of
+:mod:`qpsfly.dynamics.kinematics`, :mod:`~qpsfly.dynamics.controller`,
+:mod:`~qpsfly.dynamics.mixer` and :mod:`~qpsfly.dynamics.plant`; the tests cross-check them.
+
+Layouts (indices are the module constants below)
+-------------------------------------------------
+state (STATE_SIZE,): r (3), r' (3), euler (3), euler rates (3), p, p' (controller),
+    applied rotor speeds (4), on-ground flag, armed flag.
+prm (PRM_SIZE,): physical parameters, plant options, limits, law and thresholds.
+viol (3, 3): per kind [seen, time_ns, value] of the first violation.
+extrema (3,): max commanded rotor speed, min commanded rotor speed, max tracking error.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# --- state layout
+ST_R, ST_V, ST_EUL, ST_RATE = 0, 3, 6, 9
+ST_P, ST_DP = 12, 13
+ST_ROTOR = 14
+ST_ON_GROUND = 18
+ST_ARMED = 19
+STATE_SIZE = 20
+#: Rotor offset inside the 16-vector [body (12), rotors (4)] that RK4 integrates.
+Y_ROTOR = 12
+
+# --- parameter layout
+(
+    PRM_MASS,
+    PRM_GRAVITY,
+    PRM_JX,
+    PRM_JY,
+    PRM_JZ,
+    PRM_B,
+    PRM_K,
+    PRM_ARM,
+    PRM_SMAX_PLANT,
+    PRM_TAU_MOTOR,
+    PRM_DRAG,
+    PRM_HAS_GROUND,
+    PRM_GROUND_Z,
+    PRM_LIM_SMAX,
+    PRM_LIM_SMIN,
+    PRM_LIM_TRACK,
+    PRM_LAW_FEEDFORWARD,
+    PRM_STOP_ON_VIOLATION,
+    PRM_THRUST_SINGULAR,
+    PRM_COS_SINGULAR,
+) = range(20)
+PRM_SIZE = 20
+
+# --- exit codes (mapped to ExitStatus in simulate.py)
+CODE_COMPLETED = 0
+CODE_VIOLATION = 1
+CODE_SINGULAR_THRUST = 2
+CODE_SINGULAR_ATTITUDE = 3
+CODE_NONFINITE = 4
+
+# --- violation kinds (rows of viol)
+VK_ROTOR_HIGH = 0
+VK_ROTOR_LOW = 1
+VK_TRACKING = 2
+
+
+@njit(cache=True)
+def eval_reference(t, breaks, dcoeffs, seg, out):
+    """Fill out (5, 3) with the reference at t; returns the piece index used (a cursor)."""
+    n_pieces = dcoeffs.shape[0]
+    hold = False
+    if t <= breaks[0]:
+        seg = 0
+        tau = 0.0
+        hold = t < breaks[0]
+    elif t >= breaks[n_pieces]:
+        seg = n_pieces - 1
+        tau = breaks[n_pieces] - breaks[n_pieces - 1]
+        hold = t > breaks[n_pieces]
+    else:
+        while seg < n_pieces - 1 and t >= breaks[seg + 1]:
+            seg += 1
+        while seg > 0 and t < breaks[seg]:
+            seg -= 1
+        tau = t - breaks[seg]
+    n_coeffs = dcoeffs.shape[3]
+    for d in range(5):
+        for i in range(3):
+            acc = 0.0
+            for j in range(n_coeffs - 1, -1, -1):
+                acc = acc * tau + dcoeffs[seg, d, i, j]
+            out[d, i] = acc
+    if hold:
+        for d in range(1, 5):
+            for i in range(3):
+                out[d, i] = 0.0
+    return seg
+
+
+@njit(cache=True)
+def derivative(y, target, prm, dy):
+    """dy/dt of the body (12) and the rotor speeds (4) for rotor targets (4)."""
+    m = prm[PRM_MASS]
+    b = prm[PRM_B]
+    bl = b * prm[PRM_ARM]
+    kq = prm[PRM_K]
+    jx, jy, jz = prm[PRM_JX], prm[PRM_JY], prm[PRM_JZ]
+    q0 = y[Y_ROTOR] * y[Y_ROTOR]
+    q1 = y[Y_ROTOR + 1] * y[Y_ROTOR + 1]
+    q2 = y[Y_ROTOR + 2] * y[Y_ROTOR + 2]
+    q3 = y[Y_ROTOR + 3] * y[Y_ROTOR + 3]
+    thrust = b * (q0 + q1 + q2 + q3)
+    tau_phi = bl * (q3 - q1)
+    tau_theta = bl * (q2 - q0)
+    tau_psi = kq * (q1 + q3 - q0 - q2)
+    phi, theta, psi = y[ST_EUL], y[ST_EUL + 1], y[ST_EUL + 2]
+    dphi, dtheta, dpsi = y[ST_RATE], y[ST_RATE + 1], y[ST_RATE + 2]
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, st = math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    b3x = cf * st * cp + sf * sp
+    b3y = cf * st * sp - sf * cp
+    b3z = cf * ct
+    a = thrust / m
+    drag = prm[PRM_DRAG] / m
+    dy[0] = y[3]
+    dy[1] = y[4]
+    dy[2] = y[5]
+    dy[3] = a * b3x - drag * y[3]
+    dy[4] = a * b3y - drag * y[4]
+    dy[5] = a * b3z - prm[PRM_GRAVITY] - drag * y[5]
+    dy[6] = dphi
+    dy[7] = dtheta
+    dy[8] = dpsi
+    # omega_B = W eta'
+    wx = dphi - st * dpsi
+    wy = cf * dtheta + sf * ct * dpsi
+    wz = -sf * dtheta + cf * ct * dpsi
+    # J omega'_B = tau_B - omega_B x J omega_B
+    ax = (tau_phi - (wy * jz * wz - wz * jy * wy)) / jx
+    ay = (tau_theta - (wz * jx * wx - wx * jz * wz)) / jy
+    az = (tau_psi - (wx * jy * wy - wy * jx * wx)) / jz
+    # eta'' = W^{-1} (omega'_B - W' eta')
+    rx = ax + ct * dtheta * dpsi
+    ry = ay - (-sf * dphi * dtheta + (cf * ct * dphi - sf * st * dtheta) * dpsi)
+    rz = az - (-cf * dphi * dtheta + (-sf * ct * dphi - cf * st * dtheta) * dpsi)
+    tt = st / ct
+    dy[9] = rx + sf * tt * ry + cf * tt * rz
+    dy[10] = cf * ry - sf * rz
+    dy[11] = (sf * ry + cf * rz) / ct
+    tau_m = prm[PRM_TAU_MOTOR]
+    for i in range(4):
+        if tau_m > 0.0:
+            dy[Y_ROTOR + i] = (target[i] - y[Y_ROTOR + i]) / tau_m
+        else:
+            dy[Y_ROTOR + i] = 0.0
+
+
+@njit(cache=True)
+def controller(state, ref, prm, gains, u, sq, work):
+    """FL controller: fills u (4) = (p'', phi'', theta'', psi'') and sq (4) = s_i^2.
+
+    work is a scratch array of >= 18 floats (no allocation per step).
+    """
+    m = prm[PRM_MASS]
+    g = prm[PRM_GRAVITY]
+    p = state[ST_P]
+    dp = state[ST_DP]
+    phi, theta, psi = state[ST_EUL], state[ST_EUL + 1], state[ST_EUL + 2]
+    dphi, dtheta, dpsi = state[ST_RATE], state[ST_RATE + 1], state[ST_RATE + 2]
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, st = math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    b1 = (ct * cp, ct * sp, -st)
+    b2 = (sf * st * cp - cf * sp, sf * st * sp + cf * cp, sf * ct)
+    b3 = (cf * st * cp + sf * sp, cf * st * sp - sf * cp, cf * ct)
+    d2 = (-sp, cp, 0.0)
+    # omega = psi' e3 + theta' d2 + phi' b1 (world)
+    w = (dtheta * d2[0] + dphi * b1[0], dtheta * d2[1] + dphi * b1[1], dphi * b1[2] + dpsi)
+    # N_omega = theta' psi' e3 x d2 + phi' (psi' e3 + theta' d2) x b1
+    h0 = dtheta * d2[0]
+    h1 = dtheta * d2[1]
+    h2 = dpsi
+    nw0 = dtheta * dpsi * (-cp) + dphi * (h1 * b1[2] - h2 * b1[1])
+    nw1 = dtheta * dpsi * (-sp) + dphi * (h2 * b1[0] - h0 * b1[2])
+    nw2 = dphi * (h0 * b1[1] - h1 * b1[0])
+    # omega x b3 and omega x (omega x b3)
+    wb0 = w[1] * b3[2] - w[2] * b3[1]
+    wb1 = w[2] * b3[0] - w[0] * b3[2]
+    wb2 = w[0] * b3[1] - w[1] * b3[0]
+    wwb0 = w[1] * wb2 - w[2] * wb1
+    wwb1 = w[2] * wb0 - w[0] * wb2
+    wwb2 = w[0] * wb1 - w[1] * wb0
+    nb0 = nw1 * b3[2] - nw2 * b3[1]
+    nb1 = nw2 * b3[0] - nw0 * b3[2]
+    nb2 = nw0 * b3[1] - nw1 * b3[0]
+    # flat error e = z_d - z
+    e = work[0:14]
+    for i in range(3):
+        e[i] = ref[0, i] - state[ST_R + i]
+        e[3 + i] = ref[1, i] - state[ST_V + i]
+    e[6] = ref[2, 0] - p / m * b3[0]
+    e[7] = ref[2, 1] - p / m * b3[1]
+    e[8] = ref[2, 2] - (p / m * b3[2] - g)
+    e[9] = ref[3, 0] - (dp * b3[0] + p * wb0) / m
+    e[10] = ref[3, 1] - (dp * b3[1] + p * wb1) / m
+    e[11] = ref[3, 2] - (dp * b3[2] + p * wb2) / m
+    e[12] = -psi
+    e[13] = -dpsi
+    v = work[14:18]
+    for r in range(4):
+        acc = 0.0
+        for c in range(14):
+            acc += gains[r, c] * e[c]
+        v[r] = acc
+    if prm[PRM_LAW_FEEDFORWARD] > 0.5:
+        for i in range(3):
+            v[i] += ref[4, i]
+    u4 = v[3]
+    # rhs = v - N - (p/m) (e3 x b3) u4, e3 x b3 = (-b3y, b3x, 0)
+    r0 = v[0] - (2.0 * dp * wb0 + p * nb0 + p * wwb0) / m + p / m * b3[1] * u4
+    r1 = v[1] - (2.0 * dp * wb1 + p * nb1 + p * wwb1) / m - p / m * b3[0] * u4
+    r2 = v[2] - (2.0 * dp * wb2 + p * nb2 + p * wwb2) / m
+    u[0] = m * (b3[0] * r0 + b3[1] * r1 + b3[2] * r2)
+    u[1] = -m * (b2[0] * r0 + b2[1] * r1 + b2[2] * r2) / p
+    u[2] = m * (b1[0] * r0 + b1[1] * r1 + b1[2] * r2) / (p * cf)
+    u[3] = u4
+    # omega' (world) = u2 b1 + u3 d2 + u4 e3 + N_omega; body axes by projection on b_h
+    od0 = u[1] * b1[0] + u[2] * d2[0] + nw0
+    od1 = u[1] * b1[1] + u[2] * d2[1] + nw1
+    od2 = u[1] * b1[2] + u4 + nw2
+    jx, jy, jz = prm[PRM_JX], prm[PRM_JY], prm[PRM_JZ]
+    odx = b1[0] * od0 + b1[1] * od1 + b1[2] * od2
+    ody = b2[0] * od0 + b2[1] * od1 + b2[2] * od2
+    odz = b3[0] * od0 + b3[1] * od1 + b3[2] * od2
+    wx = dphi - st * dpsi
+    wy = cf * dtheta + sf * ct * dpsi
+    wz = -sf * dtheta + cf * ct * dpsi
+    tau_phi = jx * odx + (wy * jz * wz - wz * jy * wy)
+    tau_theta = jy * ody + (wz * jx * wx - wx * jz * wz)
+    tau_psi = jz * odz + (wx * jy * wy - wy * jx * wx)
+    b = prm[PRM_B]
+    bl = b * prm[PRM_ARM]
+    base = p / (4.0 * b)
+    yaw = tau_psi / (4.0 * prm[PRM_K])
+    sq[0] = base - tau_theta / (2.0 * bl) - yaw
+    sq[1] = base - tau_phi / (2.0 * bl) + yaw
+    sq[2] = base + tau_theta / (2.0 * bl) - yaw
+    sq[3] = base + tau_phi / (2.0 * bl) + yaw
+
+
+@njit(cache=True)
+def run(
+    state,
+    prm,
+    gains,
+    breaks,
+    dcoeffs,
+    t0_ns,
+    dt_ns,
+    n_steps,
+    stride,
+    final_eval,
+    rec_t_ns,
+    rec_body,
+    rec_omega,
+    rec_thrust,
+    rec_rotor,
+    rec_cmd,
+    rec_ref,
+    rec_err,
+    viol,
+    extrema,
+):
+    """Run up to n_steps physics steps from t0_ns (state updated in place).
+
+    Samples are recorded at the start of every stride-th step, and (final_eval) at the end
+    point, which is evaluated (reference, controller, monitor) without a physics step.
+
+    Returns
+    -------
+    (code, steps_done, n_recorded)
+    """
+    dt = dt_ns * 1e-9
+    m = prm[PRM_MASS]
+    weight = m * prm[PRM_GRAVITY]
+    b = prm[PRM_B]
+    smax_plant = prm[PRM_SMAX_PLANT]
+    lag = prm[PRM_TAU_MOTOR] > 0.0
+    stop_on_violation = prm[PRM_STOP_ON_VIOLATION] > 0.5
+    ref = np.empty((5, 3))
+    u = np.zeros(4)
+    sq = np.zeros(4)
+    cmd = np.zeros(4)
+    work = np.zeros(18)
+    target = np.zeros(4)
+    y0 = np.empty(16)
+    yt = np.empty(16)
+    k1 = np.empty(16)
+    k2 = np.empty(16)
+    k3 = np.empty(16)
+    k4 = np.empty(16)
+    seg = 0
+    n_rec = 0
+    steps_done = 0
+    code = CODE_COMPLETED
+    last = n_steps if final_eval else n_steps - 1
+    for k in range(last + 1):
+        t_ns = t0_ns + k * dt_ns
+        t = t_ns * 1e-9
+        seg = eval_reference(t, breaks, dcoeffs, seg, ref)
+        armed = state[ST_ARMED] > 0.5
+        cf = math.cos(state[ST_EUL])
+        ct = math.cos(state[ST_EUL + 1])
+        # Armed, tilting to or past 90 deg is the end of the controller (M singular); the
+        # plant itself is only singular at |theta| = 90 deg.
+        if abs(ct) < prm[PRM_COS_SINGULAR] or (
+            armed and (cf < prm[PRM_COS_SINGULAR] or ct < prm[PRM_COS_SINGULAR])
+        ):
+            code = CODE_SINGULAR_ATTITUDE
+            break
+        if armed:
+            if not state[ST_P] > prm[PRM_THRUST_SINGULAR]:
+                code = CODE_SINGULAR_THRUST
+                break
+            controller(state, ref, prm, gains, u, sq, work)
+            for i in range(4):
+                cmd[i] = math.sqrt(sq[i]) if sq[i] >= 0.0 else -math.sqrt(-sq[i])
+        else:
+            for i in range(4):
+                u[i] = 0.0
+                cmd[i] = 0.0
+        finite = True
+        for i in range(4):
+            if not math.isfinite(cmd[i]):
+                finite = False
+        if not finite:
+            code = CODE_NONFINITE
+            break
+        for i in range(4):
+            target[i] = min(max(cmd[i], 0.0), smax_plant)
+            if not lag:
+                state[ST_ROTOR + i] = target[i]
+        ex = state[ST_R] - ref[0, 0]
+        ey = state[ST_R + 1] - ref[0, 1]
+        ez = state[ST_R + 2] - ref[0, 2]
+        err = math.sqrt(ex * ex + ey * ey + ez * ez)
+        stop = False
+        if armed:
+            cmax = max(max(cmd[0], cmd[1]), max(cmd[2], cmd[3]))
+            cmin = min(min(cmd[0], cmd[1]), min(cmd[2], cmd[3]))
+            if cmax > extrema[0]:
+                extrema[0] = cmax
+            if cmin < extrema[1]:
+                extrema[1] = cmin
+            if err > extrema[2]:
+                extrema[2] = err
+            if cmax > prm[PRM_LIM_SMAX]:
+                if viol[VK_ROTOR_HIGH, 0] == 0.0:
+                    viol[VK_ROTOR_HIGH, 0] = 1.0
+                    viol[VK_ROTOR_HIGH, 1] = t_ns
+                    viol[VK_ROTOR_HIGH, 2] = cmax
+                stop = stop_on_violation
+            if cmin < prm[PRM_LIM_SMIN]:
+                if viol[VK_ROTOR_LOW, 0] == 0.0:
+                    viol[VK_ROTOR_LOW, 0] = 1.0
+                    viol[VK_ROTOR_LOW, 1] = t_ns
+                    viol[VK_ROTOR_LOW, 2] = cmin
+                stop = stop_on_violation
+            if err > prm[PRM_LIM_TRACK]:
+                if viol[VK_TRACKING, 0] == 0.0:
+                    viol[VK_TRACKING, 0] = 1.0
+                    viol[VK_TRACKING, 1] = t_ns
+                    viol[VK_TRACKING, 2] = err
+                stop = stop_on_violation
+        if k % stride == 0 or (final_eval and k == last) or stop:
+            rec_t_ns[n_rec] = t_ns
+            for i in range(12):
+                rec_body[n_rec, i] = state[i]
+            sf = math.sin(state[ST_EUL])
+            st = math.sin(state[ST_EUL + 1])
+            dphi, dtheta, dpsi = state[ST_RATE], state[ST_RATE + 1], state[ST_RATE + 2]
+            rec_omega[n_rec, 0] = dphi - st * dpsi
+            rec_omega[n_rec, 1] = cf * dtheta + sf * ct * dpsi
+            rec_omega[n_rec, 2] = -sf * dtheta + cf * ct * dpsi
+            thrust = 0.0
+            for i in range(4):
+                s = state[ST_ROTOR + i]
+                thrust += b * s * s
+                rec_rotor[n_rec, i] = s
+                rec_cmd[n_rec, i] = cmd[i]
+            rec_thrust[n_rec] = thrust
+            for d in range(5):
+                for i in range(3):
+                    rec_ref[n_rec, d, i] = ref[d, i]
+            rec_err[n_rec] = err
+            n_rec += 1
+        if stop:
+            code = CODE_VIOLATION
+            break
+        if k == n_steps:
+            break
+        # ---- RK4 step of the body and the rotor speeds, rotor targets held
+        _pack(state, y0)
+        derivative(y0, target, prm, k1)
+        for i in range(16):
+            yt[i] = y0[i] + 0.5 * dt * k1[i]
+        derivative(yt, target, prm, k2)
+        for i in range(16):
+            yt[i] = y0[i] + 0.5 * dt * k2[i]
+        derivative(yt, target, prm, k3)
+        for i in range(16):
+            yt[i] = y0[i] + dt * k3[i]
+        derivative(yt, target, prm, k4)
+        for i in range(16):
+            y0[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        _unpack(y0, state)
+        # ---- controller states (dynamic extension), exact for u1 held over the step
+        if armed:
+            state[ST_P] += state[ST_DP] * dt + 0.5 * u[0] * dt * dt
+            state[ST_DP] += u[0] * dt
+        else:
+            thrust = 0.0
+            for i in range(4):
+                s = state[ST_ROTOR + i]
+                thrust += b * s * s
+            state[ST_P] = thrust
+            state[ST_DP] = 0.0
+        # ---- ground contact
+        if prm[PRM_HAS_GROUND] > 0.5 and state[ST_R + 2] <= prm[PRM_GROUND_Z]:
+            thrust = 0.0
+            for i in range(4):
+                s = state[ST_ROTOR + i]
+                thrust += b * s * s
+            vertical = thrust * math.cos(state[ST_EUL]) * math.cos(state[ST_EUL + 1])
+            state[ST_R + 2] = prm[PRM_GROUND_Z]
+            if vertical < weight:
+                for i in range(3):
+                    state[ST_V + i] = 0.0
+                    state[ST_RATE + i] = 0.0
+                state[ST_EUL] = 0.0
+                state[ST_EUL + 1] = 0.0
+                state[ST_ON_GROUND] = 1.0
+            else:
+                if state[ST_V + 2] < 0.0:
+                    state[ST_V + 2] = 0.0
+                state[ST_ON_GROUND] = 0.0
+        else:
+            state[ST_ON_GROUND] = 0.0
+        steps_done += 1
+        finite = True
+        for i in range(18):
+            if not math.isfinite(state[i]):
+                finite = False
+        if not finite:
+            code = CODE_NONFINITE
+            break
+    return code, steps_done, n_rec
+
+
+@njit(cache=True)
+def _pack(state, y):
+    """state -> the 16-vector [body (12), rotors (4)] that derivative() works on."""
+    for i in range(12):
+        y[i] = state[i]
+    for i in range(4):
+        y[12 + i] = state[ST_ROTOR + i]
+
+
+@njit(cache=True)
+def _unpack(y, state):
+    for i in range(12):
+        state[i] = y[i]
+    for i in range(4):
+        state[ST_ROTOR + i] = y[12 + i]

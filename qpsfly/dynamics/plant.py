@@ -1,0 +1,93 @@
+"""The QPS rigid-body plant (paper "Dynamics"): options and a pure-numpy reference.
+
+Body state q (12,) = [r, r', (phi, theta, psi), (phi', theta', psi')]; input: the four
+applied rotor speeds. m r'' = b sum(s_i^2) b3 - m g e3 - c_drag r';
+J omega'_B = -omega_B x J omega_B + tau_B in body axes (J diagonal there), and the Euler
+accelerations follow from omega_B = W(phi, theta) eta':
+eta'' = W^{-1} (omega'_B - W' eta'). The numba kernel integrates the same equations with
+fixed-step RK4; :func:`rk4_step` here is the readable reference the tests compare with.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from qpsfly.dynamics.kinematics import E3, euler_rate_matrix, rotation_matrix
+from qpsfly.dynamics.mixer import thrust_and_torque
+from qpsfly.dynamics.params import QPSParams
+from qpsfly.errors import DynamicsError
+
+__all__ = ["PlantOptions", "body_derivative", "rk4_step"]
+
+
+@dataclass(frozen=True)
+class PlantOptions:
+    """Optional plant effects; all off by default (= the paper's model).
+
+    Attributes
+    ----------
+    motor_time_constant_s : float
+        First-order lag of each rotor speed towards its (clipped) command; 0 = none.
+    linear_drag_n_s_m : float
+        Translational drag force -c r' (N s/m); 0 = none.
+    ground_altitude_m : float or None
+        World z of a flat ground. While z <= ground and the vertical thrust is below the
+        weight the body rests there (zero velocity, level, zero rates); None = no ground.
+    """
+
+    motor_time_constant_s: float = 0.0
+    linear_drag_n_s_m: float = 0.0
+    ground_altitude_m: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("motor_time_constant_s", "linear_drag_n_s_m"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise DynamicsError(f"plant option {name} must be finite and >= 0, got {value!r}")
+        if self.ground_altitude_m is not None and not math.isfinite(self.ground_altitude_m):
+            raise DynamicsError("plant option ground_altitude_m must be finite or None")
+
+
+def body_derivative(
+    body_state, rotor_speed_rad_s, params: QPSParams, options: PlantOptions | None = None
+) -> np.ndarray:
+    """q' (12,) of the rigid body for applied rotor speeds (4,) (no clipping here)."""
+    options = options or PlantOptions()
+    q = np.asarray(body_state, dtype=float)
+    euler, rates = q[6:9], q[9:12]
+    thrust, torque = thrust_and_torque(rotor_speed_rad_s, params)
+    m = params.mass_kg
+    b3 = rotation_matrix(euler)[2]
+    acc = thrust * b3 / m - params.gravity_m_s2 * E3 - options.linear_drag_n_s_m * q[3:6] / m
+    j = np.asarray(params.inertia_kg_m2, dtype=float)
+    w = euler_rate_matrix(euler)
+    omega_body = w @ rates
+    omega_dot_body = (torque - np.cross(omega_body, j * omega_body)) / j
+    phi, theta = euler[0], euler[1]
+    dphi, dtheta = rates[0], rates[1]
+    cf, sf, ct, st = np.cos(phi), np.sin(phi), np.cos(theta), np.sin(theta)
+    w_dot = np.array(
+        [
+            [0.0, 0.0, -ct * dtheta],
+            [0.0, -sf * dphi, cf * ct * dphi - sf * st * dtheta],
+            [0.0, -cf * dphi, -sf * ct * dphi - cf * st * dtheta],
+        ]
+    )
+    euler_acc = np.linalg.solve(w, omega_dot_body - w_dot @ rates)
+    return np.concatenate([q[3:6], acc, rates, euler_acc])
+
+
+def rk4_step(
+    body_state, rotor_speed_rad_s, dt_s: float, params: QPSParams,
+    options: PlantOptions | None = None,
+) -> np.ndarray:
+    """One classical RK4 step of the body with rotor speeds held constant (no lag)."""
+    q = np.asarray(body_state, dtype=float)
+    k1 = body_derivative(q, rotor_speed_rad_s, params, options)
+    k2 = body_derivative(q + 0.5 * dt_s * k1, rotor_speed_rad_s, params, options)
+    k3 = body_derivative(q + 0.5 * dt_s * k2, rotor_speed_rad_s, params, options)
+    k4 = body_derivative(q + dt_s * k3, rotor_speed_rad_s, params, options)
+    return q + dt_s / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)

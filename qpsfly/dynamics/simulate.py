@@ -1,0 +1,510 @@
+"""The simulate API: one call per leg (planner) and a stateful stepper (SITL).
+
+Both run the same numba kernel (:mod:`qpsfly.dynamics.kernel`): reference evaluation, the
+FL controller, the inverse mixer with clipping, RK4 of the plant and the safety monitor at
+every physics step, with integer-nanosecond simulated time.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from qpsfly.dynamics import kernel as kn
+from qpsfly.dynamics.controller import ControlLaw, ControllerGains
+from qpsfly.dynamics.monitor import VIOLATION_KINDS, ExitStatus, SafetyLimits, Violation
+from qpsfly.dynamics.params import QPSParams
+from qpsfly.dynamics.plant import PlantOptions
+from qpsfly.dynamics.trajectory import PiecewisePolynomial
+from qpsfly.errors import DynamicsError
+
+__all__ = [
+    "VehicleState",
+    "SimResult",
+    "simulate",
+    "Simulator",
+    "SINGULAR_THRUST_FRACTION",
+    "SINGULAR_COS",
+    "ARM_IDLE_THRUST_FRACTION",
+]
+
+#: The run ends SINGULAR_THRUST when the controller's p <= this fraction of the weight.
+SINGULAR_THRUST_FRACTION = 1e-3
+#: The run ends SINGULAR_ATTITUDE when |cos theta| (or, armed, |cos phi|) < this (0.06 deg).
+SINGULAR_COS = 1e-3
+#: On arming, the controller's thrust state starts at least at this fraction of the weight
+#: (rotors spin up to idle), since the feedback linearisation is singular at p = 0.
+ARM_IDLE_THRUST_FRACTION = 0.25
+
+_CODE_TO_STATUS = {
+    kn.CODE_COMPLETED: ExitStatus.COMPLETED,
+    kn.CODE_VIOLATION: ExitStatus.VIOLATION,
+    kn.CODE_SINGULAR_THRUST: ExitStatus.SINGULAR_THRUST,
+    kn.CODE_SINGULAR_ATTITUDE: ExitStatus.SINGULAR_ATTITUDE,
+    kn.CODE_NONFINITE: ExitStatus.NONFINITE,
+}
+
+
+def _vec3(value, name: str) -> np.ndarray:
+    v = np.array(value, dtype=float).reshape(-1)
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise DynamicsError(f"{name} must be 3 finite numbers, got {value!r}")
+    v.setflags(write=False)
+    return v
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """The paper's 14-state x: body state plus the controller's thrust states.
+
+    Attributes
+    ----------
+    position_m, velocity_m_s : ndarray (3,)
+        r and r', world ENU.
+    euler_rad, euler_rate_rad_s : ndarray (3,)
+        (phi, theta, psi) (3-2-1) and their rates.
+    thrust_n, thrust_rate_n_s : float
+        p and p'.
+    """
+
+    position_m: np.ndarray
+    velocity_m_s: np.ndarray
+    euler_rad: np.ndarray
+    euler_rate_rad_s: np.ndarray
+    thrust_n: float
+    thrust_rate_n_s: float
+
+    def __post_init__(self) -> None:
+        for name in ("position_m", "velocity_m_s", "euler_rad", "euler_rate_rad_s"):
+            object.__setattr__(self, name, _vec3(getattr(self, name), name))
+        for name in ("thrust_n", "thrust_rate_n_s"):
+            value = float(getattr(self, name))
+            if not math.isfinite(value):
+                raise DynamicsError(f"{name} must be finite, got {value!r}")
+            object.__setattr__(self, name, value)
+
+    @classmethod
+    def at_rest(cls, position_m, params: QPSParams, hovering: bool = True) -> "VehicleState":
+        """Level, motionless at ``position_m``; thrust m g if hovering else 0."""
+        zero = np.zeros(3)
+        return cls(position_m, zero, zero, zero, params.weight_n if hovering else 0.0, 0.0)
+
+    def as_array(self) -> np.ndarray:
+        """x (14,) = [r, r', euler, euler rates, p, p']."""
+        return np.concatenate(
+            [
+                self.position_m,
+                self.velocity_m_s,
+                self.euler_rad,
+                self.euler_rate_rad_s,
+                [self.thrust_n, self.thrust_rate_n_s],
+            ]
+        )
+
+    @classmethod
+    def from_array(cls, x) -> "VehicleState":
+        x = np.asarray(x, dtype=float).reshape(-1)
+        if x.shape != (14,):
+            raise DynamicsError(f"a vehicle state has 14 components, got {x.size}")
+        return cls(x[0:3], x[3:6], x[6:9], x[9:12], float(x[12]), float(x[13]))
+
+
+@dataclass(frozen=True)
+class SimResult:
+    """Samples and verdict of one run (or one Simulator block).
+
+    Attributes
+    ----------
+    t_s : ndarray (n,)
+        Sample times, seconds (absolute simulated time).
+    position_m, velocity_m_s, euler_rad, omega_body_rad_s : ndarray (n, 3)
+    thrust_n : ndarray (n,)
+        Applied thrust b sum(s_i^2) of the applied rotor speeds.
+    rotor_speed_rad_s : ndarray (n, 4)
+        Applied rotor speeds (after clipping and motor lag).
+    rotor_command_rad_s : ndarray (n, 4)
+        Commanded speeds before clipping; a negative s^2 shows as -sqrt|s^2|.
+    reference : ndarray (n, 5, 3)
+        [p, p', p'', p''', p''''] at each sample.
+    tracking_error_m : ndarray (n,)
+        ||r - p||.
+    status : ExitStatus
+    violations : tuple of Violation
+        The first violation of each kind, in time order.
+    max_rotor_speed_rad_s, min_rotor_speed_rad_s, max_tracking_error_m : float
+        Extremes of the commanded rotor speeds and the tracking error over every physics
+        step while armed (not only recorded samples); nan if no armed step ran.
+    final_state : VehicleState
+        State at the end of the run (after the last physics step).
+    n_steps : int
+        Physics steps taken.
+    """
+
+    t_s: np.ndarray
+    position_m: np.ndarray
+    velocity_m_s: np.ndarray
+    euler_rad: np.ndarray
+    omega_body_rad_s: np.ndarray
+    thrust_n: np.ndarray
+    rotor_speed_rad_s: np.ndarray
+    rotor_command_rad_s: np.ndarray
+    reference: np.ndarray
+    tracking_error_m: np.ndarray
+    status: ExitStatus
+    violations: tuple
+    max_rotor_speed_rad_s: float
+    min_rotor_speed_rad_s: float
+    max_tracking_error_m: float
+    final_state: VehicleState
+    n_steps: int = 0
+
+    @property
+    def ok(self) -> bool:
+        """True when the run completed without any violation."""
+        return self.status is ExitStatus.COMPLETED and not self.violations
+
+    def violation(self, kind) -> Violation | None:
+        """The first violation of ``kind`` (ViolationKind or its string), or None."""
+        for v in self.violations:
+            if v.kind == kind:
+                return v
+        return None
+
+
+def _pack_params(
+    params: QPSParams,
+    plant: PlantOptions,
+    limits: SafetyLimits,
+    law: ControlLaw,
+    stop_on_violation: bool,
+) -> np.ndarray:
+    prm = np.zeros(kn.PRM_SIZE)
+    prm[kn.PRM_MASS] = params.mass_kg
+    prm[kn.PRM_GRAVITY] = params.gravity_m_s2
+    prm[kn.PRM_JX : kn.PRM_JZ + 1] = params.inertia_kg_m2
+    prm[kn.PRM_B] = params.thrust_coeff_n_s2
+    prm[kn.PRM_K] = params.drag_coeff_n_m_s2
+    prm[kn.PRM_ARM] = params.arm_length_m
+    prm[kn.PRM_SMAX_PLANT] = params.rotor_speed_max_rad_s
+    prm[kn.PRM_TAU_MOTOR] = plant.motor_time_constant_s
+    prm[kn.PRM_DRAG] = plant.linear_drag_n_s_m
+    prm[kn.PRM_HAS_GROUND] = 0.0 if plant.ground_altitude_m is None else 1.0
+    prm[kn.PRM_GROUND_Z] = 0.0 if plant.ground_altitude_m is None else plant.ground_altitude_m
+    prm[kn.PRM_LIM_SMAX] = limits.rotor_speed_max_rad_s
+    prm[kn.PRM_LIM_SMIN] = limits.rotor_speed_min_rad_s
+    prm[kn.PRM_LIM_TRACK] = (
+        np.inf if limits.tracking_error_max_m is None else limits.tracking_error_max_m
+    )
+    prm[kn.PRM_LAW_FEEDFORWARD] = 1.0 if ControlLaw(law) is ControlLaw.SNAP_FEEDFORWARD else 0.0
+    prm[kn.PRM_STOP_ON_VIOLATION] = 1.0 if stop_on_violation else 0.0
+    prm[kn.PRM_THRUST_SINGULAR] = SINGULAR_THRUST_FRACTION * params.weight_n
+    prm[kn.PRM_COS_SINGULAR] = SINGULAR_COS
+    return prm
+
+
+def _kernel_state(initial: VehicleState, params: QPSParams, armed: bool) -> np.ndarray:
+    state = np.zeros(kn.STATE_SIZE)
+    state[:14] = initial.as_array()
+    # Applied rotor speeds start at the speed giving the initial thrust, torque free.
+    state[kn.ST_ROTOR : kn.ST_ROTOR + 4] = math.sqrt(
+        max(initial.thrust_n, 0.0) / (4.0 * params.thrust_coeff_n_s2)
+    )
+    state[kn.ST_ARMED] = 1.0 if armed else 0.0
+    return state
+
+
+class _Trajectory:
+    """Flat arrays of a PiecewisePolynomial for the kernel (cached per object)."""
+
+    __slots__ = ("source", "breaks", "dcoeffs")
+
+    def __init__(self, trajectory: PiecewisePolynomial):
+        self.source = trajectory
+        self.breaks = np.ascontiguousarray(trajectory.breaks_s, dtype=float)
+        self.dcoeffs = trajectory.derivative_coeffs()
+
+
+def _run_block(
+    state: np.ndarray,
+    prm: np.ndarray,
+    gains: np.ndarray,
+    traj: _Trajectory,
+    t0_ns: int,
+    dt_ns: int,
+    n_steps: int,
+    stride: int,
+    final_eval: bool,
+    limits: SafetyLimits,
+) -> SimResult:
+    n_cap = n_steps // stride + 2
+    rec_t_ns = np.empty(n_cap, dtype=np.int64)
+    rec_body = np.empty((n_cap, 12))
+    rec_omega = np.empty((n_cap, 3))
+    rec_thrust = np.empty(n_cap)
+    rec_rotor = np.empty((n_cap, 4))
+    rec_cmd = np.empty((n_cap, 4))
+    rec_ref = np.empty((n_cap, 5, 3))
+    rec_err = np.empty(n_cap)
+    viol = np.zeros((3, 3))
+    extrema = np.array([-np.inf, np.inf, -np.inf])
+    code, steps_done, n_rec = kn.run(
+        state, prm, gains, traj.breaks, traj.dcoeffs, np.int64(t0_ns), np.int64(dt_ns),
+        np.int64(n_steps), np.int64(stride), bool(final_eval), rec_t_ns, rec_body, rec_omega,
+        rec_thrust, rec_rotor, rec_cmd, rec_ref, rec_err, viol, extrema,
+    )
+    limit_values = (
+        limits.rotor_speed_max_rad_s,
+        limits.rotor_speed_min_rad_s,
+        limits.tracking_error_max_m if limits.tracking_error_max_m is not None else np.inf,
+    )
+    violations = tuple(
+        sorted(
+            (
+                Violation(kind, int(viol[i, 1]) * 1e-9, float(viol[i, 2]), float(limit_values[i]))
+                for i, kind in enumerate(VIOLATION_KINDS)
+                if viol[i, 0] > 0.0
+            ),
+            key=lambda v: v.time_s,
+        )
+    )
+    ran = np.isfinite(extrema[0])
+    n = int(n_rec)
+    body = rec_body[:n]
+    return SimResult(
+        t_s=rec_t_ns[:n] * 1e-9,
+        position_m=body[:, 0:3],
+        velocity_m_s=body[:, 3:6],
+        euler_rad=body[:, 6:9],
+        omega_body_rad_s=rec_omega[:n],
+        thrust_n=rec_thrust[:n],
+        rotor_speed_rad_s=rec_rotor[:n],
+        rotor_command_rad_s=rec_cmd[:n],
+        reference=rec_ref[:n],
+        tracking_error_m=rec_err[:n],
+        status=_CODE_TO_STATUS[int(code)],
+        violations=violations,
+        max_rotor_speed_rad_s=float(extrema[0]) if ran else math.nan,
+        min_rotor_speed_rad_s=float(extrema[1]) if ran else math.nan,
+        max_tracking_error_m=float(extrema[2]) if ran else math.nan,
+        final_state=VehicleState.from_array(state[:14]),
+        n_steps=int(steps_done),
+    )
+
+
+def _step_ns(rate_hz: float) -> int:
+    if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 1e6):
+        raise DynamicsError(f"rate_hz must be in [1, 1e6] Hz, got {rate_hz!r}")
+    return int(round(1e9 / rate_hz))
+
+
+def simulate(
+    params: QPSParams,
+    trajectory: PiecewisePolynomial,
+    *,
+    t_end_s: float | None = None,
+    initial_state: VehicleState | None = None,
+    law: ControlLaw = ControlLaw.SNAP_FEEDFORWARD,
+    gains: ControllerGains | None = None,
+    rate_hz: float = 1000.0,
+    limits: SafetyLimits | None = None,
+    stop_on_violation: bool = False,
+    record_stride: int = 1,
+    plant: PlantOptions | None = None,
+) -> SimResult:
+    """Fly ``trajectory`` from ``trajectory.t_start_s`` to ``t_end_s`` with the FL controller.
+
+    Parameters
+    ----------
+    params : QPSParams
+    trajectory : PiecewisePolynomial
+        Reference p(t) (psi_d = 0).
+    t_end_s : float, optional
+        End time, seconds; default ``trajectory.t_end_s`` (must then be finite). The run
+        takes ceil((t_end - t_start) * rate) steps, so it covers t_end.
+    initial_state : VehicleState, optional
+        Default: at rest, hovering, at the reference's start position.
+    law : ControlLaw
+    gains : ControllerGains, optional
+        Default :meth:`ControllerGains.default`.
+    rate_hz : float
+        Control and RK4 rate (default 1 kHz); the step is round(1e9 / rate) ns.
+    limits : SafetyLimits, optional
+        Default: s_max of ``params``, no tracking bound.
+    stop_on_violation : bool
+        End at the first violation (status VIOLATION), e.g. for the planner's test(T).
+    record_stride : int
+        Record every n-th step (the end point is always recorded); maxima still cover
+        every step.
+    plant : PlantOptions, optional
+
+    Returns
+    -------
+    SimResult
+    """
+    if not isinstance(trajectory, PiecewisePolynomial):
+        raise DynamicsError("trajectory must be a PiecewisePolynomial")
+    t_start = trajectory.t_start_s
+    t_end = trajectory.t_end_s if t_end_s is None else float(t_end_s)
+    if not math.isfinite(t_end):
+        raise DynamicsError("t_end_s is needed for an open-ended trajectory")
+    if t_end < t_start:
+        raise DynamicsError(f"t_end_s {t_end} is before the trajectory start {t_start}")
+    record_stride = int(record_stride)
+    if record_stride < 1:
+        raise DynamicsError("record_stride must be >= 1")
+    dt_ns = _step_ns(rate_hz)
+    t0_ns = int(round(t_start * 1e9))
+    span_ns = int(round(t_end * 1e9)) - t0_ns
+    n_steps = -(-span_ns // dt_ns)
+    if initial_state is None:
+        initial_state = VehicleState.at_rest(trajectory.evaluate(t_start)[0], params)
+    gains = gains or _default_gains()
+    limits = limits or SafetyLimits.from_params(params)
+    plant = plant or PlantOptions()
+    prm = _pack_params(params, plant, limits, law, stop_on_violation)
+    state = _kernel_state(initial_state, params, armed=True)
+    return _run_block(
+        state, prm, gains.K, _Trajectory(trajectory), t0_ns, dt_ns, n_steps, record_stride,
+        True, limits,
+    )
+
+
+_DEFAULT_GAINS: list[ControllerGains] = []
+
+
+def _default_gains() -> ControllerGains:
+    if not _DEFAULT_GAINS:
+        _DEFAULT_GAINS.append(ControllerGains.default())
+    return _DEFAULT_GAINS[0]
+
+
+class Simulator:
+    """Stateful stepping of the same kernel, for the SITL.
+
+    Parameters
+    ----------
+    params : QPSParams
+    rate_hz : float
+        Physics / control rate; the clock advances round(1e9 / rate) ns per step.
+    law, gains, plant, limits
+        As in :func:`simulate`.
+    initial_state : VehicleState
+    t_start_s : float
+        Initial simulated time.
+    armed : bool
+        Initial arming state (default False: rotors stopped unless armed).
+
+    Notes
+    -----
+    Disarmed, the rotors are commanded to 0 (they spin down through the motor lag) and the
+    controller states follow the applied thrust. Arming starts the controller from the
+    applied thrust, but at least ARM_IDLE_THRUST_FRACTION of the weight. The reference
+    defaults to a hold at the initial position.
+    """
+
+    def __init__(
+        self,
+        params: QPSParams,
+        *,
+        rate_hz: float = 1000.0,
+        law: ControlLaw = ControlLaw.SNAP_FEEDFORWARD,
+        gains: ControllerGains | None = None,
+        plant: PlantOptions | None = None,
+        limits: SafetyLimits | None = None,
+        initial_state: VehicleState,
+        t_start_s: float = 0.0,
+        armed: bool = False,
+    ):
+        self.params = params
+        self.law = ControlLaw(law)
+        self.gains = gains or _default_gains()
+        self.plant = plant or PlantOptions()
+        self.limits = limits or SafetyLimits.from_params(params)
+        self.dt_ns = _step_ns(rate_hz)
+        self.t_ns = int(round(float(t_start_s) * 1e9))
+        self._prm = _pack_params(params, self.plant, self.limits, self.law, False)
+        self._state = _kernel_state(initial_state, params, armed=bool(armed))
+        if not armed:
+            self._state[kn.ST_P] = self._applied_thrust()
+            self._state[kn.ST_DP] = 0.0
+        ground = self.plant.ground_altitude_m
+        if ground is not None and initial_state.position_m[2] <= ground:
+            self._state[kn.ST_ON_GROUND] = 1.0
+        self._traj = _Trajectory(PiecewisePolynomial.hold(initial_state.position_m, self.t_s))
+
+    # ------------------------------------------------------------------ clock and state
+    @property
+    def t_s(self) -> float:
+        return self.t_ns * 1e-9
+
+    @property
+    def dt_s(self) -> float:
+        return self.dt_ns * 1e-9
+
+    @property
+    def state(self) -> VehicleState:
+        return VehicleState.from_array(self._state[:14])
+
+    @property
+    def rotor_speed_rad_s(self) -> np.ndarray:
+        """Applied rotor speeds now (4,)."""
+        return self._state[kn.ST_ROTOR : kn.ST_ROTOR + 4].copy()
+
+    @property
+    def on_ground(self) -> bool:
+        return bool(self._state[kn.ST_ON_GROUND] > 0.5)
+
+    def _applied_thrust(self) -> float:
+        s = self._state[kn.ST_ROTOR : kn.ST_ROTOR + 4]
+        return float(self.params.thrust_coeff_n_s2 * np.dot(s, s))
+
+    @property
+    def armed(self) -> bool:
+        return bool(self._state[kn.ST_ARMED] > 0.5)
+
+    @armed.setter
+    def armed(self, value: bool) -> None:
+        value = bool(value)
+        if value == self.armed:
+            return
+        thrust = self._applied_thrust()
+        if value:
+            thrust = max(thrust, ARM_IDLE_THRUST_FRACTION * self.params.weight_n)
+        self._state[kn.ST_P] = thrust
+        self._state[kn.ST_DP] = 0.0
+        self._state[kn.ST_ARMED] = 1.0 if value else 0.0
+
+    # ------------------------------------------------------------------ reference
+    def set_reference(self, trajectory: PiecewisePolynomial) -> None:
+        """Track ``trajectory`` (absolute simulated time, seconds) from now on."""
+        if not isinstance(trajectory, PiecewisePolynomial):
+            raise DynamicsError("reference must be a PiecewisePolynomial")
+        self._traj = _Trajectory(trajectory)
+
+    @property
+    def reference(self) -> PiecewisePolynomial:
+        return self._traj.source
+
+    def reference_at(self, t_s: float) -> np.ndarray:
+        """The current reference (5, 3) at ``t_s``."""
+        return self._traj.source.evaluate(t_s)
+
+    # ------------------------------------------------------------------ stepping
+    def advance(self, n_steps: int, record_stride: int = 1) -> SimResult:
+        """Run ``n_steps`` physics steps; samples at the start of every stride-th step.
+
+        Violations and maxima are those of this block. If the block ends early (status
+        not COMPLETED) the clock stops at the last completed step.
+        """
+        n_steps = int(n_steps)
+        record_stride = int(record_stride)
+        if n_steps < 0 or record_stride < 1:
+            raise DynamicsError("advance needs n_steps >= 0 and record_stride >= 1")
+        result = _run_block(
+            self._state, self._prm, self.gains.K, self._traj, self.t_ns, self.dt_ns, n_steps,
+            record_stride, False, self.limits,
+        )
+        self.t_ns += result.n_steps * self.dt_ns
+        return result

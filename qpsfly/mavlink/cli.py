@@ -1,0 +1,168 @@
+"""``qpsfly upload | download | fly``: the ground station's command line (thin).
+
+All three take ``--to URL`` (pymavlink connection string; default ``udpin:0.0.0.0:14550``,
+where a SITL or ArduPilot sends by default), ``--target-system N`` (default: the first
+vehicle heard), ``--signing-key FILE`` and ``--connect-timeout S``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+DEFAULT_URL = "udpin:0.0.0.0:14550"
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--to", default=DEFAULT_URL, metavar="URL",
+                   help=f"MAVLink connection (pymavlink syntax, default {DEFAULT_URL})")
+    p.add_argument("--target-system", type=int, default=None, metavar="N",
+                   help="vehicle system id (default: the first vehicle heard)")
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing key file (32 bytes, 64 hex chars or a passphrase)")
+    p.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
+                   help="seconds to wait for the vehicle's heartbeat (default 10)")
+
+
+def register(subparsers) -> None:
+    up = subparsers.add_parser(
+        "upload", help="upload a plan.json / WPL / .plan mission to a vehicle",
+        description="Upload a mission (plan.json, QGC WPL 110 .waypoints, or QGC .plan).")
+    up.add_argument("mission", help="plan.json, FILE.waypoints or FILE.plan")
+    up.add_argument("--acceptance-radius", type=float, default=0.35, metavar="M",
+                    help="NAV_WAYPOINT acceptance radius for plan.json (default 0.35 m)")
+    _common(up)
+    up.set_defaults(func=_cmd_upload)
+
+    down = subparsers.add_parser(
+        "download", help="download the vehicle's mission",
+        description="Download the vehicle's mission; -o FILE picks the format by extension "
+                    "(.waypoints/.txt: QGC WPL 110, .plan: QGroundControl, .json: plan.json "
+                    "rebuilt from the timed items). Without -o, WPL text goes to stdout.")
+    down.add_argument("-o", "--output", default=None, metavar="FILE")
+    _common(down)
+    down.set_defaults(func=_cmd_download)
+
+    fl = subparsers.add_parser(
+        "fly", help="upload, arm, start and follow a mission to completion",
+        description="Connect, upload, arm, start (AUTO, or OFFBOARD setpoint streaming), "
+                    "follow progress and exit 0 on completion, 1 on failure/timeout, 2 on "
+                    "errors.")
+    fl.add_argument("mission", help="plan.json, FILE.waypoints or FILE.plan")
+    fl.add_argument("--mode", choices=("auto", "offboard"), default="auto")
+    fl.add_argument("--log", default=None, metavar="RUN.mcap",
+                    help="record MAVLink traffic, telemetry and events (MCAP)")
+    fl.add_argument("--timeout", type=float, default=None, metavar="S",
+                    help="wall seconds for the whole flight (default 2x plan + 60 s)")
+    fl.add_argument("--rate", type=float, default=50.0, metavar="HZ",
+                    help="offboard setpoints per second of vehicle time (>= 20, default 50)")
+    fl.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _common(fl)
+    fl.set_defaults(func=_cmd_fly)
+
+
+def _open_link(args):
+    from qpsfly.mavlink.link import MavlinkLink, read_signing_key
+
+    key = read_signing_key(args.signing_key) if args.signing_key else None
+    link = MavlinkLink(args.to, target_system=args.target_system, signing_key=key)
+    try:
+        link.connect(args.connect_timeout)
+    except BaseException:
+        link.close()
+        raise
+    return link
+
+
+def _cmd_upload(args) -> int:
+    from qpsfly.mavlink.fly import load_mission_source
+    from qpsfly.mavlink.mission import MissionClient
+
+    source = load_mission_source(args.mission, acceptance_radius_m=args.acceptance_radius)
+    link = _open_link(args)
+    try:
+        report = MissionClient(link).upload(source.items)
+    finally:
+        link.close()
+    print(f"uploaded {report.n_items} items to system {link.target_system} in "
+          f"{report.elapsed_s:.3f} s ({report.retries} retries)", file=sys.stderr)
+    return 0
+
+
+def _cmd_download(args) -> int:
+    from pathlib import Path
+
+    from qpsfly.mavlink.fly import _plan_from_items
+    from qpsfly.mavlink.mission import MissionClient
+    from qpsfly.mavlink.mission_codec import MissionCodecError, write_qgc_plan, write_wpl
+
+    out = Path(args.output) if args.output else None
+    if out is not None and out.suffix.lower() not in (".waypoints", ".txt", ".plan", ".json"):
+        raise MissionCodecError(f"{out}: unknown output type (use .waypoints, .plan or .json)")
+    link = _open_link(args)
+    try:
+        report = MissionClient(link).download()
+    finally:
+        link.close()
+    items = list(report.items)
+    if out is None:
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "mission.waypoints"
+            write_wpl(items, path)
+            sys.stdout.write(path.read_text())
+    elif out.suffix.lower() == ".plan":
+        write_qgc_plan(items, out)
+    elif out.suffix.lower() == ".json":
+        plan = _plan_from_items(items)
+        if plan is None:
+            raise MissionCodecError(
+                f"{out}: the vehicle's mission is not fully timed; save as .waypoints or .plan")
+        plan.to_json(out)
+    else:
+        write_wpl(items, out)
+    print(f"downloaded {report.n_items} items from system {link.target_system} in "
+          f"{report.elapsed_s:.3f} s", file=sys.stderr)
+    return 0
+
+
+def _cmd_fly(args) -> int:
+    from qpsfly.mavlink.fly import FlyMode, fly, load_mission_source
+
+    source = load_mission_source(args.mission)
+    mode = FlyMode(args.mode)
+    link = _open_link(args)
+    log = None
+    try:
+        if args.log:
+            log = _open_log(args, source)
+        result = fly(link, source, mode=mode, timeout_s=args.timeout, log=log,
+                     progress=not args.no_progress, rate_hz=args.rate)
+    finally:
+        if log is not None:
+            log.close()
+        link.close()
+    err = result.max_tracking_error_m
+    print(f"{result.status.value}: {result.message}; reached {len(result.reached_seqs)}/"
+          f"{result.n_waypoints} waypoints in {result.vehicle_time_s:.1f} s vehicle time "
+          f"({result.wall_s:.1f} s wall); max tracking error "
+          f"{'n/a' if err != err else f'{err:.3f} m'}", file=sys.stderr)
+    return result.exit_code
+
+
+def _open_log(args, source):
+    from qpsfly import __version__
+    from qpsfly.telemetry import FlightLog
+
+    plan = source.plan
+    params = dict(plan.parameters) if plan is not None else {}
+    limits = {"tracking_error_max_m": "0.35", "sample_period_s": "0.1"}
+    metadata = {
+        "mission": {"source": str(source.path), "n_items": str(len(source.items))},
+        "parameters": {k: str(v) for k, v in params.items()},
+        "limits": limits,
+        "run": {"qpsfly_version": __version__, "command": " ".join(sys.argv),
+                "seed": "none", "role": "ground"},
+    }
+    return FlightLog(args.log, metadata=metadata, frame=plan.frame if plan is not None else None)

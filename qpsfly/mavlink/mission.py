@@ -1,0 +1,317 @@
+"""Mission transfer (client side): upload, download, clear, set current.
+
+The MAVLink mission protocol as a GCS speaks it (https://mavlink.io/en/services/mission.html):
+
+* upload: MISSION_COUNT -> the vehicle requests each item (MISSION_REQUEST_INT, or legacy
+  MISSION_REQUEST) -> we answer with MISSION_ITEM_INT -> MISSION_ACK;
+* download: MISSION_REQUEST_LIST -> MISSION_COUNT -> we request items (a window of several
+  outstanding requests, re-requested on timeout, accepted in any order) -> MISSION_ACK;
+* clear: MISSION_CLEAR_ALL -> MISSION_ACK; set current: MISSION_SET_CURRENT -> MISSION_CURRENT.
+
+Every step has a wall-clock timeout and a retry budget, so transfers survive a lossy link
+(drops, duplicates, reordering). Failures raise :class:`MissionTransferError` carrying a
+:class:`MissionResult`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import Enum
+
+from qpsfly.errors import LinkError
+from qpsfly.mavlink.link import MavlinkLink
+from qpsfly.mavlink.mission_codec import MissionCodecError, MissionItem
+
+__all__ = [
+    "MissionClient",
+    "MissionResult",
+    "MissionTransferError",
+    "TransferReport",
+]
+
+MAV_MISSION_ACCEPTED = 0
+
+#: MAV_MISSION_RESULT code -> name (common dialect).
+MAV_MISSION_RESULT_NAMES = {
+    0: "ACCEPTED", 1: "ERROR", 2: "UNSUPPORTED_FRAME", 3: "UNSUPPORTED", 4: "NO_SPACE",
+    5: "INVALID", 6: "INVALID_PARAM1", 7: "INVALID_PARAM2", 8: "INVALID_PARAM3",
+    9: "INVALID_PARAM4", 10: "INVALID_PARAM5_X", 11: "INVALID_PARAM6_Y", 12: "INVALID_PARAM7",
+    13: "INVALID_SEQUENCE", 14: "DENIED", 15: "OPERATION_CANCELLED",
+}
+
+
+class MissionResult(Enum):
+    """Outcome of a mission transfer (after MAVSDK's Mission::Result)."""
+
+    SUCCESS = "success"
+    ERROR = "error"  # the vehicle answered with an error MISSION_ACK
+    TOO_MANY_ITEMS = "too_many_items"
+    INVALID_ARGUMENT = "invalid_argument"
+    UNSUPPORTED = "unsupported"
+    DENIED = "denied"
+    TIMEOUT = "timeout"
+    PROTOCOL_ERROR = "protocol_error"  # the vehicle sent something that makes no sense
+
+
+class MissionTransferError(LinkError):
+    """A mission transfer failed; ``result`` says how."""
+
+    def __init__(self, message: str, result: MissionResult) -> None:
+        super().__init__(message)
+        self.result = result
+
+
+@dataclass(frozen=True)
+class TransferReport:
+    """What a finished transfer did."""
+
+    result: MissionResult
+    n_items: int
+    elapsed_s: float
+    retries: int
+    items: tuple[MissionItem, ...] = ()
+
+
+def _ack_result(code: int) -> MissionResult:
+    if code == 4:
+        return MissionResult.TOO_MANY_ITEMS
+    if code in (2, 3):
+        return MissionResult.UNSUPPORTED
+    if 5 <= code <= 13:
+        return MissionResult.INVALID_ARGUMENT
+    if code == 14:
+        return MissionResult.DENIED
+    return MissionResult.ERROR
+
+
+class MissionClient:
+    """Mission protocol verbs over a :class:`MavlinkLink`.
+
+    Parameters
+    ----------
+    link : MavlinkLink
+        An open link with a known target vehicle.
+    step_timeout_s : float
+        Wall seconds to wait for the vehicle's next protocol message before re-sending.
+    max_retries : int
+        Re-sends allowed for any one step before the transfer fails with TIMEOUT.
+    window : int
+        Download: item requests kept outstanding at once.
+    """
+
+    def __init__(self, link: MavlinkLink, *, step_timeout_s: float = 0.25,
+                 max_retries: int = 12, window: int = 8) -> None:
+        self.link = link
+        self.step_timeout_s = step_timeout_s
+        self.max_retries = max_retries
+        self.window = max(1, window)
+
+    # -- helpers ------------------------------------------------------------------------
+    def _for_us(self, msg) -> bool:
+        target = getattr(msg, "target_system", 0)
+        return target in (0, self.link.source_system)
+
+    def _target(self) -> tuple[int, int]:
+        if self.link.target_system is None:
+            raise MissionTransferError("no vehicle on the link", MissionResult.TIMEOUT)
+        return self.link.target_system, self.link.target_component
+
+    # -- upload -------------------------------------------------------------------------
+    def upload(self, items: Sequence[MissionItem], *, mission_type: int = 0) -> TransferReport:
+        """Upload ``items`` (seq 0..n-1, item 0 = home) and wait for the vehicle's ACK."""
+        items = list(items)
+        for i, it in enumerate(items):
+            if it.seq != i:
+                raise MissionTransferError(
+                    f"item {i} has seq {it.seq}: items must be numbered 0..n-1",
+                    MissionResult.INVALID_ARGUMENT)
+        if len(items) > 0xFFFF:
+            raise MissionTransferError(f"{len(items)} items: more than MAVLink can count",
+                                       MissionResult.TOO_MANY_ITEMS)
+        if not items:
+            return self.clear(mission_type=mission_type)
+        ts, tc = self._target()
+        mav = self.link.mav
+        count_msg = mav.mission_count_encode(ts, tc, len(items), mission_type)
+        t0 = time.monotonic()
+        retries = 0
+        stalls = 0  # consecutive timeouts without a useful answer
+        last_sent = count_msg
+        highest_requested = -1
+        early_errors = 0
+        with self.link.subscribe("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK") as sub:
+            self.link.send(count_msg)
+            while True:
+                msg = sub.get(self.step_timeout_s)
+                if msg is None:
+                    retries += 1
+                    stalls += 1
+                    if highest_requested == len(items) - 1 and stalls >= 3:
+                        # the final ACK may have been lost: a vehicle that committed the
+                        # mission ignores a repeated last item, so ask it what it holds
+                        report = self._verify_upload(items, mission_type, sub)
+                        if report is not None:
+                            return TransferReport(MissionResult.SUCCESS, len(items),
+                                                  time.monotonic() - t0, retries + report,
+                                                  tuple(items))
+                    if stalls > self.max_retries:
+                        raise MissionTransferError(
+                            f"upload of {len(items)} items timed out "
+                            f"(highest item requested: {highest_requested})",
+                            MissionResult.TIMEOUT)
+                    self.link.send(last_sent)
+                    continue
+                if not self._for_us(msg) or getattr(msg, "mission_type", 0) != mission_type:
+                    continue
+                if msg.get_type() == "MISSION_ACK":
+                    if msg.type == MAV_MISSION_ACCEPTED:
+                        if highest_requested == len(items) - 1:
+                            return TransferReport(MissionResult.SUCCESS, len(items),
+                                                  time.monotonic() - t0, retries,
+                                                  tuple(items))
+                        continue  # stale ACK (duplicated from an earlier exchange)
+                    if highest_requested < 0 and early_errors == 0:
+                        # may be stale (from an earlier exchange): believe it when repeated
+                        early_errors += 1
+                        continue
+                    name = MAV_MISSION_RESULT_NAMES.get(msg.type, str(msg.type))
+                    raise MissionTransferError(
+                        f"vehicle refused the mission upload: MAV_MISSION_{name}",
+                        _ack_result(msg.type))
+                seq = int(msg.seq)
+                if not 0 <= seq < len(items):
+                    continue  # out-of-range request: ignore, the vehicle will re-request
+                stalls = 0
+                highest_requested = max(highest_requested, seq)
+                last_sent = items[seq].to_message(mav, ts, tc)
+                self.link.send(last_sent)
+
+    def _verify_upload(self, items, mission_type, sub) -> int | None:
+        """Download and compare after a lost final ACK; retries used, or None if different."""
+        try:
+            got = self.download(mission_type=mission_type)
+        except MissionTransferError:
+            return None
+        finally:
+            sub.drain()
+        return got.retries if list(got.items) == list(items) else None
+
+    # -- download -----------------------------------------------------------------------
+    def download(self, *, mission_type: int = 0) -> TransferReport:
+        """Download the vehicle's mission (items in seq order, item 0 = home)."""
+        ts, tc = self._target()
+        mav = self.link.mav
+        t0 = time.monotonic()
+        retries = 0
+        with self.link.subscribe("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM",
+                                 "MISSION_ACK") as sub:
+            list_msg = mav.mission_request_list_encode(ts, tc, mission_type)
+            self.link.send(list_msg)
+            count = None
+            while count is None:
+                msg = sub.get(self.step_timeout_s)
+                if msg is None:
+                    retries += 1
+                    if retries > self.max_retries:
+                        raise MissionTransferError("download: no MISSION_COUNT from the vehicle",
+                                                   MissionResult.TIMEOUT)
+                    self.link.send(list_msg)
+                    continue
+                if (msg.get_type() == "MISSION_COUNT" and self._for_us(msg)
+                        and getattr(msg, "mission_type", 0) == mission_type):
+                    count = int(msg.count)
+            received: dict[int, MissionItem] = {}
+            stalls = 0
+            while len(received) < count:
+                missing = [s for s in range(count) if s not in received][: self.window]
+                for seq in missing:
+                    self.link.send(mav.mission_request_int_encode(ts, tc, seq, mission_type))
+                deadline = time.monotonic() + self.step_timeout_s
+                progressed = False
+                while time.monotonic() < deadline and len(received) < count:
+                    msg = sub.get(max(0.0, deadline - time.monotonic()))
+                    if msg is None:
+                        break
+                    mtype = msg.get_type()
+                    if not self._for_us(msg) or getattr(msg, "mission_type", 0) != mission_type:
+                        continue
+                    if mtype == "MISSION_ACK" and msg.type != MAV_MISSION_ACCEPTED:
+                        name = MAV_MISSION_RESULT_NAMES.get(msg.type, str(msg.type))
+                        raise MissionTransferError(
+                            f"vehicle aborted the download: MAV_MISSION_{name}",
+                            _ack_result(msg.type))
+                    if mtype not in ("MISSION_ITEM_INT", "MISSION_ITEM"):
+                        continue
+                    if not 0 <= msg.seq < count or msg.seq in received:
+                        continue
+                    try:
+                        received[msg.seq] = MissionItem.from_message(msg)
+                    except MissionCodecError as exc:
+                        raise MissionTransferError(f"download: {exc}",
+                                                   MissionResult.PROTOCOL_ERROR) from None
+                    progressed = True
+                    if msg.seq in missing and all(s in received for s in missing):
+                        break  # whole window in: ask for the next one at once
+                if progressed:
+                    stalls = 0
+                else:
+                    stalls += 1
+                    retries += 1
+                    # a vehicle busy with a (stale, duplicated) upload may not answer for a
+                    # few seconds: allow twice the usual budget
+                    if stalls > 2 * self.max_retries:
+                        raise MissionTransferError(
+                            f"download timed out with {len(received)}/{count} items",
+                            MissionResult.TIMEOUT)
+            self.link.send(mav.mission_ack_encode(ts, tc, MAV_MISSION_ACCEPTED, mission_type))
+        items = tuple(received[s] for s in range(count))
+        return TransferReport(MissionResult.SUCCESS, count, time.monotonic() - t0, retries, items)
+
+    # -- clear / set current ------------------------------------------------------------
+    def clear(self, *, mission_type: int = 0) -> TransferReport:
+        """Delete the vehicle's mission (MISSION_CLEAR_ALL -> MISSION_ACK)."""
+        ts, tc = self._target()
+        t0 = time.monotonic()
+        msg_out = self.link.mav.mission_clear_all_encode(ts, tc, mission_type)
+        with self.link.subscribe("MISSION_ACK") as sub:
+            for attempt in range(self.max_retries + 1):
+                self.link.send(msg_out)
+                deadline = time.monotonic() + self.step_timeout_s
+                while (left := deadline - time.monotonic()) > 0:
+                    msg = sub.get(left)
+                    if msg is None:
+                        break
+                    if not self._for_us(msg) or getattr(msg, "mission_type", 0) != mission_type:
+                        continue
+                    if msg.type == MAV_MISSION_ACCEPTED:
+                        return TransferReport(MissionResult.SUCCESS, 0,
+                                              time.monotonic() - t0, attempt)
+                    name = MAV_MISSION_RESULT_NAMES.get(msg.type, str(msg.type))
+                    raise MissionTransferError(f"vehicle refused to clear: MAV_MISSION_{name}",
+                                               _ack_result(msg.type))
+        raise MissionTransferError("clear: no MISSION_ACK from the vehicle",
+                                   MissionResult.TIMEOUT)
+
+    def set_current(self, seq: int) -> TransferReport:
+        """Make ``seq`` the current mission item; confirmed by MISSION_CURRENT."""
+        ts, tc = self._target()
+        if not 0 <= seq <= 0xFFFF:
+            raise MissionTransferError(f"seq {seq} outside 0..65535",
+                                       MissionResult.INVALID_ARGUMENT)
+        t0 = time.monotonic()
+        msg_out = self.link.mav.mission_set_current_encode(ts, tc, seq)
+        with self.link.subscribe("MISSION_CURRENT", "STATUSTEXT") as sub:
+            for attempt in range(self.max_retries + 1):
+                self.link.send(msg_out)
+                deadline = time.monotonic() + self.step_timeout_s
+                while (left := deadline - time.monotonic()) > 0:
+                    msg = sub.get(left)
+                    if msg is None:
+                        break
+                    if msg.get_type() == "MISSION_CURRENT" and msg.seq == seq:
+                        return TransferReport(MissionResult.SUCCESS, 0,
+                                              time.monotonic() - t0, attempt)
+        raise MissionTransferError(f"set current {seq}: the vehicle did not switch",
+                                   MissionResult.TIMEOUT)

@@ -1,0 +1,752 @@
+"""Mission codec: Plan <-> MAVLink mission items <-> QGC WPL 110 / QGroundControl .plan.
+
+Pure functions and frozen value types, no sockets. The ground link uploads what
+:func:`plan_to_items` makes; the SITL vehicle turns what it received back into a timed route
+with :func:`decode_route`.
+
+Timed waypoints on the wire (DESIGN.md, MAVLink contract)
+---------------------------------------------------------
+Item 0 is home (the plan's first waypoint, ArduPilot convention, always in the absolute
+frame MAV_FRAME_GLOBAL_INT). Each leg n (waypoint n -> n+1) becomes two items:
+
+1. ``MAV_CMD_DO_CHANGE_SPEED`` (frame MAV_FRAME_MISSION): param1 = 1 (ground speed),
+   param2 = L_n / T_n, param3 = -1 (throttle unchanged);
+2. ``MAV_CMD_NAV_WAYPOINT``: param1 = hold time, param2 = acceptance radius, lat/lon as
+   int32 deg*1e7, altitude float32 (AMSL, or relative to home with ``relative_alt``).
+
+L_n is measured between the *quantised* coordinates of the previous NAV item and this one
+(:func:`quantised_leg_lengths_m`, local ENU of :mod:`qpsfly.frames`), so the receiver
+recomputes the same L_n and recovers ``T_n = L_n / speed`` to far better than 1 ms (the only
+loss is float32 rounding of the speed, relative 6e-8).
+
+A speed item applies to the next NAV item only: a NAV item not directly preceded (since the
+previous NAV item) by a speed item has no recovered duration (``None``) and gets the
+vehicle's default timing.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from qpsfly.errors import LinkError, QpsflyError
+from qpsfly.frames import GeoPoint, LocalFrame, deg_to_e7
+from qpsfly.plan import Plan
+
+__all__ = [
+    "MAV_CMD_DO_CHANGE_SPEED",
+    "MAV_CMD_NAV_WAYPOINT",
+    "MAV_FRAME_GLOBAL_INT",
+    "MAV_FRAME_GLOBAL_RELATIVE_ALT_INT",
+    "MAV_FRAME_MISSION",
+    "MissionCodecError",
+    "MissionItem",
+    "MissionRoute",
+    "decode_route",
+    "plan_to_items",
+    "quantised_leg_lengths_m",
+    "read_qgc_plan",
+    "read_wpl",
+    "write_qgc_plan",
+    "write_wpl",
+]
+
+# MAVLink common-dialect numbers used here (kept literal so this module needs no dialect
+# import; pymavlink's enums carry the same values).
+MAV_FRAME_GLOBAL = 0
+MAV_FRAME_MISSION = 2
+MAV_FRAME_GLOBAL_RELATIVE_ALT = 3
+MAV_FRAME_GLOBAL_INT = 5
+MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
+MAV_FRAME_GLOBAL_TERRAIN_ALT = 10
+MAV_FRAME_GLOBAL_TERRAIN_ALT_INT = 11
+
+MAV_CMD_NAV_WAYPOINT = 16
+MAV_CMD_NAV_LOITER_UNLIM = 17
+MAV_CMD_NAV_LOITER_TURNS = 18
+MAV_CMD_NAV_LOITER_TIME = 19
+MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
+MAV_CMD_NAV_LAND = 21
+MAV_CMD_NAV_TAKEOFF = 22
+MAV_CMD_NAV_SPLINE_WAYPOINT = 82
+MAV_CMD_DO_CHANGE_SPEED = 178
+
+#: Frames whose x/y are latitude/longitude.
+GLOBAL_FRAMES = frozenset(
+    {
+        MAV_FRAME_GLOBAL,
+        MAV_FRAME_GLOBAL_RELATIVE_ALT,
+        MAV_FRAME_GLOBAL_INT,
+        MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+        MAV_FRAME_GLOBAL_TERRAIN_ALT,
+        MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
+    }
+)
+ABSOLUTE_ALT_FRAMES = frozenset({MAV_FRAME_GLOBAL, MAV_FRAME_GLOBAL_INT})
+RELATIVE_ALT_FRAMES = frozenset({MAV_FRAME_GLOBAL_RELATIVE_ALT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT})
+
+#: NAV commands the route follows as positions (lat/lon/alt in x/y/z).
+ROUTE_NAV_COMMANDS = frozenset(
+    {
+        MAV_CMD_NAV_WAYPOINT,
+        MAV_CMD_NAV_SPLINE_WAYPOINT,
+        MAV_CMD_NAV_LOITER_UNLIM,
+        MAV_CMD_NAV_LOITER_TURNS,
+        MAV_CMD_NAV_LOITER_TIME,
+        MAV_CMD_NAV_LAND,
+        MAV_CMD_NAV_TAKEOFF,
+    }
+)
+
+#: Waypoint-type commands that carry hold time in param1 and acceptance radius in param2.
+_WAYPOINT_PARAM_COMMANDS = frozenset({MAV_CMD_NAV_WAYPOINT})
+
+_INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
+
+
+class MissionCodecError(LinkError):
+    """A mission cannot be encoded, decoded, read or written (one line, names the problem)."""
+
+
+def _f32(v: float) -> float:
+    """Round to the nearest float32, as a Python float (the wire's precision)."""
+    return float(np.float32(v))
+
+
+@dataclass(frozen=True)
+class MissionItem:
+    """One MAVLink mission item, quantised as on the wire.
+
+    Attributes
+    ----------
+    seq : int
+        Position in the mission (0 = home).
+    frame, command, current, autocontinue : int
+        MAV_FRAME, MAV_CMD, current flag, autocontinue flag.
+    param1, param2, param3, param4 : float
+        Command parameters, float32-rounded.
+    x, y : int
+        Latitude and longitude as int32 deg*1e7 for global frames; for other frames the
+        integer param5/param6 (0 for DO commands).
+    z : float
+        Altitude in metres (float32-rounded): AMSL for MAV_FRAME_GLOBAL(_INT), relative to
+        home for MAV_FRAME_GLOBAL_RELATIVE_ALT(_INT).
+    mission_type : int
+        MAV_MISSION_TYPE (0 = mission).
+    """
+
+    seq: int
+    frame: int
+    command: int
+    current: int
+    autocontinue: int
+    param1: float
+    param2: float
+    param3: float
+    param4: float
+    x: int
+    y: int
+    z: float
+    mission_type: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("seq", "frame", "command", "current", "autocontinue", "x", "y",
+                     "mission_type"):
+            object.__setattr__(self, name, int(getattr(self, name)))
+        for name in ("param1", "param2", "param3", "param4", "z"):
+            object.__setattr__(self, name, _f32(getattr(self, name)))
+        if not (0 <= self.seq <= 0xFFFF):
+            raise MissionCodecError(f"mission item seq {self.seq} outside 0..65535")
+        if not (_INT32_MIN <= self.x <= _INT32_MAX and _INT32_MIN <= self.y <= _INT32_MAX):
+            raise MissionCodecError(f"mission item {self.seq}: x/y outside int32")
+
+    # -- derived ------------------------------------------------------------------------
+    @property
+    def is_global(self) -> bool:
+        """True when x/y hold latitude/longitude."""
+        return self.frame in GLOBAL_FRAMES
+
+    @property
+    def lat_deg(self) -> float:
+        return self.x / 1e7
+
+    @property
+    def lon_deg(self) -> float:
+        return self.y / 1e7
+
+    def with_seq(self, seq: int) -> MissionItem:
+        return replace(self, seq=seq)
+
+    # -- MAVLink messages -----------------------------------------------------------------
+    @classmethod
+    def from_message(cls, msg: Any) -> MissionItem:
+        """Build from a pymavlink MISSION_ITEM_INT or (float) MISSION_ITEM message.
+
+        Float MISSION_ITEM latitude/longitude (degrees, global frames) are rounded to the
+        nearest 1e-7 degree. Raises :class:`MissionCodecError` on a message of another type
+        or coordinates outside int32.
+        """
+        mtype = msg.get_type()
+        mission_type = int(getattr(msg, "mission_type", 0) or 0)
+        if mtype == "MISSION_ITEM_INT":
+            x, y = int(msg.x), int(msg.y)
+        elif mtype == "MISSION_ITEM":
+            if not (math.isfinite(msg.x) and math.isfinite(msg.y)):
+                raise MissionCodecError(f"MISSION_ITEM {msg.seq}: non-finite x/y")
+            if int(msg.frame) in GLOBAL_FRAMES:
+                x, y = int(deg_to_e7(msg.x)), int(deg_to_e7(msg.y))
+            else:
+                x, y = round(msg.x), round(msg.y)
+        else:
+            raise MissionCodecError(f"expected MISSION_ITEM_INT or MISSION_ITEM, got {mtype}")
+        return cls(
+            seq=msg.seq,
+            frame=msg.frame,
+            command=msg.command,
+            current=msg.current,
+            autocontinue=msg.autocontinue,
+            param1=msg.param1,
+            param2=msg.param2,
+            param3=msg.param3,
+            param4=msg.param4,
+            x=x,
+            y=y,
+            z=msg.z,
+            mission_type=mission_type,
+        )
+
+    def to_message(self, mav: Any, target_system: int, target_component: int) -> Any:
+        """The MISSION_ITEM_INT message for this item (``mav`` is a pymavlink ``MAVLink``)."""
+        return mav.mission_item_int_encode(
+            target_system,
+            target_component,
+            self.seq,
+            self.frame,
+            self.command,
+            self.current,
+            self.autocontinue,
+            self.param1,
+            self.param2,
+            self.param3,
+            self.param4,
+            self.x,
+            self.y,
+            self.z,
+            self.mission_type,
+        )
+
+
+@dataclass(frozen=True)
+class MissionRoute:
+    """The route a vehicle flies in AUTO, decoded from mission items.
+
+    Attributes
+    ----------
+    seqs : tuple of int
+        Mission seq of each NAV waypoint, in flying order (home, item 0, excluded).
+    positions_geo : ndarray, shape (n, 3)
+        lat_deg, lon_deg, alt_m AMSL of each NAV waypoint.
+    leg_durations_s : tuple of (float or None)
+        Per NAV waypoint, the recovered duration T of the leg arriving at it
+        (``L / speed``, rounded to 1 ms; the previous NAV item of the first is home), or
+        ``None`` where no speed item preceded it.
+    hold_s : tuple of float
+        Hold time at each waypoint, seconds.
+    acceptance_radius_m : tuple of float
+        Acceptance radius of each waypoint, metres (0 = vehicle default).
+    home_geo : ndarray, shape (3,)
+        Home (item 0) as lat_deg, lon_deg, alt_m AMSL, or NaNs when item 0 is missing.
+    """
+
+    seqs: tuple[int, ...]
+    positions_geo: np.ndarray
+    leg_durations_s: tuple[float | None, ...]
+    hold_s: tuple[float, ...]
+    acceptance_radius_m: tuple[float, ...]
+    home_geo: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+
+    @property
+    def n_waypoints(self) -> int:
+        return len(self.seqs)
+
+    def positions_enu(self, frame: LocalFrame) -> np.ndarray:
+        """The waypoints in the local ENU frame ``frame``, shape (n, 3), metres."""
+        g = self.positions_geo
+        if len(g) == 0:
+            return np.zeros((0, 3))
+        x, y, z = frame.geodetic_to_enu(g[:, 0], g[:, 1], g[:, 2])
+        return np.stack([x, y, z], axis=1)
+
+
+# -- encoding ---------------------------------------------------------------------------
+
+
+def quantised_leg_lengths_m(geo_e7: np.ndarray) -> np.ndarray:
+    """Straight-line lengths between consecutive quantised points.
+
+    Parameters
+    ----------
+    geo_e7 : ndarray, shape (n, 3)
+        lat as deg*1e7 ints, lon as deg*1e7 ints, alt in metres AMSL (float32 values),
+        exactly as on the wire.
+
+    Returns
+    -------
+    ndarray, shape (n - 1,)
+        3-D lengths in metres, measured in the local ENU (UTM) frame of :mod:`qpsfly.frames`
+        anchored at the first point. Both ends of the link call this same function.
+    """
+    g = np.asarray(geo_e7, dtype=float)
+    if g.shape[0] < 2:
+        return np.zeros(0)
+    lat = g[:, 0] / 1e7
+    lon = g[:, 1] / 1e7
+    frame = _frame_at(float(lat[0]), float(lon[0]))
+    x, y, z = frame.geodetic_to_enu(lat, lon, g[:, 2])
+    p = np.stack([x, y, z], axis=1)
+    return np.linalg.norm(np.diff(p, axis=0), axis=1)
+
+
+_FRAME_CACHE: dict[tuple[float, float], LocalFrame] = {}
+
+
+def _frame_at(lat_deg: float, lon_deg: float) -> LocalFrame:
+    key = (lat_deg, lon_deg)
+    frame = _FRAME_CACHE.get(key)
+    if frame is None:
+        if len(_FRAME_CACHE) > 64:
+            _FRAME_CACHE.clear()
+        try:
+            frame = LocalFrame(GeoPoint(lat_deg, lon_deg, 0.0))
+        except QpsflyError as exc:  # GeoPoint range checks
+            raise MissionCodecError(f"position ({lat_deg}, {lon_deg}) unusable: {exc}") from None
+        _FRAME_CACHE[key] = frame
+    return frame
+
+
+def plan_to_items(
+    plan: Plan,
+    *,
+    acceptance_radius_m: float = 0.35,
+    hold_s: float = 0.0,
+    relative_alt: bool = False,
+) -> list[MissionItem]:
+    """Encode a plan as mission items (home, then DO_CHANGE_SPEED + NAV_WAYPOINT per leg).
+
+    Parameters
+    ----------
+    plan : Plan
+        Timed waypoints; waypoint 0 becomes home (item 0).
+    acceptance_radius_m : float
+        NAV_WAYPOINT param2, metres (the paper's delta by default).
+    hold_s : float
+        NAV_WAYPOINT param1, seconds (0: the sigma_3 full stop is the only pause).
+    relative_alt : bool
+        NAV waypoints in MAV_FRAME_GLOBAL_RELATIVE_ALT_INT (altitude relative to home)
+        instead of MAV_FRAME_GLOBAL_INT (AMSL). Home stays absolute.
+
+    Returns
+    -------
+    list of MissionItem, length 1 + 2 (N - 1)
+    """
+    if not isinstance(plan, Plan):
+        raise MissionCodecError(f"expected a Plan, got {type(plan).__name__}")
+    if not (math.isfinite(acceptance_radius_m) and acceptance_radius_m >= 0.0):
+        raise MissionCodecError(f"acceptance radius {acceptance_radius_m!r} m must be >= 0")
+    if not (math.isfinite(hold_s) and hold_s >= 0.0):
+        raise MissionCodecError(f"hold time {hold_s!r} s must be >= 0")
+    geo = plan.geodetic()
+    lat_e7 = np.asarray(deg_to_e7(geo[:, 0]), dtype=np.int64)
+    lon_e7 = np.asarray(deg_to_e7(geo[:, 1]), dtype=np.int64)
+    alt_amsl = np.array([_f32(a) for a in geo[:, 2]])
+    home_alt = alt_amsl[0]
+    if relative_alt:
+        wire_z = np.array([_f32(a - home_alt) for a in alt_amsl])
+        wire_z[0] = home_alt
+        # what the receiver reconstructs as AMSL from the relative wire value
+        amsl_seen = np.concatenate([[home_alt], wire_z[1:] + home_alt])
+    else:
+        wire_z = alt_amsl
+        amsl_seen = alt_amsl
+    lengths = quantised_leg_lengths_m(np.stack([lat_e7, lon_e7, amsl_seen], axis=1))
+    durations = plan.durations_s
+    nav_frame = MAV_FRAME_GLOBAL_RELATIVE_ALT_INT if relative_alt else MAV_FRAME_GLOBAL_INT
+
+    items = [
+        MissionItem(0, MAV_FRAME_GLOBAL_INT, MAV_CMD_NAV_WAYPOINT, 0, 1,
+                    0.0, 0.0, 0.0, 0.0, int(lat_e7[0]), int(lon_e7[0]), float(home_alt))
+    ]
+    for n, (length, duration) in enumerate(zip(lengths, durations)):
+        if not length > 1e-3:
+            raise MissionCodecError(
+                f"leg {n} (waypoint {n} -> {n + 1}) is {length:.4f} m long on the wire: "
+                "its duration cannot travel as a speed"
+            )
+        speed = length / duration
+        items.append(
+            MissionItem(len(items), MAV_FRAME_MISSION, MAV_CMD_DO_CHANGE_SPEED, 0, 1,
+                        1.0, speed, -1.0, 0.0, 0, 0, 0.0)
+        )
+        items.append(
+            MissionItem(len(items), nav_frame, MAV_CMD_NAV_WAYPOINT, 0, 1,
+                        hold_s, acceptance_radius_m, 0.0, 0.0,
+                        int(lat_e7[n + 1]), int(lon_e7[n + 1]), float(wire_z[n + 1]))
+        )
+    return items
+
+
+# -- decoding ---------------------------------------------------------------------------
+
+
+def decode_route(
+    items: Iterable[MissionItem],
+    *,
+    home_alt_m: float | None = None,
+    default_speed_m_s: float | None = None,
+) -> MissionRoute:
+    """Decode mission items into the timed route flown in AUTO.
+
+    Parameters
+    ----------
+    items : iterable of MissionItem
+        The mission, sorted by seq here; item 0 (home) is not part of the route but is the
+        start of the first leg.
+    home_alt_m : float, optional
+        Home altitude AMSL used for relative-altitude frames. Default: item 0's altitude
+        when item 0 is in an absolute frame, else 0.
+    default_speed_m_s : float, optional
+        When given, legs without a speed item get ``T = L / default_speed_m_s`` instead of
+        ``None``.
+
+    Raises
+    ------
+    MissionCodecError
+        A NAV item in a frame without lat/lon, terrain-relative altitude, or a non-finite
+        coordinate.
+    """
+    seq_sorted = sorted(items, key=lambda it: it.seq)
+    if default_speed_m_s is not None and not (
+        math.isfinite(default_speed_m_s) and default_speed_m_s > 0
+    ):
+        raise MissionCodecError(f"default speed {default_speed_m_s!r} m/s must be > 0")
+    home: MissionItem | None = seq_sorted[0] if seq_sorted and seq_sorted[0].seq == 0 else None
+    if home_alt_m is None:
+        home_alt_m = home.z if home is not None and home.frame in ABSOLUTE_ALT_FRAMES else 0.0
+
+    def amsl(item: MissionItem) -> float:
+        if item.frame in ABSOLUTE_ALT_FRAMES:
+            return item.z
+        if item.frame in RELATIVE_ALT_FRAMES:
+            return item.z + float(home_alt_m)
+        raise MissionCodecError(
+            f"mission item {item.seq}: frame {item.frame} unsupported "
+            "(need GLOBAL or GLOBAL_RELATIVE_ALT, int or float)"
+        )
+
+    points: list[tuple[int, int, float]] = []  # quantised lat_e7, lon_e7, alt AMSL
+    if home is not None and home.is_global:
+        points.append((home.x, home.y, amsl(home)))
+    seqs: list[int] = []
+    speeds: list[float | None] = []
+    holds: list[float] = []
+    radii: list[float] = []
+    pending_speed: float | None = None
+    for item in seq_sorted:
+        if item.seq == 0 or item.mission_type != 0:
+            continue
+        if item.command == MAV_CMD_DO_CHANGE_SPEED:
+            if math.isfinite(item.param2) and item.param2 > 0.0:
+                pending_speed = item.param2
+            continue
+        if item.command not in ROUTE_NAV_COMMANDS:
+            continue
+        if not item.is_global:
+            raise MissionCodecError(
+                f"mission item {item.seq}: frame {item.frame} has no latitude/longitude"
+            )
+        x, y = item.x, item.y
+        if x == 0 and y == 0 and points:  # takeoff/land "here"
+            x, y = points[-1][0], points[-1][1]
+        alt = amsl(item)
+        if not math.isfinite(alt):
+            raise MissionCodecError(f"mission item {item.seq}: altitude is not finite")
+        points.append((x, y, alt))
+        seqs.append(item.seq)
+        speeds.append(pending_speed)
+        pending_speed = None
+        is_wp = item.command in _WAYPOINT_PARAM_COMMANDS
+        holds.append(max(item.param1, 0.0) if is_wp and math.isfinite(item.param1) else 0.0)
+        radii.append(max(item.param2, 0.0) if is_wp and math.isfinite(item.param2) else 0.0)
+
+    pts = np.array(points, dtype=float).reshape(-1, 3)
+    for lat_e7 in pts[:, 0]:
+        if abs(lat_e7) > 90e7:
+            raise MissionCodecError(f"latitude {lat_e7 / 1e7} outside [-90, 90] degrees")
+    for lon_e7 in pts[:, 1]:
+        if abs(lon_e7) > 180e7:
+            raise MissionCodecError(f"longitude {lon_e7 / 1e7} outside [-180, 180] degrees")
+    has_home = home is not None and home.is_global
+    lengths = quantised_leg_lengths_m(pts)
+    if not has_home:  # the first waypoint has no previous point: no leg to time
+        lengths = np.concatenate([[math.nan], lengths])
+    durations: list[float | None] = []
+    for length, speed in zip(lengths, speeds):
+        if speed is None and default_speed_m_s is not None:
+            speed = default_speed_m_s
+        if speed is None or not math.isfinite(length):
+            durations.append(None)
+        else:
+            durations.append(round(float(length) / speed, 3))
+    route_pts = pts[1:] if has_home else pts
+    geo = np.column_stack([route_pts[:, 0] / 1e7, route_pts[:, 1] / 1e7, route_pts[:, 2]])
+    home_geo = (
+        np.array([pts[0, 0] / 1e7, pts[0, 1] / 1e7, pts[0, 2]]) if has_home
+        else np.full(3, np.nan)
+    )
+    geo.setflags(write=False)
+    home_geo.setflags(write=False)
+    return MissionRoute(tuple(seqs), geo, tuple(durations), tuple(holds), tuple(radii), home_geo)
+
+
+# -- files: QGC WPL 110 -----------------------------------------------------------------
+
+
+def _items_of(plan_or_items: Plan | Sequence[MissionItem], kw: dict) -> list[MissionItem]:
+    if isinstance(plan_or_items, Plan):
+        return plan_to_items(plan_or_items, **kw)
+    if kw:
+        raise MissionCodecError(f"options {sorted(kw)} only apply when writing a Plan")
+    items = list(plan_or_items)
+    for i, it in enumerate(items):
+        if not isinstance(it, MissionItem):
+            raise MissionCodecError(f"item {i} is a {type(it).__name__}, not a MissionItem")
+    return items
+
+
+def _num(v: float) -> str:
+    """Shortest text that reads back to the same float (float32 values stay exact)."""
+    return repr(float(v))
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        tmp.write_text(text)
+        tmp.replace(path)
+    except OSError as exc:
+        raise MissionCodecError(f"{path}: cannot write ({exc.strerror or exc})") from None
+
+
+def write_wpl(plan_or_items: Plan | Sequence[MissionItem], path: str | Path, **kw) -> None:
+    """Write a QGC WPL 110 text file (MAVProxy, Mission Planner, pymavlink mavwp).
+
+    Columns: seq, current, frame, command, param1..4, x (lat deg), y (lon deg), z, autocontinue,
+    tab-separated. Latitude/longitude of global frames are written as degrees with enough
+    digits to round back to the same 1e-7 integers. ``kw`` goes to :func:`plan_to_items`.
+    """
+    items = _items_of(plan_or_items, kw)
+    lines = ["QGC WPL 110"]
+    for it in items:
+        if it.is_global:
+            xs, ys = f"{it.x / 1e7:.8f}", f"{it.y / 1e7:.8f}"
+        else:
+            xs, ys = str(it.x), str(it.y)
+        lines.append(
+            "\t".join(
+                [str(it.seq), str(it.current), str(it.frame), str(it.command),
+                 _num(it.param1), _num(it.param2), _num(it.param3), _num(it.param4),
+                 xs, ys, _num(it.z), str(it.autocontinue)]
+            )
+        )
+    _write_atomic(Path(path), "\n".join(lines) + "\n")
+
+
+def _read_text(path: Path, what: str) -> str:
+    try:
+        return path.read_text()
+    except FileNotFoundError:
+        raise MissionCodecError(f"{path}: {what} file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MissionCodecError(f"{path}: cannot read {what} file ({exc})") from None
+
+
+def _check_sequence(items: list[MissionItem], where: str) -> None:
+    if not items:
+        raise MissionCodecError(f"{where}: no mission items")
+    for i, it in enumerate(items):
+        if it.seq != i:
+            raise MissionCodecError(f"{where}: item {i} has seq {it.seq} (expected {i})")
+
+
+def read_wpl(path: str | Path) -> list[MissionItem]:
+    """Read a QGC WPL 110 file into mission items (seq must run 0, 1, 2, ...).
+
+    Raises :class:`MissionCodecError` naming the file and line on any malformed content.
+    """
+    path = Path(path)
+    text = _read_text(path, "waypoint")
+    lines = text.splitlines()
+    if not lines or lines[0].strip() != "QGC WPL 110":
+        first = lines[0].strip()[:40] if lines else ""
+        raise MissionCodecError(f"{path}: not a QGC WPL 110 file (first line {first!r})")
+    items: list[MissionItem] = []
+    for lineno, line in enumerate(lines[1:], start=2):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        a = s.split()
+        if len(a) != 12:
+            raise MissionCodecError(f"{path}:{lineno}: expected 12 columns, got {len(a)}")
+        try:
+            seq, current, frame, command = (int(v) for v in a[0:4])
+            p1, p2, p3, p4 = (float(v) for v in a[4:8])
+            xf, yf, z = float(a[8]), float(a[9]), float(a[10])
+            autocontinue = int(a[11])
+        except ValueError as exc:
+            raise MissionCodecError(f"{path}:{lineno}: bad number ({exc})") from None
+        if not all(math.isfinite(v) for v in (xf, yf, z)):
+            raise MissionCodecError(f"{path}:{lineno}: non-finite coordinate")
+        if frame in GLOBAL_FRAMES:
+            if abs(xf) > 90 or abs(yf) > 180:
+                raise MissionCodecError(f"{path}:{lineno}: latitude/longitude out of range")
+            x, y = int(deg_to_e7(xf)), int(deg_to_e7(yf))
+        else:
+            x, y = round(xf), round(yf)
+        if seq == 0 and command == 0 and not items:
+            command = MAV_CMD_NAV_WAYPOINT  # Mission Planner writes home as command 0
+        try:
+            items.append(
+                MissionItem(seq, frame, command, current, autocontinue,
+                            p1, p2, p3, p4, x, y, z)
+            )
+        except MissionCodecError as exc:
+            raise MissionCodecError(f"{path}:{lineno}: {exc}") from None
+    _check_sequence(items, str(path))
+    return items
+
+
+# -- files: QGroundControl .plan --------------------------------------------------------
+
+
+def _json_num(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
+
+
+def write_qgc_plan(plan_or_items: Plan | Sequence[MissionItem], path: str | Path, **kw) -> None:
+    """Write a QGroundControl .plan (JSON, fileType "Plan", version 1, ArduPilot copter).
+
+    Item 0 (home) becomes ``plannedHomePosition``; items 1.. become ``SimpleItem`` entries
+    (params[7] = param1..4, lat deg, lon deg, alt; NaN as null). ``kw`` goes to
+    :func:`plan_to_items`.
+    """
+    items = _items_of(plan_or_items, kw)
+    _check_sequence(items, "mission")
+    home = items[0]
+    if not home.is_global:
+        raise MissionCodecError("item 0 (home) must be in a global frame for a .plan file")
+    speeds = [it.param2 for it in items
+              if it.command == MAV_CMD_DO_CHANGE_SPEED and math.isfinite(it.param2)
+              and it.param2 > 0]
+    cruise = max(speeds) if speeds else 5.0
+    mission_items = []
+    for jump_id, it in enumerate(items[1:], start=1):
+        if it.is_global:
+            p5, p6 = it.x / 1e7, it.y / 1e7
+        else:
+            p5, p6 = float(it.x), float(it.y)
+        mission_items.append(
+            {
+                "type": "SimpleItem",
+                "autoContinue": bool(it.autocontinue),
+                "command": it.command,
+                "doJumpId": jump_id,
+                "frame": it.frame,
+                "params": [_json_num(v) for v in (it.param1, it.param2, it.param3,
+                                                  it.param4, p5, p6, it.z)],
+            }
+        )
+    doc = {
+        "fileType": "Plan",
+        "version": 1,
+        "groundStation": "qpsfly",
+        "geoFence": {"circles": [], "polygons": [], "version": 2},
+        "rallyPoints": {"points": [], "version": 2},
+        "mission": {
+            "version": 2,
+            "firmwareType": 3,
+            "vehicleType": 2,
+            "cruiseSpeed": cruise,
+            "hoverSpeed": cruise,
+            "plannedHomePosition": [home.x / 1e7, home.y / 1e7, home.z],
+            "items": mission_items,
+        },
+    }
+    _write_atomic(Path(path), json.dumps(doc, indent=4, allow_nan=False) + "\n")
+
+
+def read_qgc_plan(path: str | Path) -> list[MissionItem]:
+    """Read a QGroundControl .plan into mission items (home from plannedHomePosition).
+
+    Only ``SimpleItem`` entries are supported (complex survey/corridor items are refused).
+    Raises :class:`MissionCodecError` naming the file and the problem.
+    """
+    path = Path(path)
+    text = _read_text(path, ".plan")
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise MissionCodecError(f"{path}: not JSON ({exc.msg} at line {exc.lineno})") from None
+    if not isinstance(doc, dict) or doc.get("fileType") != "Plan":
+        raise MissionCodecError(f"{path}: not a QGroundControl plan (fileType is not 'Plan')")
+    mission = doc.get("mission")
+    if not isinstance(mission, dict):
+        raise MissionCodecError(f"{path}: no 'mission' object")
+    home = mission.get("plannedHomePosition")
+    if (not isinstance(home, list) or len(home) != 3
+            or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in home)):
+        raise MissionCodecError(f"{path}: plannedHomePosition must be [lat, lon, alt]")
+    if abs(home[0]) > 90 or abs(home[1]) > 180:
+        raise MissionCodecError(f"{path}: plannedHomePosition out of range")
+    items = [
+        MissionItem(0, MAV_FRAME_GLOBAL_INT, MAV_CMD_NAV_WAYPOINT, 0, 1, 0.0, 0.0, 0.0, 0.0,
+                    int(deg_to_e7(home[0])), int(deg_to_e7(home[1])), float(home[2]))
+    ]
+    entries = mission.get("items")
+    if not isinstance(entries, list):
+        raise MissionCodecError(f"{path}: mission.items must be a list")
+    for k, entry in enumerate(entries):
+        where = f"{path}: mission item {k}"
+        if not isinstance(entry, dict):
+            raise MissionCodecError(f"{where} is not an object")
+        if entry.get("type") != "SimpleItem":
+            raise MissionCodecError(f"{where}: type {entry.get('type')!r} unsupported "
+                                    "(only SimpleItem)")
+        try:
+            command = int(entry["command"])
+            frame = int(entry["frame"])
+            params = entry["params"]
+            if not isinstance(params, list) or len(params) != 7:
+                raise ValueError("params must be a list of 7 numbers")
+            vals = [math.nan if v is None else float(v) for v in params]
+            autocontinue = int(bool(entry.get("autoContinue", True)))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise MissionCodecError(f"{where}: malformed ({exc})") from None
+        p5, p6, z = vals[4], vals[5], vals[6]
+        if frame in GLOBAL_FRAMES:
+            if not (math.isfinite(p5) and math.isfinite(p6)) or abs(p5) > 90 or abs(p6) > 180:
+                raise MissionCodecError(f"{where}: latitude/longitude missing or out of range")
+            x, y = int(deg_to_e7(p5)), int(deg_to_e7(p6))
+        else:
+            x = round(p5) if math.isfinite(p5) else 0
+            y = round(p6) if math.isfinite(p6) else 0
+        if not math.isfinite(z):
+            z = 0.0
+        items.append(MissionItem(len(items), frame, command, 0, autocontinue,
+                                 vals[0], vals[1], vals[2], vals[3], x, y, z))
+    return items

@@ -1,0 +1,58 @@
+"""Spatial and temporal planning (the paper's Planning section, issue 4).
+
+Public API::
+
+    from qpsfly.planning import (plan_mission, plan_mission_detailed, plan_spatial, astar,
+                                 astar_reference, connectable, simplify_path, SearchGrid,
+                                 Weighting, time_leg, time_legs, TimingSettings, format_table3)
+
+Names load lazily so that ``qpsfly --help`` does not import numba.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+__all__ = [
+    "SearchGrid",
+    "Weighting",
+    "AStarResult",
+    "astar",
+    "astar_reference",
+    "connectable",
+    "simplify_path",
+    "TimingSettings",
+    "LegTiming",
+    "time_leg",
+    "time_legs",
+    "plan_spatial",
+    "plan_mission",
+    "plan_mission_detailed",
+    "format_table3",
+    "plot_plan",
+]
+
+_LAZY = {
+    "SearchGrid": "qpsfly.planning.grid",
+    "Weighting": "qpsfly.planning.astar",
+    "AStarResult": "qpsfly.planning.astar",
+    "astar": "qpsfly.planning.astar",
+    "astar_reference": "qpsfly.planning.astar_reference",
+    "connectable": "qpsfly.planning.simplify",
+    "simplify_path": "qpsfly.planning.simplify",
+    "TimingSettings": "qpsfly.planning.temporal",
+    "LegTiming": "qpsfly.planning.temporal",
+    "time_leg": "qpsfly.planning.temporal",
+    "time_legs": "qpsfly.planning.temporal",
+    "plan_spatial": "qpsfly.planning.planner",
+    "plan_mission": "qpsfly.planning.planner",
+    "plan_mission_detailed": "qpsfly.planning.planner",
+    "format_table3": "qpsfly.planning.export",
+    "plot_plan": "qpsfly.planning.export",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'qpsfly.planning' has no attribute {name!r}")

@@ -1,0 +1,124 @@
+"""``qpsfly plan MISSION.toml -o plan.json [--wpl FILE] [--qgc-plan FILE] [--plot DIR]``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+__all__ = ["register"]
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "plan",
+        help="plan a mission: weighted A* + sigma_3 timing by bisection -> plan.json",
+        description="Spatial (weighted A*, exact simplification) and temporal (Algorithm 2) "
+        "planning of a mission; prints the plan as the paper's Table 3.",
+    )
+    p.add_argument("mission", help="mission TOML file")
+    p.add_argument("-o", "--output", required=True, help="plan.json to write")
+    p.add_argument("--wpl", metavar="FILE", help="also write a QGC WPL 110 .waypoints file")
+    p.add_argument("--qgc-plan", metavar="FILE", help="also write a QGroundControl .plan file")
+    p.add_argument("--plot", metavar="DIR", help="write path/position/rotor-speed PNGs here")
+    p.add_argument("--map", metavar="MAP.npz",
+                   help="use this saved elevation map instead of building the mission's")
+    p.add_argument("--workers", type=int, default=2, help="processes for leg timing (2)")
+    p.add_argument("--guess", choices=("thrust", "paper"), default="thrust",
+                   help="Algorithm 2 start: thrust lower bound (default) or the paper's "
+                   "initial_guess_s with t_min = 0")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress, no table")
+    p.set_defaults(func=_plan)
+
+
+class _StderrProgress:
+    """One line per stage on stderr; A* chunks overwrite their line on a terminal."""
+
+    def __init__(self) -> None:
+        self.tty = sys.stderr.isatty()
+        self.last_stage = None
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        key = stage.split(" ")[0]
+        if key in ("read", "fill", "expand"):
+            if fraction not in (0.0, 1.0):
+                return
+            stage = f"terrain {stage}"
+        text = f"{stage} [{100.0 * fraction:5.1f}%]" if fraction == fraction else stage
+        if self.tty:
+            sys.stderr.write("\r\033[K" + text + ("\n" if fraction >= 1.0 else ""))
+        else:
+            sys.stderr.write(text + "\n")
+        sys.stderr.flush()
+
+
+def _plan(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from qpsfly.errors import PlanningError, QpsflyError
+    from qpsfly.mission import load_mission
+    from qpsfly.planning.planner import plan_mission_detailed
+
+    mission = load_mission(args.mission)
+    if args.workers < 1:
+        raise PlanningError(f"--workers must be >= 1, got {args.workers}")
+    out = Path(args.output)
+    if not out.parent.exists():
+        raise PlanningError(f"{out}: folder {out.parent} does not exist")
+    elevation_map = None
+    if args.map:
+        from qpsfly.terrain import ElevationMap
+
+        elevation_map = ElevationMap.load(args.map)
+        if abs(elevation_map.resolution - mission.terrain.resolution_m) > 1e-9:
+            raise PlanningError(
+                f"{args.map}: map resolution {elevation_map.resolution:g} m differs from the "
+                f"mission's {mission.terrain.resolution_m:g} m"
+            )
+        if abs(elevation_map.clearance - mission.safety.clearance_m) > 1e-9:
+            raise PlanningError(
+                f"{args.map}: map clearance {elevation_map.clearance:g} m differs from the "
+                f"mission's epsilon + delta = {mission.safety.clearance_m:g} m"
+            )
+    progress = None if args.quiet else _StderrProgress()
+    result = plan_mission_detailed(
+        mission,
+        elevation_map=elevation_map,
+        progress=progress,
+        workers=args.workers,
+        timing_overrides={"guess": args.guess},
+    )
+    plan = result.plan
+    plan.to_json(out)
+    if args.wpl or args.qgc_plan:
+        from qpsfly.mavlink.mission_codec import write_qgc_plan, write_wpl
+
+        try:
+            if args.wpl:
+                write_wpl(plan, args.wpl, acceptance_radius_m=mission.safety.delta_m)
+            if args.qgc_plan:
+                write_qgc_plan(plan, args.qgc_plan, acceptance_radius_m=mission.safety.delta_m)
+        except OSError as exc:
+            raise PlanningError(f"cannot write mission export ({exc})") from None
+    if args.plot:
+        from qpsfly.planning.export import plot_plan
+
+        try:
+            plot_plan(plan, args.plot, params=mission.qps, elevation_map=result.elevation_map,
+                      rate_hz=mission.timing.rate_hz,
+                      tracking_error_max_m=mission.safety.delta_m)
+        except QpsflyError:
+            raise
+        except OSError as exc:
+            raise PlanningError(f"{args.plot}: cannot write plots ({exc})") from None
+    if not args.quiet:
+        from qpsfly.planning.export import format_table3
+
+        print(format_table3(plan))
+        t = plan.timings
+        print(
+            f"{plan.n_waypoints} waypoints, {plan.path_length_m:.1f} m, "
+            f"{plan.total_time_s:.2f} s ({plan.control_law} law); {plan.expansions} A* "
+            f"expansions; terrain {t['terrain_s']:.2f} s, spatial {t['spatial_s']:.2f} s, "
+            f"temporal {t['temporal_s']:.2f} s -> {out}"
+        )
+    return 0

@@ -1,0 +1,303 @@
+"""plan_mission: terrain map -> weighted A* -> simplified waypoints -> Algorithm 2 timing.
+
+The spatial part turns the mission's true start and goal into grid indices with Eq. F,
+searches the grid (:mod:`qpsfly.planning.astar`), and simplifies the chain
+``[true start, A* nodes..., true goal]`` with the exact ``connectable`` test
+(:mod:`qpsfly.planning.simplify`). Every raw edge of that chain is connectable (A* forbids
+corner cutting, and a true endpoint lies in the column and k-slab of its own snapped node),
+so the greedy pass always succeeds; the result is re-checked segment by segment anyway.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from qpsfly.errors import PlanningError
+from qpsfly.plan import Leg, Plan
+from qpsfly.planning.astar import AStarResult, Weighting, astar
+from qpsfly.planning.grid import SearchGrid
+from qpsfly.planning.simplify import connectable, simplify_indices
+from qpsfly.planning.temporal import LegTiming, TimingSettings, time_legs
+
+__all__ = [
+    "SpatialPlan",
+    "MissionPlanning",
+    "plan_spatial",
+    "plan_mission",
+    "plan_mission_detailed",
+    "search_grid_for",
+]
+
+#: progress(stage, fraction): the terrain package's convention.
+Progress = Callable[[str, float], None]
+
+
+@dataclass(frozen=True)
+class SpatialPlan:
+    """The spatial planner's answer.
+
+    Attributes
+    ----------
+    waypoints_m : ndarray, shape (M, 3)
+        Simplified waypoints p̄_n, metres ENU; first = true start, last = true goal.
+    grid_path : ndarray of int64, shape (N, 3)
+        The A* node chain (i, j, k), F(start) to F(goal).
+    search : AStarResult
+    start_index, goal_index : tuple of 3 int
+        F(start), F(goal).
+    simplify_s : float
+        Wall time of the simplification.
+    """
+
+    waypoints_m: np.ndarray
+    grid_path: np.ndarray
+    search: AStarResult
+    start_index: tuple[int, int, int]
+    goal_index: tuple[int, int, int]
+    simplify_s: float
+
+    @property
+    def length_m(self) -> float:
+        return float(np.linalg.norm(np.diff(self.waypoints_m, axis=0), axis=1).sum())
+
+
+def search_grid_for(elevation_map, max_altitude_agl_m: float | None = None) -> SearchGrid:
+    """The :class:`SearchGrid` of an ElevationMap (with the mission's ceiling, if any)."""
+    return SearchGrid.from_map(elevation_map, max_altitude_agl_m=max_altitude_agl_m)
+
+
+def plan_spatial(
+    grid: SearchGrid,
+    start_m,
+    goal_m,
+    *,
+    weight: float = 1.1,
+    weighting: Weighting | str = Weighting.CONVENTIONAL,
+    node_budget: int = 5_000_000,
+    progress: Progress | None = None,
+) -> SpatialPlan:
+    """Weighted A* between the true endpoints and the greedy simplification.
+
+    Parameters
+    ----------
+    grid : SearchGrid
+    start_m, goal_m : array_like, shape (3,)
+        True start and goal, metres ENU (z AMSL).
+    weight, weighting, node_budget
+        As :func:`qpsfly.planning.astar.astar`.
+    progress : callable(stage, fraction), optional
+
+    Raises
+    ------
+    PlanningError
+        Endpoint outside the map or in expanded obstacle space, goal unreachable, budget.
+    """
+    start = np.asarray(start_m, dtype=float).reshape(3)
+    goal = np.asarray(goal_m, dtype=float).reshape(3)
+    if not (np.all(np.isfinite(start)) and np.all(np.isfinite(goal))):
+        raise PlanningError("start and goal must be finite")
+    if np.array_equal(start, goal):
+        raise PlanningError("start and goal are the same point")
+    si, gi = grid.index_of(start), grid.index_of(goal)
+    if not grid.has_ceiling:
+        grid = grid.with_top(max(si[2], gi[2]))
+
+    def on_chunk(expansions: int, nodes: int, fraction: float) -> None:
+        if progress is not None:
+            progress(f"A* {expansions} expansions, {nodes} nodes", fraction)
+
+    search = astar(
+        grid,
+        si,
+        gi,
+        weight=weight,
+        weighting=weighting,
+        node_budget=node_budget,
+        progress=on_chunk,
+    )
+    t0 = time.perf_counter()
+    D = grid.resolution_m
+    chain_units = np.vstack([start / D, search.path.astype(float), goal / D])
+    keep = simplify_indices(grid, chain_units)
+    chain_m = np.vstack([start, search.path * D, goal])
+    waypoints = chain_m[keep]
+    # Drop consecutive duplicates (a true endpoint exactly on its node centre).
+    distinct = np.concatenate([[True], np.any(np.diff(waypoints, axis=0) != 0.0, axis=1)])
+    waypoints = waypoints[distinct]
+    waypoints[0], waypoints[-1] = start, goal
+    for a, b in zip(waypoints[:-1], waypoints[1:]):
+        if not connectable(grid, a, b):  # cannot happen: every raw edge is connectable
+            raise PlanningError(f"internal: simplified segment {a} -> {b} leaves free space")
+    simplify_s = time.perf_counter() - t0
+    if progress is not None:
+        progress(f"A* done: {search.expansions} expansions, {len(waypoints)} waypoints", 1.0)
+    return SpatialPlan(waypoints, search.path, search, si, gi, simplify_s)
+
+
+@dataclass(frozen=True)
+class MissionPlanning:
+    """Everything :func:`plan_mission_detailed` computed.
+
+    Attributes
+    ----------
+    plan : Plan
+    elevation_map : qpsfly.terrain.ElevationMap
+    grid : SearchGrid
+    spatial : SpatialPlan
+    legs : tuple of LegTiming
+    settings : TimingSettings
+    """
+
+    plan: Plan
+    elevation_map: object
+    grid: SearchGrid
+    spatial: SpatialPlan
+    legs: tuple
+    settings: TimingSettings
+
+
+def plan_mission(
+    mission,
+    *,
+    elevation_map=None,
+    progress: Progress | None = None,
+    workers: int = 2,
+    timing_overrides: dict | None = None,
+) -> Plan:
+    """Plan a mission end to end (see :func:`plan_mission_detailed`); returns the Plan."""
+    return plan_mission_detailed(
+        mission,
+        elevation_map=elevation_map,
+        progress=progress,
+        workers=workers,
+        timing_overrides=timing_overrides,
+    ).plan
+
+
+def plan_mission_detailed(
+    mission,
+    *,
+    elevation_map=None,
+    progress: Progress | None = None,
+    workers: int = 2,
+    timing_overrides: dict | None = None,
+) -> MissionPlanning:
+    """Plan a mission end to end.
+
+    Parameters
+    ----------
+    mission : qpsfly.mission.Mission
+    elevation_map : qpsfly.terrain.ElevationMap, optional
+        Use this map instead of building the mission's (``timings.terrain_s`` is then 0).
+    progress : callable(stage: str, fraction: float), optional
+        Terrain stages, A* chunks, and one call per timed leg.
+    workers : int
+        Processes for the leg timing.
+    timing_overrides : dict, optional
+        Fields of :class:`TimingSettings` to replace (e.g. ``guess="paper"``).
+
+    Returns
+    -------
+    MissionPlanning
+        ``.plan`` has ``parameters`` (mission summary, QPS, limits, weighting, D, search and timing
+        statistics), ``control_law``, ``timings`` and ``expansions``.
+    """
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    if elevation_map is None:
+        from qpsfly.terrain import build_mission_map
+
+        elevation_map = build_mission_map(mission, progress=progress)
+        timings["terrain_s"] = time.perf_counter() - t0
+    else:
+        timings["terrain_s"] = 0.0
+
+    t1 = time.perf_counter()
+    grid = search_grid_for(elevation_map, mission.planner.max_altitude_agl_m)
+    spatial = plan_spatial(
+        grid,
+        mission.start_enu,
+        mission.goal_enu,
+        weight=mission.planner.weight,
+        weighting=mission.planner.weighting,
+        node_budget=mission.planner.node_budget,
+        progress=progress,
+    )
+    timings["spatial_s"] = time.perf_counter() - t1
+
+    t2 = time.perf_counter()
+    settings = TimingSettings.from_mission(mission, **(timing_overrides or {}))
+
+    def on_leg(done: int, total: int, timing: LegTiming) -> None:
+        if progress is not None:
+            progress(
+                f"timing leg {done}/{total}: T = {timing.duration_s:.2f} s "
+                f"({len(timing.tests)} tests)",
+                done / total,
+            )
+
+    legs = time_legs(settings, spatial.waypoints_m, workers=workers, progress=on_leg)
+    timings["temporal_s"] = time.perf_counter() - t2
+
+    durations = np.array([leg.duration_s for leg in legs])
+    arrival = np.concatenate([[0.0], np.cumsum(durations)])
+    plan_legs = tuple(
+        Leg(
+            duration_s=leg.duration_s,
+            length_m=leg.length_m,
+            max_rotor_speed=leg.accepted.max_rotor_speed_rad_s,
+            max_tracking_error=leg.accepted.max_tracking_error_m,
+            min_rotor_speed=leg.accepted.min_rotor_speed_rad_s,
+        )
+        for leg in legs
+    )
+    parameters = {
+        "mission": mission.to_dict(),
+        "qps": mission.qps.to_dict(),
+        "limits": {
+            "rotor_speed_max_rad_s": settings.rotor_speed_max_rad_s,
+            "tracking_error_max_m": settings.tracking_error_max_m,
+            "epsilon_m": mission.safety.epsilon_m,
+            "delta_m": mission.safety.delta_m,
+            "clearance_m": mission.safety.clearance_m,
+        },
+        "resolution_m": grid.resolution_m,
+        "weight": mission.planner.weight,
+        "weighting": Weighting(mission.planner.weighting).value,
+        "max_altitude_agl_m": mission.planner.max_altitude_agl_m,
+        "spatial": {
+            "start_index": list(spatial.start_index),
+            "goal_index": list(spatial.goal_index),
+            "grid_path_nodes": int(len(spatial.grid_path)),
+            "grid_path_length_m": spatial.search.length_m,
+            "nodes_generated": spatial.search.nodes,
+            "astar_wall_s": spatial.search.wall_s,
+            "waypoints": int(len(spatial.waypoints_m)),
+            "path_length_m": spatial.length_m,
+            "map_shape": list(grid.shape),
+            "map_origin_index": [grid.i0, grid.j0],
+        },
+        "temporal": {
+            "algorithm": "bisection (Algorithm 2), test(T) = simulate one sigma_3 leg from rest",
+            "guess": settings.guess.value,
+            "delta_t": settings.delta_t,
+            "rate_hz": settings.rate_hz,
+            "tests_per_leg": [len(leg.tests) for leg in legs],
+            "lower_bounds_s": [leg.lower_bound_s for leg in legs],
+        },
+    }
+    plan = Plan(
+        origin=mission.origin,
+        positions_enu=spatial.waypoints_m,
+        arrival_times_s=arrival,
+        legs=plan_legs,
+        control_law=settings.control_law,
+        parameters=parameters,
+        timings=timings,
+        expansions=spatial.search.expansions,
+    )
+    return MissionPlanning(plan, elevation_map, grid, spatial, tuple(legs), settings)

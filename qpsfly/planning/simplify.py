@@ -1,0 +1,215 @@
+"""Exact straight-segment test against the grid, and the greedy path simplification.
+
+``connectable(a, b)`` decides whether the straight segment a -> b stays in the allowed band
+of every column it passes over, exactly: the cells its xy-projection meets are enumerated as
+a supercover (closed cells, so a segment through a cell corner or along a cell edge meets
+every cell that touches it), and inside each such cell the segment's z is linear in the
+segment parameter, so its extremes over the cell are at the entry and exit points. The test
+``(M_E'(i, j) + 1/2) D <= z <= (ceiling_k(i, j) + 1/2) D`` at those two points is then the
+test for the whole piece. No sampling anywhere.
+
+The paper's greedy pass appends the first *non*-connectable index, which leaves a segment
+that is not connectable; this one appends the last connectable one instead.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from qpsfly.planning.grid import SearchGrid
+
+__all__ = ["connectable", "connectable_index", "simplify_path", "simplify_indices", "segment_cells"]
+
+_EPS = 1e-12  # slack for entry/exit parameters of a cell only touched at one point
+
+
+@numba.njit(cache=True)
+def _clip(p0, dp, lo, hi):
+    """Parameter interval of p0 + t dp (t in [0, 1]) inside [lo, hi]; (1, 0) if empty."""
+    if dp == 0.0:
+        if lo <= p0 <= hi:
+            return 0.0, 1.0
+        return 1.0, 0.0
+    t0 = (lo - p0) / dp
+    t1 = (hi - p0) / dp
+    if t0 > t1:
+        t0, t1 = t1, t0
+    return max(t0, 0.0), min(t1, 1.0)
+
+
+@numba.njit(cache=True)
+def _segment_ok(discrete, ceiling, i0, j0, a, b, out_cells, want_cells):
+    """Core of :func:`connectable`; a, b in index units (x / D). Optionally lists cells.
+
+    Returns (ok, n_cells). With ``want_cells``, the supercover's cells (i, j) and the
+    segment's z range over each are written to out_cells (rows i, j, zmin, zmax) until it
+    is full.
+    """
+    ny, nx = discrete.shape
+    u0, v0, z0 = a[0], a[1], a[2]
+    du, dv, dz = b[0] - u0, b[1] - v0, b[2] - z0
+    umin, umax = min(u0, b[0]), max(u0, b[0])
+    ci_lo = int(math.ceil(umin - 0.5))
+    ci_hi = int(math.floor(umax + 0.5))
+    n = 0
+    ok = True
+    for ci in range(ci_lo, ci_hi + 1):
+        ta, tb = _clip(u0, du, ci - 0.5, ci + 0.5)
+        if ta > tb:
+            # Rounding at a column touched in a single point: take that point.
+            if ta - tb > _EPS:
+                continue
+            ta = tb = 0.5 * (ta + tb)
+        va, vb = v0 + dv * ta, v0 + dv * tb
+        vlo, vhi = min(va, vb), max(va, vb)
+        for cj in range(int(math.ceil(vlo - 0.5)), int(math.floor(vhi + 0.5)) + 1):
+            sa, sb = _clip(v0, dv, cj - 0.5, cj + 0.5)
+            ra, rb = max(ta, sa), min(tb, sb)
+            if ra > rb:
+                if ra - rb > _EPS:
+                    continue
+                ra = rb = 0.5 * (ra + rb)
+            za, zb = z0 + dz * ra, z0 + dz * rb
+            zlo, zhi = min(za, zb), max(za, zb)
+            ii, jj = ci - i0, cj - j0
+            if want_cells and n < out_cells.shape[0]:
+                out_cells[n, 0] = ci
+                out_cells[n, 1] = cj
+                out_cells[n, 2] = zlo
+                out_cells[n, 3] = zhi
+            n += 1
+            if ii < 0 or jj < 0 or ii >= nx or jj >= ny:
+                ok = False
+            elif zlo < discrete[jj, ii] + 0.5 or zhi > ceiling[jj, ii] + 0.5:
+                ok = False
+            if not ok and not want_cells:
+                return False, n
+    return ok, n
+
+
+@numba.njit(cache=True)
+def _simplify(discrete, ceiling, i0, j0, pts):
+    """Greedy pass over points (index units): indices of the kept points."""
+    n = pts.shape[0]
+    keep = np.empty(n, dtype=np.int64)
+    keep[0] = 0
+    m = 1
+    anchor = 0
+    last_ok = 0
+    dummy = np.empty((0, 4))
+    idx = 1
+    while idx < n:
+        ok, _ = _segment_ok(discrete, ceiling, i0, j0, pts[anchor], pts[idx], dummy, False)
+        if ok:
+            last_ok = idx
+            idx += 1
+        elif last_ok == anchor:
+            # Not even the next raw point connects: keep it and go on (reported by caller).
+            keep[m] = idx
+            m += 1
+            anchor = idx
+            last_ok = idx
+            idx += 1
+        else:
+            keep[m] = last_ok
+            m += 1
+            anchor = last_ok
+    if keep[m - 1] != n - 1:
+        keep[m] = n - 1
+        m += 1
+    return keep[:m]
+
+
+def _to_units(grid: SearchGrid, p) -> np.ndarray:
+    return np.asarray(p, dtype=np.float64) / grid.resolution_m
+
+
+def connectable(grid: SearchGrid, a_m, b_m) -> bool:
+    """Whether the straight segment a -> b (metres, local ENU) stays in the allowed band.
+
+    Parameters
+    ----------
+    grid : SearchGrid
+    a_m, b_m : array_like, shape (3,)
+        Segment ends, metres.
+    """
+    ok, _ = _segment_ok(
+        grid.discrete,
+        grid.ceiling_k,
+        grid.i0,
+        grid.j0,
+        _to_units(grid, a_m),
+        _to_units(grid, b_m),
+        np.empty((0, 4)),
+        False,
+    )
+    return bool(ok)
+
+
+def connectable_index(grid: SearchGrid, a_index, b_index) -> bool:
+    """:func:`connectable` between two grid nodes, in exact index units."""
+    ok, _ = _segment_ok(
+        grid.discrete,
+        grid.ceiling_k,
+        grid.i0,
+        grid.j0,
+        np.asarray(a_index, dtype=np.float64),
+        np.asarray(b_index, dtype=np.float64),
+        np.empty((0, 4)),
+        False,
+    )
+    return bool(ok)
+
+
+def segment_cells(grid: SearchGrid, a_m, b_m) -> np.ndarray:
+    """The supercover of a -> b with the segment's height range over each cell.
+
+    Returns
+    -------
+    ndarray, shape (n, 4)
+        Rows (i, j, zmin_m, zmax_m).
+    """
+    a, b = _to_units(grid, a_m), _to_units(grid, b_m)
+    cap = int(4 * (abs(b[0] - a[0]) + abs(b[1] - a[1])) + 16)
+    out = np.empty((cap, 4))
+    _, n = _segment_ok(grid.discrete, grid.ceiling_k, grid.i0, grid.j0, a, b, out, True)
+    cells = out[: min(n, cap)].copy()
+    cells[:, 2:] *= grid.resolution_m
+    return cells
+
+
+def simplify_path(grid: SearchGrid, points_m) -> np.ndarray:
+    """Greedy simplification: keep a point only where the straight line from the last kept
+    point to the next one is not connectable.
+
+    Parameters
+    ----------
+    grid : SearchGrid
+    points_m : array_like, shape (N, 3)
+        A chain whose consecutive points are connectable (true start, A* nodes, true goal),
+        metres.
+
+    Returns
+    -------
+    ndarray, shape (M, 3)
+        The kept points (first and last always kept), metres.
+    """
+    pts = np.ascontiguousarray(points_m, dtype=np.float64)
+    return pts[simplify_indices(grid, pts / grid.resolution_m)]
+
+
+def simplify_indices(grid: SearchGrid, points_units) -> np.ndarray:
+    """:func:`simplify_path` on points in index units (x / D, exact for grid nodes).
+
+    Returns
+    -------
+    ndarray of int64, shape (M,)
+        Indices of the kept points, increasing, first 0 and last N - 1.
+    """
+    units = np.ascontiguousarray(points_units, dtype=np.float64)
+    if units.ndim != 2 or units.shape[1] != 3 or units.shape[0] < 2:
+        raise ValueError(f"need at least 2 points of 3 coordinates, got {units.shape}")
+    return _simplify(grid.discrete, grid.ceiling_k, grid.i0, grid.j0, units)

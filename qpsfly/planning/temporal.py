@@ -1,0 +1,358 @@
+"""Temporal planning: sigma_3 full-stop legs timed by Algorithm 2 (bisection on test(T)).
+
+``test(T)`` simulates one leg p_n -> p_{n+1} of duration T from rest (hovering at p_n) with
+the dynamics package's plant and controller, the same code the SITL runs, and is valid iff
+neither the rotor bound s_max nor the tracking bound delta is broken.
+
+Algorithm 2, per leg: double from an initial guess until ``test`` is valid (t_min = the
+last invalid guess), then bisect until ``(t_max - t_min) / t_mid <= delta_t`` and return
+t_max, the smallest duration verified valid. The printed algorithm sets t_min = 0 when the
+first guess is already valid; this one (``guess="thrust"``, the default) starts from a
+physical lower bound instead and, when that first guess is valid, halves it until a test
+fails, so t_min is always a tested invalid duration (or 0) and t_max a tested valid one,
+which is Algorithm 2's contract with fewer simulations. ``guess="paper"`` runs the printed
+algorithm from ``initial_guess_s``.
+
+Legs are independent; with ``workers > 1`` and enough legs they are timed in a process pool
+(each leg's result depends only on its inputs, so the pool gives the serial answer).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from enum import Enum
+from typing import Callable
+
+import numpy as np
+
+from qpsfly.dynamics.params import QPSParams
+from qpsfly.errors import PlanningError
+
+__all__ = [
+    "Guess",
+    "LegTest",
+    "LegTiming",
+    "TimingSettings",
+    "leg_test",
+    "time_leg",
+    "time_legs",
+    "thrust_lower_bound_s",
+    "SIGMA3_MAX_ACCEL",
+]
+
+#: max |sigma_3''| over [0, 1] (DESIGN.md): peak acceleration of a leg is 7.5132 L / T^2.
+SIGMA3_MAX_ACCEL = 7.513188404399293
+
+
+class Guess(str, Enum):
+    """Where the first phase of Algorithm 2 starts."""
+
+    THRUST = "thrust"  # from the thrust-limited lower bound, halving or doubling
+    PAPER = "paper"  # initial_guess_s, doubling only, t_min = 0 (as printed)
+
+
+@dataclass(frozen=True)
+class TimingSettings:
+    """What ``test(T)`` simulates and how Algorithm 2 searches.
+
+    Attributes
+    ----------
+    params : QPSParams
+    rotor_speed_max_rad_s : float
+        s_max.
+    tracking_error_max_m : float
+        delta.
+    delta_t : float
+        Relative tolerance of the bisection, (t_max - t_min) / t_mid.
+    control_law : str
+        "snap_feedforward" or "paper".
+    rate_hz : float
+        Simulation rate.
+    initial_guess_s : float
+        First guess for ``guess="paper"``.
+    guess : Guess
+    max_duration_s : float
+        Give up (PlanningError) when no duration up to this is valid.
+    """
+
+    params: QPSParams
+    rotor_speed_max_rad_s: float
+    tracking_error_max_m: float
+    delta_t: float = 0.05
+    control_law: str = "snap_feedforward"
+    rate_hz: float = 1000.0
+    initial_guess_s: float = 1.0
+    guess: Guess = Guess.THRUST
+    max_duration_s: float = 3600.0
+
+    def __post_init__(self) -> None:
+        try:
+            object.__setattr__(self, "guess", Guess(self.guess))
+        except ValueError:
+            raise PlanningError(f"unknown initial-guess mode {self.guess!r}") from None
+        for name in ("rotor_speed_max_rad_s", "tracking_error_max_m", "delta_t", "rate_hz",
+                     "initial_guess_s", "max_duration_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise PlanningError(f"timing setting {name} must be finite and > 0, got {value!r}")
+
+    @classmethod
+    def from_mission(cls, mission, **overrides) -> "TimingSettings":
+        kw = dict(
+            params=mission.qps,
+            rotor_speed_max_rad_s=mission.safety.rotor_speed_max_rad_s,
+            tracking_error_max_m=mission.safety.delta_m,
+            delta_t=mission.timing.delta_t,
+            control_law=mission.timing.control_law,
+            rate_hz=mission.timing.rate_hz,
+            initial_guess_s=mission.timing.initial_guess_s,
+        )
+        kw.update(overrides)
+        return cls(**kw)
+
+
+@dataclass(frozen=True)
+class LegTest:
+    """One evaluation of test(T).
+
+    Attributes
+    ----------
+    duration_s : float
+    valid : bool
+    max_rotor_speed_rad_s, min_rotor_speed_rad_s, max_tracking_error_m : float
+        Over the simulated part (up to the first violation when invalid).
+    status : str
+        The simulation's exit status.
+    """
+
+    duration_s: float
+    valid: bool
+    max_rotor_speed_rad_s: float
+    min_rotor_speed_rad_s: float
+    max_tracking_error_m: float
+    status: str
+
+
+@dataclass(frozen=True)
+class LegTiming:
+    """Algorithm 2's answer for one leg.
+
+    Attributes
+    ----------
+    duration_s : float
+        t_max, the accepted T_n (tested valid).
+    lower_bound_s : float
+        t_min (tested invalid, or 0).
+    length_m : float
+        L_n.
+    accepted : LegTest
+        The test of the accepted duration (its maxima go into the plan).
+    tests : tuple of LegTest
+        Every test run, in order.
+    """
+
+    duration_s: float
+    lower_bound_s: float
+    length_m: float
+    accepted: LegTest
+    tests: tuple[LegTest, ...]
+
+
+def _law(name: str):
+    from qpsfly.dynamics import ControlLaw
+
+    return ControlLaw(name)
+
+
+def leg_test(settings: TimingSettings, start_m, end_m, duration_s: float) -> LegTest:
+    """test(T): simulate the sigma_3 leg start -> end of duration T from rest.
+
+    Valid iff the run completes without breaking s_max or delta.
+    """
+    from qpsfly.dynamics import PiecewisePolynomial, SafetyLimits, simulate
+
+    pts = np.stack([np.asarray(start_m, float), np.asarray(end_m, float)])
+    traj = PiecewisePolynomial.from_waypoints(pts, np.array([0.0, float(duration_s)]))
+    limits = SafetyLimits(settings.rotor_speed_max_rad_s, settings.tracking_error_max_m)
+    res = simulate(
+        settings.params,
+        traj,
+        t_end_s=float(duration_s),
+        law=_law(settings.control_law),
+        rate_hz=settings.rate_hz,
+        limits=limits,
+        stop_on_violation=True,
+        record_stride=max(1, int(settings.rate_hz)),
+    )
+    return LegTest(
+        duration_s=float(duration_s),
+        valid=bool(res.ok),
+        max_rotor_speed_rad_s=float(res.max_rotor_speed_rad_s),
+        min_rotor_speed_rad_s=float(res.min_rotor_speed_rad_s),
+        max_tracking_error_m=float(res.max_tracking_error_m),
+        status=str(getattr(res.status, "value", res.status)),
+    )
+
+
+def thrust_lower_bound_s(params: QPSParams, rotor_speed_max_rad_s: float, start_m, end_m) -> float:
+    """Shortest T a sigma_3 leg could have if thrust were the only limit.
+
+    The leg's acceleration along its unit direction u peaks at a = 7.5132 L / T^2, both
+    forwards and backwards; the specific thrust |a u + g e_z| must stay under
+    A = 4 b s_max^2 / m, so a <= sqrt(A^2 - g^2 (1 - u_z^2)) - g |u_z|.
+    """
+    d = np.asarray(end_m, float) - np.asarray(start_m, float)
+    length = float(np.linalg.norm(d))
+    if length == 0.0:
+        return 0.0
+    uz = abs(d[2]) / length
+    g = params.gravity_m_s2
+    a_thrust = 4.0 * params.thrust_coeff_n_s2 * rotor_speed_max_rad_s**2 / params.mass_kg
+    a_allow = math.sqrt(max(a_thrust**2 - g**2 * (1.0 - uz**2), 0.0)) - g * uz
+    if a_allow <= 0.0:
+        return math.inf
+    return math.sqrt(SIGMA3_MAX_ACCEL * length / a_allow)
+
+
+def time_leg(
+    settings: TimingSettings,
+    start_m,
+    end_m,
+    *,
+    test: Callable[[float], LegTest] | None = None,
+) -> LegTiming:
+    """Algorithm 2 on one leg.
+
+    Parameters
+    ----------
+    settings : TimingSettings
+    start_m, end_m : array_like, shape (3,)
+        Leg ends, metres.
+    test : callable(T) -> LegTest, optional
+        Replaces the simulation (default :func:`leg_test` on this leg).
+
+    Raises
+    ------
+    PlanningError
+        No duration up to ``settings.max_duration_s`` is valid.
+    """
+    a, b = np.asarray(start_m, float), np.asarray(end_m, float)
+    length = float(np.linalg.norm(b - a))
+    if length == 0.0:
+        raise PlanningError("a leg of zero length cannot be timed")
+    if test is None:
+
+        def test(T: float) -> LegTest:
+            return leg_test(settings, a, b, T)
+
+    tests: list[LegTest] = []
+
+    def run(T: float) -> LegTest:
+        r = test(T)
+        tests.append(r)
+        return r
+
+    def too_long(T: float) -> PlanningError:
+        last = tests[-1]
+        return PlanningError(
+            f"leg {a.round(2).tolist()} -> {b.round(2).tolist()} ({length:.1f} m): no valid "
+            f"duration up to {T:.4g} s (last test: {last.status}, max rotor speed "
+            f"{last.max_rotor_speed_rad_s:.1f} rad/s, tracking error "
+            f"{last.max_tracking_error_m:.3g} m)"
+        )
+
+    if settings.guess is Guess.PAPER:
+        t_min, t_max = 0.0, float(settings.initial_guess_s)
+        best = run(t_max)
+        while not best.valid:
+            if t_max > settings.max_duration_s:
+                raise too_long(t_max)
+            t_min, t_max = t_max, 2.0 * t_max
+            best = run(t_max)
+    else:
+        lb = thrust_lower_bound_s(settings.params, settings.rotor_speed_max_rad_s, a, b)
+        if not math.isfinite(lb):
+            raise PlanningError(
+                f"leg {a.round(2).tolist()} -> {b.round(2).tolist()}: climbs steeper than the "
+                f"thrust limit allows"
+            )
+        guess = max(1.25 * lb, 1e-3)
+        first = run(guess)
+        if first.valid:
+            # Halve until invalid: t_min is then a tested invalid duration.
+            t_max, best, t_min = guess, first, 0.0
+            while t_max > 1e-3:
+                r = run(t_max / 2.0)
+                if r.valid:
+                    t_max, best = r.duration_s, r
+                else:
+                    t_min = r.duration_s
+                    break
+        else:
+            t_min, t_max = guess, 2.0 * guess
+            best = run(t_max)
+            while not best.valid:
+                if t_max > settings.max_duration_s:
+                    raise too_long(t_max)
+                t_min, t_max = t_max, 2.0 * t_max
+                best = run(t_max)
+
+    t_mid = 0.5 * (t_max + t_min)
+    while (t_max - t_min) / t_mid > settings.delta_t:
+        r = run(t_mid)
+        if r.valid:
+            t_max, best = t_mid, r
+        else:
+            t_min = t_mid
+        t_mid = 0.5 * (t_max + t_min)
+    return LegTiming(t_max, t_min, length, best, tuple(tests))
+
+
+def _time_leg_job(job):
+    settings, a, b = job
+    return time_leg(settings, a, b)
+
+
+def time_legs(
+    settings: TimingSettings,
+    positions_m,
+    *,
+    workers: int = 2,
+    progress: Callable[[int, int, LegTiming], None] | None = None,
+) -> list[LegTiming]:
+    """Time every leg of a waypoint chain.
+
+    Parameters
+    ----------
+    settings : TimingSettings
+    positions_m : array_like, shape (N, 3)
+    workers : int
+        Processes; legs are spread over a pool when ``workers > 1`` and there are at least
+        3 legs (below that the pool's start-up costs more than it saves).
+    progress : callable(done, total, timing), optional
+        Called as each leg finishes (in leg order).
+
+    Returns
+    -------
+    list of LegTiming, length N - 1
+    """
+    pts = np.asarray(positions_m, float)
+    jobs = [(settings, pts[n], pts[n + 1]) for n in range(len(pts) - 1)]
+    total = len(jobs)
+    out: list[LegTiming] = []
+    n_workers = min(int(workers), total, os.cpu_count() or 1)
+    if n_workers > 1 and total >= 3:
+        with ProcessPoolExecutor(max_workers=n_workers) as pool:
+            for timing in pool.map(_time_leg_job, jobs):
+                out.append(timing)
+                if progress is not None:
+                    progress(len(out), total, timing)
+    else:
+        for job in jobs:
+            out.append(_time_leg_job(job))
+            if progress is not None:
+                progress(len(out), total, out[-1])
+    return out

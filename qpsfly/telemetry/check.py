@@ -1,0 +1,664 @@
+"""Log assertions: does a flight log show the paper's safety conditions held?
+
+:func:`check_log` turns a :class:`~qpsfly.telemetry.reader.FlightLogData` into a
+:class:`CheckReport` of named rows (value, limit, comparison, pass/fail/skip):
+
+* rotor speeds in [0, s_max] at every sample (applied *and* commanded speeds, since the
+  plant clips commands) and in every /safety/extrema block (every physics step);
+* tracking error <= delta at every sample and in every block;
+* clearance > epsilon against the DSM cell boxes (from ``--map``, else /terrain/grid, else
+  skipped), evaluated on the samples of the mission window [mission_start, mission_complete]
+  (a vehicle standing on the ground at home has zero clearance by definition);
+* each planned waypoint reached within delta and at its planned t_n, relative to the mission
+  start, within ``max(time_tolerance_s, time_tolerance_rel * t_n)`` (default
+  ``max(0.05 s, 1 %)``); the flown arrival is the ``waypoint_reached`` event of its mission
+  seq, or, without one, the closest approach to it (say so in the row);
+* mission completed (``mission_complete`` event); no NaN/null in the sample topics; no gap
+  over 2 sample periods in /vehicle/state; log_time monotonic per topic in file order; no
+  /safety/violations messages.
+
+Rows whose input is absent are SKIP (a note says why); the log passes when no row FAILs
+and at least the sample topics were present.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from enum import Enum
+from typing import Any
+
+import numpy as np
+
+from qpsfly.errors import LogError
+from qpsfly.telemetry.reader import FlightLogData, RecoveryInfo
+
+__all__ = [
+    "CHECK_REPORT_SCHEMA",
+    "CheckLimits",
+    "CheckReport",
+    "CheckRow",
+    "CheckStatus",
+    "PlannedWaypoint",
+    "TerrainBoxes",
+    "WaypointArrival",
+    "check_log",
+    "planned_waypoints",
+    "waypoint_arrivals",
+]
+
+SAMPLE_TOPICS = ("/vehicle/state", "/setpoint/state", "/control/tracking_error",
+                 "/actuators/rotor_speeds")
+_NUMERIC_FIELDS = {
+    "/vehicle/state": ("position_m", "velocity_m_s", "euler_rad", "angular_velocity_rad_s",
+                       "thrust_n"),
+    "/setpoint/state": ("position_m", "velocity_m_s", "acceleration_m_s2", "jerk_m_s3"),
+    "/control/tracking_error": ("error_m", "norm_m"),
+    "/actuators/rotor_speeds": ("speeds_rad_s", "commanded_rad_s"),
+}
+
+
+class CheckStatus(str, Enum):
+    PASS = "pass"
+    FAIL = "fail"
+    SKIP = "skip"
+
+
+@dataclass(frozen=True)
+class CheckRow:
+    """One assertion: ``value op limit`` (e.g. max rotor speed <= s_max)."""
+
+    name: str
+    status: CheckStatus
+    value: float | None = None
+    limit: float | None = None
+    op: str = ""
+    unit: str = ""
+    detail: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        def num(v: float | None) -> float | None:
+            return None if v is None or not math.isfinite(v) else float(v)
+
+        return {"name": self.name, "status": self.status.value, "value": num(self.value),
+                "limit": num(self.limit), "op": self.op, "unit": self.unit,
+                "detail": self.detail}
+
+
+@dataclass(frozen=True)
+class CheckLimits:
+    """The bounds checked; ``None`` = unknown (rows needing it are skipped)."""
+
+    rotor_speed_max_rad_s: float | None = None
+    rotor_speed_min_rad_s: float = 0.0
+    tracking_error_max_m: float | None = None
+    epsilon_m: float | None = None
+    sample_period_s: float | None = None
+    time_tolerance_s: float = 0.05
+    time_tolerance_rel: float = 0.01
+
+    @classmethod
+    def from_log(cls, log: FlightLogData, **overrides: float | None) -> CheckLimits:
+        """Limits from the log's ``limits`` metadata; non-None overrides win."""
+        meta = log.limits()
+        base = cls(
+            rotor_speed_max_rad_s=meta.get("rotor_speed_max_rad_s"),
+            rotor_speed_min_rad_s=meta.get("rotor_speed_min_rad_s", 0.0),
+            tracking_error_max_m=meta.get("tracking_error_max_m"),
+            epsilon_m=meta.get("epsilon_m"),
+            sample_period_s=meta.get("sample_period_s"),
+        )
+        given = {k: float(v) for k, v in overrides.items() if v is not None}
+        for k, v in given.items():
+            if not math.isfinite(v) or v < 0:
+                raise LogError(f"limit {k} must be a finite number >= 0, got {v}")
+        return replace(base, **given)
+
+    def time_tolerance(self, t_s: float) -> float:
+        return max(self.time_tolerance_s, self.time_tolerance_rel * abs(t_s))
+
+    def to_dict(self) -> dict[str, float | None]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+@dataclass(frozen=True)
+class TerrainBoxes:
+    """The DSM as boxes: cell (i, j) = [(i-1/2)D, (i+1/2)D] x [(j-1/2)D, (j+1/2)D] x (-inf, M].
+
+    ``elevation`` (ny, nx) float, metres AMSL, indexed ``[j - j0, i - i0]``.
+    """
+
+    elevation: np.ndarray
+    i0: int
+    j0: int
+    resolution_m: float
+    source: str = ""
+
+    @classmethod
+    def from_map(cls, elevation_map: Any, source: str = "") -> TerrainBoxes:
+        return cls(np.asarray(elevation_map.elevation, dtype=float), int(elevation_map.i0),
+                   int(elevation_map.j0), float(elevation_map.resolution), source)
+
+    @classmethod
+    def from_grid_message(cls, msg: dict[str, Any], source: str = "/terrain/grid"
+                          ) -> TerrainBoxes:
+        """Decode the writer's /terrain/grid (foxglove.Grid, one float32 field)."""
+        import base64
+
+        try:
+            nx = int(msg["column_count"])
+            res = float(msg["cell_size"]["x"])
+            stride = int(msg["cell_stride"])
+            fields = msg["fields"]
+            if stride != 4 or len(fields) != 1 or fields[0]["type"] != 7 or nx <= 0:
+                raise LogError("/terrain/grid: expected one float32 field per cell")
+            data = np.frombuffer(base64.b64decode(msg["data"]), dtype="<f4")
+            if data.size % nx:
+                raise LogError("/terrain/grid: data size is not a multiple of column_count")
+            elevation = data.reshape(-1, nx).astype(float)
+            origin = msg["pose"]["position"]
+            i0 = round(float(origin["x"]) / res + 0.5)
+            j0 = round(float(origin["y"]) / res + 0.5)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise LogError(f"/terrain/grid: malformed grid ({type(exc).__name__}: {exc})") \
+                from None
+        return cls(elevation, i0, j0, res, source)
+
+    def clearance(self, points_m: np.ndarray, search_radius_m: float
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """Exact distance from each point to the nearest DSM box within the search radius.
+
+        Parameters
+        ----------
+        points_m : (n, 3) ENU metres.
+        search_radius_m : float
+            Cells farther than this horizontally are not examined; a returned distance is
+            exact when <= the radius and otherwise capped to it (a lower bound).
+
+        Returns
+        -------
+        distance_m : (n,) float
+        on_map : (n,) bool, whether the point's own cell is on the map.
+        """
+        p = np.asarray(points_m, dtype=float)
+        D = self.resolution_m
+        ny, nx = self.elevation.shape
+        pi = np.floor(p[:, 0] / D + 0.5).astype(np.int64)
+        pj = np.floor(p[:, 1] / D + 0.5).astype(np.int64)
+        on_map = ((pi - self.i0 >= 0) & (pi - self.i0 < nx) & (pj - self.j0 >= 0)
+                  & (pj - self.j0 < ny))
+        k = math.ceil(search_radius_m / D) + 1
+        best = np.full(p.shape[0], np.inf)
+        for di in range(-k, k + 1):
+            ci = pi + di
+            dx = np.maximum(0.0, np.abs(p[:, 0] - ci * D) - D / 2)
+            ok_i = (ci - self.i0 >= 0) & (ci - self.i0 < nx)
+            for dj in range(-k, k + 1):
+                if D * math.hypot(max(0, abs(di) - 1), max(0, abs(dj) - 1)) > search_radius_m:
+                    continue
+                cj = pj + dj
+                ok = ok_i & (cj - self.j0 >= 0) & (cj - self.j0 < ny)
+                if not ok.any():
+                    continue
+                dy = np.maximum(0.0, np.abs(p[:, 1] - cj * D) - D / 2)
+                top = np.full(p.shape[0], -np.inf)
+                top[ok] = self.elevation[cj[ok] - self.j0, ci[ok] - self.i0]
+                dz = np.maximum(0.0, p[:, 2] - top)
+                d = np.sqrt(dx * dx + dy * dy + dz * dz)
+                best = np.minimum(best, np.where(ok, d, np.inf))
+        return np.minimum(best, search_radius_m), on_map
+
+
+@dataclass(frozen=True)
+class PlannedWaypoint:
+    index: int
+    seq: int | None
+    position_m: np.ndarray  # (3,)
+    t_s: float  # planned arrival after mission start
+
+
+@dataclass(frozen=True)
+class WaypointArrival:
+    """A planned waypoint against the flight."""
+
+    waypoint: PlannedWaypoint
+    planned_t_s: float
+    flown_t_s: float | None  # after mission start; None if never approached
+    distance_m: float
+    source: str  # "event", "closest approach", "mission start", "no samples"
+
+    @property
+    def time_error_s(self) -> float | None:
+        return None if self.flown_t_s is None else self.flown_t_s - self.planned_t_s
+
+    def to_dict(self) -> dict[str, Any]:
+        def num(v):
+            return None if v is None or not math.isfinite(v) else float(v)
+
+        return {"index": self.waypoint.index, "seq": self.waypoint.seq,
+                "position_m": [float(v) for v in self.waypoint.position_m],
+                "planned_t_s": num(self.planned_t_s), "flown_t_s": num(self.flown_t_s),
+                "time_error_s": num(self.time_error_s), "distance_m": num(self.distance_m),
+                "source": self.source}
+
+
+@dataclass(frozen=True)
+class CheckReport:
+    path: str
+    rows: tuple[CheckRow, ...]
+    limits: CheckLimits
+    recovery: RecoveryInfo | None = None
+    arrivals: tuple[WaypointArrival, ...] = field(default=())
+
+    @property
+    def passed(self) -> bool:
+        return all(r.status is not CheckStatus.FAIL for r in self.rows)
+
+    @property
+    def failed_rows(self) -> list[CheckRow]:
+        return [r for r in self.rows if r.status is CheckStatus.FAIL]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "file": self.path,
+            "passed": self.passed,
+            "recovery": None if self.recovery is None else self.recovery.to_dict(),
+            "limits": self.limits.to_dict(),
+            "checks": [r.to_dict() for r in self.rows],
+            "waypoints": [a.to_dict() for a in self.arrivals],
+        }
+
+    def format_table(self) -> str:
+        def fmt(v: float | None) -> str:
+            if v is None:
+                return "-"
+            return f"{v:.6g}"
+
+        head = ("check", "value", "", "limit", "unit", "result", "detail")
+        body = [(r.name, fmt(r.value), r.op, fmt(r.limit), r.unit, r.status.value.upper(),
+                 r.detail) for r in self.rows]
+        widths = [max(len(str(x[i])) for x in [head, *body]) for i in range(6)]
+        lines = []
+        if self.recovery is not None:
+            lines.append(f"recovery: {self.recovery.describe()}")
+        for row in [head, *body]:
+            cells = [str(row[i]).ljust(widths[i]) for i in range(6)]
+            lines.append("  ".join(cells + [row[6]]).rstrip())
+        n_fail = len(self.failed_rows)
+        lines.append(f"{self.path}: {'PASS' if self.passed else 'FAIL'} "
+                     f"({len(self.rows) - n_fail} of {len(self.rows)} rows not failing)")
+        return "\n".join(lines)
+
+
+_NUM = {"type": ["number", "null"]}
+CHECK_REPORT_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "qpsfly check --json",
+    "type": "object",
+    "required": ["file", "passed", "recovery", "limits", "checks", "waypoints"],
+    "properties": {
+        "file": {"type": "string"},
+        "passed": {"type": "boolean"},
+        "recovery": {"type": ["object", "null"]},
+        "limits": {"type": "object", "additionalProperties": _NUM},
+        "checks": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "required": ["name", "status", "value", "limit", "op", "unit", "detail"],
+                "properties": {
+                    "name": {"type": "string"},
+                    "status": {"enum": ["pass", "fail", "skip"]},
+                    "value": _NUM,
+                    "limit": _NUM,
+                    "op": {"type": "string"},
+                    "unit": {"type": "string"},
+                    "detail": {"type": "string"},
+                },
+                "additionalProperties": False,
+            },
+        },
+        "waypoints": {"type": "array", "items": {"type": "object"}},
+    },
+    "additionalProperties": False,
+}
+
+
+# -- helpers ------------------------------------------------------------------------------
+def _mission_window(log: FlightLogData) -> tuple[int | None, int | None]:
+    start = end = None
+    for ev in log.events:
+        if ev.event == "mission_start" and start is None:
+            start = ev.t_ns
+        elif ev.event == "mission_complete" and start is not None and ev.t_ns >= start:
+            end = ev.t_ns
+    return start, end
+
+
+def planned_waypoints(log: FlightLogData, plan: Any | None = None
+                      ) -> tuple[list[PlannedWaypoint], int | None, str]:
+    """The waypoints to check, the mission start (ns) and where they came from.
+
+    ``plan`` (a :class:`qpsfly.plan.Plan`) wins over the log's last /mission/plan; its
+    waypoints get mission seqs from the log's plan when the counts agree, else from the
+    order of ``waypoint_reached`` events.
+    """
+    log_plan = None
+    td = log.get("/mission/plan")
+    if td is not None and len(td):
+        log_plan = td.messages[-1]
+    start_ev, _ = _mission_window(log)
+    if log_plan is not None:
+        start_ns = int(log_plan.get("mission_start_ns", start_ev or 0))
+    else:
+        start_ns = start_ev
+    if plan is not None:
+        pos = np.asarray(plan.positions_enu, dtype=float)
+        times = np.asarray(plan.arrival_times_s, dtype=float)
+        seqs: list[int | None] = [None] * len(times)
+        if log_plan is not None and len(log_plan["waypoints"]) == len(times):
+            seqs = [w.get("seq") for w in log_plan["waypoints"]]
+        else:
+            reached: list[int] = []
+            for ev in log.events:
+                if ev.event == "waypoint_reached" and ev.seq is not None and ev.seq not in reached:
+                    reached.append(ev.seq)
+            later = [k for k in range(len(times)) if times[k] > 1e-9]
+            for k, s in zip(later, reached):
+                seqs[k] = s
+        wps = [PlannedWaypoint(k, seqs[k], pos[k], float(times[k])) for k in range(len(times))]
+        return wps, start_ns, "--plan"
+    if log_plan is None:
+        return [], start_ns, "none"
+    wps = []
+    for k, w in enumerate(log_plan["waypoints"]):
+        seq = w.get("seq")
+        wps.append(PlannedWaypoint(k, None if seq is None else int(seq),
+                                   np.array([w["x"], w["y"], w["z"]], dtype=float),
+                                   float(w["t"])))
+    return wps, start_ns, "/mission/plan"
+
+
+def waypoint_arrivals(log: FlightLogData, waypoints: list[PlannedWaypoint],
+                      start_ns: int | None) -> list[WaypointArrival]:
+    """Match planned waypoints to the flight (events first, closest approach otherwise)."""
+    state = log.get("/vehicle/state")
+    if state is None or not len(state) or start_ns is None:
+        return [WaypointArrival(w, w.t_s, None, math.nan, "no samples" if start_ns is not None
+                                else "no mission start") for w in waypoints]
+    t = state.t_ns
+    pos = state.field("position_m")
+    reached: dict[int, int] = {}
+    for ev in log.events:
+        if ev.event == "waypoint_reached" and ev.seq is not None and ev.t_ns >= start_ns:
+            reached.setdefault(ev.seq, ev.t_ns)
+    out = []
+    times = [w.t_s for w in waypoints]
+    for k, w in enumerate(waypoints):
+        if w.seq is not None and w.seq in reached:
+            te = reached[w.seq]
+            idx = int(np.clip(np.searchsorted(t, te), 0, len(t) - 1))
+            if idx > 0 and abs(t[idx - 1] - te) < abs(t[idx] - te):
+                idx -= 1
+            out.append(WaypointArrival(w, w.t_s, (te - start_ns) / 1e9,
+                                       float(np.linalg.norm(pos[idx] - w.position_m)), "event"))
+            continue
+        if w.t_s <= 1e-9:
+            idx = int(np.clip(np.searchsorted(t, start_ns), 0, len(t) - 1))
+            out.append(WaypointArrival(w, w.t_s, (t[idx] - start_ns) / 1e9,
+                                       float(np.linalg.norm(pos[idx] - w.position_m)),
+                                       "mission start"))
+            continue
+        lo = start_ns + int(1e9 * (times[k - 1] if k > 0 else 0.0))
+        # closest approach between the neighbouring waypoints' planned times
+        sel = t >= lo
+        if k + 1 < len(times):
+            sel &= t <= start_ns + int(1e9 * times[k + 1])
+        if not sel.any():
+            out.append(WaypointArrival(w, w.t_s, None, math.nan, "not flown"))
+            continue
+        with np.errstate(invalid="ignore"):
+            dist = np.linalg.norm(pos[sel] - w.position_m, axis=1)
+        if not np.isfinite(dist).any():
+            out.append(WaypointArrival(w, w.t_s, None, math.nan, "not flown"))
+            continue
+        j = int(np.nanargmin(dist))
+        out.append(WaypointArrival(w, w.t_s, (t[sel][j] - start_ns) / 1e9, float(dist[j]),
+                                   "closest approach"))
+    return out
+
+
+def _fmt_t(t_ns: int) -> str:
+    return f"t={t_ns / 1e9:.3f} s"
+
+
+# -- the checks ---------------------------------------------------------------------------
+def check_log(
+    log: FlightLogData,
+    *,
+    plan: Any | None = None,
+    terrain: TerrainBoxes | None = None,
+    limits: CheckLimits | None = None,
+) -> CheckReport:
+    """Run every assertion on a log (see module docs)."""
+    lim = limits if limits is not None else CheckLimits.from_log(log)
+    rows: list[CheckRow] = []
+    smax, smin = lim.rotor_speed_max_rad_s, lim.rotor_speed_min_rad_s
+    delta, eps = lim.tracking_error_max_m, lim.epsilon_m
+
+    present = [t for t in SAMPLE_TOPICS if log.has_topic(t) and len(log.topic(t))]
+    missing = [t for t in SAMPLE_TOPICS if t not in present]
+    rows.append(CheckRow("sample topics present", CheckStatus.FAIL if missing else
+                         CheckStatus.PASS, float(len(present)), float(len(SAMPLE_TOPICS)), "==",
+                         "topics", f"missing: {', '.join(missing)}" if missing else ""))
+
+    # rotor speeds at the samples (applied and commanded)
+    rotors = log.get("/actuators/rotor_speeds")
+    if rotors is not None and len(rotors):
+        both = np.hstack([rotors.field("speeds_rad_s"), rotors.field("commanded_rad_s")])
+        finite = np.isfinite(both)
+        hi = float(np.max(both[finite])) if finite.any() else math.nan
+        lo = float(np.min(both[finite])) if finite.any() else math.nan
+        if smax is None:
+            rows.append(CheckRow("rotor speed max (samples)", CheckStatus.SKIP, hi, None, "<=",
+                                 "rad/s", "no s_max in log metadata; pass --s-max"))
+        else:
+            bad = np.nonzero((both > smax).any(axis=1))[0]
+            rows.append(CheckRow(
+                "rotor speed max (samples)", CheckStatus.FAIL if bad.size else CheckStatus.PASS,
+                hi, smax, "<=", "rad/s",
+                f"{bad.size} samples over, first at {_fmt_t(int(rotors.t_ns[bad[0]]))}"
+                if bad.size else ""))
+        bad = np.nonzero((both < smin).any(axis=1))[0]
+        rows.append(CheckRow(
+            "rotor speed min (samples)", CheckStatus.FAIL if bad.size else CheckStatus.PASS,
+            lo, smin, ">=", "rad/s",
+            f"{bad.size} samples under, first at {_fmt_t(int(rotors.t_ns[bad[0]]))}"
+            if bad.size else ""))
+    else:
+        rows.append(CheckRow("rotor speed max (samples)", CheckStatus.FAIL, None, smax, "<=",
+                             "rad/s", "no /actuators/rotor_speeds"))
+
+    extrema = log.get("/safety/extrema")
+    if extrema is not None and len(extrema):
+        emax = extrema.field("max_rotor_speed_rad_s")
+        emin = extrema.field("min_rotor_speed_rad_s")
+        eerr = extrema.field("max_tracking_error_m")
+        for name, vals, lim_v, op in (
+            ("rotor speed max (every step)", emax, smax, "<="),
+            ("rotor speed min (every step)", emin, smin, ">="),
+            ("tracking error (every step)", eerr, delta, "<="),
+        ):
+            ok = np.isfinite(vals)
+            v = (float(vals[ok].max() if op == "<=" else vals[ok].min()) if ok.any()
+                 else math.nan)
+            if lim_v is None:
+                rows.append(CheckRow(name, CheckStatus.SKIP, v, None, op, "", "no limit"))
+                continue
+            # NaN/null = nothing measured in that block (e.g. disarmed): not a violation;
+            # NaN states themselves fail the "no NaN" row on the samples
+            with np.errstate(invalid="ignore"):
+                bad = np.nonzero(ok & ((vals > lim_v) if op == "<=" else (vals < lim_v)))[0]
+            unit = "m" if "tracking" in name else "rad/s"
+            unmeasured = int((~ok).sum())
+            note = f"{ok.sum()} blocks measured" + (f", {unmeasured} without data"
+                                                     if unmeasured else "")
+            if bad.size:
+                note = (f"{bad.size} of {ok.sum()} blocks, first ending "
+                        f"{_fmt_t(int(extrema.t_ns[bad[0]]))}; " + note)
+            rows.append(CheckRow(name, CheckStatus.FAIL if bad.size else CheckStatus.PASS,
+                                 v, lim_v, op, unit, note))
+    else:
+        rows.append(CheckRow("rotor speed / tracking (every step)", CheckStatus.SKIP,
+                             detail="no /safety/extrema in log"))
+
+    # tracking error at the samples
+    track = log.get("/control/tracking_error")
+    if track is not None and len(track):
+        norm = track.field("norm_m")
+        ok = np.isfinite(norm)
+        v = float(norm[ok].max()) if ok.any() else math.nan
+        if delta is None:
+            rows.append(CheckRow("tracking error (samples)", CheckStatus.SKIP, v, None, "<=", "m",
+                                 "no delta in log metadata; pass --delta"))
+        else:
+            bad = np.nonzero(norm > delta)[0]
+            rows.append(CheckRow(
+                "tracking error (samples)", CheckStatus.FAIL if bad.size else CheckStatus.PASS,
+                v, delta, "<=", "m",
+                f"{bad.size} samples over, first at {_fmt_t(int(track.t_ns[bad[0]]))}"
+                if bad.size else ""))
+    else:
+        rows.append(CheckRow("tracking error (samples)", CheckStatus.FAIL, None, delta, "<=",
+                             "m", "no /control/tracking_error"))
+
+    # clearance against the terrain
+    state = log.get("/vehicle/state")
+    start_ns, end_ns = _mission_window(log)
+    if terrain is None and log.has_topic("/terrain/grid") and len(log.topic("/terrain/grid")):
+        terrain = TerrainBoxes.from_grid_message(log.topic("/terrain/grid").messages[-1])
+    if terrain is None:
+        rows.append(CheckRow("clearance", CheckStatus.SKIP, None, eps, ">", "m",
+                             "no terrain: pass --map (no /terrain/grid in log)"))
+    elif eps is None:
+        rows.append(CheckRow("clearance", CheckStatus.SKIP, None, None, ">", "m",
+                             "no epsilon in log metadata; pass --epsilon"))
+    elif state is None or not len(state):
+        rows.append(CheckRow("clearance", CheckStatus.FAIL, None, eps, ">", "m", "no samples"))
+    else:
+        t = state.t_ns
+        sel = np.ones(t.shape, bool)
+        window = "all samples (no mission_start event)"
+        if start_ns is not None:
+            sel &= t >= start_ns
+            window = "mission window"
+            if end_ns is not None:
+                sel &= t <= end_ns
+        pts = state.field("position_m")[sel]
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        if not len(pts):
+            rows.append(CheckRow("clearance", CheckStatus.FAIL, None, eps, ">", "m",
+                                 f"no finite samples in the {window}"))
+        else:
+            radius = max(2.0 * eps, eps + 2.0 * terrain.resolution_m)
+            dist, on_map = terrain.clearance(pts, radius)
+            v = float(dist.min())
+            n_off = int((~on_map).sum())
+            n_bad = int((dist <= eps).sum())
+            detail = f"{window}, {len(pts)} samples, terrain {terrain.source}"
+            if v >= radius:
+                detail += f"; >= {radius:g} m searched"
+            if n_off:
+                detail += f"; {n_off} samples off the map"
+            if n_bad:
+                detail += f"; {n_bad} samples within epsilon"
+            rows.append(CheckRow("clearance", CheckStatus.FAIL if (n_bad or n_off) else
+                                 CheckStatus.PASS, v, eps, ">", "m", detail))
+
+    # waypoints
+    wps, wp_start, wp_source = planned_waypoints(log, plan)
+    arrivals = waypoint_arrivals(log, wps, wp_start) if wps else []
+    if not wps:
+        rows.append(CheckRow("waypoints", CheckStatus.SKIP,
+                             detail="no plan: pass --plan (no /mission/plan in log)"))
+    for a in arrivals:
+        w = a.waypoint
+        label = f"waypoint {w.index}" + (f" (seq {w.seq})" if w.seq is not None else "")
+        if delta is None:
+            rows.append(CheckRow(f"{label} reached", CheckStatus.SKIP, a.distance_m, None, "<=",
+                                 "m", "no delta"))
+        else:
+            ok = math.isfinite(a.distance_m) and a.distance_m <= delta
+            rows.append(CheckRow(f"{label} reached", CheckStatus.PASS if ok else
+                                 CheckStatus.FAIL, a.distance_m, delta, "<=", "m",
+                                 f"{a.source} ({wp_source})"))
+        tol = lim.time_tolerance(a.planned_t_s)
+        err = a.time_error_s
+        ok = err is not None and abs(err) <= tol
+        rows.append(CheckRow(
+            f"{label} arrival time", CheckStatus.PASS if ok else CheckStatus.FAIL,
+            None if err is None else abs(err), tol, "<=", "s",
+            f"planned {a.planned_t_s:.3f} s, flown "
+            + ("-" if a.flown_t_s is None else f"{a.flown_t_s:.3f} s")
+            + " after mission start"))
+
+    # mission completed
+    complete = [e for e in log.events if e.event == "mission_complete"]
+    rows.append(CheckRow("mission complete", CheckStatus.PASS if complete else CheckStatus.FAIL,
+                         float(len(complete)), 1.0, ">=", "events",
+                         _fmt_t(complete[0].t_ns) if complete else "no mission_complete event"))
+
+    # NaN
+    n_nan = 0
+    first_nan: int | None = None
+    for topic, names in _NUMERIC_FIELDS.items():
+        td = log.get(topic)
+        if td is None or not len(td):
+            continue
+        for name in names:
+            vals = td.field(name).reshape(len(td), -1)
+            bad = ~np.isfinite(vals).all(axis=1)
+            if bad.any():
+                n_nan += int(bad.sum())
+                t_bad = int(td.t_ns[np.argmax(bad)])
+                first_nan = t_bad if first_nan is None else min(first_nan, t_bad)
+    rows.append(CheckRow("no NaN", CheckStatus.FAIL if n_nan else CheckStatus.PASS,
+                         float(n_nan), 0.0, "==", "values",
+                         f"first at {_fmt_t(first_nan)}" if first_nan is not None else ""))
+
+    # gaps
+    if state is not None and len(state) > 1:
+        dt = np.diff(state.t_ns) / 1e9
+        period = lim.sample_period_s
+        note = ""
+        if period is None:
+            period = float(np.median(dt))
+            note = "sample period = median spacing (none in metadata); "
+        worst = float(dt.max())
+        bad = np.nonzero(dt > 2.0 * period + 1e-9)[0]
+        rows.append(CheckRow(
+            "no gaps in /vehicle/state", CheckStatus.FAIL if bad.size else CheckStatus.PASS,
+            worst, 2.0 * period, "<=", "s",
+            note + (f"{bad.size} gaps, first after {_fmt_t(int(state.t_ns[bad[0]]))}"
+                    if bad.size else "")))
+    else:
+        rows.append(CheckRow("no gaps in /vehicle/state", CheckStatus.FAIL, None, None, "<=",
+                             "s", "fewer than 2 samples"))
+
+    # monotonic log_time per topic
+    bad_topics = {k: v for k, v in log.order_violations.items() if v}
+    rows.append(CheckRow(
+        "log_time monotonic per topic", CheckStatus.FAIL if bad_topics else CheckStatus.PASS,
+        float(sum(bad_topics.values())), 0.0, "==", "decreases",
+        ", ".join(f"{k} ({v})" for k, v in sorted(bad_topics.items()))))
+
+    # safety violations
+    viol = log.get("/safety/violations")
+    n_viol = len(viol) if viol is not None else 0
+    kinds = sorted({str(m.get("kind")) for m in viol.messages}) if n_viol else []
+    rows.append(CheckRow(
+        "no /safety/violations", CheckStatus.FAIL if n_viol else CheckStatus.PASS,
+        float(n_viol), 0.0, "==", "messages",
+        (f"kinds: {', '.join(kinds)}; first at {_fmt_t(int(viol.t_ns[0]))}") if n_viol else ""))
+
+    return CheckReport(str(log.path), tuple(rows), lim, log.recovery, tuple(arrivals))

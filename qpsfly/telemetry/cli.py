@@ -1,0 +1,111 @@
+"""`qpsfly check` and `qpsfly report`: thin wrappers over check.py and report.py.
+
+Exit codes of ``check``: 0 every row holds, 1 some row fails, 2 unreadable input (one line).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+__all__ = ["load_plan_file", "load_terrain", "register"]
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("log", type=Path, metavar="RUN.mcap", help="flight log written by qpsfly")
+    p.add_argument("--plan", type=Path, help="plan.json to check against (default: the "
+                   "log's /mission/plan)")
+    p.add_argument("--map", type=Path, dest="map_path", metavar="MAP.npz",
+                   help="elevation map for clearance (default: the log's /terrain/grid)")
+    p.add_argument("--recover", action="store_true",
+                   help="read a log whose writer was killed (no summary/footer)")
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "check", help="assert the safety conditions on a flight log",
+        description="Check a flight log: rotor speeds, tracking error, clearance, waypoint "
+        "arrivals, mission completion, NaN, gaps, log-time order, safety violations. "
+        "Exit 0 all hold, 1 a check fails, 2 unreadable input.",
+    )
+    _add_common(p)
+    p.add_argument("--json", action="store_true", help="machine-readable output on stdout")
+    p.add_argument("--s-max", type=float, help="rotor speed bound, rad/s (default: log)")
+    p.add_argument("--delta", type=float, help="tracking-error bound, m (default: log)")
+    p.add_argument("--epsilon", type=float, help="clearance bound, m (default: log)")
+    p.add_argument("--sample-period", type=float, help="sample period, s (default: log)")
+    p.add_argument("--time-tolerance", type=float, default=0.05,
+                   help="absolute arrival-time tolerance, s (default 0.05; the tolerance "
+                   "is max(this, rel * t_n))")
+    p.add_argument("--time-tolerance-rel", type=float, default=0.01,
+                   help="relative arrival-time tolerance (default 0.01)")
+    p.set_defaults(func=_cmd_check)
+
+    r = subparsers.add_parser(
+        "report", help="plots and an arrival-time summary of a flight log",
+        description="Write PNG figures (3D path over terrain, rotor speeds, position, "
+        "tracking error) and summary.md / summary.json to DIR.",
+    )
+    _add_common(r)
+    r.add_argument("-o", "--output", type=Path, required=True, metavar="DIR")
+    r.set_defaults(func=_cmd_report)
+
+
+def load_terrain(path: Path | None) -> Any:
+    """--map FILE -> TerrainBoxes (None without a path)."""
+    if path is None:
+        return None
+    from qpsfly.errors import LogError
+    from qpsfly.telemetry.check import TerrainBoxes
+
+    try:
+        from qpsfly.terrain import ElevationMap
+    except ImportError as exc:  # pragma: no cover - terrain ships with qpsfly
+        raise LogError(f"--map needs qpsfly.terrain ({exc})") from None
+    return TerrainBoxes.from_map(ElevationMap.load(path), source=str(path))
+
+
+def load_plan_file(path: Path | None) -> Any:
+    if path is None:
+        return None
+    from qpsfly.plan import load_plan
+
+    return load_plan(path)
+
+
+def _cmd_check(args: argparse.Namespace) -> int:
+    from qpsfly.telemetry.check import CheckLimits, check_log
+    from qpsfly.telemetry.reader import open_log
+
+    plan = load_plan_file(args.plan)
+    terrain = load_terrain(args.map_path)
+    log = open_log(args.log, recover=args.recover)
+    limits = CheckLimits.from_log(
+        log, rotor_speed_max_rad_s=args.s_max, tracking_error_max_m=args.delta,
+        epsilon_m=args.epsilon, sample_period_s=args.sample_period,
+        time_tolerance_s=args.time_tolerance, time_tolerance_rel=args.time_tolerance_rel,
+    )
+    report = check_log(log, plan=plan, terrain=terrain, limits=limits)
+    if args.json:
+        json.dump(report.to_dict(), sys.stdout, indent=2, allow_nan=False)
+        sys.stdout.write("\n")
+    else:
+        print(report.format_table())
+    return 0 if report.passed else 1
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from qpsfly.telemetry.reader import open_log
+    from qpsfly.telemetry.report import write_report
+
+    plan = load_plan_file(args.plan)
+    terrain = load_terrain(args.map_path)
+    log = open_log(args.log, recover=args.recover)
+    result = write_report(log, args.output, plan=plan, terrain=terrain)
+    print(result.summary_markdown)
+    for path in result.files:
+        print(f"wrote {path}")
+    return 0

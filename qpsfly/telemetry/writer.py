@@ -1,0 +1,622 @@
+"""The flight-log writer: one MCAP file per run (the interface of /work/briefs/logger_api.md).
+
+File layout
+-----------
+mcap ``Writer``, zstd-compressed chunks of ``chunk_size`` bytes (default 256 KiB, so a
+process killed mid-flight loses at most the chunk being built), JSON messages with
+``jsonschema`` schemas (:mod:`qpsfly.telemetry.schemas`), ``log_time == publish_time ==``
+integer nanoseconds of *simulated* time, index types CHUNK | MESSAGE | METADATA, profile
+``"qpsfly"``. File metadata records: ``mission``, ``parameters``, ``limits``, ``run`` (each a
+string-to-string map; non-string values are stored as compact JSON) and ``qpsfly_log``.
+
+Crash safety
+------------
+The file is written at its final path (recovery needs the partial file). Every finished
+chunk goes straight to the operating system (no user-space buffer), so after SIGKILL the
+file holds every chunk but the one being built; ``qpsfly check --recover`` reads it.
+:meth:`FlightLog.close` (idempotent; also run by ``with``, on exceptions, and at interpreter
+exit) writes the summary and footer. Writes after ``close()`` are dropped silently (a signal
+handler may close the log while the simulation loop is still stepping) and counted in
+:attr:`FlightLog.dropped_after_close`.
+
+NaN and infinity
+----------------
+Never written as such (``allow_nan=False`` everywhere): on custom topics a non-finite float
+becomes ``null`` (the schemas allow it; the reader turns it back into NaN and the checker
+fails on it). Foxglove topics (/vehicle/pose, /tf, /vehicle/gps) skip a sample with a
+non-finite pose, since Foxglove's schemas require numbers.
+"""
+
+from __future__ import annotations
+
+import atexit
+import base64
+import json
+import math
+import struct
+import threading
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.opcode import Opcode
+from mcap.records import MessageIndex
+from mcap.writer import CompressionType, IndexType, Writer
+
+from qpsfly import __version__
+from qpsfly.errors import LogError
+from qpsfly.telemetry.schemas import SCHEMAS, TOPIC_SCHEMA, mavlink_schema, schema_bytes
+
+__all__ = ["DEFAULT_CHUNK_SIZE", "FlightLog", "LogError", "euler_to_quaternion"]
+
+DEFAULT_CHUNK_SIZE = 256 * 1024
+PROFILE = "qpsfly"
+LOG_FORMAT_VERSION = "1"
+_NS = 1_000_000_000
+_LOG_LEVELS = {"debug": 1, "info": 2, "warning": 3, "warn": 3, "error": 4, "fatal": 5}
+#: Event names the SITL emits (others are accepted and logged too).
+EVENT_NAMES = (
+    "armed", "disarmed", "mode", "mission_uploaded", "mission_start", "waypoint_reached",
+    "mission_complete", "takeoff", "landed", "failsafe",
+)
+
+
+class _UnbufferedFile:
+    """A write-through file for mcap's Writer: each record group reaches the OS at once.
+
+    mcap wraps a ``RawIOBase`` in a ``BufferedWriter`` (whose tail a SIGKILL would lose), so
+    this deliberately is *not* a ``RawIOBase``.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self._raw = open(path, "wb", buffering=0)  # noqa: SIM115 - closed by close()
+        self._pos = 0
+
+    def write(self, data: bytes) -> int:
+        view = memoryview(data)
+        while view:
+            n = self._raw.write(view)
+            view = view[n:]
+        self._pos += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self._pos
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        self._raw.close()
+
+
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, seq, log, publish
+
+
+class _BatchWriter(Writer):
+    """mcap's Writer plus a batched ``add_messages`` producing byte-identical output.
+
+    ``Writer.add_message`` costs ~10 us per message in Python (a Message dataclass and five
+    small writes); a campus flight logs ~10^5 messages. ``add_messages`` does the same
+    bookkeeping (statistics, chunk times, message index, chunk finalisation at the same
+    byte counts) with one struct pack per message. It relies on the private state of
+    mcap 1.x's Writer (the dependency is pinned ``<2``); when that state is not there it
+    falls back to ``add_message``. A test checks the two produce identical files.
+    """
+
+    def add_messages(self, channel_ids: list[int], times_ns: list[int],
+                     payloads: list[bytes]) -> None:
+        cb = getattr(self, "_Writer__chunk_builder", None)
+        st = getattr(self, "_Writer__statistics", None)
+        finalize = getattr(self, "_Writer__finalize_chunk", None)
+        limit = getattr(self, "_Writer__chunk_size", None)
+        rw = getattr(cb, "record_writer", None)
+        if cb is None or st is None or finalize is None or limit is None or rw is None \
+                or not hasattr(rw, "_buffer"):
+            for cid, t, data in zip(channel_ids, times_ns, payloads):
+                self.add_message(channel_id=cid, log_time=t, data=data, publish_time=t)
+            return
+        pack = _MESSAGE_HEAD.pack
+        opcode = int(Opcode.MESSAGE)
+        counts = st.channel_message_counts
+        indices = cb.message_indices
+        for cid, t, data in zip(channel_ids, times_ns, payloads):
+            if st.message_count == 0 or t < st.message_start_time:
+                st.message_start_time = t
+            st.message_end_time = max(st.message_end_time, t)
+            counts[cid] += 1
+            st.message_count += 1
+            if cb.num_messages == 0 or t < cb.message_start_time:
+                cb.message_start_time = t
+            cb.message_end_time = max(cb.message_end_time, t)
+            buf = cb.record_writer._buffer
+            index = indices.get(cid)
+            if index is None:
+                index = indices[cid] = MessageIndex(channel_id=cid, records=[])
+            index.records.append((t, buf.tell()))
+            cb.num_messages += 1
+            buf.write(pack(opcode, 22 + len(data), cid, 0, t, t))
+            buf.write(data)
+            if buf.tell() > limit:
+                finalize()
+
+
+def euler_to_quaternion(euler_rad: np.ndarray) -> np.ndarray:
+    """3-2-1 Euler angles [phi, theta, psi] (..., 3) -> unit quaternion [x, y, z, w] (..., 4).
+
+    The body-to-world rotation R = Rz(psi) Ry(theta) Rx(phi) of the paper's bases.
+    """
+    e = np.asarray(euler_rad, dtype=float)
+    cr, sr = np.cos(e[..., 0] / 2), np.sin(e[..., 0] / 2)
+    cp, sp = np.cos(e[..., 1] / 2), np.sin(e[..., 1] / 2)
+    cy, sy = np.cos(e[..., 2] / 2), np.sin(e[..., 2] / 2)
+    return np.stack(
+        [
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+            cr * cp * cy + sr * sp * sy,
+        ],
+        axis=-1,
+    )
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, (bytes, bytearray, memoryview)):
+        return list(bytes(obj))
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+
+def _finite_or_none(obj: Any) -> Any:
+    """Recursively replace non-finite floats with None (JSON null)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite_or_none(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _finite_or_none(obj.tolist())
+    if isinstance(obj, np.floating):
+        return _finite_or_none(float(obj))
+    return obj
+
+
+def dumps(obj: Any) -> bytes:
+    """Compact JSON with ``allow_nan=False``; non-finite floats become null."""
+    try:
+        text = json.dumps(obj, separators=(",", ":"), allow_nan=False, default=_json_default)
+    except ValueError:
+        text = json.dumps(
+            _finite_or_none(obj), separators=(",", ":"), allow_nan=False, default=_json_default
+        )
+    return text.encode()
+
+
+def _stamp(t_ns: int) -> dict[str, int]:
+    return {"sec": t_ns // _NS, "nsec": t_ns % _NS}
+
+
+def _metadata_record(value: Any) -> dict[str, str]:
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise LogError(f"log metadata must map names to dicts, got {type(value).__name__}")
+    out = {}
+    for key, v in value.items():
+        out[str(key)] = v if isinstance(v, str) else dumps(_finite_or_none(v)).decode()
+    return out
+
+
+# Per-topic %-templates: the block is formatted row by row without building dicts; str()
+# of a Python float is its shortest repr, which is valid JSON for finite values.
+_TS = '{"timestamp":{"sec":%d,"nsec":%d},'
+_V3 = "[%s,%s,%s]"
+_STATE_T = (
+    _TS + '"position_m":' + _V3 + ',"velocity_m_s":' + _V3 + ',"euler_rad":' + _V3
+    + ',"angular_velocity_rad_s":' + _V3 + ',"thrust_n":%s}'
+)
+_SETPOINT_T = (
+    _TS + '"position_m":' + _V3 + ',"velocity_m_s":' + _V3 + ',"acceleration_m_s2":' + _V3
+    + ',"jerk_m_s3":' + _V3 + ',"snap_m_s4":' + _V3 + "}"
+)
+_ERROR_T = _TS + '"error_m":' + _V3 + ',"norm_m":%s}'
+_ROTOR_T = _TS + '"speeds_rad_s":[%s,%s,%s,%s],"commanded_rad_s":[%s,%s,%s,%s]}'
+_POSE_T = (
+    _TS + '"frame_id":"world","pose":{"position":{"x":%s,"y":%s,"z":%s},'
+    '"orientation":{"x":%s,"y":%s,"z":%s,"w":%s}}}'
+)
+_TF_T = (
+    _TS + '"parent_frame_id":"world","child_frame_id":"base_link",'
+    '"translation":{"x":%s,"y":%s,"z":%s},"rotation":{"x":%s,"y":%s,"z":%s,"w":%s}}'
+)
+_GPS_T = (
+    _TS + '"frame_id":"gps","latitude":%s,"longitude":%s,"altitude":%s,'
+    '"position_covariance":[0,0,0,0,0,0,0,0,0],"position_covariance_type":0}'
+)
+_EXTREMA_T = (
+    _TS + '"max_rotor_speed_rad_s":%s,"min_rotor_speed_rad_s":%s,"max_tracking_error_m":%s}'
+)
+
+
+def _rows(template: str, t_ns: np.ndarray, values: np.ndarray, *, nullable: bool) -> list:
+    """Format one JSON document per row; None where a non-nullable row is not finite."""
+    sec = (t_ns // _NS).tolist()
+    nsec = (t_ns % _NS).tolist()
+    finite = np.isfinite(values).all(axis=1)
+    rows = values.tolist()
+    out: list[bytes | None] = []
+    if finite.all():
+        for s, ns, row in zip(sec, nsec, rows):
+            out.append((template % (s, ns, *row)).encode())
+        return out
+    for s, ns, row, ok in zip(sec, nsec, rows, finite.tolist()):
+        if ok:
+            out.append((template % (s, ns, *row)).encode())
+        elif nullable:
+            cells = [v if math.isfinite(v) else "null" for v in row]
+            out.append((template % (s, ns, *cells)).encode())
+        else:
+            out.append(None)
+    return out
+
+
+class FlightLog:
+    """Write one run's MCAP log. Use as a context manager; ``close()`` always finishes it.
+
+    Parameters
+    ----------
+    path : str or Path
+        Output file; created or truncated, written in place (see module notes).
+    metadata : dict, optional
+        ``{"mission": {...}, "parameters": {...}, "limits": {...}, "run": {...}}``; each value
+        a dict whose non-string values are stored as JSON. ``limits`` keys the checker reads:
+        ``rotor_speed_max_rad_s``, ``tracking_error_max_m``, ``epsilon_m``,
+        ``sample_period_s``. ``run.qpsfly_version`` is filled in when absent.
+    frame : LocalFrame, optional
+        Needed for /vehicle/gps (ENU -> WGS84); without it that topic is not written.
+    chunk_size : int
+        Uncompressed bytes per chunk (the most a SIGKILL can lose).
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        metadata: Mapping[str, Any] | None = None,
+        frame: Any | None = None,
+        *,
+        chunk_size: int = DEFAULT_CHUNK_SIZE,
+    ) -> None:
+        self.path = Path(path)
+        self.frame = frame
+        self.dropped_after_close = 0
+        self.message_count = 0
+        self._lock = threading.RLock()
+        self._closed = True
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        metadata = dict(metadata or {})
+        records = {name: _metadata_record(value) for name, value in metadata.items()}
+        run = records.setdefault("run", {})
+        run.setdefault("qpsfly_version", __version__)
+        records["qpsfly_log"] = {
+            "format_version": LOG_FORMAT_VERSION,
+            "time": "log_time = publish_time = simulated time, integer ns",
+            "frame_id": "world = local ENU (x east, y north from the UTM origin, z AMSL)",
+            "nonfinite": "null on custom topics; sample skipped on foxglove topics",
+        }
+        try:
+            self._file = _UnbufferedFile(self.path)
+        except OSError as exc:
+            raise LogError(f"{self.path}: cannot create log ({exc.strerror or exc})") from None
+        self._writer = _BatchWriter(
+            self._file,
+            chunk_size=int(chunk_size),
+            compression=CompressionType.ZSTD,
+            index_types=IndexType.CHUNK | IndexType.MESSAGE | IndexType.METADATA,
+            enable_data_crcs=True,
+        )
+        self._writer.start(profile=PROFILE, library=f"qpsfly {__version__}")
+        for name, record in records.items():
+            self._writer.add_metadata(str(name), record)
+        self._closed = False
+        atexit.register(self.close)
+
+    # -- lifecycle ------------------------------------------------------------------------
+    def __enter__(self) -> FlightLog:  # noqa: PYI034
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> None:
+        """Write summary and footer and close the file. Idempotent, thread-safe."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            try:
+                self._writer.finish()
+            finally:
+                self._file.close()
+                atexit.unregister(self.close)
+
+    finish = close
+
+    # -- channels -------------------------------------------------------------------------
+    def _channel(self, topic: str, schema: dict[str, Any] | None = None) -> int:
+        cid = self._channels.get(topic)
+        if cid is not None:
+            return cid
+        if schema is None:
+            schema = SCHEMAS[TOPIC_SCHEMA[topic]]
+        name = schema["title"]
+        sid = self._schemas.get(name)
+        if sid is None:
+            sid = self._writer.register_schema(
+                name=name, encoding="jsonschema", data=schema_bytes(schema)
+            )
+            self._schemas[name] = sid
+        cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+        self._channels[topic] = cid
+        return cid
+
+    def _add(self, cid: int, t_ns: int, data: bytes) -> None:
+        self._writer.add_messages([cid], [t_ns], [data])
+        self.message_count += 1
+
+    def _one(self, topic: str, t_ns: Any, payload: dict[str, Any],
+             schema: dict[str, Any] | None = None) -> None:
+        t = _time_ns(t_ns)
+        with self._lock:
+            if self._closed:
+                self.dropped_after_close += 1
+                return
+            data = dumps({"timestamp": _stamp(t), **payload})
+            self._add(self._channel(topic, schema), t, data)
+
+    # -- the per-sample topics ------------------------------------------------------------
+    def samples(
+        self,
+        t_ns: np.ndarray,
+        *,
+        position_m: np.ndarray,
+        velocity_m_s: np.ndarray,
+        euler_rad: np.ndarray,
+        omega_rad_s: np.ndarray,
+        thrust_n: np.ndarray,
+        reference: np.ndarray,
+        rotor_speed_rad_s: np.ndarray,
+        rotor_command_rad_s: np.ndarray,
+    ) -> None:
+        """Write n samples to the per-sample topics, interleaved in time order.
+
+        Parameters
+        ----------
+        t_ns : int array (n,)
+            Simulated time, ns. Floats are refused (no silent rounding).
+        position_m, velocity_m_s, euler_rad, omega_rad_s : (n, 3)
+            State, local ENU; ``omega_rad_s`` in body axes.
+        thrust_n : (n,)
+        reference : (n, 5, 3)
+            [position, velocity, acceleration, jerk, snap] of the reference.
+        rotor_speed_rad_s, rotor_command_rad_s : (n, 4)
+            Applied and commanded rotor speeds.
+        """
+        t = np.asarray(t_ns)
+        if t.dtype.kind not in "iu":
+            raise LogError(f"sample times must be integer ns, got dtype {t.dtype}")
+        t = t.astype(np.int64).reshape(-1)
+        n = t.size
+        if n == 0:
+            return
+        if t.min() < 0:
+            raise LogError("sample times must be >= 0 ns")
+
+        def arr(name: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
+            a = np.asarray(value, dtype=float)
+            if a.shape != (n, *shape):
+                raise LogError(f"samples: {name} has shape {a.shape}, expected {(n, *shape)}")
+            return a
+
+        pos = arr("position_m", position_m, (3,))
+        vel = arr("velocity_m_s", velocity_m_s, (3,))
+        eul = arr("euler_rad", euler_rad, (3,))
+        omg = arr("omega_rad_s", omega_rad_s, (3,))
+        thr = arr("thrust_n", np.reshape(thrust_n, (-1,)), ())
+        ref = arr("reference", reference, (5, 3))
+        rot = arr("rotor_speed_rad_s", rotor_speed_rad_s, (4,))
+        cmd = arr("rotor_command_rad_s", rotor_command_rad_s, (4,))
+
+        err = pos - ref[:, 0, :]
+        with np.errstate(invalid="ignore", over="ignore"):
+            norm = np.sqrt(np.sum(err * err, axis=1))
+        quat = euler_to_quaternion(eul)
+        pose = np.hstack([pos, quat])
+        streams: list[tuple[str, list]] = [
+            ("/vehicle/state", _rows(_STATE_T, t, np.hstack([pos, vel, eul, omg, thr[:, None]]),
+                                     nullable=True)),
+            ("/setpoint/state", _rows(_SETPOINT_T, t, ref.reshape(n, 15), nullable=True)),
+            ("/control/tracking_error", _rows(_ERROR_T, t, np.hstack([err, norm[:, None]]),
+                                              nullable=True)),
+            ("/actuators/rotor_speeds", _rows(_ROTOR_T, t, np.hstack([rot, cmd]),
+                                              nullable=True)),
+            ("/vehicle/pose", _rows(_POSE_T, t, pose, nullable=False)),
+            ("/tf", _rows(_TF_T, t, pose, nullable=False)),
+        ]
+        if self.frame is not None:
+            with np.errstate(invalid="ignore"):
+                lat, lon, alt = self.frame.enu_to_geodetic(pos[:, 0], pos[:, 1], pos[:, 2])
+            geo = np.stack([np.asarray(lat, float).reshape(n), np.asarray(lon, float).reshape(n),
+                            np.asarray(alt, float).reshape(n)], axis=1)
+            streams.append(("/vehicle/gps", _rows(_GPS_T, t, geo, nullable=False)))
+        times = t.tolist()
+        with self._lock:
+            if self._closed:
+                self.dropped_after_close += n * len(streams)
+                return
+            channels = [(self._channel(topic), rows) for topic, rows in streams]
+            cids: list[int] = []
+            stamps: list[int] = []
+            payloads: list[bytes] = []
+            for i, ti in enumerate(times):
+                for cid, rows in channels:
+                    data = rows[i]
+                    if data is not None:
+                        cids.append(cid)
+                        stamps.append(ti)
+                        payloads.append(data)
+            self._writer.add_messages(cids, stamps, payloads)
+            self.message_count += len(payloads)
+
+    def block_extrema(
+        self,
+        t_ns: Any,
+        *,
+        max_rotor_speed_rad_s: Any,
+        min_rotor_speed_rad_s: Any,
+        max_tracking_error_m: Any,
+    ) -> None:
+        """Extrema over every physics step of a block (/safety/extrema); scalars or (k,)."""
+        t = np.atleast_1d(np.asarray(t_ns))
+        if t.dtype.kind not in "iu":
+            raise LogError(f"block_extrema times must be integer ns, got dtype {t.dtype}")
+        t = t.astype(np.int64).reshape(-1)
+        vals = np.stack(
+            [np.broadcast_to(np.asarray(v, dtype=float).reshape(-1), t.shape)
+             for v in (max_rotor_speed_rad_s, min_rotor_speed_rad_s, max_tracking_error_m)],
+            axis=1,
+        )
+        if t.size and t.min() < 0:
+            raise LogError("block_extrema times must be >= 0 ns")
+        rows = _rows(_EXTREMA_T, t, vals, nullable=True)
+        with self._lock:
+            if self._closed:
+                self.dropped_after_close += t.size
+                return
+            cid = self._channel("/safety/extrema")
+            for ti, data in zip(t.tolist(), rows):
+                self._add(cid, ti, data)
+
+    # -- occasional topics ----------------------------------------------------------------
+    def mavlink(self, t_ns: Any, direction: str, msg: Any) -> None:
+        """A pymavlink message -> /mavlink/<in|out>/<NAME>, fields as ``msg.to_dict()``."""
+        if direction not in ("in", "out"):
+            raise LogError(f"mavlink direction must be 'in' or 'out', got {direction!r}")
+        t = _time_ns(t_ns)
+        name = msg.get_type()
+        topic = f"/mavlink/{direction}/{name}"
+        with self._lock:
+            if self._closed:
+                self.dropped_after_close += 1
+                return
+            cid = self._channels.get(topic)
+            if cid is None:
+                cid = self._channel(topic, mavlink_schema(msg))
+            self._add(cid, t, dumps(msg.to_dict()))
+
+    def event(self, t_ns: Any, event: str, *, seq: int | None = None, mode: str = "",
+              text: str = "") -> None:
+        """A mission event (/mission/events); the checker reads ``mission_start``,
+        ``waypoint_reached`` (with ``seq``) and ``mission_complete``."""
+        if not isinstance(event, str) or not event:
+            raise LogError(f"event name must be a non-empty string, got {event!r}")
+        self._one(
+            "/mission/events",
+            t_ns,
+            {"event": event, "seq": None if seq is None else int(seq), "mode": str(mode),
+             "text": str(text)},
+        )
+
+    def violation(self, t_ns: Any, kind: str, value: float, limit: float) -> None:
+        """A safety-bound violation seen by the monitor (/safety/violations)."""
+        self._one("/safety/violations", t_ns,
+                  {"kind": str(kind), "value": float(value), "limit": float(limit)})
+
+    def plan(self, t_ns: Any, plan: Mapping[str, Any]) -> None:
+        """The plan flown from this mission start (/mission/plan).
+
+        ``{"waypoints": [{"seq", "x", "y", "z", "t"}, ...], "leg_durations_s": [...],
+        "parameters": {...}, "mission_start_ns": int}``; ENU metres, ``t`` seconds after
+        mission start.
+        """
+        if not isinstance(plan, Mapping):
+            raise LogError(f"plan must be a dict, got {type(plan).__name__}")
+        payload = _finite_or_none(dict(plan))
+        payload.setdefault("mission_start_ns", _time_ns(t_ns))
+        payload.setdefault("leg_durations_s", [])
+        payload.setdefault("parameters", {})
+        from jsonschema import Draft202012Validator
+
+        doc = {"timestamp": _stamp(_time_ns(t_ns)), **payload}
+        errors = sorted(Draft202012Validator(SCHEMAS["qpsfly.MissionPlan"]).iter_errors(
+            json.loads(dumps(doc))), key=lambda e: list(e.path))
+        if errors:
+            where = "/".join(str(p) for p in errors[0].path) or "plan"
+            raise LogError(f"plan message invalid at {where}: {errors[0].message}")
+        self._one("/mission/plan", t_ns, payload)
+
+    def terrain_grid(self, t_ns: Any, elevation_map: Any) -> None:
+        """The DSM M of an ElevationMap as foxglove.Grid (/terrain/grid), float32 LE.
+
+        Row r, column c is cell (i0 + c, j0 + r), the box centred at ((i0+c)D, (j0+r)D);
+        the grid's pose is the corner ((i0 - 1/2) D, (j0 - 1/2) D, 0) of cell (i0, j0).
+        """
+        try:
+            elevation = np.ascontiguousarray(elevation_map.elevation, dtype="<f4")
+            i0, j0 = int(elevation_map.i0), int(elevation_map.j0)
+            res = float(elevation_map.resolution)
+        except AttributeError as exc:
+            raise LogError(f"terrain_grid needs an ElevationMap ({exc})") from None
+        if elevation.ndim != 2 or not res > 0:
+            raise LogError(f"terrain_grid: bad map shape {elevation.shape} / resolution {res}")
+        nx = elevation.shape[1]
+        payload = {
+            "frame_id": "world",
+            "pose": {
+                "position": {"x": (i0 - 0.5) * res, "y": (j0 - 0.5) * res, "z": 0.0},
+                "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+            },
+            "column_count": int(nx),
+            "cell_size": {"x": res, "y": res},
+            "row_stride": int(nx * 4),
+            "cell_stride": 4,
+            "fields": [{"name": "elevation", "offset": 0, "type": 7}],
+            "data": base64.b64encode(elevation.tobytes()).decode("ascii"),
+        }
+        self._one("/terrain/grid", t_ns, payload)
+
+    def text(self, t_ns: Any, level: str, message: str) -> None:
+        """A log line (/log, foxglove.Log); level debug|info|warning|error|fatal."""
+        self._one(
+            "/log",
+            t_ns,
+            {"level": _LOG_LEVELS.get(str(level).lower(), 0), "message": str(message),
+             "name": "qpsfly", "file": "", "line": 0},
+        )
+
+
+def _time_ns(t_ns: Any) -> int:
+    if isinstance(t_ns, (bool, float)) or (
+        isinstance(t_ns, np.generic) and t_ns.dtype.kind not in "iu"
+    ):
+        raise LogError(f"log times must be integer ns, got {t_ns!r}")
+    try:
+        t = int(t_ns)
+    except (TypeError, ValueError):
+        raise LogError(f"log times must be integer ns, got {t_ns!r}") from None
+    if t < 0:
+        raise LogError(f"log times must be >= 0 ns, got {t}")
+    return t
+

@@ -1,0 +1,273 @@
+"""LAS/LAZ tiles -> :class:`ElevationMap`, for a frame or for a mission."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from qpsfly.errors import TerrainError
+from qpsfly.frames import LocalFrame
+from qpsfly.terrain.elevation_map import ElevationMap
+from qpsfly.terrain.las import LasTile, parse_crs_override
+from qpsfly.terrain.raster import CellMaxGrid, GridGeometry, fill_holes
+
+__all__ = ["MAX_CELLS", "build_map", "build_mission_map", "default_cache_dir"]
+
+#: Refuse maps beyond this many cells (about 2.4 GB of working memory).
+MAX_CELLS = 100_000_000
+
+Progress = Callable[[str, float], None]
+
+
+def _no_progress(stage: str, fraction: float) -> None:
+    pass
+
+
+def _overlaps(a, b) -> bool:
+    return a[0] <= b[2] and b[0] <= a[2] and a[1] <= b[3] and b[1] <= a[3]
+
+
+def _fmt_bounds(b) -> str:
+    return f"x {b[0]:.1f}..{b[2]:.1f}, y {b[1]:.1f}..{b[3]:.1f} m ENU"
+
+
+def build_map(
+    files: Sequence,
+    frame: LocalFrame,
+    *,
+    resolution: float = 1.0,
+    clearance: float = 1.0,
+    crs=None,
+    bounds_enu=None,
+    progress: Progress | None = None,
+    chunk_size: int = 2_000_000,
+) -> ElevationMap:
+    """Mosaic LAS/LAZ tiles into an elevation map on the grid of Eq. F.
+
+    Parameters
+    ----------
+    files : sequence of str or Path
+        LAS/LAZ tiles (several are mosaicked: highest return per cell over all).
+    frame : LocalFrame
+        The local ENU frame of the map.
+    resolution : float
+        D, metres.
+    clearance : float
+        r = epsilon + delta, metres, for the expansion M_E.
+    crs : str or pyproj.CRS, optional
+        Override the files' CRS (required for files without one).
+    bounds_enu : (xmin, ymin, xmax, ymax), optional
+        Area to keep, metres ENU; the map covers the cells meeting it. Default: the union of
+        the tiles' header extents. Every tile must overlap it.
+    progress : callable(stage: str, fraction: float), optional
+    chunk_size : int
+        Points per read batch.
+
+    Returns
+    -------
+    ElevationMap
+
+    Raises
+    ------
+    TerrainError
+        Missing, truncated or non-LAS file; no CRS; a tile not overlapping the area; no
+        points left after dropping noise and withheld returns.
+    """
+    progress = progress or _no_progress
+    if not files:
+        raise TerrainError("no LAS/LAZ files given")
+    if not (np.isfinite(resolution) and resolution > 0):
+        raise TerrainError(f"resolution must be > 0 metres, got {resolution!r}")
+    if not (np.isfinite(clearance) and clearance >= 0):
+        raise TerrainError(f"clearance must be >= 0 metres, got {clearance!r}")
+    crs = parse_crs_override(crs)
+    tiles = [LasTile(path, frame, crs) for path in files]
+    tile_bounds = [tile.bounds_enu for tile in tiles]
+    if bounds_enu is None:
+        area = (
+            min(b[0] for b in tile_bounds),
+            min(b[1] for b in tile_bounds),
+            max(b[2] for b in tile_bounds),
+            max(b[3] for b in tile_bounds),
+        )
+    else:
+        area = tuple(float(v) for v in bounds_enu)
+        if not (area[0] <= area[2] and area[1] <= area[3]):
+            raise TerrainError(f"empty area requested: {_fmt_bounds(area)}")
+        for tile, b in zip(tiles, tile_bounds):
+            if not _overlaps(b, area):
+                raise TerrainError(
+                    f"{tile.path}: tile ({_fmt_bounds(b)}) does not overlap the requested "
+                    f"area ({_fmt_bounds(area)})"
+                )
+    geometry = GridGeometry.covering(area, resolution)
+    if geometry.n_cells > MAX_CELLS:
+        raise TerrainError(
+            f"map of {geometry.nx} x {geometry.ny} cells at {resolution:g} m is too large "
+            f"(> {MAX_CELLS} cells): crop the area or coarsen the resolution"
+        )
+
+    grid = CellMaxGrid(geometry)
+    total_points = sum(tile.point_count for tile in tiles) or 1
+    done = 0
+    sources = []
+    progress("read", 0.0)
+    for tile in tiles:
+        counts = dict.fromkeys(("in_area", "kept", "noise_dropped", "withheld_dropped"), 0)
+        for chunk in tile.chunks(chunk_size):
+            flat, inside = geometry.flat_index(chunk.x, chunk.y)
+            keep_inside = chunk.keep[inside]
+            grid.add(flat[keep_inside], chunk.z[inside][keep_inside])
+            counts["in_area"] += int(inside.sum())
+            counts["kept"] += int(keep_inside.sum())
+            counts["noise_dropped"] += int((chunk.noise & inside).sum())
+            counts["withheld_dropped"] += int((chunk.withheld & ~chunk.noise & inside).sum())
+            done += chunk.x.size
+            progress("read", min(1.0, done / total_points))
+        if counts["in_area"] == 0 and tile.point_count > 0 and bounds_enu is not None:
+            raise TerrainError(
+                f"{tile.path}: no returns inside the requested area ({_fmt_bounds(area)}); "
+                "the tile does not overlap it"
+            )
+        sources.append({**tile.describe(), **counts})
+
+    kept = sum(s["kept"] for s in sources)
+    if kept == 0:
+        raise TerrainError(
+            f"no points left in {_fmt_bounds(area)} after dropping noise (class 7, 18) "
+            f"and withheld returns ({', '.join(str(t.path) for t in tiles)})"
+        )
+    progress("fill", 0.0)
+    maxima = grid.maxima
+    data_cells = int(np.isfinite(maxima).sum())
+    elevation, n_filled = fill_holes(maxima)
+    progress("fill", 1.0)
+    progress("expand", 0.0)
+    meta = {
+        "origin": list(frame.origin.as_tuple()),
+        "utm_epsg": frame.utm_epsg,
+        "origin_utm": list(frame.origin_utm),
+        "area_enu": list(area),
+        "sources": sources,
+        "points_total": sum(t.point_count for t in tiles),
+        "points_kept": kept,
+        "cells_with_returns": data_cells,
+        "cells_filled": n_filled,
+        "fill": "highest neighbour, ring by ring",
+        "vertical_datum": "file heights taken as AMSL (no geoid shift)",
+    }
+    emap = ElevationMap.from_elevation(
+        elevation, geometry.i0, geometry.j0, resolution, clearance, meta=meta
+    )
+    progress("expand", 1.0)
+    return emap
+
+
+def default_cache_dir() -> Path:
+    """``$QPSFLY_CACHE`` or ``~/.cache/qpsfly``."""
+    env = os.environ.get("QPSFLY_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "qpsfly"
+
+
+def synthetic_tile(name: str, cache_dir=None) -> Path:
+    """Path of a synthetic site's LAS in the cache, generating it on first use."""
+    from qpsfly.terrain.synthetic import GENERATOR_VERSION, SYNTHETIC_SEED, synthesize
+
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    path = cache / f"{name}-v{GENERATOR_VERSION}-seed{SYNTHETIC_SEED}.las"
+    if not path.exists():
+        try:
+            cache.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise TerrainError(f"{cache}: cannot create cache folder ({exc.strerror})") from None
+        synthesize(name, path, seed=SYNTHETIC_SEED)
+    return path
+
+
+def build_mission_map(
+    mission,
+    *,
+    cache_dir=None,
+    progress: Progress | None = None,
+    files: Sequence | None = None,
+    crs=None,
+    resolution: float | None = None,
+    clearance: float | None = None,
+) -> ElevationMap:
+    """The elevation map a mission flies over.
+
+    The crop is the bounding box of start and goal grown by ``mission.terrain.margin_m``,
+    intersected with the data. A synthetic site is generated once into the cache and read
+    back through :func:`build_map` like any file.
+
+    Parameters
+    ----------
+    mission : qpsfly.mission.Mission
+    cache_dir : str or Path, optional
+        Where synthetic tiles live (default ``$QPSFLY_CACHE`` or ``~/.cache/qpsfly``).
+    progress : callable(stage, fraction), optional
+    files, crs, resolution, clearance : optional
+        Override the mission's terrain files, CRS, resolution D and clearance r.
+
+    Raises
+    ------
+    TerrainError
+        As :func:`build_map`; also when the mission area misses the data, or start or goal
+        lies outside the map or not above M_E.
+    """
+    frame = mission.frame
+    spec = mission.terrain
+    if files is None:
+        files = [synthetic_tile(spec.synthetic, cache_dir)] if spec.synthetic else spec.files
+    crs = crs if crs is not None else spec.crs
+    resolution = float(resolution if resolution is not None else spec.resolution_m)
+    clearance = float(clearance if clearance is not None else mission.safety.clearance_m)
+    ends = np.vstack([mission.start_enu, mission.goal_enu])
+    margin = spec.margin_m
+    box = (
+        ends[:, 0].min() - margin,
+        ends[:, 1].min() - margin,
+        ends[:, 0].max() + margin,
+        ends[:, 1].max() + margin,
+    )
+    override = parse_crs_override(crs)
+    tiles = [LasTile(path, frame, override) for path in files]
+    data = [t.bounds_enu for t in tiles]
+    data_union = (min(b[0] for b in data), min(b[1] for b in data),
+                  max(b[2] for b in data), max(b[3] for b in data))
+    crop = (max(box[0], data_union[0]), max(box[1], data_union[1]),
+            min(box[2], data_union[2]), min(box[3], data_union[3]))
+    if not (crop[0] <= crop[2] and crop[1] <= crop[3]):
+        raise TerrainError(
+            f"mission area ({_fmt_bounds(box)}) does not overlap the terrain data "
+            f"({_fmt_bounds(data_union)})"
+        )
+    emap = build_map(files, frame, resolution=resolution, clearance=clearance, crs=override,
+                     bounds_enu=crop, progress=progress)
+    emap.meta["mission"] = mission.name
+    emap.meta["mission_box_enu"] = [float(v) for v in box]
+    for label, point, enu in (("start", mission.start, ends[0]), ("goal", mission.goal, ends[1])):
+        check_endpoint(emap, label, point, enu)
+    return emap
+
+
+def check_endpoint(emap: ElevationMap, label: str, point, enu) -> None:
+    """TerrainError unless ``enu`` (3,) is inside the map and strictly above M_E there."""
+    x, y, z = (float(v) for v in enu)
+    where = f"{label} ({point.lat_deg:.7f}, {point.lon_deg:.7f}, {point.alt_m:g} m AMSL)"
+    i, j = emap.index_of(x, y)
+    if not emap.contains_index(i, j):
+        raise TerrainError(
+            f"{where} at ENU ({x:.1f}, {y:.1f}) is outside the map "
+            f"({_fmt_bounds(emap.bounds_enu)})"
+        )
+    limit = float(emap.expanded_at(x, y))
+    if not z > limit:
+        raise TerrainError(
+            f"{where} is inside the expanded obstacle space: needs > {limit:.2f} m AMSL "
+            f"there (terrain {float(emap.elevation_at(x, y)):.2f} m + clearance "
+            f"{emap.clearance:g} m)"
+        )

@@ -1,0 +1,208 @@
+"""SITL configuration: one frozen value built from the command line (or by tests directly).
+
+Signing key files (``--signing-key FILE``)
+------------------------------------------
+The MAVLink 2 secret key is 32 bytes. The file may hold
+
+* exactly 32 raw bytes;
+* 64 hexadecimal characters (whitespace around them ignored);
+* anything else: a passphrase (one line, surrounding whitespace stripped), hashed with
+  SHA-256 to 32 bytes -- the same derivation as MAVProxy's ``signing setup PASSPHRASE``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import string
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from qpsfly.errors import QpsflyError
+from qpsfly.frames import GeoPoint
+
+__all__ = [
+    "SitlError",
+    "SitlConfig",
+    "parse_home",
+    "parse_output",
+    "parse_speedup",
+    "read_signing_key",
+    "DEFAULT_HOME",
+]
+
+#: Home without a mission or ``--home``: the paper's mission start (UA campus, Table 3).
+DEFAULT_HOME = GeoPoint(32.2318344, -110.9543101, 753.0)
+
+
+class SitlError(QpsflyError):
+    """The SITL vehicle cannot start or run: bad option, unreadable key, socket trouble."""
+
+
+def parse_home(text: str) -> GeoPoint:
+    """``"LAT,LON,ALT"`` (degrees, degrees, metres AMSL) -> GeoPoint."""
+    parts = [p.strip() for p in str(text).split(",")]
+    if len(parts) != 3:
+        raise SitlError(f"--home {text!r}: expected LAT,LON,ALT")
+    try:
+        lat, lon, alt = (float(p) for p in parts)
+    except ValueError:
+        raise SitlError(f"--home {text!r}: LAT,LON,ALT must be numbers") from None
+    try:
+        return GeoPoint(lat, lon, alt)
+    except QpsflyError as exc:
+        raise SitlError(f"--home {text!r}: {exc}") from None
+
+
+def parse_output(url: str) -> tuple[str, int]:
+    """``udp:HOST:PORT`` / ``udpout:HOST:PORT`` / ``HOST:PORT`` -> (host, port)."""
+    text = str(url).strip()
+    for prefix in ("udpout:", "udp:"):
+        if text.startswith(prefix):
+            text = text[len(prefix):]
+            break
+    else:
+        if text.count(":") != 1:
+            raise SitlError(f"--out {url!r}: expected udp:HOST:PORT")
+    host, sep, port_text = text.rpartition(":")
+    if not sep or not host:
+        raise SitlError(f"--out {url!r}: expected udp:HOST:PORT")
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise SitlError(f"--out {url!r}: port {port_text!r} is not an integer") from None
+    if not 1 <= port <= 65535:
+        raise SitlError(f"--out {url!r}: port {port} outside 1..65535")
+    return host, port
+
+
+def parse_speedup(text: str) -> float:
+    """``"max"`` -> inf, else a positive finite factor of real time."""
+    if str(text).strip().lower() == "max":
+        return math.inf
+    try:
+        value = float(text)
+    except ValueError:
+        raise SitlError(f"--speedup {text!r}: expected a number or 'max'") from None
+    if not (math.isfinite(value) and value > 0):
+        raise SitlError(f"--speedup {text!r}: must be > 0 (or 'max')")
+    return value
+
+
+def read_signing_key(path: str | Path) -> bytes:
+    """Read a MAVLink 2 signing key file (see the module docstring) -> 32 bytes."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise SitlError(f"signing key {path}: cannot read ({exc.strerror or exc})") from None
+    if len(raw) == 32:
+        return raw
+    try:
+        text = raw.decode("utf-8").strip()
+    except UnicodeDecodeError:
+        raise SitlError(
+            f"signing key {path}: {len(raw)} bytes of binary; need 32 raw bytes, 64 hex "
+            "characters or a passphrase"
+        ) from None
+    if not text:
+        raise SitlError(f"signing key {path}: file is empty")
+    if len(text) == 64 and all(c in string.hexdigits for c in text):
+        return bytes.fromhex(text)
+    if "\n" in text:
+        raise SitlError(f"signing key {path}: a passphrase must be one line")
+    return hashlib.sha256(text.encode("utf-8")).digest()
+
+
+@dataclass(frozen=True)
+class SitlConfig:
+    """Everything the SITL vehicle needs to run.
+
+    Attributes
+    ----------
+    mission_path : Path or None
+        ``--mission`` TOML: vehicle parameters, safety limits, home (its start), LOCAL_NED
+        origin (its origin), terrain for the log.
+    home : GeoPoint or None
+        ``--home``; default the mission's start, else :data:`DEFAULT_HOME`.
+    outputs : tuple of (host, port)
+        Where telemetry goes (every output also may send commands).
+    sysid : int
+        MAVLink system id (component is always 1, MAV_COMP_ID_AUTOPILOT1).
+    speedup : float
+        Sim seconds per wall second; ``math.inf`` = as fast as possible.
+    log_path : Path or None
+        MCAP flight log.
+    signing_key : bytes or None
+        32-byte MAVLink 2 secret key; when set, outgoing messages are signed and
+        state-changing incoming messages must be signed.
+    gcs_timeout_s : float
+        GCS heartbeat-loss failsafe, wall seconds (0 disables); armed by the first GCS
+        heartbeat.
+    failsafe_loiter_s : float
+        Sim seconds the GCS failsafe loiters before it lands.
+    offboard_timeout_s : float
+        A feed-forward setpoint stream with a gap longer than this (in both sim and wall
+        time) fails safe to LOITER.
+    seed : int
+        Recorded in the log (the vehicle itself has no noise sources yet).
+    duration_s : float or None
+        Stop after this much sim time.
+    chunk_s : float
+        Physics chunk: sim time advanced between I/O polls (also the log sample period).
+    stream_wall_cap_hz : float
+        Upper bound on each telemetry stream's wall-clock send rate.
+    default_speed_m_s : float
+        Peak speed for legs without a DO_CHANGE_SPEED item (see :mod:`sim.references`).
+    bind_host : str
+        Local address of the vehicle's UDP socket.
+    command : str
+        The command line, for the log metadata.
+    """
+
+    mission_path: Path | None = None
+    home: GeoPoint | None = None
+    outputs: tuple[tuple[str, int], ...] = (("127.0.0.1", 14550),)
+    sysid: int = 1
+    speedup: float = 1.0
+    log_path: Path | None = None
+    signing_key: bytes | None = field(default=None, repr=False)
+    gcs_timeout_s: float = 5.0
+    failsafe_loiter_s: float = 5.0
+    offboard_timeout_s: float = 0.5
+    seed: int = 0
+    duration_s: float | None = None
+    chunk_s: float = 0.02
+    stream_wall_cap_hz: float = 50.0
+    default_speed_m_s: float = 2.0
+    bind_host: str = "0.0.0.0"
+    command: str = ""
+
+    def __post_init__(self) -> None:
+        if not 1 <= int(self.sysid) <= 255:
+            raise SitlError(f"--sysid {self.sysid}: must be 1..255")
+        if not (self.speedup > 0):
+            raise SitlError(f"--speedup {self.speedup!r}: must be > 0")
+        if not self.outputs:
+            raise SitlError("need at least one --out")
+        if self.signing_key is not None and len(self.signing_key) != 32:
+            raise SitlError("signing key must be 32 bytes")
+        for name in ("gcs_timeout_s", "failsafe_loiter_s", "offboard_timeout_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise SitlError(f"{name} must be finite and >= 0, got {v!r}")
+        if self.duration_s is not None and not (
+            math.isfinite(self.duration_s) and self.duration_s > 0
+        ):
+            raise SitlError(f"--duration {self.duration_s!r}: must be > 0")
+        if not (0.001 <= self.chunk_s <= 0.1):
+            raise SitlError(f"chunk_s {self.chunk_s!r} outside [0.001, 0.1] s")
+        if not (self.stream_wall_cap_hz > 0):
+            raise SitlError("stream_wall_cap_hz must be > 0")
+        if not (math.isfinite(self.default_speed_m_s) and self.default_speed_m_s > 0):
+            raise SitlError("default_speed_m_s must be > 0")
+
+    @property
+    def max_speed(self) -> bool:
+        """True for ``--speedup max``."""
+        return math.isinf(self.speedup)

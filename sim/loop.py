@@ -1,0 +1,270 @@
+"""The simulate loop: sim time, speed-up, wall-clock heartbeat, telemetry, logging.
+
+Clock
+-----
+Sim time is integer nanoseconds advanced in chunks of ``SitlConfig.chunk_s`` (20 ms = 20
+physics steps at 1 kHz). With ``--speedup N`` a chunk runs when the wall clock says sim
+time is due (``sim = sim0 + N (wall - wall0)``; if the host falls more than 0.25 s of sim
+time behind, the anchor is moved rather than bursting to catch up). With ``--speedup max``
+chunks run back to back. Between chunks (and while waiting) the socket is polled, so
+protocol replies and the 1 Hz HEARTBEAT stay on wall time whatever the speed-up.
+
+Logging (``--log``)
+-------------------
+One sample per chunk (the log's ``sample_period_s`` = chunk_s), block extrema per chunk
+(maxima over every physics step), every MAVLink message in and out, vehicle events,
+violations, ``/mission/plan`` at each mission start and ``/terrain/grid`` once when the
+mission has terrain. Time stamps are sim time.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from qpsfly import __version__
+from qpsfly.frames import LocalFrame
+from sim.config import DEFAULT_HOME, SitlConfig, SitlError
+from sim.endpoint import MavlinkEndpoint
+from sim.vehicle import MAV_COMP_ID_AUTOPILOT1, Vehicle
+
+__all__ = ["SitlVehicle"]
+
+_FLUSH_CHUNKS = 25
+_MAX_LAG_S = 0.25
+
+
+class SitlVehicle:
+    """One SITL vehicle: :class:`sim.vehicle.Vehicle` behind a UDP endpoint.
+
+    Parameters
+    ----------
+    config : SitlConfig
+
+    Use :meth:`run` (blocking) with a ``threading.Event`` to stop it; tests run it in a
+    thread, the CLI in the main thread with signal handlers setting the event.
+    """
+
+    def __init__(self, config: SitlConfig):
+        self.config = config
+        self.mission = None
+        if config.mission_path is not None:
+            from qpsfly.mission import load_mission
+
+            self.mission = load_mission(config.mission_path)
+        m = self.mission
+        home = config.home or (m.start if m is not None else DEFAULT_HOME)
+        frame = m.frame if m is not None else LocalFrame(home)
+        if m is not None:
+            params, delta = m.qps, m.safety.delta_m
+            law, rate = m.timing.control_law, m.timing.rate_hz
+        else:
+            from qpsfly.dynamics.params import QPSParams
+
+            params, delta, law, rate = QPSParams.compose(), 0.35, "snap_feedforward", 1000.0
+        self.frame = frame
+        self.rate_hz = float(rate)
+        self.vehicle = Vehicle(
+            params, frame, home, sysid=config.sysid, delta_m=delta, law=law, rate_hz=rate,
+            gcs_timeout_s=config.gcs_timeout_s, failsafe_loiter_s=config.failsafe_loiter_s,
+            offboard_timeout_s=config.offboard_timeout_s,
+            default_speed_m_s=config.default_speed_m_s,
+            signing_required=config.signing_key is not None,
+            stream_wall_cap_hz=config.stream_wall_cap_hz,
+        )
+        self.chunk_steps = max(1, int(round(config.chunk_s * self.rate_hz)))
+        self.endpoint: MavlinkEndpoint | None = None
+        self.ready = threading.Event()
+        self.log = None
+        self._samples: list = []
+        self.wall_elapsed_s = 0.0
+
+    # -- metadata ---------------------------------------------------------------------------
+    def _metadata(self) -> dict:
+        v = self.vehicle
+        mission = self.mission.to_dict() if self.mission is not None else {
+            "name": None, "home": list(v.home.as_tuple()),
+        }
+        mission["home"] = list(v.home.as_tuple())
+        mission["origin"] = list(self.frame.origin.as_tuple())
+        return {
+            "mission": mission,
+            "parameters": v.params.to_dict(),
+            "limits": {
+                "rotor_speed_max_rad_s": v.params.rotor_speed_max_rad_s,
+                "tracking_error_max_m": v.delta_m,
+                "epsilon_m": self.mission.safety.epsilon_m if self.mission else 0.65,
+                "sample_period_s": self.chunk_steps / self.rate_hz,
+            },
+            "run": {
+                "qpsfly_version": __version__,
+                "seed": self.config.seed,
+                "command": self.config.command or "qpsfly sitl",
+                "sysid": self.config.sysid,
+                "speedup": "max" if self.config.max_speed else self.config.speedup,
+                "control_law": v.law,
+                "rate_hz": self.rate_hz,
+            },
+        }
+
+    def _open_log(self):
+        from qpsfly.telemetry import FlightLog
+
+        log = FlightLog(self.config.log_path, metadata=self._metadata(), frame=self.frame)
+        if self.mission is not None and (self.mission.terrain.files or
+                                         self.mission.terrain.synthetic):
+            try:
+                from qpsfly.terrain import build_mission_map
+
+                log.terrain_grid(0, build_mission_map(self.mission))
+            except Exception as exc:  # the log is still useful without the map
+                log.text(0, "warning", f"terrain grid not logged: {exc}")
+        return log
+
+    # -- logging ----------------------------------------------------------------------------
+    def _log_block(self, block) -> None:
+        if self.log is None or len(block.t_s) == 0:
+            return
+        self._samples.append(block)
+        t_end = self.vehicle.t_ns
+        self.log.block_extrema(
+            np.int64(t_end), max_rotor_speed_rad_s=block.max_rotor_speed_rad_s,
+            min_rotor_speed_rad_s=block.min_rotor_speed_rad_s,
+            max_tracking_error_m=block.max_tracking_error_m,
+        )
+        if len(self._samples) >= _FLUSH_CHUNKS:
+            self._flush_samples()
+
+    def _flush_samples(self) -> None:
+        if self.log is None or not self._samples:
+            return
+        blocks, self._samples = self._samples, []
+
+        def cat(name):
+            return np.concatenate([getattr(b, name) for b in blocks])
+
+        t_ns = np.rint(cat("t_s") * 1e9).astype(np.int64)
+        self.log.samples(
+            t_ns, position_m=cat("position_m"), velocity_m_s=cat("velocity_m_s"),
+            euler_rad=cat("euler_rad"), omega_rad_s=cat("omega_body_rad_s"),
+            thrust_n=cat("thrust_n"), reference=cat("reference"),
+            rotor_speed_rad_s=cat("rotor_speed_rad_s"),
+            rotor_command_rad_s=cat("rotor_command_rad_s"),
+        )
+
+    def _log_events(self, events) -> None:
+        if self.log is None:
+            return
+        for ev in events:
+            if ev.name == "plan":
+                self.log.plan(ev.t_ns, ev.data)
+            elif ev.name == "violation":
+                value, limit = ev.data
+                self.log.violation(ev.t_ns, ev.text, value, limit)
+            elif ev.name == "statustext":
+                self.log.text(ev.t_ns, "info", ev.text)
+            else:
+                self.log.event(ev.t_ns, ev.name, seq=ev.seq, mode=ev.mode, text=ev.text)
+
+    # -- I/O --------------------------------------------------------------------------------
+    def _send(self, messages) -> None:
+        t_ns = self.vehicle.t_ns
+        for msg in messages:
+            self.endpoint.send(msg)
+            if self.log is not None:
+                self.log.mavlink(t_ns, "out", msg)
+
+    def _flush_outbox(self) -> None:
+        out, events = self.vehicle.drain()
+        if out:
+            self._send(out)
+        if events:
+            self._log_events(events)
+
+    def _receive(self, wall_s: float) -> None:
+        for msg in self.endpoint.receive():
+            if self.log is not None and msg.get_type() != "BAD_DATA":
+                try:
+                    self.log.mavlink(self.vehicle.t_ns, "in", msg)
+                except Exception:
+                    pass  # a hostile message that will not serialise is still handled
+            try:
+                self.vehicle.handle(msg, wall_s)
+            except Exception as exc:  # never let one message kill the vehicle
+                print(f"qpsfly sitl: ignored {msg.get_type()}: {type(exc).__name__}: {exc}",
+                      file=sys.stderr)
+        self.vehicle.poll(wall_s)
+        self._flush_outbox()
+
+    # -- the loop ---------------------------------------------------------------------------
+    def run(self, stop_event: threading.Event | None = None) -> int:
+        """Run until ``stop_event`` is set or ``duration_s`` of sim time has passed."""
+        stop = stop_event or threading.Event()
+        cfg = self.config
+        self.endpoint = MavlinkEndpoint(
+            cfg.sysid, MAV_COMP_ID_AUTOPILOT1, cfg.outputs, signing_key=cfg.signing_key,
+            bind_host=cfg.bind_host,
+        )
+        try:
+            if cfg.log_path is not None:
+                self.log = self._open_log()
+            self.ready.set()
+            self._loop(stop)
+        finally:
+            try:
+                if self.log is not None:
+                    self._flush_samples()
+                    self.log.close()
+            finally:
+                self.endpoint.close()
+        return 0
+
+    def _loop(self, stop: threading.Event) -> None:
+        cfg = self.config
+        v = self.vehicle
+        chunk_s = self.chunk_steps / self.rate_hz
+        wall0 = time.monotonic()
+        sim0 = v.t_s
+        next_heartbeat = wall0
+        end_s = None if cfg.duration_s is None else v.t_s + cfg.duration_s
+        while not stop.is_set():
+            wall = time.monotonic()
+            if wall >= next_heartbeat:
+                self._send([v.heartbeat()])
+                next_heartbeat = max(next_heartbeat + 1.0, wall + 0.5)
+            self._receive(wall)
+            if end_s is not None and v.t_s >= end_s - 1e-9:
+                break
+            due = cfg.max_speed or v.t_s + chunk_s <= sim0 + (wall - wall0) * cfg.speedup + 1e-9
+            if due:
+                if not cfg.max_speed and (sim0 + (wall - wall0) * cfg.speedup) - v.t_s > (
+                    _MAX_LAG_S
+                ):
+                    wall0, sim0 = wall, v.t_s  # host too slow: re-anchor, do not burst
+                block = v.step(self.chunk_steps, wall)
+                self._log_block(block)
+                telemetry = v.telemetry(wall)
+                if telemetry:
+                    self._send(telemetry)
+                self._flush_outbox()
+                continue
+            next_chunk_wall = wall0 + (v.t_s + chunk_s - sim0) / cfg.speedup
+            timeout = min(next_heartbeat, next_chunk_wall) - time.monotonic()
+            if timeout > 0:
+                self.endpoint.wait(min(timeout, 0.05))
+        self.wall_elapsed_s = time.monotonic() - wall0
+
+
+def run_sitl(config: SitlConfig, stop_event: threading.Event | None = None) -> int:
+    """Build and run a vehicle (convenience for tests and the CLI)."""
+    return SitlVehicle(config).run(stop_event)
+
+
+def check_log_path(path: Path | None) -> None:
+    """Refuse a log path whose directory does not exist (before any socket opens)."""
+    if path is not None and not Path(path).parent.exists():
+        raise SitlError(f"{path}: directory {Path(path).parent} does not exist")

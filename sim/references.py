@@ -1,0 +1,191 @@
+"""Reference trajectories the vehicle builds for itself: routes, transitions, brakes.
+
+Everything is a :class:`qpsfly.dynamics.PiecewisePolynomial` in absolute sim time.
+
+* A *full-stop leg* is the paper's sigma_3 blend ``p0 + sigma_3(tau / T) (p1 - p0)``.
+* A *transition* starts from an arbitrary reference state (position, velocity,
+  acceleration, jerk) and ends at rest at a target: the unique degree-7 polynomial with
+  those 8 boundary conditions per axis. From rest it is exactly the sigma_3 leg, so a
+  transition is what AUTO, LOITER, LAND, RTL and TAKEOFF all use for their first piece.
+
+Default timing (legs without a DO_CHANGE_SPEED item, LAND, RTL, TAKEOFF, goto setpoints)
+----------------------------------------------------------------------------------------
+``T = max(2.1875 L / v_max, sqrt(7.5132 L / a_max), 1 s)``: the sigma_3 peak speed is
+2.1875 L / T and its peak acceleration 7.5132 L / T^2, so the leg never exceeds the
+conservative peak speed ``v_max`` (``SitlConfig.default_speed_m_s``, 2 m/s) nor a quarter of
+the thrust margin, ``a_max = (4 b s_max^2 / m - g) / 4`` (3.6 m/s^2 for the paper's QPS).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from qpsfly.dynamics.trajectory import PiecewisePolynomial
+from qpsfly.dynamics.params import QPSParams
+
+__all__ = [
+    "default_leg_duration_s",
+    "transition_coeffs",
+    "transition",
+    "route_reference",
+    "brake",
+    "brake_target",
+    "RouteReference",
+]
+
+_SIGMA3_PEAK_SPEED = 2.1875
+_SIGMA3_PEAK_ACCEL = 7.5132
+_N_COEFFS = 8
+
+
+def default_leg_duration_s(
+    length_m: float, params: QPSParams, speed_m_s: float = 2.0, min_duration_s: float = 1.0
+) -> float:
+    """Conservative duration of a full-stop leg of ``length_m`` metres (module docstring)."""
+    accel_max = max(0.25 * (params.max_thrust_n / params.mass_kg - params.gravity_m_s2), 0.2)
+    length = max(float(length_m), 0.0)
+    t_speed = _SIGMA3_PEAK_SPEED * length / speed_m_s
+    t_accel = math.sqrt(_SIGMA3_PEAK_ACCEL * length / accel_max)
+    return round(max(t_speed, t_accel, min_duration_s), 3)
+
+
+def transition_coeffs(state: np.ndarray, target_m: np.ndarray, duration_s: float) -> np.ndarray:
+    """Coefficients (3, 8) of the degree-7 rest-to-rest-style transition.
+
+    Parameters
+    ----------
+    state : ndarray, shape (>=4, 3)
+        Start position, velocity, acceleration, jerk (rows; snap ignored).
+    target_m : ndarray, shape (3,)
+        End position, reached at rest (velocity, acceleration, jerk zero).
+    duration_s : float
+        T > 0.
+
+    Returns
+    -------
+    ndarray, shape (3, 8)
+        Ascending powers of ``tau = t - t_start``.
+    """
+    s = np.asarray(state, dtype=float)
+    p0, v0, a0, j0 = s[0], s[1], s[2], s[3]
+    T = float(duration_s)
+    c = np.zeros((3, _N_COEFFS))
+    c[:, 0], c[:, 1], c[:, 2], c[:, 3] = p0, v0, a0 / 2.0, j0 / 6.0
+    # rows: position, velocity, acceleration, jerk at tau = T for c4..c7
+    k = np.arange(4, 8, dtype=float)
+    A = np.stack([
+        T**k,
+        k * T ** (k - 1),
+        k * (k - 1) * T ** (k - 2),
+        k * (k - 1) * (k - 2) * T ** (k - 3),
+    ])
+    rhs = np.stack([
+        np.asarray(target_m, float) - (p0 + v0 * T + a0 * T**2 / 2 + j0 * T**3 / 6),
+        -(v0 + a0 * T + j0 * T**2 / 2),
+        -(a0 + j0 * T),
+        -j0,
+    ])  # (4, 3)
+    c[:, 4:] = np.linalg.solve(A, rhs).T
+    return c
+
+
+def _hold_coeffs(position_m: np.ndarray) -> np.ndarray:
+    c = np.zeros((3, _N_COEFFS))
+    c[:, 0] = position_m
+    return c
+
+
+def _sigma3_coeffs(p0: np.ndarray, p1: np.ndarray, duration_s: float) -> np.ndarray:
+    return transition_coeffs(np.stack([p0, np.zeros(3), np.zeros(3), np.zeros(3)]), p1,
+                             duration_s)
+
+
+def transition(t0_s: float, state: np.ndarray, target_m, duration_s: float) -> PiecewisePolynomial:
+    """From reference ``state`` (5, 3) at ``t0_s`` to rest at ``target_m`` in ``duration_s``,
+    then hold there."""
+    target = np.asarray(target_m, dtype=float)
+    coeffs = np.stack([transition_coeffs(state, target, duration_s), _hold_coeffs(target)])
+    return PiecewisePolynomial(np.array([t0_s, t0_s + duration_s, np.inf]), coeffs)
+
+
+def _brake_duration_s(state: np.ndarray, decel_m_s2: float) -> float:
+    return max(1.0, 3.0 * float(np.linalg.norm(state[1])) / decel_m_s2)
+
+
+def brake_target(state: np.ndarray, decel_m_s2: float = 2.0) -> np.ndarray:
+    """Where :func:`brake` comes to rest, (3,)."""
+    s = np.asarray(state, dtype=float)
+    return s[0] + s[1] * _brake_duration_s(s, decel_m_s2) / 2.0
+
+
+def brake(t0_s: float, state: np.ndarray, decel_m_s2: float = 2.0) -> PiecewisePolynomial:
+    """Stop smoothly from the reference ``state`` (5, 3): LOITER entry.
+
+    The stop point is ``p + v T / 2`` with ``T = max(1 s, 3 |v| / decel)``.
+    """
+    s = np.asarray(state, dtype=float)
+    speed = float(np.linalg.norm(s[1]))
+    if speed < 1e-3 and float(np.linalg.norm(s[2])) < 1e-3:
+        return PiecewisePolynomial.hold(s[0], t0_s)
+    return transition(t0_s, s, brake_target(s, decel_m_s2), _brake_duration_s(s, decel_m_s2))
+
+
+class RouteReference:
+    """A timed route: one transition into the first waypoint, then sigma_3 full stops.
+
+    Parameters
+    ----------
+    t0_s : float
+        Start (sim seconds).
+    state : ndarray, shape (5, 3)
+        The reference state at ``t0_s`` (the first leg starts from it).
+    waypoints_m : ndarray, shape (n, 3)
+        Local ENU waypoints, metres.
+    durations_s : sequence of float, length n
+        Leg duration into each waypoint.
+    holds_s : sequence of float, length n
+        Hold at each waypoint before the next leg.
+
+    Attributes
+    ----------
+    trajectory : PiecewisePolynomial
+    arrival_times_s : ndarray, shape (n,)
+        When the reference comes to rest at each waypoint (absolute sim seconds).
+    departure_times_s : ndarray, shape (n,)
+        Arrival plus hold.
+    """
+
+    def __init__(self, t0_s, state, waypoints_m, durations_s, holds_s):
+        wps = np.asarray(waypoints_m, dtype=float).reshape(-1, 3)
+        durations = [float(d) for d in durations_s]
+        holds = [max(float(h), 0.0) for h in holds_s]
+        breaks = [float(t0_s)]
+        coeffs = []
+        arrivals, departures = [], []
+        t = float(t0_s)
+        start = np.asarray(state, dtype=float)
+        for n, wp in enumerate(wps):
+            if n == 0:
+                coeffs.append(transition_coeffs(start, wp, durations[0]))
+            else:
+                coeffs.append(_sigma3_coeffs(wps[n - 1], wp, durations[n]))
+            t += durations[n]
+            breaks.append(t)
+            arrivals.append(t)
+            if holds[n] > 0:
+                coeffs.append(_hold_coeffs(wp))
+                t += holds[n]
+                breaks.append(t)
+            departures.append(t)
+        coeffs.append(_hold_coeffs(wps[-1]))
+        breaks.append(np.inf)
+        self.trajectory = PiecewisePolynomial(np.array(breaks), np.stack(coeffs))
+        self.arrival_times_s = np.array(arrivals)
+        self.departure_times_s = np.array(departures)
+
+
+def route_reference(t0_s, state, waypoints_m, durations_s, holds_s) -> RouteReference:
+    """Functional alias of :class:`RouteReference`."""
+    return RouteReference(t0_s, state, waypoints_m, durations_s, holds_s)

@@ -1,0 +1,106 @@
+"""Temporal planning: Algorithm 2 with test(T) = the real dynamics simulator on one leg."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from qpsfly.dynamics import QPSParams
+from qpsfly.errors import PlanningError
+from qpsfly.planning.temporal import (
+    Guess,
+    LegTest,
+    TimingSettings,
+    leg_test,
+    thrust_lower_bound_s,
+    time_leg,
+    time_legs,
+)
+
+PARAMS = QPSParams.compose()
+A = np.array([0.0, 0.0, 700.0])
+LEGS = [np.array(v, float) + A for v in ([30, 0, 0], [0, 10, 15], [5, 5, -12], [-40, 25, 3])]
+
+
+def settings(**kw) -> TimingSettings:
+    return TimingSettings(PARAMS, 400.0, 0.35, **kw)
+
+
+def check_contract(s: TimingSettings, a, b, timing) -> None:
+    """Algorithm 2's ensure-clause, re-checked by re-running the simulator."""
+    t_max, t_min = timing.duration_s, timing.lower_bound_s
+    assert leg_test(s, a, b, t_max).valid
+    if t_min > 0:
+        assert not leg_test(s, a, b, t_min).valid
+    assert (t_max - t_min) / (0.5 * (t_max + t_min)) <= s.delta_t
+    assert timing.accepted.valid and timing.accepted.duration_s == t_max
+    assert timing.accepted.max_rotor_speed_rad_s <= s.rotor_speed_max_rad_s
+    assert timing.accepted.max_tracking_error_m <= s.tracking_error_max_m
+    assert any(t.duration_s == t_min and not t.valid for t in timing.tests) or t_min == 0
+    assert timing.length_m == pytest.approx(np.linalg.norm(b - a))
+
+
+@pytest.mark.parametrize("law", ["snap_feedforward", "paper"])
+@pytest.mark.parametrize("guess", ["thrust", "paper"])
+def test_algorithm_2_contract_on_real_simulations(law, guess):
+    s = settings(control_law=law, guess=guess)
+    for b in LEGS[:3]:
+        timing = time_leg(s, A, b)
+        check_contract(s, A, b, timing)
+        # Physics: no sigma_3 leg is feasible faster than the thrust limit allows.
+        assert timing.duration_s >= thrust_lower_bound_s(PARAMS, 400.0, A, b)
+
+
+def test_thrust_guess_saves_simulations_and_agrees_with_the_paper_start():
+    thrust, paper = settings(), settings(guess="paper")
+    for b in LEGS:
+        t1, t2 = time_leg(thrust, A, b), time_leg(paper, A, b)
+        assert len(t1.tests) < len(t2.tests)
+        # Both bracket the same valid/invalid transition to within the tolerance.
+        assert abs(t1.duration_s - t2.duration_s) / t2.duration_s <= 2 * thrust.delta_t
+
+
+def test_bisection_phases_on_a_threshold_test():
+    # A pure threshold stands in for the physics to pin down the two phases exactly.
+    t_star = 3.3
+
+    def threshold(T: float) -> LegTest:
+        return LegTest(T, T >= t_star, 0.0, 0.0, 0.0, "completed" if T >= t_star else "x")
+
+    s = settings(guess="paper", delta_t=0.05, initial_guess_s=1.0)
+    timing = time_leg(s, A, LEGS[0], test=threshold)
+    tried = [t.duration_s for t in timing.tests]
+    assert tried[:3] == [1.0, 2.0, 4.0]  # doubling until valid, t_min = 2
+    assert tried[3] == 3.0  # then the first midpoint
+    assert t_star <= timing.duration_s <= t_star * 1.05
+    assert (timing.duration_s - timing.lower_bound_s) / (
+        0.5 * (timing.duration_s + timing.lower_bound_s)) <= 0.05
+    # Thrust guess valid at once: halve until a test fails, then bisect.
+    s2 = settings(guess=Guess.THRUST)
+    t_star = 0.4 * 1.25 * thrust_lower_bound_s(PARAMS, 400.0, A, LEGS[0])
+    timing2 = time_leg(s2, A, LEGS[0], test=threshold)
+    assert timing2.tests[0].valid and timing2.tests[1].valid and not timing2.tests[2].valid
+    assert t_star <= timing2.duration_s <= t_star * 1.05
+
+
+def test_parallel_leg_timing_equals_serial():
+    s = settings()
+    pts = np.vstack([A, *LEGS])
+    serial = time_legs(s, pts, workers=1)
+    seen = []
+    parallel = time_legs(s, pts, workers=2, progress=lambda d, n, t: seen.append((d, n)))
+    assert [t.duration_s for t in serial] == [t.duration_s for t in parallel]
+    assert [t.accepted for t in serial] == [t.accepted for t in parallel]
+    assert seen == [(1, 4), (2, 4), (3, 4), (4, 4)]
+
+
+def test_impossible_and_degenerate_legs_are_planning_errors():
+    with pytest.raises(PlanningError, match="no valid duration up to"):
+        time_leg(settings(max_duration_s=20.0).__class__(PARAMS, 400.0, 1e-9,
+                                                         max_duration_s=20.0), A, LEGS[0])
+    with pytest.raises(PlanningError, match="zero length"):
+        time_leg(settings(), A, A)
+    with pytest.raises(PlanningError, match="delta_t"):
+        settings(delta_t=0.0)
+    with pytest.raises(PlanningError, match="initial-guess mode"):
+        settings(guess="fast")

@@ -1,0 +1,225 @@
+"""A raw pymavlink ground station over a real UDP socket, for the SITL tests (no tests here).
+
+The client binds 127.0.0.1:PORT (the vehicle's ``--out``), learns the vehicle's address
+from its first packet and replies there, like ``udpin:`` in pymavlink/MAVProxy.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_udp_port() -> int:
+    """A UDP port nobody is bound to right now (bind port 0 and release it)."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+class RawGcs:
+    """A minimal ground station: one UDP socket, pymavlink framing, optional signing."""
+
+    def __init__(self, port: int, *, sysid: int = 255, compid: int = 190,
+                 target_system: int = 1, signing_key: bytes | None = None):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
+        self.sock.settimeout(0.05)
+        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self.mav.robust_parsing = True
+        if signing_key is not None:
+            self.mav.signing.secret_key = signing_key
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.link_id = 1
+            self.mav.signing.timestamp = int((time.time() - 1420070400) * 100_000)
+            self.mav.signing.allow_unsigned_callback = lambda _m, _i: True
+        self.target_system = target_system
+        self.vehicle_addr = None
+        self.received: list = []
+        self._hb_stop = threading.Event()
+        self._hb_thread = None
+        self._lock = threading.Lock()
+
+    def close(self) -> None:
+        self.stop_heartbeats()
+        self.sock.close()
+
+    # -- raw I/O ----------------------------------------------------------------------------
+    def send(self, msg) -> None:
+        with self._lock:
+            buf = msg.pack(self.mav)
+            self.mav.seq = (self.mav.seq + 1) % 256
+        self.send_bytes(buf)
+
+    def send_bytes(self, data: bytes) -> None:
+        if self.vehicle_addr is None:
+            self.wait_heartbeat()
+        self.sock.sendto(data, self.vehicle_addr)
+
+    def poll(self) -> list:
+        out = []
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (socket.timeout, BlockingIOError):
+                break
+            self.vehicle_addr = addr
+            msgs = self.mav.parse_buffer(data) or []
+            out.extend(m for m in msgs if m.get_type() != "BAD_DATA")
+            self.sock.settimeout(0.0)
+        self.sock.settimeout(0.05)
+        self.received.extend(out)
+        return out
+
+    def recv(self, types, timeout: float = 5.0, cond=None):
+        """The next message of one of ``types`` (str or set) satisfying ``cond``."""
+        if isinstance(types, str):
+            types = {types}
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for m in self.poll_one_batch():
+                if m.get_type() in types and (cond is None or cond(m)):
+                    return m
+        return None
+
+    def poll_one_batch(self):
+        try:
+            data, addr = self.sock.recvfrom(65535)
+        except (socket.timeout, BlockingIOError):
+            return []
+        self.vehicle_addr = addr
+        msgs = [m for m in (self.mav.parse_buffer(data) or []) if m.get_type() != "BAD_DATA"]
+        self.received.extend(msgs)
+        return msgs
+
+    def collect(self, seconds: float) -> list:
+        end = time.monotonic() + seconds
+        out = []
+        while time.monotonic() < end:
+            out.extend(self.poll_one_batch())
+        return out
+
+    def wait_heartbeat(self, timeout: float = 15.0):
+        m = self.recv("HEARTBEAT", timeout, lambda m: m.get_srcSystem() == self.target_system)
+        if m is None:
+            raise AssertionError("no HEARTBEAT from the vehicle")
+        return m
+
+    # -- heartbeats ---------------------------------------------------------------------------
+    def start_heartbeats(self, hz: float = 2.0) -> None:
+        def loop():
+            while not self._hb_stop.wait(1.0 / hz):
+                try:
+                    self.send(mavlink.MAVLink_heartbeat_message(
+                        mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
+                except OSError:
+                    return
+
+        self._hb_stop.clear()
+        self._hb_thread = threading.Thread(target=loop, daemon=True)
+        self._hb_thread.start()
+
+    def stop_heartbeats(self) -> None:
+        self._hb_stop.set()
+        if self._hb_thread is not None:
+            self._hb_thread.join(timeout=2)
+            self._hb_thread = None
+
+    # -- commands ---------------------------------------------------------------------------
+    def command(self, cmd: int, *params: float, timeout: float = 3.0, retries: int = 3):
+        p = list(params) + [0.0] * (7 - len(params))
+        for _ in range(retries):
+            self.send(mavlink.MAVLink_command_long_message(
+                self.target_system, 1, cmd, 0, *p))
+            ack = self.recv("COMMAND_ACK", timeout, lambda m: m.command == cmd)
+            if ack is not None:
+                return ack
+        return None
+
+    def set_mode(self, mode: int):
+        return self.command(mavlink.MAV_CMD_DO_SET_MODE,
+                            mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode)
+
+    def arm(self, arm: bool = True):
+        return self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0)
+
+    # -- mission ----------------------------------------------------------------------------
+    def upload(self, items, *, float_items: bool = False, timeout: float = 10.0):
+        """Upload MissionItems; returns the final MISSION_ACK type (or None)."""
+        ts = self.target_system
+        self.send(mavlink.MAVLink_mission_count_message(ts, 1, len(items), 0))
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            m = self.recv({"MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"}, 1.0)
+            if m is None:
+                continue
+            if m.get_type() == "MISSION_ACK":
+                return m.type
+            it = items[m.seq]
+            if float_items:
+                self.send(mavlink.MAVLink_mission_item_message(
+                    ts, 1, it.seq, it.frame, it.command, it.current, it.autocontinue,
+                    it.param1, it.param2, it.param3, it.param4,
+                    it.x / 1e7 if it.is_global else float(it.x),
+                    it.y / 1e7 if it.is_global else float(it.y), it.z, it.mission_type))
+            else:
+                self.send(it.to_message(self.mav, ts, 1))
+        return None
+
+    def download(self, *, batch: int = 1, reverse: bool = False, timeout: float = 10.0):
+        """Download the mission as MissionItems, requesting ``batch`` at once."""
+        from qpsfly.mavlink.mission_codec import MissionItem
+
+        ts = self.target_system
+        self.send(mavlink.MAVLink_mission_request_list_message(ts, 1, 0))
+        cnt = self.recv("MISSION_COUNT", 3.0)
+        assert cnt is not None, "no MISSION_COUNT"
+        n = cnt.count
+        got: dict[int, MissionItem] = {}
+        deadline = time.monotonic() + timeout
+        while len(got) < n and time.monotonic() < deadline:
+            missing = [s for s in range(n) if s not in got][:batch]
+            if reverse:
+                missing = missing[::-1]
+            for s in missing:
+                self.send(mavlink.MAVLink_mission_request_int_message(ts, 1, s, 0))
+            t_end = time.monotonic() + 1.0
+            while time.monotonic() < t_end and not all(s in got for s in missing):
+                m = self.recv("MISSION_ITEM_INT", 0.3)
+                if m is not None:
+                    got[m.seq] = MissionItem.from_message(m)
+        self.send(mavlink.MAVLink_mission_ack_message(ts, 1, 0, 0))
+        return [got[s] for s in sorted(got)], n
+
+
+def start_sitl_process(out_port: int, *args: str, env_extra: dict | None = None):
+    """``python -m qpsfly sitl --out udp:127.0.0.1:PORT ARGS`` as a child process."""
+    env = dict(os.environ)
+    env.update(env_extra or {})
+    return subprocess.Popen(
+        [sys.executable, "-m", "qpsfly", "sitl", "--out", f"udp:127.0.0.1:{out_port}", *args],
+        cwd=str(REPO), env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+
+
+def stop_process(proc, timeout: float = 10.0):
+    """SIGTERM, wait; returns (returncode, stderr)."""
+    if proc.poll() is None:
+        proc.terminate()
+    try:
+        _, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, err = proc.communicate()
+    return proc.returncode, err

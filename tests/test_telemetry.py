@@ -1,0 +1,669 @@
+"""Flight-log writer, reader, `qpsfly check` and `qpsfly report` on real MCAP files.
+
+Logs are produced by flying the real dynamics core (qpsfly.dynamics.Simulator, in blocks
+like the SITL) through FlightLog.samples / block_extrema, then read back from disk.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from jsonschema import Draft202012Validator
+
+from qpsfly.cli import main as qpsfly_main
+from qpsfly.dynamics import PiecewisePolynomial, QPSParams, SafetyLimits, Simulator, VehicleState
+from qpsfly.frames import GeoPoint, LocalFrame
+from qpsfly.telemetry import FlightLog, LogError, open_log
+from qpsfly.telemetry.check import CHECK_REPORT_SCHEMA, CheckStatus, TerrainBoxes, check_log
+
+FRAME = LocalFrame(GeoPoint(32.2333, -110.9504, 0.0))
+S_MAX = 400.0
+DELTA = 0.35
+EPS = 0.65
+PERIOD_NS = 20_000_000
+WAYPOINTS = np.array([[0.0, 0.0, 750.0], [10.0, 0.0, 750.0], [10.0, 10.0, 752.0]])
+TIMES = np.array([0.0, 5.0, 10.0])
+SEQS = [0, 2, 4]
+
+
+def _metadata(seed: int = 7) -> dict:
+    return {
+        "mission": {"name": "telemetry-test", "origin": [32.2333, -110.9504, 0.0]},
+        "parameters": {"mass_kg": 0.8, "law": "snap_feedforward"},
+        "limits": {"rotor_speed_max_rad_s": str(S_MAX), "tracking_error_max_m": str(DELTA),
+                   "epsilon_m": str(EPS), "sample_period_s": "0.02"},
+        "run": {"seed": seed, "command": "pytest"},
+    }
+
+
+def fly(path: Path, waypoints=WAYPOINTS, times=TIMES, *, hold_s: float = 1.0,
+        mutate=None, events: bool = True, terrain=None, chunk_size: int | None = None,
+        extra=None) -> dict:
+    """Fly the real dynamics along sigma_3 legs and log it; returns the raw arrays.
+
+    ``mutate(arrays)`` may edit the sample arrays before they are logged (to make bad logs).
+    """
+    params = QPSParams()
+    sim = Simulator(params, limits=SafetyLimits(S_MAX, DELTA),
+                    initial_state=VehicleState.at_rest(waypoints[0], params, hovering=True),
+                    armed=True)
+    sim.set_reference(PiecewisePolynomial.from_waypoints(waypoints, times))
+    end_s = float(times[-1]) + hold_s
+    blocks = []
+    while sim.t_ns < int(round(end_s * 1e9)):
+        r = sim.advance(100, record_stride=20)
+        blocks.append(r)
+        if r.status.name != "COMPLETED":
+            break
+    cat = {name: np.concatenate([getattr(b, name) for b in blocks]) for name in (
+        "t_s", "position_m", "velocity_m_s", "euler_rad", "omega_body_rad_s", "thrust_n",
+        "reference", "rotor_speed_rad_s", "rotor_command_rad_s")}
+    cat["t_ns"] = np.rint(cat["t_s"] * 1e9).astype(np.int64)
+    cat["block_t_ns"] = np.array([int(np.rint(b.t_s[-1] * 1e9)) + PERIOD_NS for b in blocks])
+    cat["block_max"] = np.array([b.max_rotor_speed_rad_s for b in blocks])
+    cat["block_min"] = np.array([b.min_rotor_speed_rad_s for b in blocks])
+    cat["block_err"] = np.array([b.max_tracking_error_m for b in blocks])
+    cat["violations"] = [v for b in blocks for v in b.violations]
+    if mutate is not None:
+        mutate(cat)
+    kw = {} if chunk_size is None else {"chunk_size": chunk_size}
+    with FlightLog(path, metadata=_metadata(), frame=FRAME, **kw) as log:
+        if terrain is not None:
+            log.terrain_grid(0, terrain)
+        if events:
+            log.event(0, "armed")
+            log.event(0, "mission_start", mode="AUTO")
+            log.plan(0, {"waypoints": [{"seq": s, "x": w[0], "y": w[1], "z": w[2], "t": t}
+                                       for s, w, t in zip(SEQS, waypoints, times)],
+                         "leg_durations_s": list(np.diff(times)), "parameters": {"law": "sff"},
+                         "mission_start_ns": 0})
+        t = cat["t_ns"]
+        step = 50  # write in SITL-sized blocks
+        for k in range(0, len(t), step):
+            sl = slice(k, k + step)
+            log.samples(t[sl], position_m=cat["position_m"][sl],
+                        velocity_m_s=cat["velocity_m_s"][sl], euler_rad=cat["euler_rad"][sl],
+                        omega_rad_s=cat["omega_body_rad_s"][sl], thrust_n=cat["thrust_n"][sl],
+                        reference=cat["reference"][sl],
+                        rotor_speed_rad_s=cat["rotor_speed_rad_s"][sl],
+                        rotor_command_rad_s=cat["rotor_command_rad_s"][sl])
+        log.block_extrema(cat["block_t_ns"], max_rotor_speed_rad_s=cat["block_max"],
+                          min_rotor_speed_rad_s=cat["block_min"],
+                          max_tracking_error_m=cat["block_err"])
+        for v in cat["violations"]:
+            log.violation(int(round(v.time_s * 1e9)), v.kind.value, v.value, v.limit)
+        if events:
+            for s, tn in zip(SEQS[1:], times[1:]):
+                log.event(int(round(tn * 1e9)), "waypoint_reached", seq=s)
+            log.event(int(round(times[-1] * 1e9)), "mission_complete")
+        if extra is not None:
+            extra(log)
+    return cat
+
+
+def run_cli(capsys, *argv) -> tuple[int, str, str]:
+    code = qpsfly_main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture(scope="module")
+def good_log(tmp_path_factory) -> tuple[Path, dict]:
+    path = tmp_path_factory.mktemp("logs") / "good.mcap"
+    cat = fly(path, extra=_log_mavlink)
+    return path, cat
+
+
+def _log_mavlink(log: FlightLog) -> None:
+    from pymavlink.dialects.v20 import common as mav
+
+    msgs = [
+        mav.MAVLink_heartbeat_message(2, 3, 217, 3, 4, 3),
+        mav.MAVLink_statustext_message(6, b"mission started", 0, 0),
+        mav.MAVLink_command_long_message(1, 1, 400, 0, 1, float("nan"), 0, 0, 0, 0, 0),
+        mav.MAVLink_att_pos_mocap_message(1, [1, 0, 0, 0], 1, 2, 3),
+        mav.MAVLink_mission_item_int_message(1, 1, 2, 6, 16, 0, 1, 0, 0.35, 0, float("nan"),
+                                             322333000, -1109504000, 750.0, 0),
+    ]
+    for k, m in enumerate(msgs):
+        log.mavlink(1_000_000 * k, "in" if k % 2 else "out", m)
+    log.text(5_000_000, "info", "hello from the test")
+
+
+# -- writer / reader ------------------------------------------------------------------
+def test_round_trip_is_exact(good_log):
+    path, cat = good_log
+    log = open_log(path)
+    n = len(cat["t_ns"])
+    state = log.topic("/vehicle/state")
+    np.testing.assert_array_equal(state.t_ns, cat["t_ns"])
+    np.testing.assert_array_equal(state.field("position_m"), cat["position_m"])
+    np.testing.assert_array_equal(state.field("angular_velocity_rad_s"), cat["omega_body_rad_s"])
+    np.testing.assert_array_equal(log.topic("/setpoint/state").field("snap_m_s4"),
+                                  cat["reference"][:, 4])
+    err = log.topic("/control/tracking_error")
+    np.testing.assert_allclose(err.field("error_m"),
+                               cat["position_m"] - cat["reference"][:, 0], atol=0)
+    np.testing.assert_array_equal(log.topic("/actuators/rotor_speeds").field("commanded_rad_s"),
+                                  cat["rotor_command_rad_s"])
+    for topic in ("/vehicle/state", "/setpoint/state", "/control/tracking_error",
+                  "/actuators/rotor_speeds", "/vehicle/pose", "/tf", "/vehicle/gps"):
+        assert len(log.topic(topic)) == n, topic
+    gps = log.topic("/vehicle/gps")
+    lat, lon, _ = FRAME.enu_to_geodetic(cat["position_m"][:, 0], cat["position_m"][:, 1], 0)
+    np.testing.assert_allclose(gps.field("latitude"), lat, atol=1e-12)
+    np.testing.assert_allclose(gps.field("longitude"), lon, atol=1e-12)
+    # quaternion of the pose is unit and equals identity-ish for a level vehicle
+    q = log.topic("/vehicle/pose").values("pose.orientation")
+    qa = np.array([[d["x"], d["y"], d["z"], d["w"]] for d in q])
+    np.testing.assert_allclose(np.linalg.norm(qa, axis=1), 1.0, atol=1e-12)
+    assert log.metadata["limits"]["rotor_speed_max_rad_s"] == "400.0"
+    assert log.metadata["run"]["seed"] == "7"
+    assert log.metadata["run"]["qpsfly_version"]
+    assert log.metadata_json("mission")["origin"] == [32.2333, -110.9504, 0.0]
+    assert log.profile == "qpsfly"
+    kinds = [e.event for e in log.events]
+    assert kinds[:2] == ["armed", "mission_start"] and kinds[-1] == "mission_complete"
+    assert [e.seq for e in log.events if e.event == "waypoint_reached"] == SEQS[1:]
+    assert log.order_violations and not any(log.order_violations.values())
+    assert log.topic("/mavlink/out/HEARTBEAT").values("base_mode") == [217]
+    # NaN param of a hostile COMMAND_LONG travels as null, read back as NaN
+    assert np.isnan(log.topic("/mavlink/out/COMMAND_LONG").field("param2")[0])
+    assert log.topic("/log").values("message") == ["hello from the test"]
+
+
+def test_every_message_validates_against_its_channel_schema(good_log):
+    path, _ = good_log
+    log = open_log(path)
+    assert {"/mavlink/out/COMMAND_LONG", "/mavlink/out/HEARTBEAT", "/mission/plan",
+            "/safety/extrema", "/log"} <= set(log.topics)
+    checked = 0
+    for topic in log.topics:
+        schema = log.schemas[topic]
+        Draft202012Validator.check_schema(schema)
+        validator = Draft202012Validator(schema)
+        for msg in log.topic(topic).messages:
+            errors = list(validator.iter_errors(msg))
+            assert not errors, f"{topic}: {errors[0].message}"
+            checked += 1
+    assert checked == sum(log.message_counts.values())
+    # the schemas are strict enough to reject a wrong message
+    bad = dict(log.topic("/vehicle/state").messages[0], position_m=[1.0, 2.0])
+    assert list(Draft202012Validator(log.schemas["/vehicle/state"]).iter_errors(bad))
+
+
+def test_crc_catches_a_flipped_byte(good_log, tmp_path):
+    path, _ = good_log
+    data = bytearray(path.read_bytes())
+    # flip a byte inside the first chunk's compressed payload
+    first_chunk = data.index(b"zstd") + 40
+    data[first_chunk] ^= 0xFF
+    bad = tmp_path / "flipped.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(LogError):
+        open_log(bad)
+
+
+def test_writer_refuses_bad_calls_and_finishes_on_exception(tmp_path):
+    path = tmp_path / "exc.mcap"
+    with pytest.raises(RuntimeError):
+        with FlightLog(path, metadata=_metadata()) as log:
+            log.event(0, "armed")
+            with pytest.raises(LogError):
+                log.samples(np.array([0.0, 0.02]), position_m=np.zeros((2, 3)),
+                            velocity_m_s=np.zeros((2, 3)), euler_rad=np.zeros((2, 3)),
+                            omega_rad_s=np.zeros((2, 3)), thrust_n=np.zeros(2),
+                            reference=np.zeros((2, 5, 3)), rotor_speed_rad_s=np.zeros((2, 4)),
+                            rotor_command_rad_s=np.zeros((2, 4)))
+            with pytest.raises(LogError):
+                log.samples(np.array([0, 1]), position_m=np.zeros((3, 3)),
+                            velocity_m_s=np.zeros((2, 3)), euler_rad=np.zeros((2, 3)),
+                            omega_rad_s=np.zeros((2, 3)), thrust_n=np.zeros(2),
+                            reference=np.zeros((2, 5, 3)), rotor_speed_rad_s=np.zeros((2, 4)),
+                            rotor_command_rad_s=np.zeros((2, 4)))
+            with pytest.raises(LogError):
+                log.event(-5, "armed")
+            with pytest.raises(LogError):
+                log.plan(0, {"waypoints": [{"x": 1.0}]})
+            raise RuntimeError("simulated crash inside the with block")
+    assert log.closed
+    log.event(10, "disarmed")  # after close: dropped, not an error
+    assert log.dropped_after_close == 1
+    back = open_log(path)  # complete file: summary and footer were written
+    assert [e.event for e in back.events] == ["armed"]
+
+
+def test_nan_samples_become_null_and_keep_schemas_valid(tmp_path):
+    def poison(cat):
+        cat["velocity_m_s"][30, 1] = np.nan
+        cat["position_m"][31, 0] = np.inf
+
+    path = tmp_path / "nan.mcap"
+    fly(path, mutate=poison)
+    log = open_log(path)
+    vel = log.topic("/vehicle/state").field("velocity_m_s")
+    assert np.isnan(vel[30, 1]) and np.isfinite(vel[29]).all()
+    assert np.isnan(log.topic("/vehicle/state").field("position_m")[31, 0])
+    # Foxglove topics skip the non-finite pose instead of writing a schema-invalid message
+    assert len(log.topic("/vehicle/pose")) == len(log.topic("/vehicle/state")) - 1
+    validator = Draft202012Validator(log.schemas["/vehicle/state"])
+    assert all(not list(validator.iter_errors(m)) for m in log.topic("/vehicle/state").messages)
+    raw = path.read_bytes()
+    assert b"NaN" not in raw and b"Infinity" not in raw  # (chunks are compressed, but cheap)
+
+
+# -- the second, independent reader ---------------------------------------------------
+NODE_SCRIPT = r"""
+const fs = require("fs");
+const { McapStreamReader } = require("@mcap/core");
+const { decompress } = require("fzstd");
+const reader = new McapStreamReader({
+  validateCrcs: true,
+  decompressHandlers: { zstd: (buf, size) => decompress(buf, new Uint8Array(Number(size))) },
+});
+reader.append(new Uint8Array(fs.readFileSync(process.argv[2])));
+const topics = new Map(); const counts = {}; let footer = false; let metadata = 0;
+for (let rec; (rec = reader.nextRecord()); ) {
+  if (rec.type === "Channel") topics.set(rec.id, rec.topic);
+  else if (rec.type === "Message") {
+    const t = topics.get(rec.channelId); counts[t] = (counts[t] || 0) + 1;
+    JSON.parse(new TextDecoder().decode(rec.data));
+  } else if (rec.type === "Metadata") metadata += 1;
+  else if (rec.type === "Footer") footer = true;
+}
+if (!reader.done()) throw new Error("stream reader not done: truncated file?");
+console.log(JSON.stringify({ counts, footer, metadata }));
+"""
+
+
+def _npm_reader_dir(tmp_path_factory) -> Path:
+    npm = shutil.which("npm")
+    node = shutil.which("node")
+    if not npm or not node:
+        pytest.skip("npm/node not installed: second reader (@mcap/core) unavailable")
+    d = tmp_path_factory.mktemp("npm_mcap")
+    (d / "package.json").write_text('{"name": "mcap-check", "private": true}')
+    try:
+        proc = subprocess.run([npm, "install", "--no-audit", "--no-fund", "--silent",
+                               "@mcap/core@2", "fzstd@0.1"], cwd=d, capture_output=True,
+                              text=True, timeout=240)
+    except subprocess.TimeoutExpired:
+        pytest.skip("npm install @mcap/core timed out (registry unreachable?)")
+    if proc.returncode != 0:
+        pytest.skip(f"npm install @mcap/core failed: {proc.stderr.strip()[:200]}")
+    (d / "read.js").write_text(NODE_SCRIPT)
+    return d
+
+
+def test_typescript_mcap_reader_agrees(good_log, tmp_path_factory):
+    path, _ = good_log
+    d = _npm_reader_dir(tmp_path_factory)
+    proc = subprocess.run(["node", str(d / "read.js"), str(path)], cwd=d, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    log = open_log(path)
+    assert result["counts"] == log.message_counts
+    assert result["footer"] is True
+    assert result["metadata"] == len(log.metadata)
+    # and it notices a corrupted chunk (CRC on)
+    data = bytearray(path.read_bytes())
+    i = data.index(b"zstd") + 60
+    data[i] ^= 0x55
+    bad = tmp_path_factory.mktemp("bad") / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    proc = subprocess.run(["node", str(d / "read.js"), str(bad)], cwd=d, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode != 0
+
+
+# -- qpsfly check -----------------------------------------------------------------------
+def _rows(report) -> dict:
+    return {r.name: r for r in report.rows}
+
+
+def test_check_passes_a_good_flight(good_log, capsys):
+    path, _ = good_log
+    code, out, err = run_cli(capsys, "check", path)
+    assert code == 0, out + err
+    assert "FAIL" not in out.split("\n")[-1] and "PASS" in out
+    code, out, _ = run_cli(capsys, "check", path, "--json")
+    assert code == 0
+    doc = json.loads(out)
+    Draft202012Validator(CHECK_REPORT_SCHEMA).validate(doc)
+    names = {c["name"]: c for c in doc["checks"]}
+    assert names["rotor speed max (samples)"]["status"] == "pass"
+    assert names["rotor speed max (samples)"]["limit"] == S_MAX
+    assert 255.0 < names["rotor speed max (samples)"]["value"] < S_MAX
+    assert names["tracking error (every step)"]["status"] == "pass"
+    assert names["waypoint 2 (seq 4) arrival time"]["status"] == "pass"
+    assert names["mission complete"]["status"] == "pass"
+    assert names["clearance"]["status"] == "skip"  # no terrain in this log
+    assert [w["source"] for w in doc["waypoints"]] == ["mission start", "event", "event"]
+
+
+def test_check_rejects_a_too_short_leg(tmp_path, capsys):
+    # real dynamics: a 10 m leg in 1.4 s needs more than s_max
+    path = tmp_path / "fast.mcap"
+    fly(path, times=np.array([0.0, 1.4, 2.8]))
+    code, out, _ = run_cli(capsys, "check", path, "--json")
+    assert code == 1
+    doc = json.loads(out)
+    by = {c["name"]: c for c in doc["checks"]}
+    assert by["rotor speed max (every step)"]["status"] == "fail"
+    assert by["rotor speed max (every step)"]["value"] > S_MAX
+    assert by["no /safety/violations"]["status"] == "fail"
+    assert doc["passed"] is False
+
+
+def test_check_finds_a_violation_between_samples(tmp_path):
+    # the extrema blocks carry what the 50 Hz samples miss
+    def spike(cat):
+        cat["block_max"][20] = S_MAX + 1.0
+
+    path = tmp_path / "between.mcap"
+    fly(path, mutate=spike)
+    report = check_log(open_log(path))
+    rows = _rows(report)
+    assert rows["rotor speed max (samples)"].status is CheckStatus.PASS
+    assert rows["rotor speed max (every step)"].status is CheckStatus.FAIL
+    assert not report.passed
+
+
+@pytest.mark.parametrize("kind", ["tracking", "nan", "gap", "order", "late", "no_complete"])
+def test_check_fails_each_bad_log(tmp_path, capsys, kind):
+    def mutate(cat):
+        if kind == "tracking":
+            cat["position_m"][100, 2] += 0.5
+        elif kind == "nan":
+            cat["thrust_n"][80] = np.nan
+        elif kind == "gap":
+            keep = np.ones(len(cat["t_ns"]), bool)
+            keep[200:203] = False  # 4 sample periods without a sample
+            for name in ("t_ns", "position_m", "velocity_m_s", "euler_rad", "omega_body_rad_s",
+                         "thrust_n", "reference", "rotor_speed_rad_s", "rotor_command_rad_s"):
+                cat[name] = cat[name][keep]
+
+    extra = None
+    if kind == "order":
+        def extra(log):
+            log.text(2_000_000_000, "info", "later")
+            log.text(1_000_000_000, "info", "earlier, written after")
+    path = tmp_path / f"{kind}.mcap"
+    times = TIMES
+    if kind == "late":
+        times = TIMES.copy()  # events at the planned times; the plan message says earlier
+    fly(path, mutate=mutate, extra=extra, events=kind != "no_complete")
+    if kind == "late":
+        # rewrite: plan claims the second waypoint at 4.5 s, flown (event) at 5.0 s
+        from qpsfly.plan import Plan
+
+        plan = Plan(FRAME.origin, WAYPOINTS, np.array([0.0, 4.5, 10.0]))
+        plan_file = tmp_path / "plan.json"
+        plan.to_json(plan_file)
+        code, out, _ = run_cli(capsys, "check", path, "--plan", plan_file, "--json")
+        by = {c["name"]: c for c in json.loads(out)["checks"]}
+        assert by["waypoint 1 (seq 2) arrival time"]["status"] == "fail"
+        assert by["waypoint 1 (seq 2) arrival time"]["value"] == pytest.approx(0.5)
+        assert by["waypoint 2 (seq 4) arrival time"]["status"] == "pass"
+        assert code == 1
+        return
+    code, out, _ = run_cli(capsys, "check", path, "--json")
+    assert code == 1, out
+    by = {c["name"]: c for c in json.loads(out)["checks"]}
+    failing = {name for name, c in by.items() if c["status"] == "fail"}
+    expected = {
+        "tracking": "tracking error (samples)",
+        "nan": "no NaN",
+        "gap": "no gaps in /vehicle/state",
+        "order": "log_time monotonic per topic",
+        "no_complete": "mission complete",
+    }[kind]
+    assert expected in failing, failing
+    if kind == "gap":
+        assert by[expected]["value"] == pytest.approx(0.08)
+    if kind == "order":
+        assert "/log (1)" in by[expected]["detail"]
+
+
+def test_check_limits_from_flags_override_metadata(good_log, capsys):
+    path, _ = good_log
+    code, out, _ = run_cli(capsys, "check", path, "--s-max", "260", "--json")
+    assert code == 1
+    by = {c["name"]: c for c in json.loads(out)["checks"]}
+    assert by["rotor speed max (samples)"]["limit"] == 260.0
+    assert by["rotor speed max (samples)"]["status"] == "fail"
+
+
+def test_check_unreadable_inputs_exit_2_with_one_line(tmp_path, capsys):
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"this is not an mcap file at all")
+    for argv in (["check", junk], ["check", tmp_path / "missing.mcap"], ["check", tmp_path],
+                 ["report", junk, "-o", tmp_path / "r"]):
+        code, out, err = run_cli(capsys, *argv)
+        assert code == 2, argv
+        assert err.count("\n") == 1 and err.startswith("qpsfly: error: "), err
+        assert "Traceback" not in err
+
+
+# -- crash recovery ---------------------------------------------------------------------
+def test_recover_reads_a_file_truncated_mid_chunk(good_log, tmp_path, capsys):
+    src, _ = good_log
+    path = tmp_path / "long.mcap"
+    fly(path, chunk_size=16 * 1024)
+    full = open_log(path)
+    data = path.read_bytes()
+    # cut in the middle of the 3rd chunk record
+    starts = []
+    i = 0
+    while (i := data.find(b"zstd", i + 1)) != -1:
+        starts.append(i)
+    assert len(starts) > 4
+    cut = (starts[2] + starts[3]) // 2
+    trunc = tmp_path / "truncated.mcap"
+    trunc.write_bytes(data[:cut])
+
+    code, _, err = run_cli(capsys, "check", trunc)
+    assert code == 2 and "--recover" in err
+    log = open_log(trunc, recover=True)
+    info = log.recovery
+    assert info.summary_missing and info.footer_missing
+    assert info.chunks_read == 2
+    assert 0 < info.lost_bytes < 16 * 1024 + 4096 and info.good_bytes + info.lost_bytes == cut
+    assert 0 < info.messages_read < sum(full.message_counts.values())
+    # what was recovered is exactly the first messages of the full log
+    st = log.topic("/vehicle/state")
+    np.testing.assert_array_equal(st.field("position_m"),
+                                  full.topic("/vehicle/state").field("position_m")[: len(st)])
+    assert log.metadata["limits"] == full.metadata["limits"]
+    code, out, _ = run_cli(capsys, "check", trunc, "--recover", "--json")
+    doc = json.loads(out)
+    Draft202012Validator(CHECK_REPORT_SCHEMA).validate(doc)
+    assert doc["recovery"]["lost_bytes"] == info.lost_bytes
+    assert code == 1  # the flight was cut short: no mission_complete
+    by = {c["name"]: c for c in doc["checks"]}
+    assert by["mission complete"]["status"] == "fail"
+    assert by["tracking error (samples)"]["status"] == "pass"
+    code, out, _ = run_cli(capsys, "check", trunc, "--recover")
+    assert "lost" in out.splitlines()[0] and "summary missing" in out.splitlines()[0]
+    # a complete file read in recovery mode loses nothing
+    assert open_log(src, recover=True).recovery.lost_bytes == 0
+
+
+KILL_WRITER = textwrap.dedent("""
+    import sys, time
+    import numpy as np
+    from qpsfly.telemetry import FlightLog
+    path = sys.argv[1]
+    log = FlightLog(path, metadata={"limits": {"sample_period_s": "0.02"}}, chunk_size=8192)
+    log.event(0, "mission_start")
+    k = 0
+    while True:
+        n = 10
+        t = (np.arange(k, k + n) * 20_000_000).astype(np.int64)
+        x = np.column_stack([t / 1e9, np.zeros(n), np.full(n, 750.0)])
+        z = np.zeros((n, 3))
+        log.samples(t, position_m=x, velocity_m_s=z, euler_rad=z, omega_rad_s=z,
+                    thrust_n=np.full(n, 7.8), reference=np.repeat(x[:, None, :], 5, axis=1),
+                    rotor_speed_rad_s=np.full((n, 4), 255.7),
+                    rotor_command_rad_s=np.full((n, 4), 255.7))
+        k += n
+        if k == 400:
+            print("written", flush=True)
+        time.sleep(0.002)
+""")
+
+
+def test_recover_after_a_real_sigkill(tmp_path):
+    path = tmp_path / "killed.mcap"
+    proc = subprocess.Popen([sys.executable, "-c", KILL_WRITER, str(path)],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "written"
+        time.sleep(0.3)
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    with pytest.raises(LogError, match="--recover"):
+        open_log(path)
+    log = open_log(path, recover=True)
+    info = log.recovery
+    assert info.footer_missing and info.summary_missing
+    assert info.chunks_read >= 3
+    st = log.topic("/vehicle/state")
+    assert len(st) >= 100
+    # every recovered sample is complete and in order
+    np.testing.assert_array_equal(np.diff(st.t_ns), 20_000_000)
+    np.testing.assert_allclose(st.field("position_m")[:, 0], st.t_ns / 1e9)
+    validator = Draft202012Validator(log.schemas["/vehicle/state"])
+    assert all(not list(validator.iter_errors(m)) for m in st.messages)
+    report = check_log(log)
+    rows = _rows(report)
+    assert rows["no gaps in /vehicle/state"].status is CheckStatus.PASS
+    assert rows["no NaN"].status is CheckStatus.PASS
+    assert rows["mission complete"].status is CheckStatus.FAIL
+
+
+# -- clearance and terrain --------------------------------------------------------------
+def _campus_block_map(building_under_path: bool):
+    from qpsfly.terrain import ElevationMap
+
+    D = 1.0
+    i0, j0 = -10, -10
+    elev = np.full((40, 40), 740.0, dtype=np.float32)
+    if building_under_path:
+        # a roof at 749.8 m under the first leg (x 4..6 m, y -1..1 m): 0.2 m below the path
+        elev[(-1 - j0):(2 - j0), (4 - i0):(7 - i0)] = 749.8
+    return ElevationMap.from_elevation(elev, i0, j0, D, EPS + DELTA)
+
+
+def test_clearance_against_map_and_logged_grid(tmp_path, capsys):
+    clear = _campus_block_map(False)
+    blocked = _campus_block_map(True)
+    good = tmp_path / "clear.mcap"
+    fly(good, terrain=blocked)  # the log carries the blocked DSM in /terrain/grid
+    map_file = tmp_path / "clear.npz"
+    clear.save(map_file)
+    code, out, _ = run_cli(capsys, "check", good, "--map", map_file, "--json")
+    by = {c["name"]: c for c in json.loads(out)["checks"]}
+    assert code == 0 and by["clearance"]["status"] == "pass"
+    assert by["clearance"]["value"] > EPS
+    code, out, _ = run_cli(capsys, "check", good, "--json")  # terrain from /terrain/grid
+    by = {c["name"]: c for c in json.loads(out)["checks"]}
+    assert code == 1 and by["clearance"]["status"] == "fail"
+    assert by["clearance"]["value"] < 0.3
+
+
+def test_terrain_grid_round_trip_and_clearance_matches_brute_force(tmp_path):
+    rng = np.random.default_rng(3)
+    from qpsfly.terrain import ElevationMap
+
+    elev = rng.uniform(0, 8, size=(12, 15)).astype(np.float32)
+    emap = ElevationMap.from_elevation(elev, 3, -4, 2.0, 1.0)
+    path = tmp_path / "grid.mcap"
+    with FlightLog(path) as log:
+        log.terrain_grid(0, emap)
+    msg = open_log(path).topic("/terrain/grid").messages[0]
+    boxes = TerrainBoxes.from_grid_message(msg)
+    assert (boxes.i0, boxes.j0, boxes.resolution_m) == (3, -4, 2.0)
+    np.testing.assert_array_equal(boxes.elevation, emap.elevation)
+    # exact point-to-box distances vs brute force over every cell
+    pts = np.column_stack([rng.uniform(6, 34, 300), rng.uniform(-8, 14, 300),
+                           rng.uniform(0, 14, 300)])
+    ny, nx = elev.shape
+    ci = (np.arange(nx) + 3) * 2.0
+    cj = (np.arange(ny) - 4) * 2.0
+    dx = np.maximum(0, np.abs(pts[:, 0, None] - ci[None, :]) - 1.0)[:, None, :]
+    dy = np.maximum(0, np.abs(pts[:, 1, None] - cj[None, :]) - 1.0)[:, :, None]
+    dz = np.maximum(0, pts[:, 2, None, None] - emap.elevation[None].astype(float))
+    brute = np.sqrt(dx**2 + dy**2 + dz**2).min(axis=(1, 2))
+    radius = 5.0
+    got, on_map = boxes.clearance(pts, radius)
+    assert on_map.all()
+    np.testing.assert_allclose(got, np.minimum(brute, radius), atol=1e-12)
+
+
+# -- qpsfly report ----------------------------------------------------------------------
+def test_report_writes_figures_and_arrival_summary(tmp_path, capsys):
+    path = tmp_path / "rep.mcap"
+    fly(path, terrain=_campus_block_map(False))
+    out_dir = tmp_path / "report"
+    code, out, _ = run_cli(capsys, "report", path, "-o", out_dir)
+    assert code == 0
+    for name in ("path3d.png", "rotor_speeds.png", "position.png", "tracking_error.png"):
+        data = (out_dir / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000, name
+    summary = json.loads((out_dir / "summary.json").read_text())
+    planned = [w["planned_t_s"] for w in summary["waypoints"]]
+    flown = [w["flown_t_s"] for w in summary["waypoints"]]
+    assert planned == [0.0, 5.0, 10.0]
+    np.testing.assert_allclose(flown, planned, atol=0.02)
+    md = (out_dir / "summary.md").read_text()
+    assert "| waypoint | seq | planned t (s) | flown t (s) |" in md
+    assert md.count("| event |") == 2 and "| mission start |" in md
+    assert "planned t (s)" in out  # the table is printed too
+
+
+def test_batched_writer_output_is_byte_identical_to_mcap_add_message():
+    import io
+
+    from mcap.writer import CompressionType, IndexType, Writer
+
+    from qpsfly.telemetry.writer import _BatchWriter
+
+    rng = np.random.default_rng(11)
+    cids = rng.integers(1, 4, size=3000).tolist()
+    times = np.sort(rng.integers(0, 10**10, size=3000)).tolist()
+    payloads = [b'{"v":%d}' % rng.integers(0, 10**int(rng.integers(1, 12))) for _ in cids]
+    outputs = []
+    for cls in (Writer, _BatchWriter):
+        buf = io.BytesIO()
+        w = cls(buf, chunk_size=4096, compression=CompressionType.ZSTD,
+                index_types=IndexType.CHUNK | IndexType.MESSAGE | IndexType.METADATA,
+                enable_data_crcs=True)
+        w.start(profile="qpsfly", library="test")
+        sid = w.register_schema(name="s", encoding="jsonschema", data=b"{}")
+        for k in range(1, 4):
+            w.register_channel(topic=f"/t{k}", message_encoding="json", schema_id=sid)
+        if cls is Writer:
+            for c, t, d in zip(cids, times, payloads):
+                w.add_message(channel_id=c, log_time=t, data=d, publish_time=t)
+        else:
+            w.add_messages(cids[:1000], times[:1000], payloads[:1000])
+            for c, t, d in zip(cids[1000:1500], times[1000:1500], payloads[1000:1500]):
+                w.add_messages([c], [t], [d])
+            w.add_messages(cids[1500:], times[1500:], payloads[1500:])
+        w.finish()
+        outputs.append(buf.getvalue())
+    assert outputs[0] == outputs[1]
