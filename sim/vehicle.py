@@ -141,7 +141,6 @@ _READ_ONLY_COMMANDS = {
     mavlink.MAV_CMD_GET_MESSAGE_INTERVAL,
     mavlink.MAV_CMD_GET_HOME_POSITION,
     mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
-    mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION,
 }
 _SIGNED_MESSAGES = {
     "SET_MODE", "SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT",
@@ -866,11 +865,6 @@ class Vehicle:
     def _cmd_get_home(self, p, frame):
         return mavlink.MAV_RESULT_ACCEPTED, [build_message("HOME_POSITION", self.snapshot())]
 
-    def _cmd_protocol_version(self, p, frame):
-        return mavlink.MAV_RESULT_ACCEPTED, [
-            mavlink.MAVLink_protocol_version_message(200, 100, 200, [0] * 8, _git_hash())
-        ]
-
     _COMMANDS = {
         mavlink.MAV_CMD_COMPONENT_ARM_DISARM: _cmd_arm,
         mavlink.MAV_CMD_DO_SET_MODE: _cmd_set_mode,
@@ -885,7 +879,6 @@ class Vehicle:
         mavlink.MAV_CMD_REQUEST_MESSAGE: _cmd_request_message,
         mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: _cmd_autopilot_capabilities,
         mavlink.MAV_CMD_GET_HOME_POSITION: _cmd_get_home,
-        mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION: _cmd_protocol_version,
     }
 
     # -- offboard ---------------------------------------------------------------------------
@@ -1054,8 +1047,6 @@ class Vehicle:
             return self.autopilot_version()
         if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
             return self.heartbeat()
-        if msg_id == mavlink.MAVLINK_MSG_ID_PROTOCOL_VERSION:
-            return mavlink.MAVLink_protocol_version_message(200, 100, 200, [0] * 8, _git_hash())
         spec = StreamScheduler.spec_for_id(msg_id)
         if spec is None:
             return None
@@ -1133,10 +1124,3 @@ class Vehicle:
         events, self.events = self.events, []
         return out, events
 
-
-def _git_hash() -> list[int]:
-    return [0] * 8
-
-
-def home_geo_e7(home: GeoPoint) -> tuple[int, int]:
-    return int(deg_to_e7(home.lat_deg)), int(deg_to_e7(home.lon_deg))

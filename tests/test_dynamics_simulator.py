@@ -79,8 +79,11 @@ def test_arm_take_off_climb_and_disarm_spin_down():
     # Spin up on the ground holding the ground point, then climb 5 m in 4 s.
     sim.set_reference(PiecewisePolynomial.hold([0, 0, ground], sim.t_s))
     sitting = sim.advance(1500, record_stride=50)
-    assert sim.on_ground
-    assert np.all(sitting.position_m[:, 2] == ground)
+    # The thrust rises to the weight; through the motor lag it overshoots a little and
+    # the vehicle hops by millimetres at most.
+    assert sitting.thrust_n[-1] == pytest.approx(PARAMS.weight_n, rel=0.01)
+    assert np.all(sitting.position_m[:, 2] >= ground)
+    assert sitting.position_m[:, 2].max() < 0.01
     t0 = sim.t_s
     climb = PiecewisePolynomial.from_waypoints([[0, 0, ground], [0, 0, ground + 5]],
                                                [t0, t0 + 4.0])

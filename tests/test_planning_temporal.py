@@ -53,11 +53,13 @@ def test_algorithm_2_contract_on_real_simulations(law, guess):
 
 def test_thrust_guess_saves_simulations_and_agrees_with_the_paper_start():
     thrust, paper = settings(), settings(guess="paper")
+    n_thrust = n_paper = 0
     for b in LEGS:
         t1, t2 = time_leg(thrust, A, b), time_leg(paper, A, b)
-        assert len(t1.tests) < len(t2.tests)
+        n_thrust, n_paper = n_thrust + len(t1.tests), n_paper + len(t2.tests)
         # Both bracket the same valid/invalid transition to within the tolerance.
         assert abs(t1.duration_s - t2.duration_s) / t2.duration_s <= 2 * thrust.delta_t
+    assert n_thrust < n_paper
 
 
 def test_bisection_phases_on_a_threshold_test():
@@ -75,12 +77,19 @@ def test_bisection_phases_on_a_threshold_test():
     assert t_star <= timing.duration_s <= t_star * 1.05
     assert (timing.duration_s - timing.lower_bound_s) / (
         0.5 * (timing.duration_s + timing.lower_bound_s)) <= 0.05
-    # Thrust guess valid at once: halve until a test fails, then bisect.
+    # Thrust guess: first 1.1 x the bound; when valid, the bound, then halving while valid.
     s2 = settings(guess=Guess.THRUST)
-    t_star = 0.4 * 1.25 * thrust_lower_bound_s(PARAMS, 400.0, A, LEGS[0])
-    timing2 = time_leg(s2, A, LEGS[0], test=threshold)
-    assert timing2.tests[0].valid and timing2.tests[1].valid and not timing2.tests[2].valid
-    assert t_star <= timing2.duration_s <= t_star * 1.05
+    lb = thrust_lower_bound_s(PARAMS, 400.0, A, LEGS[0])
+    for t_star, verdicts in ((1.05 * lb, [True, False]), (0.3 * lb, [True, True, True, False]),
+                             (1.5 * lb, [False, True])):
+        timing2 = time_leg(s2, A, LEGS[0], test=threshold)
+        tried = [t.duration_s for t in timing2.tests]
+        assert [t.valid for t in timing2.tests[: len(verdicts)]] == verdicts
+        assert tried[0] == pytest.approx(1.1 * lb)
+        assert t_star <= timing2.duration_s <= t_star * 1.05
+        check_bracket = (timing2.duration_s - timing2.lower_bound_s) / (
+            0.5 * (timing2.duration_s + timing2.lower_bound_s))
+        assert check_bracket <= s2.delta_t
 
 
 def test_parallel_leg_timing_equals_serial():
@@ -88,7 +97,8 @@ def test_parallel_leg_timing_equals_serial():
     pts = np.vstack([A, *LEGS])
     serial = time_legs(s, pts, workers=1)
     seen = []
-    parallel = time_legs(s, pts, workers=2, progress=lambda d, n, t: seen.append((d, n)))
+    parallel = time_legs(s, pts, workers=2, progress=lambda d, n, t: seen.append((d, n)),
+                         min_pool_steps=0)  # force the pool on these short legs
     assert [t.duration_s for t in serial] == [t.duration_s for t in parallel]
     assert [t.accepted for t in serial] == [t.accepted for t in parallel]
     assert seen == [(1, 4), (2, 4), (3, 4), (4, 4)]

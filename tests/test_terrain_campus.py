@@ -97,8 +97,9 @@ def test_mission_map_on_campus(campus_map):
     assert emap.meta["mission"] == "ua_campus"
 
 
-def test_cli_build_and_synth_on_campus(tmp_path, cache, campus_las, campus_map, capsys,
-                                       monkeypatch):
+def test_cli_build_and_synth_on_campus(
+    tmp_path, cache, campus_las, campus_map, capsys, monkeypatch
+):
     monkeypatch.setenv("QPSFLY_CACHE", str(cache))
     out = tmp_path / "map.npz"
     assert main(["terrain", "build", "--mission", str(MISSION), "-o", str(out)]) == 0

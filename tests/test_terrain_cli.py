@@ -29,8 +29,7 @@ def write_tile(path, *, crs="EPSG:6341", write_crs=True, seed=0):
     cls = np.where(roof, 6, 2).astype(np.uint8)
     target = CRS.from_user_input(crs)
     e0, n0 = FRAME.origin_utm
-    east, north = Transformer.from_crs(FRAME.crs, target, always_xy=True).transform(
-        x + e0, y + n0)
+    east, north = Transformer.from_crs(FRAME.crs, target, always_xy=True).transform(x + e0, y + n0)
     header = laspy.LasHeader(point_format=6, version="1.4")
     header.scales = np.array([0.001, 0.001, 0.001])
     header.offsets = np.array([np.floor(east.min()), np.floor(north.min()), 0.0])
@@ -85,8 +84,20 @@ def one_line_error(err: str) -> str:
 def test_build_and_info_with_origin(tmp_path, capsys):
     tile = write_tile(tmp_path / "tile.las")
     out_path = tmp_path / "map.npz"
-    code, out, err = run(capsys, "terrain", "build", tile, "--origin", "32.2333,-110.9504,0",
-                         "--resolution", "0.5", "--clearance", "2", "-o", out_path)
+    code, out, err = run(
+        capsys,
+        "terrain",
+        "build",
+        tile,
+        "--origin",
+        "32.2333,-110.9504,0",
+        "--resolution",
+        "0.5",
+        "--clearance",
+        "2",
+        "-o",
+        out_path,
+    )
     assert code == 0, err
     assert "wrote" in out and err == ""
     emap = ElevationMap.load(out_path)
@@ -120,8 +131,9 @@ def test_build_from_mission_files_and_overrides(tmp_path, capsys):
     assert ymin == pytest.approx(-20.5, abs=0.6) and ymax == pytest.approx(20.5, abs=0.6)
     # An explicit FILE and --resolution override the mission's terrain.
     other = write_tile(tmp_path / "other.las", seed=1)
-    code, _, err = run(capsys, "terrain", "build", other, "--mission", mission,
-                         "--resolution", "2", "-o", out_path)
+    code, _, err = run(
+        capsys, "terrain", "build", other, "--mission", mission, "--resolution", "2", "-o", out_path
+    )
     assert code == 0, err
     emap2 = ElevationMap.load(out_path)
     assert emap2.resolution == 2.0 and emap2.meta["sources"][0]["path"] == str(other)
@@ -130,27 +142,28 @@ def test_build_from_mission_files_and_overrides(tmp_path, capsys):
 
 def test_build_mission_map_checks_endpoints(tmp_path):
     tile = write_tile(tmp_path / "tile.las")
-    ok = load_mission(write_mission(tmp_path / "ok.toml", [tile], (-20, -15, 745),
-                                    (20, 15, 750)))
+    ok = load_mission(write_mission(tmp_path / "ok.toml", [tile], (-20, -15, 745), (20, 15, 750)))
     emap = build_mission_map(ok)
     assert emap.expanded_at(-20, -15) < 745
     # On the roof (760 m + r) at 760.5 m: inside the expanded obstacle space.
-    inside = load_mission(write_mission(tmp_path / "in.toml", [tile], (0, 0, 760.5),
-                                        (20, 15, 750)))
+    inside = load_mission(write_mission(tmp_path / "in.toml", [tile], (0, 0, 760.5), (20, 15, 750)))
     with pytest.raises(TerrainError, match=r"start \(.*\) is inside the expanded obstacle"):
         build_mission_map(inside)
     # Just next to the roof: the Minkowski expansion reaches out 1 m beyond the wall.
-    beside = load_mission(write_mission(tmp_path / "b.toml", [tile], (20, 15, 750),
-                                        (8.9, 0.0, 750.0)))
+    beside = load_mission(
+        write_mission(tmp_path / "b.toml", [tile], (20, 15, 750), (8.9, 0.0, 750.0))
+    )
     with pytest.raises(TerrainError, match=r"goal .* inside the expanded obstacle"):
         build_mission_map(beside)
     # The goal beyond the data: the crop is clipped to the data, so the goal is outside.
-    away = load_mission(write_mission(tmp_path / "away.toml", [tile], (-20, -15, 745),
-                                      (45, 15, 750)))
+    away = load_mission(
+        write_mission(tmp_path / "away.toml", [tile], (-20, -15, 745), (45, 15, 750))
+    )
     with pytest.raises(TerrainError, match=r"goal .* is outside the map"):
         build_mission_map(away)
-    nowhere = load_mission(write_mission(tmp_path / "far.toml", [tile], (900, 900, 745),
-                                         (950, 950, 750)))
+    nowhere = load_mission(
+        write_mission(tmp_path / "far.toml", [tile], (900, 900, 745), (950, 950, 750))
+    )
     with pytest.raises(TerrainError, match="does not overlap the terrain data"):
         build_mission_map(nowhere)
 
@@ -159,16 +172,28 @@ def test_build_mission_map_checks_endpoints(tmp_path):
     "make, argv_tail, message",
     [
         (lambda p: p / "missing.las", ["--origin", "32.2333,-110.9504"], "file not found"),
-        (lambda p: write_tile(p / "nocrs.las", write_crs=False), ["--origin", "32.2333,-110.9504"],
-         "nocrs.las: no CRS in file; pass --crs"),
+        (
+            lambda p: write_tile(p / "nocrs.las", write_crs=False),
+            ["--origin", "32.2333,-110.9504"],
+            "nocrs.las: no CRS in file; pass --crs",
+        ),
         (lambda p: write_tile(p / "t.las"), ["--origin", "north,east"], "--origin"),
         (lambda p: write_tile(p / "t.las"), ["--origin", "95,0"], "latitude"),
-        (lambda p: write_tile(p / "t.las"), ["--origin", "32,-110", "--crs", "EPSG:nope"],
-         "not a CRS pyproj knows"),
-        (lambda p: write_tile(p / "t.las"), ["--origin", "32,-110", "--resolution", "-1"],
-         "--resolution must be > 0"),
-        (lambda p: (p / "text.las").write_text("hello") and p / "text.las",
-         ["--origin", "32,-110"], "not a readable LAS/LAZ file"),
+        (
+            lambda p: write_tile(p / "t.las"),
+            ["--origin", "32,-110", "--crs", "EPSG:nope"],
+            "not a CRS pyproj knows",
+        ),
+        (
+            lambda p: write_tile(p / "t.las"),
+            ["--origin", "32,-110", "--resolution", "-1"],
+            "--resolution must be > 0",
+        ),
+        (
+            lambda p: (p / "text.las").write_text("hello") and p / "text.las",
+            ["--origin", "32,-110"],
+            "not a readable LAS/LAZ file",
+        ),
     ],
 )
 def test_build_errors_are_one_line(tmp_path, capsys, make, argv_tail, message):
@@ -184,8 +209,16 @@ def test_truncated_and_obstructed_mission_errors(tmp_path, capsys):
     tile = write_tile(tmp_path / "tile.las")
     data = tile.read_bytes()
     (tmp_path / "cut.las").write_bytes(data[: len(data) // 2])
-    code, _, err = run(capsys, "terrain", "build", tmp_path / "cut.las", "--origin",
-                       "32.2333,-110.9504", "-o", tmp_path / "o.npz")
+    code, _, err = run(
+        capsys,
+        "terrain",
+        "build",
+        tmp_path / "cut.las",
+        "--origin",
+        "32.2333,-110.9504",
+        "-o",
+        tmp_path / "o.npz",
+    )
     assert code == 2 and "cut.las: truncated" in one_line_error(err)
     mission = write_mission(tmp_path / "m.toml", [tile], (0, 0, 755), (20, 15, 750))
     existing = tmp_path / "o.npz"
@@ -195,8 +228,9 @@ def test_truncated_and_obstructed_mission_errors(tmp_path, capsys):
     assert existing.read_bytes() == b"keep me"  # nothing corrupted
     code, _, err = run(capsys, "terrain", "info", existing)
     assert code == 2 and "not a readable .npz map" in one_line_error(err)
-    code, _, err = run(capsys, "terrain", "build", "--mission", tmp_path / "none.toml",
-                       "-o", existing)
+    code, _, err = run(
+        capsys, "terrain", "build", "--mission", tmp_path / "none.toml", "-o", existing
+    )
     assert code == 2 and "mission file not found" in one_line_error(err)
 
 
@@ -206,3 +240,14 @@ def test_build_without_files_or_frame(tmp_path, capsys):
     with pytest.raises(SystemExit) as info:
         main(["terrain", "build", "-o", str(tmp_path / "x")])  # argparse: frame required
     assert info.value.code == 2
+
+
+def test_synth_errors(tmp_path, capsys):
+    code, _, err = run(capsys, "terrain", "synth", "ua_campus", "-o", tmp_path / "no" / "c.las")
+    assert code == 2 and "does not exist" in one_line_error(err)
+    from qpsfly.terrain.synthetic import synthesize
+
+    with pytest.raises(TerrainError, match="unknown synthetic site 'atlantis'"):
+        synthesize("atlantis", tmp_path / "a.las")
+    with pytest.raises(SystemExit):
+        main(["terrain", "synth", "atlantis", "-o", str(tmp_path / "a.las")])

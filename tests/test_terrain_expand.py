@@ -34,8 +34,10 @@ maps = st.tuples(
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(maps, st.lists(st.tuples(st.floats(0, 1), st.floats(0, 1), st.floats(0, 2)),
-                      min_size=1, max_size=8))
+@given(
+    maps,
+    st.lists(st.tuples(st.floats(0, 1), st.floats(0, 1), st.floats(0, 2)), min_size=1, max_size=8),
+)
 def test_points_above_expanded_map_are_farther_than_r_from_every_box(params, points):
     ny, nx, d, r, seed = params
     rng = np.random.default_rng(seed)
@@ -141,8 +143,9 @@ def test_float32_ceil_never_rounds_down():
 def naive_fill(grid):
     g = grid.copy()
     while not np.isfinite(g).all():
-        nb = ndimage.grey_dilation(np.where(np.isfinite(g), g, -np.inf), size=(3, 3),
-                                   mode="constant", cval=-np.inf)
+        nb = ndimage.grey_dilation(
+            np.where(np.isfinite(g), g, -np.inf), size=(3, 3), mode="constant", cval=-np.inf
+        )
         empty = ~np.isfinite(g)
         g[empty & np.isfinite(nb)] = nb[empty & np.isfinite(nb)]
     return g

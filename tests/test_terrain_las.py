@@ -16,17 +16,33 @@ FRAME = LocalFrame(GeoPoint(32.2333, -110.9504, 0.0))
 BOUNDS = (-20.0, -15.0, 29.0, 24.0)  # ENU metres; the scene fills it
 
 
-def write_las(path, x, y, z_m, *, crs="EPSG:32612", frame=FRAME, version="1.4",
-              point_format=6, classification=None, withheld=None, returns=None,
-              write_crs=True, z_to_m=1.0, scale=0.001):
+def write_las(
+    path,
+    x,
+    y,
+    z_m,
+    *,
+    crs="EPSG:32612",
+    frame=FRAME,
+    version="1.4",
+    point_format=6,
+    classification=None,
+    withheld=None,
+    returns=None,
+    write_crs=True,
+    z_to_m=1.0,
+    scale=0.001,
+):
     """Write ENU points (metres) as a real LAS/LAZ in ``crs`` (heights in 1/z_to_m units)."""
     target = CRS.from_user_input(crs)
     horizontal = target.sub_crs_list[0] if target.is_compound else target
     e0, n0 = frame.origin_utm
     east, north = Transformer.from_crs(frame.crs, horizontal, always_xy=True).transform(
-        np.asarray(x) + e0, np.asarray(y) + n0)
+        np.asarray(x) + e0, np.asarray(y) + n0
+    )
     header = laspy.LasHeader(point_format=point_format, version=version)
-    header.scales = np.array([scale if not horizontal.is_geographic else 1e-8, ] * 2 + [scale])
+    xy_scale = 1e-8 if horizontal.is_geographic else scale  # degrees need finer steps
+    header.scales = np.array([xy_scale, xy_scale, scale])
     header.offsets = np.array([np.floor(np.min(east)), np.floor(np.min(north)), 0.0])
     if write_crs:
         header.add_crs(target)
@@ -67,21 +83,39 @@ def scene(seed=0):
     r_num = np.r_[np.ones(x.size - 3), [1, 2, 3]].astype(np.uint8)
     withheld = np.zeros(x.size, bool)
     # Spikes that must not reach M: low/high noise and a withheld return.
-    spikes = [(-15.0, 0.0, 990.0, 7, False), (20.0, 20.0, 1200.0, 18, False),
-              (5.0, -10.0, 700.0, 7, False), (15.0, -5.0, 900.0, 6, True)]
+    spikes = [
+        (-15.0, 0.0, 990.0, 7, False),
+        (20.0, 20.0, 1200.0, 18, False),
+        (5.0, -10.0, 700.0, 7, False),
+        (15.0, -5.0, 900.0, 6, True),
+    ]
     for sx, sy, sz, sc, sw in spikes:
         x, y, z = np.r_[x, sx], np.r_[y, sy], np.r_[z, sz]
         cls = np.r_[cls, sc].astype(np.uint8)
         withheld = np.r_[withheld, sw]
         n_ret, r_num = np.r_[n_ret, 1].astype(np.uint8), np.r_[r_num, 1].astype(np.uint8)
-    return {"x": x, "y": y, "z": z, "classification": cls, "withheld": withheld,
-            "returns": (r_num, n_ret)}
+    return {
+        "x": x,
+        "y": y,
+        "z": z,
+        "classification": cls,
+        "withheld": withheld,
+        "returns": (r_num, n_ret),
+    }
 
 
 def write_scene(path, **kw):
     s = scene()
-    return write_las(path, s["x"], s["y"], s["z"], classification=s["classification"],
-                     withheld=s["withheld"], returns=s["returns"], **kw)
+    return write_las(
+        path,
+        s["x"],
+        s["y"],
+        s["z"],
+        classification=s["classification"],
+        withheld=s["withheld"],
+        returns=s["returns"],
+        **kw,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +153,7 @@ def test_dsm_is_highest_kept_return_per_cell(reference):
 
 def test_filled_holes_are_not_lower_than_neighbouring_returns(reference):
     emap = reference
-    roof_cells = emap.elevation[5 - emap.j0 + 1:12 - emap.j0, 0 - emap.i0 + 1:10 - emap.i0]
+    roof_cells = emap.elevation[5 - emap.j0 + 1 : 12 - emap.j0, 0 - emap.i0 + 1 : 10 - emap.i0]
     # Any empty cell inside the roof took a roof height, not the ground's.
     assert roof_cells.min() > 750.0
 
@@ -136,10 +170,12 @@ def test_filled_holes_are_not_lower_than_neighbouring_returns(reference):
         ("utm.laz", "EPSG:32612", "1.4", 6, 1.0),
     ],
 )
-def test_every_crs_and_unit_gives_the_same_map(tmp_path, reference, name, crs, version,
-                                               point_format, z_to_m):
-    path = write_scene(tmp_path / name, crs=crs, version=version, point_format=point_format,
-                       z_to_m=z_to_m)
+def test_every_crs_and_unit_gives_the_same_map(
+    tmp_path, reference, name, crs, version, point_format, z_to_m
+):
+    path = write_scene(
+        tmp_path / name, crs=crs, version=version, point_format=point_format, z_to_m=z_to_m
+    )
     tile = LasTile(path, FRAME)
     assert tile.units.vertical_to_m == pytest.approx(z_to_m, rel=1e-12)
     emap = build_map([path], FRAME, resolution=1.0, clearance=1.0, bounds_enu=BOUNDS)
@@ -155,8 +191,9 @@ def test_us_survey_foot_projection_scales_heights(tmp_path):
     rng = np.random.default_rng(4)
     x, y = rng.uniform(-20, 20, 500), rng.uniform(-20, 20, 500)
     z = 1600.0 + rng.uniform(0, 5, 500)
-    path = write_las(tmp_path / "co.las", x, y, z, crs="EPSG:2232", frame=frame,
-                     z_to_m=0.3048006096012192)
+    path = write_las(
+        tmp_path / "co.las", x, y, z, crs="EPSG:2232", frame=frame, z_to_m=0.3048006096012192
+    )
     tile = LasTile(path, frame)
     assert tile.units.vertical_source == "horizontal unit"
     assert tile.units.vertical_to_m == pytest.approx(1200 / 3937, rel=1e-12)
@@ -173,9 +210,16 @@ def test_two_tiles_are_mosaicked(tmp_path, reference):
     east = s["x"] > 2.0  # overlapping strip
     paths = []
     for mask, name in ((west, "west.las"), (east, "east.laz")):
-        paths.append(write_las(tmp_path / name, s["x"][mask], s["y"][mask], s["z"][mask],
-                               classification=s["classification"][mask],
-                               withheld=s["withheld"][mask]))
+        paths.append(
+            write_las(
+                tmp_path / name,
+                s["x"][mask],
+                s["y"][mask],
+                s["z"][mask],
+                classification=s["classification"][mask],
+                withheld=s["withheld"][mask],
+            )
+        )
     emap = build_map(paths, FRAME, resolution=1.0, clearance=1.0, bounds_enu=BOUNDS)
     assert np.array_equal(emap.elevation, reference.elevation)
     assert len(emap.meta["sources"]) == 2
@@ -270,8 +314,14 @@ def test_no_points_left_after_filtering(tmp_path):
     rng = np.random.default_rng(2)
     x, y = rng.uniform(0, 10, 50), rng.uniform(0, 10, 50)
     cls = np.where(np.arange(50) % 2 == 0, 7, 18).astype(np.uint8)
-    path = write_las(tmp_path / "noise.las", x, y, np.full(50, 800.0), classification=cls,
-                     withheld=np.arange(50) % 5 == 0)
+    path = write_las(
+        tmp_path / "noise.las",
+        x,
+        y,
+        np.full(50, 800.0),
+        classification=cls,
+        withheld=np.arange(50) % 5 == 0,
+    )
     with pytest.raises(TerrainError, match="no points left"):
         build_map([path], FRAME)
 

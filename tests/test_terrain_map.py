@@ -1,6 +1,7 @@
 """ElevationMap: Eq. F indexing, lookups, the map.npz contract and its round trip."""
 
 import json
+import os
 import zipfile
 
 import numpy as np
@@ -15,8 +16,9 @@ from qpsfly.terrain.elevation_map import OUTSIDE_DISCRETE
 def emap():
     rng = np.random.default_rng(7)
     m = 740.0 + rng.uniform(0, 30, (6, 9))
-    return ElevationMap.from_elevation(m, i0=-4, j0=10, resolution=0.5, clearance=1.0,
-                                       meta={"origin": [32.2333, -110.9504, 0.0]})
+    return ElevationMap.from_elevation(
+        m, i0=-4, j0=10, resolution=0.5, clearance=1.0, meta={"origin": [32.2333, -110.9504, 0.0]}
+    )
 
 
 def test_eq_f_indexing_and_bounds(emap):
@@ -65,13 +67,24 @@ def test_npz_round_trip_and_contract(tmp_path, emap):
     path = emap.save(tmp_path / "map.npz")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["map.npz"]  # no temp left behind
     with np.load(path, allow_pickle=False) as npz:
-        assert set(npz.files) == {"elevation", "expanded", "discrete", "i0", "j0",
-                                  "resolution", "clearance", "meta"}
+        assert set(npz.files) == {
+            "elevation",
+            "expanded",
+            "discrete",
+            "i0",
+            "j0",
+            "resolution",
+            "clearance",
+            "meta",
+        }
         assert npz["elevation"].dtype == np.float32 and npz["expanded"].dtype == np.float32
         assert npz["discrete"].dtype == np.int32
         assert int(npz["i0"]) == -4 and int(npz["j0"]) == 10
         assert float(npz["resolution"]) == 0.5 and float(npz["clearance"]) == 1.0
         assert json.loads(str(npz["meta"]))["origin"] == [32.2333, -110.9504, 0.0]
+    umask = os.umask(0o022)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask  # not mkstemp's 0600
     back = ElevationMap.load(path)
     for name in ("elevation", "expanded", "discrete"):
         assert np.array_equal(getattr(back, name), getattr(emap, name))
@@ -112,8 +125,7 @@ def test_save_errors_leave_nothing(tmp_path, emap):
         emap.save(tmp_path / "missing-dir" / "map.npz")
     target = tmp_path / "keep.npz"
     target.write_bytes(b"old")
-    bad = ElevationMap.from_elevation(np.zeros((2, 2)), 0, 0, 1.0, 1.0,
-                                      meta={"x": float("nan")})
+    bad = ElevationMap.from_elevation(np.zeros((2, 2)), 0, 0, 1.0, 1.0, meta={"x": float("nan")})
     with pytest.raises(TerrainError, match="not JSON-able"):
         bad.save(target)
     assert target.read_bytes() == b"old"

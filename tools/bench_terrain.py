@@ -35,23 +35,33 @@ def main() -> int:
         gen_s = time.perf_counter() - t0
         with laspy.open(las_path) as reader:
             n_points = reader.header.point_count
-        print(f"campus LAS: {n_points} points, {las_path.stat().st_size / 1e6:.1f} MB, "
-              f"generated in {gen_s:.2f} s (not timed below)")
+        print(
+            f"campus LAS: {n_points} points, {las_path.stat().st_size / 1e6:.1f} MB, "
+            f"generated in {gen_s:.2f} s (not timed below)"
+        )
 
         runs = []
         for _ in range(max(1, args.repeat)):
             t0 = time.perf_counter()
-            emap = build_map([las_path], mission.frame, resolution=mission.terrain.resolution_m,
-                             clearance=mission.safety.clearance_m)
+            emap = build_map(
+                [las_path],
+                mission.frame,
+                resolution=mission.terrain.resolution_m,
+                clearance=mission.safety.clearance_m,
+            )
             runs.append(time.perf_counter() - t0)
         ny, nx = emap.shape
         first, best = runs[0], min(runs)
-        print(f"whole campus map: {nx} x {ny} cells at {emap.resolution:g} m, "
-              f"{emap.meta['cells_filled']} cells filled")
+        print(
+            f"whole campus map: {nx} x {ny} cells at {emap.resolution:g} m, "
+            f"{emap.meta['cells_filled']} cells filled"
+        )
         print(f"  wall time first run {first:.2f} s, best of {len(runs)} {best:.2f} s")
         print(f"  points/s {n_points / best:,.0f} (best), {n_points / first:,.0f} (first)")
-        print(f"  target {TARGET_S:.0f} s: ratio target/first = {TARGET_S / first:.1f}x "
-              f"({'met' if first < TARGET_S else 'NOT met'})")
+        print(
+            f"  target {TARGET_S:.0f} s: ratio target/first = {TARGET_S / first:.1f}x "
+            f"({'met' if first < TARGET_S else 'NOT met'})"
+        )
 
         import os
 
@@ -60,8 +70,10 @@ def main() -> int:
         cropped = build_mission_map(mission, files=[las_path])
         crop_s = time.perf_counter() - t0
         cy, cx = cropped.shape
-        print(f"mission crop (start/goal box + {mission.terrain.margin_m:g} m): {cx} x {cy} "
-              f"cells in {crop_s:.2f} s")
+        print(
+            f"mission crop (start/goal box + {mission.terrain.margin_m:g} m): {cx} x {cy} "
+            f"cells in {crop_s:.2f} s"
+        )
     return 0
 
 

@@ -10,6 +10,7 @@ Layouts (indices are the module constants below)
 state (STATE_SIZE,): r (3), r' (3), euler (3), euler rates (3), p, p' (controller),
     applied rotor speeds (4), on-ground flag, armed flag.
 prm (PRM_SIZE,): physical parameters, plant options, limits, law and thresholds.
+rec (n, REC_SIZE): one row per recorded sample (columns REC_*; time as float ns).
 viol (3, 3): per kind [seen, time_ns, value] of the first violation.
 extrema (3,): max commanded rotor speed, min commanded rotor speed, max tracking error.
 """
@@ -55,6 +56,17 @@ Y_ROTOR = 12
     PRM_COS_SINGULAR,
 ) = range(20)
 PRM_SIZE = 20
+
+# --- record columns
+REC_T_NS = 0
+REC_BODY = 1  # r, r', euler, euler rates (12)
+REC_OMEGA = 13  # body rates (3)
+REC_THRUST = 16
+REC_ROTOR = 17  # applied (4)
+REC_CMD = 21  # commanded, signed (4)
+REC_REF = 25  # reference (5 x 3, row-major)
+REC_ERR = 40
+REC_SIZE = 41
 
 # --- exit codes (mapped to ExitStatus in simulate.py)
 CODE_COMPLETED = 0
@@ -266,14 +278,7 @@ def run(
     n_steps,
     stride,
     final_eval,
-    rec_t_ns,
-    rec_body,
-    rec_omega,
-    rec_thrust,
-    rec_rotor,
-    rec_cmd,
-    rec_ref,
-    rec_err,
+    rec,
     viol,
     extrema,
 ):
@@ -379,26 +384,26 @@ def run(
                     viol[VK_TRACKING, 2] = err
                 stop = stop_on_violation
         if k % stride == 0 or (final_eval and k == last) or stop:
-            rec_t_ns[n_rec] = t_ns
+            rec[n_rec, REC_T_NS] = t_ns
             for i in range(12):
-                rec_body[n_rec, i] = state[i]
+                rec[n_rec, REC_BODY + i] = state[i]
             sf = math.sin(state[ST_EUL])
             st = math.sin(state[ST_EUL + 1])
             dphi, dtheta, dpsi = state[ST_RATE], state[ST_RATE + 1], state[ST_RATE + 2]
-            rec_omega[n_rec, 0] = dphi - st * dpsi
-            rec_omega[n_rec, 1] = cf * dtheta + sf * ct * dpsi
-            rec_omega[n_rec, 2] = -sf * dtheta + cf * ct * dpsi
+            rec[n_rec, REC_OMEGA] = dphi - st * dpsi
+            rec[n_rec, REC_OMEGA + 1] = cf * dtheta + sf * ct * dpsi
+            rec[n_rec, REC_OMEGA + 2] = -sf * dtheta + cf * ct * dpsi
             thrust = 0.0
             for i in range(4):
                 s = state[ST_ROTOR + i]
                 thrust += b * s * s
-                rec_rotor[n_rec, i] = s
-                rec_cmd[n_rec, i] = cmd[i]
-            rec_thrust[n_rec] = thrust
+                rec[n_rec, REC_ROTOR + i] = s
+                rec[n_rec, REC_CMD + i] = cmd[i]
+            rec[n_rec, REC_THRUST] = thrust
             for d in range(5):
                 for i in range(3):
-                    rec_ref[n_rec, d, i] = ref[d, i]
-            rec_err[n_rec] = err
+                    rec[n_rec, REC_REF + 3 * d + i] = ref[d, i]
+            rec[n_rec, REC_ERR] = err
             n_rec += 1
         if stop:
             code = CODE_VIOLATION
@@ -447,9 +452,10 @@ def run(
                 state[ST_EUL + 1] = 0.0
                 state[ST_ON_GROUND] = 1.0
             else:
+                # In contact but pushing off: stop any sinking, lift-off next step.
                 if state[ST_V + 2] < 0.0:
                     state[ST_V + 2] = 0.0
-                state[ST_ON_GROUND] = 0.0
+                state[ST_ON_GROUND] = 1.0
         else:
             state[ST_ON_GROUND] = 0.0
         steps_done += 1

@@ -49,7 +49,7 @@ _CODE_TO_STATUS = {
 
 def _vec3(value, name: str) -> np.ndarray:
     v = np.array(value, dtype=float).reshape(-1)
-    if v.shape != (3,) or not np.all(np.isfinite(v)):
+    if v.shape != (3,) or not np.isfinite(v).all():
         raise DynamicsError(f"{name} must be 3 finite numbers, got {value!r}")
     v.setflags(write=False)
     return v
@@ -239,20 +239,12 @@ def _run_block(
     limits: SafetyLimits,
 ) -> SimResult:
     n_cap = n_steps // stride + 2
-    rec_t_ns = np.empty(n_cap, dtype=np.int64)
-    rec_body = np.empty((n_cap, 12))
-    rec_omega = np.empty((n_cap, 3))
-    rec_thrust = np.empty(n_cap)
-    rec_rotor = np.empty((n_cap, 4))
-    rec_cmd = np.empty((n_cap, 4))
-    rec_ref = np.empty((n_cap, 5, 3))
-    rec_err = np.empty(n_cap)
+    rec = np.empty((n_cap, kn.REC_SIZE))
     viol = np.zeros((3, 3))
     extrema = np.array([-np.inf, np.inf, -np.inf])
     code, steps_done, n_rec = kn.run(
-        state, prm, gains, traj.breaks, traj.dcoeffs, np.int64(t0_ns), np.int64(dt_ns),
-        np.int64(n_steps), np.int64(stride), bool(final_eval), rec_t_ns, rec_body, rec_omega,
-        rec_thrust, rec_rotor, rec_cmd, rec_ref, rec_err, viol, extrema,
+        state, prm, gains, traj.breaks, traj.dcoeffs, t0_ns, dt_ns, n_steps, stride,
+        final_eval, rec, viol, extrema,
     )
     limit_values = (
         limits.rotor_speed_max_rad_s,
@@ -271,18 +263,18 @@ def _run_block(
     )
     ran = np.isfinite(extrema[0])
     n = int(n_rec)
-    body = rec_body[:n]
+    rec = rec[:n]
     return SimResult(
-        t_s=rec_t_ns[:n] * 1e-9,
-        position_m=body[:, 0:3],
-        velocity_m_s=body[:, 3:6],
-        euler_rad=body[:, 6:9],
-        omega_body_rad_s=rec_omega[:n],
-        thrust_n=rec_thrust[:n],
-        rotor_speed_rad_s=rec_rotor[:n],
-        rotor_command_rad_s=rec_cmd[:n],
-        reference=rec_ref[:n],
-        tracking_error_m=rec_err[:n],
+        t_s=rec[:, kn.REC_T_NS] * 1e-9,
+        position_m=rec[:, kn.REC_BODY : kn.REC_BODY + 3],
+        velocity_m_s=rec[:, kn.REC_BODY + 3 : kn.REC_BODY + 6],
+        euler_rad=rec[:, kn.REC_BODY + 6 : kn.REC_BODY + 9],
+        omega_body_rad_s=rec[:, kn.REC_OMEGA : kn.REC_OMEGA + 3],
+        thrust_n=rec[:, kn.REC_THRUST],
+        rotor_speed_rad_s=rec[:, kn.REC_ROTOR : kn.REC_ROTOR + 4],
+        rotor_command_rad_s=rec[:, kn.REC_CMD : kn.REC_CMD + 4],
+        reference=rec[:, kn.REC_REF : kn.REC_REF + 15].reshape(n, 5, 3),
+        tracking_error_m=rec[:, kn.REC_ERR],
         status=_CODE_TO_STATUS[int(code)],
         violations=violations,
         max_rotor_speed_rad_s=float(extrema[0]) if ran else math.nan,
@@ -359,7 +351,8 @@ def simulate(
     span_ns = int(round(t_end * 1e9)) - t0_ns
     n_steps = -(-span_ns // dt_ns)
     if initial_state is None:
-        initial_state = VehicleState.at_rest(trajectory.evaluate(t_start)[0], params)
+        # Position of the first piece at its start (tau = 0).
+        initial_state = VehicleState.at_rest(trajectory.coeffs[0, :, 0], params)
     gains = gains or _default_gains()
     limits = limits or SafetyLimits.from_params(params)
     plant = plant or PlantOptions()

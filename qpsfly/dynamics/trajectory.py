@@ -26,16 +26,24 @@ MAX_DEGREE = 7
 N_DERIVATIVES = 5
 
 
+def _derivative_operator(n: int = MAX_DEGREE + 1) -> np.ndarray:
+    """D (5, n, n): ascending coefficients c -> those of the d-th derivative, c @ D[d]."""
+    op = np.zeros((N_DERIVATIVES, n, n))
+    for d in range(N_DERIVATIVES):
+        for j in range(d, n):
+            op[d, j, j - d] = math.factorial(j) / math.factorial(j - d)
+    return op
+
+
+_DERIVATIVE_OPERATOR = _derivative_operator()
+
+
 def _derivative_coefficients(coeffs: np.ndarray, order: int) -> np.ndarray:
     """Ascending coefficients of the ``order``-th derivative, same length (zero padded).
 
-    ``coeffs`` has the power on its last axis.
+    ``coeffs`` has the MAX_DEGREE + 1 powers on its last axis.
     """
-    n = coeffs.shape[-1]
-    out = np.zeros_like(coeffs, dtype=float)
-    for j in range(order, n):
-        out[..., j - order] = coeffs[..., j] * (math.factorial(j) / math.factorial(j - order))
-    return out
+    return np.asarray(coeffs, dtype=float) @ _DERIVATIVE_OPERATOR[order]
 
 
 def sigma3(s, order: int = 0):
@@ -231,11 +239,19 @@ class PiecewisePolynomial:
         return int(self.coeffs.shape[0])
 
     def derivative_coeffs(self) -> np.ndarray:
-        """Coefficients of p, p', p'', p''', p'''' per piece: shape (K, 5, 3, 8), C-contiguous."""
-        out = np.empty((self.n_pieces, N_DERIVATIVES, 3, MAX_DEGREE + 1))
-        for order in range(N_DERIVATIVES):
-            out[:, order] = _derivative_coefficients(self.coeffs, order)
-        return np.ascontiguousarray(out)
+        """Coefficients of p, p', p'', p''', p'''' per piece: shape (K, 5, 3, 8), C-contiguous.
+
+        Computed once per trajectory (a read-only array).
+        """
+        cached = self.__dict__.get("_derivative_coeffs")
+        if cached is None:
+            # (K, 3, 8) x (5, 8, 8) -> (K, 5, 3, 8)
+            cached = np.ascontiguousarray(
+                np.einsum("kij,djl->kdil", self.coeffs, _DERIVATIVE_OPERATOR)
+            )
+            cached.setflags(write=False)
+            self.__dict__["_derivative_coeffs"] = cached
+        return cached
 
     def sample(self, t_s) -> np.ndarray:
         """Reference and derivatives at times ``t_s``.

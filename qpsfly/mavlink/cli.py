@@ -8,6 +8,7 @@ vehicle heard), ``--signing-key FILE`` and ``--connect-timeout S``.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 DEFAULT_URL = "udpin:0.0.0.0:14550"
@@ -143,11 +144,14 @@ def _cmd_fly(args) -> int:
         if log is not None:
             log.close()
         link.close()
-    err = result.max_tracking_error_m
+    def metres(v: float) -> str:
+        return f"{v:.3f} m" if math.isfinite(v) else "n/a"
+
     print(f"{result.status.value}: {result.message}; reached {len(result.reached_seqs)}/"
           f"{result.n_waypoints} waypoints in {result.vehicle_time_s:.1f} s vehicle time "
-          f"({result.wall_s:.1f} s wall); max tracking error "
-          f"{'n/a' if err != err else f'{err:.3f} m'}", file=sys.stderr)
+          f"({result.wall_s:.1f} s wall); goal distance {metres(result.goal_distance_m)}, "
+          f"max tracking error {metres(result.max_tracking_error_m)}, max path deviation "
+          f"{metres(result.max_path_deviation_m)}", file=sys.stderr)
     return result.exit_code
 
 

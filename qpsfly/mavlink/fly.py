@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from qpsfly.errors import LinkError
-from qpsfly.frames import GeoPoint, LocalFrame, ned_to_enu
+from qpsfly.frames import GeoPoint, LocalFrame, enu_to_ned, ned_to_enu
 from qpsfly.mavlink.action import ActionClient, ActionError, CommandResult, mode_name
 from qpsfly.mavlink.link import LinkConnectionError, MavlinkLink
 from qpsfly.mavlink.mission import MissionClient
@@ -93,6 +93,8 @@ class FlyResult:
     max_tracking_error_m : float
         Largest |position - reference| seen in telemetry (NaN if never measurable).
     n_tracking_samples : int
+    max_path_deviation_m : float
+        Largest distance of a reported position from the planned polyline (NaN if none).
     goal_distance_m : float
         Distance from the last reported position to the goal (NaN if unknown).
     message : str
@@ -109,6 +111,7 @@ class FlyResult:
     wall_s: float
     max_tracking_error_m: float
     n_tracking_samples: int
+    max_path_deviation_m: float
     goal_distance_m: float
     message: str
     status_texts: tuple[str, ...] = ()
@@ -209,16 +212,34 @@ def _severity_level(severity: int) -> str:
 # -- tracking from telemetry -------------------------------------------------------------
 
 
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Distance from ``p`` (3,) to the polyline through ``a[k] -> b[k]`` (K, 3)."""
+    ab = b - a
+    denom = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
+    u = np.clip(np.einsum("ij,ij->i", p - a, ab) / denom, 0.0, 1.0)
+    return float(np.min(np.linalg.norm(a + u[:, None] * ab - p, axis=1)))
+
+
 @dataclass
 class _Tracking:
-    """Pairs positions with references of the same vehicle time (runs in the reader thread)."""
+    """Measures the flight from telemetry (runs in the link's reader thread).
+
+    * tracking error: |position - reference| at the same vehicle time, the reference being
+      the streamed trajectory (OFFBOARD) or POSITION_TARGET_LOCAL_NED echoes (when sent);
+    * path deviation: distance from each position to the planned polyline (time-free, a
+      lower bound of the tracking error; available in AUTO too).
+    """
 
     targets: dict[int, np.ndarray] = field(default_factory=dict)
     max_error_m: float = 0.0
     n: int = 0
+    max_deviation_m: float = 0.0
+    n_deviation: int = 0
     active: bool = False
     reference: Any = None  # (callable t_ms -> NED reference) in OFFBOARD
+    path_ned: np.ndarray | None = None  # (N, 3) planned waypoints in the vehicle's NED
     last_position_ned: np.ndarray | None = None
+    positions_seen: int = 0
 
     def on_message(self, direction: str, msg: Any) -> None:
         if direction != "in":
@@ -231,8 +252,13 @@ class _Tracking:
         elif mtype == "LOCAL_POSITION_NED":
             pos = np.array([msg.x, msg.y, msg.z])
             self.last_position_ned = pos
+            self.positions_seen += 1
             if not self.active:
                 return
+            if self.path_ned is not None and len(self.path_ned) >= 2:
+                dev = _segment_distance(pos, self.path_ned[:-1], self.path_ned[1:])
+                self.n_deviation += 1
+                self.max_deviation_m = max(self.max_deviation_m, dev)
             if self.reference is not None:
                 ref = self.reference(int(msg.time_boot_ms))
             else:
@@ -246,6 +272,18 @@ class _Tracking:
     @property
     def result(self) -> float:
         return self.max_error_m if self.n else math.nan
+
+    @property
+    def deviation(self) -> float:
+        return self.max_deviation_m if self.n_deviation else math.nan
+
+    def fresh_position(self, timeout_s: float = 2.0) -> np.ndarray | None:
+        """The next LOCAL_POSITION_NED after now (the last one may predate the arrival)."""
+        seen = self.positions_seen
+        deadline = time.monotonic() + timeout_s
+        while self.positions_seen == seen and time.monotonic() < deadline:
+            time.sleep(0.005)
+        return self.last_position_ned
 
 
 # -- the flight ---------------------------------------------------------------------------
@@ -306,17 +344,19 @@ def fly(
         else:
             outcome = _fly_offboard(link, source, route, timeout_s, bridge, tracking, progress,
                                     rate_hz)
+        status, reached, n_wp, t_start_ms, message, goal_enu, shift = outcome
+        t_end_ms = link.vehicle_time_ms or 0
+        goal_distance = math.nan
+        if goal_enu is not None and shift is not None:
+            last_ned = tracking.fresh_position()
+            if last_ned is not None:
+                pos_enu = ned_to_enu(last_ned, 0.0) + shift
+                goal_distance = float(np.linalg.norm(pos_enu - goal_enu))
     finally:
         link.remove_listener(tracking.on_message)
         link.remove_listener(on_text)
         if bridge is not None:
             bridge.close()
-    status, reached, n_wp, t_start_ms, message, goal_enu, shift = outcome
-    goal_distance = math.nan
-    if tracking.last_position_ned is not None and goal_enu is not None and shift is not None:
-        pos_enu = ned_to_enu(tracking.last_position_ned, 0.0) + shift
-        goal_distance = float(np.linalg.norm(pos_enu - goal_enu))
-    t_end_ms = link.vehicle_time_ms or 0
     return FlyResult(
         status=status,
         mode=mode,
@@ -326,6 +366,7 @@ def fly(
         wall_s=time.monotonic() - wall0,
         max_tracking_error_m=tracking.result,
         n_tracking_samples=tracking.n,
+        max_path_deviation_m=tracking.deviation,
         goal_distance_m=goal_distance,
         message=message,
         status_texts=tuple(texts),
@@ -338,8 +379,12 @@ def _check_link(link: MavlinkLink) -> None:
             f"vehicle heartbeat lost ({link.seconds_since_heartbeat():.1f} s without one)")
 
 
-def _arm(actions: ActionClient, telemetry: Telemetry, timeout_s: float = 10.0) -> None:
-    """Arm, retrying while the vehicle says 'temporarily rejected' (not ready yet)."""
+def _arm(actions: ActionClient, timeout_s: float = 10.0) -> None:
+    """Arm, retrying while the vehicle says 'temporarily rejected' (not ready yet).
+
+    The COMMAND_ACK is the confirmation: HEARTBEAT comes at 1 Hz of wall time, and at a
+    large speed-up a whole mission can be over before the next one.
+    """
     deadline = time.monotonic() + timeout_s
     while True:
         try:
@@ -349,18 +394,34 @@ def _arm(actions: ActionClient, telemetry: Telemetry, timeout_s: float = 10.0) -
                 time.sleep(0.2)
                 continue
             raise FlyError(f"vehicle refused to arm: {exc}") from None
-        break
-    telemetry.wait_until(lambda: bool((s := telemetry.status()) and s.armed), 5.0,
-                         "the vehicle to report armed")
+        return
 
 
-def _set_mode(actions: ActionClient, telemetry: Telemetry, name: str) -> None:
+def _set_mode(actions: ActionClient, name: str) -> None:
+    """DO_SET_MODE, confirmed by its COMMAND_ACK (see :func:`_arm`)."""
     try:
         actions.set_mode(name)
     except ActionError as exc:
         raise FlyError(f"vehicle refused mode {name}: {exc}") from None
-    telemetry.wait_until(lambda: bool((s := telemetry.status()) and s.mode == name), 5.0,
-                         f"the vehicle to report mode {name}")
+
+
+def _start_mission_if_needed(actions: ActionClient, telemetry: Telemetry) -> None:
+    """MISSION_START only when the mode change did not start the mission already.
+
+    A second start of a running (or, at a large speed-up, finished) mission would restart
+    it, so look at the vehicle's mission_state first.
+    """
+    deadline = time.monotonic() + 0.3
+    while time.monotonic() < deadline:
+        prog = telemetry.mission_progress()
+        if prog is not None and prog.state in (MissionState.ACTIVE, MissionState.COMPLETE,
+                                               MissionState.PAUSED):
+            return
+        time.sleep(0.02)
+    try:
+        actions.mission_start()
+    except ActionError:
+        pass  # refused: the mode change is what starts missions on this vehicle
 
 
 def _progress_bar(total: int, enabled: bool, desc: str):
@@ -399,22 +460,19 @@ def _fly_auto(link, source, route, timeout_s, bridge, tracking, progress):
 
         goal_enu = source.plan.positions_enu[-1]
         shift = ned_alignment(link, frame)
+        tracking.path_ned = enu_to_ned(source.plan.positions_enu - shift)
     deadline = time.monotonic() + timeout_s
-    with link.subscribe("MISSION_ITEM_REACHED", "MISSION_CURRENT", "HEARTBEAT") as sub:
-        _arm(actions, telemetry)
+    with link.subscribe("MISSION_ITEM_REACHED", "MISSION_CURRENT") as sub:
+        _arm(actions)
         if bridge is not None:
             bridge.event("armed")
-        _set_mode(actions, telemetry, "AUTO")
+        _set_mode(actions, "AUTO")
+        # heartbeats from now on say whether the vehicle stays in AUTO
+        heartbeats = link.subscribe("HEARTBEAT")
         if bridge is not None:
             bridge.event("mode", mode="AUTO")
         t_start_ms = link.vehicle_time_ms
-        time.sleep(0.1)
-        prog = telemetry.mission_progress()
-        if prog is None or prog.state is not MissionState.ACTIVE:
-            try:
-                actions.mission_start()
-            except ActionError:
-                pass  # vehicles that start on the mode change may refuse a second start
+        _start_mission_if_needed(actions, telemetry)
         start_ns = link.vehicle_time_ns
         if bridge is not None:
             bridge.event("mission_start", mode="AUTO")
@@ -422,13 +480,22 @@ def _fly_auto(link, source, route, timeout_s, bridge, tracking, progress):
         tracking.active = True
         reached: list[int] = []
         seen_active = False
+        disarmed = False
         left_auto_at: float | None = None
+        grace_until: float | None = None
         status, message = FlyStatus.TIMEOUT, f"no completion within {timeout_s:g} s"
         bar = _progress_bar(len(nav_seqs), progress, "AUTO")
         try:
             while time.monotonic() < deadline:
                 msg = sub.get(0.1)
                 _check_link(link)
+                for hb in heartbeats.drain():
+                    if hb.get_srcComponent() != link.target_component:
+                        continue
+                    if not hb.base_mode & MAV_MODE_FLAG_SAFETY_ARMED:
+                        disarmed = True
+                    if mode_name(hb.custom_mode) != "AUTO" and left_auto_at is None:
+                        left_auto_at = time.monotonic()
                 if msg is not None:
                     mtype = msg.get_type()
                     if mtype == "MISSION_ITEM_REACHED" and msg.seq in nav_seqs \
@@ -445,25 +512,23 @@ def _fly_auto(link, source, route, timeout_s, bridge, tracking, progress):
                                 reached.append(last_seq)
                                 bar.update(1)
                             status, message = FlyStatus.COMPLETED, "mission complete"
-                    elif mtype == "HEARTBEAT" and msg.get_srcComponent() == \
-                            link.target_component:
-                        if not msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED:
-                            status = FlyStatus.FAILED
-                            message = "vehicle disarmed before completing the mission"
-                            break
-                        if mode_name(msg.custom_mode) != "AUTO" and left_auto_at is None:
-                            left_auto_at = time.monotonic()
                 if last_seq in reached:
                     status, message = FlyStatus.COMPLETED, "mission complete"
                 if status is FlyStatus.COMPLETED:
                     break
-                if left_auto_at is not None and time.monotonic() - left_auto_at > 1.0:
+                # a mode change or disarm reported by a heartbeat may race the last
+                # MISSION_ITEM_REACHED: give the queue a moment before calling it a failure
+                if (disarmed or left_auto_at is not None) and grace_until is None:
+                    grace_until = time.monotonic() + 1.0
+                if grace_until is not None and time.monotonic() > grace_until:
                     st = telemetry.status()
                     status = FlyStatus.FAILED
-                    message = f"vehicle left AUTO (now {st.mode if st else '?'})"
+                    message = ("vehicle disarmed before completing the mission" if disarmed
+                               else f"vehicle left AUTO (now {st.mode if st else '?'})")
                     break
         finally:
             bar.close()
+            heartbeats.close()
         tracking.active = False
         if bridge is not None:
             if status is FlyStatus.COMPLETED:
@@ -475,7 +540,6 @@ def _fly_auto(link, source, route, timeout_s, bridge, tracking, progress):
 
 def _fly_offboard(link, source, route, timeout_s, bridge, tracking, progress, rate_hz):
     from qpsfly.dynamics.trajectory import PiecewisePolynomial
-    from qpsfly.frames import enu_to_ned
     from qpsfly.mavlink.offboard import OffboardError, OffboardStreamer, ned_alignment
 
     plan = source.plan
@@ -492,10 +556,11 @@ def _fly_offboard(link, source, route, timeout_s, bridge, tracking, progress, ra
     trajectory = PiecewisePolynomial.from_waypoints(plan.positions_enu, plan.arrival_times_s)
     streamer = OffboardStreamer(link, trajectory, shift, rate_hz=rate_hz)
     streamer.prime()
-    _arm(actions, telemetry)
+    _arm(actions)
     if bridge is not None:
         bridge.event("armed")
-    _set_mode(actions, telemetry, "GUIDED")
+    _set_mode(actions, "GUIDED")
+    heartbeats = link.subscribe("HEARTBEAT")  # from now on: does it stay armed in GUIDED?
     if bridge is not None:
         bridge.event("mode", mode="GUIDED")
     t_start_ms = link.vehicle_time_ms
@@ -509,6 +574,7 @@ def _fly_offboard(link, source, route, timeout_s, bridge, tracking, progress, ra
         return enu_to_ned(trajectory.evaluate((t_ms - t0_box[0]) / 1000.0)[0] - shift)
 
     tracking.reference = reference_ned
+    tracking.path_ned = enu_to_ned(plan.positions_enu - shift)
     failure: list[str] = []
     stop = threading.Event()
     deadline = time.monotonic() + timeout_s
@@ -527,11 +593,14 @@ def _fly_offboard(link, source, route, timeout_s, bridge, tracking, progress, ra
             bar.update(1)
             if bridge is not None:
                 bridge.event("waypoint_reached", seq=reached[-1])
-        st = telemetry.status()
-        if st is not None and (not st.armed or st.mode != "GUIDED"):
-            failure.append(f"vehicle left GUIDED (now {st.mode}, "
-                           f"{'armed' if st.armed else 'disarmed'})")
-            stop.set()
+        for hb in heartbeats.drain():
+            armed = bool(hb.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+            if hb.get_srcComponent() == link.target_component and (
+                not armed or mode_name(hb.custom_mode) != "GUIDED"
+            ):
+                failure.append(f"vehicle left GUIDED (now {mode_name(hb.custom_mode)}, "
+                               f"{'armed' if armed else 'disarmed'})")
+                stop.set()
         if time.monotonic() > deadline:
             failure.append(f"no completion within {timeout_s:g} s")
             stop.set()
@@ -547,11 +616,12 @@ def _fly_offboard(link, source, route, timeout_s, bridge, tracking, progress, ra
         failure.append(str(exc))
     finally:
         bar.close()
+        heartbeats.close()
         tracking.active = False
     goal = plan.positions_enu[-1]
     if not failure:
         try:
-            _set_mode(actions, telemetry, "LOITER")
+            _set_mode(actions, "LOITER")
         except LinkError:
             pass
         pos = telemetry.local_position()

@@ -7,10 +7,11 @@ neither the rotor bound s_max nor the tracking bound delta is broken.
 Algorithm 2, per leg: double from an initial guess until ``test`` is valid (t_min = the
 last invalid guess), then bisect until ``(t_max - t_min) / t_mid <= delta_t`` and return
 t_max, the smallest duration verified valid. The printed algorithm sets t_min = 0 when the
-first guess is already valid; this one (``guess="thrust"``, the default) starts from a
-physical lower bound instead and, when that first guess is valid, halves it until a test
-fails, so t_min is always a tested invalid duration (or 0) and t_max a tested valid one,
-which is Algorithm 2's contract with fewer simulations. ``guess="paper"`` runs the printed
+first guess is already valid; this one (``guess="thrust"``, the default) starts just above
+a physical lower bound (the thrust range, :func:`thrust_lower_bound_s`) and, when that
+first guess is valid, tests the bound itself (halving further while still valid), so t_min
+is always a tested invalid duration (or 0) and t_max a tested valid one: Algorithm 2's
+contract, in about half the simulations. ``guess="paper"`` runs the printed
 algorithm from ``initial_guess_s``.
 
 Legs are independent; with ``workers > 1`` and enough legs they are timed in a process pool
@@ -45,6 +46,11 @@ __all__ = [
 
 #: max |sigma_3''| over [0, 1] (DESIGN.md): peak acceleration of a leg is 7.5132 L / T^2.
 SIGMA3_MAX_ACCEL = 7.513188404399293
+
+#: First guess of ``guess="thrust"`` relative to the thrust lower bound: the accepted
+#: durations of the paper's vehicle come out 2-8 % above the bound, so the first test is
+#: usually valid and the bound itself (tested next) brackets the answer to ~10 %.
+FIRST_GUESS_FACTOR = 1.1
 
 
 class Guess(str, Enum):
@@ -198,11 +204,13 @@ def leg_test(settings: TimingSettings, start_m, end_m, duration_s: float) -> Leg
 
 
 def thrust_lower_bound_s(params: QPSParams, rotor_speed_max_rad_s: float, start_m, end_m) -> float:
-    """Shortest T a sigma_3 leg could have if thrust were the only limit.
+    """Shortest T a sigma_3 leg could have if the thrust range were the only limit.
 
     The leg's acceleration along its unit direction u peaks at a = 7.5132 L / T^2, both
-    forwards and backwards; the specific thrust |a u + g e_z| must stay under
-    A = 4 b s_max^2 / m, so a <= sqrt(A^2 - g^2 (1 - u_z^2)) - g |u_z|.
+    forwards and backwards. The specific thrust a u + g e_z must stay under
+    A = 4 b s_max^2 / m in norm, so a <= sqrt(A^2 - g^2 (1 - u_z^2)) - g |u_z|; and it must
+    keep a positive vertical part (rotors cannot pull, and the vehicle does not flip), so
+    a |u_z| <= g. The bound is the larger of the two durations.
     """
     d = np.asarray(end_m, float) - np.asarray(start_m, float)
     length = float(np.linalg.norm(d))
@@ -214,6 +222,8 @@ def thrust_lower_bound_s(params: QPSParams, rotor_speed_max_rad_s: float, start_
     a_allow = math.sqrt(max(a_thrust**2 - g**2 * (1.0 - uz**2), 0.0)) - g * uz
     if a_allow <= 0.0:
         return math.inf
+    if uz > 0.0:
+        a_allow = min(a_allow, g / uz)
     return math.sqrt(SIGMA3_MAX_ACCEL * length / a_allow)
 
 
@@ -279,18 +289,20 @@ def time_leg(
                 f"leg {a.round(2).tolist()} -> {b.round(2).tolist()}: climbs steeper than the "
                 f"thrust limit allows"
             )
-        guess = max(1.25 * lb, 1e-3)
+        guess = max(FIRST_GUESS_FACTOR * lb, 1e-3)
         first = run(guess)
         if first.valid:
-            # Halve until invalid: t_min is then a tested invalid duration.
+            # Test the bound itself (expected invalid), then halve while still valid, so
+            # t_min is always a tested invalid duration.
             t_max, best, t_min = guess, first, 0.0
-            while t_max > 1e-3:
-                r = run(t_max / 2.0)
-                if r.valid:
-                    t_max, best = r.duration_s, r
-                else:
-                    t_min = r.duration_s
+            probe = lb if lb < guess else 0.5 * guess
+            while probe > 1e-3:
+                r = run(probe)
+                if not r.valid:
+                    t_min = probe
                     break
+                t_max, best = probe, r
+                probe = 0.5 * probe
         else:
             t_min, t_max = guess, 2.0 * guess
             best = run(t_max)
@@ -316,12 +328,29 @@ def _time_leg_job(job):
     return time_leg(settings, a, b)
 
 
+#: Below this many estimated simulation steps a process pool costs more than it saves
+#: (start-up ~0.2 s; the kernel runs ~1e6 steps/s).
+POOL_MIN_STEPS = 1_000_000
+
+
+def estimated_steps(settings: TimingSettings, positions_m) -> int:
+    """Rough physics steps Algorithm 2 will simulate for a chain (about 5 tests per leg at
+    about the thrust lower bound)."""
+    pts = np.asarray(positions_m, float)
+    total = 0.0
+    for a, b in zip(pts[:-1], pts[1:]):
+        lb = thrust_lower_bound_s(settings.params, settings.rotor_speed_max_rad_s, a, b)
+        total += 5.0 * (lb if math.isfinite(lb) else settings.max_duration_s) * settings.rate_hz
+    return int(total)
+
+
 def time_legs(
     settings: TimingSettings,
     positions_m,
     *,
     workers: int = 2,
     progress: Callable[[int, int, LegTiming], None] | None = None,
+    min_pool_steps: int = POOL_MIN_STEPS,
 ) -> list[LegTiming]:
     """Time every leg of a waypoint chain.
 
@@ -330,8 +359,9 @@ def time_legs(
     settings : TimingSettings
     positions_m : array_like, shape (N, 3)
     workers : int
-        Processes; legs are spread over a pool when ``workers > 1`` and there are at least
-        3 legs (below that the pool's start-up costs more than it saves).
+        Processes; legs are spread over a pool when ``workers > 1``, there are at least 2
+        legs and the estimated work (:func:`estimated_steps`) is at least
+        ``min_pool_steps`` (below that the pool's start-up costs more than it saves).
     progress : callable(done, total, timing), optional
         Called as each leg finishes (in leg order).
 
@@ -344,7 +374,7 @@ def time_legs(
     total = len(jobs)
     out: list[LegTiming] = []
     n_workers = min(int(workers), total, os.cpu_count() or 1)
-    if n_workers > 1 and total >= 3:
+    if n_workers > 1 and total >= 2 and estimated_steps(settings, pts) >= min_pool_steps:
         with ProcessPoolExecutor(max_workers=n_workers) as pool:
             for timing in pool.map(_time_leg_job, jobs):
                 out.append(timing)

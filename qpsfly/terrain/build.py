@@ -172,7 +172,7 @@ def default_cache_dir() -> Path:
     return Path(env) if env else Path.home() / ".cache" / "qpsfly"
 
 
-def synthetic_tile(name: str, cache_dir=None) -> Path:
+def synthetic_tile(name: str, cache_dir=None, progress: Progress | None = None) -> Path:
     """Path of a synthetic site's LAS in the cache, generating it on first use."""
     from qpsfly.terrain.synthetic import GENERATOR_VERSION, SYNTHETIC_SEED, synthesize
 
@@ -183,7 +183,10 @@ def synthetic_tile(name: str, cache_dir=None) -> Path:
             cache.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise TerrainError(f"{cache}: cannot create cache folder ({exc.strerror})") from None
+        progress = progress or _no_progress
+        progress("synthesize", 0.0)
         synthesize(name, path, seed=SYNTHETIC_SEED)
+        progress("synthesize", 1.0)
     return path
 
 
@@ -221,7 +224,9 @@ def build_mission_map(
     frame = mission.frame
     spec = mission.terrain
     if files is None:
-        files = [synthetic_tile(spec.synthetic, cache_dir)] if spec.synthetic else spec.files
+        files = (
+            [synthetic_tile(spec.synthetic, cache_dir, progress)] if spec.synthetic else spec.files
+        )
     crs = crs if crs is not None else spec.crs
     resolution = float(resolution if resolution is not None else spec.resolution_m)
     clearance = float(clearance if clearance is not None else mission.safety.clearance_m)
@@ -236,17 +241,32 @@ def build_mission_map(
     override = parse_crs_override(crs)
     tiles = [LasTile(path, frame, override) for path in files]
     data = [t.bounds_enu for t in tiles]
-    data_union = (min(b[0] for b in data), min(b[1] for b in data),
-                  max(b[2] for b in data), max(b[3] for b in data))
-    crop = (max(box[0], data_union[0]), max(box[1], data_union[1]),
-            min(box[2], data_union[2]), min(box[3], data_union[3]))
+    data_union = (
+        min(b[0] for b in data),
+        min(b[1] for b in data),
+        max(b[2] for b in data),
+        max(b[3] for b in data),
+    )
+    crop = (
+        max(box[0], data_union[0]),
+        max(box[1], data_union[1]),
+        min(box[2], data_union[2]),
+        min(box[3], data_union[3]),
+    )
     if not (crop[0] <= crop[2] and crop[1] <= crop[3]):
         raise TerrainError(
             f"mission area ({_fmt_bounds(box)}) does not overlap the terrain data "
             f"({_fmt_bounds(data_union)})"
         )
-    emap = build_map(files, frame, resolution=resolution, clearance=clearance, crs=override,
-                     bounds_enu=crop, progress=progress)
+    emap = build_map(
+        files,
+        frame,
+        resolution=resolution,
+        clearance=clearance,
+        crs=override,
+        bounds_enu=crop,
+        progress=progress,
+    )
     emap.meta["mission"] = mission.name
     emap.meta["mission_box_enu"] = [float(v) for v in box]
     for label, point, enu in (("start", mission.start, ends[0]), ("goal", mission.goal, ends[1])):
@@ -261,8 +281,7 @@ def check_endpoint(emap: ElevationMap, label: str, point, enu) -> None:
     i, j = emap.index_of(x, y)
     if not emap.contains_index(i, j):
         raise TerrainError(
-            f"{where} at ENU ({x:.1f}, {y:.1f}) is outside the map "
-            f"({_fmt_bounds(emap.bounds_enu)})"
+            f"{where} at ENU ({x:.1f}, {y:.1f}) is outside the map ({_fmt_bounds(emap.bounds_enu)})"
         )
     limit = float(emap.expanded_at(x, y))
     if not z > limit:

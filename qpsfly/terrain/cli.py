@@ -15,13 +15,15 @@ SYNTHETIC_SITES = ("ua_campus",)
 def register(subparsers) -> None:
     """Add ``terrain`` and its subcommands to the top-level ``qpsfly`` parser."""
     terrain = subparsers.add_parser(
-        "terrain", help="LIDAR -> elevation map (build, info, synth)",
+        "terrain",
+        help="LIDAR -> elevation map (build, info, synth)",
         description="Build, inspect and synthesise LIDAR elevation maps.",
     )
     sub = terrain.add_subparsers(dest="terrain_command", metavar="SUBCOMMAND")
 
     build = sub.add_parser(
-        "build", help="LAS/LAZ tiles -> map.npz",
+        "build",
+        help="LAS/LAZ tiles -> map.npz",
         description="Mosaic LAS/LAZ tiles into map.npz (M, M_E, M_E'). With --mission and no "
         "FILE, the mission's own terrain (files or the synthetic site) is used.",
     )
@@ -33,8 +35,11 @@ def register(subparsers) -> None:
     build.add_argument("--resolution", type=float, metavar="D", help="cell size, metres")
     build.add_argument("--clearance", type=float, metavar="R", help="r = eps + delta, metres")
     build.add_argument("-o", "--output", required=True, metavar="map.npz")
-    build.add_argument("--progress", action="store_true",
-                       help="show progress on stderr (default: only on a terminal)")
+    build.add_argument(
+        "--progress",
+        action="store_true",
+        help="show progress on stderr (default: only on a terminal)",
+    )
     build.set_defaults(func=_cmd_build)
 
     info = sub.add_parser("info", help="describe a map.npz")
@@ -72,8 +77,9 @@ def _positive(name: str, value, allow_zero=False):
     if value is None:
         return None
     if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
-        raise TerrainError(f"--{name} must be {'>= 0' if allow_zero else '> 0'} metres, "
-                           f"got {value:g}")
+        raise TerrainError(
+            f"--{name} must be {'>= 0' if allow_zero else '> 0'} metres, got {value:g}"
+        )
     return value
 
 
@@ -97,9 +103,18 @@ class _StderrProgress:
             sys.stderr.flush()
 
 
+def _check_output_dir(output: str) -> None:
+    from pathlib import Path
+
+    parent = Path(output).parent
+    if not parent.is_dir():
+        raise TerrainError(f"{output}: directory {parent} does not exist")
+
+
 def _cmd_build(args: argparse.Namespace) -> int:
     from qpsfly.terrain.build import build_map, build_mission_map
 
+    _check_output_dir(args.output)
     resolution = _positive("resolution", args.resolution)
     clearance = _positive("clearance", args.clearance, allow_zero=True)
     progress = _StderrProgress(args.progress or sys.stderr.isatty())
@@ -109,8 +124,12 @@ def _cmd_build(args: argparse.Namespace) -> int:
 
             mission = load_mission(args.mission)
             emap = build_mission_map(
-                mission, progress=progress, files=args.files or None, crs=args.crs,
-                resolution=resolution, clearance=clearance,
+                mission,
+                progress=progress,
+                files=args.files or None,
+                crs=args.crs,
+                resolution=resolution,
+                clearance=clearance,
             )
         else:
             from qpsfly.frames import LocalFrame
@@ -119,8 +138,11 @@ def _cmd_build(args: argparse.Namespace) -> int:
                 raise TerrainError("terrain build: give FILE... (or --mission M.toml)")
             frame = LocalFrame(_parse_origin(args.origin))
             emap = build_map(
-                args.files, frame, resolution=resolution or 1.0,
-                clearance=1.0 if clearance is None else clearance, crs=args.crs,
+                args.files,
+                frame,
+                resolution=resolution or 1.0,
+                clearance=1.0 if clearance is None else clearance,
+                crs=args.crs,
                 progress=progress,
             )
     finally:
@@ -188,6 +210,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
 def _cmd_synth(args: argparse.Namespace) -> int:
     from qpsfly.terrain.synthetic import SYNTHETIC_SEED, synthesize
 
+    _check_output_dir(args.output)
     seed = SYNTHETIC_SEED if args.seed is None else args.seed
     path = synthesize(args.site, args.output, seed=seed)
     import laspy

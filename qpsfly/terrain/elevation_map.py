@@ -35,6 +35,13 @@ _ARRAY_KEYS = ("elevation", "expanded", "discrete")
 _SCALAR_KEYS = ("i0", "j0", "resolution", "clearance", "meta")
 
 
+def _default_file_mode() -> int:
+    """0o666 minus the umask: what ``open(path, "w")`` would have given (mkstemp gives 0600)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def _frozen(a: np.ndarray) -> np.ndarray:
     a = np.ascontiguousarray(a)
     a.setflags(write=False)
@@ -244,6 +251,7 @@ class ElevationMap:
                     clearance=np.float64(self.clearance),
                     meta=np.array(meta_json),
                 )
+            os.chmod(tmp, _default_file_mode())
             os.replace(tmp, path)
         except OSError as exc:
             raise TerrainError(f"{path}: cannot write map ({exc.strerror or exc})") from None
@@ -275,8 +283,7 @@ class ElevationMap:
         if data["discrete"].ndim != 2 or data["discrete"].dtype.kind not in "iu":
             raise TerrainError(f"{path}: 'discrete' must be a 2-D integer array")
         scalars: dict[str, Any] = {}
-        for name, kind in (("i0", "iu"), ("j0", "iu"), ("resolution", "fiu"),
-                           ("clearance", "fiu")):
+        for name, kind in (("i0", "iu"), ("j0", "iu"), ("resolution", "fiu"), ("clearance", "fiu")):
             a = data[name]
             if a.ndim != 0 or a.dtype.kind not in kind:
                 raise TerrainError(f"{path}: '{name}' must be a scalar")

@@ -177,9 +177,8 @@ class LasTile:
     def _check_size(self) -> None:
         if self.compressed:
             return
-        need = (
-            int(self.header.offset_to_point_data)
-            + self.point_count * int(self.header.point_format.size)
+        need = int(self.header.offset_to_point_data) + self.point_count * int(
+            self.header.point_format.size
         )
         have = os.path.getsize(self.path)
         if have < need:

@@ -115,8 +115,11 @@ class CellMaxGrid:
     def add(self, flat_index: np.ndarray, z: np.ndarray) -> None:
         """Fold points in: ``flat_index`` (m,) int64 cell numbers, ``z`` (m,) metres."""
         if flat_index.size:
-            _scatter_max(self._flat, np.ascontiguousarray(flat_index, dtype=np.int64),
-                         np.ascontiguousarray(z, dtype=np.float64))
+            _scatter_max(
+                self._flat,
+                np.ascontiguousarray(flat_index, dtype=np.int64),
+                np.ascontiguousarray(z, dtype=np.float64),
+            )
 
     @property
     def maxima(self) -> np.ndarray:

@@ -32,6 +32,7 @@ import numpy as np
 
 from qpsfly.errors import TerrainError
 from qpsfly.frames import GeoPoint, LocalFrame
+from qpsfly.terrain.elevation_map import _default_file_mode
 
 __all__ = [
     "CAMPUS",
@@ -137,8 +138,9 @@ def _buildings(rng: np.random.Generator, layout: CampusLayout) -> list[Building]
     gx, gy, _ = layout.goal_enu
     for f in layout.tower_fractions:
         px, py = sx + f * (gx - sx), sy + f * (gy - sy)
-        towers.append((int((px - x0) // layout.block_pitch_x_m),
-                       int((py - y0) // layout.block_pitch_y_m)))
+        towers.append(
+            (int((px - x0) // layout.block_pitch_x_m), int((py - y0) // layout.block_pitch_y_m))
+        )
     out: list[Building] = []
     nbx = int(np.ceil((x1 - x0) / layout.block_pitch_x_m))
     nby = int(np.ceil((y1 - y0) / layout.block_pitch_y_m))
@@ -152,8 +154,16 @@ def _buildings(rng: np.random.Generator, layout: CampusLayout) -> list[Building]
                 continue
             if (bi, bj) in towers:
                 # A tower across the start-goal line: the straight flight is blocked.
-                out.append(Building(bxmin + 4, bymin + 4, bxmax - 4, bymax - 4,
-                                    float(rng.uniform(32.0, 40.0)), "flat"))
+                out.append(
+                    Building(
+                        bxmin + 4,
+                        bymin + 4,
+                        bxmax - 4,
+                        bymax - 4,
+                        float(rng.uniform(32.0, 40.0)),
+                        "flat",
+                    )
+                )
                 continue
             layout_kind = rng.choice(4, p=[0.25, 0.35, 0.3, 0.1])
             if layout_kind == 0:
@@ -167,8 +177,12 @@ def _buildings(rng: np.random.Generator, layout: CampusLayout) -> list[Building]
                     lots = [(bxmin, bymin, bxmax, ym), (bxmin, ym, bxmax, bymax)]
             elif layout_kind == 2:
                 xm, ym = 0.5 * (bxmin + bxmax), 0.5 * (bymin + bymax)
-                lots = [(bxmin, bymin, xm, ym), (xm, bymin, bxmax, ym),
-                        (bxmin, ym, xm, bymax), (xm, ym, bxmax, bymax)]
+                lots = [
+                    (bxmin, bymin, xm, ym),
+                    (xm, bymin, bxmax, ym),
+                    (bxmin, ym, xm, bymax),
+                    (xm, ym, bxmax, bymax),
+                ]
             else:
                 lots = []  # a green: lawns and trees only
             for lx0, ly0, lx1, ly1 in lots:
@@ -197,8 +211,13 @@ def _buildings(rng: np.random.Generator, layout: CampusLayout) -> list[Building]
                     pw, ph = rng.uniform(4, 10), rng.uniform(4, 10)
                     pcx = rng.uniform(xa + pw, xb - pw) if xb - xa > 2 * pw else cx
                     pcy = rng.uniform(ya + ph, yb - ph) if yb - ya > 2 * ph else cy
-                    plant = (pcx - pw / 2, pcy - ph / 2, pcx + pw / 2, pcy + ph / 2,
-                             float(rng.uniform(1.5, 3.5)))
+                    plant = (
+                        pcx - pw / 2,
+                        pcy - ph / 2,
+                        pcx + pw / 2,
+                        pcy + ph / 2,
+                        float(rng.uniform(1.5, 3.5)),
+                    )
                 out.append(Building(xa, ya, xb, yb, height, roof, ridge, court, plant))
     return out
 
@@ -226,8 +245,9 @@ def _index_range(sorted_x: np.ndarray, lo: float, hi: float) -> slice:
     return slice(int(np.searchsorted(sorted_x, lo)), int(np.searchsorted(sorted_x, hi)))
 
 
-def generate_campus_points(seed: int = SYNTHETIC_SEED,
-                           layout: CampusLayout = CAMPUS) -> CampusPoints:
+def generate_campus_points(
+    seed: int = SYNTHETIC_SEED, layout: CampusLayout = CAMPUS
+) -> CampusPoints:
     """Generate the campus returns (deterministic in ``seed``), local ENU metres."""
     rng = np.random.default_rng(seed)
     x0, y0, x1, y1 = layout.bounds_enu
@@ -259,17 +279,24 @@ def generate_campus_points(seed: int = SYNTHETIC_SEED,
         attempts += 1
         tx, ty = rng.uniform(x0, x1), rng.uniform(y0, y1)
         radius = rng.uniform(2.5, 6.0)
-        if _near_endpoints(tx - radius, ty - radius, tx + radius, ty + radius, layout,
-                           layout.keep_clear_m):
+        if _near_endpoints(
+            tx - radius, ty - radius, tx + radius, ty + radius, layout, layout.keep_clear_m
+        ):
             continue
         bx = np.mod(tx - x0, layout.block_pitch_x_m)
         by = np.mod(ty - y0, layout.block_pitch_y_m)
         if (2 < bx < layout.road_width_m - 2) or (2 < by < layout.road_width_m - 2):
             continue
-        if any(b.xmin - radius < tx < b.xmax + radius and b.ymin - radius < ty < b.ymax + radius
-               and not (b.court and b.court[0] + radius < tx < b.court[2] - radius
-                        and b.court[1] + radius < ty < b.court[3] - radius)
-               for b in buildings):
+        if any(
+            b.xmin - radius < tx < b.xmax + radius
+            and b.ymin - radius < ty < b.ymax + radius
+            and not (
+                b.court
+                and b.court[0] + radius < tx < b.court[2] - radius
+                and b.court[1] + radius < ty < b.court[3] - radius
+            )
+            for b in buildings
+        ):
             continue
         trees.append((tx, ty, radius, rng.uniform(6.0, 14.0)))
 
@@ -319,8 +346,12 @@ def generate_campus_points(seed: int = SYNTHETIC_SEED,
 
     # Noise: birds / haze high above, multipath far below, plus LAS 1.4 high noise.
     n_low, n_high, n_withheld = 120, 60, 40
-    for count, code, lo, hi in ((n_low, 7, 40.0, 300.0), (n_low, 7, -40.0, -5.0),
-                                (n_high, 18, 100.0, 500.0), (n_withheld, 1, 20.0, 120.0)):
+    for count, code, lo, hi in (
+        (n_low, 7, 40.0, 300.0),
+        (n_low, 7, -40.0, -5.0),
+        (n_high, 18, 100.0, 500.0),
+        (n_withheld, 1, 20.0, 120.0),
+    ):
         k = rng.integers(0, n, count)
         xs_parts.append(px[k])
         ys_parts.append(py[k])
@@ -337,13 +368,20 @@ def generate_campus_points(seed: int = SYNTHETIC_SEED,
     classification = np.concatenate(cls_parts)
     intensity_by_class = np.zeros(256, np.float64)
     intensity_by_class[[2, 5, 6, 7, 11, 18]] = [900, 600, 1400, 200, 700, 150]
-    intensity = np.clip(intensity_by_class[classification] * rng.uniform(0.7, 1.3, x.size),
-                        0, 65535).astype(np.uint16)
+    intensity = np.clip(
+        intensity_by_class[classification] * rng.uniform(0.7, 1.3, x.size), 0, 65535
+    ).astype(np.uint16)
     return CampusPoints(
-        x=x, y=y, z=z, classification=classification,
-        return_number=np.concatenate(rn_parts), number_of_returns=np.concatenate(nr_parts),
-        withheld=withheld, intensity=intensity,
-        n_buildings=len(buildings), n_trees=len(trees),
+        x=x,
+        y=y,
+        z=z,
+        classification=classification,
+        return_number=np.concatenate(rn_parts),
+        number_of_returns=np.concatenate(nr_parts),
+        withheld=withheld,
+        intensity=intensity,
+        n_buildings=len(buildings),
+        n_trees=len(trees),
     )
 
 
@@ -378,8 +416,9 @@ def synthesize_campus(path, *, seed: int = SYNTHETIC_SEED) -> Path:
 
     header = laspy.LasHeader(point_format=6, version="1.4")
     header.scales = np.array([0.01, 0.01, 0.01])
-    header.offsets = np.array([np.floor(np.min(east) / 1000) * 1000,
-                               np.floor(np.min(north) / 1000) * 1000, 0.0])
+    header.offsets = np.array(
+        [np.floor(np.min(east) / 1000) * 1000, np.floor(np.min(north) / 1000) * 1000, 0.0]
+    )
     header.system_identifier = "qpsfly synthetic"
     header.generating_software = f"qpsfly ua_campus v{GENERATOR_VERSION} seed {seed}"
     header.creation_date = datetime.date(2023, 1, 1)
@@ -400,6 +439,7 @@ def synthesize_campus(path, *, seed: int = SYNTHETIC_SEED) -> Path:
     os.close(fd)
     try:
         las.write(tmp)
+        os.chmod(tmp, _default_file_mode())
         os.replace(tmp, path)
     except OSError as exc:
         raise TerrainError(f"{path}: cannot write LAS ({exc.strerror or exc})") from None
@@ -417,7 +457,5 @@ def synthesize(name: str, path, *, seed: int = SYNTHETIC_SEED) -> Path:
     try:
         generator = SITES[name]
     except KeyError:
-        raise TerrainError(
-            f"unknown synthetic site {name!r} (known: {', '.join(SITES)})"
-        ) from None
+        raise TerrainError(f"unknown synthetic site {name!r} (known: {', '.join(SITES)})") from None
     return generator(path, seed=seed)

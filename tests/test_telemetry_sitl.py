@@ -1,0 +1,249 @@
+"""Telemetry-log assertions on real SITL flights over loopback UDP.
+
+Each test starts ``python -m qpsfly sitl ... --speedup max --log run.mcap`` as a separate
+process on its own port and sysid, flies a short timed mission with a small pymavlink ground
+station (upload with the mission codec, arm, AUTO, wait for MISSION_CURRENT COMPLETE), stops
+the vehicle with SIGINT (or SIGKILL), and asserts on the MCAP file it wrote.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from jsonschema import Draft202012Validator
+
+pytest.importorskip("sim.loop", reason="the SITL (sim/) is not importable")
+mavutil = pytest.importorskip("pymavlink.mavutil")
+
+from qpsfly.cli import main as qpsfly_main  # noqa: E402
+from qpsfly.frames import GeoPoint, LocalFrame  # noqa: E402
+from qpsfly.plan import Plan  # noqa: E402
+from qpsfly.telemetry import LogError, open_log  # noqa: E402
+from qpsfly.telemetry.check import check_log  # noqa: E402
+
+HOME = GeoPoint(32.2333, -110.9504, 740.0)
+FRAME = LocalFrame(HOME)
+REPO = Path(__file__).resolve().parents[1]
+MISSION_COMPLETE = 5
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _plan(times) -> Plan:
+    p0 = FRAME.to_enu(HOME)
+    pos = np.array([p0, p0 + [0, 0, 8.0], p0 + [8.0, 0, 8.0], p0 + [8.0, 8.0, 10.0]])
+    return Plan(HOME, pos, np.asarray(times, dtype=float))
+
+
+class Sitl:
+    """A `qpsfly sitl` process and a pymavlink ground station talking to it."""
+
+    def __init__(self, tmp: Path, sysid: int, log_name: str = "run.mcap") -> None:
+        self.port = _free_udp_port()
+        self.sysid = sysid
+        self.log_path = tmp / log_name
+        self.gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{self.port}",
+                                              source_system=250, source_component=190)
+        env = dict(os.environ, PYTHONPATH=str(REPO))
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "qpsfly", "sitl", "--home",
+             f"{HOME.lat_deg},{HOME.lon_deg},{HOME.alt_m}", "--out",
+             f"udp:127.0.0.1:{self.port}", "--sysid", str(sysid), "--speedup", "max",
+             "--gcs-timeout", "0", "--seed", "42", "--log", str(self.log_path)],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=REPO, env=env)
+        self._last_hb = 0.0
+
+    # -- ground station ---------------------------------------------------------------
+    def _heartbeat(self) -> None:
+        if time.monotonic() - self._last_hb > 0.5:
+            self.gcs.mav.heartbeat_send(6, 8, 0, 0, 4)  # GCS, INVALID autopilot
+            self._last_hb = time.monotonic()
+
+    def recv(self, types, timeout_s: float):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self._heartbeat()
+            if self.proc.poll() is not None:
+                raise AssertionError(f"SITL exited: {self.proc.stderr.read()[-2000:]}")
+            msg = self.gcs.recv_match(type=types, blocking=True, timeout=0.1)
+            if msg is not None and msg.get_srcSystem() == self.sysid:
+                return msg
+        return None
+
+    def wait_ready(self) -> None:
+        assert self.recv("HEARTBEAT", 30.0) is not None, "no heartbeat from the SITL"
+
+    def command(self, command: int, *params: float) -> int:
+        p = list(params) + [0.0] * (7 - len(params))
+        for _ in range(10):
+            self.gcs.mav.command_long_send(self.sysid, 1, command, 0, *p)
+            ack = self.recv("COMMAND_ACK", 1.0)
+            if ack is not None and ack.command == command:
+                return int(ack.result)
+        raise AssertionError(f"no COMMAND_ACK for {command}")
+
+    def upload(self, plan: Plan) -> None:
+        from qpsfly.mavlink.mission_codec import plan_to_items
+
+        items = plan_to_items(plan)
+        self.gcs.mav.mission_count_send(self.sysid, 1, len(items), 0)
+        deadline = time.monotonic() + 20.0
+        while time.monotonic() < deadline:
+            msg = self.recv(["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], 2.0)
+            if msg is None:
+                self.gcs.mav.mission_count_send(self.sysid, 1, len(items), 0)
+                continue
+            if msg.get_type() == "MISSION_ACK":
+                assert msg.type == 0, f"mission refused: {msg.type}"
+                return
+            self.gcs.mav.send(items[msg.seq].to_message(self.gcs.mav, self.sysid, 1))
+        raise AssertionError("mission upload timed out")
+
+    def fly(self, plan: Plan, timeout_s: float = 60.0) -> bool:
+        """Upload, arm, AUTO; True when the vehicle reports the mission COMPLETE."""
+        self.upload(plan)
+        for _ in range(20):
+            if self.command(400, 1.0) == 0:  # MAV_CMD_COMPONENT_ARM_DISARM
+                break
+            time.sleep(0.2)
+        else:
+            raise AssertionError("vehicle refused to arm")
+        assert self.command(176, 1.0, 3.0) == 0  # DO_SET_MODE custom AUTO
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            msg = self.recv("MISSION_CURRENT", 1.0)
+            if msg is not None and getattr(msg, "mission_state", 0) == MISSION_COMPLETE:
+                return True
+        return False
+
+    def stop(self, sig: int = signal.SIGINT) -> int:
+        try:
+            if self.proc.poll() is None:
+                self.proc.send_signal(sig)
+            return self.proc.wait(timeout=30)
+        finally:
+            self.gcs.close()
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait()
+
+
+@pytest.fixture(scope="module")
+def flights(tmp_path_factory):
+    """Two flights: a feasible plan and one whose legs are far too short."""
+    tmp = tmp_path_factory.mktemp("sitl")
+    out = {}
+    for name, sysid, times in (("good", 61, [0.0, 5.0, 10.0, 15.0]),
+                               ("fast", 62, [0.0, 5.0, 5.9, 6.8])):
+        sitl = Sitl(tmp, sysid, f"{name}.mcap")
+        try:
+            sitl.wait_ready()
+            completed = sitl.fly(_plan(times))
+            time.sleep(0.3)
+        finally:
+            code = sitl.stop()
+        plan_file = tmp / f"{name}.json"
+        _plan(times).to_json(plan_file)
+        out[name] = (sitl.log_path, plan_file, completed, code)
+    return out
+
+
+def _check_json(capsys, *argv):
+    code = qpsfly_main(["check", *map(str, argv), "--json"])
+    out, err = capsys.readouterr()
+    doc = json.loads(out)
+    return code, doc, {c["name"]: c for c in doc["checks"]}
+
+
+def test_sitl_flight_log_passes_check(flights, capsys):
+    log_path, plan_file, completed, code = flights["good"]
+    assert completed and code == 0
+    log = open_log(log_path)  # complete file: the SITL finished it on SIGINT
+    # the MAVLink conversation both ways
+    for topic in ("/mavlink/in/MISSION_COUNT", "/mavlink/in/MISSION_ITEM_INT",
+                  "/mavlink/out/MISSION_REQUEST_INT", "/mavlink/out/MISSION_ACK",
+                  "/mavlink/in/COMMAND_LONG", "/mavlink/out/COMMAND_ACK",
+                  "/mavlink/out/HEARTBEAT", "/mavlink/in/HEARTBEAT",
+                  "/mavlink/out/MISSION_ITEM_REACHED", "/mission/plan"):
+        assert log.has_topic(topic), topic
+    events = [e.event for e in log.events]
+    for name in ("mission_uploaded", "armed", "mission_start", "waypoint_reached",
+                 "mission_complete"):
+        assert name in events, name
+    plan_msg = log.topic("/mission/plan").messages[-1]
+    assert [round(w["t"], 3) for w in plan_msg["waypoints"]] == [5.0, 10.0, 15.0]
+    assert log.metadata_json("run")["seed"] == 42
+    code, doc, by = _check_json(capsys, log_path)
+    assert code == 0, [c for c in doc["checks"] if c["status"] == "fail"]
+    assert by["tracking error (every step)"]["status"] == "pass"
+    assert by["rotor speed max (every step)"]["value"] < 400.0
+    arrivals = {w["seq"]: w for w in doc["waypoints"]}
+    assert len(arrivals) == 3 and all(w["source"] == "event" for w in arrivals.values())
+    assert all(abs(w["time_error_s"]) <= 0.05 for w in arrivals.values())
+    # and against the plan.json it was flown from (times relative to mission start differ by
+    # the first leg: that is why the log's own /mission/plan is the default)
+    code, doc, by = _check_json(capsys, log_path, "--plan", plan_file)
+    assert "waypoint 3 (seq 6) reached" in by or any("reached" in k for k in by)
+
+
+def test_sitl_log_messages_validate_against_their_schemas(flights):
+    log_path, *_ = flights["good"]
+    log = open_log(log_path)
+    n = 0
+    for topic in log.topics:
+        validator = Draft202012Validator(log.schemas[topic])
+        for msg in log.topic(topic).messages:
+            err = next(iter(validator.iter_errors(msg)), None)
+            assert err is None, f"{topic}: {err.message}"
+            n += 1
+    assert n == sum(log.message_counts.values()) > 1000
+
+
+def test_sitl_flight_with_too_short_legs_is_rejected(flights, capsys):
+    log_path, _, _, code = flights["fast"]
+    assert code == 0
+    code, doc, by = _check_json(capsys, log_path)
+    assert code == 1
+    failed = {k for k, c in by.items() if c["status"] == "fail"}
+    assert "rotor speed max (every step)" in failed or "rotor speed max (samples)" in failed
+    assert by["rotor speed max (every step)"]["value"] > 400.0
+    assert "no /safety/violations" in failed
+
+
+def test_sitl_killed_mid_flight_is_recovered(tmp_path, capsys):
+    sitl = Sitl(tmp_path, 63, "killed.mcap")
+    try:
+        sitl.wait_ready()
+        sitl.upload(_plan([0.0, 5.0, 10.0, 15.0]))
+        assert sitl.command(400, 1.0) == 0
+        assert sitl.command(176, 1.0, 3.0) == 0
+        assert sitl.recv("MISSION_ITEM_REACHED", 30.0) is not None
+        time.sleep(0.5)
+    finally:
+        code = sitl.stop(signal.SIGKILL)
+    assert code == -signal.SIGKILL
+    with pytest.raises(LogError, match="--recover"):
+        open_log(sitl.log_path)
+    log = open_log(sitl.log_path, recover=True)
+    assert log.recovery.footer_missing and log.recovery.chunks_read >= 1
+    assert len(log.topic("/vehicle/state")) > 100
+    assert "mission_start" in [e.event for e in log.events]
+    report = check_log(log)
+    by = {r.name: r for r in report.rows}
+    assert by["no gaps in /vehicle/state"].status.value == "pass"
+    code = qpsfly_main(["check", str(sitl.log_path), "--recover"])
+    out, _ = capsys.readouterr()
+    assert code in (0, 1) and out.startswith("recovery: recovered")
