@@ -7,7 +7,7 @@ import shlex
 import sys
 from pathlib import Path
 
-__all__ = ["register", "config_from_args"]
+__all__ = ["config_from_args", "register"]
 
 
 def register(subparsers) -> None:

@@ -22,13 +22,13 @@ from qpsfly.errors import QpsflyError
 from qpsfly.frames import GeoPoint
 
 __all__ = [
-    "SitlError",
+    "DEFAULT_HOME",
     "SitlConfig",
+    "SitlError",
     "parse_home",
     "parse_output",
     "parse_speedup",
     "read_signing_key",
-    "DEFAULT_HOME",
 ]
 
 #: Home without a mission or ``--home``: the paper's mission start (UA campus, Table 3).
@@ -142,8 +142,8 @@ class SitlConfig:
     failsafe_loiter_s : float
         Sim seconds the GCS failsafe loiters before it lands.
     offboard_timeout_s : float
-        A feed-forward setpoint stream with a gap longer than this (in both sim and wall
-        time) fails safe to LOITER.
+        A feed-forward setpoint stream with a gap longer than this (sim time; the vehicle
+        waits for the stream, see :mod:`sim.vehicle`) fails safe to LOITER.
     seed : int
         Recorded in the log (the vehicle itself has no noise sources yet).
     duration_s : float or None

@@ -136,7 +136,7 @@ class MavlinkEndpoint:
             parser = self._parser(addr)
             try:
                 msgs = parser.parse_buffer(data) or []
-            except Exception:  # hostile bytes must never take the vehicle down
+            except Exception:  # noqa: BLE001 - hostile bytes must never take the vehicle down
                 self.bad_packets += 1
                 self._parsers.pop(addr, None)
                 continue

@@ -36,6 +36,7 @@ __all__ = ["SitlVehicle"]
 
 _FLUSH_CHUNKS = 25
 _MAX_LAG_S = 0.25
+_LOCKSTEP_POLL_S = 0.005
 
 
 class SitlVehicle:
@@ -76,12 +77,14 @@ class SitlVehicle:
             signing_required=config.signing_key is not None,
             stream_wall_cap_hz=config.stream_wall_cap_hz,
         )
-        self.chunk_steps = max(1, int(round(config.chunk_s * self.rate_hz)))
+        self.vehicle.offboard_lockstep = config.speedup > 1.0
+        self.chunk_steps = max(1, round(config.chunk_s * self.rate_hz))
         self.endpoint: MavlinkEndpoint | None = None
         self.ready = threading.Event()
         self.log = None
         self._samples: list = []
         self.wall_elapsed_s = 0.0
+        self._complaints = 0
 
     # -- metadata ---------------------------------------------------------------------------
     def _metadata(self) -> dict:
@@ -121,7 +124,7 @@ class SitlVehicle:
                 from qpsfly.terrain import build_mission_map
 
                 log.terrain_grid(0, build_mission_map(self.mission))
-            except Exception as exc:  # the log is still useful without the map
+            except Exception as exc:  # noqa: BLE001 - the log is still useful without the map
                 log.text(0, "warning", f"terrain grid not logged: {exc}")
         return log
 
@@ -185,18 +188,24 @@ class SitlVehicle:
         if events:
             self._log_events(events)
 
+    def _complain(self, text: str) -> None:
+        """stderr, rate-limited: hostile traffic must not fill a parent's stderr pipe."""
+        self._complaints += 1
+        if self._complaints <= 20 or self._complaints % 1000 == 0:
+            print(f"qpsfly sitl: {text} ({self._complaints} so far)", file=sys.stderr,
+                  flush=True)
+
     def _receive(self, wall_s: float) -> None:
         for msg in self.endpoint.receive():
             if self.log is not None and msg.get_type() != "BAD_DATA":
                 try:
                     self.log.mavlink(self.vehicle.t_ns, "in", msg)
-                except Exception:
-                    pass  # a hostile message that will not serialise is still handled
+                except Exception as exc:  # noqa: BLE001 - an unloggable message is still handled
+                    self._complain(f"not logged {msg.get_type()}: {exc}")
             try:
                 self.vehicle.handle(msg, wall_s)
-            except Exception as exc:  # never let one message kill the vehicle
-                print(f"qpsfly sitl: ignored {msg.get_type()}: {type(exc).__name__}: {exc}",
-                      file=sys.stderr)
+            except Exception as exc:  # noqa: BLE001 - one message must not kill the vehicle
+                self._complain(f"ignored {msg.get_type()}: {type(exc).__name__}: {exc}")
         self.vehicle.poll(wall_s)
         self._flush_outbox()
 
@@ -240,7 +249,8 @@ class SitlVehicle:
             if end_s is not None and v.t_s >= end_s - 1e-9:
                 break
             due = cfg.max_speed or v.t_s + chunk_s <= sim0 + (wall - wall0) * cfg.speedup + 1e-9
-            if due:
+            held = due and not v.may_advance(chunk_s, wall)
+            if due and not held:
                 if not cfg.max_speed and (sim0 + (wall - wall0) * cfg.speedup) - v.t_s > (
                     _MAX_LAG_S
                 ):
@@ -252,8 +262,17 @@ class SitlVehicle:
                     self._send(telemetry)
                 self._flush_outbox()
                 continue
-            next_chunk_wall = wall0 + (v.t_s + chunk_s - sim0) / cfg.speedup
-            timeout = min(next_heartbeat, next_chunk_wall) - time.monotonic()
+            if held:
+                # offboard lockstep: wait for the next setpoint; re-anchor the pacing so
+                # the held time is not made up in a burst afterwards
+                next_event = wall + _LOCKSTEP_POLL_S
+                wall0, sim0 = wall, v.t_s
+                telemetry = v.telemetry(wall)  # keep reporting the (held) clock
+                if telemetry:
+                    self._send(telemetry)
+            else:
+                next_event = wall0 + (v.t_s + chunk_s - sim0) / cfg.speedup
+            timeout = min(next_heartbeat, next_event) - time.monotonic()
             if timeout > 0:
                 self.endpoint.wait(min(timeout, 0.05))
         self.wall_elapsed_s = time.monotonic() - wall0

@@ -25,19 +25,20 @@ Behaviour (MAVLink mission microservice, ArduPilot conventions)
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any, ClassVar
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from qpsfly.mavlink.mission_codec import MissionCodecError, MissionItem
 
 __all__ = [
+    "MISSION_TYPES",
+    "MissionCleared",
     "MissionServer",
     "MissionUploaded",
-    "MissionCleared",
     "SetCurrentRequest",
-    "MISSION_TYPES",
 ]
 
 #: Mission types stored by the server.
@@ -317,7 +318,7 @@ class MissionServer:
         self.events.append(SetCurrentRequest(int(msg.seq)))
         return []
 
-    _HANDLERS = {
+    _HANDLERS: ClassVar[dict] = {
         "MISSION_COUNT": _on_count,
         "MISSION_ITEM_INT": _on_item,
         "MISSION_ITEM": _on_item,

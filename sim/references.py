@@ -22,17 +22,17 @@ import math
 
 import numpy as np
 
-from qpsfly.dynamics.trajectory import PiecewisePolynomial
 from qpsfly.dynamics.params import QPSParams
+from qpsfly.dynamics.trajectory import PiecewisePolynomial
 
 __all__ = [
-    "default_leg_duration_s",
-    "transition_coeffs",
-    "transition",
-    "route_reference",
+    "RouteReference",
     "brake",
     "brake_target",
-    "RouteReference",
+    "default_leg_duration_s",
+    "route_reference",
+    "transition",
+    "transition_coeffs",
 ]
 
 _SIGMA3_PEAK_SPEED = 2.1875

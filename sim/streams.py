@@ -23,12 +23,12 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from qpsfly.frames import LocalFrame, deg_to_e7, enu_to_ned
 
 __all__ = [
-    "StreamSpec",
+    "DATA_STREAM_GROUPS",
     "STREAMS",
     "StreamScheduler",
+    "StreamSpec",
     "TelemetrySnapshot",
     "build_message",
-    "DATA_STREAM_GROUPS",
     "rad_s_to_rpm",
 ]
 
@@ -92,7 +92,8 @@ class StreamScheduler:
     """
 
     def __init__(self, wall_cap_hz: float = 50.0):
-        self.wall_min_gap_s = 1.0 / float(wall_cap_hz)
+        # 20 % tolerance: chunk timing jitter must not halve a stream sent at the cap
+        self.wall_min_gap_s = 0.8 / float(wall_cap_hz)
         self.interval_s: dict[str, float | None] = {
             s.name: (1.0 / s.default_hz if s.default_hz > 0 else None) for s in STREAMS
         }
@@ -123,7 +124,7 @@ class StreamScheduler:
         if spec is None:
             return None
         iv = self.interval_s[spec.name]
-        return -1 if iv is None else int(round(iv * 1e6))
+        return -1 if iv is None else round(iv * 1e6)
 
     def request_data_stream(self, stream_id: int, rate_hz: float, start: bool) -> None:
         """REQUEST_DATA_STREAM: set the rate of a group (stream_id 0 = all groups)."""
@@ -214,7 +215,7 @@ SENSORS_PRESENT = (
 
 def _heading_cdeg(psi_rad: float) -> int:
     """ENU yaw (from east, counter-clockwise) -> compass heading, centidegrees 0..35999."""
-    return int(round(math.degrees(math.pi / 2 - psi_rad) % 360.0 * 100)) % 36000
+    return round(math.degrees(math.pi / 2 - psi_rad) % 360.0 * 100) % 36000
 
 
 def _wrap_pi(a: float) -> float:
@@ -249,7 +250,7 @@ def build_message(name: str, snap: TelemetrySnapshot):
         lat, lon, alt = snap.home_geo
         ned = snap.frame.enu_to_local_ned(snap.home_m)
         return mavlink.MAVLink_home_position_message(
-            int(deg_to_e7(lat)), int(deg_to_e7(lon)), int(round(alt * 1000)),
+            int(deg_to_e7(lat)), int(deg_to_e7(lon)), round(alt * 1000),
             float(ned[0]), float(ned[1]), float(ned[2]), [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
             snap.time_boot_ms * 1000,
         )
@@ -271,8 +272,8 @@ def build_message(name: str, snap: TelemetrySnapshot):
         lat, lon, alt = _geo(snap)
         vel = enu_to_ned(snap.velocity_m_s)
         return mavlink.MAVLink_global_position_int_message(
-            t_ms, lat, lon, int(round(alt * 1000)),
-            int(round((alt - snap.home_geo[2]) * 1000)),
+            t_ms, lat, lon, round(alt * 1000),
+            round((alt - snap.home_geo[2]) * 1000),
             _i16(vel[0] * 100), _i16(vel[1] * 100), _i16(vel[2] * 100),
             _heading_cdeg(float(snap.euler_rad[2])),
         )
@@ -280,16 +281,16 @@ def build_message(name: str, snap: TelemetrySnapshot):
         lat, lon, alt = _geo(snap)
         v = snap.velocity_m_s
         ground_speed = math.hypot(v[0], v[1])
-        cog = int(round(math.degrees(math.atan2(v[0], v[1])) % 360.0 * 100)) % 36000
+        cog = round(math.degrees(math.atan2(v[0], v[1])) % 360.0 * 100) % 36000
         return mavlink.MAVLink_gps_raw_int_message(
             snap.time_boot_ms * 1000, mavlink.GPS_FIX_TYPE_3D_FIX, lat, lon,
-            int(round(alt * 1000)), 80, 120, int(round(ground_speed * 100)) & 0xFFFF,
+            round(alt * 1000), 80, 120, round(ground_speed * 100) & 0xFFFF,
             cog if ground_speed > 0.05 else 65535, 16,
         )
     if name == "VFR_HUD":
         v = snap.velocity_m_s
         speed = float(math.hypot(v[0], v[1]))
-        throttle = int(round(100.0 * min(snap.thrust_n / max(snap.weight_n * 2.0, 1e-9), 1.0)))
+        throttle = round(100.0 * min(snap.thrust_n / max(snap.weight_n * 2.0, 1e-9), 1.0))
         return mavlink.MAVLink_vfr_hud_message(
             speed, speed, _heading_cdeg(float(snap.euler_rad[2])) // 100, max(throttle, 0),
             float(snap.position_m[2]), float(v[2]),
@@ -306,7 +307,7 @@ def build_message(name: str, snap: TelemetrySnapshot):
         )
     if name == "SERVO_OUTPUT_RAW":
         s = np.clip(np.asarray(snap.rotor_speed_rad_s) / snap.rotor_speed_max_rad_s, 0, 1)
-        pwm = [int(round(1000 + 1000 * x)) for x in s] + [0] * 4
+        pwm = [round(1000 + 1000 * x) for x in s] + [0] * 4
         return mavlink.MAVLink_servo_output_raw_message(
             (snap.time_boot_ms * 1000) & 0xFFFFFFFF, 0, *pwm
         )

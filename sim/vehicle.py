@@ -19,9 +19,16 @@ Behaviour notes
   waypoint: mission_state COMPLETE and mode LOITER (holding the last waypoint).
 * GUIDED: SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT. A setpoint using velocity or
   acceleration feed-forward is a *stream* sample (reference ``p + v tau + a tau^2/2`` from
-  its arrival); a gap longer than ``offboard_timeout_s`` in both sim and wall time fails
-  safe to LOITER. A position-only setpoint is a goto: a transition with default timing,
+  its arrival); a gap longer than ``offboard_timeout_s`` (0.5 s) of sim time fails safe
+  to LOITER. A position-only setpoint is a goto: a transition with default timing,
   held without a watchdog.
+* Offboard lockstep (speed-up > 1 only): while a feed-forward stream is active, sim time
+  may run at most ``offboard_lead_s`` (0.05 s) past the last setpoint's arrival, unless no
+  setpoint has come for 0.25 s of wall time (then it runs free and the stream watchdog
+  decides). While it waits it keeps reporting its clock. A ground station pacing a 20 Hz
+  stream by the vehicle's clock thus keeps 20 Hz of sim time even at ``--speedup max``
+  (like PX4's lockstep SITL); a stream paced by the wall clock slows the vehicle down to
+  the stream's pace rather than being stretched in sim time.
 * GCS failsafe: once a GCS heartbeat has been seen, losing it for ``gcs_timeout_s`` wall
   seconds while armed in AUTO or GUIDED -> LOITER, then LAND after ``failsafe_loiter_s``
   sim seconds.
@@ -35,14 +42,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from qpsfly import __version__
 from qpsfly.dynamics.params import QPSParams
-from qpsfly.frames import GeoPoint, LocalFrame, deg_to_e7, enu_to_ned, ned_to_enu
+from qpsfly.frames import GeoPoint, LocalFrame, enu_to_ned, ned_to_enu
 from qpsfly.mavlink.mission_codec import MissionCodecError, MissionRoute, decode_route
 from sim.mission_server import (
     MissionCleared,
@@ -60,13 +67,13 @@ from sim.references import (
 from sim.streams import StreamScheduler, TelemetrySnapshot, build_message
 
 __all__ = [
-    "Mode",
-    "MissionState",
-    "LandedState",
-    "VehicleEvent",
-    "Vehicle",
     "CAPABILITIES",
     "FORCE_DISARM_MAGIC",
+    "LandedState",
+    "MissionState",
+    "Mode",
+    "Vehicle",
+    "VehicleEvent",
 ]
 
 MAV_COMP_ID_AUTOPILOT1 = mavlink.MAV_COMP_ID_AUTOPILOT1
@@ -307,6 +314,20 @@ class Vehicle:
             and float(np.linalg.norm(self.sim.state.velocity_m_s)) < 0.2
         )
 
+    #: Offboard lockstep: sim seconds the vehicle may run past the last stream setpoint,
+    #: and the wall seconds without a setpoint after which it runs free again.
+    offboard_lead_s = 0.05
+    offboard_lockstep = True
+    offboard_release_wall_s = 0.25
+
+    def may_advance(self, chunk_s: float, wall_s: float) -> bool:
+        """False while the vehicle waits for the next offboard setpoint (lockstep)."""
+        if not (self.offboard_lockstep and self._stream_active and self.mode == Mode.GUIDED):
+            return True
+        if self.t_s + chunk_s <= self._last_sp_sim_s + self.offboard_lead_s + 1e-9:
+            return True
+        return wall_s - self._last_sp_wall_s > self.offboard_release_wall_s
+
     def step(self, n_steps: int, wall_s: float, record_stride: int | None = None):
         """Advance the physics ``n_steps`` and run the per-chunk logic.
 
@@ -346,7 +367,7 @@ class Vehicle:
 
     def _on_violation(self, violation, wall_s: float) -> None:
         kind = str(getattr(violation.kind, "value", violation.kind))
-        t_ns = int(round(float(violation.time_s) * 1e9))
+        t_ns = round(float(violation.time_s) * 1e9)
         self.events.append(VehicleEvent(t_ns, "violation", text=kind,
                                         data=(float(violation.value), float(violation.limit))))
         last = self._violation_text_wall.get(kind, -math.inf)
@@ -391,9 +412,9 @@ class Vehicle:
 
     def _watchdogs(self, wall_s: float) -> None:
         if self._stream_active and self.mode == Mode.GUIDED:
-            gap_sim = self.t_s - self._last_sp_sim_s
-            gap_wall = wall_s - self._last_sp_wall_s
-            if gap_sim > self.offboard_timeout_s and gap_wall > self.offboard_timeout_s:
+            # sim time: with the lockstep below, sim time only runs this far past the last
+            # setpoint once the stream has also been silent for a while in wall time
+            if self.t_s - self._last_sp_sim_s > self.offboard_timeout_s:
                 self._stream_active = False
                 self._failsafe("Offboard setpoint stream lost: LOITER", Mode.LOITER)
         if (
@@ -709,12 +730,10 @@ class Vehicle:
             if msg.target_system in (0, self.sysid):
                 self.streams.request_data_stream(msg.req_stream_id, float(msg.req_message_rate),
                                                  bool(msg.start_stop))
-        elif mtype in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ"):
-            if msg.target_system in (0, self.sysid):
-                self._on_param_request(msg)
-        elif mtype == "PARAM_SET":
-            if msg.target_system in (0, self.sysid):
-                self._on_param_request(msg)
+        elif mtype in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET") and (
+            msg.target_system in (0, self.sysid)
+        ):
+            self._on_param_request(msg)
 
     def poll(self, wall_s: float) -> None:
         """Wall-clock housekeeping: mission-protocol timeouts."""
@@ -865,7 +884,7 @@ class Vehicle:
     def _cmd_get_home(self, p, frame):
         return mavlink.MAV_RESULT_ACCEPTED, [build_message("HOME_POSITION", self.snapshot())]
 
-    _COMMANDS = {
+    _COMMANDS: ClassVar[dict] = {
         mavlink.MAV_CMD_COMPONENT_ARM_DISARM: _cmd_arm,
         mavlink.MAV_CMD_DO_SET_MODE: _cmd_set_mode,
         mavlink.MAV_CMD_MISSION_START: _cmd_mission_start,

@@ -11,6 +11,7 @@ from qpsfly.dynamics import (
     PiecewisePolynomial,
     QPSParams,
     SafetyLimits,
+    Simulator,
     VehicleState,
     ViolationKind,
     simulate,
@@ -132,8 +133,7 @@ def test_aggressive_leg_violates_the_rotor_bound_and_names_it():
     assert result.rotor_speed_rad_s.max() <= 400.0
     assert result.rotor_command_rad_s.max() > 400.0
     # Stopping at the first violation ends the run there with status VIOLATION.
-    stopped = simulate(PARAMS, leg(30.0, 2.5), t_end_s=4.0, limits=limits,
-                       stop_on_violation=True)
+    stopped = simulate(PARAMS, leg(30.0, 2.5), t_end_s=4.0, limits=limits, stop_on_violation=True)
     assert stopped.status is ExitStatus.VIOLATION
     first = min(v.time_s for v in result.violations)
     assert stopped.t_s[-1] == pytest.approx(first, abs=1e-9)
@@ -156,8 +156,15 @@ def test_legs_timed_at_the_rotor_limit_stay_within_delta(law):
 
     def run(duration):
         traj = PiecewisePolynomial.from_waypoints([start, end], [0.0, duration])
-        return simulate(PARAMS, traj, t_end_s=duration + 2.0, law=law, limits=limits,
-                        stop_on_violation=True, record_stride=10**9)
+        return simulate(
+            PARAMS,
+            traj,
+            t_end_s=duration + 2.0,
+            law=law,
+            limits=limits,
+            stop_on_violation=True,
+            record_stride=10**9,
+        )
 
     lo, hi = 1.0, 8.0
     assert not run(lo).ok and run(hi).ok
@@ -184,8 +191,14 @@ def test_thrust_singularity_ends_the_run_without_nan():
     result = simulate(PARAMS, dive, t_end_s=3.0)
     assert result.status is ExitStatus.SINGULAR_THRUST
     assert 0 < result.n_steps < 3000
-    for name in ("position_m", "velocity_m_s", "euler_rad", "rotor_command_rad_s",
-                 "reference", "tracking_error_m"):
+    for name in (
+        "position_m",
+        "velocity_m_s",
+        "euler_rad",
+        "rotor_command_rad_s",
+        "reference",
+        "tracking_error_m",
+    ):
         assert np.all(np.isfinite(getattr(result, name))), name
     assert np.all(np.isfinite(result.final_state.as_array()))
     assert not result.ok
@@ -201,6 +214,20 @@ def test_attitude_singularity_ends_the_run_without_nan():
     assert np.cos(result.final_state.euler_rad[:2]).min() < 1e-2
 
 
+def test_overflowing_state_ends_nonfinite_and_keeps_the_last_finite_state():
+    # Body rates of 1e160 rad/s overflow omega x J omega: the controller's commands (armed)
+    # or the plant step (disarmed) become non-finite; the run stops with the last finite
+    # state instead of handing NaN back.
+    spinning = VehicleState(START, [0, 0, 0], [0, 0, 0], [1e160, 1e160, 0.0], PARAMS.weight_n, 0)
+    armed = simulate(PARAMS, PiecewisePolynomial.hold(START), t_end_s=1.0, initial_state=spinning)
+    assert armed.status is ExitStatus.NONFINITE and armed.n_steps == 0
+    assert np.all(np.isfinite(armed.final_state.as_array()))
+    sim = Simulator(PARAMS, initial_state=spinning)
+    block = sim.advance(10)
+    assert block.status is ExitStatus.NONFINITE
+    assert np.all(np.isfinite(sim.state.as_array())) and sim.t_ns == block.n_steps * sim.dt_ns
+
+
 def test_bad_simulate_arguments_raise_dynamics_error():
     with pytest.raises(DynamicsError, match="t_end_s"):
         simulate(PARAMS, PiecewisePolynomial.hold(START))
@@ -208,5 +235,7 @@ def test_bad_simulate_arguments_raise_dynamics_error():
         simulate(PARAMS, leg(1.0, 1.0), rate_hz=0.0)
     with pytest.raises(DynamicsError, match="record_stride"):
         simulate(PARAMS, leg(1.0, 1.0), record_stride=0)
+    with pytest.raises(DynamicsError, match="control law"):
+        simulate(PARAMS, leg(1.0, 1.0), law="pid")
     with pytest.raises(DynamicsError):
         SafetyLimits(rotor_speed_max_rad_s=-1.0)

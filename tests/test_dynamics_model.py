@@ -84,7 +84,8 @@ def test_rotation_matrix_and_bases_are_consistent():
         np.testing.assert_allclose(np.cross(e.b1, e.b2), e.b3, atol=1e-14)
         rates = rng.uniform(-2, 2, 3)
         np.testing.assert_allclose(
-            s @ kin.angular_velocity(euler, rates), kin.angular_velocity_body(euler, rates),
+            s @ kin.angular_velocity(euler, rates),
+            kin.angular_velocity_body(euler, rates),
             atol=1e-13,
         )
 
@@ -94,7 +95,7 @@ def test_angular_velocity_matches_rotation_derivative():
     rng = np.random.default_rng(3)
     euler, rates = rng.uniform(-1, 1, 3), rng.uniform(-2, 2, 3)
     h = 1e-6
-    st_dot = (kin.rotation_matrix(euler + h * rates).T - kin.rotation_matrix(euler - h * rates).T)
+    st_dot = kin.rotation_matrix(euler + h * rates).T - kin.rotation_matrix(euler - h * rates).T
     skew = st_dot / (2 * h) @ kin.rotation_matrix(euler)
     omega = kin.angular_velocity(euler, rates)
     np.testing.assert_allclose([skew[2, 1], skew[0, 2], skew[1, 0]], omega, atol=1e-8)
@@ -117,8 +118,9 @@ def test_mixer_round_trip_and_yaw_sign():
     for _ in range(50):
         speeds = rng.uniform(0, 400, 4)
         thrust, torque = thrust_and_torque(speeds, PARAMS)
-        np.testing.assert_allclose(rotor_speeds_squared(thrust, torque, PARAMS), speeds**2,
-                                   rtol=1e-10)
+        np.testing.assert_allclose(
+            rotor_speeds_squared(thrust, torque, PARAMS), speeds**2, rtol=1e-10
+        )
     np.testing.assert_allclose(np.linalg.inv(x) @ x, np.eye(4), atol=1e-12)
     # Positive yaw torque speeds up rotors 2 and 4 and slows 1 and 3.
     sq = rotor_speeds_squared(PARAMS.weight_n, [0.0, 0.0, 0.01], PARAMS)
@@ -157,6 +159,18 @@ def _closed_chain_derivative(x, u, params):
     return np.concatenate([body, [x[13], u[0]]])
 
 
+def _flow(x, u, t_s, n=8):
+    """z after RK4 of the extended plant with u held, from x over t_s (+ or -)."""
+    y, dt = x.copy(), t_s / n
+    for _ in range(n):
+        k1 = _closed_chain_derivative(y, u, PARAMS)
+        k2 = _closed_chain_derivative(y + 0.5 * dt * k1, u, PARAMS)
+        k3 = _closed_chain_derivative(y + 0.5 * dt * k2, u, PARAMS)
+        k4 = _closed_chain_derivative(y + dt * k3, u, PARAMS)
+        y = y + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return kin.state_to_z(y, PARAMS)
+
+
 def test_v_equals_m_u_plus_n_against_finite_differences_of_the_plant():
     rng = np.random.default_rng(5)
     h = 1e-4
@@ -164,19 +178,7 @@ def test_v_equals_m_u_plus_n_against_finite_differences_of_the_plant():
         x = random_state(rng, thrust_spread=0.15)
         u = np.concatenate([[rng.uniform(-20, 20)], rng.uniform(-2, 2, 3)])
 
-        def flow(t_s):
-            # RK4 of the extended plant with u held, from x over t_s (+ or -).
-            y, n = x.copy(), 8
-            dt = t_s / n
-            for _ in range(n):
-                k1 = _closed_chain_derivative(y, u, PARAMS)
-                k2 = _closed_chain_derivative(y + 0.5 * dt * k1, u, PARAMS)
-                k3 = _closed_chain_derivative(y + 0.5 * dt * k2, u, PARAMS)
-                k4 = _closed_chain_derivative(y + dt * k3, u, PARAMS)
-                y = y + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-            return kin.state_to_z(y, PARAMS)
-
-        z_plus, z_minus = flow(h), flow(-h)
+        z_plus, z_minus = _flow(x, u, h), _flow(x, u, -h)
         z0 = kin.state_to_z(x, PARAMS)
         # Every component of z' except the top of each chain is the next component of z.
         dz = (z_plus - z_minus) / (2 * h)
@@ -186,6 +188,19 @@ def test_v_equals_m_u_plus_n_against_finite_differences_of_the_plant():
         v = kin.decoupling_matrix(x, PARAMS) @ u + kin.drift_term(x, PARAMS)
         np.testing.assert_allclose(snap_fd, v[:3], rtol=1e-6, atol=1e-5)
         assert yaw_acc_fd == pytest.approx(v[3], abs=1e-6)
+
+
+def test_kernel_closed_loop_snap_equals_the_commanded_snap():
+    # With feed-forward the commanded v is the reference snap plus K e (e ~ 1e-4 m here):
+    # the third difference of the kernel's simulated velocity must reproduce it.
+    traj = PiecewisePolynomial.from_waypoints([[0, 0, 10], [10, 4, 12]], [0.0, 5.0])
+    result = simulate(PARAMS, traj, t_end_s=5.0)
+    v, h = result.velocity_m_s, 1e-3
+    snap = (v[4:] - 2 * v[3:-1] + 2 * v[1:-3] - v[:-4]) / (2 * h**3)
+    reference = result.reference[2:-2, 4]
+    inner = slice(50, -50)  # away from the snap jumps at the leg's ends
+    assert np.abs(reference).max() > 10.0
+    np.testing.assert_allclose(snap[inner], reference[inner], atol=0.01)
 
 
 def test_paper_printed_drift_term_would_not_match():
@@ -244,8 +259,9 @@ def test_kernel_plant_derivative_matches_numpy_reference():
         y = np.concatenate([q, speeds])
         dy = np.empty(16)
         kn.derivative(y, target, prm, dy)
-        np.testing.assert_allclose(dy[:12], body_derivative(q, speeds, PARAMS, opts),
-                                   rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(
+            dy[:12], body_derivative(q, speeds, PARAMS, opts), rtol=1e-10, atol=1e-10
+        )
         np.testing.assert_allclose(dy[12:], (target - speeds) / 0.02, rtol=1e-12)
 
 

@@ -22,15 +22,28 @@ LEG = PiecewisePolynomial.from_waypoints([START, START + [8.0, 4.0, 2.0]], [0.0,
 
 def test_chunked_advance_equals_one_simulate_call():
     whole = simulate(PARAMS, LEG, t_end_s=5.0, limits=SafetyLimits(400.0, 0.35))
-    sim = Simulator(PARAMS, initial_state=VehicleState.at_rest(START, PARAMS), armed=True,
-                    limits=SafetyLimits(400.0, 0.35))
+    sim = Simulator(
+        PARAMS,
+        initial_state=VehicleState.at_rest(START, PARAMS),
+        armed=True,
+        limits=SafetyLimits(400.0, 0.35),
+    )
     sim.set_reference(LEG)
     blocks = [sim.advance(n) for n in (1, 7, 992, 1500, 2500)]
     assert sim.t_ns == 5_000_000_000
     assert sum(b.n_steps for b in blocks) == 5000 == whole.n_steps
-    for name in ("t_s", "position_m", "velocity_m_s", "euler_rad", "omega_body_rad_s",
-                 "thrust_n", "rotor_speed_rad_s", "rotor_command_rad_s", "reference",
-                 "tracking_error_m"):
+    for name in (
+        "t_s",
+        "position_m",
+        "velocity_m_s",
+        "euler_rad",
+        "omega_body_rad_s",
+        "thrust_n",
+        "rotor_speed_rad_s",
+        "rotor_command_rad_s",
+        "reference",
+        "tracking_error_m",
+    ):
         chunked = np.concatenate([getattr(b, name) for b in blocks])
         # simulate() also records the end point, which the next block would start with.
         np.testing.assert_array_equal(chunked, getattr(whole, name)[:-1], err_msg=name)
@@ -40,8 +53,13 @@ def test_chunked_advance_equals_one_simulate_call():
 
 
 def test_block_times_are_absolute_and_strided():
-    sim = Simulator(PARAMS, initial_state=VehicleState.at_rest(START, PARAMS), armed=True,
-                    rate_hz=500.0, t_start_s=100.0)
+    sim = Simulator(
+        PARAMS,
+        initial_state=VehicleState.at_rest(START, PARAMS),
+        armed=True,
+        rate_hz=500.0,
+        t_start_s=100.0,
+    )
     assert sim.dt_ns == 2_000_000 and sim.t_ns == 100_000_000_000
     block = sim.advance(100, record_stride=10)
     np.testing.assert_allclose(block.t_s, 100.0 + 0.02 * np.arange(10))
@@ -53,8 +71,9 @@ def test_ground_contact_holds_the_vehicle_while_disarmed():
     ground = 700.0
     opts = PlantOptions(ground_altitude_m=ground, motor_time_constant_s=0.05)
     here = np.array([1.0, 2.0, ground])
-    sim = Simulator(PARAMS, initial_state=VehicleState.at_rest(here, PARAMS, hovering=False),
-                    plant=opts)
+    sim = Simulator(
+        PARAMS, initial_state=VehicleState.at_rest(here, PARAMS, hovering=False), plant=opts
+    )
     assert sim.on_ground and not sim.armed
     block = sim.advance(3000, record_stride=100)
     assert block.status is ExitStatus.COMPLETED
@@ -71,8 +90,11 @@ def test_ground_contact_holds_the_vehicle_while_disarmed():
 def test_arm_take_off_climb_and_disarm_spin_down():
     ground = 0.0
     opts = PlantOptions(ground_altitude_m=ground, motor_time_constant_s=0.03)
-    sim = Simulator(PARAMS, initial_state=VehicleState.at_rest([0, 0, ground], PARAMS,
-                                                               hovering=False), plant=opts)
+    sim = Simulator(
+        PARAMS,
+        initial_state=VehicleState.at_rest([0, 0, ground], PARAMS, hovering=False),
+        plant=opts,
+    )
     sim.advance(500)
     sim.armed = True
     assert sim.armed and sim.state.thrust_n == pytest.approx(0.25 * PARAMS.weight_n)
@@ -85,8 +107,7 @@ def test_arm_take_off_climb_and_disarm_spin_down():
     assert np.all(sitting.position_m[:, 2] >= ground)
     assert sitting.position_m[:, 2].max() < 0.01
     t0 = sim.t_s
-    climb = PiecewisePolynomial.from_waypoints([[0, 0, ground], [0, 0, ground + 5]],
-                                               [t0, t0 + 4.0])
+    climb = PiecewisePolynomial.from_waypoints([[0, 0, ground], [0, 0, ground + 5]], [t0, t0 + 4.0])
     sim.set_reference(climb)
     np.testing.assert_allclose(sim.reference_at(t0 + 2.0)[0], [0, 0, ground + 2.5], atol=1e-12)
     flight = sim.advance(6000, record_stride=100)
@@ -110,15 +131,13 @@ def test_motor_lag_delays_thrust_and_drag_slows_a_coast():
     assert lagged.status is ExitStatus.COMPLETED
     assert lagged.max_tracking_error_m > 10 * ideal.max_tracking_error_m
     assert lagged.max_tracking_error_m < 0.35
-    assert not np.array_equal(lagged.rotor_speed_rad_s, np.clip(lagged.rotor_command_rad_s,
-                                                                0, 400))
+    assert not np.array_equal(lagged.rotor_speed_rad_s, np.clip(lagged.rotor_command_rad_s, 0, 400))
     # A disarmed vehicle thrown sideways with drag c: v_x(t) = v0 exp(-c t / m).
     c = 0.4
     initial = VehicleState(START, [3.0, 0, 0], [0, 0, 0], [0, 0, 0], 0.0, 0.0)
     sim = Simulator(PARAMS, initial_state=initial, plant=PlantOptions(linear_drag_n_s_m=c))
     sim.advance(1000)
-    assert sim.state.velocity_m_s[0] == pytest.approx(3.0 * np.exp(-c / PARAMS.mass_kg),
-                                                      rel=1e-9)
+    assert sim.state.velocity_m_s[0] == pytest.approx(3.0 * np.exp(-c / PARAMS.mass_kg), rel=1e-9)
 
 
 def test_vehicle_state_round_trip_and_validation():

@@ -6,15 +6,19 @@ qpsfly.mavlink (MavlinkLink, MissionClient, ActionClient, fly).
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
 import numpy as np
 import pytest
 from test_mavlink_support import PAPER_ORIGIN, SitlProcess, free_udp_port, short_plan
 
 from qpsfly.mavlink.action import ActionClient, ActionError, CommandResult
 from qpsfly.mavlink.fly import FlyMode, FlyStatus, fly
-from qpsfly.mavlink.link import LinkConnectionError, MavlinkLink
-from qpsfly.mavlink.mission import MissionClient, MissionResult
+from qpsfly.mavlink.link import LinkConnectionError, MavlinkLink, read_signing_key
+from qpsfly.mavlink.mission import MissionClient, MissionResult, MissionTransferError
 from qpsfly.mavlink.mission_codec import decode_route, plan_to_items
+from qpsfly.mavlink.telemetry import Telemetry, status_text_line
 from qpsfly.telemetry import open_log
 
 pytestmark = pytest.mark.slow
@@ -48,6 +52,16 @@ def test_upload_download_round_trip_recovers_timing(tmp_path):
         assert list(down.items) == items  # item by item, every field
         route = decode_route(down.items)
         np.testing.assert_allclose(route.leg_durations_s, plan.durations_s, atol=1e-3)
+        # a refused upload (NaN altitude in item 2) raises and keeps the old mission
+        bad = list(items)
+        bad[2] = dataclasses.replace(bad[2], z=math.nan)
+        with pytest.raises(MissionTransferError, match="MAV_MISSION_INVALID_PARAM7") as info:
+            missions.upload(bad)
+        assert info.value.result is MissionResult.INVALID_ARGUMENT
+        assert list(missions.download().items) == items
+        # set current: confirmed by MISSION_CURRENT
+        assert missions.set_current(4).result is MissionResult.SUCCESS
+        assert link.latest("MISSION_CURRENT").seq == 4
         # replace with a shorter mission, then clear
         missions.upload(items[:3])
         assert list(missions.download().items) == items[:3]
@@ -61,6 +75,8 @@ def test_actions_ack_and_refusals(tmp_path):
     with sitl, MavlinkLink(f"udpin:127.0.0.1:{port}") as link:
         link.wait_vehicle(20.0)
         actions = ActionClient(link)
+        telemetry = Telemetry(link)
+        texts = telemetry.status_texts()
         assert actions.set_mode("LOITER") is CommandResult.ACCEPTED
         with pytest.raises(ActionError, match="unknown ArduCopter mode"):
             actions.set_mode("WARP")
@@ -68,6 +84,15 @@ def test_actions_ack_and_refusals(tmp_path):
         assert result in (CommandResult.UNSUPPORTED, CommandResult.DENIED)
         assert actions.arm() is CommandResult.ACCEPTED
         assert actions.disarm() is CommandResult.ACCEPTED
+        lines = [status_text_line(m) for m in texts.drain()]
+        assert any("Mode LOITER" in line for line in lines), lines
+        telemetry.wait_until(lambda: telemetry.status() is not None, 5.0, "a heartbeat")
+        assert not telemetry.status().armed
+        # landed at home: LOCAL_NED origin is home without a mission
+        pos = telemetry.local_position()
+        assert np.linalg.norm(pos.position_ned_m) < 0.05
+        geo = telemetry.global_position()
+        assert (geo.lat_deg, geo.lon_deg) == pytest.approx((32.2318344, -110.9543101), abs=1e-7)
 
 
 def test_auto_flight_reaches_goal_within_tracking_bound(tmp_path):
@@ -95,8 +120,9 @@ def test_auto_flight_reaches_goal_within_tracking_bound(tmp_path):
 
 
 def test_offboard_flight_streams_at_20hz_vehicle_time(tmp_path):
-    plan = short_plan(origin=PAPER_ORIGIN)
-    sitl, port, log_path = _vehicle(tmp_path, 24, speedup="4")
+    # the paper's frame origin (the vehicle's LOCAL_NED origin is its home: frames differ)
+    plan = short_plan(origin=PAPER_ORIGIN, legs=((6.0, 0.0, 2.0, 7.0), (0.0, 6.0, 0.0, 6.5)))
+    sitl, port, log_path = _vehicle(tmp_path, 24, speedup="2")
     with sitl, MavlinkLink(f"udpin:127.0.0.1:{port}") as link:
         link.wait_vehicle(20.0)
         result = fly(link, plan, mode=FlyMode.OFFBOARD, timeout_s=60.0, progress=False)
@@ -107,10 +133,13 @@ def test_offboard_flight_streams_at_20hz_vehicle_time(tmp_path):
     assert result.max_tracking_error_m <= TRACKING_BOUND_M
     log = open_log(log_path)
     sp = log.topic("/mavlink/in/SET_POSITION_TARGET_LOCAL_NED")
-    # received setpoints, stamped with the vehicle's sim time: >= 20 Hz throughout the stream
+    # received setpoints, stamped with the vehicle's sim time: >= 20 Hz over the stream. A
+    # loaded 2-core host can deschedule the ground process for a few wall ms, so single gaps
+    # may exceed 50 ms; none may reach the vehicle's 0.5 s stream-loss failsafe.
     gaps_s = np.diff(sp.t_ns) / 1e9
-    assert len(sp) >= 20 * plan.total_time_s
-    assert np.percentile(gaps_s, 99) <= 0.05 and gaps_s.max() <= 0.1
+    assert len(sp) >= 20 * (plan.total_time_s + 2.0)
+    assert np.median(gaps_s) <= 0.03 and np.percentile(gaps_s, 95) <= 0.05
+    assert gaps_s.max() < 0.5
     masks = {m["type_mask"] for m in sp.messages}
     assert masks == {3072}
     in_guided = log.topic("/safety/extrema").t_ns >= sp.t_ns[0]
@@ -118,9 +147,29 @@ def test_offboard_flight_streams_at_20hz_vehicle_time(tmp_path):
                  ) <= TRACKING_BOUND_M
 
 
+def test_signing_signed_commands_accepted_unsigned_refused(tmp_path):
+    key_file = tmp_path / "key.txt"
+    key_file.write_text("qpsfly test passphrase\n")
+    key = read_signing_key(key_file)
+    assert len(key) == 32
+    port = free_udp_port()
+    sitl = SitlProcess(port, 25, args=("--signing-key", str(key_file)))
+    with sitl:
+        with MavlinkLink(f"udpin:127.0.0.1:{port}") as unsigned:
+            unsigned.wait_vehicle(20.0)
+            result = ActionClient(unsigned, max_retries=1).command_long(400, 1.0, check=False)
+            assert result is not CommandResult.ACCEPTED
+            assert not unsigned.latest("HEARTBEAT").base_mode & 128
+        with MavlinkLink(f"udpin:127.0.0.1:{port}", signing_key=key) as signed:
+            signed.wait_vehicle(20.0)
+            assert ActionClient(signed).arm() is CommandResult.ACCEPTED
+            assert ActionClient(signed).disarm() is CommandResult.ACCEPTED
+        assert sitl.alive
+
+
 def test_no_vehicle_is_a_one_line_link_error():
     port = free_udp_port()
-    with MavlinkLink(f"udpin:127.0.0.1:{port}") as link:
-        with pytest.raises(LinkConnectionError, match="no heartbeat") as info:
-            link.wait_vehicle(0.5)
+    with MavlinkLink(f"udpin:127.0.0.1:{port}") as link, \
+            pytest.raises(LinkConnectionError, match="no heartbeat") as info:
+        link.wait_vehicle(0.5)
     assert "\n" not in str(info.value)

@@ -97,7 +97,7 @@ class SitlProcess:
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
 
-    def __enter__(self) -> SitlProcess:
+    def __enter__(self) -> SitlProcess:  # noqa: PYI034
         return self.start()
 
     def __exit__(self, *exc: object) -> None:
@@ -141,7 +141,7 @@ class LossyRelay:
         self.vehicle_sock.close()
         self.client_sock.close()
 
-    def __enter__(self) -> LossyRelay:
+    def __enter__(self) -> LossyRelay:  # noqa: PYI034
         return self.start()
 
     def __exit__(self, *exc: object) -> None:

@@ -45,7 +45,7 @@ def test_campus_plan_end_to_end(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "qpsfly", "plan", str(CAMPUS), "-o", str(out), "--wpl", str(wpl),
          "--qgc-plan", str(qgc), "--plot", str(plots)],
-        capture_output=True, text=True, env=env, timeout=600,
+        check=False, capture_output=True, text=True, env=env, timeout=600,
     )
     assert proc.returncode == 0, proc.stderr
     assert "A* done" in proc.stderr and "timing leg" in proc.stderr  # progress on stderr
@@ -156,11 +156,19 @@ def test_las_mission_plans_and_map_reuse(tmp_path, capsys):
     assert code == 0 and out.exists()
     plan = load_plan(out)
     assert plan.timings["terrain_s"] > 0 and "utm y" in stdout
+    m = load_mission(mission)
+    np.testing.assert_allclose(plan.positions_enu[0], m.start_enu, atol=1e-9)
+    np.testing.assert_allclose(plan.positions_enu[-1], m.goal_enu, atol=1e-9)
+    assert plan.arrival_times_s[0] == 0.0 and np.all(np.diff(plan.arrival_times_s) > 0)
+    assert [leg.duration_s for leg in plan.legs] == pytest.approx(np.diff(plan.arrival_times_s))
 
     # The same plan from a saved map (terrain_s = 0), and the paper's Algorithm 2 start.
     from qpsfly.terrain import build_mission_map
 
-    emap = build_mission_map(load_mission(mission))
+    emap = build_mission_map(m)
+    lo, hi = dsm_boxes(emap)
+    for a, b in zip(plan.positions_enu[:-1], plan.positions_enu[1:]):
+        assert exact_segment_box_distance(a, b, lo, hi).min() >= m.safety.clearance_m - 1e-6
     saved = emap.save(tmp_path / "map.npz")
     out2 = tmp_path / "plan2.json"
     code, _, _ = run_cli(["plan", mission, "-o", out2, "--map", saved, "-q"], capsys)
@@ -203,3 +211,15 @@ def test_cli_errors_are_one_line_exit_2(tmp_path, capsys):
     code, _, err = run_cli(["plan", tmp_path / "missing.toml", "-o", out], capsys)
     assert_one_line_error(code, err, "not found")
     assert not out.exists()  # nothing written by any failed run
+
+
+def test_map_of_other_resolution_or_clearance_is_refused(tmp_path, capsys):
+    mission = las_mission(tmp_path, name="res")
+    from qpsfly.terrain import build_mission_map
+
+    m = load_mission(mission)
+    wrong = build_mission_map(m, clearance=2.0).save(tmp_path / "wrong.npz")
+    out = tmp_path / "plan.json"
+    code, _, err = run_cli(["plan", mission, "-o", out, "--map", wrong], capsys)
+    assert_one_line_error(code, err, "clearance 2 m differs")
+    assert not out.exists()

@@ -9,12 +9,13 @@ the numba search.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import laspy
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
@@ -147,7 +148,7 @@ def exact_segment_box_distance(a, b, lo, hi) -> np.ndarray:
 
 def sampled_min_distance(a, b, lo, hi, spacing: float) -> float:
     a, b = np.asarray(a, float), np.asarray(b, float)
-    n = max(2, int(math.ceil(np.linalg.norm(b - a) / spacing)) + 1)
+    n = max(2, math.ceil(np.linalg.norm(b - a) / spacing) + 1)
     pts = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
     best = np.inf
     for chunk in np.array_split(pts, max(1, n // 200)):
@@ -158,7 +159,7 @@ def sampled_min_distance(a, b, lo, hi, spacing: float) -> float:
 
 def assert_collision_free(emap, waypoints, clearance, tol=1e-6):
     lo, hi = dsm_boxes(emap)
-    for a, b in zip(waypoints[:-1], waypoints[1:]):
+    for a, b in itertools.pairwise(waypoints):
         exact = exact_segment_box_distance(a, b, lo, hi).min()
         sampled = sampled_min_distance(a, b, lo, hi, emap.resolution / 10)
         assert exact >= clearance - tol, (a, b, exact)
@@ -250,7 +251,7 @@ def test_las_plans_are_collision_free_and_end_at_the_true_endpoints(scenes):
         raw = np.vstack([start, sp.grid_path * emap.resolution, goal])
         assert sp.length_m <= np.linalg.norm(np.diff(raw, axis=0), axis=1).sum() + 1e-9
         # Every kept segment is connectable and the map is honoured at every node.
-        for a, b in zip(wp[:-1], wp[1:]):
+        for a, b in itertools.pairwise(wp):
             assert connectable(grid, a, b)
         for i, j, k in sp.grid_path:
             assert k > emap.discrete[j - emap.j0, i - emap.i0]
@@ -292,7 +293,7 @@ def test_las_plain_astar_is_optimal_against_dijkstra(tmp_path):
 
 
 def test_ceiling_keeps_path_low_and_unreachable_goal_is_an_error(tmp_path):
-    emap, _frame, start, goal, heights = las_scene(tmp_path, 4, nx=50, ny=40, n_buildings=15)
+    emap, _frame, start, goal, _heights = las_scene(tmp_path, 4, nx=50, ny=40, n_buildings=15)
     grid = SearchGrid.from_map(emap, max_altitude_agl_m=4.0)
     sp = plan_spatial(grid, start, goal, weight=1.1)
     D = emap.resolution
@@ -395,9 +396,16 @@ def building_fields(draw):
         elev[y0:y0 + d, x0:x0 + w] += rng.uniform(1.0, 12.0)
     emap = ElevationMap.from_elevation(elev, -3, 5, D, clearance)
 
+    agl = draw(st.one_of(st.none(), st.floats(-0.5, 10.0).map(lambda a: clearance + D + a)))
+    top = np.full(emap.discrete.shape, 10**6) if agl is None else np.floor(
+        (emap.elevation.astype(float) + agl) / D)
+
     def endpoint():
+        # A free node's neighbourhood (within the ceiling when the column has room).
         ci, cj = rng.integers(0, nx), rng.integers(0, ny)
-        k = int(emap.discrete[cj, ci]) + int(rng.integers(1, 4))
+        lo = int(emap.discrete[cj, ci]) + 1
+        hi = max(lo, min(lo + 2, int(top[cj, ci])))
+        k = int(rng.integers(lo, hi + 1))
         x = (ci - 3 + rng.uniform(-0.49, 0.49)) * D
         y = (cj + 5 + rng.uniform(-0.49, 0.49)) * D
         z = (k + rng.uniform(-0.49, 0.49)) * D
@@ -405,24 +413,37 @@ def building_fields(draw):
 
     start, goal = endpoint(), endpoint()
     w = draw(st.floats(1.0, 2.5))
-    return emap, start, goal, w
+    return emap, start, goal, w, agl
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(building_fields())
 def test_random_fields_plan_properties(case):
-    emap, start, goal, w = case
+    emap, start, goal, w, agl = case
     if np.array_equal(start, goal):
         return
-    grid = search_grid_for(emap)
-    sp = plan_spatial(grid, start, goal, weight=w)
+    grid = SearchGrid.from_map(emap, max_altitude_agl_m=agl)
+    si, gi = grid.index_of(start), grid.index_of(goal)
+    try:
+        sp = plan_spatial(grid, start, goal, weight=w)
+    except PlanningError as exc:
+        # Only with a ceiling, and then truly: an endpoint above it, or no path at all.
+        assert agl is not None
+        if "above the max_altitude_agl ceiling" in str(exc):
+            event("endpoint above the ceiling")
+            assert not (grid.is_free(*si) and grid.is_free(*gi))
+        else:
+            event("unreachable under the ceiling")
+            assert "unreachable under the max_altitude_agl ceiling" in str(exc)
+            assert dijkstra_length(grid, si, gi) == np.inf
+        return
+    event("planned" + (" under a ceiling" if agl is not None else ""))
     np.testing.assert_array_equal(sp.waypoints_m[0], start)
     np.testing.assert_array_equal(sp.waypoints_m[-1], goal)
     assert_collision_free(emap, sp.waypoints_m, emap.clearance)
     for a, b in zip(sp.waypoints_m[:-1], sp.waypoints_m[1:]):
         assert band_check_all_cells(grid.with_top(int(grid.ceiling_k.max()) + 3),
                                     a / emap.resolution, b / emap.resolution)
-    si, gi = sp.start_index, sp.goal_index
     g2 = grid.with_top(max(si[2], gi[2]))
     slow = astar_reference(g2, si, gi, weight=w)
     np.testing.assert_array_equal(sp.grid_path, slow.path)
@@ -482,3 +503,24 @@ def test_collision_checks_catch_a_straight_line_through_buildings(scenes):
     c = np.array([(i + emap.i0) * emap.resolution, (j + emap.j0) * emap.resolution, top + 0.5])
     d = exact_segment_box_distance(c, c + [0.01, 0.0, 0.0], lo, hi).min()
     assert d == pytest.approx(0.5, abs=1e-6)
+
+
+def test_printed_greedy_pass_leaves_a_blocked_segment_and_the_fixed_one_does_not(scenes):
+    # Algorithm 1 as printed appends the first NON-connectable point, so the segment from
+    # the previous kept point to it is blocked; the fixed pass appends the last connectable.
+    blocked_somewhere = False
+    for emap, _frame, start, goal, _h in scenes:
+        grid = search_grid_for(emap)
+        sp = plan_spatial(grid, start, goal, weight=1.1)
+        chain = np.vstack([start, sp.grid_path * emap.resolution, goal])
+        printed = [chain[0]]
+        for p in chain[1:]:
+            if not connectable(grid, printed[-1], p):
+                printed.append(p)
+        if not np.array_equal(printed[-1], chain[-1]):
+            printed.append(chain[-1])
+        blocked_somewhere |= any(
+            not connectable(grid, a, b) for a, b in itertools.pairwise(printed))
+        assert all(connectable(grid, a, b) for a, b in zip(sp.waypoints_m[:-1],
+                                                              sp.waypoints_m[1:]))
+    assert blocked_somewhere

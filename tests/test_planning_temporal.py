@@ -114,3 +114,13 @@ def test_impossible_and_degenerate_legs_are_planning_errors():
         settings(delta_t=0.0)
     with pytest.raises(PlanningError, match="initial-guess mode"):
         settings(guess="fast")
+
+
+def test_microscopic_leg_terminates():
+    # With t_min = 0 and every test valid, bisection would halve forever; it stops at the
+    # shortest testable duration and still returns a tested valid t_max.
+    s = settings(guess="paper", initial_guess_s=1.0)
+    b = A + np.array([1e-6, 0.0, 0.0])
+    timing = time_leg(s, A, b)
+    assert timing.accepted.valid and timing.duration_s > 0
+    assert len(timing.tests) < 20

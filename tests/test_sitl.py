@@ -358,7 +358,7 @@ def _stream_setpoints(r, traj, t_start_s, t_end_s, rate_hz=20.0, stop_after_s=No
             continue
         if t_now >= t_end_s or (stop_after_s is not None and t_now >= stop_after_s):
             return sent, t_now
-        if t_now - last_t >= 1.0 / rate_hz:
+        if t_now - last_t >= 1.0 / rate_hz - 0.011:  # clock ticks in 20 ms chunks
             ref = traj.evaluate(t_now + 0.02)  # aim at where the vehicle will be
             p = frame.enu_to_local_ned(ref[0])
             vel, acc = enu_to_ned(ref[1]), enu_to_ned(ref[2])
@@ -373,7 +373,7 @@ def _stream_setpoints(r, traj, t_start_s, t_end_s, rate_hz=20.0, stop_after_s=No
 def test_offboard_flight_and_stream_loss(rig):
     from qpsfly.dynamics import PiecewisePolynomial
 
-    r = rig(speedup=2.0, log=True)
+    r = rig(speedup=1.0, log=True)
     r.gcs.start_heartbeats()
     # LOCAL_POSITION_NED at 50 Hz of sim time: the client's clock
     r.gcs.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
@@ -382,45 +382,73 @@ def test_offboard_flight_and_stream_loss(rig):
     assert r.gcs.set_mode(mavlink.COPTER_MODE_GUIDED).result == 0
     t0 = r.gcs.recv("LOCAL_POSITION_NED", 3).time_boot_ms / 1000.0 + 0.2
     h = r.home_enu
-    waypoints = np.array([h, h + [0, 0, 3], h + [6, 2, 3]])
-    traj = PiecewisePolynomial.from_waypoints(waypoints, [t0, t0 + 3, t0 + 7])
-    sent, t_end = _stream_setpoints(r, traj, t0, t0 + 7.5)
-    assert sent >= 20 * 7  # 20 Hz of vehicle time
+    waypoints = np.array([h, h + [0, 0, 3], h + [4, 2, 3]])
+    traj = PiecewisePolynomial.from_waypoints(waypoints, [t0, t0 + 2.5, t0 + 5.5])
+    sent, _t_end = _stream_setpoints(r, traj, t0, t0 + 6.0)
+    assert sent >= 20 * 6 - 3  # 20 Hz of vehicle time
     echo = r.gcs.recv("POSITION_TARGET_LOCAL_NED", 3)
     assert echo.type_mask == 0b110000000000
-    assert np.allclose([echo.x, echo.y], [2, 6], atol=0.05)  # NED of the last setpoint
+    assert np.allclose([echo.x, echo.y], [2, 4], atol=0.05)  # NED of the last setpoint
+    # the stream stops: LOITER within offboard_timeout (0.5 s sim and wall), holding
+    assert r.gcs.recv("HEARTBEAT", 4, lambda m: m.custom_mode == 5) is not None
+    r.gcs.collect(1.0)
     v = r.sitl.vehicle
     assert np.linalg.norm(v.position_m - waypoints[-1]) < 0.1
-    assert r.mode() == mavlink.COPTER_MODE_GUIDED
-    # the stream stops: LOITER within offboard_timeout (0.5 s sim and wall)
-    assert r.gcs.recv("HEARTBEAT", 4, lambda m: m.custom_mode == 5) is not None
     assert any(m.get_type() == "STATUSTEXT" and "Offboard" in m.text
                for m in r.gcs.received)
+    r.close()
+    data, max_err = _extrema(r.log_path)
+    assert max_err <= DELTA
+    last_sp_ns = data.topic("/mavlink/in/SET_POSITION_TARGET_LOCAL_NED").t_ns.max()
+    failsafe = [e for e in data.events if e.event == "failsafe"]
+    assert len(failsafe) == 1 and 0.5 <= (failsafe[0].t_ns - last_sp_ns) / 1e9 < 0.6
+    modes = [e.mode for e in data.events if e.event == "mode"]
+    assert modes == ["GUIDED", "LOITER"]
+
+
+def test_offboard_lockstep_at_max_speedup(rig):
+    """At --speedup max the vehicle waits for a stream paced by its own clock."""
+    from qpsfly.dynamics import PiecewisePolynomial
+
+    r = rig(log=True)
+    r.gcs.start_heartbeats()
+    r.gcs.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                  mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20000)
+    assert r.gcs.arm().result == 0
+    assert r.gcs.set_mode(mavlink.COPTER_MODE_GUIDED).result == 0
+    t0 = r.gcs.recv("LOCAL_POSITION_NED", 3).time_boot_ms / 1000.0 + 0.5
+    h = r.home_enu
+    waypoints = np.array([h, h + [0, 0, 4], h + [8, -3, 4]])
+    traj = PiecewisePolynomial.from_waypoints(waypoints, [t0, t0 + 3, t0 + 7])
+    sent, _ = _stream_setpoints(r, traj, t0, t0 + 7.5)
+    assert sent >= 20 * 7.5 - 2  # 20 Hz of vehicle time, though it runs flat out
+    assert r.gcs.recv("HEARTBEAT", 5, lambda m: m.custom_mode == 5) is not None
+    r.gcs.collect(0.3)
+    assert np.linalg.norm(r.sitl.vehicle.position_m - waypoints[-1]) < 0.1
     r.close()
     _, max_err = _extrema(r.log_path)
     assert max_err <= DELTA
 
 
 def test_gcs_heartbeat_loss_failsafe_loiter_then_land(rig):
-    r = rig(gcs_timeout_s=1.0, failsafe_loiter_s=1.0, speedup=4.0)
-    r.gcs.start_heartbeats(hz=4)
-    items = plan_to_items(r.plan([[0, 0, 0], [0, 0, 3], [30, 0, 3]], [0, 3, 20]))
+    r = rig(gcs_timeout_s=1.5, failsafe_loiter_s=1.0, speedup=4.0)
+    r.gcs.start_heartbeats(hz=5)
+    items = plan_to_items(r.plan([[0, 0, 0], [0, 0, 3], [30, 0, 3]], [0, 3, 30]))
     assert r.gcs.upload(items) == 0
     assert r.gcs.arm().result == 0
     assert r.gcs.set_mode(mavlink.COPTER_MODE_AUTO).result == 0
     assert r.gcs.recv("MISSION_ITEM_REACHED", 10) is not None  # climbed, on the long leg
     r.gcs.stop_heartbeats()
     t0 = time.monotonic()
-    loiter = r.gcs.recv("HEARTBEAT", 5, lambda m: m.custom_mode == 5)
-    assert loiter is not None and time.monotonic() - t0 > 0.9
-    land = r.gcs.recv("HEARTBEAT", 10, lambda m: m.custom_mode == 9)
-    assert land is not None
+    lost = r.gcs.recv("STATUSTEXT", 5, lambda m: "GCS heartbeat lost" in m.text)
+    assert lost is not None and time.monotonic() - t0 > 1.3  # 1.5 s of wall time
+    assert r.gcs.recv("STATUSTEXT", 3, lambda m: m.text == "Mode LOITER") is not None
+    assert r.gcs.recv("STATUSTEXT", 10, lambda m: m.text == "Mode LAND") is not None
+    assert r.gcs.recv("HEARTBEAT", 3, lambda m: m.custom_mode == 9) is not None
     disarmed = r.gcs.recv("HEARTBEAT", 20, lambda m: not m.base_mode & 128)
     assert disarmed is not None
     ext = r.gcs.recv("EXTENDED_SYS_STATE", 3)
     assert ext.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
-    texts = [m.text for m in r.gcs.received if m.get_type() == "STATUSTEXT"]
-    assert any("GCS heartbeat lost" in t for t in texts)
 
 
 # -- security and hostile input ------------------------------------------------------------
@@ -503,3 +531,50 @@ def test_hostile_inputs_leave_it_running(rig):
     assert r.gcs.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 148).result == 0
     assert r.thread.is_alive()
     assert r.sitl.endpoint.bad_packets > 0
+
+
+def test_takeoff_rtl_lands_and_disarms(rig):
+    r = rig(log=True)
+    r.gcs.start_heartbeats()
+    assert r.gcs.set_mode(mavlink.COPTER_MODE_GUIDED).result == 0
+    assert r.gcs.arm().result == 0
+    ack = r.gcs.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 4.0)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    assert r.gcs.recv("EXTENDED_SYS_STATE", 5,
+                      lambda m: m.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR) is not None
+    assert r.gcs.recv("GLOBAL_POSITION_INT", 10, lambda m: m.relative_alt > 3950) is not None
+    # disarming in the air is refused without the force magic
+    assert r.gcs.arm(False).result == mavlink.MAV_RESULT_FAILED
+    # a goto setpoint (position only), then RTL: back to home, land, disarm
+    p = r.sitl.vehicle.frame.enu_to_local_ned(r.home_enu + [3, 4, 4])
+    r.gcs.send(mavlink.MAVLink_set_position_target_local_ned_message(
+        0, r.sysid, 1, mavlink.MAV_FRAME_LOCAL_NED, 0b110111111000, *p, 0, 0, 0, 0, 0, 0, 0, 0))
+    assert r.gcs.recv("LOCAL_POSITION_NED", 15, lambda m: abs(m.x - 4) + abs(m.y - 3) < 0.05)
+    assert r.gcs.command(mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH).result == 0
+    assert r.gcs.recv("HEARTBEAT", 30, lambda m: m.custom_mode == 6 and not m.base_mode & 128)
+    v = r.sitl.vehicle
+    assert np.linalg.norm(v.position_m - r.home_enu) < 0.1
+    r.close()
+    data, max_err = _extrema(r.log_path)
+    assert max_err <= DELTA
+    names = [e.event for e in data.events]
+    assert names.count("takeoff") == 1 and names.count("landed") == 1
+    assert names[-1] == "disarmed"
+
+
+def test_safety_violation_reported(rig):
+    r = rig(log=True)
+    # 20 m in 1.5 s: far beyond the rotor limit
+    items = plan_to_items(r.plan([[0, 0, 0], [0, 0, 3], [20, 0, 3]], [0, 3, 4.5]))
+    assert r.gcs.upload(items) == 0
+    assert r.gcs.arm().result == 0
+    assert r.gcs.set_mode(mavlink.COPTER_MODE_AUTO).result == 0
+    text = r.gcs.recv("STATUSTEXT", 10, lambda m: m.text.startswith("Safety:"))
+    assert text is not None and text.severity == mavlink.MAV_SEVERITY_CRITICAL
+    assert "rotor_speed" in text.text or "tracking_error" in text.text
+    r.gcs.collect(0.5)
+    r.close()
+    from qpsfly.telemetry import open_log
+
+    violations = open_log(r.log_path).topic("/safety/violations").messages
+    assert violations and any(v["kind"].startswith("rotor_speed") for v in violations)

@@ -72,7 +72,7 @@ class RawGcs:
         while True:
             try:
                 data, addr = self.sock.recvfrom(65535)
-            except (socket.timeout, BlockingIOError):
+            except (TimeoutError, BlockingIOError):
                 break
             self.vehicle_addr = addr
             msgs = self.mav.parse_buffer(data) or []
@@ -96,7 +96,7 @@ class RawGcs:
     def poll_one_batch(self):
         try:
             data, addr = self.sock.recvfrom(65535)
-        except (socket.timeout, BlockingIOError):
+        except (TimeoutError, BlockingIOError):
             return []
         self.vehicle_addr = addr
         msgs = [m for m in (self.mav.parse_buffer(data) or []) if m.get_type() != "BAD_DATA"]

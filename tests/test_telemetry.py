@@ -60,7 +60,7 @@ def fly(path: Path, waypoints=WAYPOINTS, times=TIMES, *, hold_s: float = 1.0,
     sim.set_reference(PiecewisePolynomial.from_waypoints(waypoints, times))
     end_s = float(times[-1]) + hold_s
     blocks = []
-    while sim.t_ns < int(round(end_s * 1e9)):
+    while sim.t_ns < round(end_s * 1e9):
         r = sim.advance(100, record_stride=20)
         blocks.append(r)
         if r.status.name != "COMPLETED":
@@ -101,11 +101,11 @@ def fly(path: Path, waypoints=WAYPOINTS, times=TIMES, *, hold_s: float = 1.0,
                           min_rotor_speed_rad_s=cat["block_min"],
                           max_tracking_error_m=cat["block_err"])
         for v in cat["violations"]:
-            log.violation(int(round(v.time_s * 1e9)), v.kind.value, v.value, v.limit)
+            log.violation(round(v.time_s * 1e9), v.kind.value, v.value, v.limit)
         if events:
             for s, tn in zip(SEQS[1:], times[1:]):
-                log.event(int(round(tn * 1e9)), "waypoint_reached", seq=s)
-            log.event(int(round(times[-1] * 1e9)), "mission_complete")
+                log.event(round(tn * 1e9), "waypoint_reached", seq=s)
+            log.event(round(times[-1] * 1e9), "mission_complete")
         if extra is not None:
             extra(log)
     return cat
@@ -141,21 +141,24 @@ def _log_mavlink(log: FlightLog) -> None:
 
 
 # -- writer / reader ------------------------------------------------------------------
-def test_round_trip_is_exact(good_log):
+def test_round_trip_to_the_documented_resolution(good_log):
     path, cat = good_log
     log = open_log(path)
     n = len(cat["t_ns"])
+
+    def same(a, b):
+        # sample topics: 9 decimals (|v| < 1e7), else 12 significant digits
+        np.testing.assert_allclose(a, b, rtol=5e-12, atol=5.01e-10)
+
     state = log.topic("/vehicle/state")
-    np.testing.assert_array_equal(state.t_ns, cat["t_ns"])
-    np.testing.assert_array_equal(state.field("position_m"), cat["position_m"])
-    np.testing.assert_array_equal(state.field("angular_velocity_rad_s"), cat["omega_body_rad_s"])
-    np.testing.assert_array_equal(log.topic("/setpoint/state").field("snap_m_s4"),
-                                  cat["reference"][:, 4])
+    np.testing.assert_array_equal(state.t_ns, cat["t_ns"])  # integer ns: exact
+    same(state.field("position_m"), cat["position_m"])
+    same(state.field("angular_velocity_rad_s"), cat["omega_body_rad_s"])
+    same(log.topic("/setpoint/state").field("snap_m_s4"), cat["reference"][:, 4])
     err = log.topic("/control/tracking_error")
-    np.testing.assert_allclose(err.field("error_m"),
-                               cat["position_m"] - cat["reference"][:, 0], atol=0)
-    np.testing.assert_array_equal(log.topic("/actuators/rotor_speeds").field("commanded_rad_s"),
-                                  cat["rotor_command_rad_s"])
+    same(err.field("error_m"), cat["position_m"] - cat["reference"][:, 0])
+    same(log.topic("/actuators/rotor_speeds").field("commanded_rad_s"),
+         cat["rotor_command_rad_s"])
     for topic in ("/vehicle/state", "/setpoint/state", "/control/tracking_error",
                   "/actuators/rotor_speeds", "/vehicle/pose", "/tf", "/vehicle/gps"):
         assert len(log.topic(topic)) == n, topic
@@ -216,26 +219,25 @@ def test_crc_catches_a_flipped_byte(good_log, tmp_path):
 
 def test_writer_refuses_bad_calls_and_finishes_on_exception(tmp_path):
     path = tmp_path / "exc.mcap"
-    with pytest.raises(RuntimeError):
-        with FlightLog(path, metadata=_metadata()) as log:
-            log.event(0, "armed")
-            with pytest.raises(LogError):
-                log.samples(np.array([0.0, 0.02]), position_m=np.zeros((2, 3)),
-                            velocity_m_s=np.zeros((2, 3)), euler_rad=np.zeros((2, 3)),
-                            omega_rad_s=np.zeros((2, 3)), thrust_n=np.zeros(2),
-                            reference=np.zeros((2, 5, 3)), rotor_speed_rad_s=np.zeros((2, 4)),
-                            rotor_command_rad_s=np.zeros((2, 4)))
-            with pytest.raises(LogError):
-                log.samples(np.array([0, 1]), position_m=np.zeros((3, 3)),
-                            velocity_m_s=np.zeros((2, 3)), euler_rad=np.zeros((2, 3)),
-                            omega_rad_s=np.zeros((2, 3)), thrust_n=np.zeros(2),
-                            reference=np.zeros((2, 5, 3)), rotor_speed_rad_s=np.zeros((2, 4)),
-                            rotor_command_rad_s=np.zeros((2, 4)))
-            with pytest.raises(LogError):
-                log.event(-5, "armed")
-            with pytest.raises(LogError):
-                log.plan(0, {"waypoints": [{"x": 1.0}]})
-            raise RuntimeError("simulated crash inside the with block")
+    with pytest.raises(RuntimeError), FlightLog(path, metadata=_metadata()) as log:
+        log.event(0, "armed")
+        with pytest.raises(LogError):
+            log.samples(np.array([0.0, 0.02]), position_m=np.zeros((2, 3)),
+                        velocity_m_s=np.zeros((2, 3)), euler_rad=np.zeros((2, 3)),
+                        omega_rad_s=np.zeros((2, 3)), thrust_n=np.zeros(2),
+                        reference=np.zeros((2, 5, 3)), rotor_speed_rad_s=np.zeros((2, 4)),
+                        rotor_command_rad_s=np.zeros((2, 4)))
+        with pytest.raises(LogError):
+            log.samples(np.array([0, 1]), position_m=np.zeros((3, 3)),
+                        velocity_m_s=np.zeros((2, 3)), euler_rad=np.zeros((2, 3)),
+                        omega_rad_s=np.zeros((2, 3)), thrust_n=np.zeros(2),
+                        reference=np.zeros((2, 5, 3)), rotor_speed_rad_s=np.zeros((2, 4)),
+                        rotor_command_rad_s=np.zeros((2, 4)))
+        with pytest.raises(LogError):
+            log.event(-5, "armed")
+        with pytest.raises(LogError):
+            log.plan(0, {"waypoints": [{"x": 1.0}]})
+        raise RuntimeError("simulated crash inside the with block")
     assert log.closed
     log.event(10, "disarmed")  # after close: dropped, not an error
     assert log.dropped_after_close == 1
@@ -245,15 +247,15 @@ def test_writer_refuses_bad_calls_and_finishes_on_exception(tmp_path):
 
 def test_nan_samples_become_null_and_keep_schemas_valid(tmp_path):
     def poison(cat):
-        cat["velocity_m_s"][30, 1] = np.nan
-        cat["position_m"][31, 0] = np.inf
+        cat["velocity_m_s"][30, 1] = np.nan  # block 0: bulk encoder writes null
+        cat["position_m"][131, 0] = np.inf  # block 2: a pose topic can't -> per-row path
 
     path = tmp_path / "nan.mcap"
     fly(path, mutate=poison)
     log = open_log(path)
     vel = log.topic("/vehicle/state").field("velocity_m_s")
     assert np.isnan(vel[30, 1]) and np.isfinite(vel[29]).all()
-    assert np.isnan(log.topic("/vehicle/state").field("position_m")[31, 0])
+    assert np.isnan(log.topic("/vehicle/state").field("position_m")[131, 0])
     # Foxglove topics skip the non-finite pose instead of writing a schema-invalid message
     assert len(log.topic("/vehicle/pose")) == len(log.topic("/vehicle/state")) - 1
     validator = Draft202012Validator(log.schemas["/vehicle/state"])
@@ -296,7 +298,7 @@ def _npm_reader_dir(tmp_path_factory) -> Path:
     try:
         proc = subprocess.run([npm, "install", "--no-audit", "--no-fund", "--silent",
                                "@mcap/core@2", "fzstd@0.1"], cwd=d, capture_output=True,
-                              text=True, timeout=240)
+                              text=True, timeout=240, check=False)
     except subprocess.TimeoutExpired:
         pytest.skip("npm install @mcap/core timed out (registry unreachable?)")
     if proc.returncode != 0:
@@ -309,7 +311,7 @@ def test_typescript_mcap_reader_agrees(good_log, tmp_path_factory):
     path, _ = good_log
     d = _npm_reader_dir(tmp_path_factory)
     proc = subprocess.run(["node", str(d / "read.js"), str(path)], cwd=d, capture_output=True,
-                          text=True, timeout=120)
+                          text=True, timeout=120, check=False)
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     log = open_log(path)
@@ -323,7 +325,7 @@ def test_typescript_mcap_reader_agrees(good_log, tmp_path_factory):
     bad = tmp_path_factory.mktemp("bad") / "bad.mcap"
     bad.write_bytes(bytes(data))
     proc = subprocess.run(["node", str(d / "read.js"), str(bad)], cwd=d, capture_output=True,
-                          text=True, timeout=120)
+                          text=True, timeout=120, check=False)
     assert proc.returncode != 0
 
 
@@ -400,9 +402,6 @@ def test_check_fails_each_bad_log(tmp_path, capsys, kind):
             log.text(2_000_000_000, "info", "later")
             log.text(1_000_000_000, "info", "earlier, written after")
     path = tmp_path / f"{kind}.mcap"
-    times = TIMES
-    if kind == "late":
-        times = TIMES.copy()  # events at the planned times; the plan message says earlier
     fly(path, mutate=mutate, extra=extra, events=kind != "no_complete")
     if kind == "late":
         # rewrite: plan claims the second waypoint at 4.5 s, flown (event) at 5.0 s
@@ -451,7 +450,7 @@ def test_check_unreadable_inputs_exit_2_with_one_line(tmp_path, capsys):
     for argv in (["check", junk], ["check", tmp_path / "missing.mcap"], ["check", tmp_path],
                  ["report", junk, "-o", tmp_path / "r"]):
         code, out, err = run_cli(capsys, *argv)
-        assert code == 2, argv
+        assert code == 2 and not out, argv
         assert err.count("\n") == 1 and err.startswith("qpsfly: error: "), err
         assert "Traceback" not in err
 
@@ -667,3 +666,76 @@ def test_batched_writer_output_is_byte_identical_to_mcap_add_message():
         w.finish()
         outputs.append(buf.getvalue())
     assert outputs[0] == outputs[1]
+
+
+def test_bulk_record_block_is_byte_identical_to_mcap_add_message():
+    import io
+
+    from mcap.writer import CompressionType, IndexType, Writer
+
+    from qpsfly.telemetry.fastjson import SampleRecordEncoder
+    from qpsfly.telemetry.writer import _ERROR_T, _ROTOR_T, _STATE_T, _BatchWriter
+
+    rng = np.random.default_rng(5)
+    n = 700
+    t = np.cumsum(rng.integers(1, 40_000_000, size=n)).astype(np.int64)
+    values = [rng.normal(size=(n, 13)) * 50, rng.normal(size=(n, 4)), rng.normal(size=(n, 8))]
+    values[1][7, 2] = np.nan  # a null on a nullable topic stays in the bulk path
+    templates = [_STATE_T, _ERROR_T, _ROTOR_T]
+    outputs = []
+    for mode in ("reference", "bulk"):
+        buf = io.BytesIO()
+        w = (Writer if mode == "reference" else _BatchWriter)(
+            buf, chunk_size=5000, compression=CompressionType.ZSTD,
+            index_types=IndexType.CHUNK | IndexType.MESSAGE | IndexType.METADATA,
+            enable_data_crcs=True)
+        w.start(profile="qpsfly", library="test")
+        sid = w.register_schema(name="s", encoding="jsonschema", data=b"{}")
+        cids = [w.register_channel(topic=f"/t{k}", message_encoding="json", schema_id=sid)
+                for k in range(3)]
+        enc = SampleRecordEncoder(templates, cids, nullable=[True] * 3)
+        records = enc.encode(t, values)
+        assert records is not None
+        if mode == "reference":
+            ends = np.cumsum(np.tile(enc.record_lengths, n))
+            starts = ends - np.tile(enc.record_lengths, n)
+            flat = records.reshape(-1)
+            for m, (a, b) in enumerate(zip(starts, ends)):
+                w.add_message(channel_id=cids[m % 3], log_time=int(t[m // 3]),
+                              data=flat[a + 31:b].tobytes(), publish_time=int(t[m // 3]))
+        else:
+            for lo, hi in ((0, 1), (1, 250), (250, 251), (251, n)):
+                w.add_record_block(cids, t[lo:hi], records[lo:hi], enc.record_lengths)
+        w.finish()
+        outputs.append(buf.getvalue())
+    assert outputs[0] == outputs[1]
+    # and every payload is the JSON it claims to be
+    doc = json.loads(records[7, 31 + enc.payload_lengths[0] + 31:][: enc.payload_lengths[1]]
+                     .tobytes())
+    assert doc["error_m"][2] is None
+    np.testing.assert_allclose(doc["error_m"][:2], values[1][7, :2], atol=5.01e-10)
+
+
+def test_fixed_width_numbers_parse_back_within_resolution():
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from qpsfly.telemetry.fastjson import MAX_ABS, NUMBER_WIDTH, fixed_width_numbers
+
+    @settings(max_examples=200, deadline=None)
+    @given(st.lists(st.floats(min_value=-MAX_ABS, max_value=MAX_ABS, exclude_min=True,
+                              exclude_max=True) | st.sampled_from([0.0, -0.0, 5e-10, -5e-10,
+                                                                   float("nan")]),
+                    min_size=1, max_size=50))
+    def check(xs):
+        v = np.array(xs, dtype=float)
+        text = fixed_width_numbers(v)
+        assert text.shape == (len(xs), NUMBER_WIDTH)
+        back = json.loads("[" + ",".join(r.tobytes().decode() for r in text) + "]")
+        for x, y in zip(xs, back):
+            if np.isnan(x):
+                assert y is None
+            else:
+                assert abs(y - x) <= 5.01e-10 + 2e-9 * (abs(x) > 1e6), (x, y)
+
+    check()

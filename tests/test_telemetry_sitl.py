@@ -24,11 +24,11 @@ from jsonschema import Draft202012Validator
 pytest.importorskip("sim.loop", reason="the SITL (sim/) is not importable")
 mavutil = pytest.importorskip("pymavlink.mavutil")
 
-from qpsfly.cli import main as qpsfly_main  # noqa: E402
-from qpsfly.frames import GeoPoint, LocalFrame  # noqa: E402
-from qpsfly.plan import Plan  # noqa: E402
-from qpsfly.telemetry import LogError, open_log  # noqa: E402
-from qpsfly.telemetry.check import check_log  # noqa: E402
+from qpsfly.cli import main as qpsfly_main
+from qpsfly.frames import GeoPoint, LocalFrame
+from qpsfly.plan import Plan
+from qpsfly.telemetry import LogError, open_log
+from qpsfly.telemetry.check import check_log
 
 HOME = GeoPoint(32.2333, -110.9504, 740.0)
 FRAME = LocalFrame(HOME)
@@ -58,12 +58,14 @@ class Sitl:
         self.gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{self.port}",
                                               source_system=250, source_component=190)
         env = dict(os.environ, PYTHONPATH=str(REPO))
+        # a file, not a pipe: a chatty vehicle must never block on a full stderr pipe
+        self._errfile = open(tmp / f"sitl_{sysid}.err", "w+")  # noqa: SIM115
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "qpsfly", "sitl", "--home",
              f"{HOME.lat_deg},{HOME.lon_deg},{HOME.alt_m}", "--out",
              f"udp:127.0.0.1:{self.port}", "--sysid", str(sysid), "--speedup", "max",
              "--gcs-timeout", "0", "--seed", "42", "--log", str(self.log_path)],
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=REPO, env=env)
+            stdout=subprocess.DEVNULL, stderr=self._errfile, text=True, cwd=REPO, env=env)
         self._last_hb = 0.0
 
     # -- ground station ---------------------------------------------------------------
@@ -77,7 +79,8 @@ class Sitl:
         while time.monotonic() < deadline:
             self._heartbeat()
             if self.proc.poll() is not None:
-                raise AssertionError(f"SITL exited: {self.proc.stderr.read()[-2000:]}")
+                self._errfile.seek(0)
+                raise AssertionError(f"SITL exited: {self._errfile.read()[-2000:]}")
             msg = self.gcs.recv_match(type=types, blocking=True, timeout=0.1)
             if msg is not None and msg.get_srcSystem() == self.sysid:
                 return msg
@@ -124,8 +127,13 @@ class Sitl:
         assert self.command(176, 1.0, 3.0) == 0  # DO_SET_MODE custom AUTO
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            msg = self.recv("MISSION_CURRENT", 1.0)
-            if msg is not None and getattr(msg, "mission_state", 0) == MISSION_COMPLETE:
+            msg = self.recv(["MISSION_CURRENT", "HEARTBEAT"], 1.0)
+            if msg is None:
+                continue
+            if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 1 \
+                    and not msg.base_mode & 128:
+                return False  # disarmed (e.g. a simulation fault) before completion
+            if getattr(msg, "mission_state", 0) == MISSION_COMPLETE:
                 return True
         return False
 
@@ -136,6 +144,7 @@ class Sitl:
             return self.proc.wait(timeout=30)
         finally:
             self.gcs.close()
+            self._errfile.close()
             if self.proc.poll() is None:
                 self.proc.kill()
                 self.proc.wait()
@@ -146,8 +155,9 @@ def flights(tmp_path_factory):
     """Two flights: a feasible plan and one whose legs are far too short."""
     tmp = tmp_path_factory.mktemp("sitl")
     out = {}
+    # 8 m legs in 1.8 s need ~506 rad/s (s_max 400) yet stay flyable (dynamics core)
     for name, sysid, times in (("good", 61, [0.0, 5.0, 10.0, 15.0]),
-                               ("fast", 62, [0.0, 5.0, 5.9, 6.8])):
+                               ("fast", 62, [0.0, 5.0, 6.8, 8.6])):
         sitl = Sitl(tmp, sysid, f"{name}.mcap")
         try:
             sitl.wait_ready()
@@ -163,7 +173,7 @@ def flights(tmp_path_factory):
 
 def _check_json(capsys, *argv):
     code = qpsfly_main(["check", *map(str, argv), "--json"])
-    out, err = capsys.readouterr()
+    out, _ = capsys.readouterr()
     doc = json.loads(out)
     return code, doc, {c["name"]: c for c in doc["checks"]}
 
@@ -193,10 +203,14 @@ def test_sitl_flight_log_passes_check(flights, capsys):
     arrivals = {w["seq"]: w for w in doc["waypoints"]}
     assert len(arrivals) == 3 and all(w["source"] == "event" for w in arrivals.values())
     assert all(abs(w["time_error_s"]) <= 0.05 for w in arrivals.values())
-    # and against the plan.json it was flown from (times relative to mission start differ by
-    # the first leg: that is why the log's own /mission/plan is the default)
+    # and against the plan.json it was flown from: its waypoint 0 is home (t = 0, the
+    # mission start), the others map to the NAV items' reached events in order
     code, doc, by = _check_json(capsys, log_path, "--plan", plan_file)
-    assert "waypoint 3 (seq 6) reached" in by or any("reached" in k for k in by)
+    assert code == 0, [c for c in doc["checks"] if c["status"] == "fail"]
+    assert [w["seq"] for w in doc["waypoints"]] == [None, 2, 4, 6]
+    assert [w["source"] for w in doc["waypoints"]] == ["mission start", "event", "event",
+                                                       "event"]
+    assert by["waypoint 3 (seq 6) arrival time"]["status"] == "pass"
 
 
 def test_sitl_log_messages_validate_against_their_schemas(flights):
@@ -213,14 +227,16 @@ def test_sitl_log_messages_validate_against_their_schemas(flights):
 
 
 def test_sitl_flight_with_too_short_legs_is_rejected(flights, capsys):
-    log_path, _, _, code = flights["fast"]
-    assert code == 0
-    code, doc, by = _check_json(capsys, log_path)
+    log_path, _, completed, code = flights["fast"]
+    assert completed and code == 0  # the vehicle got there, but not safely
+    code, _, by = _check_json(capsys, log_path)
     assert code == 1
     failed = {k for k, c in by.items() if c["status"] == "fail"}
-    assert "rotor speed max (every step)" in failed or "rotor speed max (samples)" in failed
-    assert by["rotor speed max (every step)"]["value"] > 400.0
-    assert "no /safety/violations" in failed
+    assert {"rotor speed max (every step)", "no /safety/violations"} <= failed, failed
+    assert by["rotor speed max (every step)"]["value"] > 450.0
+    assert by["mission complete"]["status"] == "pass"
+    kinds = {m["kind"] for m in open_log(log_path).topic("/safety/violations").messages}
+    assert "rotor_speed_high" in kinds
 
 
 def test_sitl_killed_mid_flight_is_recovered(tmp_path, capsys):

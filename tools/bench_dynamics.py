@@ -31,9 +31,16 @@ from qpsfly.dynamics import (
 #: Paper Table 3: utm x, utm y, AMSL (local ENU with origin (32.2333, -110.9504, 0)) and t_n.
 TABLE3_WAYPOINTS_M = np.array(
     [
-        [-368, -162, 753], [-348, -143, 756], [-347, -142, 757], [-346, -141, 758],
-        [-345, -140, 759], [-234, -29, 759], [-233, -28, 760], [-166, 39, 762],
-        [-103, 102, 762], [166, 527, 758],
+        [-368, -162, 753],
+        [-348, -143, 756],
+        [-347, -142, 757],
+        [-346, -141, 758],
+        [-345, -140, 759],
+        [-234, -29, 759],
+        [-233, -28, 760],
+        [-166, 39, 762],
+        [-103, 102, 762],
+        [166, 527, 758],
     ],
     dtype=float,
 )
@@ -59,7 +66,7 @@ def bench_full_loop(params: QPSParams, traj: PiecewisePolynomial, repeats: int) 
     wall = {}
     for stride in (1, 100):
         wall[stride], result = best_of(
-            repeats, lambda: simulate(params, traj, limits=limits, record_stride=stride)
+            repeats, lambda s=stride: simulate(params, traj, limits=limits, record_stride=s)
         )
         print(
             f"full loop, 1 kHz, {duration:.1f} s mission, record_stride={stride:>3}: "
@@ -76,10 +83,11 @@ def bench_simulator(params: QPSParams, traj: PiecewisePolynomial, repeats: int) 
     block = 20
 
     def run():
-        sim = Simulator(params, initial_state=VehicleState.at_rest(TABLE3_WAYPOINTS_M[0], params),
-                        armed=True)
+        sim = Simulator(
+            params, initial_state=VehicleState.at_rest(TABLE3_WAYPOINTS_M[0], params), armed=True
+        )
         sim.set_reference(traj)
-        for _ in range(int(round(duration * RATE_HZ)) // block):
+        for _ in range(round(duration * RATE_HZ) // block):
             sim.advance(block, record_stride=block)
         return sim
 
@@ -98,8 +106,14 @@ def bench_call_overhead(params: QPSParams, repeats: int) -> None:
 
     def many(t_end):
         for _ in range(calls):
-            result = simulate(params, leg, t_end_s=t_end, limits=limits, stop_on_violation=True,
-                              record_stride=10**9)
+            result = simulate(
+                params,
+                leg,
+                t_end_s=t_end,
+                limits=limits,
+                stop_on_violation=True,
+                record_stride=10**9,
+            )
         return result
 
     wall_leg, result = best_of(repeats, lambda: many(2.0))
@@ -120,20 +134,39 @@ def _rotorpy_params(params: QPSParams) -> dict:
     # The paper's mixer: rotor 1 at +x, 2 at -y, 3 at -x, 4 at +y; yaw torque -k, +k, -k, +k.
     return {
         "mass": params.mass_kg,
-        "Ixx": params.inertia_kg_m2[0], "Iyy": params.inertia_kg_m2[1],
-        "Izz": params.inertia_kg_m2[2], "Ixy": 0.0, "Iyz": 0.0, "Ixz": 0.0,
-        "num_rotors": 4, "rotor_radius": 0.1,
+        "Ixx": params.inertia_kg_m2[0],
+        "Iyy": params.inertia_kg_m2[1],
+        "Izz": params.inertia_kg_m2[2],
+        "Ixy": 0.0,
+        "Iyz": 0.0,
+        "Ixz": 0.0,
+        "num_rotors": 4,
+        "rotor_radius": 0.1,
         "rotor_pos": {
-            "r1": np.array([arm, 0.0, 0.0]), "r2": np.array([0.0, -arm, 0.0]),
-            "r3": np.array([-arm, 0.0, 0.0]), "r4": np.array([0.0, arm, 0.0]),
+            "r1": np.array([arm, 0.0, 0.0]),
+            "r2": np.array([0.0, -arm, 0.0]),
+            "r3": np.array([-arm, 0.0, 0.0]),
+            "r4": np.array([0.0, arm, 0.0]),
         },
-        "rotor_directions": np.array([-1, 1, -1, 1]), "rI": np.zeros(3),
-        "c_Dx": 0.0, "c_Dy": 0.0, "c_Dz": 0.0,
-        "k_eta": params.thrust_coeff_n_s2, "k_m": params.drag_coeff_n_m_s2,
-        "k_d": 0.0, "k_z": 0.0, "k_h": 0.0, "k_flap": 0.0,
-        "tau_m": 0.005, "rotor_speed_min": 0.0,
-        "rotor_speed_max": params.rotor_speed_max_rad_s, "motor_noise_std": 0.0,
-        "k_w": 1, "k_v": 10, "kp_att": 544, "kd_att": 46.64,
+        "rotor_directions": np.array([-1, 1, -1, 1]),
+        "rI": np.zeros(3),
+        "c_Dx": 0.0,
+        "c_Dy": 0.0,
+        "c_Dz": 0.0,
+        "k_eta": params.thrust_coeff_n_s2,
+        "k_m": params.drag_coeff_n_m_s2,
+        "k_d": 0.0,
+        "k_z": 0.0,
+        "k_h": 0.0,
+        "k_flap": 0.0,
+        "tau_m": 0.005,
+        "rotor_speed_min": 0.0,
+        "rotor_speed_max": params.rotor_speed_max_rad_s,
+        "motor_noise_std": 0.0,
+        "k_w": 1,
+        "k_v": 10,
+        "kp_att": 544,
+        "kd_att": 46.64,
     }
 
 
@@ -151,16 +184,33 @@ def bench_rotorpy(params: QPSParams, traj: PiecewisePolynomial, seconds: float) 
 
         def update(self, t):
             r = traj.evaluate(min(float(t), traj.t_end_s + 1e3))
-            return {"x": r[0], "x_dot": r[1], "x_ddot": r[2], "x_dddot": r[3], "x_ddddot": r[4],
-                    "yaw": 0.0, "yaw_dot": 0.0, "yaw_ddot": 0.0}
+            return {
+                "x": r[0],
+                "x_dot": r[1],
+                "x_ddot": r[2],
+                "x_dddot": r[3],
+                "x_ddddot": r[4],
+                "yaw": 0.0,
+                "yaw_dot": 0.0,
+                "yaw_ddot": 0.0,
+            }
 
     quad = _rotorpy_params(params)
     hover = params.hover_rotor_speed_rad_s
-    initial = {"x": TABLE3_WAYPOINTS_M[0].copy(), "v": np.zeros(3),
-               "q": np.array([0.0, 0.0, 0.0, 1.0]), "w": np.zeros(3), "wind": np.zeros(3),
-               "rotor_speeds": np.full(4, hover)}
-    env = Environment(vehicle=Multirotor(quad, initial_state=initial, aero=False),
-                      controller=SE3Control(quad), trajectory=Reference(), sim_rate=RATE_HZ)
+    initial = {
+        "x": TABLE3_WAYPOINTS_M[0].copy(),
+        "v": np.zeros(3),
+        "q": np.array([0.0, 0.0, 0.0, 1.0]),
+        "w": np.zeros(3),
+        "wind": np.zeros(3),
+        "rotor_speeds": np.full(4, hover),
+    }
+    env = Environment(
+        vehicle=Multirotor(quad, initial_state=initial, aero=False),
+        controller=SE3Control(quad),
+        trajectory=Reference(),
+        sim_rate=RATE_HZ,
+    )
     t0 = time.perf_counter()
     result = env.run(t_final=seconds, terminate=False)
     wall = time.perf_counter() - t0
@@ -176,8 +226,12 @@ def bench_rotorpy(params: QPSParams, traj: PiecewisePolynomial, seconds: float) 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--rotorpy-seconds", type=float, default=None,
-                        help="simulated seconds for RotorPy (default: the whole mission)")
+    parser.add_argument(
+        "--rotorpy-seconds",
+        type=float,
+        default=None,
+        help="simulated seconds for RotorPy (default: the whole mission)",
+    )
     parser.add_argument("--no-rotorpy", action="store_true")
     args = parser.parse_args()
 

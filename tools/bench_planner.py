@@ -50,8 +50,8 @@ def main(argv=None) -> int:
     si, gi = grid.index_of(mission.start_enu), grid.index_of(mission.goal_enu)
     if not grid.has_ceiling:
         grid = grid.with_top(max(si[2], gi[2]))
-    kw = dict(weight=mission.planner.weight, weighting=mission.planner.weighting,
-              node_budget=mission.planner.node_budget)
+    kw = {"weight": mission.planner.weight, "weighting": mission.planner.weighting,
+              "node_budget": mission.planner.node_budget}
 
     t0 = time.perf_counter()
     astar(grid, si, gi, **kw)  # JIT compile or cache load
@@ -79,10 +79,10 @@ def main(argv=None) -> int:
 
     settings = TimingSettings.from_mission(mission)
     est = estimated_steps(settings, sp.waypoints_m)
+    auto = f"auto (pool if >= {POOL_MIN_STEPS} est. steps; est. {est})"
     for label, workers, min_steps in (("serial", 1, POOL_MIN_STEPS),
                                       ("2-process pool", 2, 0),
-                                      ("auto (pool if >= %d est. steps; est. %d)"
-                                       % (POOL_MIN_STEPS, est), 2, POOL_MIN_STEPS)):
+                                      (auto, 2, POOL_MIN_STEPS)):
         t0 = time.perf_counter()
         legs = time_legs(settings, sp.waypoints_m, workers=workers, min_pool_steps=min_steps)
         dt = time.perf_counter() - t0

@@ -14,11 +14,14 @@ Two outer laws (:class:`ControlLaw`):
 Default gains (:meth:`ControllerGains.default`): each translational axis is a 4th-order
 chain with poles at -3, -4, -5, -6 rad/s (k0 = 360 s^-4, k1 = 342, k2 = 119, k3 = 18), yaw a
 2nd-order chain with poles at -4, -5 rad/s. Why these: with SNAP_FEEDFORWARD the 10 m / 5 s
-sigma_3 leg is tracked to well under 1 cm (the error only comes from the 1 kHz zero-order
-hold); with the PAPER law the error is about 840 d / (T^4 k0), i.e. 2.3 d/T^4 metres, which
-keeps Table-3-like legs timed at the 400 rad/s rotor limit inside delta = 0.35 m; and the
-fastest pole (6 rad/s) is far below the 1 kHz sample rate and slow enough not to drive the
-rotors into saturation when correcting initial errors of a few decimetres
+sigma_3 leg is tracked to well under 1 cm (6e-5 m; the error only comes from the 1 kHz
+zero-order hold). With the PAPER law the error is the response of
+1 / (s^4 + k3 s^3 + k2 s^2 + k1 s + k0) to the reference snap: it tends to
+840 d / (T^4 k0) = 2.3 d/T^4 metres for long legs and is smaller for short ones
+(0.97 d/T^4 at T = 10 s, 0.8 d/T^4 at T = 5 s), which keeps Table-3-like legs timed at the
+400 rad/s rotor limit inside delta = 0.35 m (0.13 m for the 27.7 m leg, 0.002 m with
+feed-forward). The fastest pole (6 rad/s) is far below the 1 kHz sample rate and slow enough
+not to drive the rotors into saturation when correcting initial errors of a few decimetres
 (tests/test_dynamics_control.py checks these statements).
 """
 
@@ -37,13 +40,13 @@ from qpsfly.dynamics.params import QPSParams
 from qpsfly.errors import DynamicsError
 
 __all__ = [
-    "ControlLaw",
-    "ControllerGains",
-    "ControlOutput",
     "DEFAULT_TRANSLATION_POLES",
     "DEFAULT_YAW_POLES",
-    "flat_system_matrices",
+    "ControlLaw",
+    "ControlOutput",
+    "ControllerGains",
     "control_output",
+    "flat_system_matrices",
 ]
 
 #: Closed-loop poles of each translational 4th-order chain, rad/s.
@@ -132,7 +135,7 @@ class ControllerGains:
         cls,
         translation_poles=DEFAULT_TRANSLATION_POLES,
         yaw_poles=DEFAULT_YAW_POLES,
-    ) -> "ControllerGains":
+    ) -> ControllerGains:
         """Pole placement per chain with :func:`scipy.signal.place_poles`.
 
         Parameters
@@ -158,7 +161,7 @@ class ControllerGains:
         r_translation: float = 1.0,
         q_yaw=(1.0, 1.0),
         r_yaw: float = 1.0,
-    ) -> "ControllerGains":
+    ) -> ControllerGains:
         """LQR per chain with :func:`scipy.linalg.solve_continuous_are`.
 
         Parameters
@@ -184,7 +187,7 @@ class ControllerGains:
         return cls(k, "lqr", tp, yp)
 
     @classmethod
-    def default(cls) -> "ControllerGains":
+    def default(cls) -> ControllerGains:
         """Poles DEFAULT_TRANSLATION_POLES and DEFAULT_YAW_POLES (see the module docstring)."""
         return cls.from_poles(DEFAULT_TRANSLATION_POLES, DEFAULT_YAW_POLES)
 

@@ -81,7 +81,7 @@ VK_ROTOR_LOW = 1
 VK_TRACKING = 2
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def eval_reference(t, breaks, dcoeffs, seg, out):
     """Fill out (5, 3) with the reference at t; returns the piece index used (a cursor)."""
     n_pieces = dcoeffs.shape[0]
@@ -114,7 +114,7 @@ def eval_reference(t, breaks, dcoeffs, seg, out):
     return seg
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def derivative(y, target, prm, dy):
     """dy/dt of the body (12) and the rotor speeds (4) for rotor targets (4)."""
     m = prm[PRM_MASS]
@@ -173,7 +173,7 @@ def derivative(y, target, prm, dy):
             dy[Y_ROTOR + i] = 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def controller(state, ref, prm, gains, u, sq, work):
     """FL controller: fills u (4) = (p'', phi'', theta'', psi'') and sq (4) = s_i^2.
 
@@ -305,6 +305,7 @@ def run(
     work = np.zeros(18)
     target = np.zeros(4)
     y0 = np.empty(16)
+    previous = np.empty(STATE_SIZE)
     yt = np.empty(16)
     k1 = np.empty(16)
     k2 = np.empty(16)
@@ -359,12 +360,9 @@ def run(
         if armed:
             cmax = max(max(cmd[0], cmd[1]), max(cmd[2], cmd[3]))
             cmin = min(min(cmd[0], cmd[1]), min(cmd[2], cmd[3]))
-            if cmax > extrema[0]:
-                extrema[0] = cmax
-            if cmin < extrema[1]:
-                extrema[1] = cmin
-            if err > extrema[2]:
-                extrema[2] = err
+            extrema[0] = max(extrema[0], cmax)
+            extrema[1] = min(extrema[1], cmin)
+            extrema[2] = max(extrema[2], err)
             if cmax > prm[PRM_LIM_SMAX]:
                 if viol[VK_ROTOR_HIGH, 0] == 0.0:
                     viol[VK_ROTOR_HIGH, 0] = 1.0
@@ -411,6 +409,8 @@ def run(
         if k == n_steps:
             break
         # ---- RK4 step of the body and the rotor speeds, rotor targets held
+        for i in range(STATE_SIZE):
+            previous[i] = state[i]
         _pack(state, y0)
         derivative(y0, target, prm, k1)
         for i in range(16):
@@ -453,8 +453,7 @@ def run(
                 state[ST_ON_GROUND] = 1.0
             else:
                 # In contact but pushing off: stop any sinking, lift-off next step.
-                if state[ST_V + 2] < 0.0:
-                    state[ST_V + 2] = 0.0
+                state[ST_V + 2] = max(state[ST_V + 2], 0.0)
                 state[ST_ON_GROUND] = 1.0
         else:
             state[ST_ON_GROUND] = 0.0
@@ -464,12 +463,16 @@ def run(
             if not math.isfinite(state[i]):
                 finite = False
         if not finite:
+            # Keep the last finite state: the caller never sees NaN.
+            for i in range(STATE_SIZE):
+                state[i] = previous[i]
+            steps_done -= 1
             code = CODE_NONFINITE
             break
     return code, steps_done, n_rec
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _pack(state, y):
     """state -> the 16-vector [body (12), rotors (4)] that derivative() works on."""
     for i in range(12):
@@ -478,7 +481,7 @@ def _pack(state, y):
         y[12 + i] = state[ST_ROTOR + i]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _unpack(y, state):
     for i in range(12):
         state[i] = y[i]

@@ -21,17 +21,17 @@ from qpsfly.dynamics.params import QPSParams
 from qpsfly.errors import DynamicsError
 
 __all__ = [
-    "rotation_matrix",
     "Bases",
-    "bases",
     "angular_velocity",
     "angular_velocity_body",
-    "euler_rate_matrix",
-    "velocity_product_term",
-    "state_to_z",
-    "z_to_state",
+    "bases",
     "decoupling_matrix",
     "drift_term",
+    "euler_rate_matrix",
+    "rotation_matrix",
+    "state_to_z",
+    "velocity_product_term",
+    "z_to_state",
 ]
 
 E3 = np.array([0.0, 0.0, 1.0])

@@ -15,20 +15,20 @@ from qpsfly.dynamics.params import QPSParams
 
 __all__ = [
     "mixer_matrix",
-    "thrust_and_torque",
     "rotor_speeds_squared",
     "signed_rotor_speeds",
+    "thrust_and_torque",
 ]
 
 
 def mixer_matrix(params: QPSParams) -> np.ndarray:
     """X (4, 4) mapping squared rotor speeds (rad^2/s^2) to (p [N], tau_B [N m])."""
-    b, k, bl = params.thrust_coeff_n_s2, params.drag_coeff_n_m_s2, (
-        params.thrust_coeff_n_s2 * params.arm_length_m
+    b, k, bl = (
+        params.thrust_coeff_n_s2,
+        params.drag_coeff_n_m_s2,
+        (params.thrust_coeff_n_s2 * params.arm_length_m),
     )
-    return np.array(
-        [[b, b, b, b], [0.0, -bl, 0.0, bl], [-bl, 0.0, bl, 0.0], [-k, k, -k, k]]
-    )
+    return np.array([[b, b, b, b], [0.0, -bl, 0.0, bl], [-bl, 0.0, bl, 0.0], [-k, k, -k, k]])
 
 
 def thrust_and_torque(rotor_speed_rad_s, params: QPSParams) -> tuple[float, np.ndarray]:
@@ -40,8 +40,10 @@ def thrust_and_torque(rotor_speed_rad_s, params: QPSParams) -> tuple[float, np.n
 
 def rotor_speeds_squared(thrust_n: float, torque_body_n_m, params: QPSParams) -> np.ndarray:
     """s_i^2 (4,) = X^{-1} (p, tau_B), closed form; entries may be negative (infeasible)."""
-    b, k, bl = params.thrust_coeff_n_s2, params.drag_coeff_n_m_s2, (
-        params.thrust_coeff_n_s2 * params.arm_length_m
+    b, k, bl = (
+        params.thrust_coeff_n_s2,
+        params.drag_coeff_n_m_s2,
+        (params.thrust_coeff_n_s2 * params.arm_length_m),
     )
     t_phi, t_theta, t_psi = (float(v) for v in torque_body_n_m)
     base = thrust_n / (4.0 * b)

@@ -14,7 +14,7 @@ from enum import Enum
 from qpsfly.dynamics.params import QPSParams
 from qpsfly.errors import DynamicsError
 
-__all__ = ["SafetyLimits", "ViolationKind", "Violation", "ExitStatus"]
+__all__ = ["ExitStatus", "SafetyLimits", "Violation", "ViolationKind"]
 
 
 class ExitStatus(Enum):
@@ -81,7 +81,7 @@ class SafetyLimits:
     @classmethod
     def from_params(
         cls, params: QPSParams, tracking_error_max_m: float | None = None
-    ) -> "SafetyLimits":
+    ) -> SafetyLimits:
         """s_max from the parameters, optional delta."""
         return cls(params.rotor_speed_max_rad_s, tracking_error_max_m)
 
@@ -109,5 +109,7 @@ class Violation:
 
     def __str__(self) -> str:
         unit = "m" if self.kind is ViolationKind.TRACKING_ERROR else "rad/s"
-        return f"{self.kind.value} at t={self.time_s:.3f} s: {self.value:.4g} {unit} " \
-               f"(limit {self.limit:.4g} {unit})"
+        return (
+            f"{self.kind.value} at t={self.time_s:.3f} s: {self.value:.4g} {unit} "
+            f"(limit {self.limit:.4g} {unit})"
+        )

@@ -81,7 +81,10 @@ def body_derivative(
 
 
 def rk4_step(
-    body_state, rotor_speed_rad_s, dt_s: float, params: QPSParams,
+    body_state,
+    rotor_speed_rad_s,
+    dt_s: float,
+    params: QPSParams,
     options: PlantOptions | None = None,
 ) -> np.ndarray:
     """One classical RK4 step of the body with rotor speeds held constant (no lag)."""

@@ -21,13 +21,13 @@ from qpsfly.dynamics.trajectory import PiecewisePolynomial
 from qpsfly.errors import DynamicsError
 
 __all__ = [
-    "VehicleState",
-    "SimResult",
-    "simulate",
-    "Simulator",
-    "SINGULAR_THRUST_FRACTION",
-    "SINGULAR_COS",
     "ARM_IDLE_THRUST_FRACTION",
+    "SINGULAR_COS",
+    "SINGULAR_THRUST_FRACTION",
+    "SimResult",
+    "Simulator",
+    "VehicleState",
+    "simulate",
 ]
 
 #: The run ends SINGULAR_THRUST when the controller's p <= this fraction of the weight.
@@ -86,7 +86,7 @@ class VehicleState:
             object.__setattr__(self, name, value)
 
     @classmethod
-    def at_rest(cls, position_m, params: QPSParams, hovering: bool = True) -> "VehicleState":
+    def at_rest(cls, position_m, params: QPSParams, hovering: bool = True) -> VehicleState:
         """Level, motionless at ``position_m``; thrust m g if hovering else 0."""
         zero = np.zeros(3)
         return cls(position_m, zero, zero, zero, params.weight_n if hovering else 0.0, 0.0)
@@ -104,7 +104,25 @@ class VehicleState:
         )
 
     @classmethod
-    def from_array(cls, x) -> "VehicleState":
+    def _from_kernel(cls, x: np.ndarray) -> VehicleState:
+        # States the kernel produced are finite by construction (it stops on non-finite
+        # values), so skip the per-field validation on this hot path.
+        out = object.__new__(cls)
+        values = np.array(x[:14], dtype=float)
+        values.setflags(write=False)
+        for name, sl in (
+            ("position_m", slice(0, 3)),
+            ("velocity_m_s", slice(3, 6)),
+            ("euler_rad", slice(6, 9)),
+            ("euler_rate_rad_s", slice(9, 12)),
+        ):
+            object.__setattr__(out, name, values[sl])
+        object.__setattr__(out, "thrust_n", float(values[12]))
+        object.__setattr__(out, "thrust_rate_n_s", float(values[13]))
+        return out
+
+    @classmethod
+    def from_array(cls, x) -> VehicleState:
         x = np.asarray(x, dtype=float).reshape(-1)
         if x.shape != (14,):
             raise DynamicsError(f"a vehicle state has 14 components, got {x.size}")
@@ -173,6 +191,14 @@ class SimResult:
         return None
 
 
+def _control_law(law) -> ControlLaw:
+    try:
+        return ControlLaw(law)
+    except ValueError:
+        names = ", ".join(repr(v.value) for v in ControlLaw)
+        raise DynamicsError(f"unknown control law {law!r} (expected one of {names})") from None
+
+
 def _pack_params(
     params: QPSParams,
     plant: PlantOptions,
@@ -197,7 +223,7 @@ def _pack_params(
     prm[kn.PRM_LIM_TRACK] = (
         np.inf if limits.tracking_error_max_m is None else limits.tracking_error_max_m
     )
-    prm[kn.PRM_LAW_FEEDFORWARD] = 1.0 if ControlLaw(law) is ControlLaw.SNAP_FEEDFORWARD else 0.0
+    prm[kn.PRM_LAW_FEEDFORWARD] = 1.0 if _control_law(law) is ControlLaw.SNAP_FEEDFORWARD else 0.0
     prm[kn.PRM_STOP_ON_VIOLATION] = 1.0 if stop_on_violation else 0.0
     prm[kn.PRM_THRUST_SINGULAR] = SINGULAR_THRUST_FRACTION * params.weight_n
     prm[kn.PRM_COS_SINGULAR] = SINGULAR_COS
@@ -218,7 +244,7 @@ def _kernel_state(initial: VehicleState, params: QPSParams, armed: bool) -> np.n
 class _Trajectory:
     """Flat arrays of a PiecewisePolynomial for the kernel (cached per object)."""
 
-    __slots__ = ("source", "breaks", "dcoeffs")
+    __slots__ = ("breaks", "dcoeffs", "source")
 
     def __init__(self, trajectory: PiecewisePolynomial):
         self.source = trajectory
@@ -243,8 +269,19 @@ def _run_block(
     viol = np.zeros((3, 3))
     extrema = np.array([-np.inf, np.inf, -np.inf])
     code, steps_done, n_rec = kn.run(
-        state, prm, gains, traj.breaks, traj.dcoeffs, t0_ns, dt_ns, n_steps, stride,
-        final_eval, rec, viol, extrema,
+        state,
+        prm,
+        gains,
+        traj.breaks,
+        traj.dcoeffs,
+        t0_ns,
+        dt_ns,
+        n_steps,
+        stride,
+        final_eval,
+        rec,
+        viol,
+        extrema,
     )
     limit_values = (
         limits.rotor_speed_max_rad_s,
@@ -280,7 +317,7 @@ def _run_block(
         max_rotor_speed_rad_s=float(extrema[0]) if ran else math.nan,
         min_rotor_speed_rad_s=float(extrema[1]) if ran else math.nan,
         max_tracking_error_m=float(extrema[2]) if ran else math.nan,
-        final_state=VehicleState.from_array(state[:14]),
+        final_state=VehicleState._from_kernel(state),
         n_steps=int(steps_done),
     )
 
@@ -288,7 +325,7 @@ def _run_block(
 def _step_ns(rate_hz: float) -> int:
     if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 1e6):
         raise DynamicsError(f"rate_hz must be in [1, 1e6] Hz, got {rate_hz!r}")
-    return int(round(1e9 / rate_hz))
+    return round(1e9 / rate_hz)
 
 
 def simulate(
@@ -347,8 +384,8 @@ def simulate(
     if record_stride < 1:
         raise DynamicsError("record_stride must be >= 1")
     dt_ns = _step_ns(rate_hz)
-    t0_ns = int(round(t_start * 1e9))
-    span_ns = int(round(t_end * 1e9)) - t0_ns
+    t0_ns = round(t_start * 1e9)
+    span_ns = round(t_end * 1e9) - t0_ns
     n_steps = -(-span_ns // dt_ns)
     if initial_state is None:
         # Position of the first piece at its start (tau = 0).
@@ -359,8 +396,16 @@ def simulate(
     prm = _pack_params(params, plant, limits, law, stop_on_violation)
     state = _kernel_state(initial_state, params, armed=True)
     return _run_block(
-        state, prm, gains.K, _Trajectory(trajectory), t0_ns, dt_ns, n_steps, record_stride,
-        True, limits,
+        state,
+        prm,
+        gains.K,
+        _Trajectory(trajectory),
+        t0_ns,
+        dt_ns,
+        n_steps,
+        record_stride,
+        True,
+        limits,
     )
 
 
@@ -411,12 +456,12 @@ class Simulator:
         armed: bool = False,
     ):
         self.params = params
-        self.law = ControlLaw(law)
+        self.law = _control_law(law)
         self.gains = gains or _default_gains()
         self.plant = plant or PlantOptions()
         self.limits = limits or SafetyLimits.from_params(params)
         self.dt_ns = _step_ns(rate_hz)
-        self.t_ns = int(round(float(t_start_s) * 1e9))
+        self.t_ns = round(float(t_start_s) * 1e9)
         self._prm = _pack_params(params, self.plant, self.limits, self.law, False)
         self._state = _kernel_state(initial_state, params, armed=bool(armed))
         if not armed:
@@ -438,7 +483,7 @@ class Simulator:
 
     @property
     def state(self) -> VehicleState:
-        return VehicleState.from_array(self._state[:14])
+        return VehicleState._from_kernel(self._state)
 
     @property
     def rotor_speed_rad_s(self) -> np.ndarray:
@@ -496,8 +541,16 @@ class Simulator:
         if n_steps < 0 or record_stride < 1:
             raise DynamicsError("advance needs n_steps >= 0 and record_stride >= 1")
         result = _run_block(
-            self._state, self._prm, self.gains.K, self._traj, self.t_ns, self.dt_ns, n_steps,
-            record_stride, False, self.limits,
+            self._state,
+            self._prm,
+            self.gains.K,
+            self._traj,
+            self.t_ns,
+            self.dt_ns,
+            n_steps,
+            record_stride,
+            False,
+            self.limits,
         )
         self.t_ns += result.n_steps * self.dt_ns
         return result

@@ -15,7 +15,7 @@ import numpy as np
 
 from qpsfly.errors import DynamicsError
 
-__all__ = ["SIGMA3_COEFFS", "sigma3", "PiecewisePolynomial", "MAX_DEGREE", "N_DERIVATIVES"]
+__all__ = ["MAX_DEGREE", "N_DERIVATIVES", "SIGMA3_COEFFS", "PiecewisePolynomial", "sigma3"]
 
 #: sigma_3(s) = -20 s^7 + 70 s^6 - 84 s^5 + 35 s^4, ascending powers s^0..s^7.
 SIGMA3_COEFFS = np.array([0.0, 0.0, 0.0, 0.0, 35.0, -84.0, 70.0, -20.0])
@@ -119,7 +119,7 @@ class PiecewisePolynomial:
 
     # ------------------------------------------------------------------ constructors
     @classmethod
-    def from_waypoints(cls, positions_m, arrival_times_s) -> "PiecewisePolynomial":
+    def from_waypoints(cls, positions_m, arrival_times_s) -> PiecewisePolynomial:
         """sigma_3 full-stop legs through timed waypoints (paper eq. for p(t)).
 
         Parameters
@@ -159,14 +159,14 @@ class PiecewisePolynomial:
         return cls(times, coeffs)
 
     @classmethod
-    def hold(cls, position_m, t_start_s: float = 0.0) -> "PiecewisePolynomial":
+    def hold(cls, position_m, t_start_s: float = 0.0) -> PiecewisePolynomial:
         """Hold ``position_m`` (3,) from ``t_start_s`` on: breaks ``[t_start_s, inf]``."""
         return cls.from_setpoint(t_start_s, position_m)
 
     @classmethod
     def from_setpoint(
         cls, t_s: float, position_m, velocity_m_s=None, acceleration_m_s2=None
-    ) -> "PiecewisePolynomial":
+    ) -> PiecewisePolynomial:
         """One piece on ``[t_s, inf)``: ``p + v tau + a tau^2 / 2`` (offboard setpoints).
 
         Parameters
@@ -191,7 +191,7 @@ class PiecewisePolynomial:
         return cls(np.array([float(t_s), np.inf]), coeffs)
 
     @classmethod
-    def concatenate(cls, parts: "list[PiecewisePolynomial]") -> "PiecewisePolynomial":
+    def concatenate(cls, parts: list[PiecewisePolynomial]) -> PiecewisePolynomial:
         """Join references end to end: each part is cut where the next one starts.
 
         The parts' start times must be strictly increasing.
@@ -220,7 +220,7 @@ class PiecewisePolynomial:
                 coeffs.append(hold)
         return cls(np.array(breaks), np.array(coeffs))
 
-    def then(self, other: "PiecewisePolynomial") -> "PiecewisePolynomial":
+    def then(self, other: PiecewisePolynomial) -> PiecewisePolynomial:
         """This reference until ``other`` starts, then ``other``."""
         return PiecewisePolynomial.concatenate([self, other])
 

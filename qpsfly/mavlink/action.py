@@ -166,9 +166,11 @@ class ActionClient:
 
     rtl = return_to_launch
 
-    def set_message_interval(self, message_id: int, rate_hz: float) -> CommandResult:
-        """Ask for ``message_id`` at ``rate_hz`` (0 disables)."""
-        interval_us = -1.0 if rate_hz <= 0 else 1e6 / rate_hz
+    def set_message_interval(self, message_id: int, rate_hz: float, *,
+                             default: bool = False) -> CommandResult:
+        """Ask for ``message_id`` at ``rate_hz`` (<= 0 disables; ``default`` restores the
+        vehicle's default rate)."""
+        interval_us = 0.0 if default else (-1.0 if rate_hz <= 0 else 1e6 / rate_hz)
         return self.command_long(_cmd("MAV_CMD_SET_MESSAGE_INTERVAL"), float(message_id),
                                  interval_us)
 

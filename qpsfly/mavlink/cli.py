@@ -62,12 +62,14 @@ def register(subparsers) -> None:
     fl.set_defaults(func=_cmd_fly)
 
 
-def _open_link(args):
+def _open_link(args, on_open=None):
     from qpsfly.mavlink.link import MavlinkLink, read_signing_key
 
     key = read_signing_key(args.signing_key) if args.signing_key else None
     link = MavlinkLink(args.to, target_system=args.target_system, signing_key=key)
     try:
+        if on_open is not None:
+            on_open(link)
         link.connect(args.connect_timeout)
     except BaseException:
         link.close()
@@ -129,21 +131,24 @@ def _cmd_download(args) -> int:
 
 
 def _cmd_fly(args) -> int:
-    from qpsfly.mavlink.fly import FlyMode, fly, load_mission_source
+    from qpsfly.mavlink.fly import FlyMode, LogRecorder, fly, load_mission_source
 
     source = load_mission_source(args.mission)
     mode = FlyMode(args.mode)
-    link = _open_link(args)
-    log = None
+    log = _open_log(args, source) if args.log else None
+    recorders: list[LogRecorder] = []
     try:
-        if args.log:
-            log = _open_log(args, source)
-        result = fly(link, source, mode=mode, timeout_s=args.timeout, log=log,
-                     progress=not args.no_progress, rate_hz=args.rate)
+        link = _open_link(args, on_open=(lambda lk: recorders.append(LogRecorder(log, lk)))
+                          if log is not None else None)
+        try:
+            result = fly(link, source, mode=mode, timeout_s=args.timeout,
+                         recorder=recorders[0] if recorders else None,
+                         progress=not args.no_progress, rate_hz=args.rate)
+        finally:
+            link.close()
     finally:
         if log is not None:
             log.close()
-        link.close()
     def metres(v: float) -> str:
         return f"{v:.3f} m" if math.isfinite(v) else "n/a"
 

@@ -48,12 +48,15 @@ __all__ = [
     "FlyMode",
     "FlyResult",
     "FlyStatus",
+    "LogRecorder",
     "MissionSource",
     "fly",
     "load_mission_source",
 ]
 
 MAV_MODE_FLAG_SAFETY_ARMED = 128
+#: ATTITUDE and LOCAL_POSITION_NED: the vehicle-clock reports the offboard stream paces by.
+CLOCK_STREAM_IDS = (30, 32)
 
 
 class FlyError(LinkError):
@@ -174,8 +177,13 @@ def _plan_from_items(items: Sequence[MissionItem]) -> Plan | None:
 # -- log bridge ---------------------------------------------------------------------------
 
 
-class _LogBridge:
-    """Feeds a FlightLog with the link's traffic and the flight's events, in vehicle time."""
+class LogRecorder:
+    """Feeds a FlightLog with a link's traffic (from construction on) and flight events.
+
+    Every message in and out goes to /mavlink/<in|out>/<NAME>, STATUSTEXTs also to /log; all
+    stamped with the vehicle's clock (:attr:`MavlinkLink.vehicle_time_ns`, 0 before the
+    first clock message), so ground and vehicle logs share one time base.
+    """
 
     def __init__(self, log: Any, link: MavlinkLink) -> None:
         self.log = log
@@ -296,6 +304,7 @@ def fly(
     mode: FlyMode = FlyMode.AUTO,
     timeout_s: float | None = None,
     log: Any | None = None,
+    recorder: LogRecorder | None = None,
     progress: bool = True,
     rate_hz: float = 50.0,
 ) -> FlyResult:
@@ -310,7 +319,10 @@ def fly(
     timeout_s : float, optional
         Wall seconds for the whole flight; default 2x the plan's duration + 60 s.
     log : qpsfly.telemetry.FlightLog, optional
-        Receives all MAVLink traffic, STATUSTEXTs and mission events.
+        Receives all MAVLink traffic of the flight, STATUSTEXTs and mission events.
+    recorder : LogRecorder, optional
+        Instead of ``log``: a recorder already attached to the link (to log the connection
+        phase too); it is left attached.
     progress : bool
         Show a progress bar on stderr.
     rate_hz : float
@@ -328,7 +340,10 @@ def fly(
     if timeout_s is None:
         timeout_s = 2.0 * total_s + 60.0
     wall0 = time.monotonic()
-    bridge = _LogBridge(log, link) if log is not None else None
+    _wait_telemetry(link, 20.0)
+    own_bridge = recorder is None and log is not None
+    bridge = recorder if recorder is not None else (
+        LogRecorder(log, link) if log is not None else None)
     tracking = _Tracking()
     link.add_listener(tracking.on_message)
     texts: list[str] = []
@@ -355,7 +370,7 @@ def fly(
     finally:
         link.remove_listener(tracking.on_message)
         link.remove_listener(on_text)
-        if bridge is not None:
+        if own_bridge:
             bridge.close()
     return FlyResult(
         status=status,
@@ -371,6 +386,18 @@ def fly(
         message=message,
         status_texts=tuple(texts),
     )
+
+
+def _wait_telemetry(link: MavlinkLink, timeout_s: float) -> None:
+    """Wait until the vehicle streams its position (a vehicle still starting up sends
+    heartbeats before its simulation runs)."""
+    tel = Telemetry(link)
+    try:
+        tel.wait_until(lambda: link.latest("LOCAL_POSITION_NED") is not None
+                       and link.latest("GLOBAL_POSITION_INT") is not None,
+                       timeout_s, "LOCAL_POSITION_NED and GLOBAL_POSITION_INT")
+    except LinkError as exc:
+        raise FlyError(f"vehicle sends no position telemetry: {exc}") from None
 
 
 def _check_link(link: MavlinkLink) -> None:
@@ -424,9 +451,20 @@ def _start_mission_if_needed(actions: ActionClient, telemetry: Telemetry) -> Non
         pass  # refused: the mode change is what starts missions on this vehicle
 
 
-def _progress_bar(total: int, enabled: bool, desc: str):
-    from tqdm import tqdm
+class _NoBar:
+    def update(self, n: int = 1) -> None:
+        pass
 
+    def close(self) -> None:
+        pass
+
+
+def _progress_bar(total: int, enabled: bool, desc: str):
+    """A tqdm bar on stderr (none when disabled or tqdm is not installed)."""
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return _NoBar()
     return tqdm(total=total, file=sys.stderr, disable=not enabled, unit="wp", desc=desc,
                 leave=True, dynamic_ncols=True)
 
@@ -554,6 +592,13 @@ def _fly_offboard(link, source, route, timeout_s, bridge, tracking, progress, ra
         raise FlyError(f"vehicle is {start_error:.1f} m from the plan's start; "
                        "offboard starts from the first waypoint")
     trajectory = PiecewisePolynomial.from_waypoints(plan.positions_enu, plan.arrival_times_s)
+    # frequent clock reports keep the predicted vehicle time (the setpoints' stamps) close
+    # to the vehicle's own: ask for position and attitude at the setpoint rate
+    for msg_id in CLOCK_STREAM_IDS:
+        try:
+            actions.set_message_interval(msg_id, rate_hz)
+        except ActionError:
+            pass
     streamer = OffboardStreamer(link, trajectory, shift, rate_hz=rate_hz)
     streamer.prime()
     _arm(actions)
@@ -618,6 +663,11 @@ def _fly_offboard(link, source, route, timeout_s, bridge, tracking, progress, ra
         bar.close()
         heartbeats.close()
         tracking.active = False
+    for msg_id in CLOCK_STREAM_IDS:  # back to the vehicle's default rates
+        try:
+            actions.set_message_interval(msg_id, 0.0, default=True)
+        except ActionError:
+            pass
     goal = plan.positions_enu[-1]
     if not failure:
         try:

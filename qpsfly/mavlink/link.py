@@ -19,6 +19,7 @@ SHA-256 (MAVProxy's ``signing setup PASSPHRASE``), the same rules as the SITL's
 from __future__ import annotations
 
 import hashlib
+import os
 import queue
 import string
 import threading
@@ -191,6 +192,7 @@ class MavlinkLink:
         self._identity_event = threading.Event()
         self._clock_cond = threading.Condition()
         self._vehicle_time_ms: int | None = None
+        self._vehicle_time_received = 0.0
         self._last_heartbeat_monotonic: float | None = None
         self.messages_in = 0
         self.messages_out = 0
@@ -203,6 +205,11 @@ class MavlinkLink:
             return self
         from pymavlink import mavutil
 
+        if not mavutil.mavlink20():
+            # pymavlink was imported before qpsfly.mavlink chose MAVLink 2: reload the
+            # dialect as MAVLink 2 (mission_type extensions and signing need it)
+            os.environ["MAVLINK20"] = "1"
+            mavutil.set_dialect(mavutil.current_dialect)
         try:
             self._conn = mavutil.mavlink_connection(
                 self.url,
@@ -322,6 +329,14 @@ class MavlinkLink:
         return self._vehicle_time_ms
 
     @property
+    def vehicle_clock_sample(self) -> tuple[float, int] | None:
+        """(wall monotonic s when it arrived, vehicle ms) of the latest clock report."""
+        with self._clock_cond:
+            if self._vehicle_time_ms is None:
+                return None
+            return self._vehicle_time_received, self._vehicle_time_ms
+
+    @property
     def vehicle_time_ns(self) -> int:
         """The vehicle's clock in integer ns (0 before any clock message)."""
         return (self._vehicle_time_ms or 0) * 1_000_000
@@ -387,6 +402,7 @@ class MavlinkLink:
             with self._clock_cond:
                 if self._vehicle_time_ms is None or t_ms > self._vehicle_time_ms:
                     self._vehicle_time_ms = t_ms
+                    self._vehicle_time_received = time.monotonic()
                     self._clock_cond.notify_all()
         for listener in list(self._listeners):
             listener("in", msg)

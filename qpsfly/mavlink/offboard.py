@@ -77,43 +77,69 @@ class OffboardReport:
 class VehicleClock:
     """The vehicle's time, observed through the link and predicted between reports.
 
+    Each clock report is a vehicle time ``m_i`` that *arrived* at wall time ``w_i``; transit
+    and our own scheduling only ever delay arrivals, so over a window of recent reports the
+    vehicle clock is described by an upper envelope ``m(w) = r w + P80_i(m_i - r w_i)``, with
+    ``r`` (vehicle ms per wall s, the speed-up) the slope across the window: a report that
+    reached us late does not drag the prediction back, and the 80th percentile (rather than
+    the maximum) keeps a vehicle that advances in bursts from pulling it ahead. Predictions never run
+    more than ``max_lead_ms`` past the last report, so a stalled vehicle is not outrun.
+
     Parameters
     ----------
     link : MavlinkLink
-    max_lead_ms : int
-        Largest prediction past the last reported vehicle time.
+    max_lead_ms : int, optional
+        Cap on the prediction past the last report; default 1.5x the median interval between
+        reports (at least 10 ms).
+    window_s : float
+        Wall seconds of reports the estimate uses.
     """
 
-    def __init__(self, link: MavlinkLink, *, max_lead_ms: int = 200) -> None:
+    def __init__(self, link: MavlinkLink, *, max_lead_ms: int | None = None,
+                 window_s: float = 2.0) -> None:
         self.link = link
-        self.max_lead_ms = max_lead_ms
-        self._samples: list[tuple[float, int]] = []  # (wall monotonic, vehicle ms)
+        self.fixed_lead_ms = max_lead_ms
+        self.window_s = window_s
+        self.envelope_percentile = 80.0
+        self._samples: list[tuple[float, int]] = []  # (wall monotonic at arrival, vehicle ms)
         self.speedup = 1.0
 
     def observe(self) -> int | None:
         """Record the latest report; returns the reported vehicle time (ms) or None."""
-        t_ms = self.link.vehicle_time_ms
-        if t_ms is None:
+        sample = self.link.vehicle_clock_sample
+        if sample is None:
             return None
-        now = time.monotonic()
+        received, t_ms = sample
         if not self._samples or t_ms > self._samples[-1][1]:
-            self._samples.append((now, t_ms))
-            # speed-up over the last ~0.5 wall seconds of reports
-            while len(self._samples) > 2 and now - self._samples[0][0] > 0.5:
+            self._samples.append((received, t_ms))
+            while len(self._samples) > 3 and received - self._samples[0][0] > self.window_s:
                 self._samples.pop(0)
             (w0, m0), (w1, m1) = self._samples[0], self._samples[-1]
             if w1 - w0 > 0.05:
                 self.speedup = max((m1 - m0) / 1000.0 / (w1 - w0), 1e-3)
         return t_ms
 
+    @property
+    def max_lead_ms(self) -> float:
+        if self.fixed_lead_ms is not None:
+            return float(self.fixed_lead_ms)
+        if len(self._samples) < 3:
+            return 50.0
+        steps = np.diff([m for _, m in self._samples])
+        return max(10.0, 1.5 * float(np.median(steps)))
+
     def predict_ms(self) -> int | None:
         """Predicted vehicle time now (ms), or None before any report."""
         self.observe()
         if not self._samples:
             return None
-        w, m = self._samples[-1]
-        lead = (time.monotonic() - w) * self.speedup * 1000.0
-        return int(m + min(lead, self.max_lead_ms))
+        rate = self.speedup * 1000.0  # vehicle ms per wall s
+        w = np.array([s[0] for s in self._samples])
+        m = np.array([s[1] for s in self._samples], dtype=float)
+        now = time.monotonic()
+        envelope = rate * now + float(np.percentile(m - rate * w, self.envelope_percentile))
+        last = m[-1]
+        return int(min(max(envelope, last), last + self.max_lead_ms))
 
     def sleep_until(self, vehicle_ms: int, max_wall_s: float = 0.05) -> None:
         """Wait until the predicted vehicle time reaches ``vehicle_ms`` (or a clock report)."""

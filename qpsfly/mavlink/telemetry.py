@@ -16,7 +16,7 @@ import numpy as np
 from qpsfly.errors import LinkError
 from qpsfly.frames import LocalFrame, ned_to_enu
 from qpsfly.mavlink.action import mode_name
-from qpsfly.mavlink.link import MavlinkLink
+from qpsfly.mavlink.link import MavlinkLink, Subscription, wait_for
 
 __all__ = [
     "GlobalPosition",
@@ -26,6 +26,7 @@ __all__ = [
     "Telemetry",
     "TelemetryError",
     "VehicleStatus",
+    "status_text_line",
 ]
 
 MAV_MODE_FLAG_SAFETY_ARMED = 128
@@ -93,6 +94,13 @@ class VehicleStatus:
     system_status: int
 
 
+def status_text_line(msg) -> str:
+    """``"<SEVERITY>: text"`` for a STATUSTEXT message."""
+    names = {0: "EMERGENCY", 1: "ALERT", 2: "CRITICAL", 3: "ERROR", 4: "WARNING",
+             5: "NOTICE", 6: "INFO", 7: "DEBUG"}
+    return f"{names.get(int(msg.severity), str(msg.severity))}: {msg.text}"
+
+
 class Telemetry:
     """Read-side helpers over a link."""
 
@@ -138,6 +146,28 @@ class Telemetry:
             return None
         return (m.latitude / 1e7, m.longitude / 1e7, m.altitude / 1e3,
                 np.array([m.x, m.y, m.z], dtype=float))
+
+    # -- subscriptions ------------------------------------------------------------------
+    def status_texts(self) -> Subscription:
+        """A subscription to STATUSTEXT (use :func:`status_text_line` on each message)."""
+        return self.link.subscribe("STATUSTEXT")
+
+    def mission_events(self) -> Subscription:
+        """A subscription to MISSION_CURRENT and MISSION_ITEM_REACHED."""
+        return self.link.subscribe("MISSION_CURRENT", "MISSION_ITEM_REACHED")
+
+    def wait_item_reached(self, seq: int, timeout_s: float,
+                          sub: Subscription | None = None) -> None:
+        """Wait for MISSION_ITEM_REACHED(seq) (pass ``sub`` opened before the trigger)."""
+        own = sub is None
+        sub = sub or self.link.subscribe("MISSION_ITEM_REACHED")
+        try:
+            if wait_for(sub, lambda m: m.get_type() == "MISSION_ITEM_REACHED"
+                        and m.seq == seq, timeout_s) is None:
+                raise TelemetryError(f"mission item {seq} not reached within {timeout_s:g} s")
+        finally:
+            if own:
+                sub.close()
 
     # -- waiting ------------------------------------------------------------------------
     def wait_until(self, predicate: Callable[[], bool], timeout_s: float, what: str,

@@ -14,22 +14,22 @@ from __future__ import annotations
 import importlib
 
 __all__ = [
-    "SearchGrid",
-    "Weighting",
     "AStarResult",
+    "LegTiming",
+    "SearchGrid",
+    "TimingSettings",
+    "Weighting",
     "astar",
     "astar_reference",
     "connectable",
-    "simplify_path",
-    "TimingSettings",
-    "LegTiming",
-    "time_leg",
-    "time_legs",
-    "plan_spatial",
+    "format_table3",
     "plan_mission",
     "plan_mission_detailed",
-    "format_table3",
+    "plan_spatial",
     "plot_plan",
+    "simplify_path",
+    "time_leg",
+    "time_legs",
 ]
 
 _LAZY = {

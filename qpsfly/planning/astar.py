@@ -1,9 +1,12 @@
 """Weighted A* over the dynamically generated 26-connected grid of Eq. F (Algorithm 1).
 
-Only the nodes the search touches are stored: an open-addressing hash table maps the
-int64-packed key of (i, j, k) to a node slot in growable arrays (g, parent, closed flag),
-and the open set is an array binary heap with lazy deletion (a node is pushed again when its
-g improves; stale entries are skipped when popped because the node is already closed).
+Only the nodes the search touches are stored: an open-addressing hash table (linear
+probing, load <= 1/4) maps the int64-packed key ``column << kshift | k-layer`` of (i, j, k)
+to a node slot in growable arrays (g, parent, closed flag), and the open set is an array
+4-ary heap of (f, h, node) rows with lazy deletion (a node is pushed again when its g
+improves; stale entries are skipped when popped because the node is already closed).
+Memory is bounded by the node budget: roughly 150-250 bytes per stored node, growth
+slack included.
 
 Ordering is ``f = g + w h`` with Euclidean step costs and heuristic in index units times D
 (``weighting="conventional"``, bounded suboptimality w), or Algorithm 1 as printed
@@ -25,9 +28,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
-from typing import Callable
 
 import numba
 import numpy as np
@@ -35,7 +38,7 @@ import numpy as np
 from qpsfly.errors import PlanningError
 from qpsfly.planning.grid import SearchGrid
 
-__all__ = ["Weighting", "SearchStatus", "AStarResult", "astar", "neighbour_offsets"]
+__all__ = ["AStarResult", "Weighting", "astar", "neighbour_offsets"]
 
 
 class Weighting(str, Enum):
@@ -43,12 +46,6 @@ class Weighting(str, Enum):
 
     CONVENTIONAL = "conventional"  # f = g + w h
     PAPER = "paper"  # Algorithm 1 as printed: f = w g + w h (orders like plain A*)
-
-
-class SearchStatus(Enum):
-    FOUND = "found"
-    EXHAUSTED = "exhausted"  # open set empty: the goal is unreachable
-    BUDGET = "budget"  # node budget spent
 
 
 @dataclass(frozen=True)
@@ -103,16 +100,20 @@ _HASH_MULT = np.uint64(11400714819323198485)  # 2^64 / golden ratio (Fibonacci h
 
 
 @numba.njit(cache=True, inline="always")
-def _slot(key, bits):
-    # Keys of neighbouring nodes are close (k varies fastest), and so are their slots: the
-    # 26 probes of an expansion touch a few cache lines instead of 26 random ones.
-    return np.int64((np.uint64(key) ^ (np.uint64(key) >> np.uint64(bits))) & np.uint64((1 << bits) - 1))
+def _slot(key, bits, kshift):
+    # key = column << kshift | k-layer. Columns are scattered by Fibonacci hashing; the
+    # layers of one column stay in consecutive slots, so the 9 probes of a neighbour column
+    # share a cache line or two, while distinct columns do not pile up into long runs.
+    col = np.uint64(key) >> np.uint64(kshift)
+    layer = np.uint64(key) & np.uint64((1 << kshift) - 1)
+    mixed = (col * _HASH_MULT) >> np.uint64(64 - bits)
+    return np.int64((mixed + layer) & np.uint64((1 << bits) - 1))
 
 
 @numba.njit(cache=True)
-def _hash_find(hkeys, hvals, bits, key):
+def _hash_find(hkeys, hvals, bits, kshift, key):
     mask = hkeys.shape[0] - 1
-    s = _slot(key, bits)
+    s = _slot(key, bits, kshift)
     while True:
         k = hkeys[s]
         if k == key:
@@ -123,9 +124,9 @@ def _hash_find(hkeys, hvals, bits, key):
 
 
 @numba.njit(cache=True)
-def _hash_insert(hkeys, hvals, bits, key, val):
+def _hash_insert(hkeys, hvals, bits, kshift, key, val):
     mask = hkeys.shape[0] - 1
-    s = _slot(key, bits)
+    s = _slot(key, bits, kshift)
     while hkeys[s] != -1:
         s = (s + 1) & mask
     hkeys[s] = key
@@ -133,11 +134,11 @@ def _hash_insert(hkeys, hvals, bits, key, val):
 
 
 @numba.njit(cache=True)
-def _rehash(nkey, n_nodes, bits):
+def _rehash(nkey, n_nodes, bits, kshift):
     hkeys = np.full(1 << bits, -1, dtype=np.int64)
     hvals = np.empty(1 << bits, dtype=np.int32)
     for v in range(n_nodes):
-        _hash_insert(hkeys, hvals, bits, nkey[v], v)
+        _hash_insert(hkeys, hvals, bits, kshift, nkey[v], v)
     return hkeys, hvals
 
 
@@ -201,7 +202,7 @@ def _heap_pop(heap, size):
 @numba.njit(cache=True)
 def _in_band_corner(discrete, ceiling, cj, ci, z2):
     """Column (ci, cj) holds the doubled height z2 = 2 z / D in its allowed band."""
-    return 2 * discrete[cj, ci] + 1 <= z2 and z2 <= 2 * ceiling[cj, ci] + 1
+    return 2 * discrete[cj, ci] + 1 <= z2 <= 2 * ceiling[cj, ci] + 1
 
 
 @numba.njit(cache=True)
@@ -209,7 +210,7 @@ def _search(
     discrete,
     ceiling,
     kbase,
-    nkz,
+    kshift,
     gi,
     gj,
     gk,
@@ -233,6 +234,7 @@ def _search(
     n_nodes = counters[_N_NODES]
     size = counters[_HEAP_SIZE]
     expansions = counters[_EXPANSIONS]
+    kmask = (np.int64(1) << kshift) - 1
     done = 0
     status = _EXHAUSTED
     while size > 0:
@@ -242,7 +244,7 @@ def _search(
         if (
             n_nodes + 26 > nkey.shape[0]
             or size + 26 > heap.shape[0]
-            or 2 * (n_nodes + 26) > hkeys.shape[0]
+            or 4 * (n_nodes + 26) > hkeys.shape[0]
         ):
             status = _GROW
             break
@@ -255,8 +257,8 @@ def _search(
         expansions += 1
         done += 1
         key = nkey[u]
-        col = key // nkz
-        kk = key - col * nkz
+        col = key >> kshift
+        kk = key & kmask
         jj = col // nx
         ii = col - jj * nx
         k = kk + kbase
@@ -264,8 +266,7 @@ def _search(
             counters[_GOAL_NODE] = u
             status = _FOUND
             break
-        if heap_h_u < hmin[0]:
-            hmin[0] = heap_h_u
+        hmin[0] = min(hmin[0], heap_h_u)
         gu = ng[u]
         for d in range(26):
             di = offsets[d, 0]
@@ -284,8 +285,8 @@ def _search(
                     continue
                 if not _in_band_corner(discrete, ceiling, nj, ii, z2):
                     continue
-            nkey_v = (nj * nx + ni) * nkz + (nk - kbase)
-            v = _hash_find(hkeys, hvals, bits, nkey_v)
+            nkey_v = ((nj * nx + ni) << kshift) | (nk - kbase)
+            v = _hash_find(hkeys, hvals, bits, kshift, nkey_v)
             newg = gu + step_cost[d]
             if v >= 0:
                 if nclosed[v] or newg >= ng[v]:
@@ -302,7 +303,7 @@ def _search(
                 ng[v] = newg
                 nparent[v] = u
                 nclosed[v] = 0
-                _hash_insert(hkeys, hvals, bits, nkey_v, v)
+                _hash_insert(hkeys, hvals, bits, kshift, nkey_v, v)
             ei = gi - ni
             ej = gj - nj
             ek = gk - nk
@@ -400,8 +401,8 @@ def astar(
     ny, nx = grid.shape
     kbase = int(grid.discrete.min()) + 1
     top = int(grid.ceiling_k.max())
-    nkz = top - kbase + 2  # k-layers a key can hold
-    if nkz * nx * ny >= 2**62:
+    kshift = max(1, int(top - kbase + 1).bit_length())  # bits of the k-layer in a key
+    if (nx * ny) << kshift >= 2**62:
         raise PlanningError("grid too large to index")
     gi, gj, gk = goal[0] - grid.i0, goal[1] - grid.j0, goal[2]
     si, sj, sk = start[0] - grid.i0, start[1] - grid.j0, start[2]
@@ -416,9 +417,9 @@ def astar(
     nclosed = np.zeros(cap, dtype=np.uint8)
     heap = np.empty((cap, 3), dtype=np.float64)  # rows (f, h, node)
 
-    skey = (sj * nx + si) * nkz + (sk - kbase)
+    skey = ((sj * nx + si) << kshift) | (sk - kbase)
     nkey[0], ng[0], nparent[0] = skey, 0.0, -1
-    _hash_insert(hkeys, hvals, bits, np.int64(skey), np.int32(0))
+    _hash_insert(hkeys, hvals, bits, kshift, np.int64(skey), np.int32(0))
     eh = heur_scale * math.sqrt((gi - si) ** 2 + (gj - sj) ** 2 + (gk - sk) ** 2)
     heap[0] = (eh, eh, 0.0)
     counters = np.array([1, 1, 0, -1], dtype=np.int64)
@@ -431,7 +432,7 @@ def astar(
             grid.discrete,
             grid.ceiling_k,
             kbase,
-            nkz,
+            kshift,
             gi,
             gj,
             gk,
@@ -466,9 +467,9 @@ def astar(
                 grown = np.empty((2 * heap.shape[0], 3), dtype=np.float64)
                 grown[:size] = heap[:size]
                 heap = grown
-            while 2 * (n_nodes + 26) > (1 << bits):
+            while 4 * (n_nodes + 26) > (1 << bits):
                 bits += 1
-                hkeys, hvals = _rehash(nkey, n_nodes, bits)
+                hkeys, hvals = _rehash(nkey, n_nodes, bits, kshift)
             continue
         break
     wall = time.perf_counter() - t0
@@ -491,7 +492,7 @@ def astar(
         chain.append(int(nkey[v]))
         v = int(nparent[v])
     keys = np.array(chain[::-1], dtype=np.int64)
-    col, kk = np.divmod(keys, nkz)
+    col, kk = keys >> kshift, keys & ((1 << kshift) - 1)
     jj, ii = np.divmod(col, nx)
     path = np.stack([ii + grid.i0, jj + grid.j0, kk + kbase], axis=1).astype(np.int64)
     length = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum() * D)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 __all__ = ["register"]
@@ -43,9 +44,9 @@ class _StderrProgress:
             if fraction not in (0.0, 1.0):
                 return
             stage = f"terrain {stage}"
-        text = f"{stage} [{100.0 * fraction:5.1f}%]" if fraction == fraction else stage
+        text = f"{stage} [{100.0 * fraction:5.1f}%]" if math.isfinite(fraction) else stage
         if self.tty:
-            sys.stderr.write("\r\033[K" + text + ("\n" if fraction >= 1.0 else ""))
+            sys.stderr.write("\r\033[K" + text + ("\n" if not fraction < 1.0 else ""))
         else:
             sys.stderr.write(text + "\n")
         sys.stderr.flush()
@@ -68,17 +69,7 @@ def _plan(args: argparse.Namespace) -> int:
     if args.map:
         from qpsfly.terrain import ElevationMap
 
-        elevation_map = ElevationMap.load(args.map)
-        if abs(elevation_map.resolution - mission.terrain.resolution_m) > 1e-9:
-            raise PlanningError(
-                f"{args.map}: map resolution {elevation_map.resolution:g} m differs from the "
-                f"mission's {mission.terrain.resolution_m:g} m"
-            )
-        if abs(elevation_map.clearance - mission.safety.clearance_m) > 1e-9:
-            raise PlanningError(
-                f"{args.map}: map clearance {elevation_map.clearance:g} m differs from the "
-                f"mission's epsilon + delta = {mission.safety.clearance_m:g} m"
-            )
+        elevation_map = ElevationMap.load(args.map)  # checked against the mission below
     progress = None if args.quiet else _StderrProgress()
     result = plan_mission_detailed(
         mission,

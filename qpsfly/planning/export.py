@@ -14,7 +14,7 @@ import numpy as np
 from qpsfly.errors import PlanningError
 from qpsfly.plan import Plan
 
-__all__ = ["format_table3", "simulate_plan", "plot_plan", "PlotFiles"]
+__all__ = ["PlotFiles", "format_table3", "plot_plan", "simulate_plan"]
 
 
 def format_table3(plan: Plan) -> str:

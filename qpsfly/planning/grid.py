@@ -27,7 +27,7 @@ _NO_CEILING = np.iinfo(np.int32).max // 4
 def index_of_point(position_m, resolution_m: float) -> tuple[int, int, int]:
     """Eq. F: (x, y, z) metres -> (floor(x/D + 1/2), floor(y/D + 1/2), floor(z/D + 1/2))."""
     p = np.asarray(position_m, dtype=float)
-    return tuple(int(math.floor(c / resolution_m + 0.5)) for c in p)  # type: ignore[return-value]
+    return tuple(math.floor(c / resolution_m + 0.5) for c in p)  # type: ignore[return-value]
 
 
 @dataclass(frozen=True)
@@ -67,7 +67,7 @@ class SearchGrid:
         elevation=None,
         max_altitude_agl_m: float | None = None,
         top_k: int | None = None,
-    ) -> "SearchGrid":
+    ) -> SearchGrid:
         """Make a grid from raw arrays.
 
         Parameters
@@ -114,7 +114,7 @@ class SearchGrid:
     @classmethod
     def from_map(
         cls, elevation_map, *, max_altitude_agl_m: float | None = None
-    ) -> "SearchGrid":
+    ) -> SearchGrid:
         """Grid of a :class:`qpsfly.terrain.ElevationMap` (uses .discrete, .elevation, i0, j0)."""
         return cls.build(
             elevation_map.discrete,
@@ -125,7 +125,7 @@ class SearchGrid:
             max_altitude_agl_m=max_altitude_agl_m,
         )
 
-    def with_top(self, top_k: int) -> "SearchGrid":
+    def with_top(self, top_k: int) -> SearchGrid:
         """Without a ceiling: raise the top layer to at least ``top_k``."""
         if self.has_ceiling or top_k <= int(self.ceiling_k.flat[0]):
             return self

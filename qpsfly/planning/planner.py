@@ -10,9 +10,10 @@ so the greedy pass always succeeds; the result is re-checked segment by segment 
 
 from __future__ import annotations
 
+import itertools
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -24,11 +25,11 @@ from qpsfly.planning.simplify import connectable, simplify_indices
 from qpsfly.planning.temporal import LegTiming, TimingSettings, time_legs
 
 __all__ = [
-    "SpatialPlan",
     "MissionPlanning",
-    "plan_spatial",
+    "SpatialPlan",
     "plan_mission",
     "plan_mission_detailed",
+    "plan_spatial",
     "search_grid_for",
 ]
 
@@ -106,6 +107,9 @@ def plan_spatial(
     if not grid.has_ceiling:
         grid = grid.with_top(max(si[2], gi[2]))
 
+    if progress is not None:
+        progress(f"A* from {si} to {gi} (w = {weight:g}, {Weighting(weighting).value})", 0.0)
+
     def on_chunk(expansions: int, nodes: int, fraction: float) -> None:
         if progress is not None:
             progress(f"A* {expansions} expansions, {nodes} nodes", fraction)
@@ -129,7 +133,7 @@ def plan_spatial(
     distinct = np.concatenate([[True], np.any(np.diff(waypoints, axis=0) != 0.0, axis=1)])
     waypoints = waypoints[distinct]
     waypoints[0], waypoints[-1] = start, goal
-    for a, b in zip(waypoints[:-1], waypoints[1:]):
+    for a, b in itertools.pairwise(waypoints):
         if not connectable(grid, a, b):  # cannot happen: every raw edge is connectable
             raise PlanningError(f"internal: simplified segment {a} -> {b} leaves free space")
     simplify_s = time.perf_counter() - t0
@@ -158,6 +162,21 @@ class MissionPlanning:
     spatial: SpatialPlan
     legs: tuple
     settings: TimingSettings
+
+
+def _check_map_fits(elevation_map, mission) -> None:
+    """A given map must have the mission's D and r (else its M_E' means something else)."""
+    where = "elevation map"
+    if abs(elevation_map.resolution - mission.terrain.resolution_m) > 1e-9:
+        raise PlanningError(
+            f"{where}: resolution {elevation_map.resolution:g} m differs from the mission's "
+            f"{mission.terrain.resolution_m:g} m"
+        )
+    if abs(elevation_map.clearance - mission.safety.clearance_m) > 1e-9:
+        raise PlanningError(
+            f"{where}: clearance {elevation_map.clearance:g} m differs from the mission's "
+            f"epsilon + delta = {mission.safety.clearance_m:g} m"
+        )
 
 
 def plan_mission(
@@ -215,6 +234,7 @@ def plan_mission_detailed(
         timings["terrain_s"] = time.perf_counter() - t0
     else:
         timings["terrain_s"] = 0.0
+        _check_map_fits(elevation_map, mission)
 
     t1 = time.perf_counter()
     grid = search_grid_for(elevation_map, mission.planner.max_altitude_agl_m)
@@ -272,11 +292,11 @@ def plan_mission_detailed(
         "spatial": {
             "start_index": list(spatial.start_index),
             "goal_index": list(spatial.goal_index),
-            "grid_path_nodes": int(len(spatial.grid_path)),
+            "grid_path_nodes": len(spatial.grid_path),
             "grid_path_length_m": spatial.search.length_m,
             "nodes_generated": spatial.search.nodes,
             "astar_wall_s": spatial.search.wall_s,
-            "waypoints": int(len(spatial.waypoints_m)),
+            "waypoints": len(spatial.waypoints_m),
             "path_length_m": spatial.length_m,
             "map_shape": list(grid.shape),
             "map_origin_index": [grid.i0, grid.j0],

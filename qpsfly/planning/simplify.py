@@ -21,7 +21,7 @@ import numpy as np
 
 from qpsfly.planning.grid import SearchGrid
 
-__all__ = ["connectable", "connectable_index", "simplify_path", "simplify_indices", "segment_cells"]
+__all__ = ["connectable", "connectable_index", "segment_cells", "simplify_indices", "simplify_path"]
 
 _EPS = 1e-12  # slack for entry/exit parameters of a cell only touched at one point
 
@@ -52,8 +52,8 @@ def _segment_ok(discrete, ceiling, i0, j0, a, b, out_cells, want_cells):
     u0, v0, z0 = a[0], a[1], a[2]
     du, dv, dz = b[0] - u0, b[1] - v0, b[2] - z0
     umin, umax = min(u0, b[0]), max(u0, b[0])
-    ci_lo = int(math.ceil(umin - 0.5))
-    ci_hi = int(math.floor(umax + 0.5))
+    ci_lo = math.ceil(umin - 0.5)
+    ci_hi = math.floor(umax + 0.5)
     n = 0
     ok = True
     for ci in range(ci_lo, ci_hi + 1):
@@ -65,7 +65,7 @@ def _segment_ok(discrete, ceiling, i0, j0, a, b, out_cells, want_cells):
             ta = tb = 0.5 * (ta + tb)
         va, vb = v0 + dv * ta, v0 + dv * tb
         vlo, vhi = min(va, vb), max(va, vb)
-        for cj in range(int(math.ceil(vlo - 0.5)), int(math.floor(vhi + 0.5)) + 1):
+        for cj in range(math.ceil(vlo - 0.5), math.floor(vhi + 0.5) + 1):
             sa, sb = _clip(v0, dv, cj - 0.5, cj + 0.5)
             ra, rb = max(ta, sa), min(tb, sb)
             if ra > rb:
@@ -81,9 +81,7 @@ def _segment_ok(discrete, ceiling, i0, j0, a, b, out_cells, want_cells):
                 out_cells[n, 2] = zlo
                 out_cells[n, 3] = zhi
             n += 1
-            if ii < 0 or jj < 0 or ii >= nx or jj >= ny:
-                ok = False
-            elif zlo < discrete[jj, ii] + 0.5 or zhi > ceiling[jj, ii] + 0.5:
+            if ii < 0 or jj < 0 or ii >= nx or jj >= ny or zlo < discrete[jj, ii] + 0.5 or zhi > ceiling[jj, ii] + 0.5:
                 ok = False
             if not ok and not want_cells:
                 return False, n

@@ -20,12 +20,13 @@ Legs are independent; with ``workers > 1`` and enough legs they are timed in a p
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from enum import Enum
-from typing import Callable
 
 import numpy as np
 
@@ -33,15 +34,15 @@ from qpsfly.dynamics.params import QPSParams
 from qpsfly.errors import PlanningError
 
 __all__ = [
+    "SIGMA3_MAX_ACCEL",
     "Guess",
     "LegTest",
     "LegTiming",
     "TimingSettings",
     "leg_test",
+    "thrust_lower_bound_s",
     "time_leg",
     "time_legs",
-    "thrust_lower_bound_s",
-    "SIGMA3_MAX_ACCEL",
 ]
 
 #: max |sigma_3''| over [0, 1] (DESIGN.md): peak acceleration of a leg is 7.5132 L / T^2.
@@ -51,6 +52,9 @@ SIGMA3_MAX_ACCEL = 7.513188404399293
 #: durations of the paper's vehicle come out 2-8 % above the bound, so the first test is
 #: usually valid and the bound itself (tested next) brackets the answer to ~10 %.
 FIRST_GUESS_FACTOR = 1.1
+
+#: Shortest duration worth a test, in physics steps (see the bisection floor in time_leg).
+MIN_TEST_STEPS = 20
 
 
 class Guess(str, Enum):
@@ -106,16 +110,16 @@ class TimingSettings:
                 raise PlanningError(f"timing setting {name} must be finite and > 0, got {value!r}")
 
     @classmethod
-    def from_mission(cls, mission, **overrides) -> "TimingSettings":
-        kw = dict(
-            params=mission.qps,
-            rotor_speed_max_rad_s=mission.safety.rotor_speed_max_rad_s,
-            tracking_error_max_m=mission.safety.delta_m,
-            delta_t=mission.timing.delta_t,
-            control_law=mission.timing.control_law,
-            rate_hz=mission.timing.rate_hz,
-            initial_guess_s=mission.timing.initial_guess_s,
-        )
+    def from_mission(cls, mission, **overrides) -> TimingSettings:
+        kw = {
+            "params": mission.qps,
+            "rotor_speed_max_rad_s": mission.safety.rotor_speed_max_rad_s,
+            "tracking_error_max_m": mission.safety.delta_m,
+            "delta_t": mission.timing.delta_t,
+            "control_law": mission.timing.control_law,
+            "rate_hz": mission.timing.rate_hz,
+            "initial_guess_s": mission.timing.initial_guess_s,
+        }
         kw.update(overrides)
         return cls(**kw)
 
@@ -296,7 +300,7 @@ def time_leg(
             # t_min is always a tested invalid duration.
             t_max, best, t_min = guess, first, 0.0
             probe = lb if lb < guess else 0.5 * guess
-            while probe > 1e-3:
+            while probe >= MIN_TEST_STEPS / settings.rate_hz:
                 r = run(probe)
                 if not r.valid:
                     t_min = probe
@@ -312,8 +316,11 @@ def time_leg(
                 t_min, t_max = t_max, 2.0 * t_max
                 best = run(t_max)
 
+    # Durations of a few physics steps cannot fail a test (the run ends before anything
+    # happens), so with t_min = 0 the bisection would never close: stop at that floor.
+    floor_s = MIN_TEST_STEPS / settings.rate_hz
     t_mid = 0.5 * (t_max + t_min)
-    while (t_max - t_min) / t_mid > settings.delta_t:
+    while (t_max - t_min) / t_mid > settings.delta_t and t_mid >= floor_s:
         r = run(t_mid)
         if r.valid:
             t_max, best = t_mid, r
@@ -338,7 +345,7 @@ def estimated_steps(settings: TimingSettings, positions_m) -> int:
     about the thrust lower bound)."""
     pts = np.asarray(positions_m, float)
     total = 0.0
-    for a, b in zip(pts[:-1], pts[1:]):
+    for a, b in itertools.pairwise(pts):
         lb = thrust_lower_bound_s(settings.params, settings.rotor_speed_max_rad_s, a, b)
         total += 5.0 * (lb if math.isfinite(lb) else settings.max_duration_s) * settings.rate_hz
     return int(total)

@@ -19,6 +19,14 @@ exit) writes the summary and footer. Writes after ``close()`` are dropped silent
 handler may close the log while the simulation loop is still stepping) and counted in
 :attr:`FlightLog.dropped_after_close`.
 
+Numbers
+-------
+The per-sample topics are encoded in bulk by :mod:`qpsfly.telemetry.fastjson`: every float
+as a fixed-width ``[-]III.FFFFFFFFF`` (9 decimals, absolute resolution 1e-9, left-padded with
+JSON whitespace), so a block of samples is one numpy pass. A block holding a value with
+|v| >= 1e7 is written with ``%.12g`` (12 significant digits) instead. Integer ns times are
+exact everywhere.
+
 NaN and infinity
 ----------------
 Never written as such (``allow_nan=False`` everywhere): on custom topics a non-finite float
@@ -36,6 +44,7 @@ import math
 import struct
 import threading
 from collections.abc import Mapping
+from itertools import chain
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +55,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 
 from qpsfly import __version__
 from qpsfly.errors import LogError
+from qpsfly.telemetry.fastjson import SampleRecordEncoder
 from qpsfly.telemetry.schemas import SCHEMAS, TOPIC_SCHEMA, mavlink_schema, schema_bytes
 
 __all__ = ["DEFAULT_CHUNK_SIZE", "FlightLog", "LogError", "euler_to_quaternion"]
@@ -92,6 +102,19 @@ class _UnbufferedFile:
 
 
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, seq, log, publish
+_SCALARS = (int, float, np.integer, np.floating)
+
+
+class _PackedMessageIndex(MessageIndex):
+    """MessageIndex whose write packs all (time, offset) pairs at once (same bytes)."""
+
+    def write(self, stream: Any) -> None:
+        n = len(self.records)
+        stream.start_record(Opcode.MESSAGE_INDEX)
+        stream.write2(self.channel_id)
+        stream.write4(n * 16)
+        stream.write(struct.pack(f"<{2 * n}Q", *chain.from_iterable(self.records)))
+        stream.finish_record()
 
 
 class _BatchWriter(Writer):
@@ -117,29 +140,116 @@ class _BatchWriter(Writer):
             for cid, t, data in zip(channel_ids, times_ns, payloads):
                 self.add_message(channel_id=cid, log_time=t, data=data, publish_time=t)
             return
+        if not payloads:
+            return
+        # file statistics do not depend on chunk boundaries: update them in bulk
+        t_min, t_max = min(times_ns), max(times_ns)
+        if st.message_count == 0 or t_min < st.message_start_time:
+            st.message_start_time = t_min
+        st.message_end_time = max(st.message_end_time, t_max)
+        counts = st.channel_message_counts
+        for cid in channel_ids:
+            counts[cid] += 1
+        st.message_count += len(payloads)
+        # the chunk's bookkeeping, kept in locals and written back around finalisation
         pack = _MESSAGE_HEAD.pack
         opcode = int(Opcode.MESSAGE)
-        counts = st.channel_message_counts
         indices = cb.message_indices
+        buf = cb.record_writer._buffer
+        pos = buf.tell()
+        c_start, c_end, c_num = cb.message_start_time, cb.message_end_time, cb.num_messages
         for cid, t, data in zip(channel_ids, times_ns, payloads):
-            if st.message_count == 0 or t < st.message_start_time:
-                st.message_start_time = t
-            st.message_end_time = max(st.message_end_time, t)
-            counts[cid] += 1
-            st.message_count += 1
-            if cb.num_messages == 0 or t < cb.message_start_time:
-                cb.message_start_time = t
-            cb.message_end_time = max(cb.message_end_time, t)
-            buf = cb.record_writer._buffer
+            if c_num == 0 or t < c_start:
+                c_start = t
+            if t > c_end:  # noqa: PLR1730 - a compare is cheaper than max() here
+                c_end = t
             index = indices.get(cid)
             if index is None:
-                index = indices[cid] = MessageIndex(channel_id=cid, records=[])
-            index.records.append((t, buf.tell()))
-            cb.num_messages += 1
-            buf.write(pack(opcode, 22 + len(data), cid, 0, t, t))
+                index = indices[cid] = _PackedMessageIndex(channel_id=cid, records=[])
+            index.records.append((t, pos))
+            c_num += 1
+            size = len(data)
+            buf.write(pack(opcode, 22 + size, cid, 0, t, t))
             buf.write(data)
+            pos += 31 + size  # 9-byte record header + 22 bytes of fields + payload
+            if pos > limit:
+                cb.message_start_time, cb.message_end_time = c_start, c_end
+                cb.num_messages = c_num
+                finalize()
+                buf = cb.record_writer._buffer
+                pos = buf.tell()
+                c_start, c_end = cb.message_start_time, cb.message_end_time
+                c_num = cb.num_messages
+        cb.message_start_time, cb.message_end_time, cb.num_messages = c_start, c_end, c_num
+
+
+    def add_record_block(self, channel_ids: list[int], times_ns: np.ndarray,
+                         records: np.ndarray, record_lengths: np.ndarray) -> None:
+        """n samples x k topics of complete Message records, sample-major.
+
+        ``records`` (n, R) uint8 holds, per sample, the k Message records (header and
+        payload) of ``channel_ids`` in order, of fixed sizes ``record_lengths`` (k,). Bytes,
+        indexes, statistics and chunk boundaries equal those of ``add_message`` called for
+        sample 0 topics 0..k-1, then sample 1, and so on (tested).
+        """
+        cb = getattr(self, "_Writer__chunk_builder", None)
+        st = getattr(self, "_Writer__statistics", None)
+        finalize = getattr(self, "_Writer__finalize_chunk", None)
+        limit = getattr(self, "_Writer__chunk_size", None)
+        t = np.asarray(times_ns, dtype=np.int64)
+        n, k = t.shape[0], len(channel_ids)
+        if n == 0 or k == 0:
+            return
+        rec = np.asarray(record_lengths, dtype=np.int64)
+        row = int(rec.sum())
+        starts = (np.arange(n, dtype=np.int64)[:, None] * row
+                  + np.concatenate([[0], np.cumsum(rec)[:-1]])[None, :]).reshape(-1)
+        ends = starts + np.tile(rec, n)
+        flat = np.ascontiguousarray(records).reshape(-1)
+        if cb is None or st is None or finalize is None or limit is None \
+                or not hasattr(getattr(cb, "record_writer", None), "_buffer"):
+            data = [flat[a + _MESSAGE_HEAD.size:b].tobytes()
+                    for a, b in zip(starts.tolist(), ends.tolist())]
+            self.add_messages([c for _ in range(n) for c in channel_ids],
+                              np.repeat(t, k).tolist(), data)
+            return
+        msg_cid = np.tile(np.asarray(channel_ids, dtype=np.int64), n)
+        msg_t = np.repeat(t, k)
+        # file statistics (bulk)
+        t_min, t_max = int(t.min()), int(t.max())
+        if st.message_count == 0 or t_min < st.message_start_time:
+            st.message_start_time = t_min
+        st.message_end_time = max(st.message_end_time, t_max)
+        for cid in channel_ids:
+            st.channel_message_counts[cid] += n
+        st.message_count += n * k
+        first = 0
+        total = n * k
+        while first < total:
+            buf = cb.record_writer._buffer
+            pos = buf.tell()
+            base = int(starts[first])
+            # mcap finalises right after the first message that takes the chunk past limit
+            over = int(np.searchsorted(ends, base + (limit - pos), side="right"))
+            last = min(over + 1, total)  # messages [first, last) go into this chunk
+            seg = slice(first, last)
+            buf.write(flat[base:int(ends[last - 1])].tobytes())
+            offsets = (starts[seg] - base + pos).tolist()
+            seg_t = msg_t[seg]
+            indices = cb.message_indices
+            for cid, ti, off in zip(msg_cid[seg].tolist(), seg_t.tolist(), offsets):
+                index = indices.get(cid)
+                if index is None:
+                    index = indices[cid] = _PackedMessageIndex(channel_id=cid, records=[])
+                index.records.append((ti, off))
+            s_min, s_max = int(seg_t.min()), int(seg_t.max())
+            if cb.num_messages == 0 or s_min < cb.message_start_time:
+                cb.message_start_time = s_min
+            cb.message_end_time = max(cb.message_end_time, s_max)
+            cb.num_messages += last - first
             if buf.tell() > limit:
                 finalize()
+            first = last
 
 
 def euler_to_quaternion(euler_rad: np.ndarray) -> np.ndarray:
@@ -215,8 +325,9 @@ def _metadata_record(value: Any) -> dict[str, str]:
     return out
 
 
-# Per-topic %-templates: the block is formatted row by row without building dicts; str()
-# of a Python float is its shortest repr, which is valid JSON for finite values.
+# Per-topic %-templates, used by the bulk encoder (fastjson) and, for blocks it cannot
+# take, row by row with floats as "%.12g" (12 significant digits; valid JSON when finite).
+_F = "%.12g"
 _TS = '{"timestamp":{"sec":%d,"nsec":%d},'
 _V3 = "[%s,%s,%s]"
 _STATE_T = (
@@ -246,22 +357,26 @@ _EXTREMA_T = (
 )
 
 
+def _template(text: str) -> str:
+    """A %s template whose float slots become %.12g (the two timestamp %d stay)."""
+    return text.replace("%s", _F)
+
+
 def _rows(template: str, t_ns: np.ndarray, values: np.ndarray, *, nullable: bool) -> list:
     """Format one JSON document per row; None where a non-nullable row is not finite."""
     sec = (t_ns // _NS).tolist()
     nsec = (t_ns % _NS).tolist()
     finite = np.isfinite(values).all(axis=1)
     rows = values.tolist()
-    out: list[bytes | None] = []
+    fast = _template(template)
     if finite.all():
-        for s, ns, row in zip(sec, nsec, rows):
-            out.append((template % (s, ns, *row)).encode())
-        return out
+        return [(fast % (s, ns, *row)).encode() for s, ns, row in zip(sec, nsec, rows)]
+    out: list[bytes | None] = []
     for s, ns, row, ok in zip(sec, nsec, rows, finite.tolist()):
         if ok:
-            out.append((template % (s, ns, *row)).encode())
+            out.append((fast % (s, ns, *row)).encode())
         elif nullable:
-            cells = [v if math.isfinite(v) else "null" for v in row]
+            cells = [_F % v if math.isfinite(v) else "null" for v in row]
             out.append((template % (s, ns, *cells)).encode())
         else:
             out.append(None)
@@ -302,6 +417,8 @@ class FlightLog:
         self._closed = True
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
+        self._encoders: dict[tuple, SampleRecordEncoder] = {}
+        self._pending_extrema: list[tuple[int, float, float, float]] = []
         metadata = dict(metadata or {})
         records = {name: _metadata_record(value) for name, value in metadata.items()}
         run = records.setdefault("run", {})
@@ -345,7 +462,10 @@ class FlightLog:
         with self._lock:
             if self._closed:
                 return
-            self._closed = True
+            try:
+                self._flush_extrema()
+            finally:
+                self._closed = True
             try:
                 self._writer.finish()
             finally:
@@ -444,40 +564,51 @@ class FlightLog:
             norm = np.sqrt(np.sum(err * err, axis=1))
         quat = euler_to_quaternion(eul)
         pose = np.hstack([pos, quat])
-        streams: list[tuple[str, list]] = [
-            ("/vehicle/state", _rows(_STATE_T, t, np.hstack([pos, vel, eul, omg, thr[:, None]]),
-                                     nullable=True)),
-            ("/setpoint/state", _rows(_SETPOINT_T, t, ref.reshape(n, 15), nullable=True)),
-            ("/control/tracking_error", _rows(_ERROR_T, t, np.hstack([err, norm[:, None]]),
-                                              nullable=True)),
-            ("/actuators/rotor_speeds", _rows(_ROTOR_T, t, np.hstack([rot, cmd]),
-                                              nullable=True)),
-            ("/vehicle/pose", _rows(_POSE_T, t, pose, nullable=False)),
-            ("/tf", _rows(_TF_T, t, pose, nullable=False)),
+        blocks: list[tuple[str, str, np.ndarray, bool]] = [
+            ("/vehicle/state", _STATE_T, np.hstack([pos, vel, eul, omg, thr[:, None]]), True),
+            ("/setpoint/state", _SETPOINT_T, ref.reshape(n, 15), True),
+            ("/control/tracking_error", _ERROR_T, np.hstack([err, norm[:, None]]), True),
+            ("/actuators/rotor_speeds", _ROTOR_T, np.hstack([rot, cmd]), True),
+            ("/vehicle/pose", _POSE_T, pose, False),
+            ("/tf", _TF_T, pose, False),
         ]
         if self.frame is not None:
             with np.errstate(invalid="ignore"):
                 lat, lon, alt = self.frame.enu_to_geodetic(pos[:, 0], pos[:, 1], pos[:, 2])
             geo = np.stack([np.asarray(lat, float).reshape(n), np.asarray(lon, float).reshape(n),
                             np.asarray(alt, float).reshape(n)], axis=1)
-            streams.append(("/vehicle/gps", _rows(_GPS_T, t, geo, nullable=False)))
-        times = t.tolist()
+            blocks.append(("/vehicle/gps", _GPS_T, geo, False))
         with self._lock:
             if self._closed:
-                self.dropped_after_close += n * len(streams)
+                self.dropped_after_close += n * len(blocks)
                 return
-            channels = [(self._channel(topic), rows) for topic, rows in streams]
-            cids: list[int] = []
+            self._flush_extrema()
+            cids = [self._channel(topic) for topic, *_ in blocks]
+            # fast path: every value fits the fixed-width format -> one numpy pass
+            key = tuple(cids)
+            encoder = self._encoders.get(key)
+            if encoder is None:
+                encoder = self._encoders[key] = SampleRecordEncoder(
+                    [template for _, template, _, _ in blocks], cids,
+                    nullable=[nullable for *_, nullable in blocks])
+            records = encoder.encode(t, [values for _, _, values, _ in blocks])
+            if records is not None:
+                self._writer.add_record_block(cids, t, records, encoder.record_lengths)
+                self.message_count += n * len(blocks)
+                return
+            streams = [_rows(template, t, values, nullable=nullable)
+                       for _, template, values, nullable in blocks]
+            ids: list[int] = []
             stamps: list[int] = []
             payloads: list[bytes] = []
-            for i, ti in enumerate(times):
-                for cid, rows in channels:
+            for i, ti in enumerate(t.tolist()):
+                for cid, rows in zip(cids, streams):
                     data = rows[i]
                     if data is not None:
-                        cids.append(cid)
+                        ids.append(cid)
                         stamps.append(ti)
                         payloads.append(data)
-            self._writer.add_messages(cids, stamps, payloads)
+            self._writer.add_messages(ids, stamps, payloads)
             self.message_count += len(payloads)
 
     def block_extrema(
@@ -489,6 +620,19 @@ class FlightLog:
         max_tracking_error_m: Any,
     ) -> None:
         """Extrema over every physics step of a block (/safety/extrema); scalars or (k,)."""
+        values = (max_rotor_speed_rad_s, min_rotor_speed_rad_s, max_tracking_error_m)
+        if isinstance(t_ns, _SCALARS) and all(isinstance(v, _SCALARS) for v in values):
+            # the SITL's once-per-block call: queue it, encode queued blocks in bulk (before
+            # the next samples() call, every 256 blocks, and on close)
+            t = _time_ns(t_ns)
+            with self._lock:
+                if self._closed:
+                    self.dropped_after_close += 1
+                    return
+                self._pending_extrema.append((t, *map(float, values)))
+                if len(self._pending_extrema) >= 256:
+                    self._flush_extrema()
+            return
         t = np.atleast_1d(np.asarray(t_ns))
         if t.dtype.kind not in "iu":
             raise LogError(f"block_extrema times must be integer ns, got dtype {t.dtype}")
@@ -500,14 +644,37 @@ class FlightLog:
         )
         if t.size and t.min() < 0:
             raise LogError("block_extrema times must be >= 0 ns")
-        rows = _rows(_EXTREMA_T, t, vals, nullable=True)
         with self._lock:
             if self._closed:
                 self.dropped_after_close += t.size
                 return
-            cid = self._channel("/safety/extrema")
-            for ti, data in zip(t.tolist(), rows):
-                self._add(cid, ti, data)
+            self._flush_extrema()
+            self._write_extrema(t, vals)
+
+    def _flush_extrema(self) -> None:
+        if not self._pending_extrema:
+            return
+        rows, self._pending_extrema = self._pending_extrema, []
+        t = np.array([r[0] for r in rows], dtype=np.int64)
+        vals = np.array([r[1:] for r in rows], dtype=float)
+        self._write_extrema(t, vals)
+
+    def _write_extrema(self, t: np.ndarray, vals: np.ndarray) -> None:
+        """Write (n,) times and (n, 3) extrema to /safety/extrema; lock held."""
+        if not t.size:
+            return
+        cid = self._channel("/safety/extrema")
+        encoder = self._encoders.get(("extrema", cid))
+        if encoder is None:
+            encoder = self._encoders[("extrema", cid)] = SampleRecordEncoder(
+                [_EXTREMA_T], [cid], nullable=[True])
+        records = encoder.encode(t, [vals])
+        if records is not None:
+            self._writer.add_record_block([cid], t, records, encoder.record_lengths)
+        else:
+            rows = _rows(_EXTREMA_T, t, vals, nullable=True)
+            self._writer.add_messages([cid] * t.size, t.tolist(), rows)
+        self.message_count += int(t.size)
 
     # -- occasional topics ----------------------------------------------------------------
     def mavlink(self, t_ns: Any, direction: str, msg: Any) -> None:

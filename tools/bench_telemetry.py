@@ -1,0 +1,224 @@
+"""Benchmark the flight log: logging overhead in the SITL, and `qpsfly check` time.
+
+1. Logging overhead: the same ~150 s (campus-length) timed mission flown by the real SITL
+   (`python -m qpsfly sitl --speedup max`) over loopback UDP, with and without `--log`;
+   the figure is the wall time from the AUTO command to MISSION_CURRENT COMPLETE, best of
+   ``--repeat`` runs each. Target: ratio <= 1.3.
+2. The writer alone: the samples of that flight (from the dynamics core) written through
+   FlightLog, vs the simulation time that produced them.
+3. `qpsfly check` on the campus-length SITL log: in-process time (read + all checks) and
+   the whole command as a subprocess. Target < 3 s.
+
+Usage: python tools/bench_telemetry.py [--repeat N] [--keep DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from pymavlink import mavutil
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from qpsfly.frames import GeoPoint, LocalFrame
+from qpsfly.plan import Plan
+
+HOME = GeoPoint(32.2333, -110.9504, 740.0)
+
+
+def campus_length_plan() -> Plan:
+    """~150 s: climb, then a zig-zag of 9 legs of 30-50 m at ~2.5 m/s."""
+    frame = LocalFrame(HOME)
+    p0 = frame.to_enu(HOME)
+    offsets = [(0, 0, 0), (0, 0, 15), (40, 0, 15), (40, 35, 18), (0, 35, 18), (0, 70, 20),
+               (45, 70, 20), (45, 105, 22), (5, 105, 22), (5, 140, 20), (40, 140, 18)]
+    pos = np.array([p0 + np.array(o, float) for o in offsets])
+    lengths = np.linalg.norm(np.diff(pos, axis=0), axis=1)
+    durations = np.maximum(6.0, lengths / 2.7)
+    return Plan(HOME, pos, np.concatenate([[0.0], np.cumsum(durations)]))
+
+
+def _port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def fly_sitl(plan: Plan, sysid: int, log: Path | None) -> tuple[float, float]:
+    """Fly the plan on a fresh SITL; returns (flight wall s, total process wall s)."""
+    from qpsfly.mavlink.mission_codec import plan_to_items
+
+    port = _port()
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250)
+    cmd = [sys.executable, "-m", "qpsfly", "sitl", "--home",
+           f"{HOME.lat_deg},{HOME.lon_deg},{HOME.alt_m}", "--out", f"udp:127.0.0.1:{port}",
+           "--sysid", str(sysid), "--speedup", "max", "--gcs-timeout", "0"]
+    if log is not None:
+        cmd += ["--log", str(log)]
+    t_proc = time.perf_counter()
+    errfile = open(Path(tempfile.gettempdir()) / f"bench_sitl_{sysid}.err", "w")  # noqa: SIM115
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=errfile,
+                            env=dict(os.environ, PYTHONPATH=str(REPO)))
+    last_hb = [0.0]
+
+    def recv(types, timeout):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if time.monotonic() - last_hb[0] > 0.5:
+                gcs.mav.heartbeat_send(6, 8, 0, 0, 4)
+                last_hb[0] = time.monotonic()
+            m = gcs.recv_match(type=types, blocking=True, timeout=0.1)
+            if m is not None and m.get_srcSystem() == sysid:
+                return m
+        return None
+
+    def command(c, *p):
+        p = list(p) + [0.0] * (7 - len(p))
+        for _ in range(20):
+            gcs.mav.command_long_send(sysid, 1, c, 0, *p)
+            ack = recv("COMMAND_ACK", 1.0)
+            if ack is not None and ack.command == c and ack.result == 0:
+                return
+            time.sleep(0.2)
+        raise SystemExit(f"command {c} refused")
+
+    try:
+        if recv("HEARTBEAT", 30) is None:
+            raise SystemExit("no SITL heartbeat")
+        items = plan_to_items(plan)
+        gcs.mav.mission_count_send(sysid, 1, len(items), 0)
+        while True:
+            m = recv(["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], 5)
+            if m is None:
+                raise SystemExit("upload timed out")
+            if m.get_type() == "MISSION_ACK":
+                break
+            gcs.mav.send(items[m.seq].to_message(gcs.mav, sysid, 1))
+        command(400, 1.0)
+        t0 = time.perf_counter()
+        command(176, 1.0, 3.0)
+        while True:
+            m = recv("MISSION_CURRENT", 120)
+            if m is None:
+                raise SystemExit("mission did not complete")
+            if getattr(m, "mission_state", 0) == 5:
+                break
+        flight = time.perf_counter() - t0
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=60)
+        gcs.close()
+    return flight, time.perf_counter() - t_proc
+
+
+def writer_only(plan: Plan, out: Path) -> tuple[float, float, int]:
+    """Simulate the plan in 20 ms blocks (SITL-like), then time logging those samples."""
+    from qpsfly.dynamics import (
+        PiecewisePolynomial,
+        QPSParams,
+        SafetyLimits,
+        Simulator,
+        VehicleState,
+    )
+    from qpsfly.telemetry import FlightLog
+
+    params = QPSParams()
+    pos = plan.positions_enu.copy()
+    pos[0, 2] += 0.0
+    sim = Simulator(params, limits=SafetyLimits(400.0, 0.35), armed=True,
+                    initial_state=VehicleState.at_rest(pos[0], params, hovering=True))
+    sim.set_reference(PiecewisePolynomial.from_waypoints(pos, plan.arrival_times_s))
+    t0 = time.perf_counter()
+    blocks = [sim.advance(20, record_stride=20)
+              for _ in range(int(plan.total_time_s / 0.02))]
+    t_sim = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    with FlightLog(out, metadata={"limits": {"sample_period_s": "0.02"}},
+                   frame=LocalFrame(HOME)) as log:
+        for k in range(0, len(blocks), 5):
+            chunk = blocks[k:k + 5]
+
+            def cat(name, chunk=chunk):
+                return np.concatenate([getattr(b, name) for b in chunk])
+
+            log.samples(np.rint(cat("t_s") * 1e9).astype(np.int64),
+                        position_m=cat("position_m"), velocity_m_s=cat("velocity_m_s"),
+                        euler_rad=cat("euler_rad"), omega_rad_s=cat("omega_body_rad_s"),
+                        thrust_n=cat("thrust_n"), reference=cat("reference"),
+                        rotor_speed_rad_s=cat("rotor_speed_rad_s"),
+                        rotor_command_rad_s=cat("rotor_command_rad_s"))
+            for b in chunk:
+                log.block_extrema(round(b.t_s[-1] * 1e9) + 20_000_000,
+                                  max_rotor_speed_rad_s=b.max_rotor_speed_rad_s,
+                                  min_rotor_speed_rad_s=b.min_rotor_speed_rad_s,
+                                  max_tracking_error_m=b.max_tracking_error_m)
+    return t_sim, time.perf_counter() - t0, log.message_count
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--keep", type=Path, help="keep the logs in this directory")
+    args = ap.parse_args()
+    plan = campus_length_plan()
+    tmp = Path(args.keep or tempfile.mkdtemp(prefix="bench_telemetry_"))
+    tmp.mkdir(parents=True, exist_ok=True)
+    print(f"mission: {plan.n_waypoints} waypoints, {plan.path_length_m:.0f} m, "
+          f"{plan.total_time_s:.1f} s planned (campus length)")
+
+    # warm the numba cache and the imports once
+    fly_sitl(plan, 90, None)
+    with_log, without = [], []
+    for k in range(args.repeat):
+        without.append(fly_sitl(plan, 91 + 2 * k, None)[0])
+        with_log.append(fly_sitl(plan, 92 + 2 * k, tmp / "campus.mcap")[0])
+    best_with, best_without = min(with_log), min(without)
+    size = (tmp / "campus.mcap").stat().st_size
+    print(f"SITL (--speedup max) flight wall time without --log: {best_without:.2f} s "
+          f"(runs: {', '.join(f'{v:.2f}' for v in without)})")
+    print(f"SITL (--speedup max) flight wall time with --log:    {best_with:.2f} s "
+          f"(runs: {', '.join(f'{v:.2f}' for v in with_log)}); log {size / 1e6:.1f} MB")
+    print(f"logging overhead ratio (with / without): {best_with / best_without:.2f} "
+          "(target <= 1.3)")
+
+    t_sim, t_write, n_msgs = writer_only(plan, tmp / "writer_only.mcap")
+    print(f"writer alone: {n_msgs} messages in {t_write:.2f} s "
+          f"({n_msgs / t_write / 1e3:.0f} k msg/s); the dynamics producing them took "
+          f"{t_sim:.2f} s; (sim + log) / sim = {(t_sim + t_write) / t_sim:.2f}")
+
+    from qpsfly.telemetry.check import check_log
+    from qpsfly.telemetry.reader import open_log
+
+    log_path = tmp / "campus.mcap"
+    t0 = time.perf_counter()
+    log = open_log(log_path)
+    report = check_log(log)
+    t_check = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "qpsfly", "check", str(log_path)],
+                          cwd=REPO, capture_output=True, text=True, check=False)
+    t_cmd = time.perf_counter() - t0
+    n = sum(log.message_counts.values())
+    print(f"qpsfly check on the campus-length SITL log ({n} messages, "
+          f"{len(log.topic('/vehicle/state'))} samples): {t_check:.2f} s in process, "
+          f"{t_cmd:.2f} s as a command (exit {proc.returncode}, "
+          f"{'PASS' if report.passed else 'FAIL'}) (target < 3 s)")
+    if not args.keep:
+        for p in tmp.iterdir():
+            p.unlink()
+        tmp.rmdir()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
