@@ -24,7 +24,7 @@ Behaviour notes
   held without a watchdog.
 * Offboard lockstep (speed-up > 1 only): while a feed-forward stream is active, sim time
   may run at most ``offboard_lead_s`` (0.05 s) past the last setpoint's arrival, unless no
-  setpoint has come for 0.25 s of wall time (then it runs free and the stream watchdog
+  setpoint has come for 1 s of wall time (then it runs free and the stream watchdog
   decides). While it waits it keeps reporting its clock. A ground station pacing a 20 Hz
   stream by the vehicle's clock thus keeps 20 Hz of sim time even at ``--speedup max``
   (like PX4's lockstep SITL); a stream paced by the wall clock slows the vehicle down to
@@ -318,7 +318,7 @@ class Vehicle:
     #: and the wall seconds without a setpoint after which it runs free again.
     offboard_lead_s = 0.05
     offboard_lockstep = True
-    offboard_release_wall_s = 0.25
+    offboard_release_wall_s = 1.0
 
     def may_advance(self, chunk_s: float, wall_s: float) -> bool:
         """False while the vehicle waits for the next offboard setpoint (lockstep)."""
@@ -411,12 +411,12 @@ class Vehicle:
             self._disarm("landed")
 
     def _watchdogs(self, wall_s: float) -> None:
-        if self._stream_active and self.mode == Mode.GUIDED:
-            # sim time: with the lockstep below, sim time only runs this far past the last
-            # setpoint once the stream has also been silent for a while in wall time
-            if self.t_s - self._last_sp_sim_s > self.offboard_timeout_s:
-                self._stream_active = False
-                self._failsafe("Offboard setpoint stream lost: LOITER", Mode.LOITER)
+        # sim time: with the lockstep, sim time only runs this far past the last setpoint
+        # once the stream has also been silent for a while in wall time
+        if (self._stream_active and self.mode == Mode.GUIDED
+                and self.t_s - self._last_sp_sim_s > self.offboard_timeout_s):
+            self._stream_active = False
+            self._failsafe("Offboard setpoint stream lost: LOITER", Mode.LOITER)
         if (
             self.gcs_timeout_s > 0
             and self._gcs_seen

@@ -95,6 +95,23 @@ def test_actions_ack_and_refusals(tmp_path):
         assert (geo.lat_deg, geo.lon_deg) == pytest.approx((32.2318344, -110.9543101), abs=1e-7)
 
 
+def test_takeoff_land_rtl(tmp_path):
+    sitl, port, _ = _vehicle(tmp_path, 27)
+    with sitl, MavlinkLink(f"udpin:127.0.0.1:{port}") as link:
+        link.wait_vehicle(20.0)
+        actions, telemetry = ActionClient(link), Telemetry(link)
+        actions.set_mode("GUIDED")
+        actions.arm()
+        assert actions.takeoff(3.0) is CommandResult.ACCEPTED
+        telemetry.wait_until(lambda: telemetry.local_position().position_ned_m[2] < -2.9,
+                             20.0, "3 m above home")
+        assert actions.return_to_launch() is CommandResult.ACCEPTED
+        assert actions.land() is CommandResult.ACCEPTED
+        telemetry.wait_until(lambda: telemetry.local_position().position_ned_m[2] > -0.05,
+                             20.0, "back on the ground")
+        assert sitl.alive
+
+
 def test_auto_flight_reaches_goal_within_tracking_bound(tmp_path):
     plan = short_plan()
     sitl, port, log_path = _vehicle(tmp_path, 23)
@@ -117,6 +134,26 @@ def test_auto_flight_reaches_goal_within_tracking_bound(tmp_path):
     # the vehicle flew the leg durations the items carried (1 ms recovery)
     flown = log.topic("/mission/plan").messages[-1]["leg_durations_s"]
     np.testing.assert_allclose(flown, plan.durations_s, atol=1e-3)
+
+
+def test_campus_mission_auto_flies_table3_timing(tmp_path):
+    """The paper's Table 3 mission: the vehicle recovers every T_n to 1 ms and arrives on time."""
+    from test_mavlink_codec import table3_plan
+
+    plan = table3_plan()
+    sitl, port, log_path = _vehicle(tmp_path, 26)
+    with sitl, MavlinkLink(f"udpin:127.0.0.1:{port}") as link:
+        link.wait_vehicle(20.0)
+        result = fly(link, plan, mode=FlyMode.AUTO, timeout_s=120.0, progress=False)
+    assert result.status is FlyStatus.COMPLETED, result.message
+    assert result.goal_distance_m <= TRACKING_BOUND_M
+    log = open_log(log_path)
+    flown = log.topic("/mission/plan").messages[-1]
+    np.testing.assert_allclose(flown["leg_durations_s"], plan.durations_s, atol=1e-3)
+    start_ns = [e for e in log.events if e.event == "mission_start"][-1].t_ns
+    arrivals = [(e.t_ns - start_ns) / 1e9 for e in log.events if e.event == "waypoint_reached"]
+    np.testing.assert_allclose(arrivals, plan.arrival_times_s[1:], atol=0.1)
+    assert _extrema_after(log, start_ns) <= TRACKING_BOUND_M
 
 
 def test_offboard_flight_streams_at_20hz_vehicle_time(tmp_path):

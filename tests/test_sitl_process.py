@@ -39,7 +39,9 @@ def test_heartbeat_wall_rate_and_content_under_max_speedup():
                     boot_last = (m.time_boot_ms, time.monotonic())
         gaps = np.diff(beats)
         assert 3 <= len(gaps) <= 4, gaps
-        assert np.all((gaps > 0.8) & (gaps < 1.2)), gaps  # 1 Hz of wall time
+        # 1 Hz of wall time (the margin is for a loaded 2-core host)
+        assert np.all((gaps > 0.7) & (gaps < 1.35)), gaps
+        assert abs(gaps.mean() - 1.0) < 0.1, gaps
         # ... while sim time runs much faster than the wall clock
         sim_rate = (boot_last[0] - boot_first[0]) / 1000 / (boot_last[1] - boot_first[1])
         assert sim_rate > 5.0

@@ -103,7 +103,7 @@ class Sitl:
 
         items = plan_to_items(plan)
         self.gcs.mav.mission_count_send(self.sysid, 1, len(items), 0)
-        deadline = time.monotonic() + 20.0
+        deadline = time.monotonic() + 90.0  # a cold numba cache compiles for a while
         while time.monotonic() < deadline:
             msg = self.recv(["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], 2.0)
             if msg is None:

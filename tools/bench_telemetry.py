@@ -1,9 +1,10 @@
 """Benchmark the flight log: logging overhead in the SITL, and `qpsfly check` time.
 
-1. Logging overhead: the same ~150 s (campus-length) timed mission flown by the real SITL
+1. Logging overhead: the same ~130 s (campus-length) timed mission flown by the real SITL
    (`python -m qpsfly sitl --speedup max`) over loopback UDP, with and without `--log`;
    the figure is the wall time from the AUTO command to MISSION_CURRENT COMPLETE, best of
-   ``--repeat`` runs each. Target: ratio <= 1.3.
+   ``--repeat`` runs each. Target: ratio <= 1.3. Also printed: the SITL process's CPU time
+   with and without the log, and the same flight paced at ``--paced-speedup``.
 2. The writer alone: the samples of that flight (from the dynamics core) written through
    FlightLog, vs the simulation time that produced them.
 3. `qpsfly check` on the campus-length SITL log: in-process time (read + all checks) and
@@ -54,18 +55,18 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-def fly_sitl(plan: Plan, sysid: int, log: Path | None) -> tuple[float, float]:
-    """Fly the plan on a fresh SITL; returns (flight wall s, total process wall s)."""
+def fly_sitl(plan: Plan, sysid: int, log: Path | None, speedup: str = "max"
+             ) -> tuple[float, float]:
+    """Fly the plan on a fresh SITL; returns (flight wall s, SITL process CPU s)."""
     from qpsfly.mavlink.mission_codec import plan_to_items
 
     port = _port()
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250)
     cmd = [sys.executable, "-m", "qpsfly", "sitl", "--home",
            f"{HOME.lat_deg},{HOME.lon_deg},{HOME.alt_m}", "--out", f"udp:127.0.0.1:{port}",
-           "--sysid", str(sysid), "--speedup", "max", "--gcs-timeout", "0"]
+           "--sysid", str(sysid), "--speedup", speedup, "--gcs-timeout", "0"]
     if log is not None:
         cmd += ["--log", str(log)]
-    t_proc = time.perf_counter()
     errfile = open(Path(tempfile.gettempdir()) / f"bench_sitl_{sysid}.err", "w")  # noqa: SIM115
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=errfile,
                             env=dict(os.environ, PYTHONPATH=str(REPO)))
@@ -97,10 +98,14 @@ def fly_sitl(plan: Plan, sysid: int, log: Path | None) -> tuple[float, float]:
             raise SystemExit("no SITL heartbeat")
         items = plan_to_items(plan)
         gcs.mav.mission_count_send(sysid, 1, len(items), 0)
+        deadline = time.monotonic() + 90.0  # a cold numba cache compiles for a while
         while True:
-            m = recv(["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], 5)
+            m = recv(["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], 2)
             if m is None:
-                raise SystemExit("upload timed out")
+                if time.monotonic() > deadline:
+                    raise SystemExit("upload timed out")
+                gcs.mav.mission_count_send(sysid, 1, len(items), 0)
+                continue
             if m.get_type() == "MISSION_ACK":
                 break
             gcs.mav.send(items[m.seq].to_message(gcs.mav, sysid, 1))
@@ -116,9 +121,11 @@ def fly_sitl(plan: Plan, sysid: int, log: Path | None) -> tuple[float, float]:
         flight = time.perf_counter() - t0
     finally:
         proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=60)
+        _, _, usage = os.wait4(proc.pid, 0)  # the child's own CPU time, immune to waiting
+        proc.returncode = 0
         gcs.close()
-    return flight, time.perf_counter() - t_proc
+        errfile.close()
+    return flight, usage.ru_utime + usage.ru_stime
 
 
 def writer_only(plan: Plan, out: Path) -> tuple[float, float, int]:
@@ -169,6 +176,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--keep", type=Path, help="keep the logs in this directory")
+    ap.add_argument("--paced-speedup", type=float, default=20.0,
+                    help="speed-up of the paced comparison run (default 20)")
     args = ap.parse_args()
     plan = campus_length_plan()
     tmp = Path(args.keep or tempfile.mkdtemp(prefix="bench_telemetry_"))
@@ -180,16 +189,26 @@ def main() -> int:
     fly_sitl(plan, 90, None)
     with_log, without = [], []
     for k in range(args.repeat):
-        without.append(fly_sitl(plan, 91 + 2 * k, None)[0])
-        with_log.append(fly_sitl(plan, 92 + 2 * k, tmp / "campus.mcap")[0])
-    best_with, best_without = min(with_log), min(without)
+        without.append(fly_sitl(plan, 91 + 2 * k, None))
+        with_log.append(fly_sitl(plan, 92 + 2 * k, tmp / "campus.mcap"))
+    best_with = min(w for w, _ in with_log)
+    best_without = min(w for w, _ in without)
+    cpu_with = min(c for _, c in with_log)
+    cpu_without = min(c for _, c in without)
     size = (tmp / "campus.mcap").stat().st_size
-    print(f"SITL (--speedup max) flight wall time without --log: {best_without:.2f} s "
-          f"(runs: {', '.join(f'{v:.2f}' for v in without)})")
-    print(f"SITL (--speedup max) flight wall time with --log:    {best_with:.2f} s "
-          f"(runs: {', '.join(f'{v:.2f}' for v in with_log)}); log {size / 1e6:.1f} MB")
-    print(f"logging overhead ratio (with / without): {best_with / best_without:.2f} "
-          "(target <= 1.3)")
+    print(f"SITL --speedup max, flight wall time without --log: {best_without:.2f} s "
+          f"(runs: {', '.join(f'{w:.2f}' for w, _ in without)})")
+    print(f"SITL --speedup max, flight wall time with --log:    {best_with:.2f} s "
+          f"(runs: {', '.join(f'{w:.2f}' for w, _ in with_log)}); log {size / 1e6:.1f} MB")
+    print(f"logging overhead ratio at --speedup max (with / without): "
+          f"{best_with / best_without:.2f} (target <= 1.3)")
+    print(f"SITL process CPU (start-up included): {cpu_without:.2f} s without, "
+          f"{cpu_with:.2f} s with --log: +{cpu_with - cpu_without:.2f} s")
+    paced = args.paced_speedup
+    w_paced = fly_sitl(plan, 98, None, str(paced))[0]
+    l_paced = fly_sitl(plan, 99, tmp / "paced.mcap", str(paced))[0]
+    print(f"SITL --speedup {paced:g} (paced), flight wall time: {w_paced:.2f} s without, "
+          f"{l_paced:.2f} s with --log: ratio {l_paced / w_paced:.2f}")
 
     t_sim, t_write, n_msgs = writer_only(plan, tmp / "writer_only.mcap")
     print(f"writer alone: {n_msgs} messages in {t_write:.2f} s "

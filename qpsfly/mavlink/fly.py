@@ -470,10 +470,15 @@ def _progress_bar(total: int, enabled: bool, desc: str):
 
 
 def _plan_log_payload(plan: Plan | None, route, start_ns: int) -> dict:
+    """/mission/plan payload; ``seq`` is the mission seq (home 0, then the NAV items) when
+    the route matches the plan, else the waypoint index (OFFBOARD)."""
     if plan is not None:
-        wps = [{"seq": int(i), "x": float(p[0]), "y": float(p[1]), "z": float(p[2]),
+        seqs = list(range(plan.n_waypoints))
+        if route is not None and route.n_waypoints == plan.n_waypoints - 1:
+            seqs = [0, *route.seqs]
+        wps = [{"seq": int(q), "x": float(p[0]), "y": float(p[1]), "z": float(p[2]),
                 "t": float(t)}
-               for i, (p, t) in enumerate(zip(plan.positions_enu, plan.arrival_times_s))]
+               for q, p, t in zip(seqs, plan.positions_enu, plan.arrival_times_s)]
         return {"waypoints": wps, "leg_durations_s": [float(d) for d in plan.durations_s],
                 "parameters": dict(plan.parameters), "mission_start_ns": int(start_ns)}
     return {"waypoints": [], "leg_durations_s": [d for d in route.leg_durations_s

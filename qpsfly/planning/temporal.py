@@ -86,6 +86,11 @@ class TimingSettings:
     guess : Guess
     max_duration_s : float
         Give up (PlanningError) when no duration up to this is valid.
+    settle_s : float
+        Seconds simulated after the leg's arrival, holding the end point: under the paper's
+        law the tracking error keeps growing for a while after T, and the next leg starts
+        from whatever the vehicle has then. 3 s is nine time constants of the slowest
+        default pole (-3 rad/s).
     """
 
     params: QPSParams
@@ -97,6 +102,7 @@ class TimingSettings:
     initial_guess_s: float = 1.0
     guess: Guess = Guess.THRUST
     max_duration_s: float = 3600.0
+    settle_s: float = 3.0
 
     def __post_init__(self) -> None:
         try:
@@ -108,6 +114,9 @@ class TimingSettings:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise PlanningError(f"timing setting {name} must be finite and > 0, got {value!r}")
+        if not (math.isfinite(self.settle_s) and self.settle_s >= 0):
+            raise PlanningError(f"timing setting settle_s must be finite and >= 0, got "
+                                f"{self.settle_s!r}")
 
     @classmethod
     def from_mission(cls, mission, **overrides) -> TimingSettings:
@@ -180,7 +189,8 @@ def _law(name: str):
 def leg_test(settings: TimingSettings, start_m, end_m, duration_s: float) -> LegTest:
     """test(T): simulate the sigma_3 leg start -> end of duration T from rest.
 
-    Valid iff the run completes without breaking s_max or delta.
+    Valid iff the run completes without breaking s_max or delta, over the leg and
+    ``settings.settle_s`` of hold at its end.
     """
     from qpsfly.dynamics import PiecewisePolynomial, SafetyLimits, simulate
 
@@ -190,7 +200,7 @@ def leg_test(settings: TimingSettings, start_m, end_m, duration_s: float) -> Leg
     res = simulate(
         settings.params,
         traj,
-        t_end_s=float(duration_s),
+        t_end_s=float(duration_s) + settings.settle_s,
         law=_law(settings.control_law),
         rate_hz=settings.rate_hz,
         limits=limits,
