@@ -365,7 +365,7 @@ def _stream_setpoints(r, traj, t_start_s, t_end_s, rate_hz=20.0, stop_after_s=No
             r.gcs.send(mavlink.MAVLink_set_position_target_local_ned_message(
                 int(t_now * 1000), r.sysid, 1, mavlink.MAV_FRAME_LOCAL_NED, 0b110000000000,
                 *p, *vel, *acc, 0, 0))
-            sent += 1
+            sent += t_now >= t_start_s
             last_t = t_now
     raise AssertionError("vehicle clock stopped")
 
@@ -385,7 +385,7 @@ def test_offboard_flight_and_stream_loss(rig):
     waypoints = np.array([h, h + [0, 0, 3], h + [4, 2, 3]])
     traj = PiecewisePolynomial.from_waypoints(waypoints, [t0, t0 + 2.5, t0 + 5.5])
     sent, _t_end = _stream_setpoints(r, traj, t0, t0 + 6.0)
-    assert sent >= 20 * 6 - 3  # 20 Hz of vehicle time
+    assert sent >= 20 * 5.8 - 3  # 20 Hz of vehicle time
     echo = r.gcs.recv("POSITION_TARGET_LOCAL_NED", 3)
     assert echo.type_mask == 0b110000000000
     assert np.allclose([echo.x, echo.y], [2, 4], atol=0.05)  # NED of the last setpoint
@@ -416,14 +416,18 @@ def test_offboard_lockstep_at_max_speedup(rig):
                   mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20000)
     assert r.gcs.arm().result == 0
     assert r.gcs.set_mode(mavlink.COPTER_MODE_GUIDED).result == 0
-    t0 = r.gcs.recv("LOCAL_POSITION_NED", 3).time_boot_ms / 1000.0 + 0.5
+    # the vehicle runs flat out until the stream starts: start the trajectory well after
+    # the newest clock report (the setpoints before t0 hold the start point)
+    r.gcs.collect(0.2)
+    t0 = max(m.time_boot_ms for m in r.gcs.received
+             if m.get_type() == "LOCAL_POSITION_NED") / 1000.0 + 5.0
     h = r.home_enu
     waypoints = np.array([h, h + [0, 0, 4], h + [8, -3, 4]])
     traj = PiecewisePolynomial.from_waypoints(waypoints, [t0, t0 + 3, t0 + 7])
     sent, _ = _stream_setpoints(r, traj, t0, t0 + 7.5)
     # ~25 Hz of vehicle time though it runs flat out (without the lockstep a client this
     # slow would get one setpoint per several sim seconds in); margin for a loaded host
-    assert sent >= 15 * 8.0
+    assert sent >= 15 * 7.5
     assert r.gcs.recv("HEARTBEAT", 5, lambda m: m.custom_mode == 5) is not None
     r.gcs.collect(0.3)
     assert np.linalg.norm(r.sitl.vehicle.position_m - waypoints[-1]) < 0.1

@@ -736,6 +736,6 @@ def test_fixed_width_numbers_parse_back_within_resolution():
             if np.isnan(x):
                 assert y is None
             else:
-                assert abs(y - x) <= 5.01e-10 + 2e-9 * (abs(x) > 1e6), (x, y)
+                assert abs(y - x) <= 5e-10 + 2.3e-16 * abs(x), (x, y)  # 9 decimals + ulp
 
     check()

@@ -152,23 +152,23 @@ def writer_only(plan: Plan, out: Path) -> tuple[float, float, int]:
     t0 = time.perf_counter()
     with FlightLog(out, metadata={"limits": {"sample_period_s": "0.02"}},
                    frame=LocalFrame(HOME)) as log:
-        for k in range(0, len(blocks), 5):
-            chunk = blocks[k:k + 5]
+        for k in range(0, len(blocks), 25):  # the SITL writes 25 blocks (0.5 s) per call
+            chunk = blocks[k:k + 25]
 
             def cat(name, chunk=chunk):
                 return np.concatenate([getattr(b, name) for b in chunk])
 
+            for b in chunk:
+                log.block_extrema(round(b.t_s[-1] * 1e9) + 20_000_000,
+                                  max_rotor_speed_rad_s=b.max_rotor_speed_rad_s,
+                                  min_rotor_speed_rad_s=b.min_rotor_speed_rad_s,
+                                  max_tracking_error_m=b.max_tracking_error_m)
             log.samples(np.rint(cat("t_s") * 1e9).astype(np.int64),
                         position_m=cat("position_m"), velocity_m_s=cat("velocity_m_s"),
                         euler_rad=cat("euler_rad"), omega_rad_s=cat("omega_body_rad_s"),
                         thrust_n=cat("thrust_n"), reference=cat("reference"),
                         rotor_speed_rad_s=cat("rotor_speed_rad_s"),
                         rotor_command_rad_s=cat("rotor_command_rad_s"))
-            for b in chunk:
-                log.block_extrema(round(b.t_s[-1] * 1e9) + 20_000_000,
-                                  max_rotor_speed_rad_s=b.max_rotor_speed_rad_s,
-                                  min_rotor_speed_rad_s=b.min_rotor_speed_rad_s,
-                                  max_tracking_error_m=b.max_tracking_error_m)
     return t_sim, time.perf_counter() - t0, log.message_count
 
 

@@ -43,6 +43,16 @@ def _digit_chars(x: np.ndarray, width: int) -> np.ndarray:
     return chars[:, 3 * groups - width:]
 
 
+def _float_digit_chars(parts: np.ndarray) -> np.ndarray:
+    """Integral floats in [0, 1e9) (m, 2) -> the 2 x 9 zero-padded ASCII digits (m, 18)."""
+    hi = np.floor(parts / 1e6)
+    rest = parts - hi * 1e6
+    mid = np.floor(rest / 1e3)
+    lo = rest - mid * 1e3
+    groups = np.stack([hi, mid, lo], axis=2).astype(np.intp)  # (m, 2, 3), each < 1000
+    return _LUT3[groups].reshape(parts.shape[0], 18)
+
+
 def _blank_leading_zeros(chars: np.ndarray) -> np.ndarray:
     """In place: leading '0's -> spaces, keeping the last digit. Returns how many, (m,)."""
     seen = np.maximum.accumulate(chars != _ZERO, axis=1)
@@ -61,15 +71,24 @@ def fixed_width_numbers(values: np.ndarray) -> np.ndarray:
     all_finite = bool(finite.all())
     if not all_finite:
         v = np.where(finite, v, 0.0)
-    scaled = np.rint(np.abs(v) * 1e9).astype(np.int64)
-    digits = _digit_chars(scaled, _INT_DIGITS + _FRAC_DIGITS)
+    # integer and fractional parts in float64: both exact (|v| < 1e7, frac * 1e9 <= 1e9), so
+    # the only error is the final rounding to 9 decimals
+    a = np.abs(v)
+    ip = np.floor(a)
+    fp = np.rint((a - ip) * 1e9)
+    carry = fp >= 1e9
+    if carry.any():
+        ip[carry] += 1.0
+        fp[carry] = 0.0
+    digits = _float_digit_chars(np.stack([ip, fp], axis=1))
+    nonzero = (ip > 0) | (fp > 0)
     out = np.empty((v.size, NUMBER_WIDTH), dtype=np.uint8)
     out[:, 0] = _SPACE
     out[:, 1:1 + _INT_DIGITS] = digits[:, :_INT_DIGITS]
     n_lead = _blank_leading_zeros(out[:, 1:1 + _INT_DIGITS])
     out[:, 1 + _INT_DIGITS] = _DOT
     out[:, 2 + _INT_DIGITS:] = digits[:, _INT_DIGITS:]
-    neg = np.nonzero((v < 0) & (scaled > 0))[0]
+    neg = np.nonzero((v < 0) & nonzero)[0]
     out[neg, n_lead[neg]] = _MINUS  # just before the first digit
     if not all_finite:
         out[~finite] = _NULL
@@ -104,10 +123,13 @@ class SampleRecordEncoder:
         The MCAP Message opcode (5).
     nullable : list of bool, optional
         Per topic: may a non-finite value be written as ``null`` (else encode() gives up).
+    time_columns : list of int, optional
+        Per topic: which time array of :meth:`encode` stamps it (default: all the first).
     """
 
     def __init__(self, templates: list[str], channel_ids: list[int], opcode: int = 5,
-                 nullable: list[bool] | None = None) -> None:
+                 nullable: list[bool] | None = None,
+                 time_columns: list[int] | None = None) -> None:
         const: list[int] = []
 
         def add_const(data: bytes) -> list[int]:
@@ -135,11 +157,16 @@ class SampleRecordEncoder:
             plan.append((add_const(head), [add_const(lit.encode()) for lit in lits]))
         n_const = len(const)
         self._const = np.frombuffer(bytes(const), dtype=np.uint8)
-        t_at, sec_at, nsec_at = n_const, n_const + 8, n_const + 18
-        num_at = n_const + 27
+        columns = time_columns if time_columns is not None else [0] * len(templates)
+        self.n_times = max(columns) + 1
+        # source row: constants | per time column: 8 LE bytes, 10 sec chars, 9 nsec chars |
+        # the formatted floats
+        num_at = n_const + 27 * self.n_times
         gather: list[int] = []
         v_offset = 0
-        for (head_idx, lit_idx), nv in zip(plan, self.n_values):
+        for (head_idx, lit_idx), nv, col in zip(plan, self.n_values, columns):
+            t_at = n_const + 27 * col
+            sec_at, nsec_at = t_at + 8, t_at + 18
             gather += head_idx + list(range(t_at, t_at + 8)) * 2  # log_time, publish_time
             gather += lit_idx[0] + list(range(sec_at, sec_at + 10))
             gather += lit_idx[1] + list(range(nsec_at, nsec_at + 9))
@@ -156,14 +183,20 @@ class SampleRecordEncoder:
         flags = nullable if nullable is not None else [False] * len(templates)
         self._strict_columns = np.repeat(~np.asarray(flags, dtype=bool), self.n_values)
 
-    def encode(self, t_ns: np.ndarray, values: list[np.ndarray]) -> np.ndarray | None:
-        """(n,) int64 ns and per-topic (n, n_values_j) floats -> (n, R) uint8, or None.
+    def encode(self, t_ns: np.ndarray | list[np.ndarray], values: list[np.ndarray]
+               ) -> np.ndarray | None:
+        """Times and per-topic (n, n_values_j) floats -> (n, R) uint8, or None.
 
-        None when some value does not fit the fixed-width format (non-finite, |v| >= 1e7)
-        or a time is out of range; the caller then uses the general encoder.
+        ``t_ns`` is one (n,) int64 array, or a list of ``n_times`` of them (time columns).
+        None when some value does not fit the fixed-width format (non-finite where the
+        topic has no null, |v| >= 1e7) or a time is out of range; the caller then uses the
+        general encoder.
         """
-        t = np.asarray(t_ns, dtype=np.int64)
-        n = t.shape[0]
+        times = [np.asarray(x, dtype=np.int64) for x in
+                 (t_ns if isinstance(t_ns, (list, tuple)) else [t_ns])]
+        if len(times) != self.n_times:
+            raise ValueError(f"{len(times)} time arrays, expected {self.n_times}")
+        n = times[0].shape[0]
         vals = np.hstack([np.asarray(v, dtype=float).reshape(n, -1) for v in values])
         if vals.shape[1] != self.total_values:
             raise ValueError(f"{vals.shape[1]} values per sample, expected {self.total_values}")
@@ -174,13 +207,12 @@ class SampleRecordEncoder:
             # too large anywhere, or non-finite in a topic whose schema has no null
             if (finite & ~fits).any() or (~finite[:, self._strict_columns]).any():
                 return None
-        if n == 0 or t.min() < 0 or t.max() >= 10**19 - 1:
+        if n == 0 or any(t.shape != (n,) or t.min() < 0 or t.max() >= 10**19 - 1
+                         for t in times):
             return None
-        sec_chars, nsec_chars = _timestamp_chars(t)
-        source = np.concatenate(
-            [np.broadcast_to(self._const, (n, self._const.size)),
-             t.astype("<u8").view(np.uint8).reshape(n, 8),
-             sec_chars, nsec_chars, fixed_width_numbers(vals).reshape(n, -1)],
-            axis=1,
-        )
-        return source[:, self._gather]
+        pieces = [np.broadcast_to(self._const, (n, self._const.size))]
+        for t in times:
+            sec_chars, nsec_chars = _timestamp_chars(t)
+            pieces += [t.astype("<u8").view(np.uint8).reshape(n, 8), sec_chars, nsec_chars]
+        pieces.append(fixed_width_numbers(vals).reshape(n, -1))
+        return np.concatenate(pieces, axis=1)[:, self._gather]

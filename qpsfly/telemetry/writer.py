@@ -188,7 +188,8 @@ class _BatchWriter(Writer):
         """n samples x k topics of complete Message records, sample-major.
 
         ``records`` (n, R) uint8 holds, per sample, the k Message records (header and
-        payload) of ``channel_ids`` in order, of fixed sizes ``record_lengths`` (k,). Bytes,
+        payload) of ``channel_ids`` in order, of fixed sizes ``record_lengths`` (k,);
+        ``times_ns`` is (n,) (one log time per sample) or (n, k) (per message). Bytes,
         indexes, statistics and chunk boundaries equal those of ``add_message`` called for
         sample 0 topics 0..k-1, then sample 1, and so on (tested).
         """
@@ -200,6 +201,8 @@ class _BatchWriter(Writer):
         n, k = t.shape[0], len(channel_ids)
         if n == 0 or k == 0:
             return
+        # per-message log times, sample-major: (n,) shared by the row, or (n, k)
+        msg_t = (np.repeat(t, k) if t.ndim == 1 else t.reshape(-1))
         rec = np.asarray(record_lengths, dtype=np.int64)
         row = int(rec.sum())
         starts = (np.arange(n, dtype=np.int64)[:, None] * row
@@ -210,13 +213,11 @@ class _BatchWriter(Writer):
                 or not hasattr(getattr(cb, "record_writer", None), "_buffer"):
             data = [flat[a + _MESSAGE_HEAD.size:b].tobytes()
                     for a, b in zip(starts.tolist(), ends.tolist())]
-            self.add_messages([c for _ in range(n) for c in channel_ids],
-                              np.repeat(t, k).tolist(), data)
+            self.add_messages([c for _ in range(n) for c in channel_ids], msg_t.tolist(), data)
             return
         msg_cid = np.tile(np.asarray(channel_ids, dtype=np.int64), n)
-        msg_t = np.repeat(t, k)
         # file statistics (bulk)
-        t_min, t_max = int(t.min()), int(t.max())
+        t_min, t_max = int(msg_t.min()), int(msg_t.max())
         if st.message_count == 0 or t_min < st.message_start_time:
             st.message_start_time = t_min
         st.message_end_time = max(st.message_end_time, t_max)
@@ -582,19 +583,52 @@ class FlightLog:
             if self._closed:
                 self.dropped_after_close += n * len(blocks)
                 return
-            self._flush_extrema()
+            # the SITL queues one /safety/extrema block per sample: encode them together
+            merged = len(self._pending_extrema) == n
+            if not merged:
+                self._flush_extrema()
             cids = [self._channel(topic) for topic, *_ in blocks]
-            # fast path: every value fits the fixed-width format -> one numpy pass
-            key = tuple(cids)
+            key = (*cids, "+extrema" if merged else "")
             encoder = self._encoders.get(key)
             if encoder is None:
+                templates = [template for _, template, _, _ in blocks]
+                nullable = [flag for *_, flag in blocks]
+                columns = [0] * len(blocks)
+                if merged:
+                    templates.append(_EXTREMA_T)
+                    nullable.append(True)
+                    columns.append(1)
                 encoder = self._encoders[key] = SampleRecordEncoder(
-                    [template for _, template, _, _ in blocks], cids,
-                    nullable=[nullable for *_, nullable in blocks])
-            records = encoder.encode(t, [values for _, _, values, _ in blocks])
+                    templates, cids + ([self._channel("/safety/extrema")] if merged else []),
+                    nullable=nullable, time_columns=columns)
+            value_blocks = [block_values for _, _, block_values, _ in blocks]
+            if merged:
+                ext = np.array(self._pending_extrema, dtype=float)
+                ext_t = np.array([row[0] for row in self._pending_extrema], dtype=np.int64)
+                records = encoder.encode([t, ext_t], [*value_blocks, ext[:, 1:]])
+                if records is None:
+                    self._flush_extrema()
+                    merged = False
+                    encoder = None
+            if not merged:
+                encoder = self._encoders.get((*cids, ""))
+                if encoder is None:
+                    encoder = self._encoders[(*cids, "")] = SampleRecordEncoder(
+                        [template for _, template, _, _ in blocks], cids,
+                        nullable=[flag for *_, flag in blocks])
+                records = encoder.encode(t, value_blocks)
             if records is not None:
-                self._writer.add_record_block(cids, t, records, encoder.record_lengths)
-                self.message_count += n * len(blocks)
+                if merged:
+                    self._pending_extrema = []
+                    all_cids = [*cids, self._channel("/safety/extrema")]
+                    stamps = np.concatenate([np.repeat(t[:, None], len(cids), axis=1),
+                                             ext_t[:, None]], axis=1)
+                    self._writer.add_record_block(all_cids, stamps, records,
+                                                  encoder.record_lengths)
+                    self.message_count += n * len(all_cids)
+                else:
+                    self._writer.add_record_block(cids, t, records, encoder.record_lengths)
+                    self.message_count += n * len(blocks)
                 return
             streams = [_rows(template, t, values, nullable=nullable)
                        for _, template, values, nullable in blocks]
