@@ -169,7 +169,9 @@ class SitlVehicle:
                 value, limit = ev.data
                 self.log.violation(ev.t_ns, ev.text, value, limit)
             elif ev.name == "statustext":
-                self.log.text(ev.t_ns, "info", ev.text)
+                severity = ev.data if ev.data is not None else 6
+                level = "error" if severity <= 3 else "warning" if severity == 4 else "info"
+                self.log.text(ev.t_ns, level, ev.text)
             else:
                 self.log.event(ev.t_ns, ev.name, seq=ev.seq, mode=ev.mode, text=ev.text)
 

@@ -29,6 +29,7 @@ Behaviour notes
   stream by the vehicle's clock thus keeps 20 Hz of sim time even at ``--speedup max``
   (like PX4's lockstep SITL); a stream paced by the wall clock slows the vehicle down to
   the stream's pace rather than being stretched in sim time.
+* A mission uploaded or cleared while AUTO is flying one stops it: LOITER (STATUSTEXT).
 * GCS failsafe: once a GCS heartbeat has been seen, losing it for ``gcs_timeout_s`` wall
   seconds while armed in AUTO or GUIDED -> LOITER, then LAND after ``failsafe_loiter_s``
   sim seconds.
@@ -517,6 +518,12 @@ class Vehicle:
 
     def _on_mission_events(self) -> None:
         for ev in self.missions.drain_events():
+            if isinstance(ev, (MissionUploaded, MissionCleared)) and ev.mission_type == 0 and (
+                self._active is not None
+            ):
+                # the route being flown no longer exists: stop and hold, let the GCS decide
+                self._statustext(mavlink.MAV_SEVERITY_WARNING, "Mission changed in flight: LOITER")
+                self.set_mode(Mode.LOITER)
             if isinstance(ev, MissionUploaded) and ev.mission_type == 0:
                 items = self.missions.mission
                 self._route = decode_route(items, home_alt_m=self.home.alt_m)
@@ -730,6 +737,8 @@ class Vehicle:
             if msg.target_system in (0, self.sysid):
                 self.streams.request_data_stream(msg.req_stream_id, float(msg.req_message_rate),
                                                  bool(msg.start_stop))
+        elif mtype == "FILE_TRANSFER_PROTOCOL" and msg.target_system in (0, self.sysid):
+            self._on_ftp(msg)
         elif mtype in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET") and (
             msg.target_system in (0, self.sysid)
         ):
@@ -987,6 +996,27 @@ class Vehicle:
             "accel_ned": enu_to_ned(acc_enu),
         }
 
+    # -- MAVLink FTP ------------------------------------------------------------------------
+    def _on_ftp(self, msg) -> None:
+        """No file system: NAK every FTP request at once, so ground stations (MAVProxy's
+        parameter download) fall back to the plain protocols instead of timing out."""
+        payload = bytes(msg.payload)
+        if len(payload) < 12:
+            return
+        seq, session, opcode = payload[0] | payload[1] << 8, payload[2], payload[3]
+        if opcode >= 128:  # an ACK/NAK from the other side: nothing to answer
+            return
+        terminate = opcode in (1, 2)  # TerminateSession, ResetSessions: ACK
+        error = 10 if opcode in (4, 5, 6, 7) else 7  # FileNotFound (open/...), Unknown
+        reply = bytearray(251)
+        reply[0:2] = ((seq + 1) & 0xFFFF).to_bytes(2, "little")
+        reply[2], reply[3] = session, 128 if terminate else 129
+        reply[4], reply[5] = 0 if terminate else 1, opcode
+        if not terminate:
+            reply[12] = error
+        self.outbox.append(mavlink.MAVLink_file_transfer_protocol_message(
+            0, msg.get_srcSystem(), msg.get_srcComponent(), list(reply)))
+
     # -- parameters -------------------------------------------------------------------------
     def _param_table(self) -> list[tuple[str, float, int]]:
         r32 = mavlink.MAV_PARAM_TYPE_REAL32
@@ -1030,7 +1060,7 @@ class Vehicle:
 
     def _statustext(self, severity: int, text: str) -> None:
         self.outbox.append(mavlink.MAVLink_statustext_message(severity, text[:50].encode()))
-        self.events.append(VehicleEvent(self.t_ns, "statustext", text=text))
+        self.events.append(VehicleEvent(self.t_ns, "statustext", text=text, data=int(severity)))
 
     def _send_mission_current(self) -> None:
         self.outbox.append(build_message("MISSION_CURRENT", self.snapshot()))

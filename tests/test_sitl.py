@@ -114,6 +114,18 @@ def test_identity_autopilot_version_sys_status_home(rig):
     assert home.altitude == 753000
     ext = r.gcs.recv("EXTENDED_SYS_STATE", 3)
     assert ext.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
+    # parameters (read-only) and MAVLink FTP (NAKed at once: MAVProxy falls back to params)
+    r.gcs.send(mavlink.MAVLink_param_request_list_message(r.sysid, 1))
+    pv = r.gcs.recv("PARAM_VALUE", 3, lambda m: m.param_id == "SYSID_THISMAV")
+    assert pv is not None and pv.param_value == r.sysid and pv.param_count >= 5
+    ftp_open = bytearray(251)
+    ftp_open[0:2] = (7).to_bytes(2, "little")
+    ftp_open[3], ftp_open[4] = 4, 18  # OpenFileRO, name length
+    ftp_open[12:30] = b"@PARAM/param.pck\x00\x00"
+    r.gcs.send(mavlink.MAVLink_file_transfer_protocol_message(0, r.sysid, 1, list(ftp_open)))
+    nak = r.gcs.recv("FILE_TRANSFER_PROTOCOL", 3)
+    assert nak is not None and list(nak.payload[:6]) == [8, 0, 0, 129, 1, 4]
+    assert nak.payload[12] == 10  # ERR_FileNotFound
     # every message comes from the MAVLink 2 wire, with our sysid
     assert all(m.get_srcSystem() == r.sysid for m in r.gcs.received)
     assert all(m.get_msgbuf()[0] == 0xFD for m in r.gcs.received[-20:])
@@ -339,6 +351,22 @@ def test_auto_flight_reaches_goal_with_item_reached(rig):
         assert needed in names, needed
     assert data.has_topic("/mavlink/in/MISSION_ITEM_INT")
     assert data.has_topic("/mavlink/out/HEARTBEAT")
+
+
+def test_mission_changed_in_flight_loiters(rig):
+    r = rig(speedup=4.0)
+    items = plan_to_items(r.plan([[0, 0, 0], [0, 0, 3], [20, 0, 3]], [0, 3, 20]))
+    assert r.gcs.upload(items) == 0
+    assert r.gcs.arm().result == 0
+    assert r.gcs.set_mode(mavlink.COPTER_MODE_AUTO).result == 0
+    assert r.gcs.recv("MISSION_ITEM_REACHED", 10) is not None
+    new = plan_to_items(r.plan([[0, 0, 0], [-5, 0, 3]], [0, 5]))
+    assert r.gcs.upload(new) == 0
+    assert r.gcs.recv("STATUSTEXT", 3, lambda m: "Mission changed" in m.text) is not None
+    assert r.gcs.recv("HEARTBEAT", 3, lambda m: m.custom_mode == 5) is not None
+    cur = r.gcs.recv("MISSION_CURRENT", 3)
+    assert (cur.seq, cur.total, cur.mission_state) == (1, 2, 2)  # new mission, not started
+    assert r.gcs.download()[0] == new
 
 
 def _stream_setpoints(r, traj, t_start_s, t_end_s, rate_hz=20.0, stop_after_s=None):

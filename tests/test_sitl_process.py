@@ -5,6 +5,7 @@ back, signing with a key file, SIGTERM finishing the log, bad command lines."""
 from __future__ import annotations
 
 import hashlib
+import signal
 import subprocess
 import sys
 import time
@@ -129,8 +130,9 @@ def test_signing_key_file(tmp_path):
         gcs.close()
         if signed is not None:
             signed.close()
-        rc, err = stop_process(proc)
+        rc, err = stop_process(proc, sig=signal.SIGINT)  # Ctrl-C stops it cleanly too
     assert rc == 0, err
+    assert "Traceback" not in err and "stopped at sim" in err
 
 
 def _cli(*args):

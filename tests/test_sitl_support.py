@@ -213,10 +213,13 @@ def start_sitl_process(out_port: int, *args: str, env_extra: dict | None = None)
     )
 
 
-def stop_process(proc, timeout: float = 10.0):
-    """SIGTERM, wait; returns (returncode, stderr)."""
+def stop_process(proc, timeout: float = 10.0, sig: int | None = None):
+    """SIGTERM (or ``sig``), wait; returns (returncode, stderr)."""
     if proc.poll() is None:
-        proc.terminate()
+        if sig is None:
+            proc.terminate()
+        else:
+            proc.send_signal(sig)
     try:
         _, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:

@@ -245,6 +245,17 @@ def test_writer_refuses_bad_calls_and_finishes_on_exception(tmp_path):
     assert [e.event for e in back.events] == ["armed"]
 
 
+def test_writer_refuses_unusable_paths_and_metadata(tmp_path):
+    with pytest.raises(LogError, match="cannot create log"):
+        FlightLog(tmp_path / "no" / "such" / "dir.mcap")
+    with pytest.raises(LogError, match="metadata"):
+        FlightLog(tmp_path / "m.mcap", metadata={"limits": ["not", "a", "dict"]})
+    with pytest.raises(LogError, match="direction"), FlightLog(tmp_path / "d.mcap") as log:
+        from pymavlink.dialects.v20 import common as mav
+
+        log.mavlink(0, "sideways", mav.MAVLink_heartbeat_message(2, 3, 0, 0, 4, 3))
+
+
 def test_nan_samples_become_null_and_keep_schemas_valid(tmp_path):
     def poison(cat):
         cat["velocity_m_s"][30, 1] = np.nan  # block 0: bulk encoder writes null
@@ -453,6 +464,29 @@ def test_check_unreadable_inputs_exit_2_with_one_line(tmp_path, capsys):
         assert code == 2 and not out, argv
         assert err.count("\n") == 1 and err.startswith("qpsfly: error: "), err
         assert "Traceback" not in err
+
+
+def test_hostile_log_content_is_a_one_line_error(tmp_path, capsys):
+    # a valid MCAP whose JSON messages lack the fields qpsfly writes
+    from mcap.writer import Writer
+
+    path = tmp_path / "hostile.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema(name="x", encoding="jsonschema", data=b"{}")
+        plan = w.register_channel(topic="/mission/plan", message_encoding="json",
+                                  schema_id=sid)
+        state = w.register_channel(topic="/vehicle/state", message_encoding="json",
+                                   schema_id=sid)
+        w.add_message(plan, 0, b'{"waypoints": "nope"}', 0)
+        w.add_message(state, 0, b'{"position_m": [1, 2]}', 0)
+        w.add_message(state, 1, b'[1, 2, 3]', 1)
+        w.finish()
+    for argv in (["check", path], ["report", path, "-o", tmp_path / "r"]):
+        code, out, err = run_cli(capsys, *argv)
+        assert code == 2, (argv, out, err)
+        assert err.count("\n") == 1 and err.startswith("qpsfly: error: "), err
 
 
 # -- crash recovery ---------------------------------------------------------------------

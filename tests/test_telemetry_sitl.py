@@ -51,7 +51,8 @@ def _plan(times) -> Plan:
 class Sitl:
     """A `qpsfly sitl` process and a pymavlink ground station talking to it."""
 
-    def __init__(self, tmp: Path, sysid: int, log_name: str = "run.mcap") -> None:
+    def __init__(self, tmp: Path, sysid: int, log_name: str = "run.mcap",
+                 mission: Path | None = None) -> None:
         self.port = _free_udp_port()
         self.sysid = sysid
         self.log_path = tmp / log_name
@@ -60,9 +61,10 @@ class Sitl:
         env = dict(os.environ, PYTHONPATH=str(REPO))
         # a file, not a pipe: a chatty vehicle must never block on a full stderr pipe
         self._errfile = open(tmp / f"sitl_{sysid}.err", "w+")  # noqa: SIM115
+        where = (["--mission", str(mission)] if mission is not None
+                 else ["--home", f"{HOME.lat_deg},{HOME.lon_deg},{HOME.alt_m}"])
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "qpsfly", "sitl", "--home",
-             f"{HOME.lat_deg},{HOME.lon_deg},{HOME.alt_m}", "--out",
+            [sys.executable, "-m", "qpsfly", "sitl", *where, "--out",
              f"udp:127.0.0.1:{self.port}", "--sysid", str(sysid), "--speedup", "max",
              "--gcs-timeout", "0", "--seed", "42", "--log", str(self.log_path)],
             stdout=subprocess.DEVNULL, stderr=self._errfile, text=True, cwd=REPO, env=env)
@@ -88,6 +90,9 @@ class Sitl:
 
     def wait_ready(self) -> None:
         assert self.recv("HEARTBEAT", 30.0) is not None, "no heartbeat from the SITL"
+        # udpin only knows where the vehicle is once it has heard it: greet it now
+        self._last_hb = 0.0
+        self._heartbeat()
 
     def command(self, command: int, *params: float) -> int:
         p = list(params) + [0.0] * (7 - len(params))
@@ -263,3 +268,59 @@ def test_sitl_killed_mid_flight_is_recovered(tmp_path, capsys):
     code = qpsfly_main(["check", str(sitl.log_path), "--recover"])
     out, _ = capsys.readouterr()
     assert code in (0, 1) and out.startswith("recovery: recovered")
+
+
+def test_campus_flight_clearance_from_the_logged_dsm(tmp_path, capsys):
+    """The paper's campus mission: planned, flown by the SITL with its terrain; the log
+    carries the DSM (/terrain/grid) and the clearance row is computed against it."""
+    mission = REPO / "missions" / "ua_campus.toml"
+    if not mission.exists():
+        pytest.skip("missions/ua_campus.toml not present")
+    plan_file = tmp_path / "campus.json"
+    proc = subprocess.run([sys.executable, "-m", "qpsfly", "plan", str(mission), "-o",
+                           str(plan_file)], cwd=REPO, capture_output=True, text=True,
+                          timeout=600, check=False)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    from qpsfly.plan import load_plan
+
+    plan = load_plan(plan_file)
+    sitl = Sitl(tmp_path, 64, "campus.mcap", mission=mission)
+    try:
+        sitl.wait_ready()
+        assert sitl.fly(plan, timeout_s=120.0)
+        time.sleep(0.3)
+    finally:
+        assert sitl.stop() == 0
+    log = open_log(sitl.log_path)
+    assert len(log.topic("/terrain/grid")) == 1
+    _, _, by = _check_json(capsys, sitl.log_path)
+    assert by["clearance"]["status"] == "pass", by["clearance"]
+    eps = float(log.limits()["epsilon_m"])
+    assert eps < by["clearance"]["value"] < 60.0
+    assert "terrain /terrain/grid" in by["clearance"]["detail"]
+    n_wp = plan.n_waypoints - 1  # waypoint 0 is home, where the mission starts
+    reached = [c for k, c in by.items() if k.endswith(" reached")]
+    timed = [c for k, c in by.items() if k.endswith(" arrival time")]
+    assert len(reached) == len(timed) == n_wp
+    assert all(c["status"] == "pass" for c in reached + timed), reached + timed
+    assert by["mission complete"]["status"] == "pass"
+    assert by["tracking error (every step)"]["status"] == "pass"
+    # the same clearance from the map file the planner used
+    from qpsfly.mission import load_mission
+    from qpsfly.terrain import build_mission_map
+
+    map_file = tmp_path / "campus.npz"
+    build_mission_map(load_mission(mission)).save(map_file)
+    _, _, by_map = _check_json(capsys, sitl.log_path, "--map", map_file)
+    assert by_map["clearance"]["value"] == pytest.approx(by["clearance"]["value"], abs=1e-6)
+
+
+def test_typescript_reader_agrees_on_a_sitl_log(flights, tmp_path_factory):
+    from test_telemetry import _npm_reader_dir
+
+    log_path, *_ = flights["good"]
+    d = _npm_reader_dir(tmp_path_factory)
+    proc = subprocess.run(["node", str(d / "read.js"), str(log_path)], cwd=d,
+                          capture_output=True, text=True, timeout=120, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["counts"] == open_log(log_path).message_counts

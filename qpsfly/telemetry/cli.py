@@ -8,6 +8,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +56,18 @@ def register(subparsers: Any) -> None:
     r.set_defaults(func=_cmd_report)
 
 
+@contextmanager
+def _malformed_as_log_error(path: Path) -> Iterator[None]:
+    """A log whose messages lack the fields qpsfly writes is bad input, not a crash."""
+    from qpsfly.errors import LogError
+
+    try:
+        yield
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
+        raise LogError(f"{path}: malformed log content ({type(exc).__name__}: {exc})") \
+            from None
+
+
 def load_terrain(path: Path | None) -> Any:
     """--map FILE -> TerrainBoxes (None without a path)."""
     if path is None:
@@ -88,7 +102,8 @@ def _cmd_check(args: argparse.Namespace) -> int:
         epsilon_m=args.epsilon, sample_period_s=args.sample_period,
         time_tolerance_s=args.time_tolerance, time_tolerance_rel=args.time_tolerance_rel,
     )
-    report = check_log(log, plan=plan, terrain=terrain, limits=limits)
+    with _malformed_as_log_error(args.log):
+        report = check_log(log, plan=plan, terrain=terrain, limits=limits)
     if args.json:
         json.dump(report.to_dict(), sys.stdout, indent=2, allow_nan=False)
         sys.stdout.write("\n")
@@ -104,7 +119,8 @@ def _cmd_report(args: argparse.Namespace) -> int:
     plan = load_plan_file(args.plan)
     terrain = load_terrain(args.map_path)
     log = open_log(args.log, recover=args.recover)
-    result = write_report(log, args.output, plan=plan, terrain=terrain)
+    with _malformed_as_log_error(args.log):
+        result = write_report(log, args.output, plan=plan, terrain=terrain)
     print(result.summary_markdown)
     for path in result.files:
         print(f"wrote {path}")

@@ -289,7 +289,7 @@ def schema_bytes(schema: dict[str, Any]) -> bytes:
 
 
 _MAV_INT_TYPES = {"int8_t", "uint8_t", "int16_t", "uint16_t", "int32_t", "uint32_t",
-                  "int64_t", "uint64_t", "uint8_t_mavlink_version"}
+                  "int64_t", "uint64_t"}
 _MAV_FLOAT_TYPES = {"float", "double"}
 
 

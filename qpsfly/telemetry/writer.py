@@ -13,7 +13,8 @@ Crash safety
 ------------
 The file is written at its final path (recovery needs the partial file). Every finished
 chunk goes straight to the operating system (no user-space buffer), so after SIGKILL the
-file holds every chunk but the one being built; ``qpsfly check --recover`` reads it.
+file holds every chunk but the one being built (and the /safety/extrema blocks queued
+since the last ``samples()`` call, see below); ``qpsfly check --recover`` reads it.
 :meth:`FlightLog.close` (idempotent; also run by ``with``, on exceptions, and at interpreter
 exit) writes the summary and footer. Writes after ``close()`` are dropped silently (a signal
 handler may close the log while the simulation loop is still stepping) and counted in
@@ -26,6 +27,14 @@ as a fixed-width ``[-]III.FFFFFFFFF`` (9 decimals, absolute resolution 1e-9, lef
 JSON whitespace), so a block of samples is one numpy pass. A block holding a value with
 |v| >= 1e7 is written with ``%.12g`` (12 significant digits) instead. Integer ns times are
 exact everywhere.
+
+Speed
+-----
+Schemas and channels are registered once. ``samples()`` encodes its n samples x 7 topics
+in one numpy pass (:class:`~qpsfly.telemetry.fastjson.SampleRecordEncoder`) and hands the
+finished Message records to :class:`_BatchWriter`, which keeps mcap's chunk, index and
+statistics bookkeeping byte-identical to ``Writer.add_message``. Scalar ``block_extrema()``
+calls (one per SITL block) are queued and encoded with the next ``samples()`` call.
 
 NaN and infinity
 ----------------
