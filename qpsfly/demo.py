@@ -214,18 +214,19 @@ def run_demo(
     ]
     result.outputs["log"], result.outputs["sitl_output"] = log_path, sitl_out
     mode = "offboard" if offboard else "auto"
-    _say(f"[3/5] SITL: {' '.join(cmd[2:])}  (pid below; output -> {sitl_out})")
     t0 = time.perf_counter()
     with open(sitl_out, "wb") as sitl_file:
         proc = subprocess.Popen(cmd, stdout=sitl_file, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL)
+        _say(f"[3/5] SITL pid {proc.pid}: {' '.join(cmd[2:])}  (output -> {sitl_out}); "
+             f"flying in {mode.upper()} over udp:127.0.0.1:{port}")
         try:
             fly_result = _fly(plan, port, mode, timeout_s, quiet_progress)
         finally:
             _stop(proc)
     result.wall_s["flight"] = time.perf_counter() - t0
     result.fly_status = fly_result.status.value
-    _say(f"      pid {proc.pid} exited {proc.returncode}; flight {fly_result.status.value}: "
+    _say(f"      SITL exited {proc.returncode}; flight {fly_result.status.value}: "
          f"{fly_result.message} ({fly_result.vehicle_time_s:.1f} s vehicle time in "
          f"{fly_result.wall_s:.1f} s wall)")
     if proc.returncode not in (0, -signal.SIGINT):

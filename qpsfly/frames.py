@@ -31,6 +31,7 @@ __all__ = [
     "ned_to_enu",
     "deg_to_e7",
     "e7_to_deg",
+    "quantise_enu_for_wire",
 ]
 
 
@@ -162,3 +163,19 @@ def e7_to_deg(e7) -> np.ndarray | float:
     """MAVLink int32 degrees*1e7 -> degrees."""
     a = np.asarray(e7, dtype=np.int64) / 1e7
     return float(a) if a.ndim == 0 else a
+
+
+def quantise_enu_for_wire(frame: LocalFrame, enu) -> np.ndarray:
+    """Move ENU points (..., 3) to where they land after a MAVLink GLOBAL_INT round trip.
+
+    Latitude and longitude become int32 degrees * 1e7 (about 1 cm) and the altitude a
+    float32, as in MISSION_ITEM_INT; the result is converted back to ENU. Planning on these
+    points means the vehicle flies exactly the geometry whose timing was tested.
+    """
+    p = np.asarray(enu, dtype=float)
+    lat, lon, alt = frame.enu_to_geodetic(p[..., 0], p[..., 1], p[..., 2])
+    lat_q = np.asarray(deg_to_e7(lat)) / 1e7
+    lon_q = np.asarray(deg_to_e7(lon)) / 1e7
+    alt_q = np.asarray(alt, dtype=np.float32).astype(float)
+    x, y, z = frame.geodetic_to_enu(lat_q, lon_q, alt_q)
+    return np.stack([x, y, z], axis=-1)

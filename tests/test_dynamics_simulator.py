@@ -14,6 +14,7 @@ from qpsfly.dynamics import (
     simulate,
 )
 from qpsfly.errors import DynamicsError
+from qpsfly.dynamics.simulate import ARM_IDLE_THRUST_FRACTION
 
 PARAMS = QPSParams()
 START = np.array([5.0, -3.0, 20.0])
@@ -97,7 +98,7 @@ def test_arm_take_off_climb_and_disarm_spin_down():
     )
     sim.advance(500)
     sim.armed = True
-    assert sim.armed and sim.state.thrust_n == pytest.approx(0.25 * PARAMS.weight_n)
+    assert sim.armed and sim.state.thrust_n == pytest.approx(ARM_IDLE_THRUST_FRACTION * PARAMS.weight_n)
     # Spin up on the ground holding the ground point, then climb 5 m in 4 s.
     sim.set_reference(PiecewisePolynomial.hold([0, 0, ground], sim.t_s))
     sitting = sim.advance(1500, record_stride=50)

@@ -21,6 +21,7 @@ from test_planning_spatial import (
 
 from qpsfly.cli import main
 from qpsfly.frames import LocalFrame
+from qpsfly.frames import quantise_enu_for_wire
 from qpsfly.mission import load_mission
 from qpsfly.plan import load_plan
 from qpsfly.planning.temporal import TimingSettings, leg_test
@@ -157,8 +158,12 @@ def test_las_mission_plans_and_map_reuse(tmp_path, capsys):
     plan = load_plan(out)
     assert plan.timings["terrain_s"] > 0 and "utm y" in stdout
     m = load_mission(mission)
-    np.testing.assert_allclose(plan.positions_enu[0], m.start_enu, atol=1e-9)
-    np.testing.assert_allclose(plan.positions_enu[-1], m.goal_enu, atol=1e-9)
+    # The true endpoints, as MAVLink carries them (1e-7 deg, float32 altitude).
+    np.testing.assert_allclose(plan.positions_enu[0],
+                               quantise_enu_for_wire(m.frame, m.start_enu), atol=1e-9)
+    np.testing.assert_allclose(plan.positions_enu[-1],
+                               quantise_enu_for_wire(m.frame, m.goal_enu), atol=1e-9)
+    assert np.linalg.norm(plan.positions_enu[0] - m.start_enu) < 0.012
     assert plan.arrival_times_s[0] == 0.0 and np.all(np.diff(plan.arrival_times_s) > 0)
     assert [leg.duration_s for leg in plan.legs] == pytest.approx(np.diff(plan.arrival_times_s))
 

@@ -12,6 +12,7 @@ from qpsfly.planning.temporal import (
     LegTest,
     TimingSettings,
     leg_test,
+    quantise_duration,
     thrust_lower_bound_s,
     time_leg,
     time_legs,
@@ -85,7 +86,8 @@ def test_bisection_phases_on_a_threshold_test():
         timing2 = time_leg(s2, A, LEGS[0], test=threshold)
         tried = [t.duration_s for t in timing2.tests]
         assert [t.valid for t in timing2.tests[: len(verdicts)]] == verdicts
-        assert tried[0] == pytest.approx(1.1 * lb)
+        assert tried[0] == quantise_duration(1.1 * lb)  # whole milliseconds, rounded up
+        assert all(t == quantise_duration(t) for t in tried)
         assert t_star <= timing2.duration_s <= t_star * 1.05
         check_bracket = (timing2.duration_s - timing2.lower_bound_s) / (
             0.5 * (timing2.duration_s + timing2.lower_bound_s))

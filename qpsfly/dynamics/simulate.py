@@ -34,9 +34,12 @@ __all__ = [
 SINGULAR_THRUST_FRACTION = 1e-3
 #: The run ends SINGULAR_ATTITUDE when |cos theta| (or, armed, |cos phi|) < this (0.06 deg).
 SINGULAR_COS = 1e-3
-#: On arming, the controller's thrust state starts at least at this fraction of the weight
-#: (rotors spin up to idle), since the feedback linearisation is singular at p = 0.
-ARM_IDLE_THRUST_FRACTION = 0.25
+#: On arming, the controller's thrust state starts at least at this fraction of the weight.
+#: The feedback linearisation is singular at p = 0, and starting at the hover thrust puts
+#: the controller in the very state the planner's test(T) assumes for every leg (at rest,
+#: hovering): the ground contact holds the vehicle until the controller asks for more than
+#: its weight, so a leg flown right after arming behaves as it did when it was timed.
+ARM_IDLE_THRUST_FRACTION = 1.0
 
 _CODE_TO_STATUS = {
     kn.CODE_COMPLETED: ExitStatus.COMPLETED,

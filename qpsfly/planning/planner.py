@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from qpsfly.errors import PlanningError
+from qpsfly.frames import quantise_enu_for_wire
 from qpsfly.plan import Leg, Plan
 from qpsfly.planning.astar import AStarResult, Weighting, astar
 from qpsfly.planning.grid import SearchGrid
@@ -66,6 +67,47 @@ class SpatialPlan:
         return float(np.linalg.norm(np.diff(self.waypoints_m, axis=0), axis=1).sum())
 
 
+#: Legs shorter than this are merged into their neighbour: a true endpoint a hair away from
+#: its snapped node would give a leg whose length does not survive the wire (1e-7 deg, ~1 cm)
+#: and whose duration therefore cannot travel as a DO_CHANGE_SPEED.
+MIN_LEG_M = 0.05
+
+
+def _merge_short_legs(grid, waypoints: np.ndarray, start: np.ndarray, goal: np.ndarray):
+    """Drop intermediate waypoints within MIN_LEG_M of a neighbour, keeping the true ends."""
+    pts = [np.asarray(p, dtype=float) for p in waypoints]
+    pts[0], pts[-1] = start, goal
+    n = 1
+    while n < len(pts):
+        if np.linalg.norm(pts[n] - pts[n - 1]) >= MIN_LEG_M or len(pts) == 2:
+            n += 1
+            continue
+        # Remove whichever of the two is not a true endpoint, if the bridge stays free;
+        # else slide that point back along its other (connectable) segment, so that the
+        # short leg grows to 2 * MIN_LEG_M, if that is free too.
+        drop = n if n < len(pts) - 1 else n - 1
+        keep = n - 1 if drop == n else n
+        bridged = pts[:drop] + pts[drop + 1:]
+        if connectable(grid, bridged[drop - 1], bridged[drop]):
+            pts = bridged
+            continue
+        other = pts[drop + 1] if drop == n else pts[drop - 1]
+        away = other - pts[drop]
+        length = float(np.linalg.norm(away))
+        if length > 2 * MIN_LEG_M:
+            moved = pts[drop] + away * (2 * MIN_LEG_M / length)
+            if connectable(grid, moved, pts[keep]):  # moved -> other lies on a free segment
+                pts[drop] = moved
+                n += 1
+                continue
+        raise PlanningError(
+            f"waypoints {n - 1} and {n} are only "
+            f"{np.linalg.norm(pts[n] - pts[n - 1]) * 100:.1f} cm apart and cannot be merged; "
+            "move the start or goal by a few centimetres"
+        )
+    return np.array(pts)
+
+
 def search_grid_for(elevation_map, max_altitude_agl_m: float | None = None) -> SearchGrid:
     """The :class:`SearchGrid` of an ElevationMap (with the mission's ceiling, if any)."""
     return SearchGrid.from_map(elevation_map, max_altitude_agl_m=max_altitude_agl_m)
@@ -80,6 +122,7 @@ def plan_spatial(
     weighting: Weighting | str = Weighting.CONVENTIONAL,
     node_budget: int = 5_000_000,
     progress: Progress | None = None,
+    frame=None,
 ) -> SpatialPlan:
     """Weighted A* between the true endpoints and the greedy simplification.
 
@@ -90,6 +133,10 @@ def plan_spatial(
         True start and goal, metres ENU (z AMSL).
     weight, weighting, node_budget
         As :func:`qpsfly.planning.astar.astar`.
+    frame : qpsfly.frames.LocalFrame, optional
+        When given, the waypoints are moved to where MAVLink GLOBAL_INT puts them (1e-7 deg,
+        float32 altitude) before the final free-space check, so that the timing is computed
+        for, and the vehicle flies, the same geometry.
     progress : callable(stage, fraction), optional
 
     Raises
@@ -129,13 +176,17 @@ def plan_spatial(
     keep = simplify_indices(grid, chain_units)
     chain_m = np.vstack([start, search.path * D, goal])
     waypoints = chain_m[keep]
-    # Drop consecutive duplicates (a true endpoint exactly on its node centre).
-    distinct = np.concatenate([[True], np.any(np.diff(waypoints, axis=0) != 0.0, axis=1)])
-    waypoints = waypoints[distinct]
-    waypoints[0], waypoints[-1] = start, goal
-    for a, b in itertools.pairwise(waypoints):
-        if not connectable(grid, a, b):  # cannot happen: every raw edge is connectable
-            raise PlanningError(f"internal: simplified segment {a} -> {b} leaves free space")
+    waypoints = _merge_short_legs(grid, waypoints, start, goal)
+    if frame is not None:
+        waypoints = quantise_enu_for_wire(frame, waypoints)
+    for n, (a, b) in enumerate(itertools.pairwise(waypoints)):
+        # Without a frame this cannot fail (every raw edge is connectable); with one, a
+        # centimetre of wire quantisation could in principle push a grazing segment out.
+        if not connectable(grid, a, b):
+            raise PlanningError(
+                f"segment {n} ({a.round(3).tolist()} -> {b.round(3).tolist()}) leaves the "
+                "restricted free space" + (" after wire quantisation" if frame else "")
+            )
     simplify_s = time.perf_counter() - t0
     if progress is not None:
         progress(f"A* done: {search.expansions} expansions, {len(waypoints)} waypoints", 1.0)
@@ -246,6 +297,7 @@ def plan_mission_detailed(
         weighting=mission.planner.weighting,
         node_budget=mission.planner.node_budget,
         progress=progress,
+        frame=mission.frame,
     )
     timings["spatial_s"] = time.perf_counter() - t1
 

@@ -186,6 +186,15 @@ def _law(name: str):
     return ControlLaw(name)
 
 
+#: Resolution of planned leg durations (s): what MISSION_ITEM speed + coordinates carry.
+DURATION_QUANTUM_S = 1e-3
+
+
+def quantise_duration(duration_s: float) -> float:
+    """Round a duration up to a whole number of :data:`DURATION_QUANTUM_S`."""
+    return math.ceil(duration_s / DURATION_QUANTUM_S - 1e-9) * DURATION_QUANTUM_S
+
+
 def leg_test(settings: TimingSettings, start_m, end_m, duration_s: float) -> LegTest:
     """test(T): simulate the sigma_3 leg start -> end of duration T from rest.
 
@@ -275,9 +284,15 @@ def time_leg(
     tests: list[LegTest] = []
 
     def run(T: float) -> LegTest:
+        # Every tested duration is a whole number of DURATION_QUANTUM_S (rounded up): the
+        # vehicle recovers T from the wire to that resolution, so it flies exactly the
+        # duration that was tested, not one a fraction of a millisecond shorter.
+        assert T == quantise_duration(T)
         r = test(T)
         tests.append(r)
         return r
+
+    q = quantise_duration
 
     def too_long(T: float) -> PlanningError:
         last = tests[-1]
@@ -289,7 +304,7 @@ def time_leg(
         )
 
     if settings.guess is Guess.PAPER:
-        t_min, t_max = 0.0, float(settings.initial_guess_s)
+        t_min, t_max = 0.0, q(float(settings.initial_guess_s))
         best = run(t_max)
         while not best.valid:
             if t_max > settings.max_duration_s:
@@ -303,20 +318,20 @@ def time_leg(
                 f"leg {a.round(2).tolist()} -> {b.round(2).tolist()}: climbs steeper than the "
                 f"thrust limit allows"
             )
-        guess = max(FIRST_GUESS_FACTOR * lb, 1e-3)
+        guess = q(max(FIRST_GUESS_FACTOR * lb, 1e-3))
         first = run(guess)
         if first.valid:
             # Test the bound itself (expected invalid), then halve while still valid, so
             # t_min is always a tested invalid duration.
             t_max, best, t_min = guess, first, 0.0
-            probe = lb if lb < guess else 0.5 * guess
+            probe = q(lb) if q(lb) < guess else q(0.5 * guess)
             while probe >= MIN_TEST_STEPS / settings.rate_hz:
                 r = run(probe)
                 if not r.valid:
                     t_min = probe
                     break
                 t_max, best = probe, r
-                probe = 0.5 * probe
+                probe = q(0.5 * probe)
         else:
             t_min, t_max = guess, 2.0 * guess
             best = run(t_max)
@@ -329,14 +344,18 @@ def time_leg(
     # Durations of a few physics steps cannot fail a test (the run ends before anything
     # happens), so with t_min = 0 the bisection would never close: stop at that floor.
     floor_s = MIN_TEST_STEPS / settings.rate_hz
-    t_mid = 0.5 * (t_max + t_min)
-    while (t_max - t_min) / t_mid > settings.delta_t and t_mid >= floor_s:
+    t_mid = q(0.5 * (t_max + t_min))
+    while (
+        (t_max - t_min) / t_mid > settings.delta_t
+        and t_mid >= floor_s
+        and t_max - t_min > DURATION_QUANTUM_S
+    ):
         r = run(t_mid)
         if r.valid:
             t_max, best = t_mid, r
         else:
             t_min = t_mid
-        t_mid = 0.5 * (t_max + t_min)
+        t_mid = q(0.5 * (t_max + t_min))
     return LegTiming(t_max, t_min, length, best, tuple(tests))
 
 

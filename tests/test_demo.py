@@ -1,0 +1,141 @@
+"""End to end: a shortened campus mission through the demo's own code path.
+
+Same path as ``qpsfly demo``: the synthetic campus LAS read back through the ingest, the
+planner, a SITL in a separate process, MAVLink 2 over UDP loopback (upload, arm, AUTO), the
+vehicle's MCAP log, ``qpsfly check`` on it (in process and as a command), the report.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from qpsfly.demo import format_comparison, run_demo
+from qpsfly.plan import load_plan
+from qpsfly.telemetry import open_log
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# The paper's start, and a goal ~140 m away on the campus (two legs, a climb on the way).
+SHORT_MISSION = """
+[mission]
+name = "ua_campus_short"
+origin = [32.2333, -110.9504, 0.0]
+start = [32.2318344, -110.9543101, 753.0]
+goal = [32.2330664, -110.9528519, 756.0]
+
+[terrain]
+synthetic = "ua_campus"
+resolution = 1.0
+margin = 40.0
+
+[planner]
+weight = 1.1
+
+[safety]
+epsilon = 0.65
+delta = 0.35
+rotor_speed_max = 400.0
+
+[timing]
+delta_t = 0.05
+"""
+
+
+@pytest.fixture(scope="module")
+def short_mission(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("mission") / "short.toml"
+    path.write_text(SHORT_MISSION)
+    return path
+
+
+@pytest.fixture(scope="module")
+def demo_run(short_mission, tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    result = run_demo(mission_path=short_mission, out_dir=out, quiet_progress=True)
+    return result
+
+
+def test_short_campus_mission_end_to_end(demo_run):
+    result = demo_run
+    assert result.fly_status == "completed"
+    assert result.check_passed
+    assert result.ok
+    for name in ("map", "plan", "wpl", "qgc_plan", "log", "report"):
+        assert result.outputs[name].exists(), name
+    plan = load_plan(result.outputs["plan"])
+    assert plan.n_waypoints >= 2
+    assert result.n_legs == plan.n_waypoints - 1
+    # The vehicle's own log: every planned waypoint reached, in order.
+    log = open_log(result.outputs["log"])
+    reached = [e.seq for e in log.events if e.event == "waypoint_reached"]
+    assert len(reached) == plan.n_waypoints - 1
+    assert reached == sorted(reached)
+    assert any(e.event == "mission_complete" for e in log.events)
+    for png in ("path3d.png", "rotor_speeds.png", "position.png", "tracking_error.png"):
+        assert (result.outputs["report"] / png).stat().st_size > 10_000
+
+
+def test_check_command_agrees_on_the_demo_log(demo_run):
+    out = demo_run.outputs
+    proc = subprocess.run(
+        [sys.executable, "-m", "qpsfly", "check", str(out["log"]), "--plan", str(out["plan"]),
+         "--map", str(out["map"]), "--json"],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    report = json.loads(proc.stdout)
+    assert report["passed"] is True
+
+
+def test_comparison_table_names_the_paper(demo_run):
+    text = format_comparison(load_plan(demo_run.outputs["plan"]))
+    assert "paper, Table 3" in text and "150.4" in text
+    assert "total mission time" in text and "path length" in text
+
+
+def test_ctrl_c_stops_the_sitl_and_leaves_a_valid_log(short_mission, tmp_path):
+    """SIGINT during the flight: the demo exits, its SITL is gone, the log reads cleanly."""
+    out = tmp_path / "demo"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "qpsfly", "demo", "--mission", str(short_mission), "--out",
+         str(out), "--speedup", "1", "--no-report"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+    )
+    lines = []
+    deadline = time.monotonic() + 120
+    try:
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith("[3/5]"):
+                break
+            assert time.monotonic() < deadline, "".join(lines)
+        time.sleep(4.0)  # in flight: speed-up 1, the mission lasts longer than this
+        proc.send_signal(signal.SIGINT)
+        rest, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    lines.append(rest)
+    assert proc.returncode != 0, "".join(lines)
+    assert "Traceback" not in "".join(lines)
+    pid_line = next(ln for ln in lines if ln.startswith("[3/5] SITL pid "))
+    log = open_log(out / "run.mcap")  # a complete file: footer and summary present
+    assert len(log.topic("/vehicle/state")) > 50
+    pid = int(pid_line.split("pid ")[1].split(":")[0])
+    assert not Path(f"/proc/{pid}").exists() or _is_zombie(pid)
+
+
+def _is_zombie(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"
+    except OSError:
+        return True
