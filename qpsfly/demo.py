@@ -12,6 +12,7 @@ shortened mission).
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import socket
@@ -25,7 +26,7 @@ import numpy as np
 
 from qpsfly.errors import QpsflyError
 
-__all__ = ["DemoResult", "register", "run_demo", "PAPER_TABLE3", "DEFAULT_MISSION"]
+__all__ = ["DEFAULT_MISSION", "PAPER_TABLE3", "DemoResult", "register", "run_demo"]
 
 #: The campus mission shipped with the repository.
 DEFAULT_MISSION = Path(__file__).resolve().parents[1] / "missions" / "ua_campus.toml"
@@ -79,7 +80,7 @@ class _Progress:
         self._last: tuple[str, int] | None = None
 
     def __call__(self, stage: str, fraction: float) -> None:
-        pct = int(100 * fraction) if fraction == fraction else -1
+        pct = int(100 * fraction) if math.isfinite(fraction) else -1
         key = (stage.split(" ")[0], pct // 25)
         if not self.tty and key == self._last and fraction < 1.0:
             return

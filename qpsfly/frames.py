@@ -26,12 +26,12 @@ from qpsfly.errors import QpsflyError
 __all__ = [
     "GeoPoint",
     "LocalFrame",
-    "utm_epsg_for",
-    "enu_to_ned",
-    "ned_to_enu",
     "deg_to_e7",
     "e7_to_deg",
+    "enu_to_ned",
+    "ned_to_enu",
     "quantise_enu_for_wire",
+    "utm_epsg_for",
 ]
 
 

@@ -42,14 +42,14 @@ from qpsfly.errors import MissionError, QpsflyError
 from qpsfly.frames import GeoPoint, LocalFrame
 
 __all__ = [
+    "SYNTHETIC_SITES",
     "Mission",
-    "TerrainSpec",
     "PlannerSpec",
     "SafetySpec",
+    "TerrainSpec",
     "TimingSpec",
     "load_mission",
     "parse_mission",
-    "SYNTHETIC_SITES",
 ]
 
 #: Names accepted by ``[terrain] synthetic``.
@@ -338,9 +338,10 @@ def parse_mission(data: dict, *, where: str = "<mission>", base_dir: Path | None
     if crs is not None:
         try:
             from pyproj import CRS
+            from pyproj.exceptions import CRSError
 
             CRS.from_user_input(crs)
-        except Exception:
+        except CRSError:
             t.fail("crs", f"not a CRS pyproj knows: {crs!r}")
     terrain = TerrainSpec(
         files=files,

@@ -184,7 +184,7 @@ class Plan:
         tmp.replace(path)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any], *, where: str = "plan") -> "Plan":
+    def from_dict(cls, d: dict[str, Any], *, where: str = "plan") -> Plan:
         try:
             o = d["origin"]
             origin = GeoPoint(float(o["lat"]), float(o["lon"]), float(o.get("alt", 0.0)))

@@ -88,7 +88,7 @@ def test_check_command_agrees_on_the_demo_log(demo_run):
     proc = subprocess.run(
         [sys.executable, "-m", "qpsfly", "check", str(out["log"]), "--plan", str(out["plan"]),
          "--map", str(out["map"]), "--json"],
-        capture_output=True, text=True, timeout=120,
+        check=False, capture_output=True, text=True, timeout=120,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     report = json.loads(proc.stdout)

@@ -13,8 +13,8 @@ from qpsfly.dynamics import (
     VehicleState,
     simulate,
 )
-from qpsfly.errors import DynamicsError
 from qpsfly.dynamics.simulate import ARM_IDLE_THRUST_FRACTION
+from qpsfly.errors import DynamicsError
 
 PARAMS = QPSParams()
 START = np.array([5.0, -3.0, 20.0])

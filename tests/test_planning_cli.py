@@ -20,8 +20,7 @@ from test_planning_spatial import (
 )
 
 from qpsfly.cli import main
-from qpsfly.frames import LocalFrame
-from qpsfly.frames import quantise_enu_for_wire
+from qpsfly.frames import LocalFrame, quantise_enu_for_wire
 from qpsfly.mission import load_mission
 from qpsfly.plan import load_plan
 from qpsfly.planning.temporal import TimingSettings, leg_test

@@ -14,7 +14,7 @@ import numpy as np
 
 from qpsfly.errors import DynamicsError
 
-__all__ = ["QuadcopterParams", "PayloadParams", "QPSParams", "PAPER_PRINTED_INERTIA"]
+__all__ = ["PAPER_PRINTED_INERTIA", "PayloadParams", "QPSParams", "QuadcopterParams"]
 
 #: The composite inertia the paper prints (kg m^2), for exact reproduction on request.
 PAPER_PRINTED_INERTIA = (0.035225, 0.035225, 0.0314)
@@ -109,7 +109,7 @@ class QPSParams:
         quad: QuadcopterParams | None = None,
         payload: PayloadParams | None = None,
         inertia_override: tuple[float, float, float] | None = None,
-    ) -> "QPSParams":
+    ) -> QPSParams:
         """Compose the QPS from its parts with the parallel-axis theorem.
 
         ``inertia_override`` replaces the derived (Jx, Jy, Jz), e.g.
