@@ -10,6 +10,7 @@ Schema (keys are a contract; every key below is optional unless marked *required
                resolution = 1.0           # Delta, metres (grid of Eq. F and of the map)
                margin = 60.0              # metres of map kept around start/goal box
     [planner]  weight = 1.1; weighting = "conventional" | "paper"
+               simplification = "min_time" | "greedy"   # greedy = the paper's pass
                max_altitude_agl = 120.0   # ceiling above M under each cell
                node_budget = 5_000_000
     [safety]   epsilon = 0.65; delta = 0.35; rotor_speed_max = 400.0
@@ -55,6 +56,7 @@ __all__ = [
 #: Names accepted by ``[terrain] synthetic``.
 SYNTHETIC_SITES = ("ua_campus",)
 WEIGHTINGS = ("conventional", "paper")
+SIMPLIFICATIONS = ("min_time", "greedy")
 CONTROL_LAWS = ("snap_feedforward", "paper")
 
 
@@ -75,6 +77,7 @@ class PlannerSpec:
 
     weight: float = 1.1
     weighting: str = "conventional"
+    simplification: str = "min_time"
     max_altitude_agl_m: float | None = None
     node_budget: int = 5_000_000
 
@@ -162,6 +165,7 @@ class Mission:
             "planner": {
                 "weight": self.planner.weight,
                 "weighting": self.planner.weighting,
+                "simplification": self.planner.simplification,
                 "max_altitude_agl": self.planner.max_altitude_agl_m,
                 "node_budget": self.planner.node_budget,
             },
@@ -287,7 +291,7 @@ class _Section:
 _KEYS = {
     "mission": {"name", "origin", "start", "goal", "description"},
     "terrain": {"files", "synthetic", "crs", "resolution", "margin"},
-    "planner": {"weight", "weighting", "max_altitude_agl", "node_budget"},
+    "planner": {"weight", "weighting", "simplification", "max_altitude_agl", "node_budget"},
     "safety": {"epsilon", "delta", "rotor_speed_max"},
     "timing": {"delta_t", "initial_guess_s", "control_law", "rate_hz"},
     "vehicle": {
@@ -355,6 +359,7 @@ def parse_mission(data: dict, *, where: str = "<mission>", base_dir: Path | None
     planner = PlannerSpec(
         weight=p.number("weight", 1.1, lo=1.0, hi=100.0),
         weighting=p.string("weighting", "conventional", choices=WEIGHTINGS),
+        simplification=p.string("simplification", "min_time", choices=SIMPLIFICATIONS),
         max_altitude_agl_m=p.number("max_altitude_agl", None, lo=0.0, lo_open=True, hi=10000.0),
         node_budget=p.integer("node_budget", 5_000_000, lo=1),
     )

@@ -17,12 +17,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from qpsfly.dynamics.params import QPSParams
 from qpsfly.errors import PlanningError
 from qpsfly.frames import quantise_enu_for_wire
 from qpsfly.plan import Leg, Plan
 from qpsfly.planning.astar import AStarResult, Weighting, astar
 from qpsfly.planning.grid import SearchGrid
-from qpsfly.planning.simplify import connectable, simplify_indices
+from qpsfly.planning.simplify import connectable, min_time_indices, simplify_indices
 from qpsfly.planning.temporal import LegTiming, TimingSettings, time_legs
 
 __all__ = [
@@ -123,6 +124,8 @@ def plan_spatial(
     node_budget: int = 5_000_000,
     progress: Progress | None = None,
     frame=None,
+    simplification: str = "greedy",
+    vehicle: QPSParams | None = None,
 ) -> SpatialPlan:
     """Weighted A* between the true endpoints and the greedy simplification.
 
@@ -133,6 +136,11 @@ def plan_spatial(
         True start and goal, metres ENU (z AMSL).
     weight, weighting, node_budget
         As :func:`qpsfly.planning.astar.astar`.
+    simplification : {"greedy", "min_time"}
+        ``greedy``: the paper's pass (corrected); ``min_time``: the subset of the chain with
+        the least total thrust-limited leg time (:func:`~.simplify.min_time_indices`).
+    vehicle : QPSParams, optional
+        The vehicle whose thrust limit weighs ``min_time`` legs (default: the paper's QPS).
     frame : qpsfly.frames.LocalFrame, optional
         When given, the waypoints are moved to where MAVLink GLOBAL_INT puts them (1e-7 deg,
         float32 altitude) before the final free-space check, so that the timing is computed
@@ -173,7 +181,14 @@ def plan_spatial(
     t0 = time.perf_counter()
     D = grid.resolution_m
     chain_units = np.vstack([start / D, search.path.astype(float), goal / D])
-    keep = simplify_indices(grid, chain_units)
+    if simplification == "min_time":
+        qps = vehicle or QPSParams.compose()
+        keep = min_time_indices(grid, chain_units, accel_thrust_m_s2=qps.max_thrust_n / qps.mass_kg,
+                                gravity_m_s2=qps.gravity_m_s2)
+    elif simplification == "greedy":
+        keep = simplify_indices(grid, chain_units)
+    else:
+        raise PlanningError(f"unknown simplification {simplification!r} (greedy, min_time)")
     chain_m = np.vstack([start, search.path * D, goal])
     waypoints = chain_m[keep]
     waypoints = _merge_short_legs(grid, waypoints, start, goal)
@@ -298,6 +313,8 @@ def plan_mission_detailed(
         node_budget=mission.planner.node_budget,
         progress=progress,
         frame=mission.frame,
+        simplification=mission.planner.simplification,
+        vehicle=mission.qps,
     )
     timings["spatial_s"] = time.perf_counter() - t1
 

@@ -10,6 +10,13 @@ test for the whole piece. No sampling anywhere.
 
 The paper's greedy pass appends the first *non*-connectable index, which leaves a segment
 that is not connectable; this one appends the last connectable one instead.
+
+Beyond the paper, :func:`min_time_indices` picks the subset of the chain that minimises the
+estimated flight time instead of greedily extending each segment: every leg is a full stop,
+so a route with fewer, longer legs is faster even when it is a little longer. It is a
+shortest path over the chain's points with an edge i -> j wherever ``connectable`` holds,
+weighted by the leg's thrust-limited duration bound (the same bound that seeds
+Algorithm 2), exact over all O(N^2) pairs.
 """
 
 from __future__ import annotations
@@ -21,7 +28,14 @@ import numpy as np
 
 from qpsfly.planning.grid import SearchGrid
 
-__all__ = ["connectable", "connectable_index", "segment_cells", "simplify_indices", "simplify_path"]
+__all__ = [
+    "connectable",
+    "connectable_index",
+    "min_time_indices",
+    "segment_cells",
+    "simplify_indices",
+    "simplify_path",
+]
 
 _EPS = 1e-12  # slack for entry/exit parameters of a cell only touched at one point
 
@@ -119,6 +133,91 @@ def _simplify(discrete, ceiling, i0, j0, pts):
         keep[m] = n - 1
         m += 1
     return keep[:m]
+
+
+@numba.njit(cache=True)
+def _leg_time_bound(a, b, D, accel_thrust, g, accel_factor):
+    """Thrust-limited sigma_3 duration of the leg a -> b (index units); inf if impossible.
+
+    Same model as ``qpsfly.planning.temporal.thrust_lower_bound_s``.
+    """
+    dx, dy, dz = (b[0] - a[0]) * D, (b[1] - a[1]) * D, (b[2] - a[2]) * D
+    length = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if length == 0.0:
+        return 0.0
+    uz = abs(dz) / length
+    allow = math.sqrt(max(accel_thrust * accel_thrust - g * g * (1.0 - uz * uz), 0.0)) - g * uz
+    if allow <= 0.0:
+        return math.inf
+    if uz > 0.0:
+        allow = min(allow, g / uz)
+    return math.sqrt(accel_factor * length / allow)
+
+
+@numba.njit(cache=True)
+def _min_time(discrete, ceiling, i0, j0, pts, D, accel_thrust, g, accel_factor):
+    """Shortest path over the chain's points, edges = connectable pairs, cost = leg bound."""
+    n = pts.shape[0]
+    cost = np.full(n, np.inf)
+    prev = np.full(n, -1, dtype=np.int64)
+    cost[0] = 0.0
+    dummy = np.empty((0, 4))
+    for j in range(1, n):
+        for i in range(j - 1, -1, -1):
+            if not np.isfinite(cost[i]):
+                continue
+            t = _leg_time_bound(pts[i], pts[j], D, accel_thrust, g, accel_factor)
+            c = cost[i] + t
+            if c >= cost[j]:
+                continue
+            ok, _ = _segment_ok(discrete, ceiling, i0, j0, pts[i], pts[j], dummy, False)
+            if ok:
+                cost[j] = c
+                prev[j] = i
+    m = 0
+    k = n - 1
+    out = np.empty(n, dtype=np.int64)
+    while k >= 0:
+        out[m] = k
+        m += 1
+        k = prev[k]
+    return out[:m][::-1].copy(), cost[n - 1]
+
+
+def min_time_indices(grid: SearchGrid, points_units, *, accel_thrust_m_s2: float,
+                     gravity_m_s2: float) -> np.ndarray:
+    """Minimum-estimated-time simplification of a chain of connectable points.
+
+    Parameters
+    ----------
+    grid : SearchGrid
+    points_units : array_like, shape (N, 3)
+        The chain (true start, A* nodes, true goal) in index units (x / D); consecutive
+        points must be connectable.
+    accel_thrust_m_s2 : float
+        4 b s_max^2 / m, the largest specific thrust.
+    gravity_m_s2 : float
+
+    Returns
+    -------
+    ndarray of int64, shape (M,)
+        Indices of the kept points, increasing, first 0 and last N - 1. Every kept segment
+        is connectable, and the sum of the legs' thrust-limited duration bounds is minimal
+        over all such subsets of the chain.
+    """
+    from qpsfly.planning.temporal import SIGMA3_MAX_ACCEL
+
+    units = np.ascontiguousarray(points_units, dtype=np.float64)
+    if units.ndim != 2 or units.shape[1] != 3 or units.shape[0] < 2:
+        raise ValueError(f"need at least 2 points of 3 coordinates, got {units.shape}")
+    keep, total = _min_time(grid.discrete, grid.ceiling_k, grid.i0, grid.j0, units,
+                            float(grid.resolution_m), float(accel_thrust_m_s2),
+                            float(gravity_m_s2), float(SIGMA3_MAX_ACCEL))
+    if keep[0] != 0 or not np.isfinite(total):
+        # A raw edge of the chain is not connectable: fall back to the greedy pass, whose
+        # caller reports the offending segment.
+        return simplify_indices(grid, units)
+    return keep
 
 
 def _to_units(grid: SearchGrid, p) -> np.ndarray:
