@@ -12,9 +12,7 @@ The MAVLink 2 secret key is 32 bytes. The file may hold
 
 from __future__ import annotations
 
-import hashlib
 import math
-import string
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -90,28 +88,19 @@ def parse_speedup(text: str) -> float:
 
 
 def read_signing_key(path: str | Path) -> bytes:
-    """Read a MAVLink 2 signing key file (see the module docstring) -> 32 bytes."""
-    path = Path(path)
+    """Read a MAVLink 2 signing key file (see the module docstring) -> 32 bytes.
+
+    The ground link's reader (:func:`qpsfly.mavlink.link.read_signing_key`), so the vehicle
+    and ``qpsfly fly`` derive the same key from the same file; its error becomes a
+    :class:`SitlError` with the same one-line message.
+    """
+    from qpsfly.errors import LinkError
+    from qpsfly.mavlink.link import read_signing_key as read_link_key
+
     try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise SitlError(f"signing key {path}: cannot read ({exc.strerror or exc})") from None
-    if len(raw) == 32:
-        return raw
-    try:
-        text = raw.decode("utf-8").strip()
-    except UnicodeDecodeError:
-        raise SitlError(
-            f"signing key {path}: {len(raw)} bytes of binary; need 32 raw bytes, 64 hex "
-            "characters or a passphrase"
-        ) from None
-    if not text:
-        raise SitlError(f"signing key {path}: file is empty")
-    if len(text) == 64 and all(c in string.hexdigits for c in text):
-        return bytes.fromhex(text)
-    if "\n" in text:
-        raise SitlError(f"signing key {path}: a passphrase must be one line")
-    return hashlib.sha256(text.encode("utf-8")).digest()
+        return read_link_key(path)
+    except LinkError as exc:
+        raise SitlError(str(exc)) from None
 
 
 @dataclass(frozen=True)

@@ -34,7 +34,7 @@ from sim.vehicle import MAV_COMP_ID_AUTOPILOT1, Vehicle
 
 __all__ = ["SitlVehicle"]
 
-_FLUSH_CHUNKS = 25
+_FLUSH_CHUNKS = 100  # blocks per FlightLog.samples() call (2 s of sim time)
 _MAX_LAG_S = 0.25
 _LOCKSTEP_POLL_S = 0.005
 
@@ -83,6 +83,7 @@ class SitlVehicle:
         self.ready = threading.Event()
         self.log = None
         self._samples: list = []
+        self._extrema: list[tuple[int, float, float, float]] = []
         self.wall_elapsed_s = 0.0
         self._complaints = 0
 
@@ -133,12 +134,9 @@ class SitlVehicle:
         if self.log is None or len(block.t_s) == 0:
             return
         self._samples.append(block)
-        t_end = self.vehicle.t_ns
-        self.log.block_extrema(
-            np.int64(t_end), max_rotor_speed_rad_s=block.max_rotor_speed_rad_s,
-            min_rotor_speed_rad_s=block.min_rotor_speed_rad_s,
-            max_tracking_error_m=block.max_tracking_error_m,
-        )
+        # the block's extrema, stamped at its end; logged in bulk with the samples
+        self._extrema.append((self.vehicle.t_ns, block.max_rotor_speed_rad_s,
+                              block.min_rotor_speed_rad_s, block.max_tracking_error_m))
         if len(self._samples) >= _FLUSH_CHUNKS:
             self._flush_samples()
 
@@ -146,10 +144,17 @@ class SitlVehicle:
         if self.log is None or not self._samples:
             return
         blocks, self._samples = self._samples, []
+        extrema, self._extrema = self._extrema, []
 
         def cat(name):
             return np.concatenate([getattr(b, name) for b in blocks])
 
+        ext = np.array([row[1:] for row in extrema], dtype=float)
+        self.log.block_extrema(
+            np.array([row[0] for row in extrema], dtype=np.int64),
+            max_rotor_speed_rad_s=ext[:, 0], min_rotor_speed_rad_s=ext[:, 1],
+            max_tracking_error_m=ext[:, 2],
+        )
         t_ns = np.rint(cat("t_s") * 1e9).astype(np.int64)
         self.log.samples(
             t_ns, position_m=cat("position_m"), velocity_m_s=cat("velocity_m_s"),

@@ -18,17 +18,28 @@ Behaviour notes
   mission says it does, else the default timing of :mod:`sim.references`. After the last
   waypoint: mission_state COMPLETE and mode LOITER (holding the last waypoint).
 * GUIDED: SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT. A setpoint using velocity or
-  acceleration feed-forward is a *stream* sample (reference ``p + v tau + a tau^2/2`` from
-  its arrival); a gap longer than ``offboard_timeout_s`` (0.5 s) of sim time fails safe
-  to LOITER. A position-only setpoint is a goto: a transition with default timing,
-  held without a watchdog.
-* Offboard lockstep (speed-up > 1 only): while a feed-forward stream is active, sim time
-  may run at most ``offboard_lead_s`` (0.05 s) past the last setpoint's arrival, unless no
-  setpoint has come for 1 s of wall time (then it runs free and the stream watchdog
-  decides). While it waits it keeps reporting its clock. A ground station pacing a 20 Hz
-  stream by the vehicle's clock thus keeps 20 Hz of sim time even at ``--speedup max``
-  (like PX4's lockstep SITL); a stream paced by the wall clock slows the vehicle down to
-  the stream's pace rather than being stretched in sim time.
+  acceleration feed-forward is a *stream* sample: the reference is ``p + v tau + a tau^2/2``
+  with ``tau`` counted from the setpoint's own ``time_boot_ms`` when that is within
+  ``offboard_stamp_window_s`` (0.5 s) of the vehicle clock, else from its arrival (a
+  client that stamps 0 or its own clock). A gap longer than ``offboard_timeout_s`` (0.5 s)
+  of sim time between arrivals fails safe to LOITER. A position-only setpoint is a goto: a
+  transition with default timing, held without a watchdog.
+* Offboard events: the first sample of a stream logs ``offboard_start`` (mode GUIDED) at
+  its stamp (clamped to [previous event, now]); the stream ending -- stream-loss LOITER, a
+  mode change, a goto, takeoff, disarm, a fault -- logs ``offboard_end`` (mode = the mode
+  that follows, text = why). The log checker times an offboard flight by them.
+* Offboard lockstep (speed-up > 1 only): while armed in GUIDED with a feed-forward stream
+  active, sim time may run at most ``offboard_lead_s`` (0.05 s) past the newest setpoint's
+  time (its honoured stamp, else its arrival); the same holds right after entering GUIDED
+  armed (or arming in GUIDED), counted from that moment, so a stream that starts a few
+  wall ms later finds the vehicle where it left it. When a chunk would cross that limit the
+  vehicle sends LOCAL_POSITION_NED at once ("waiting at t") and waits; it keeps reporting
+  its clock at the normal rates. With no setpoint for ``offboard_release_wall_s`` (1 s) of
+  wall time it runs free again (then the stream watchdog decides; after GUIDED entry a
+  goto, takeoff or mode change also frees it). A ground station that answers each clock
+  report at t with the setpoint for about t (:mod:`qpsfly.mavlink.offboard`) thus gets a
+  stream of >= 20 Hz of vehicle time at any speed-up, and every setpoint is applied for
+  the vehicle time it was computed for (like PX4's lockstep SITL).
 * A mission uploaded or cleared while AUTO is flying one stops it: LOITER (STATUSTEXT).
 * GCS failsafe: once a GCS heartbeat has been seen, losing it for ``gcs_timeout_s`` wall
   seconds while armed in AUTO or GUIDED -> LOITER, then LAND after ``failsafe_loiter_s``
@@ -237,8 +248,12 @@ class Vehicle:
         self._active: dict | None = None  # the AUTO route being flown
         self._sp = self._no_setpoint()
         self._stream_active = False
-        self._last_sp_sim_s = 0.0
-        self._last_sp_wall_s = 0.0
+        self._awaiting_stream = False  # GUIDED entered armed, no stream yet (lockstep)
+        self._last_sp_sim_s = 0.0  # arrival of the newest stream setpoint (watchdog)
+        self._lock_anchor_s = 0.0  # lockstep: sim time may run offboard_lead_s past this
+        self._lock_wall_s = 0.0  # wall time the anchor was last renewed
+        self._wall_s = 0.0  # the wall time of the message or chunk being handled
+        self._mission_events_ns = 0  # newest /mission/events stamp (offboard_start clamp)
         self._gcs_seen = False
         self._last_gcs_wall_s = 0.0
         self._failsafe_land_at_s: float | None = None
@@ -315,19 +330,34 @@ class Vehicle:
             and float(np.linalg.norm(self.sim.state.velocity_m_s)) < 0.2
         )
 
-    #: Offboard lockstep: sim seconds the vehicle may run past the last stream setpoint,
-    #: and the wall seconds without a setpoint after which it runs free again.
+    #: Offboard lockstep: sim seconds the vehicle may run past the newest stream setpoint
+    #: (or the GUIDED entry), and the wall seconds without one after which it runs free.
     offboard_lead_s = 0.05
     offboard_lockstep = True
     offboard_release_wall_s = 1.0
+    #: A stream setpoint's time_boot_ms is honoured when within this of the vehicle clock.
+    offboard_stamp_window_s = 0.5
+
+    def _lockstep_engaged(self) -> bool:
+        return (self.offboard_lockstep and self.mode == Mode.GUIDED and self.armed
+                and (self._stream_active or self._awaiting_stream))
 
     def may_advance(self, chunk_s: float, wall_s: float) -> bool:
         """False while the vehicle waits for the next offboard setpoint (lockstep)."""
-        if not (self.offboard_lockstep and self._stream_active and self.mode == Mode.GUIDED):
+        if not self._lockstep_engaged():
             return True
-        if self.t_s + chunk_s <= self._last_sp_sim_s + self.offboard_lead_s + 1e-9:
+        if self.t_s + chunk_s <= self._lock_anchor_s + self.offboard_lead_s + 1e-9:
             return True
-        return wall_s - self._last_sp_wall_s > self.offboard_release_wall_s
+        if wall_s - self._lock_wall_s > self.offboard_release_wall_s:
+            self._awaiting_stream = False  # nobody is streaming: fly the GUIDED hold freely
+            return True
+        return False
+
+    def _engage_lockstep(self) -> None:
+        """Armed in GUIDED: wait (briefly, in wall time) for a stream to start from here."""
+        self._awaiting_stream = True
+        self._lock_anchor_s = self.t_s
+        self._lock_wall_s = self._wall_s
 
     def step(self, n_steps: int, wall_s: float, record_stride: int | None = None):
         """Advance the physics ``n_steps`` and run the per-chunk logic.
@@ -335,6 +365,7 @@ class Vehicle:
         Returns the dynamics SimResult block (one sample per ``record_stride`` steps,
         default one per chunk).
         """
+        self._wall_s = wall_s
         stride = record_stride or n_steps
         block = self.sim.advance(int(n_steps), record_stride=int(stride))
         self._last_block = block
@@ -349,6 +380,9 @@ class Vehicle:
             self._progress_route()
         self._watchdogs(wall_s)
         self._check_landing()
+        if self._lockstep_engaged() and not self.may_advance(n_steps / self.rate_hz, wall_s):
+            # lockstep: say at once where the clock waits, so the stream can answer it
+            self.outbox.append(build_message("LOCAL_POSITION_NED", self.snapshot()))
         return block
 
     def _on_fault(self, status: str) -> None:
@@ -360,6 +394,7 @@ class Vehicle:
         if not np.all(np.isfinite(pos)):
             pos = self.home_m
         self._make_simulator(np.array([pos[0], pos[1], self.ground_alt_m]), self.t_ns)
+        self._end_stream("simulation fault")
         if was_armed:
             self._event("disarmed")
         self._active = None
@@ -416,7 +451,7 @@ class Vehicle:
         # once the stream has also been silent for a while in wall time
         if (self._stream_active and self.mode == Mode.GUIDED
                 and self.t_s - self._last_sp_sim_s > self.offboard_timeout_s):
-            self._stream_active = False
+            self._end_stream("setpoint stream lost", Mode.LOITER)
             self._failsafe("Offboard setpoint stream lost: LOITER", Mode.LOITER)
         if (
             self.gcs_timeout_s > 0
@@ -449,13 +484,15 @@ class Vehicle:
         if new == Mode.AUTO:
             if self._route is None or self._route.n_waypoints == 0:
                 return mavlink.MAV_RESULT_FAILED, "no mission to fly"
+            self._end_stream("mode AUTO", new)
             self._enter_mode(new)
             if self.armed:
                 self._start_route(self.mission_seq)
             return mavlink.MAV_RESULT_ACCEPTED, ""
+        if new != Mode.GUIDED or self._stream_active:
+            self._end_stream(f"mode {new.name}", new)
         self._enter_mode(new)
         self._active = None
-        self._stream_active = False
         self._takeoff_target_z = None
         self._landing = False
         if self.mission_state == MissionState.ACTIVE:
@@ -473,6 +510,7 @@ class Vehicle:
                 self._sp["position_ned"] = self.frame.enu_to_local_ned(
                     brake_target(ref))
                 self._sp["type_mask"] = _VEL_IGNORE | _ACC_IGNORE | 0xC00
+                self._engage_lockstep()
         return mavlink.MAV_RESULT_ACCEPTED, ""
 
     def _enter_mode(self, new: Mode) -> None:
@@ -683,6 +721,8 @@ class Vehicle:
         self._statustext(mavlink.MAV_SEVERITY_INFO, "Arming motors")
         if self.mode == Mode.AUTO:
             self._start_route(self.mission_seq)
+        elif self.mode == Mode.GUIDED:
+            self._engage_lockstep()
         return mavlink.MAV_RESULT_ACCEPTED, ""
 
     def _disarm(self, why: str = "", force: bool = False) -> tuple[int, str]:
@@ -695,7 +735,7 @@ class Vehicle:
         self._set_reference(self._hold_here())
         self._active = None
         self._landing = False
-        self._stream_active = False
+        self._end_stream("disarmed")
         if self.mission_state == MissionState.ACTIVE:
             self.mission_state = MissionState.PAUSED
         self._event("disarmed", text=why)
@@ -705,6 +745,7 @@ class Vehicle:
     # ================================================================== messages in
     def handle(self, msg, wall_s: float) -> None:
         """Process one incoming, already-parsed MAVLink message."""
+        self._wall_s = wall_s
         mtype = msg.get_type()
         if mtype == "BAD_DATA" or mtype.startswith("UNKNOWN"):
             return
@@ -842,7 +883,7 @@ class Vehicle:
                                           self.default_speed_m_s)
         self._set_reference(transition(self.t_s, ref, target, duration))
         self._takeoff_target_z = target_z
-        self._stream_active = False
+        self._end_stream("takeoff")
         self._sp = self._no_setpoint()
         self._sp["position_ned"] = self.frame.enu_to_local_ned(target)
         self._sp["type_mask"] = _VEL_IGNORE | _ACC_IGNORE | 0xC00
@@ -945,6 +986,27 @@ class Vehicle:
             pos = self.frame.enu_to_local_ned(np.array([float(x), float(y), float(z)]))
         self._apply_setpoint(msg, pos, wall_s)
 
+    def _setpoint_time_s(self, msg) -> float:
+        """When a stream sample holds: its time_boot_ms if near the vehicle clock, else now.
+
+        At a large speed-up a setpoint reaches the vehicle many sim ms after the vehicle
+        time it was computed for; extrapolating from its arrival would run the reference
+        ahead by that lag.
+        """
+        stamp_s = int(msg.time_boot_ms) / 1000.0
+        if abs(stamp_s - self.t_s) <= self.offboard_stamp_window_s:
+            return stamp_s
+        return self.t_s
+
+    def _end_stream(self, reason: str, next_mode: Mode | None = None) -> None:
+        """The offboard stream (or the wait for one) is over: log ``offboard_end``."""
+        self._awaiting_stream = False
+        if not self._stream_active:
+            return
+        self._stream_active = False
+        mode = next_mode if next_mode is not None else self.mode
+        self._event("offboard_end", mode=mode.name, text=reason)
+
     def _apply_setpoint(self, msg, pos_ned: np.ndarray, wall_s: float) -> None:
         if self.mode != Mode.GUIDED or not self.armed:
             return
@@ -972,22 +1034,34 @@ class Vehicle:
         from qpsfly.dynamics import PiecewisePolynomial
 
         if use_vel or use_acc:
+            t_sample = self._setpoint_time_s(msg)
+            # the sample's state carried to now (exact for the quadratic; also for a
+            # stamp slightly ahead of the clock, which a piece starting later would clamp)
+            tau = self.t_s - t_sample
+            p_now = pos_enu + vel_enu * tau + 0.5 * acc_enu * tau * tau
+            v_now = vel_enu + acc_enu * tau
             self._set_reference(PiecewisePolynomial.from_setpoint(
-                self.t_s, pos_enu, vel_enu, acc_enu))
+                self.t_s, p_now, v_now, acc_enu))
+            if not self._stream_active:
+                t_ns = min(max(round(t_sample * 1e9), self._mission_events_ns), self.t_ns)
+                self._event("offboard_start", mode=Mode.GUIDED.name, t_ns=t_ns)
             self._stream_active = True
+            self._awaiting_stream = False
             self._last_sp_sim_s = self.t_s
-            self._last_sp_wall_s = wall_s
+            self._lock_anchor_s = max(self._lock_anchor_s, t_sample)
+            self._lock_wall_s = wall_s
         else:
             previous = self._sp["position_ned"] if not self._sp["type_mask"] & _POS_IGNORE \
                 else None
             if previous is not None and np.allclose(previous, pos_ned, atol=1e-4) and (
                 not self._stream_active
             ):
+                self._awaiting_stream = False
                 return  # the same goto again: keep flying the transition already set
             length = float(np.linalg.norm(pos_enu - ref[0]))
             duration = default_leg_duration_s(length, self.params, self.default_speed_m_s)
             self._set_reference(transition(self.t_s, ref, pos_enu, duration))
-            self._stream_active = False
+            self._end_stream("goto")
         self._sp = {
             "frame": mavlink.MAV_FRAME_LOCAL_NED,
             "type_mask": mask,
@@ -1055,8 +1129,11 @@ class Vehicle:
                 return
 
     # ================================================================== messages out
-    def _event(self, name: str, *, seq: int | None = None, mode: str = "", text: str = ""):
-        self.events.append(VehicleEvent(self.t_ns, name, seq=seq, mode=mode, text=text))
+    def _event(self, name: str, *, seq: int | None = None, mode: str = "", text: str = "",
+               t_ns: int | None = None):
+        t_ns = self.t_ns if t_ns is None else int(t_ns)
+        self._mission_events_ns = max(self._mission_events_ns, t_ns)
+        self.events.append(VehicleEvent(t_ns, name, seq=seq, mode=mode, text=text))
 
     def _statustext(self, severity: int, text: str) -> None:
         self.outbox.append(mavlink.MAVLink_statustext_message(severity, text[:50].encode()))

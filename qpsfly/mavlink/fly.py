@@ -3,8 +3,9 @@
 AUTO: upload the mission (:func:`~qpsfly.mavlink.mission_codec.plan_to_items`), arm,
 DO_SET_MODE AUTO, MISSION_START when the mission is not already active, then follow
 MISSION_ITEM_REACHED / MISSION_CURRENT until the last NAV item is reached or mission_state is
-COMPLETE. OFFBOARD: align frames, prime the setpoint stream, arm, DO_SET_MODE GUIDED, stream
-the plan's sigma_3 trajectory paced by the vehicle clock (:mod:`.offboard`), then LOITER.
+COMPLETE. OFFBOARD: align frames, arm, DO_SET_MODE GUIDED, stream the plan's sigma_3
+trajectory answer-driven by the vehicle clock from the first clock report after the mode
+change (:mod:`.offboard`), then LOITER.
 
 The outcome is a :class:`FlyResult`: COMPLETED (exit 0), FAILED or TIMEOUT (exit 1); a lost
 or refused link raises a :class:`~qpsfly.errors.LinkError` (exit 2). Tracking error is
@@ -605,11 +606,17 @@ def _fly_offboard(link, source, route, timeout_s, bridge, tracking, progress, ra
         except ActionError:
             pass
     streamer = OffboardStreamer(link, trajectory, shift, rate_hz=rate_hz)
-    streamer.prime()
     _arm(actions)
     if bridge is not None:
         bridge.event("armed")
-    _set_mode(actions, "GUIDED")
+    # t = 0 of the stream: the vehicle's first clock report after it accepts GUIDED (a
+    # lockstepped SITL waits there for the stream)
+    streamer.expect_mode_change()
+    try:
+        _set_mode(actions, "GUIDED")
+    except FlyError:
+        streamer.close()
+        raise
     heartbeats = link.subscribe("HEARTBEAT")  # from now on: does it stay armed in GUIDED?
     if bridge is not None:
         bridge.event("mode", mode="GUIDED")
@@ -668,17 +675,19 @@ def _fly_offboard(link, source, route, timeout_s, bridge, tracking, progress, ra
         bar.close()
         heartbeats.close()
         tracking.active = False
+    goal = plan.positions_enu[-1]
+    if not failure:
+        # at once: a lockstepped vehicle waits at the end of the stream until this
+        try:
+            _set_mode(actions, "LOITER")
+        except LinkError:
+            pass
     for msg_id in CLOCK_STREAM_IDS:  # back to the vehicle's default rates
         try:
             actions.set_message_interval(msg_id, 0.0, default=True)
         except ActionError:
             pass
-    goal = plan.positions_enu[-1]
     if not failure:
-        try:
-            _set_mode(actions, "LOITER")
-        except LinkError:
-            pass
         pos = telemetry.local_position()
         dist = float(np.linalg.norm(ned_to_enu(pos.position_ned_m, 0.0) + shift - goal))
         radius = route.acceptance_radius_m[-1] or 0.35

@@ -19,7 +19,7 @@ import re
 
 import numpy as np
 
-__all__ = ["MAX_ABS", "NUMBER_WIDTH", "SampleRecordEncoder", "fixed_width_numbers"]
+__all__ = ["MAX_ABS", "NUMBER_WIDTH", "SampleRecordEncoder", "fixed_width_numbers", "warm_up"]
 
 NUMBER_WIDTH = 20
 MAX_ABS = 1e7  # keeps the float64 scaling error of v * 1e9 below 2e-9
@@ -105,14 +105,102 @@ def _timestamp_chars(t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return sec, nsec
 
 
+_FIELD_TIME_LE, _FIELD_SEC, _FIELD_NSEC, _FIELD_NUMBER = 0, 1, 2, 3
+
+
+def _render_records_py(template, kinds, dests, args, times, values, out):  # noqa: PLR0912
+    """Fill ``out`` (n, R) uint8: per sample, ``template`` with its variable fields written.
+
+    Field f of kind ``kinds[f]`` starts at byte ``dests[f]`` of the row; ``args[f]`` is its
+    time column (``times`` (n_times, n) int64) or value column (``values`` (n, m) float64).
+    Same bytes as :func:`fixed_width_numbers` / :func:`_timestamp_chars` (tested); compiled
+    with numba on first use (:func:`_render_kernel`), GIL released.
+    """
+    n = out.shape[0]
+    for i in range(n):
+        out[i, :] = template
+        for f in range(kinds.shape[0]):
+            kind = kinds[f]
+            d = dests[f]
+            a = args[f]
+            if kind == 0:  # 8 little-endian bytes of the log / publish time
+                t = times[a, i]
+                for b in range(8):
+                    out[i, d + b] = (t >> (8 * b)) & 0xFF
+            elif kind <= 2:  # timestamp sec (10 chars) or nsec (9 chars), right-aligned
+                if kind == 1:
+                    m = times[a, i] // 1_000_000_000
+                    p = d + 9
+                else:
+                    m = times[a, i] % 1_000_000_000
+                    p = d + 8
+                while True:
+                    out[i, p] = 48 + m % 10
+                    m //= 10
+                    p -= 1
+                    if m == 0:
+                        break
+            else:  # a number, [-]III.FFFFFFFFF right-aligned in 20 chars, or null
+                v = values[i, a]
+                if not np.isfinite(v):
+                    out[i, d + 16] = 110  # n
+                    out[i, d + 17] = 117  # u
+                    out[i, d + 18] = 108  # l
+                    out[i, d + 19] = 108  # l
+                    continue
+                mag = abs(v)
+                ip = np.floor(mag)
+                fp = np.rint((mag - ip) * 1e9)
+                if fp >= 1e9:
+                    ip += 1.0
+                    fp = 0.0
+                frac = np.int64(fp)
+                for k in range(9):
+                    out[i, d + 19 - k] = 48 + frac % 10
+                    frac //= 10
+                out[i, d + 10] = 46  # .
+                whole = np.int64(ip)
+                p = d + 9
+                while True:
+                    out[i, p] = 48 + whole % 10
+                    whole //= 10
+                    p -= 1
+                    if whole == 0:
+                        break
+                if v < 0 and (ip > 0 or fp > 0):
+                    out[i, p] = 45  # -
+
+
+_RENDER = None
+
+
+def _render_kernel():
+    """The numba-compiled :func:`_render_records_py` (numba imported on first use only, so
+    that readers of logs do not pay for it)."""
+    global _RENDER  # noqa: PLW0603 - a lazily compiled kernel
+    if _RENDER is None:
+        from numba import njit
+
+        _RENDER = njit(cache=True, nogil=True)(_render_records_py)
+    return _RENDER
+
+
+def warm_up() -> None:
+    """Load (or compile) the encoder kernel now rather than at the first block."""
+    kernel = _render_kernel()
+    one = np.zeros(1, dtype=np.int64)
+    kernel(np.zeros(1, np.uint8), one, one, one, np.zeros((1, 1), np.int64),
+           np.zeros((1, 1)), np.zeros((1, 1), np.uint8))
+
+
 class SampleRecordEncoder:
     """MCAP Message records (header + JSON payload) of k topics for n samples, in bulk.
 
     Each topic has a template with ``%d`` (timestamp sec, nsec) then ``%s`` float slots.
-    For every sample, all variable bytes (log time, sec, nsec, the formatted floats) and all
-    constant bytes (record headers, JSON literals) form one source row; a precomputed
-    gather index turns the (n, source) matrix into the (n, R) matrix of the k records of
-    each sample, in topic order, with one fancy-indexing pass.
+    The k records of one sample form one row of R bytes whose constant bytes (record
+    headers, JSON literals, padding spaces) are precomputed once; a compiled kernel copies
+    that row per sample and writes the variable fields (log time, sec, nsec, the numbers)
+    in place.
 
     Parameters
     ----------
@@ -130,58 +218,50 @@ class SampleRecordEncoder:
     def __init__(self, templates: list[str], channel_ids: list[int], opcode: int = 5,
                  nullable: list[bool] | None = None,
                  time_columns: list[int] | None = None) -> None:
-        const: list[int] = []
-
-        def add_const(data: bytes) -> list[int]:
-            start = len(const)
-            const.extend(data)
-            return list(range(start, start + len(data)))
-
-        parsed = []
-        self.n_values: list[int] = []
-        for template in templates:
-            parts = re.split(r"(%d|%s)", template)
-            slots = parts[1::2]
-            if slots[:2] != ["%d", "%d"] or any(x != "%s" for x in slots[2:]):
-                raise ValueError("template needs %d %d then %s slots")
-            parsed.append(parts[0::2])
-            self.n_values.append(len(slots) - 2)
-        # fixed payload length of each topic
-        lengths = [sum(len(lit.encode()) for lit in lits) + 10 + 9 + NUMBER_WIDTH * nv
-                   for lits, nv in zip(parsed, self.n_values)]
-        # header constants and literals go to the constant pool
-        plan = []
-        for lits, cid, length in zip(parsed, channel_ids, lengths):
-            head = (bytes([opcode]) + (22 + length).to_bytes(8, "little")
-                    + int(cid).to_bytes(2, "little") + bytes(4))
-            plan.append((add_const(head), [add_const(lit.encode()) for lit in lits]))
-        n_const = len(const)
-        self._const = np.frombuffer(bytes(const), dtype=np.uint8)
         columns = time_columns if time_columns is not None else [0] * len(templates)
         self.n_times = max(columns) + 1
-        # source row: constants | per time column: 8 LE bytes, 10 sec chars, 9 nsec chars |
-        # the formatted floats
-        num_at = n_const + 27 * self.n_times
-        gather: list[int] = []
+        row = bytearray()
+        fields: list[tuple[int, int, int]] = []  # (kind, offset in row, time/value column)
+        self.n_values: list[int] = []
+        lengths: list[int] = []
         v_offset = 0
-        for (head_idx, lit_idx), nv, col in zip(plan, self.n_values, columns):
-            t_at = n_const + 27 * col
-            sec_at, nsec_at = t_at + 8, t_at + 18
-            gather += head_idx + list(range(t_at, t_at + 8)) * 2  # log_time, publish_time
-            gather += lit_idx[0] + list(range(sec_at, sec_at + 10))
-            gather += lit_idx[1] + list(range(nsec_at, nsec_at + 9))
+        for template, cid, col in zip(templates, channel_ids, columns):
+            parts = re.split(r"(%d|%s)", template)
+            slots, lits = parts[1::2], [lit.encode() for lit in parts[0::2]]
+            if slots[:2] != ["%d", "%d"] or any(x != "%s" for x in slots[2:]):
+                raise ValueError("template needs %d %d then %s slots")
+            nv = len(slots) - 2
+            self.n_values.append(nv)
+            length = sum(len(lit) for lit in lits) + 10 + 9 + NUMBER_WIDTH * nv
+            lengths.append(length)
+            row += (bytes([opcode]) + (22 + length).to_bytes(8, "little")
+                    + int(cid).to_bytes(2, "little") + bytes(4))
+            for _ in range(2):  # log_time, publish_time
+                fields.append((_FIELD_TIME_LE, len(row), col))
+                row += bytes(8)
+            row += lits[0]
+            fields.append((_FIELD_SEC, len(row), col))
+            row += b" " * 10
+            row += lits[1]
+            fields.append((_FIELD_NSEC, len(row), col))
+            row += b" " * 9
             for k in range(nv):
-                gather += lit_idx[k + 2]
-                start = num_at + (v_offset + k) * NUMBER_WIDTH
-                gather += list(range(start, start + NUMBER_WIDTH))
-            gather += lit_idx[-1]
+                row += lits[k + 2]
+                fields.append((_FIELD_NUMBER, len(row), v_offset + k))
+                row += b" " * NUMBER_WIDTH
+            row += lits[-1]
             v_offset += nv
-        self._gather = np.asarray(gather, dtype=np.intp)
+        self._row = np.frombuffer(bytes(row), dtype=np.uint8)
+        program = np.asarray(fields, dtype=np.int64).reshape(-1, 3)
+        self._kinds = np.ascontiguousarray(program[:, 0])
+        self._dests = np.ascontiguousarray(program[:, 1])
+        self._args = np.ascontiguousarray(program[:, 2])
         self.record_lengths = np.asarray([31 + n for n in lengths], dtype=np.int64)
         self.payload_lengths = np.asarray(lengths, dtype=np.int64)
         self.total_values = v_offset
         flags = nullable if nullable is not None else [False] * len(templates)
         self._strict_columns = np.repeat(~np.asarray(flags, dtype=bool), self.n_values)
+        self._kernel = _render_kernel()
 
     def encode(self, t_ns: np.ndarray | list[np.ndarray], values: list[np.ndarray]
                ) -> np.ndarray | None:
@@ -210,9 +290,7 @@ class SampleRecordEncoder:
         if n == 0 or any(t.shape != (n,) or t.min() < 0 or t.max() >= 10**19 - 1
                          for t in times):
             return None
-        pieces = [np.broadcast_to(self._const, (n, self._const.size))]
-        for t in times:
-            sec_chars, nsec_chars = _timestamp_chars(t)
-            pieces += [t.astype("<u8").view(np.uint8).reshape(n, 8), sec_chars, nsec_chars]
-        pieces.append(fixed_width_numbers(vals).reshape(n, -1))
-        return np.concatenate(pieces, axis=1)[:, self._gather]
+        out = np.empty((n, self._row.size), dtype=np.uint8)
+        self._kernel(self._row, self._kinds, self._dests, self._args, np.stack(times),
+                     np.ascontiguousarray(vals), out)
+        return out

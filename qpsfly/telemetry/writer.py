@@ -64,7 +64,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 
 from qpsfly import __version__
 from qpsfly.errors import LogError
-from qpsfly.telemetry.fastjson import SampleRecordEncoder
+from qpsfly.telemetry.fastjson import SampleRecordEncoder, warm_up
 from qpsfly.telemetry.schemas import SCHEMAS, TOPIC_SCHEMA, mavlink_schema, schema_bytes
 
 __all__ = ["DEFAULT_CHUNK_SIZE", "FlightLog", "LogError", "euler_to_quaternion"]
@@ -115,14 +115,31 @@ _SCALARS = (int, float, np.integer, np.floating)
 
 
 class _PackedMessageIndex(MessageIndex):
-    """MessageIndex whose write packs all (time, offset) pairs at once (same bytes)."""
+    """MessageIndex that also takes whole arrays of (time, offset) pairs (same bytes).
+
+    ``records`` (mcap's list of tuples) holds the pairs added one by one since the last
+    array; ``blocks`` the earlier ones as (m, 2) int64 arrays, in order.
+    """
+
+    def __init__(self, channel_id: int, records: list | None = None) -> None:
+        super().__init__(channel_id=channel_id, records=list(records or []))
+        self.blocks: list[np.ndarray] = []
+
+    def add_block(self, times_ns: np.ndarray, offsets: np.ndarray) -> None:
+        if self.records:
+            self.blocks.append(np.asarray(self.records, dtype=np.int64).reshape(-1, 2))
+            self.records = []
+        self.blocks.append(np.stack([times_ns, offsets], axis=1))
 
     def write(self, stream: Any) -> None:
-        n = len(self.records)
+        parts = [*self.blocks]
+        if self.records:
+            parts.append(np.asarray(self.records, dtype=np.int64).reshape(-1, 2))
+        pairs = np.concatenate(parts) if parts else np.zeros((0, 2), dtype=np.int64)
         stream.start_record(Opcode.MESSAGE_INDEX)
         stream.write2(self.channel_id)
-        stream.write4(n * 16)
-        stream.write(struct.pack(f"<{2 * n}Q", *chain.from_iterable(self.records)))
+        stream.write4(pairs.shape[0] * 16)
+        stream.write(pairs.astype("<u8").tobytes())
         stream.finish_record()
 
 
@@ -174,7 +191,7 @@ class _BatchWriter(Writer):
                 c_end = t
             index = indices.get(cid)
             if index is None:
-                index = indices[cid] = _PackedMessageIndex(channel_id=cid, records=[])
+                index = indices[cid] = _PackedMessageIndex(cid)
             index.records.append((t, pos))
             c_num += 1
             size = len(data)
@@ -233,6 +250,7 @@ class _BatchWriter(Writer):
         for cid in channel_ids:
             st.channel_message_counts[cid] += n
         st.message_count += n * k
+        distinct = len(set(channel_ids)) == k
         first = 0
         total = n * k
         while first < total:
@@ -244,14 +262,25 @@ class _BatchWriter(Writer):
             last = min(over + 1, total)  # messages [first, last) go into this chunk
             seg = slice(first, last)
             buf.write(flat[base:int(ends[last - 1])].tobytes())
-            offsets = (starts[seg] - base + pos).tolist()
             seg_t = msg_t[seg]
             indices = cb.message_indices
-            for cid, ti, off in zip(msg_cid[seg].tolist(), seg_t.tolist(), offsets):
-                index = indices.get(cid)
-                if index is None:
-                    index = indices[cid] = _PackedMessageIndex(channel_id=cid, records=[])
-                index.records.append((ti, off))
+            if distinct:
+                # message m of the block is topic m % k: one strided slice per channel, in
+                # the order the channels first appear in this chunk (as mcap's dict has it)
+                for m0 in range(first, min(first + k, last)):
+                    cid = channel_ids[m0 % k]
+                    index = indices.get(cid)
+                    if not isinstance(index, _PackedMessageIndex):
+                        index = indices[cid] = _PackedMessageIndex(
+                            cid, index.records if index is not None else None)
+                    index.add_block(msg_t[m0:last:k], starts[m0:last:k] - base + pos)
+            else:
+                offsets = (starts[seg] - base + pos).tolist()
+                for cid, ti, off in zip(msg_cid[seg].tolist(), seg_t.tolist(), offsets):
+                    index = indices.get(cid)
+                    if index is None:
+                        index = indices[cid] = _PackedMessageIndex(cid)
+                    index.records.append((ti, off))
             s_min, s_max = int(seg_t.min()), int(seg_t.max())
             if cb.num_messages == 0 or s_min < cb.message_start_time:
                 cb.message_start_time = s_min
@@ -309,15 +338,28 @@ def _finite_or_none(obj: Any) -> Any:
     return obj
 
 
+_JSON = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_json_default)
+
+
 def dumps(obj: Any) -> bytes:
     """Compact JSON with ``allow_nan=False``; non-finite floats become null."""
     try:
-        text = json.dumps(obj, separators=(",", ":"), allow_nan=False, default=_json_default)
+        text = _JSON.encode(obj)
     except ValueError:
-        text = json.dumps(
-            _finite_or_none(obj), separators=(",", ":"), allow_nan=False, default=_json_default
-        )
+        text = _JSON.encode(_finite_or_none(obj))
     return text.encode()
+
+
+_PLAN_VALIDATOR: list = []
+
+
+def _plan_validator() -> Any:
+    """The /mission/plan schema's validator, built once (jsonschema imported lazily)."""
+    if not _PLAN_VALIDATOR:
+        from jsonschema import Draft202012Validator
+
+        _PLAN_VALIDATOR.append(Draft202012Validator(SCHEMAS["qpsfly.MissionPlan"]))
+    return _PLAN_VALIDATOR[0]
 
 
 def _stamp(t_ns: int) -> dict[str, int]:
@@ -428,7 +470,10 @@ class FlightLog:
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
         self._encoders: dict[tuple, SampleRecordEncoder] = {}
+        # /safety/extrema queued for the next samples() call: scalar rows, and arrays
         self._pending_extrema: list[tuple[int, float, float, float]] = []
+        self._pending_extrema_blocks: list[tuple[np.ndarray, np.ndarray]] = []
+        self._pending_extrema_count = 0
         metadata = dict(metadata or {})
         records = {name: _metadata_record(value) for name, value in metadata.items()}
         run = records.setdefault("run", {})
@@ -451,6 +496,9 @@ class FlightLog:
             enable_data_crcs=True,
         )
         self._writer.start(profile=PROFILE, library=f"qpsfly {__version__}")
+        # load now what the first plan() / samples() would otherwise load mid-flight
+        _plan_validator()
+        warm_up()
         for name, record in records.items():
             self._writer.add_metadata(str(name), record)
         self._closed = False
@@ -593,8 +641,10 @@ class FlightLog:
                 self.dropped_after_close += n * len(blocks)
                 return
             # the SITL queues one /safety/extrema block per sample: encode them together
-            merged = len(self._pending_extrema) == n
-            if not merged:
+            merged = self._pending_extrema_count == n
+            if merged:
+                ext_t, ext = self._take_extrema()
+            else:
                 self._flush_extrema()
             cids = [self._channel(topic) for topic, *_ in blocks]
             key = (*cids, "+extrema" if merged else "")
@@ -612,11 +662,9 @@ class FlightLog:
                     nullable=nullable, time_columns=columns)
             value_blocks = [block_values for _, _, block_values, _ in blocks]
             if merged:
-                ext = np.array(self._pending_extrema, dtype=float)
-                ext_t = np.array([row[0] for row in self._pending_extrema], dtype=np.int64)
-                records = encoder.encode([t, ext_t], [*value_blocks, ext[:, 1:]])
+                records = encoder.encode([t, ext_t], [*value_blocks, ext])
                 if records is None:
-                    self._flush_extrema()
+                    self._write_extrema(ext_t, ext)
                     merged = False
                     encoder = None
             if not merged:
@@ -628,7 +676,6 @@ class FlightLog:
                 records = encoder.encode(t, value_blocks)
             if records is not None:
                 if merged:
-                    self._pending_extrema = []
                     all_cids = [*cids, self._channel("/safety/extrema")]
                     stamps = np.concatenate([np.repeat(t[:, None], len(cids), axis=1),
                                              ext_t[:, None]], axis=1)
@@ -673,7 +720,8 @@ class FlightLog:
                     self.dropped_after_close += 1
                     return
                 self._pending_extrema.append((t, *map(float, values)))
-                if len(self._pending_extrema) >= 256:
+                self._pending_extrema_count += 1
+                if self._pending_extrema_count >= 256:
                     self._flush_extrema()
             return
         t = np.atleast_1d(np.asarray(t_ns))
@@ -691,16 +739,36 @@ class FlightLog:
             if self._closed:
                 self.dropped_after_close += t.size
                 return
-            self._flush_extrema()
-            self._write_extrema(t, vals)
+            if not t.size:
+                return
+            # queued like the scalar calls: the next samples() call of as many samples
+            # encodes them with its rows
+            self._rows_to_extrema_block()
+            self._pending_extrema_blocks.append((t, vals))
+            self._pending_extrema_count += t.size
+
+    def _rows_to_extrema_block(self) -> None:
+        if self._pending_extrema:
+            rows, self._pending_extrema = self._pending_extrema, []
+            self._pending_extrema_blocks.append(
+                (np.array([r[0] for r in rows], dtype=np.int64),
+                 np.array([r[1:] for r in rows], dtype=float).reshape(-1, 3)))
+
+    def _take_extrema(self) -> tuple[np.ndarray, np.ndarray]:
+        """The queued /safety/extrema, in call order: (m,) ns and (m, 3); queue emptied."""
+        self._rows_to_extrema_block()
+        blocks, self._pending_extrema_blocks = self._pending_extrema_blocks, []
+        self._pending_extrema_count = 0
+        if len(blocks) == 1:
+            return blocks[0]
+        if not blocks:
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+        return (np.concatenate([b[0] for b in blocks]),
+                np.concatenate([b[1] for b in blocks]))
 
     def _flush_extrema(self) -> None:
-        if not self._pending_extrema:
-            return
-        rows, self._pending_extrema = self._pending_extrema, []
-        t = np.array([r[0] for r in rows], dtype=np.int64)
-        vals = np.array([r[1:] for r in rows], dtype=float)
-        self._write_extrema(t, vals)
+        if self._pending_extrema_count:
+            self._write_extrema(*self._take_extrema())
 
     def _write_extrema(self, t: np.ndarray, vals: np.ndarray) -> None:
         """Write (n,) times and (n, 3) extrema to /safety/extrema; lock held."""
@@ -767,11 +835,9 @@ class FlightLog:
         payload.setdefault("mission_start_ns", _time_ns(t_ns))
         payload.setdefault("leg_durations_s", [])
         payload.setdefault("parameters", {})
-        from jsonschema import Draft202012Validator
-
         doc = {"timestamp": _stamp(_time_ns(t_ns)), **payload}
-        errors = sorted(Draft202012Validator(SCHEMAS["qpsfly.MissionPlan"]).iter_errors(
-            json.loads(dumps(doc))), key=lambda e: list(e.path))
+        errors = sorted(_plan_validator().iter_errors(json.loads(dumps(doc))),
+                        key=lambda e: list(e.path))
         if errors:
             where = "/".join(str(p) for p in errors[0].path) or "plan"
             raise LogError(f"plan message invalid at {where}: {errors[0].message}")
