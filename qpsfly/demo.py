@@ -222,7 +222,7 @@ def run_demo(
         _say(f"[3/5] SITL pid {proc.pid}: {' '.join(cmd[2:])}  (output -> {sitl_out}); "
              f"flying in {mode.upper()} over udp:127.0.0.1:{port}")
         try:
-            fly_result = _fly(plan, port, mode, timeout_s, quiet_progress)
+            fly_result = _fly(plan, port, mode, timeout_s, quiet_progress, proc, sitl_out)
         finally:
             _stop(proc)
     result.wall_s["flight"] = time.perf_counter() - t0
@@ -231,8 +231,7 @@ def run_demo(
          f"{fly_result.message} ({fly_result.vehicle_time_s:.1f} s vehicle time in "
          f"{fly_result.wall_s:.1f} s wall)")
     if proc.returncode not in (0, -signal.SIGINT):
-        tail = sitl_out.read_text(errors="replace").strip().splitlines()[-3:]
-        raise DemoError(f"SITL exited with {proc.returncode}: {' | '.join(tail)}")
+        raise DemoError(f"SITL exited with {proc.returncode}: {_tail(sitl_out)}")
 
     # 4. the log proves the safety conditions
     from qpsfly.telemetry import open_log
@@ -265,16 +264,33 @@ def run_demo(
     return result
 
 
-def _fly(plan, port: int, mode: str, timeout_s: float | None, quiet: bool):
+def _fly(plan, port: int, mode: str, timeout_s: float | None, quiet: bool,
+         proc: subprocess.Popen, sitl_out: Path):
     from qpsfly.mavlink.fly import FlyMode, fly
-    from qpsfly.mavlink.link import MavlinkLink
+    from qpsfly.mavlink.link import LinkConnectionError, MavlinkLink
 
     link = MavlinkLink(f"udpin:127.0.0.1:{port}")
     try:
-        link.connect(30.0)
+        link.open()
+        deadline = time.monotonic() + 30.0
+        while True:  # wait for the first heartbeat, but not for a SITL that has died
+            try:
+                link.wait_vehicle(0.5)
+                break
+            except LinkConnectionError:
+                if proc.poll() is not None:
+                    raise DemoError(f"SITL exited with {proc.returncode} before its first "
+                                    f"heartbeat: {_tail(sitl_out)}") from None
+                if time.monotonic() > deadline:
+                    raise
         return fly(link, plan, mode=FlyMode(mode), timeout_s=timeout_s, progress=not quiet)
     finally:
         link.close()
+
+
+def _tail(path: Path, n: int = 3) -> str:
+    lines = path.read_text(errors="replace").strip().splitlines()
+    return " | ".join(lines[-n:]) or "(no output)"
 
 
 def _stop(proc: subprocess.Popen) -> None:

@@ -14,11 +14,14 @@ Logging (``--log``)
 One sample per chunk (the log's ``sample_period_s`` = chunk_s), block extrema per chunk
 (maxima over every physics step), every MAVLink message in and out, vehicle events,
 violations, ``/mission/plan`` at each mission start and ``/terrain/grid`` once when the
-mission has terrain. Time stamps are sim time.
+mission has terrain. Time stamps are sim time. Blocks are handed to the log in batches
+(``_FLUSH_BLOCKS`` / ``_FLUSH_WALL_S``): FlightLog's cost is mostly per call, and at
+``--speedup max`` logging one block at a time would cost more than simulating it.
 """
 
 from __future__ import annotations
 
+import operator
 import sys
 import threading
 import time
@@ -34,7 +37,15 @@ from sim.vehicle import MAV_COMP_ID_AUTOPILOT1, Vehicle
 
 __all__ = ["SitlVehicle"]
 
-_FLUSH_CHUNKS = 100  # blocks per FlightLog.samples() call (2 s of sim time)
+# Blocks go to FlightLog.samples() in batches (its cost is mostly per call): at most
+# _FLUSH_BLOCKS (10 s of sim time), and no block waits longer than _FLUSH_WALL_S of wall
+# time (what a SIGKILL can lose on top of the chunk being built).
+_FLUSH_BLOCKS = 500
+_FLUSH_WALL_S = 0.25
+# what the log takes of each SimResult block, in FlightLog.samples() order
+_SAMPLE_FIELDS = operator.attrgetter(
+    "t_s", "position_m", "velocity_m_s", "euler_rad", "omega_body_rad_s", "thrust_n",
+    "reference", "rotor_speed_rad_s", "rotor_command_rad_s")
 _MAX_LAG_S = 0.25
 _LOCKSTEP_POLL_S = 0.005
 
@@ -84,6 +95,7 @@ class SitlVehicle:
         self.log = None
         self._samples: list = []
         self._extrema: list[tuple[int, float, float, float]] = []
+        self._flush_due_wall = 0.0
         self.wall_elapsed_s = 0.0
         self._complaints = 0
 
@@ -133,11 +145,13 @@ class SitlVehicle:
     def _log_block(self, block) -> None:
         if self.log is None or len(block.t_s) == 0:
             return
-        self._samples.append(block)
+        if not self._samples:
+            self._flush_due_wall = time.monotonic() + _FLUSH_WALL_S
+        self._samples.append(_SAMPLE_FIELDS(block))
         # the block's extrema, stamped at its end; logged in bulk with the samples
         self._extrema.append((self.vehicle.t_ns, block.max_rotor_speed_rad_s,
                               block.min_rotor_speed_rad_s, block.max_tracking_error_m))
-        if len(self._samples) >= _FLUSH_CHUNKS:
+        if len(self._samples) >= _FLUSH_BLOCKS or time.monotonic() >= self._flush_due_wall:
             self._flush_samples()
 
     def _flush_samples(self) -> None:
@@ -146,22 +160,18 @@ class SitlVehicle:
         blocks, self._samples = self._samples, []
         extrema, self._extrema = self._extrema, []
 
-        def cat(name):
-            return np.concatenate([getattr(b, name) for b in blocks])
-
+        t_s, pos, vel, eul, omg, thrust, ref, rot, cmd = (
+            np.concatenate(column) for column in zip(*blocks))
         ext = np.array([row[1:] for row in extrema], dtype=float)
         self.log.block_extrema(
             np.array([row[0] for row in extrema], dtype=np.int64),
             max_rotor_speed_rad_s=ext[:, 0], min_rotor_speed_rad_s=ext[:, 1],
             max_tracking_error_m=ext[:, 2],
         )
-        t_ns = np.rint(cat("t_s") * 1e9).astype(np.int64)
         self.log.samples(
-            t_ns, position_m=cat("position_m"), velocity_m_s=cat("velocity_m_s"),
-            euler_rad=cat("euler_rad"), omega_rad_s=cat("omega_body_rad_s"),
-            thrust_n=cat("thrust_n"), reference=cat("reference"),
-            rotor_speed_rad_s=cat("rotor_speed_rad_s"),
-            rotor_command_rad_s=cat("rotor_command_rad_s"),
+            np.rint(t_s * 1e9).astype(np.int64), position_m=pos, velocity_m_s=vel,
+            euler_rad=eul, omega_rad_s=omg, thrust_n=thrust, reference=ref,
+            rotor_speed_rad_s=rot, rotor_command_rad_s=cmd,
         )
 
     def _log_events(self, events) -> None:

@@ -1,4 +1,5 @@
-"""Reference trajectories the vehicle builds for itself: routes, transitions, brakes.
+"""Reference trajectories the vehicle builds for itself: routes, transitions, brakes,
+offboard stream pieces.
 
 Everything is a :class:`qpsfly.dynamics.PiecewisePolynomial` in absolute sim time.
 
@@ -7,6 +8,9 @@ Everything is a :class:`qpsfly.dynamics.PiecewisePolynomial` in absolute sim tim
   acceleration, jerk) and ends at rest at a target: the unique degree-7 polynomial with
   those 8 boundary conditions per axis. From rest it is exactly the sigma_3 leg, so a
   transition is what AUTO, LOITER, LAND, RTL and TAKEOFF all use for their first piece.
+* An *offboard stream piece* (:func:`stream_piece`) is one SET_POSITION_TARGET sample held
+  open-ended from its stamp: ``p + v tau + a tau^2/2`` plus jerk and snap terms that
+  :func:`stream_feedforward` estimates from the last three samples' accelerations.
 
 Default timing (legs without a DO_CHANGE_SPEED item, LAND, RTL, TAKEOFF, goto setpoints)
 ----------------------------------------------------------------------------------------
@@ -31,6 +35,8 @@ __all__ = [
     "brake_target",
     "default_leg_duration_s",
     "route_reference",
+    "stream_feedforward",
+    "stream_piece",
     "transition",
     "transition_coeffs",
 ]
@@ -38,6 +44,10 @@ __all__ = [
 _SIGMA3_PEAK_SPEED = 2.1875
 _SIGMA3_PEAK_ACCEL = 7.5132
 _N_COEFFS = 8
+#: A stream feed-forward estimate beyond these (a stream of jumps, not samples of a smooth
+#: trajectory) is dropped.
+STREAM_JERK_MAX_M_S3 = 100.0
+STREAM_SNAP_MAX_M_S4 = 1000.0
 
 
 def default_leg_duration_s(
@@ -189,3 +199,72 @@ class RouteReference:
 def route_reference(t0_s, state, waypoints_m, durations_s, holds_s) -> RouteReference:
     """Functional alias of :class:`RouteReference`."""
     return RouteReference(t0_s, state, waypoints_m, durations_s, holds_s)
+
+
+def stream_feedforward(samples: list[tuple[float, np.ndarray]]
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Jerk and snap at the newest of up to three stream samples, from their accelerations.
+
+    A SET_POSITION_TARGET carries position, velocity and acceleration only; the snap
+    feed-forward controller also needs jerk and snap, or it lags a fast trajectory by
+    tens of centimetres. The parabola through the last three (time, acceleration) samples
+    gives both at the newest time (two samples: the difference quotient, zero snap).
+
+    Parameters
+    ----------
+    samples : list of (t_s, acceleration (3,) m/s^2)
+        Oldest first, honoured stamps, strictly increasing, spacing <= 0.1 s.
+
+    Returns
+    -------
+    jerk_m_s3, snap_m_s4 : ndarray, shape (3,)
+        Zeros when fewer than two samples, or when the estimate exceeds 100 m/s^3 or
+        1000 m/s^4 (a stream of jumps, not samples of a smooth trajectory).
+    """
+    zero = np.zeros(3)
+    if len(samples) < 2:
+        return zero, zero
+    (t1, a1), (t2, a2) = samples[-2], samples[-1]
+    h1 = t2 - t1
+    d1 = (a2 - a1) / h1
+    jerk, snap = d1, zero
+    if len(samples) >= 3:
+        t0, a0 = samples[-3]
+        h0 = t1 - t0
+        snap = 2.0 * ((a2 - a1) / h1 - (a1 - a0) / h0) / (h0 + h1)
+        jerk = d1 + 0.5 * snap * h1
+    if (float(np.linalg.norm(jerk)) > STREAM_JERK_MAX_M_S3
+            or float(np.linalg.norm(snap)) > STREAM_SNAP_MAX_M_S4):
+        return zero, zero
+    return jerk, snap
+
+
+def stream_piece(t_now_s: float, t_sample_s: float, position_m, velocity_m_s, accel_m_s2,
+                 jerk_m_s3=None, snap_m_s4=None) -> PiecewisePolynomial:
+    """An offboard stream sample valid at ``t_sample_s`` as one open piece from ``t_now_s``.
+
+    ``p + v tau + a tau^2/2 + j tau^3/6 + s tau^4/24`` with ``tau = t - t_sample_s``,
+    re-expanded about ``t_now_s``: a sample stamped a little ahead of the clock is
+    extrapolated backwards rather than clamped (a piece starting at its stamp would hold
+    its position until then).
+
+    Parameters
+    ----------
+    t_now_s, t_sample_s : float
+        Seconds (absolute sim time).
+    position_m, velocity_m_s, accel_m_s2 : array_like, shape (3,)
+        The sample (ENU).
+    jerk_m_s3, snap_m_s4 : array_like, shape (3,), optional
+        Feed-forward estimates (default zero).
+    """
+    p, v, a = (np.asarray(x, dtype=float) for x in (position_m, velocity_m_s, accel_m_s2))
+    j = np.zeros(3) if jerk_m_s3 is None else np.asarray(jerk_m_s3, dtype=float)
+    s = np.zeros(3) if snap_m_s4 is None else np.asarray(snap_m_s4, dtype=float)
+    tau = float(t_now_s) - float(t_sample_s)
+    coeffs = np.zeros((1, 3, _N_COEFFS))
+    coeffs[0, :, 0] = p + v * tau + a * tau**2 / 2 + j * tau**3 / 6 + s * tau**4 / 24
+    coeffs[0, :, 1] = v + a * tau + j * tau**2 / 2 + s * tau**3 / 6
+    coeffs[0, :, 2] = (a + j * tau + s * tau**2 / 2) / 2
+    coeffs[0, :, 3] = (j + s * tau) / 6
+    coeffs[0, :, 4] = s / 24
+    return PiecewisePolynomial(np.array([float(t_now_s), np.inf]), coeffs)

@@ -19,7 +19,9 @@ Behaviour notes
   waypoint: mission_state COMPLETE and mode LOITER (holding the last waypoint).
 * GUIDED: SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT. A setpoint using velocity or
   acceleration feed-forward is a *stream* sample: the reference is ``p + v tau + a tau^2/2``
-  with ``tau`` counted from the setpoint's own ``time_boot_ms`` when that is within
+  plus jerk and snap terms estimated from the last three samples
+  (:func:`sim.references.stream_feedforward`), with ``tau`` counted from the setpoint's
+  own ``time_boot_ms`` when that is within
   ``offboard_stamp_window_s`` (0.5 s) of the vehicle clock, else from its arrival (a
   client that stamps 0 or its own clock). A gap longer than ``offboard_timeout_s`` (0.5 s)
   of sim time between arrivals fails safe to LOITER. A position-only setpoint is a goto: a
@@ -33,9 +35,9 @@ Behaviour notes
   time (its honoured stamp, else its arrival); the same holds right after entering GUIDED
   armed (or arming in GUIDED), counted from that moment, so a stream that starts a few
   wall ms later finds the vehicle where it left it. When a chunk would cross that limit the
-  vehicle sends LOCAL_POSITION_NED at once ("waiting at t") and waits; it keeps reporting
-  its clock at the normal rates. With no setpoint for ``offboard_release_wall_s`` (1 s) of
-  wall time it runs free again (then the stream watchdog decides; after GUIDED entry a
+  vehicle sends LOCAL_POSITION_NED at once ("waiting at t"; unless that stream is turned
+  off) and waits; it keeps reporting its clock at the normal rates. With no setpoint for
+  ``offboard_release_wall_s`` (1 s) of wall time it runs free again (then the stream watchdog decides; after GUIDED entry a
   goto, takeoff or mode change also frees it). A ground station that answers each clock
   report at t with the setpoint for about t (:mod:`qpsfly.mavlink.offboard`) thus gets a
   stream of >= 20 Hz of vehicle time at any speed-up, and every setpoint is applied for
@@ -74,6 +76,8 @@ from sim.references import (
     brake,
     brake_target,
     default_leg_duration_s,
+    stream_feedforward,
+    stream_piece,
     transition,
 )
 from sim.streams import StreamScheduler, TelemetrySnapshot, build_message
@@ -141,9 +145,9 @@ class VehicleEvent:
     """Something the flight log records (``name`` as in the logger's event list).
 
     ``name`` is one of armed, disarmed, mode, mission_uploaded, mission_start,
-    waypoint_reached, mission_complete, takeoff, landed, failsafe, violation, plan,
-    statustext. ``data`` carries the plan dict for "plan" and (value, limit) for
-    "violation".
+    waypoint_reached, mission_complete, offboard_start, offboard_end, takeoff, landed,
+    failsafe, violation, plan, statustext. ``data`` carries the plan dict for "plan" and
+    (value, limit) for "violation".
     """
 
     t_ns: int
@@ -172,6 +176,11 @@ _VEL_IGNORE = 0b000111000
 _ACC_IGNORE = 0b111000000
 _LANDING_SPEED_M_S = 0.75
 _RTL_MIN_CLIMB_M = 5.0
+#: Setpoints beyond these are refused as garbage (a fast plan's legs reach ~60 m/s).
+_SETPOINT_SPEED_MAX_M_S = 100.0
+_SETPOINT_ACCEL_MAX_M_S2 = 100.0
+#: Stream samples further apart than this are not differenced for jerk and snap.
+_FF_MAX_SPACING_S = 0.1
 
 
 def _finite(*values) -> bool:
@@ -254,6 +263,7 @@ class Vehicle:
         self._lock_wall_s = 0.0  # wall time the anchor was last renewed
         self._wall_s = 0.0  # the wall time of the message or chunk being handled
         self._mission_events_ns = 0  # newest /mission/events stamp (offboard_start clamp)
+        self._ff_samples: list[tuple[float, np.ndarray]] = []  # (stamp s, accel) of the stream
         self._gcs_seen = False
         self._last_gcs_wall_s = 0.0
         self._failsafe_land_at_s: float | None = None
@@ -380,8 +390,10 @@ class Vehicle:
             self._progress_route()
         self._watchdogs(wall_s)
         self._check_landing()
-        if self._lockstep_engaged() and not self.may_advance(n_steps / self.rate_hz, wall_s):
+        if (self._lockstep_engaged() and not self.may_advance(n_steps / self.rate_hz, wall_s)
+                and self.streams.interval_us(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED) != -1):
             # lockstep: say at once where the clock waits, so the stream can answer it
+            # (unless the ground turned LOCAL_POSITION_NED off)
             self.outbox.append(build_message("LOCAL_POSITION_NED", self.snapshot()))
         return block
 
@@ -986,21 +998,40 @@ class Vehicle:
             pos = self.frame.enu_to_local_ned(np.array([float(x), float(y), float(z)]))
         self._apply_setpoint(msg, pos, wall_s)
 
-    def _setpoint_time_s(self, msg) -> float:
-        """When a stream sample holds: its time_boot_ms if near the vehicle clock, else now.
+    def _setpoint_time_s(self, msg) -> tuple[float, bool]:
+        """When a stream sample holds, and whether that is its own stamp.
 
-        At a large speed-up a setpoint reaches the vehicle many sim ms after the vehicle
-        time it was computed for; extrapolating from its arrival would run the reference
-        ahead by that lag.
+        Its time_boot_ms when within ``offboard_stamp_window_s`` of the vehicle clock, else
+        now (its arrival). At a large speed-up a setpoint reaches the vehicle many sim ms
+        after the vehicle time it was computed for; extrapolating from its arrival would
+        run the reference ahead by that lag.
         """
         stamp_s = int(msg.time_boot_ms) / 1000.0
         if abs(stamp_s - self.t_s) <= self.offboard_stamp_window_s:
-            return stamp_s
-        return self.t_s
+            return stamp_s, True
+        return self.t_s, False
+
+    def _stream_reference(self, t_sample: float, p: np.ndarray, v: np.ndarray, a: np.ndarray,
+                          *, honoured: bool):
+        """The reference from one stream sample valid at ``t_sample``, as a piece from now.
+
+        Jerk and snap come from :func:`sim.references.stream_feedforward` over the recent
+        samples when their stamps are honoured and close together (else zero).
+        """
+        history = self._ff_samples
+        if (not honoured or not history or not 0.0 < t_sample - history[-1][0]
+                <= _FF_MAX_SPACING_S):
+            history.clear()
+        if honoured and not (history and t_sample == history[-1][0]):
+            history.append((t_sample, np.array(a, dtype=float)))
+            del history[:-3]
+        jerk, snap = stream_feedforward(history) if honoured else (np.zeros(3), np.zeros(3))
+        return stream_piece(self.t_s, t_sample, p, v, a, jerk, snap)
 
     def _end_stream(self, reason: str, next_mode: Mode | None = None) -> None:
         """The offboard stream (or the wait for one) is over: log ``offboard_end``."""
         self._awaiting_stream = False
+        self._ff_samples.clear()
         if not self._stream_active:
             return
         self._stream_active = False
@@ -1027,21 +1058,14 @@ class Vehicle:
             return
         vel_enu = ned_to_enu(vel_ned) if use_vel else np.zeros(3)
         acc_enu = ned_to_enu(acc_ned) if use_acc else np.zeros(3)
-        if use_vel and float(np.linalg.norm(vel_enu)) > 50.0:
+        if use_vel and float(np.linalg.norm(vel_enu)) > _SETPOINT_SPEED_MAX_M_S:
             return
-        if use_acc and float(np.linalg.norm(acc_enu)) > 50.0:
+        if use_acc and float(np.linalg.norm(acc_enu)) > _SETPOINT_ACCEL_MAX_M_S2:
             return
-        from qpsfly.dynamics import PiecewisePolynomial
-
         if use_vel or use_acc:
-            t_sample = self._setpoint_time_s(msg)
-            # the sample's state carried to now (exact for the quadratic; also for a
-            # stamp slightly ahead of the clock, which a piece starting later would clamp)
-            tau = self.t_s - t_sample
-            p_now = pos_enu + vel_enu * tau + 0.5 * acc_enu * tau * tau
-            v_now = vel_enu + acc_enu * tau
-            self._set_reference(PiecewisePolynomial.from_setpoint(
-                self.t_s, p_now, v_now, acc_enu))
+            t_sample, honoured = self._setpoint_time_s(msg)
+            self._set_reference(self._stream_reference(t_sample, pos_enu, vel_enu, acc_enu,
+                                                       honoured=honoured))
             if not self._stream_active:
                 t_ns = min(max(round(t_sample * 1e9), self._mission_events_ns), self.t_ns)
                 self._event("offboard_start", mode=Mode.GUIDED.name, t_ns=t_ns)

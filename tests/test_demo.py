@@ -139,3 +139,23 @@ def _is_zombie(pid: int) -> bool:
         return Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"
     except OSError:
         return True
+
+
+def test_short_campus_mission_offboard_end_to_end(short_mission, tmp_path):
+    """``qpsfly demo --offboard`` on the short mission: the plan streamed as GUIDED
+    setpoints at --speedup max, and the vehicle's own log passes every check."""
+    import numpy as np
+
+    result = run_demo(mission_path=short_mission, out_dir=tmp_path / "offboard", offboard=True,
+                      report=False, quiet_progress=True)
+    assert result.fly_status == "completed"
+    assert result.check_passed and result.ok
+    log = open_log(result.outputs["log"])
+    names = [e.event for e in log.events]
+    assert "mission_start" not in names  # no mission: the stream's window times the flight
+    assert names.count("offboard_start") == 1 and names.count("offboard_end") == 1
+    ext = log.topic("/safety/extrema").field("max_tracking_error_m")
+    assert float(np.nanmax(ext)) <= 0.35
+    sp = log.topic("/mavlink/in/SET_POSITION_TARGET_LOCAL_NED")
+    stamps_s = np.unique([m["time_boot_ms"] for m in sp.messages]) / 1000.0
+    assert np.diff(stamps_s).max() <= 0.05  # >= 20 Hz of vehicle time

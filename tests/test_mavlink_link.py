@@ -13,12 +13,15 @@ import numpy as np
 import pytest
 from test_mavlink_support import PAPER_ORIGIN, SitlProcess, free_udp_port, short_plan
 
+from qpsfly.frames import GeoPoint, LocalFrame
 from qpsfly.mavlink.action import ActionClient, ActionError, CommandResult
 from qpsfly.mavlink.fly import FlyMode, FlyStatus, fly
 from qpsfly.mavlink.link import LinkConnectionError, MavlinkLink, read_signing_key
 from qpsfly.mavlink.mission import MissionClient, MissionResult, MissionTransferError
 from qpsfly.mavlink.mission_codec import decode_route, plan_to_items
+from qpsfly.mavlink.offboard import OffboardError, SetpointPacer
 from qpsfly.mavlink.telemetry import Telemetry, status_text_line
+from qpsfly.plan import Plan
 from qpsfly.telemetry import open_log
 
 pytestmark = pytest.mark.slow
@@ -156,32 +159,83 @@ def test_campus_mission_auto_flies_table3_timing(tmp_path):
     assert _extrema_after(log, start_ns) <= TRACKING_BOUND_M
 
 
-def test_offboard_flight_streams_at_20hz_vehicle_time(tmp_path):
-    # the paper's frame origin (the vehicle's LOCAL_NED origin is its home: frames differ)
-    plan = short_plan(origin=PAPER_ORIGIN, legs=((6.0, 0.0, 2.0, 7.0), (0.0, 6.0, 0.0, 6.5)))
-    sitl, port, log_path = _vehicle(tmp_path, 24, speedup="2")
+def test_offboard_flight_at_max_speedup_tracks_the_plan(tmp_path):
+    """OFFBOARD at --speedup max: the answer-driven stream keeps >= 20 Hz of vehicle time,
+    the vehicle applies each setpoint at its stamp, and its own log shows the plan flown
+    within delta (and passes ``qpsfly check`` with the plan)."""
+    from qpsfly.dynamics.trajectory import PiecewisePolynomial
+    from qpsfly.telemetry.check import CheckStatus, check_log
+
+    # the paper's frame origin (the vehicle's LOCAL_NED origin is its home: frames differ);
+    # a fast second leg (peak ~5 m/s) so that a lagging reference would show
+    plan = short_plan(origin=PAPER_ORIGIN, legs=((6.0, 0.0, 2.0, 6.0), (-8.0, 14.0, 1.0, 6.5)))
+    sitl, port, log_path = _vehicle(tmp_path, 24, speedup="max")
     with sitl, MavlinkLink(f"udpin:127.0.0.1:{port}") as link:
         link.wait_vehicle(20.0)
-        result = fly(link, plan, mode=FlyMode.OFFBOARD, timeout_s=60.0, progress=False)
+        result = fly(link, plan, mode=FlyMode.OFFBOARD, timeout_s=90.0, progress=False)
         assert sitl.alive
     assert result.status is FlyStatus.COMPLETED, result.message
     assert result.goal_distance_m <= TRACKING_BOUND_M
     assert result.n_tracking_samples > 20
     assert result.max_tracking_error_m <= TRACKING_BOUND_M
     log = open_log(log_path)
+    start_ns = next(e.t_ns for e in log.events if e.event == "offboard_start")
+    end_ns = next(e.t_ns for e in log.events if e.event == "offboard_end")
     sp = log.topic("/mavlink/in/SET_POSITION_TARGET_LOCAL_NED")
-    # received setpoints, stamped with the vehicle's sim time: >= 20 Hz over the stream. A
-    # loaded 2-core host can deschedule the ground process for a few wall ms, so single gaps
-    # may exceed 50 ms; none may reach the vehicle's 0.5 s stream-loss failsafe.
-    gaps_s = np.diff(sp.t_ns) / 1e9
-    assert len(sp) >= 20 * (plan.total_time_s + 2.0)
-    assert np.median(gaps_s) <= 0.03 and np.percentile(gaps_s, 95) <= 0.05
-    assert gaps_s.max() < 0.5
-    masks = {m["type_mask"] for m in sp.messages}
-    assert masks == {3072}
-    in_guided = log.topic("/safety/extrema").t_ns >= sp.t_ns[0]
-    assert float(np.nanmax(log.topic("/safety/extrema").field("max_tracking_error_m")[in_guided])
-                 ) <= TRACKING_BOUND_M
+    assert {m["type_mask"] for m in sp.messages} == {3072}
+    stamps_ns = np.array([m["time_boot_ms"] for m in sp.messages], dtype=np.int64) * 1_000_000
+    assert stamps_ns[0] == start_ns  # t = 0 of the stream is the vehicle's offboard_start
+    # >= 20 Hz of vehicle time over the whole stream, by stamp and by arrival, though the
+    # vehicle runs flat out; it never ran more than its 50 ms lead past a stamp
+    gaps_s = np.diff(np.unique(stamps_ns)) / 1e9
+    assert len(np.unique(stamps_ns)) >= 20 * (plan.total_time_s + 2.0)
+    assert gaps_s.max() <= 0.05
+    assert np.diff(sp.t_ns).max() / 1e9 <= 0.05
+    assert np.all((sp.t_ns - stamps_ns >= 0) & (sp.t_ns - stamps_ns <= 50_000_000))
+    # tracking <= delta from the vehicle's log: its own reference at every physics step...
+    ext = log.topic("/safety/extrema")
+    in_stream = (ext.t_ns > start_ns) & (ext.t_ns <= end_ns)
+    assert float(np.nanmax(ext.field("max_tracking_error_m")[in_stream])) <= TRACKING_BOUND_M
+    # ...and the plan's sigma_3 trajectory at the vehicle's time since offboard_start
+    state = log.topic("/vehicle/state")
+    window = (state.t_ns >= start_ns) & (state.t_ns <= end_ns)
+    vehicle_plan = _plan_in_vehicle_frame(log, plan)
+    traj = PiecewisePolynomial.from_waypoints(vehicle_plan.positions_enu,
+                                              vehicle_plan.arrival_times_s)
+    planned = traj.sample((state.t_ns[window] - start_ns) / 1e9)[:, 0]
+    flown = state.field("position_m")[window]
+    assert np.linalg.norm(flown - planned, axis=1).max() <= TRACKING_BOUND_M
+    report = check_log(log, plan=vehicle_plan)
+    failed = [r.name for r in report.rows if r.status is CheckStatus.FAIL]
+    assert report.passed, failed
+    rows = {r.name: r for r in report.rows}
+    assert rows["mission complete"].status is CheckStatus.PASS
+    assert rows["waypoint 2 arrival time"].status is CheckStatus.PASS
+
+
+def _plan_in_vehicle_frame(log, plan: Plan) -> Plan:
+    """The plan's waypoints in the vehicle log's local ENU (its mission origin)."""
+    origin = GeoPoint(*log.metadata_json("mission")["origin"])
+    geo = plan.geodetic()
+    x, y, z = LocalFrame(origin).geodetic_to_enu(geo[:, 0], geo[:, 1], geo[:, 2])
+    return Plan(origin=origin, positions_enu=np.stack([x, y, z], axis=1),
+                arrival_times_s=plan.arrival_times_s)
+
+
+def test_setpoint_pacer_answers_each_report_with_the_next_stamp():
+    """The pure pacing rule: a period after the last stamp, one period behind a vehicle
+    that ran ahead, nothing for a report before the last stamp, the end exactly."""
+    pacer = SetpointPacer(1000, 1100, 20)
+    assert pacer.answer(990) is None  # still before the first stamp: no answer
+    assert pacer.answer(1040) == 1020  # a lockstepped vehicle 40 ms past the stamp
+    assert pacer.answer(1060) == 1040
+    assert pacer.answer(1300) == 1100  # far ahead (not waiting): capped at the end
+    assert pacer.done and pacer.answer(1400) is None
+    late = SetpointPacer(0, 10_000, 20)
+    assert late.answer(500) == 480  # one period behind, no burst of catch-ups
+    assert late.answer(520) == 500
+    with pytest.raises(OffboardError):
+        SetpointPacer(10, 0, 20)
 
 
 def test_signing_signed_commands_accepted_unsigned_refused(tmp_path):

@@ -432,6 +432,9 @@ def test_offboard_flight_and_stream_loss(rig):
     assert len(failsafe) == 1 and 0.5 <= (failsafe[0].t_ns - last_sp_ns) / 1e9 < 0.6
     modes = [e.mode for e in data.events if e.event == "mode"]
     assert modes == ["GUIDED", "LOITER"]
+    ends = [e for e in data.events if e.event == "offboard_end"]
+    assert len(ends) == 1 and ends[0].mode == "LOITER" and "lost" in ends[0].text
+    assert ends[0].t_ns == failsafe[0].t_ns
 
 
 def test_offboard_lockstep_at_max_speedup(rig):
@@ -462,6 +465,107 @@ def test_offboard_lockstep_at_max_speedup(rig):
     r.close()
     _, max_err = _extrema(r.log_path)
     assert max_err <= DELTA
+
+
+def test_offboard_answer_driven_stream_at_max_speedup(rig):
+    """--speedup max: armed in GUIDED the vehicle waits for the stream; each setpoint is
+    applied at its own time_boot_ms (not its arrival, which lags at this speed-up), the
+    vehicle never runs more than 50 ms past the newest one, and the stream's window is
+    logged as offboard_start / offboard_end."""
+    from qpsfly.dynamics import PiecewisePolynomial
+    from qpsfly.frames import enu_to_ned
+    from qpsfly.mavlink.offboard import SetpointPacer
+
+    clock_types = {"LOCAL_POSITION_NED", "ATTITUDE"}
+    r = rig(log=True)
+    r.gcs.start_heartbeats()
+    assert r.gcs.arm().result == 0
+    assert r.gcs.set_mode(mavlink.COPTER_MODE_GUIDED).result == 0
+    t0_ms = r.gcs.recv(clock_types, 3).time_boot_ms  # the first report after the ACK
+    v = r.sitl.vehicle
+    held_ns = v.t_ns
+    r.gcs.collect(0.3)  # < 1 s of wall time: still waiting for a stream
+    assert v.t_ns == held_ns
+    h = r.home_enu
+    waypoints = np.array([h, h + [0, 0, 4], h + [8, -3, 4]])
+    traj = PiecewisePolynomial.from_waypoints(waypoints, [0.0, 3.0, 7.0])
+
+    def send(stamp_ms):
+        ref = traj.evaluate((stamp_ms - t0_ms) / 1000.0)
+        r.gcs.send(mavlink.MAVLink_set_position_target_local_ned_message(
+            stamp_ms, r.sysid, 1, mavlink.MAV_FRAME_LOCAL_NED, 0b110000000000,
+            *v.frame.enu_to_local_ned(ref[0]), *enu_to_ned(ref[1]), *enu_to_ned(ref[2]),
+            0, 0))
+
+    pacer = SetpointPacer(t0_ms, t0_ms + 8000, 20)
+    send(t0_ms)
+    seen, last_new = t0_ms, time.monotonic()
+    deadline = time.monotonic() + 90
+    while not pacer.done:
+        assert time.monotonic() < deadline, "vehicle clock stopped"
+        times = [m.time_boot_ms for m in r.gcs.poll_one_batch() if m.get_type() in clock_types]
+        if times and max(times) > seen:
+            seen, last_new = max(times), time.monotonic()
+            stamp = pacer.answer(seen)
+            if stamp is not None:
+                send(stamp)
+        elif time.monotonic() - last_new > 0.2:  # a lost datagram: the vehicle still waits
+            send(pacer.last_ms)
+            last_new = time.monotonic()
+    assert r.gcs.set_mode(mavlink.COPTER_MODE_LOITER).result == 0
+    r.gcs.collect(0.3)
+    assert np.linalg.norm(v.position_m - waypoints[-1]) < 0.05
+    r.close()
+
+    data, max_err = _extrema(r.log_path)
+    assert max_err <= DELTA
+    events = [(e.event, e.mode) for e in data.events if e.event != "statustext"]
+    assert events == [("armed", ""), ("mode", "GUIDED"), ("offboard_start", "GUIDED"),
+                      ("takeoff", ""), ("offboard_end", "LOITER"), ("mode", "LOITER")]
+    by_name = {e.event: e.t_ns for e in reversed(data.events)}  # the first of each
+    assert by_name["offboard_start"] == t0_ms * 1_000_000  # the first setpoint's stamp
+    # it waited within 50 ms of the mode change; t = 0 is a report from after it
+    assert 0 <= held_ns - by_name["mode"] <= 50_000_000
+    assert by_name["mode"] <= by_name["offboard_start"] <= held_ns
+    sp = data.topic("/mavlink/in/SET_POSITION_TARGET_LOCAL_NED")
+    stamps_ns = np.array([m["time_boot_ms"] for m in sp.messages], dtype=np.int64) * 1_000_000
+    # >= 20 Hz of vehicle time (50 Hz here), and the vehicle never ran 50 ms past a stamp
+    assert np.diff(np.unique(stamps_ns)).max() <= 20_000_000
+    assert np.all(sp.t_ns - stamps_ns >= 0)
+    assert np.all(sp.t_ns - stamps_ns <= 50_000_000)
+    # the vehicle's reference is the client's trajectory at the vehicle's own time: a
+    # reference extrapolated from each arrival would lead it by 20-40 ms (~0.1 m here)
+    ref = data.topic("/setpoint/state")
+    window = (ref.t_ns >= by_name["offboard_start"]) & (ref.t_ns <= stamps_ns.max())
+    want = traj.sample((ref.t_ns[window] - by_name["offboard_start"]) / 1e9)[:, 0]
+    assert np.abs(ref.field("position_m")[window] - want).max() < 2e-3
+    state = data.topic("/vehicle/state")
+    window = (state.t_ns >= by_name["offboard_start"]) & (state.t_ns <= stamps_ns.max())
+    flown = state.field("position_m")[window]
+    want = traj.sample((state.t_ns[window] - by_name["offboard_start"]) / 1e9)[:, 0]
+    assert np.linalg.norm(flown - want, axis=1).max() <= DELTA
+
+
+def test_stream_feedforward_recovers_jerk_and_snap():
+    """Three samples of a quadratic acceleration: the parabola fit is exact."""
+    from sim.references import stream_feedforward
+
+    jerk0, snap = np.array([1.0, -2.0, 0.5]), np.array([3.0, 0.0, -1.0])
+
+    def accel(t):
+        return 0.2 + jerk0 * t + snap * t * t / 2
+
+    ts = [1.0, 1.02, 1.05]
+    j, s = stream_feedforward([(t, accel(t)) for t in ts])
+    np.testing.assert_allclose(s, snap, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(j, jerk0 + snap * ts[-1], rtol=1e-6, atol=1e-6)
+    j, s = stream_feedforward([(1.0, accel(1.0)), (1.02, accel(1.02))])
+    np.testing.assert_allclose(s, 0.0)  # two samples: a difference quotient
+    assert np.all(np.isfinite(j))
+    # a jumpy stream (a 5 m/s^2 step in 20 ms) is not differenced
+    j, s = stream_feedforward([(0.0, np.zeros(3)), (0.02, np.zeros(3)), (0.04, np.full(3, 5.0))])
+    assert not j.any() and not s.any()
+    assert not np.any(stream_feedforward([(0.0, np.ones(3))])[0])
 
 
 def test_gcs_heartbeat_loss_failsafe_loiter_then_land(rig):

@@ -446,6 +446,65 @@ def test_check_fails_each_bad_log(tmp_path, capsys, kind):
         assert "/log (1)" in by[expected]["detail"]
 
 
+@pytest.mark.parametrize("case", ["good", "late", "short", "no_plan", "never_ended"])
+def test_check_times_an_offboard_flight_by_its_stream_window(tmp_path, capsys, case):
+    """No mission in an offboard log: t_n count from offboard_start, arrivals are timed by
+    entering delta of each waypoint (the closest approach is flat at a full stop), and
+    "mission complete" is the stream ending at the plan's goal (needs --plan)."""
+    from qpsfly.plan import Plan
+
+    end_s = 7.0 if case == "short" else float(TIMES[-1]) + 1.0
+
+    def extra(log):
+        log.event(0, "armed")
+        log.event(0, "mode", mode="GUIDED")
+        log.event(0, "offboard_start", mode="GUIDED")
+        if case != "never_ended":
+            log.event(round(end_s * 1e9), "offboard_end", mode="LOITER", text="mode LOITER")
+
+    path = tmp_path / "offboard.mcap"
+    fly(path, events=False, extra=extra)
+    args = ["check", path, "--json"]
+    if case != "no_plan":
+        times = np.array([0.0, 4.5, 10.0]) if case == "late" else TIMES
+        plan_file = tmp_path / "plan.json"
+        Plan(FRAME.origin, WAYPOINTS, times).to_json(plan_file)
+        args += ["--plan", plan_file]
+    code, out, _ = run_cli(capsys, *args)
+    doc = json.loads(out)
+    Draft202012Validator(CHECK_REPORT_SCHEMA).validate(doc)
+    by = {c["name"]: c for c in doc["checks"]}
+    complete = by["mission complete"]
+    if case == "no_plan":
+        assert code == 0, out
+        assert complete["status"] == "skip" and "--plan" in complete["detail"]
+        assert by["waypoints"]["status"] == "skip"
+        return
+    if case == "never_ended":
+        assert code == 1
+        assert complete["status"] == "fail" and "never ended" in complete["detail"]
+        return
+    if case == "short":  # the stream stopped mid-way through the second leg
+        assert code == 1
+        assert complete["status"] == "fail" and complete["value"] > DELTA
+        return
+    arrival = by["waypoint 1 arrival time"]
+    assert "entering" in by["waypoint 1 reached"]["detail"]
+    if case == "late":  # planned 4.5 s, flown (and entered delta) as a 5 s leg
+        assert code == 1
+        assert arrival["status"] == "fail" and arrival["value"] > 0.3
+        # the second leg was flown in 5 s, planned in 5.5 s: it enters delta a little late
+        assert by["waypoint 2 arrival time"]["value"] < arrival["value"] / 2
+        return
+    assert code == 0, out
+    assert complete["status"] == "pass" and complete["value"] < 0.01
+    for k in (1, 2):
+        row = by[f"waypoint {k} arrival time"]
+        assert row["status"] == "pass" and row["value"] < 0.01, row
+    assert [w["source"].split(";")[0] for w in doc["waypoints"]] == [
+        "mission start", "closest approach", "closest approach"]
+
+
 def test_check_limits_from_flags_override_metadata(good_log, capsys):
     path, _ = good_log
     code, out, _ = run_cli(capsys, "check", path, "--s-max", "260", "--json")
@@ -773,3 +832,150 @@ def test_fixed_width_numbers_parse_back_within_resolution():
                 assert abs(y - x) <= 5e-10 + 2.3e-16 * abs(x), (x, y)  # 9 decimals + ulp
 
     check()
+
+
+# -- the fast paths of the writer (compiled encoder, fast zstd, queued messages) ---------
+def test_compiled_encoder_matches_the_numpy_reference_byte_for_byte():
+    import re
+
+    from qpsfly.telemetry.fastjson import (
+        NUMBER_WIDTH,
+        SampleRecordEncoder,
+        _timestamp_chars,
+        fixed_width_numbers,
+    )
+    from qpsfly.telemetry.writer import _EXTREMA_T, _STATE_T
+
+    rng = np.random.default_rng(23)
+    n = 300
+    values = rng.normal(size=(n, 16)) * 10.0 ** rng.uniform(-11, 6, size=(n, 16))
+    edge = [0.0, -0.0, 5e-10, -5e-10, -4e-10, 0.9999999995, -0.9999999995, -999999.9999999996,
+            -1e-9, 2.5e-9, np.nan, np.inf]
+    mask = rng.random(values.shape) < 0.15
+    values[mask] = rng.choice(edge, size=int(mask.sum()))
+    t_state = np.sort(rng.integers(0, 10**18, size=n)).astype(np.int64)
+    t_ext = rng.integers(0, 10**10, size=n).astype(np.int64)
+    t_state[:3] = [0, 999_999_999, 1_000_000_000]
+    templates, cids = [_STATE_T, _EXTREMA_T], [3, 9]
+    enc = SampleRecordEncoder(templates, cids, nullable=[True, True], time_columns=[0, 1])
+    records = enc.encode([t_state, t_ext], [values[:, :13], values[:, 13:]])
+    assert records is not None and records.shape == (n, int(enc.record_lengths.sum()))
+    # the same rows assembled in Python from the numpy reference formatters
+    numbers = fixed_width_numbers(values.reshape(-1)).reshape(n, 16, NUMBER_WIDTH)
+    stamps = [_timestamp_chars(t) for t in (t_state, t_ext)]
+    for i in range(n):
+        row = b""
+        v0 = 0
+        for template, cid, col, length in zip(templates, cids, (0, 1), enc.payload_lengths):
+            t = (t_state, t_ext)[col][i]
+            lits = [lit.encode() for lit in re.split(r"%d|%s", template)]
+            body = (lits[0] + stamps[col][0][i].tobytes() + lits[1] + stamps[col][1][i].tobytes())
+            for k, lit in enumerate(lits[2:-1]):
+                body += lit + numbers[i, v0 + k].tobytes()
+            body += lits[-1]
+            v0 += len(lits) - 3
+            assert len(body) == length
+            row += (bytes([5]) + (22 + length).to_bytes(8, "little") + cid.to_bytes(2, "little")
+                    + bytes(4) + int(t).to_bytes(8, "little") * 2 + body)
+        assert records[i].tobytes() == row, i
+        json.loads(row[31:31 + enc.payload_lengths[0]])  # valid JSON (null for non-finite)
+
+
+def _chunk_contents(data: bytes) -> list[bytes]:
+    import io
+
+    import zstandard
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    return [zstandard.decompress(r.data, max_output_size=r.uncompressed_size)
+            for r in StreamReader(io.BytesIO(data), emit_chunks=True).records
+            if isinstance(r, Chunk)]
+
+
+def test_fast_zstd_chunks_hold_the_records_of_mcaps_writer():
+    import io
+
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, IndexType, Writer
+
+    from qpsfly.telemetry.writer import _BatchWriter, fast_zstd_compressor
+
+    rng = np.random.default_rng(3)
+    cids = rng.integers(1, 4, size=4000).tolist()
+    times = np.sort(rng.integers(0, 10**10, size=4000)).tolist()
+    payloads = [json.dumps({"v": rng.normal(), "k": [int(x) for x in rng.integers(0, 9, 5)]})
+                .encode() for _ in cids]
+    files = []
+    for cls, kw in ((Writer, {}), (_BatchWriter, {"compressor": fast_zstd_compressor()})):
+        buf = io.BytesIO()
+        w = cls(buf, chunk_size=8192, compression=CompressionType.ZSTD,
+                index_types=IndexType.CHUNK | IndexType.MESSAGE | IndexType.METADATA,
+                enable_data_crcs=True, **kw)
+        w.start(profile="qpsfly", library="test")
+        sid = w.register_schema(name="s", encoding="jsonschema", data=b"{}")
+        for k in range(1, 4):
+            w.register_channel(topic=f"/t{k}", message_encoding="json", schema_id=sid)
+        if cls is Writer:
+            for c, t, d in zip(cids, times, payloads):
+                w.add_message(channel_id=c, log_time=t, data=d, publish_time=t)
+        else:
+            w.add_messages(cids, times, payloads)
+        w.finish()
+        files.append(buf.getvalue())
+    reference, fast = files
+    assert fast != reference  # other zstd settings ...
+    assert _chunk_contents(fast) == _chunk_contents(reference)  # ... the same chunks
+    got = [(c.id, m.log_time, m.data) for _, c, m in
+           make_reader(io.BytesIO(fast), validate_crcs=True).iter_messages(log_time_order=False)]
+    assert got == list(zip(cids, times, payloads))
+
+
+def test_queued_messages_and_extrema_keep_their_place(tmp_path):
+    """Singles (events, MAVLink) and array block_extrema are queued; the file still holds
+    them where they were logged, the extrema interleaved with their samples as the SITL
+    logs them."""
+    from mcap.reader import make_reader
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    path = tmp_path / "queued.mcap"
+    n = 40
+    z = np.zeros((n, 3))
+    with FlightLog(path, metadata=_metadata(), frame=FRAME, chunk_size=4096) as log:
+        for k in range(5):
+            log.event(k * 10**9, "mode", mode=f"m{k}")
+            hb = mav.heartbeat_encode(2, 3, 0, k, 4)
+            hb.pack(mav)
+            log.mavlink(k * 10**9, "out", hb)
+            t = (np.arange(k * n, (k + 1) * n) * 20_000_000).astype(np.int64)
+            log.block_extrema(t + 20_000_000, max_rotor_speed_rad_s=np.full(n, 300.0 + k),
+                              min_rotor_speed_rad_s=np.full(n, 200.0),
+                              max_tracking_error_m=np.full(n, 0.01 * k))
+            x = np.column_stack([t / 1e9, np.zeros(n), np.full(n, 750.0)])
+            log.samples(t, position_m=x, velocity_m_s=z, euler_rad=z, omega_rad_s=z,
+                        thrust_n=np.full(n, 7.8),
+                        reference=np.repeat(x[:, None, :], 5, axis=1),
+                        rotor_speed_rad_s=np.full((n, 4), 255.7),
+                        rotor_command_rad_s=np.full((n, 4), 255.7))
+        log.text(10**10, "info", "last")
+    order = [(c.topic, m.log_time) for _, c, m in
+             make_reader(open(path, "rb"), validate_crcs=True).iter_messages(
+                 log_time_order=False)]
+    topics = [topic for topic, _ in order]
+    per_sample = ["/vehicle/state", "/setpoint/state", "/control/tracking_error",
+                  "/actuators/rotor_speeds", "/vehicle/pose", "/tf", "/vehicle/gps",
+                  "/safety/extrema"]
+    expected = []
+    for k in range(5):
+        expected += ["/mission/events", "/mavlink/out/HEARTBEAT"] + per_sample * n
+    assert topics == [*expected, "/log"]
+    # each extrema right after its sample, stamped at its block's end
+    for i in range(5 * n):
+        topic, t_ext = order[2 * (i // n + 1) + 8 * i + 7]
+        assert topic == "/safety/extrema" and t_ext == (i + 1) * 20_000_000
+    data = open_log(path)
+    ext = data.topic("/safety/extrema")
+    np.testing.assert_array_equal(ext.field("max_rotor_speed_rad_s"),
+                                  np.repeat(300.0 + np.arange(5), n))
+    assert [e.mode for e in data.events if e.event == "mode"] == [f"m{k}" for k in range(5)]

@@ -6,7 +6,8 @@
    ``--repeat`` runs each. Target: ratio <= 1.3. Also printed: the SITL process's CPU time
    with and without the log, and the same flight paced at ``--paced-speedup``.
 2. The writer alone: the samples of that flight (from the dynamics core) written through
-   FlightLog, vs the simulation time that produced them.
+   FlightLog as sim/loop.py does (500 blocks per call), vs the simulation time that
+   produced them.
 3. `qpsfly check` on the campus-length SITL log: in-process time (read + all checks) and
    the whole command as a subprocess. Target < 3 s.
 
@@ -128,7 +129,7 @@ def fly_sitl(plan: Plan, sysid: int, log: Path | None, speedup: str = "max"
     return flight, usage.ru_utime + usage.ru_stime
 
 
-def writer_only(plan: Plan, out: Path) -> tuple[float, float, int]:
+def writer_only(plan: Plan, out: Path) -> tuple[float, float, float, int]:
     """Simulate the plan in 20 ms blocks (SITL-like), then time logging those samples."""
     from qpsfly.dynamics import (
         PiecewisePolynomial,
@@ -152,29 +153,32 @@ def writer_only(plan: Plan, out: Path) -> tuple[float, float, int]:
     t0 = time.perf_counter()
     with FlightLog(out, metadata={"limits": {"sample_period_s": "0.02"}},
                    frame=LocalFrame(HOME)) as log:
-        for k in range(0, len(blocks), 25):  # the SITL writes 25 blocks (0.5 s) per call
-            chunk = blocks[k:k + 25]
+        t_open = time.perf_counter() - t0  # imports, jsonschema, the encoder kernel (cached)
+        t0 = time.perf_counter()
+        for k in range(0, len(blocks), 500):  # as sim/loop.py at --speedup max
+            chunk = blocks[k:k + 500]
 
             def cat(name, chunk=chunk):
                 return np.concatenate([getattr(b, name) for b in chunk])
 
-            for b in chunk:
-                log.block_extrema(round(b.t_s[-1] * 1e9) + 20_000_000,
-                                  max_rotor_speed_rad_s=b.max_rotor_speed_rad_s,
-                                  min_rotor_speed_rad_s=b.min_rotor_speed_rad_s,
-                                  max_tracking_error_m=b.max_tracking_error_m)
+            log.block_extrema(
+                np.array([round(b.t_s[-1] * 1e9) + 20_000_000 for b in chunk], dtype=np.int64),
+                max_rotor_speed_rad_s=np.array([b.max_rotor_speed_rad_s for b in chunk]),
+                min_rotor_speed_rad_s=np.array([b.min_rotor_speed_rad_s for b in chunk]),
+                max_tracking_error_m=np.array([b.max_tracking_error_m for b in chunk]))
             log.samples(np.rint(cat("t_s") * 1e9).astype(np.int64),
                         position_m=cat("position_m"), velocity_m_s=cat("velocity_m_s"),
                         euler_rad=cat("euler_rad"), omega_rad_s=cat("omega_body_rad_s"),
                         thrust_n=cat("thrust_n"), reference=cat("reference"),
                         rotor_speed_rad_s=cat("rotor_speed_rad_s"),
                         rotor_command_rad_s=cat("rotor_command_rad_s"))
-    return t_sim, time.perf_counter() - t0, log.message_count
+    return t_sim, t_open, time.perf_counter() - t0, log.message_count
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="flights with and without --log at --speedup max (default 3)")
     ap.add_argument("--keep", type=Path, help="keep the logs in this directory")
     ap.add_argument("--paced-speedup", type=float, default=20.0,
                     help="speed-up of the paced comparison run (default 20)")
@@ -185,35 +189,39 @@ def main() -> int:
     print(f"mission: {plan.n_waypoints} waypoints, {plan.path_length_m:.0f} m, "
           f"{plan.total_time_s:.1f} s planned (campus length)")
 
-    # warm the numba cache and the imports once
-    fly_sitl(plan, 90, None)
+    # warm the numba caches (dynamics and log encoder) and the imports once
+    fly_sitl(plan, 90, tmp / "warm.mcap")
     with_log, without = [], []
     for k in range(args.repeat):
         without.append(fly_sitl(plan, 91 + 2 * k, None))
         with_log.append(fly_sitl(plan, 92 + 2 * k, tmp / "campus.mcap"))
     best_with = min(w for w, _ in with_log)
     best_without = min(w for w, _ in without)
+    med_with = float(np.median([w for w, _ in with_log]))
+    med_without = float(np.median([w for w, _ in without]))
     cpu_with = min(c for _, c in with_log)
     cpu_without = min(c for _, c in without)
     size = (tmp / "campus.mcap").stat().st_size
-    print(f"SITL --speedup max, flight wall time without --log: {best_without:.2f} s "
-          f"(runs: {', '.join(f'{w:.2f}' for w, _ in without)})")
-    print(f"SITL --speedup max, flight wall time with --log:    {best_with:.2f} s "
-          f"(runs: {', '.join(f'{w:.2f}' for w, _ in with_log)}); log {size / 1e6:.1f} MB")
-    print(f"logging overhead ratio at --speedup max (with / without): "
-          f"{best_with / best_without:.2f} (target <= 1.3)")
+    print(f"SITL --speedup max, flight wall time without --log: best {best_without:.3f} s "
+          f"(runs: {', '.join(f'{w:.3f}' for w, _ in without)})")
+    print(f"SITL --speedup max, flight wall time with --log:    best {best_with:.3f} s "
+          f"(runs: {', '.join(f'{w:.3f}' for w, _ in with_log)}); log {size / 1e6:.1f} MB")
+    print(f"LOGGING OVERHEAD RATIO at --speedup max (with / without --log): "
+          f"{best_with / best_without:.2f} best-of-{args.repeat}, "
+          f"{med_with / med_without:.2f} median (target <= 1.3)")
     print(f"SITL process CPU (start-up included): {cpu_without:.2f} s without, "
           f"{cpu_with:.2f} s with --log: +{cpu_with - cpu_without:.2f} s")
     paced = args.paced_speedup
     w_paced = fly_sitl(plan, 98, None, str(paced))[0]
     l_paced = fly_sitl(plan, 99, tmp / "paced.mcap", str(paced))[0]
-    print(f"SITL --speedup {paced:g} (paced), flight wall time: {w_paced:.2f} s without, "
-          f"{l_paced:.2f} s with --log: ratio {l_paced / w_paced:.2f}")
+    print(f"LOGGING OVERHEAD RATIO at --speedup {paced:g} (paced): "
+          f"{l_paced / w_paced:.2f} ({w_paced:.2f} s without, {l_paced:.2f} s with --log)")
 
-    t_sim, t_write, n_msgs = writer_only(plan, tmp / "writer_only.mcap")
-    print(f"writer alone: {n_msgs} messages in {t_write:.2f} s "
-          f"({n_msgs / t_write / 1e3:.0f} k msg/s); the dynamics producing them took "
-          f"{t_sim:.2f} s; (sim + log) / sim = {(t_sim + t_write) / t_sim:.2f}")
+    t_sim, t_open, t_write, n_msgs = writer_only(plan, tmp / "writer_only.mcap")
+    print(f"writer alone: {n_msgs} messages in {t_write:.3f} s "
+          f"({n_msgs / t_write / 1e3:.0f} k msg/s; opening the log {t_open:.2f} s); the "
+          f"dynamics producing them took {t_sim:.2f} s; (sim + log) / sim = "
+          f"{(t_sim + t_write) / t_sim:.2f}")
 
     from qpsfly.telemetry.check import check_log
     from qpsfly.telemetry.reader import open_log
@@ -228,7 +236,7 @@ def main() -> int:
                           cwd=REPO, capture_output=True, text=True, check=False)
     t_cmd = time.perf_counter() - t0
     n = sum(log.message_counts.values())
-    print(f"qpsfly check on the campus-length SITL log ({n} messages, "
+    print(f"QPSFLY CHECK on the campus-length SITL log ({n} messages, "
           f"{len(log.topic('/vehicle/state'))} samples): {t_check:.2f} s in process, "
           f"{t_cmd:.2f} s as a command (exit {proc.returncode}, "
           f"{'PASS' if report.passed else 'FAIL'}) (target < 3 s)")

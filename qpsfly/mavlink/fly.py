@@ -11,7 +11,8 @@ The outcome is a :class:`FlyResult`: COMPLETED (exit 0), FAILED or TIMEOUT (exit
 or refused link raises a :class:`~qpsfly.errors.LinkError` (exit 2). Tracking error is
 measured from telemetry: in AUTO between POSITION_TARGET_LOCAL_NED (the vehicle's active
 reference) and LOCAL_POSITION_NED of the same ``time_boot_ms``; in OFFBOARD between
-LOCAL_POSITION_NED and the streamed reference at that vehicle time.
+LOCAL_POSITION_NED and the streamed reference at that vehicle time (the vehicle applies each
+setpoint at its stamp, so that is the reference it flew).
 """
 
 from __future__ import annotations

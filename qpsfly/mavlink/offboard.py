@@ -261,8 +261,10 @@ class OffboardStreamer:
         """Detach from the link (idempotent)."""
         if self._sync is not None:
             self.link.remove_listener(self._sync.on_message)
+            self._sync = None
 
     def _start_time_ms(self, timeout_s: float) -> tuple[int, bool]:
+        """t = 0: the first report after the mode change (see :meth:`expect_mode_change`)."""
         sync = self._sync
         if sync is not None:
             if sync.ready.wait(timeout_s) and sync.start_ms is not None:

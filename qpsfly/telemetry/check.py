@@ -17,6 +17,13 @@
   over 2 sample periods in /vehicle/state; log_time monotonic per topic in file order; no
   /safety/violations messages.
 
+Offboard flights (GUIDED setpoint streams) have no mission: when the log has no
+``mission_start`` event, the window is [``offboard_start``, ``offboard_end``] (the SITL logs
+them when a stream starts and when it ends), planned t_n count from ``offboard_start``,
+arrivals are closest approaches, and "mission complete" means the stream ended with the
+vehicle within delta of the plan's goal (the last waypoint of ``--plan`` or /mission/plan;
+SKIP without one).
+
 Rows whose input is absent are SKIP (a note says why); the log passes when no row FAILs
 and at least the sample topics were present.
 """
@@ -39,10 +46,13 @@ __all__ = [
     "CheckReport",
     "CheckRow",
     "CheckStatus",
+    "FlightKind",
     "PlannedWaypoint",
     "TerrainBoxes",
     "WaypointArrival",
     "check_log",
+    "flight_window",
+    "planned_entry_time_s",
     "planned_waypoints",
     "waypoint_arrivals",
 ]
@@ -325,13 +335,39 @@ CHECK_REPORT_SCHEMA: dict[str, Any] = {
 
 
 # -- helpers ------------------------------------------------------------------------------
-def _mission_window(log: FlightLogData) -> tuple[int | None, int | None]:
+class FlightKind(str, Enum):
+    """How the flight's window is known."""
+
+    MISSION = "mission"  # mission_start .. mission_complete (AUTO)
+    OFFBOARD = "offboard"  # offboard_start .. offboard_end (a GUIDED setpoint stream)
+    NONE = "none"
+
+
+def _event_window(log: FlightLogData, start_name: str, end_name: str
+                  ) -> tuple[int | None, int | None]:
+    """First ``start_name`` event, and the last ``end_name`` at or after it."""
     start = end = None
     for ev in log.events:
-        if ev.event == "mission_start" and start is None:
+        if ev.event == start_name and start is None:
             start = ev.t_ns
-        elif ev.event == "mission_complete" and start is not None and ev.t_ns >= start:
+        elif ev.event == end_name and start is not None and ev.t_ns >= start:
             end = ev.t_ns
+    return start, end
+
+
+def flight_window(log: FlightLogData) -> tuple[int | None, int | None, FlightKind]:
+    """(start ns, end ns, kind): the mission window, else the offboard stream's window."""
+    start, end = _event_window(log, "mission_start", "mission_complete")
+    if start is not None:
+        return start, end, FlightKind.MISSION
+    start, end = _event_window(log, "offboard_start", "offboard_end")
+    if start is not None:
+        return start, end, FlightKind.OFFBOARD
+    return None, None, FlightKind.NONE
+
+
+def _mission_window(log: FlightLogData) -> tuple[int | None, int | None]:
+    start, end, _ = flight_window(log)
     return start, end
 
 
@@ -379,9 +415,53 @@ def planned_waypoints(log: FlightLogData, plan: Any | None = None
     return wps, start_ns, "/mission/plan"
 
 
+def planned_entry_time_s(p_from: np.ndarray, p_to: np.ndarray, t_from_s: float, t_to_s: float,
+                         radius_m: float) -> float | None:
+    """When the sigma_3 full-stop leg ``p_from -> p_to`` comes within ``radius_m`` of ``p_to``.
+
+    The leg is ``p_from + sigma_3((t - t_from) / T) (p_to - p_from)``, so the distance left
+    is ``L (1 - sigma_3(u))``: the root of ``sigma_3(u) = 1 - r / L`` (sigma_3 is monotone).
+    None when the leg starts inside the ball (``L <= r``).
+    """
+    from scipy.optimize import brentq
+
+    from qpsfly.dynamics.trajectory import sigma3
+
+    length = float(np.linalg.norm(np.asarray(p_to, float) - np.asarray(p_from, float)))
+    if not length > radius_m or not t_to_s > t_from_s:
+        return None
+    target = 1.0 - radius_m / length
+    u = brentq(lambda s: float(sigma3(s)) - target, 0.0, 1.0, xtol=1e-12)
+    return float(t_from_s + u * (t_to_s - t_from_s))
+
+
+def _first_entry_ns(t: np.ndarray, dist: np.ndarray, radius_m: float) -> float | None:
+    """First time (ns, linearly interpolated) ``dist`` drops to ``radius_m``, or None."""
+    inside = np.nonzero(dist <= radius_m)[0]
+    if not inside.size:
+        return None
+    j = int(inside[0])
+    if j == 0:
+        return float(t[0])
+    d0, d1 = float(dist[j - 1]), float(dist[j])
+    frac = (d0 - radius_m) / (d0 - d1) if d0 > d1 else 1.0
+    return float(t[j - 1] + frac * (t[j] - t[j - 1]))
+
+
 def waypoint_arrivals(log: FlightLogData, waypoints: list[PlannedWaypoint],
-                      start_ns: int | None) -> list[WaypointArrival]:
-    """Match planned waypoints to the flight (events first, closest approach otherwise)."""
+                      start_ns: int | None, radius_m: float | None = None
+                      ) -> list[WaypointArrival]:
+    """Match planned waypoints to the flight (events first, the approach otherwise).
+
+    Without a ``waypoint_reached`` event (an offboard flight) the distance is the closest
+    approach between the neighbouring waypoints' planned times. Its time is ill-conditioned
+    at a full stop (the sigma_3 leg ends flat, ``~tau^4``, so millimetres of tracking error
+    move the minimum by tenths of a second); with ``radius_m`` (delta) the flown time is
+    instead ``t_n + (entry - planned entry)``: when the vehicle first came within
+    ``radius_m`` of the waypoint, against when the planned leg does
+    (:func:`planned_entry_time_s`), where the approach is steep. Closest approach is the
+    fallback (a leg shorter than the radius, no entry).
+    """
     state = log.get("/vehicle/state")
     if state is None or not len(state) or start_ns is None:
         return [WaypointArrival(w, w.t_s, None, math.nan, "no samples" if start_ns is not None
@@ -423,13 +503,50 @@ def waypoint_arrivals(log: FlightLogData, waypoints: list[PlannedWaypoint],
             out.append(WaypointArrival(w, w.t_s, None, math.nan, "not flown"))
             continue
         j = int(np.nanargmin(dist))
-        out.append(WaypointArrival(w, w.t_s, (t[sel][j] - start_ns) / 1e9, float(dist[j]),
-                                   "closest approach"))
+        flown_s, source = (t[sel][j] - start_ns) / 1e9, "closest approach"
+        if radius_m is not None and k > 0 and radius_m > 0:
+            planned_entry = planned_entry_time_s(waypoints[k - 1].position_m, w.position_m,
+                                                 times[k - 1], w.t_s, radius_m)
+            with np.errstate(invalid="ignore"):
+                flown_entry = _first_entry_ns(t[sel], np.nan_to_num(dist, nan=np.inf),
+                                              radius_m)
+            if planned_entry is not None and flown_entry is not None:
+                flown_s = w.t_s + (flown_entry - start_ns) / 1e9 - planned_entry
+                source = f"closest approach; time from entering {radius_m:g} m"
+        out.append(WaypointArrival(w, w.t_s, flown_s, float(dist[j]), source))
     return out
 
 
 def _fmt_t(t_ns: int) -> str:
     return f"t={t_ns / 1e9:.3f} s"
+
+
+def _offboard_completion(log: FlightLogData, waypoints: list[PlannedWaypoint],
+                         delta: float | None) -> CheckRow:
+    """"mission complete" for an offboard flight: at offboard_end, within delta of the goal."""
+    name = "mission complete"
+    start_ns, end_ns, _ = flight_window(log)
+    if end_ns is None:
+        return CheckRow(name, CheckStatus.FAIL, None, delta, "<=", "m",
+                        f"offboard stream from {_fmt_t(start_ns)} never ended "
+                        "(no offboard_end event)")
+    if not waypoints:
+        return CheckRow(name, CheckStatus.SKIP, None, delta, "<=", "m",
+                        f"offboard stream ended {_fmt_t(end_ns)}; pass --plan to check it "
+                        "ended at the goal")
+    if delta is None:
+        return CheckRow(name, CheckStatus.SKIP, None, None, "<=", "m", "no delta")
+    state = log.get("/vehicle/state")
+    if state is None or not len(state):
+        return CheckRow(name, CheckStatus.FAIL, None, delta, "<=", "m", "no samples")
+    idx = int(np.clip(np.searchsorted(state.t_ns, end_ns, side="right") - 1, 0,
+                      len(state) - 1))
+    goal = waypoints[-1].position_m
+    dist = float(np.linalg.norm(state.field("position_m")[idx] - goal))
+    ok = math.isfinite(dist) and dist <= delta
+    return CheckRow(name, CheckStatus.PASS if ok else CheckStatus.FAIL, dist, delta, "<=", "m",
+                    f"offboard stream ended {_fmt_t(end_ns)}, vehicle this far from the goal "
+                    f"(waypoint {waypoints[-1].index})")
 
 
 # -- the checks ---------------------------------------------------------------------------
@@ -551,7 +668,8 @@ def check_log(
         window = "all samples (no mission_start event)"
         if start_ns is not None:
             sel &= t >= start_ns
-            window = "mission window"
+            window = ("offboard window" if flight_window(log)[2] is FlightKind.OFFBOARD
+                      else "mission window")
             if end_ns is not None:
                 sel &= t <= end_ns
         pts = state.field("position_m")[sel]
@@ -577,7 +695,7 @@ def check_log(
 
     # waypoints
     wps, wp_start, wp_source = planned_waypoints(log, plan)
-    arrivals = waypoint_arrivals(log, wps, wp_start) if wps else []
+    arrivals = waypoint_arrivals(log, wps, wp_start, delta) if wps else []
     if not wps:
         rows.append(CheckRow("waypoints", CheckStatus.SKIP,
                              detail="no plan: pass --plan (no /mission/plan in log)"))
@@ -604,9 +722,14 @@ def check_log(
 
     # mission completed
     complete = [e for e in log.events if e.event == "mission_complete"]
-    rows.append(CheckRow("mission complete", CheckStatus.PASS if complete else CheckStatus.FAIL,
-                         float(len(complete)), 1.0, ">=", "events",
-                         _fmt_t(complete[0].t_ns) if complete else "no mission_complete event"))
+    kind = flight_window(log)[2]
+    if kind is FlightKind.OFFBOARD and not complete:
+        rows.append(_offboard_completion(log, wps, delta))
+    else:
+        rows.append(CheckRow("mission complete", CheckStatus.PASS if complete else
+                             CheckStatus.FAIL, float(len(complete)), 1.0, ">=", "events",
+                             _fmt_t(complete[0].t_ns) if complete else
+                             "no mission_complete event"))
 
     # NaN
     n_nan = 0

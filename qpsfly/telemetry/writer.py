@@ -3,7 +3,8 @@
 File layout
 -----------
 mcap ``Writer``, zstd-compressed chunks of ``chunk_size`` bytes (default 256 KiB, so a
-process killed mid-flight loses at most the chunk being built), JSON messages with
+process killed mid-flight loses at most the chunk being built; zstd settings of
+:func:`fast_zstd_compressor`), JSON messages with
 ``jsonschema`` schemas (:mod:`qpsfly.telemetry.schemas`), ``log_time == publish_time ==``
 integer nanoseconds of *simulated* time, index types CHUNK | MESSAGE | METADATA, profile
 ``"qpsfly"``. File metadata records: ``mission``, ``parameters``, ``limits``, ``run`` (each a
@@ -13,8 +14,9 @@ Crash safety
 ------------
 The file is written at its final path (recovery needs the partial file). Every finished
 chunk goes straight to the operating system (no user-space buffer), so after SIGKILL the
-file holds every chunk but the one being built (and the /safety/extrema blocks queued
-since the last ``samples()`` call, see below); ``qpsfly check --recover`` reads it.
+file holds every chunk but the one being built (and what is queued for it: the
+/safety/extrema blocks and up to 128 single messages since the last ``samples()`` call,
+see below); ``qpsfly check --recover`` reads it.
 :meth:`FlightLog.close` (idempotent; also run by ``with``, on exceptions, and at interpreter
 exit) writes the summary and footer. Writes after ``close()`` are dropped silently (a signal
 handler may close the log while the simulation loop is still stepping) and counted in
@@ -24,17 +26,21 @@ Numbers
 -------
 The per-sample topics are encoded in bulk by :mod:`qpsfly.telemetry.fastjson`: every float
 as a fixed-width ``[-]III.FFFFFFFFF`` (9 decimals, absolute resolution 1e-9, left-padded with
-JSON whitespace), so a block of samples is one numpy pass. A block holding a value with
+JSON whitespace), so a block of samples is one compiled pass. A block holding a value with
 |v| >= 1e7 is written with ``%.12g`` (12 significant digits) instead. Integer ns times are
 exact everywhere.
 
 Speed
 -----
-Schemas and channels are registered once. ``samples()`` encodes its n samples x 7 topics
-in one numpy pass (:class:`~qpsfly.telemetry.fastjson.SampleRecordEncoder`) and hands the
-finished Message records to :class:`_BatchWriter`, which keeps mcap's chunk, index and
-statistics bookkeeping byte-identical to ``Writer.add_message``. Scalar ``block_extrema()``
-calls (one per SITL block) are queued and encoded with the next ``samples()`` call.
+Schemas and channels are registered once. ``samples()`` gathers its n samples' values in
+one matrix, encodes them for the 7 (8 with /safety/extrema) topics in one compiled pass
+(:class:`~qpsfly.telemetry.fastjson.SampleRecordEncoder`) and hands the finished Message
+records to :class:`_BatchWriter`, which keeps mcap's chunk, index and statistics
+bookkeeping byte-identical to ``Writer.add_message``. ``block_extrema()`` calls (scalars
+once per SITL block, or arrays) are queued and encoded with the next ``samples()`` call
+of as many samples; single messages (MAVLink, events, ...) are queued too and written, in
+call order, before anything else. jsonschema and the encoder kernel are loaded when the
+log is opened, not mid-flight.
 
 NaN and infinity
 ----------------
@@ -52,14 +58,15 @@ import json
 import math
 import struct
 import threading
+import zlib
 from collections.abc import Mapping
-from itertools import chain
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zstandard
 from mcap.opcode import Opcode
-from mcap.records import MessageIndex
+from mcap.records import Chunk, ChunkIndex, MessageIndex
 from mcap.writer import CompressionType, IndexType, Writer
 
 from qpsfly import __version__
@@ -93,6 +100,8 @@ class _UnbufferedFile:
         self._pos = 0
 
     def write(self, data: bytes) -> int:
+        if not data:
+            return 0
         view = memoryview(data)
         while view:
             n = self._raw.write(view)
@@ -110,6 +119,8 @@ class _UnbufferedFile:
         self._raw.close()
 
 
+_SINGLES_BATCH = 128  # queued single messages (MAVLink, events) written together
+_EXTREMA_QUEUE = 1024  # queued /safety/extrema rows written on their own
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, seq, log, publish
 _SCALARS = (int, float, np.integer, np.floating)
 
@@ -123,36 +134,113 @@ class _PackedMessageIndex(MessageIndex):
 
     def __init__(self, channel_id: int, records: list | None = None) -> None:
         super().__init__(channel_id=channel_id, records=list(records or []))
-        self.blocks: list[np.ndarray] = []
+        self.times: list[np.ndarray] = []
+        self.offsets: list[np.ndarray] = []
+
+    def _records_to_block(self) -> None:
+        if self.records:
+            pairs = np.asarray(self.records, dtype=np.int64).reshape(-1, 2)
+            self.times.append(pairs[:, 0])
+            self.offsets.append(pairs[:, 1])
+            self.records = []
 
     def add_block(self, times_ns: np.ndarray, offsets: np.ndarray) -> None:
-        if self.records:
-            self.blocks.append(np.asarray(self.records, dtype=np.int64).reshape(-1, 2))
-            self.records = []
-        self.blocks.append(np.stack([times_ns, offsets], axis=1))
+        self._records_to_block()
+        self.times.append(times_ns)
+        self.offsets.append(offsets)
 
     def write(self, stream: Any) -> None:
-        parts = [*self.blocks]
-        if self.records:
-            parts.append(np.asarray(self.records, dtype=np.int64).reshape(-1, 2))
-        pairs = np.concatenate(parts) if parts else np.zeros((0, 2), dtype=np.int64)
+        self._records_to_block()
+        n = sum(t.size for t in self.times)
+        pairs = np.empty((n, 2), dtype="<u8")
+        if n:
+            pairs[:, 0] = np.concatenate(self.times)
+            pairs[:, 1] = np.concatenate(self.offsets)
         stream.start_record(Opcode.MESSAGE_INDEX)
         stream.write2(self.channel_id)
-        stream.write4(pairs.shape[0] * 16)
-        stream.write(pairs.astype("<u8").tobytes())
+        stream.write4(n * 16)
+        stream.write(pairs.tobytes())
         stream.finish_record()
 
 
+def fast_zstd_compressor() -> zstandard.ZstdCompressor:
+    """The zstd settings of flight logs: the "fast" strategy, a small hash table, 7-byte
+    minimum matches. On these JSON chunks (the same keys in every message) it is ~1.5x
+    faster than level 3 and compresses as well (campus-length log, 16.6 MB of records:
+    0.014 s / 1.41 MB vs 0.021 s / 1.49 MB); any zstd decoder reads it."""
+    return zstandard.ZstdCompressor(compression_params=zstandard.ZstdCompressionParameters(
+        strategy=zstandard.STRATEGY_FAST, window_log=18, hash_log=10, min_match=7))
+
+
 class _BatchWriter(Writer):
-    """mcap's Writer plus a batched ``add_messages`` producing byte-identical output.
+    """mcap's Writer plus batched adds, producing byte-identical output.
 
     ``Writer.add_message`` costs ~10 us per message in Python (a Message dataclass and five
     small writes); a campus flight logs ~10^5 messages. ``add_messages`` does the same
     bookkeeping (statistics, chunk times, message index, chunk finalisation at the same
-    byte counts) with one struct pack per message. It relies on the private state of
-    mcap 1.x's Writer (the dependency is pinned ``<2``); when that state is not there it
-    falls back to ``add_message``. A test checks the two produce identical files.
+    byte counts) with one struct pack per message, ``add_record_block`` with a few numpy
+    calls per block. It relies on the private state of mcap 1.x's Writer (the dependency is
+    pinned ``<2``); when that state is not there it falls back to ``add_message``. Tests
+    check both produce files identical to mcap's.
+
+    Chunks are finalised as mcap does, with a reused ``compressor`` (default: level 3, the
+    bytes of mcap's ``zstandard.compress``; FlightLog passes :func:`fast_zstd_compressor`).
     """
+
+    def __init__(self, output: Any, *, compressor: Any = None, **kwargs: Any) -> None:
+        super().__init__(output, **kwargs)
+        self._compressor = compressor or zstandard.ZstdCompressor(level=3)
+        self._own_finalize = (getattr(self, "_Writer__compression", None)
+                              == CompressionType.ZSTD
+                              and hasattr(self, "_Writer__record_builder")
+                              and hasattr(self, "_Writer__chunk_indices"))
+
+    def _Writer__finalize_chunk(self) -> None:  # overrides mcap's private method
+        """mcap's chunk finalisation, with ``self._compressor``."""
+        if not self._own_finalize:
+            Writer._Writer__finalize_chunk(self)
+            return
+        cb = self._Writer__chunk_builder
+        if not cb or cb.num_messages == 0:
+            return
+        self._Writer__statistics.chunk_count += 1
+        raw = cb.end()
+        data = self._compressor.compress(raw)
+        start_ns, end_ns = cb.message_start_time, cb.message_end_time
+        chunk = Chunk(
+            compression="zstd",
+            data=data,
+            message_start_time=start_ns,
+            message_end_time=end_ns,
+            uncompressed_crc=zlib.crc32(raw) if self._Writer__enable_crcs else 0,
+            uncompressed_size=len(raw),
+        )
+        builder, stream = self._Writer__record_builder, self._Writer__stream
+        self._Writer__flush()
+        chunk_start_offset = stream.tell()
+        chunk.write(builder)
+        chunk_index = ChunkIndex(
+            message_start_time=start_ns,
+            message_end_time=end_ns,
+            chunk_start_offset=chunk_start_offset,
+            chunk_length=builder.count,
+            message_index_offsets={},
+            message_index_length=0,
+            compression="zstd",
+            compressed_size=len(data),
+            uncompressed_size=len(raw),
+        )
+        self._Writer__flush()
+        message_index_start_offset = stream.tell()
+        if self._Writer__index_types & IndexType.MESSAGE:
+            for cid, index in cb.message_indices.items():
+                chunk_index.message_index_offsets[cid] = (
+                    message_index_start_offset + builder.count)
+                index.write(builder)
+        chunk_index.message_index_length = builder.count
+        self._Writer__flush()
+        self._Writer__chunk_indices.append(chunk_index)
+        cb.reset()
 
     def add_messages(self, channel_ids: list[int], times_ns: list[int],
                      payloads: list[bytes]) -> None:
@@ -261,7 +349,7 @@ class _BatchWriter(Writer):
             over = int(np.searchsorted(ends, base + (limit - pos), side="right"))
             last = min(over + 1, total)  # messages [first, last) go into this chunk
             seg = slice(first, last)
-            buf.write(flat[base:int(ends[last - 1])].tobytes())
+            buf.write(memoryview(flat[base:int(ends[last - 1])]))
             seg_t = msg_t[seg]
             indices = cb.message_indices
             if distinct:
@@ -474,6 +562,9 @@ class FlightLog:
         self._pending_extrema: list[tuple[int, float, float, float]] = []
         self._pending_extrema_blocks: list[tuple[np.ndarray, np.ndarray]] = []
         self._pending_extrema_count = 0
+        self._single_ids: list[int] = []
+        self._single_times: list[int] = []
+        self._single_data: list[bytes] = []
         metadata = dict(metadata or {})
         records = {name: _metadata_record(value) for name, value in metadata.items()}
         run = records.setdefault("run", {})
@@ -494,6 +585,7 @@ class FlightLog:
             compression=CompressionType.ZSTD,
             index_types=IndexType.CHUNK | IndexType.MESSAGE | IndexType.METADATA,
             enable_data_crcs=True,
+            compressor=fast_zstd_compressor(),
         )
         self._writer.start(profile=PROFILE, library=f"qpsfly {__version__}")
         # load now what the first plan() / samples() would otherwise load mid-flight
@@ -521,6 +613,7 @@ class FlightLog:
             if self._closed:
                 return
             try:
+                self._flush_singles()
                 self._flush_extrema()
             finally:
                 self._closed = True
@@ -537,6 +630,7 @@ class FlightLog:
         cid = self._channels.get(topic)
         if cid is not None:
             return cid
+        self._flush_singles()  # the new channel's record goes after the queued messages
         if schema is None:
             schema = SCHEMAS[TOPIC_SCHEMA[topic]]
         name = schema["title"]
@@ -551,8 +645,20 @@ class FlightLog:
         return cid
 
     def _add(self, cid: int, t_ns: int, data: bytes) -> None:
-        self._writer.add_messages([cid], [t_ns], [data])
+        """Queue one message; queued ones are written, in order, before anything else is
+        (one ``add_messages`` call for many MAVLink messages)."""
+        self._single_ids.append(cid)
+        self._single_times.append(t_ns)
+        self._single_data.append(data)
         self.message_count += 1
+        if len(self._single_ids) >= _SINGLES_BATCH:
+            self._flush_singles()
+
+    def _flush_singles(self) -> None:
+        if self._single_ids:
+            ids, times, data = self._single_ids, self._single_times, self._single_data
+            self._single_ids, self._single_times, self._single_data = [], [], []
+            self._writer.add_messages(ids, times, data)
 
     def _one(self, topic: str, t_ns: Any, payload: dict[str, Any],
              schema: dict[str, Any] | None = None) -> None:
@@ -617,33 +723,52 @@ class FlightLog:
         rot = arr("rotor_speed_rad_s", rotor_speed_rad_s, (4,))
         cmd = arr("rotor_command_rad_s", rotor_command_rad_s, (4,))
 
-        err = pos - ref[:, 0, :]
+        # every value of a sample in one (n, columns) matrix, in topic order: the encoder's
+        # layout (state 13 | setpoint 15 | error 4 | rotors 8 | pose 7 | tf 7 | gps 3 |
+        # extrema 3); the per-topic blocks below are views of it
+        n_gps = 3 if self.frame is not None else 0
+        vals = np.empty((n, 54 + n_gps + 3))
+        vals[:, 0:3] = pos
+        vals[:, 3:6] = vel
+        vals[:, 6:9] = eul
+        vals[:, 9:12] = omg
+        vals[:, 12] = thr
+        vals[:, 13:28] = ref.reshape(n, 15)
+        err = np.subtract(pos, ref[:, 0, :], out=vals[:, 28:31])
         with np.errstate(invalid="ignore", over="ignore"):
-            norm = np.sqrt(np.sum(err * err, axis=1))
-        quat = euler_to_quaternion(eul)
-        pose = np.hstack([pos, quat])
-        blocks: list[tuple[str, str, np.ndarray, bool]] = [
-            ("/vehicle/state", _STATE_T, np.hstack([pos, vel, eul, omg, thr[:, None]]), True),
-            ("/setpoint/state", _SETPOINT_T, ref.reshape(n, 15), True),
-            ("/control/tracking_error", _ERROR_T, np.hstack([err, norm[:, None]]), True),
-            ("/actuators/rotor_speeds", _ROTOR_T, np.hstack([rot, cmd]), True),
-            ("/vehicle/pose", _POSE_T, pose, False),
-            ("/tf", _TF_T, pose, False),
-        ]
-        if self.frame is not None:
+            vals[:, 31] = np.sqrt(np.sum(err * err, axis=1))
+        vals[:, 32:36] = rot
+        vals[:, 36:40] = cmd
+        vals[:, 40:43] = pos
+        vals[:, 43:47] = euler_to_quaternion(eul)
+        vals[:, 47:54] = vals[:, 40:47]
+        if n_gps:
             with np.errstate(invalid="ignore"):
                 lat, lon, alt = self.frame.enu_to_geodetic(pos[:, 0], pos[:, 1], pos[:, 2])
-            geo = np.stack([np.asarray(lat, float).reshape(n), np.asarray(lon, float).reshape(n),
-                            np.asarray(alt, float).reshape(n)], axis=1)
-            blocks.append(("/vehicle/gps", _GPS_T, geo, False))
+            vals[:, 54] = np.asarray(lat, float).reshape(n)
+            vals[:, 55] = np.asarray(lon, float).reshape(n)
+            vals[:, 56] = np.asarray(alt, float).reshape(n)
+        blocks: list[tuple[str, str, np.ndarray, bool]] = [
+            ("/vehicle/state", _STATE_T, vals[:, 0:13], True),
+            ("/setpoint/state", _SETPOINT_T, vals[:, 13:28], True),
+            ("/control/tracking_error", _ERROR_T, vals[:, 28:32], True),
+            ("/actuators/rotor_speeds", _ROTOR_T, vals[:, 32:40], True),
+            ("/vehicle/pose", _POSE_T, vals[:, 40:47], False),
+            ("/tf", _TF_T, vals[:, 47:54], False),
+        ]
+        if n_gps:
+            blocks.append(("/vehicle/gps", _GPS_T, vals[:, 54:57], False))
+        n_topic_values = 54 + n_gps
         with self._lock:
             if self._closed:
                 self.dropped_after_close += n * len(blocks)
                 return
+            self._flush_singles()
             # the SITL queues one /safety/extrema block per sample: encode them together
             merged = self._pending_extrema_count == n
             if merged:
                 ext_t, ext = self._take_extrema()
+                vals[:, n_topic_values:] = ext
             else:
                 self._flush_extrema()
             cids = [self._channel(topic) for topic, *_ in blocks]
@@ -660,9 +785,8 @@ class FlightLog:
                 encoder = self._encoders[key] = SampleRecordEncoder(
                     templates, cids + ([self._channel("/safety/extrema")] if merged else []),
                     nullable=nullable, time_columns=columns)
-            value_blocks = [block_values for _, _, block_values, _ in blocks]
             if merged:
-                records = encoder.encode([t, ext_t], [*value_blocks, ext])
+                records = encoder.encode([t, ext_t], [vals])
                 if records is None:
                     self._write_extrema(ext_t, ext)
                     merged = False
@@ -673,7 +797,7 @@ class FlightLog:
                     encoder = self._encoders[(*cids, "")] = SampleRecordEncoder(
                         [template for _, template, _, _ in blocks], cids,
                         nullable=[flag for *_, flag in blocks])
-                records = encoder.encode(t, value_blocks)
+                records = encoder.encode(t, [vals[:, :n_topic_values]])
             if records is not None:
                 if merged:
                     all_cids = [*cids, self._channel("/safety/extrema")]
@@ -709,11 +833,14 @@ class FlightLog:
         min_rotor_speed_rad_s: Any,
         max_tracking_error_m: Any,
     ) -> None:
-        """Extrema over every physics step of a block (/safety/extrema); scalars or (k,)."""
+        """Extrema over every physics step of a block (/safety/extrema); scalars or (k,).
+
+        Queued, then written with the next ``samples()`` call (interleaved with its rows
+        when it has as many samples, as the SITL calls it), when 1024 are queued, or on
+        close.
+        """
         values = (max_rotor_speed_rad_s, min_rotor_speed_rad_s, max_tracking_error_m)
         if isinstance(t_ns, _SCALARS) and all(isinstance(v, _SCALARS) for v in values):
-            # the SITL's once-per-block call: queue it, encode queued blocks in bulk (before
-            # the next samples() call, every 256 blocks, and on close)
             t = _time_ns(t_ns)
             with self._lock:
                 if self._closed:
@@ -721,7 +848,7 @@ class FlightLog:
                     return
                 self._pending_extrema.append((t, *map(float, values)))
                 self._pending_extrema_count += 1
-                if self._pending_extrema_count >= 256:
+                if self._pending_extrema_count >= _EXTREMA_QUEUE:
                     self._flush_extrema()
             return
         t = np.atleast_1d(np.asarray(t_ns))
@@ -741,11 +868,11 @@ class FlightLog:
                 return
             if not t.size:
                 return
-            # queued like the scalar calls: the next samples() call of as many samples
-            # encodes them with its rows
             self._rows_to_extrema_block()
             self._pending_extrema_blocks.append((t, vals))
             self._pending_extrema_count += t.size
+            if self._pending_extrema_count >= _EXTREMA_QUEUE:
+                self._flush_extrema()
 
     def _rows_to_extrema_block(self) -> None:
         if self._pending_extrema:
@@ -775,6 +902,7 @@ class FlightLog:
         if not t.size:
             return
         cid = self._channel("/safety/extrema")
+        self._flush_singles()
         encoder = self._encoders.get(("extrema", cid))
         if encoder is None:
             encoder = self._encoders[("extrema", cid)] = SampleRecordEncoder(
