@@ -318,16 +318,16 @@ def test_auto_flight_reaches_goal_with_item_reached(rig):
     assert r.gcs.set_mode(mavlink.COPTER_MODE_AUTO).result == 0
     # DO_SET_MODE + MISSION_START (as `qpsfly fly` sends both) must not restart the mission
     assert r.gcs.command(mavlink.MAV_CMD_MISSION_START, 0, 0).result == 0
-    reached = []
     done = None
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline and done is None:
         for m in r.gcs.poll_one_batch():
-            if m.get_type() == "MISSION_ITEM_REACHED":
-                reached.append(m.seq)
             if m.get_type() == "MISSION_CURRENT" and m.mission_state == 5:
                 done = m
     assert done is not None, "mission never completed"
+    # Everything the GCS received, including what arrived while it waited for a command's
+    # ACK (a fast vehicle may reach the first waypoint by then).
+    reached = [m.seq for m in r.gcs.received if m.get_type() == "MISSION_ITEM_REACHED"]
     assert reached == [2, 4, 6]
     assert r.mode() == mavlink.COPTER_MODE_LOITER
     v = r.sitl.vehicle

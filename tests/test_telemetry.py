@@ -875,7 +875,7 @@ def test_compiled_encoder_matches_the_numpy_reference_byte_for_byte():
             body += lits[-1]
             v0 += len(lits) - 3
             assert len(body) == length
-            row += (bytes([5]) + (22 + length).to_bytes(8, "little") + cid.to_bytes(2, "little")
+            row += (bytes([5]) + int(22 + length).to_bytes(8, "little") + cid.to_bytes(2, "little")
                     + bytes(4) + int(t).to_bytes(8, "little") * 2 + body)
         assert records[i].tobytes() == row, i
         json.loads(row[31:31 + enc.payload_lengths[0]])  # valid JSON (null for non-finite)
@@ -959,9 +959,9 @@ def test_queued_messages_and_extrema_keep_their_place(tmp_path):
                         rotor_speed_rad_s=np.full((n, 4), 255.7),
                         rotor_command_rad_s=np.full((n, 4), 255.7))
         log.text(10**10, "info", "last")
-    order = [(c.topic, m.log_time) for _, c, m in
-             make_reader(open(path, "rb"), validate_crcs=True).iter_messages(
-                 log_time_order=False)]
+    with open(path, "rb") as f:
+        order = [(c.topic, m.log_time) for _, c, m in
+                 make_reader(f, validate_crcs=True).iter_messages(log_time_order=False)]
     topics = [topic for topic, _ in order]
     per_sample = ["/vehicle/state", "/setpoint/state", "/control/tracking_error",
                   "/actuators/rotor_speeds", "/vehicle/pose", "/tf", "/vehicle/gps",

@@ -177,8 +177,8 @@ def writer_only(plan: Plan, out: Path) -> tuple[float, float, float, int]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeat", type=int, default=3,
-                    help="flights with and without --log at --speedup max (default 3)")
+    ap.add_argument("--repeat", type=int, default=5,
+                    help="flights with and without --log at --speedup max (default 5)")
     ap.add_argument("--keep", type=Path, help="keep the logs in this directory")
     ap.add_argument("--paced-speedup", type=float, default=20.0,
                     help="speed-up of the paced comparison run (default 20)")
