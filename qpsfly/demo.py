@@ -138,7 +138,8 @@ def format_comparison(plan) -> str:
     lines.append(f"{'path length (m)':24}{plan.path_length_m:12.1f}{paper_path_length_m():12.1f}")
     lines.append(
         "(the terrain here is the synthetic campus, not the USGS tiles the paper used, so the "
-        "route differs; the timing method is the same)"
+        f"route differs; legs timed by Algorithm 2 for the {plan.control_law} law; "
+        "tools/bench_baseline.py runs the paper's own configuration on this map)"
     )
     return "\n".join(lines)
 
