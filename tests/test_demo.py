@@ -125,13 +125,16 @@ def test_ctrl_c_stops_the_sitl_and_leaves_a_valid_log(short_mission, tmp_path):
         if proc.poll() is None:
             proc.kill()
     lines.append(rest)
-    assert proc.returncode != 0, "".join(lines)
-    assert "Traceback" not in "".join(lines)
+    sitl_txt = out / "sitl.txt"
+    story = "".join(lines) + "\n--- sitl.txt ---\n" + (
+        sitl_txt.read_text(errors="replace") if sitl_txt.exists() else "(none)")
+    assert proc.returncode != 0, story
+    assert "Traceback" not in story, story
     pid_line = next(ln for ln in lines if ln.startswith("[3/5] SITL pid "))
     log = open_log(out / "run.mcap")  # a complete file: footer and summary present
-    assert len(log.topic("/vehicle/state")) > 50
+    assert len(log.topic("/vehicle/state")) > 50, story
     pid = int(pid_line.split("pid ")[1].split(":")[0])
-    assert not Path(f"/proc/{pid}").exists() or _is_zombie(pid)
+    assert not Path(f"/proc/{pid}").exists() or _is_zombie(pid), story
 
 
 def _is_zombie(pid: int) -> bool:
