@@ -9,8 +9,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from qpsfly.errors import PlanningError
 from qpsfly.plan import Plan
 
@@ -79,10 +77,8 @@ def plot_plan(plan: Plan, out_dir, *, params, elevation_map=None, rate_hz: float
     ``position.png``: x, y, z of reference and vehicle vs time;
     ``rotor_speeds.png``: s_1..s_4 vs time with s_max.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from qpsfly import figures
+    from qpsfly.figures import FigureError
 
     out = Path(out_dir)
     try:
@@ -93,57 +89,16 @@ def plot_plan(plan: Plan, out_dir, *, params, elevation_map=None, rate_hz: float
                         tracking_error_max_m=tracking_error_max_m)
     files = PlotFiles(out / "path_3d.png", out / "position.png", out / "rotor_speeds.png")
     wp = plan.positions_enu
-
-    fig = plt.figure(figsize=(10, 8))
-    ax = fig.add_subplot(projection="3d")
-    if elevation_map is not None:
-        m = np.asarray(elevation_map.elevation, dtype=float)
-        D = elevation_map.resolution
-        step = max(1, int(np.ceil(max(m.shape) / 200)))
-        ny, nx = m.shape
-        xs = (elevation_map.i0 + np.arange(0, nx, step)) * D
-        ys = (elevation_map.j0 + np.arange(0, ny, step)) * D
-        X, Y = np.meshgrid(xs, ys)
-        ax.plot_surface(X, Y, m[::step, ::step], cmap="terrain", linewidth=0, alpha=0.6,
-                        rstride=1, cstride=1, antialiased=False)
-    ax.plot(sim.position_m[:, 0], sim.position_m[:, 1], sim.position_m[:, 2], color="red",
-            lw=2, label="flown path")
-    ax.scatter(wp[:, 0], wp[:, 1], wp[:, 2], color="black", s=12, label="waypoints")
-    ax.set_xlabel("utm x [m]")
-    ax.set_ylabel("utm y [m]")
-    ax.set_zlabel("AMSL [m]")
-    ax.set_title("Path over terrain")
-    ax.legend(loc="upper left")
-    fig.tight_layout()
-    fig.savefig(files.path_3d, dpi=110)
-    plt.close(fig)
-
-    fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
-    for c, (axis, name) in enumerate(zip(axes, ("x", "y", "z"))):
-        axis.plot(sim.t_s, sim.reference[:, 0, c], "k--", lw=1, label="reference p")
-        axis.plot(sim.t_s, sim.position_m[:, c], "r", lw=1, label="vehicle r")
-        axis.plot(plan.arrival_times_s, wp[:, c], "ko", ms=3)
-        axis.set_ylabel(f"{name} [m]")
-        axis.grid(True, alpha=0.3)
-    axes[0].legend(loc="best")
-    axes[-1].set_xlabel("t [s]")
-    fig.suptitle("Position vs time")
-    fig.tight_layout()
-    fig.savefig(files.position, dpi=110)
-    plt.close(fig)
-
-    fig, axis = plt.subplots(figsize=(9, 4.5))
-    for r in range(4):
-        axis.plot(sim.t_s, sim.rotor_speed_rad_s[:, r], lw=1, label=f"s{r + 1}")
-    axis.axhline(params.rotor_speed_max_rad_s, color="k", ls="--", lw=1, label="s_max")
-    for t in plan.arrival_times_s:
-        axis.axvline(t, color="grey", lw=0.5, alpha=0.5)
-    axis.set_xlabel("t [s]")
-    axis.set_ylabel("rotor speed [rad/s]")
-    axis.set_title(f"Rotor speeds ({plan.control_law} law)")
-    axis.legend(loc="best", ncol=5)
-    axis.grid(True, alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(files.rotor_speeds, dpi=110)
-    plt.close(fig)
+    try:
+        figures.path_over_terrain(sim.position_m, files.path_3d, waypoints_m=wp,
+                                  elevation_map=elevation_map)
+        figures.position_vs_time(sim.t_s, sim.position_m, files.position,
+                                 reference_t_s=sim.t_s, reference_m=sim.reference[:, 0, :],
+                                 waypoint_times_s=plan.arrival_times_s, waypoints_m=wp)
+        figures.rotor_speeds(sim.t_s, sim.rotor_speed_rad_s, files.rotor_speeds,
+                             rotor_speed_max_rad_s=params.rotor_speed_max_rad_s,
+                             marks_s=plan.arrival_times_s,
+                             title=f"Rotor speeds ({plan.control_law} law)")
+    except FigureError as exc:
+        raise PlanningError(str(exc)) from None
     return files

@@ -66,11 +66,6 @@ def write_report(
     terrain: TerrainBoxes | None = None,
 ) -> ReportResult:
     """Write figures and the arrival summary for one log into ``out_dir``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -90,92 +85,31 @@ def write_report(
     wps, start_ns, _ = planned_waypoints(log, plan)
     arrivals = waypoint_arrivals(log, wps, start_ns) if wps else []
 
-    # 3D path over terrain
-    fig = plt.figure(figsize=(9, 7))
-    ax = fig.add_subplot(projection="3d")
-    if terrain is not None:
-        elev = terrain.elevation
-        D = terrain.resolution_m
-        ny, nx = elev.shape
-        # crop to the flown area (+30 m) and cap the mesh at ~150 x 150
-        good = np.isfinite(pos).all(axis=1)
-        i_lo, i_hi = 0, nx
-        j_lo, j_hi = 0, ny
-        if good.any():
-            margin = 30.0
-            i_lo = max(0, int((pos[good, 0].min() - margin) / D) - terrain.i0)
-            i_hi = min(nx, int((pos[good, 0].max() + margin) / D) - terrain.i0 + 1)
-            j_lo = max(0, int((pos[good, 1].min() - margin) / D) - terrain.j0)
-            j_hi = min(ny, int((pos[good, 1].max() + margin) / D) - terrain.j0 + 1)
-        if i_hi > i_lo + 1 and j_hi > j_lo + 1:
-            step = max(1, int(max(i_hi - i_lo, j_hi - j_lo) / 150))
-            sub = elev[j_lo:j_hi:step, i_lo:i_hi:step]
-            xs = (np.arange(i_lo, i_hi, step) + terrain.i0) * D
-            ys = (np.arange(j_lo, j_hi, step) + terrain.j0) * D
-            X, Y = np.meshgrid(xs, ys)
-            ax.plot_surface(X, Y, sub, cmap="terrain", linewidth=0, alpha=0.6,
-                            antialiased=False)
-    ax.plot(pos[:, 0], pos[:, 1], pos[:, 2], color="crimson", lw=1.5, label="flown path")
-    if wps:
-        w = np.array([p.position_m for p in wps])
-        ax.scatter(w[:, 0], w[:, 1], w[:, 2], color="k", s=20, label="planned waypoints")
-    ax.set_xlabel("x east (m)")
-    ax.set_ylabel("y north (m)")
-    ax.set_zlabel("z AMSL (m)")
-    ax.set_title("Path over terrain" if terrain is not None else "Path (no terrain)")
-    ax.legend(loc="upper left")
-    files.append(_save(fig, out / "path3d.png"))
-    plt.close(fig)
+    from qpsfly import figures
+    from qpsfly.figures import FigureError
 
-    # rotor speeds
     rotors = log.get("/actuators/rotor_speeds")
-    fig, ax = plt.subplots(figsize=(9, 4.5))
-    if rotors is not None and len(rotors):
-        speeds = rotors.field("speeds_rad_s")
-        for k in range(speeds.shape[1]):
-            ax.plot(rotors.t_s, speeds[:, k], lw=1, label=f"s{k + 1}")
-    if limits.rotor_speed_max_rad_s is not None:
-        ax.axhline(limits.rotor_speed_max_rad_s, color="r", ls="--",
-                   label=f"s_max = {limits.rotor_speed_max_rad_s:g} rad/s")
-    ax.set_xlabel("sim time (s)")
-    ax.set_ylabel("rotor speed (rad/s)")
-    ax.set_title("Rotor speeds")
-    ax.legend(loc="best", fontsize="small")
-    ax.grid(alpha=0.3)
-    files.append(_save(fig, out / "rotor_speeds.png"))
-    plt.close(fig)
-
-    # position vs time
     setpoint = log.get("/setpoint/state")
-    fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
-    ref = setpoint.field("position_m") if setpoint is not None and len(setpoint) else None
-    for k, (ax, name) in enumerate(zip(axes, ("x (m)", "y (m)", "z AMSL (m)"))):
-        ax.plot(t, pos[:, k], lw=1.2, label="flown")
-        if ref is not None:
-            ax.plot(setpoint.t_s, ref[:, k], lw=1, ls="--", label="reference")
-        ax.set_ylabel(name)
-        ax.grid(alpha=0.3)
-    axes[0].legend(loc="best", fontsize="small")
-    axes[0].set_title("Position")
-    axes[-1].set_xlabel("sim time (s)")
-    files.append(_save(fig, out / "position.png"))
-    plt.close(fig)
-
-    # tracking error
     track = log.get("/control/tracking_error")
-    fig, ax = plt.subplots(figsize=(9, 4))
-    if track is not None and len(track):
-        ax.plot(track.t_s, track.field("norm_m"), lw=1, label="|r - p|")
-    if limits.tracking_error_max_m is not None:
-        ax.axhline(limits.tracking_error_max_m, color="r", ls="--",
-                   label=f"delta = {limits.tracking_error_max_m:g} m")
-    ax.set_xlabel("sim time (s)")
-    ax.set_ylabel("tracking error (m)")
-    ax.set_title("Tracking error")
-    ax.legend(loc="best", fontsize="small")
-    ax.grid(alpha=0.3)
-    files.append(_save(fig, out / "tracking_error.png"))
-    plt.close(fig)
+    wp_pos = np.array([p.position_m for p in wps]) if wps else None
+    try:
+        files.append(figures.path_over_terrain(pos, out / "path3d.png", waypoints_m=wp_pos,
+                                               elevation_map=terrain))
+        files.append(figures.rotor_speeds(
+            rotors.t_s if rotors is not None else [], rotors.field("speeds_rad_s")
+            if rotors is not None and len(rotors) else np.empty((0, 4)),
+            out / "rotor_speeds.png", rotor_speed_max_rad_s=limits.rotor_speed_max_rad_s))
+        has_ref = setpoint is not None and len(setpoint)
+        files.append(figures.position_vs_time(
+            t, pos, out / "position.png",
+            reference_t_s=setpoint.t_s if has_ref else None,
+            reference_m=setpoint.field("position_m") if has_ref else None))
+        files.append(figures.tracking_error(
+            track.t_s if track is not None else [],
+            track.field("norm_m") if track is not None and len(track) else [],
+            out / "tracking_error.png", tracking_error_max_m=limits.tracking_error_max_m))
+    except FigureError as exc:
+        raise LogError(str(exc)) from None
 
     md = _summary_markdown(log, arrivals)
     (out / "summary.md").write_text(md)
@@ -189,11 +123,3 @@ def write_report(
     (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
     files.append(out / "summary.json")
     return ReportResult(tuple(files), tuple(arrivals), md)
-
-
-def _save(fig: Any, path: Path) -> Path:
-    try:
-        fig.savefig(path, dpi=110, bbox_inches="tight")
-    except OSError as exc:
-        raise LogError(f"{path}: cannot write figure ({exc.strerror or exc})") from None
-    return path
