@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from qpsfly.errors import QpsflyError
+from qpsfly.fileio import write_text_atomic
 from qpsfly.frames import GeoPoint, LocalFrame
 
 __all__ = ["Leg", "Plan", "PlanError", "load_plan"]
@@ -178,10 +179,8 @@ class Plan:
 
     def to_json(self, path: str | Path) -> None:
         """Write plan.json atomically (a partial file never replaces a good one)."""
-        path = Path(path)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n")
-        tmp.replace(path)
+        write_text_atomic(path, json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n",
+                          PlanError, "plan")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], *, where: str = "plan") -> Plan:

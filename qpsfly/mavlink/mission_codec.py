@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from qpsfly.errors import LinkError, QpsflyError
+from qpsfly.fileio import write_text_atomic
 from qpsfly.frames import GeoPoint, LocalFrame, deg_to_e7
 from qpsfly.plan import Plan
 
@@ -535,12 +536,7 @@ def _num(v: float) -> str:
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        tmp.write_text(text)
-        tmp.replace(path)
-    except OSError as exc:
-        raise MissionCodecError(f"{path}: cannot write ({exc.strerror or exc})") from None
+    write_text_atomic(path, text, MissionCodecError, "mission file")
 
 
 def write_wpl(plan_or_items: Plan | Sequence[MissionItem], path: str | Path, **kw) -> None:

@@ -14,8 +14,6 @@ map.npz (issue 2 contract; other tools read it)::
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from qpsfly.errors import TerrainError
+from qpsfly.fileio import atomic_output
 from qpsfly.terrain.expand import discretise, float32_ceil, minkowski_expand
 
 __all__ = ["OUTSIDE_DISCRETE", "ElevationMap"]
@@ -33,13 +32,6 @@ OUTSIDE_DISCRETE = int(np.iinfo(np.int32).max)
 
 _ARRAY_KEYS = ("elevation", "expanded", "discrete")
 _SCALAR_KEYS = ("i0", "j0", "resolution", "clearance", "meta")
-
-
-def _default_file_mode() -> int:
-    """0o666 minus the umask: what ``open(path, "w")`` would have given (mkstemp gives 0600)."""
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return 0o666 & ~mask
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
@@ -230,34 +222,23 @@ class ElevationMap:
             Destination; written as given (no ``.npz`` appended).
         """
         path = Path(path)
-        directory = path.parent if str(path.parent) else Path(".")
-        if not directory.is_dir():
-            raise TerrainError(f"{path}: directory {directory} does not exist")
         try:
             meta_json = json.dumps(self.meta, allow_nan=False, sort_keys=True)
         except (TypeError, ValueError) as exc:
             raise TerrainError(f"{path}: map meta is not JSON-able ({exc})") from None
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez_compressed(
-                    fh,
-                    elevation=self.elevation,
-                    expanded=self.expanded,
-                    discrete=self.discrete,
-                    i0=np.int64(self.i0),
-                    j0=np.int64(self.j0),
-                    resolution=np.float64(self.resolution),
-                    clearance=np.float64(self.clearance),
-                    meta=np.array(meta_json),
-                )
-            os.chmod(tmp, _default_file_mode())
-            os.replace(tmp, path)
-        except OSError as exc:
-            raise TerrainError(f"{path}: cannot write map ({exc.strerror or exc})") from None
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        with atomic_output(path, TerrainError, "map") as tmp, open(tmp, "wb") as fh:
+            # A file object, so numpy does not append ".npz" to the name.
+            np.savez_compressed(
+                fh,
+                elevation=self.elevation,
+                expanded=self.expanded,
+                discrete=self.discrete,
+                i0=np.int64(self.i0),
+                j0=np.int64(self.j0),
+                resolution=np.float64(self.resolution),
+                clearance=np.float64(self.clearance),
+                meta=np.array(meta_json),
+            )
         return path
 
     @classmethod

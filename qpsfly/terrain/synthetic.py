@@ -23,16 +23,14 @@ Scene (local ENU of the mission origin (32.2333, -110.9504), metres):
 from __future__ import annotations
 
 import datetime
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from qpsfly.errors import TerrainError
+from qpsfly.fileio import atomic_output
 from qpsfly.frames import GeoPoint, LocalFrame
-from qpsfly.terrain.elevation_map import _default_file_mode
 
 __all__ = [
     "CAMPUS",
@@ -435,17 +433,8 @@ def synthesize_campus(path, *, seed: int = SYNTHETIC_SEED) -> Path:
     las.gps_time = 3.0e8 + np.arange(points.x.size) * 1e-5
     las.point_source_id = np.full(points.x.size, 1, np.uint16)
 
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=directory)
-    os.close(fd)
-    try:
+    with atomic_output(path, TerrainError, "LAS") as tmp:
         las.write(tmp)
-        os.chmod(tmp, _default_file_mode())
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise TerrainError(f"{path}: cannot write LAS ({exc.strerror or exc})") from None
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path
 
 
