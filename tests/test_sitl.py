@@ -467,6 +467,20 @@ def test_offboard_lockstep_at_max_speedup(rig):
     assert max_err <= DELTA
 
 
+def _settled_clock_ns(vehicle, quiet_s=0.15, timeout_s=3.0):
+    """The vehicle's sim time once it has stood still for quiet_s of wall time, or None."""
+    deadline = time.monotonic() + timeout_s
+    last, since = vehicle.t_ns, time.monotonic()
+    while time.monotonic() < deadline:
+        time.sleep(0.01)
+        now_ns = vehicle.t_ns
+        if now_ns != last:
+            last, since = now_ns, time.monotonic()
+        elif time.monotonic() - since >= quiet_s:
+            return now_ns
+    return None
+
+
 def test_offboard_answer_driven_stream_at_max_speedup(rig):
     """--speedup max: armed in GUIDED the vehicle waits for the stream; each setpoint is
     applied at its own time_boot_ms (not its arrival, which lags at this speed-up), the
@@ -483,7 +497,8 @@ def test_offboard_answer_driven_stream_at_max_speedup(rig):
     assert r.gcs.set_mode(mavlink.COPTER_MODE_GUIDED).result == 0
     t0_ms = r.gcs.recv(clock_types, 3).time_boot_ms  # the first report after the ACK
     v = r.sitl.vehicle
-    held_ns = v.t_ns
+    held_ns = _settled_clock_ns(v)  # the report may predate the hold by a chunk or two
+    assert held_ns is not None, "the vehicle clock never stopped without a stream"
     r.gcs.collect(0.3)  # < 1 s of wall time: still waiting for a stream
     assert v.t_ns == held_ns
     h = r.home_enu
