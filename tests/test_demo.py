@@ -113,12 +113,18 @@ def test_ctrl_c_stops_the_sitl_and_leaves_a_valid_log(short_mission, tmp_path):
     lines = []
     deadline = time.monotonic() + 120
     try:
-        for line in proc.stdout:
+        # the AUTO progress bar appears once the mission has started (a loaded host may
+        # take seconds to start the SITL process, so a fixed delay is not enough)
+        in_flight = False
+        for line in proc.stdout:  # text mode: the bar's carriage returns split lines
             lines.append(line)
-            if line.startswith("[3/5]"):
+            in_flight |= line.startswith("AUTO:") and any(
+                ln.startswith("[3/5]") for ln in lines)
+            if in_flight:
                 break
             assert time.monotonic() < deadline, "".join(lines)
-        time.sleep(4.0)  # in flight: speed-up 1, the mission lasts longer than this
+        assert in_flight, "".join(lines)
+        time.sleep(2.0)  # in flight: speed-up 1, the mission lasts longer than this
         proc.send_signal(signal.SIGINT)
         rest, _ = proc.communicate(timeout=60)
     finally:
