@@ -80,6 +80,12 @@ class SitlVehicle:
             params, delta, law, rate = QPSParams.compose(), 0.35, "snap_feedforward", 1000.0
         self.frame = frame
         self.rate_hz = float(rate)
+        self.terrain_map, self.terrain_error = self._build_terrain()
+        terrain_grid = None
+        if self.terrain_map is not None:
+            from qpsfly.planning.grid import SearchGrid
+
+            terrain_grid = SearchGrid.from_map(self.terrain_map)
         self.vehicle = Vehicle(
             params, frame, home, sysid=config.sysid, delta_m=delta, law=law, rate_hz=rate,
             gcs_timeout_s=config.gcs_timeout_s, failsafe_loiter_s=config.failsafe_loiter_s,
@@ -87,6 +93,7 @@ class SitlVehicle:
             default_speed_m_s=config.default_speed_m_s,
             signing_required=config.signing_key is not None,
             stream_wall_cap_hz=config.stream_wall_cap_hz,
+            terrain_grid=terrain_grid,
         )
         self.vehicle.offboard_lockstep = config.speedup > 1.0
         self.chunk_steps = max(1, round(config.chunk_s * self.rate_hz))
@@ -131,15 +138,29 @@ class SitlVehicle:
         from qpsfly.telemetry import FlightLog
 
         log = FlightLog(self.config.log_path, metadata=self._metadata(), frame=self.frame)
-        if self.mission is not None and (self.mission.terrain.files or
-                                         self.mission.terrain.synthetic):
-            try:
-                from qpsfly.terrain import build_mission_map
-
-                log.terrain_grid(0, build_mission_map(self.mission))
-            except Exception as exc:  # noqa: BLE001 - the log is still useful without the map
-                log.text(0, "warning", f"terrain grid not logged: {exc}")
+        if self.terrain_map is not None:
+            log.terrain_grid(0, self.terrain_map)
+        elif self.terrain_error:
+            log.text(0, "warning", f"terrain grid not logged: {self.terrain_error}")
         return log
+
+    def _build_terrain(self):
+        """(map, None) for a mission with terrain, (None, why) when it fails, else (None, None).
+
+        The map feeds the log's /terrain/grid and the vehicle's terrain-aware RTL; a SITL
+        whose terrain does not build still flies (plain RTL) and says why.
+        """
+        m = self.mission
+        if m is None or not (m.terrain.files or m.terrain.synthetic):
+            return None, None
+        from qpsfly.errors import QpsflyError
+        from qpsfly.terrain import build_mission_map
+
+        try:
+            return build_mission_map(m), None
+        except QpsflyError as exc:
+            print(f"qpsfly sitl: warning: no terrain (plain RTL): {exc}", file=sys.stderr)
+            return None, str(exc)
 
     # -- logging ----------------------------------------------------------------------------
     def _log_block(self, block) -> None:

@@ -42,6 +42,11 @@ Behaviour notes
   report at t with the setpoint for about t (:mod:`qpsfly.mavlink.offboard`) thus gets a
   stream of >= 20 Hz of vehicle time at any speed-up, and every setpoint is applied for
   the vehicle time it was computed for (like PX4's lockstep SITL).
+* RTL: climb over the current reference to max(current altitude, home + 5 m), fly
+  straight to above home, land. With a terrain grid (the SITL's ``--mission`` has terrain)
+  the return altitude is also at least 1 m above the free-band floor of every column the
+  return crosses (:func:`qpsfly.planning.rtl.rtl_cruise_altitude`); STATUSTEXT says when
+  the terrain set it.
 * A mission uploaded or cleared while AUTO is flying one stops it: LOITER (STATUSTEXT).
 * GCS failsafe: once a GCS heartbeat has been seen, losing it for ``gcs_timeout_s`` wall
   seconds while armed in AUTO or GUIDED -> LOITER, then LAND after ``failsafe_loiter_s``
@@ -176,6 +181,9 @@ _VEL_IGNORE = 0b000111000
 _ACC_IGNORE = 0b111000000
 _LANDING_SPEED_M_S = 0.75
 _RTL_MIN_CLIMB_M = 5.0
+#: Above the terrain floor of the return corridor: RTL legs are timed by the default
+#: speed profile, not verified by simulation like a planned leg.
+_RTL_TERRAIN_MARGIN_M = 1.0
 #: Setpoints beyond these are refused as garbage (a fast plan's legs reach ~60 m/s).
 _SETPOINT_SPEED_MAX_M_S = 100.0
 _SETPOINT_ACCEL_MAX_M_S2 = 100.0
@@ -212,6 +220,8 @@ class Vehicle:
         Refuse unsigned state-changing messages.
     stream_wall_cap_hz : float
         Wall-clock cap per telemetry stream.
+    terrain_grid : qpsfly.planning.SearchGrid, optional
+        The mission's free space; RTL then returns above the terrain.
     """
 
     def __init__(
@@ -230,6 +240,7 @@ class Vehicle:
         default_speed_m_s: float = 2.0,
         signing_required: bool = False,
         stream_wall_cap_hz: float = 50.0,
+        terrain_grid=None,
     ):
         self.params = params
         self.frame = frame
@@ -245,6 +256,7 @@ class Vehicle:
         self.offboard_timeout_s = float(offboard_timeout_s)
         self.default_speed_m_s = float(default_speed_m_s)
         self.signing_required = bool(signing_required)
+        self.terrain_grid = terrain_grid  # qpsfly.planning.SearchGrid: terrain-aware RTL
         self.streams = StreamScheduler(stream_wall_cap_hz)
         self.missions = MissionServer(self.sysid, MAV_COMP_ID_AUTOPILOT1,
                                       validate=self._validate_mission)
@@ -546,6 +558,18 @@ class Vehicle:
             return
         ref = self.reference_state()
         cruise_z = max(float(ref[0, 2]), float(self.home_m[2]) + _RTL_MIN_CLIMB_M)
+        if self.terrain_grid is not None:
+            from qpsfly.planning.rtl import rtl_cruise_altitude
+
+            alt = rtl_cruise_altitude(self.terrain_grid, ref[0], self.home_m, min_z_m=cruise_z,
+                                      margin_m=_RTL_TERRAIN_MARGIN_M)
+            if alt.terrain_limited:
+                self._statustext(mavlink.MAV_SEVERITY_INFO,
+                                 f"RTL: climbing to {alt.cruise_z_m:.1f} m to clear terrain")
+            if alt.leaves_map:
+                self._statustext(mavlink.MAV_SEVERITY_WARNING,
+                                 "RTL: path home leaves the terrain map")
+            cruise_z = alt.cruise_z_m
         above_here = np.array([ref[0, 0], ref[0, 1], cruise_z])
         above_home = np.array([self.home_m[0], self.home_m[1], cruise_z])
         down = np.array([self.home_m[0], self.home_m[1], self.ground_alt_m - 0.02])
