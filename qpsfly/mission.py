@@ -20,6 +20,10 @@ Schema (keys are a contract; every key below is optional unless marked *required
                gravity   (paper Table 1 by default)
     [payload]  mass_kg, inertia_kg_m2, offset_m, composite_inertia_override = [Jx, Jy, Jz]
                (paper Table 2 by default)
+    [environment]  (beyond the paper; the SITL flies in it, the planner does not assume it)
+               wind_m_s = [e, n, u]       # steady wind: the air's ENU velocity, m/s
+               gust_std_m_s = 0.0; gust_time_constant_s = 2.0   # Gauss-Markov gusts
+               drag_n_s_m = 0.0           # linear body drag c: F = -c (r' - wind), N s/m
 
 Unknown keys, wrong types and out-of-range values raise :class:`MissionError` with one line
 naming the file and the key.
@@ -44,6 +48,7 @@ from qpsfly.frames import GeoPoint, LocalFrame
 
 __all__ = [
     "SYNTHETIC_SITES",
+    "EnvironmentSpec",
     "Mission",
     "PlannerSpec",
     "SafetySpec",
@@ -107,6 +112,22 @@ class TimingSpec:
 
 
 @dataclass(frozen=True)
+class EnvironmentSpec:
+    """The air the vehicle flies in (the SITL's plant; calm and drag-free by default)."""
+
+    wind_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gust_std_m_s: float = 0.0
+    gust_time_constant_s: float = 2.0
+    drag_n_s_m: float = 0.0
+
+    def wind_model(self):
+        """The :class:`qpsfly.dynamics.wind.WindModel` of this section."""
+        from qpsfly.dynamics.wind import WindModel
+
+        return WindModel(self.wind_m_s, self.gust_std_m_s, self.gust_time_constant_s)
+
+
+@dataclass(frozen=True)
 class Mission:
     """A validated mission.
 
@@ -130,6 +151,7 @@ class Mission:
     planner: PlannerSpec = field(default_factory=PlannerSpec)
     safety: SafetySpec = field(default_factory=SafetySpec)
     timing: TimingSpec = field(default_factory=TimingSpec)
+    environment: EnvironmentSpec = field(default_factory=EnvironmentSpec)
     qps: QPSParams = field(default_factory=QPSParams.compose)
     source: Path | None = None
 
@@ -179,6 +201,12 @@ class Mission:
                 "initial_guess_s": self.timing.initial_guess_s,
                 "control_law": self.timing.control_law,
                 "rate_hz": self.timing.rate_hz,
+            },
+            "environment": {
+                "wind_m_s": list(self.environment.wind_m_s),
+                "gust_std_m_s": self.environment.gust_std_m_s,
+                "gust_time_constant_s": self.environment.gust_time_constant_s,
+                "drag_n_s_m": self.environment.drag_n_s_m,
             },
             "qps": self.qps.to_dict(),
         }
@@ -303,6 +331,7 @@ _KEYS = {
         "gravity",
     },
     "payload": {"mass_kg", "inertia_kg_m2", "offset_m", "composite_inertia_override"},
+    "environment": {"wind_m_s", "gust_std_m_s", "gust_time_constant_s", "drag_n_s_m"},
 }
 
 
@@ -379,6 +408,20 @@ def parse_mission(data: dict, *, where: str = "<mission>", base_dir: Path | None
         rate_hz=tm.number("rate_hz", 1000.0, lo=50.0, hi=100000.0),
     )
 
+    e = section("environment")
+    environment = EnvironmentSpec(
+        wind_m_s=e.vector("wind_m_s", 3, (0.0, 0.0, 0.0)),
+        gust_std_m_s=e.number("gust_std_m_s", 0.0, lo=0.0, hi=50.0),
+        gust_time_constant_s=e.number("gust_time_constant_s", 2.0, lo=0.0, lo_open=True,
+                                      hi=3600.0),
+        drag_n_s_m=e.number("drag_n_s_m", 0.0, lo=0.0, hi=100.0),
+    )
+    if max(abs(w) for w in environment.wind_m_s) > 100.0:
+        e.fail("wind_m_s", f"must be within +-100 m/s per axis, got {list(environment.wind_m_s)}")
+    if environment.drag_n_s_m == 0.0 and (any(environment.wind_m_s) or
+                                          environment.gust_std_m_s > 0.0):
+        e.fail("drag_n_s_m", "wind acts through the body drag: give drag_n_s_m > 0")
+
     v = section("vehicle")
     dq = QuadcopterParams()
     quad = QuadcopterParams(
@@ -419,6 +462,7 @@ def parse_mission(data: dict, *, where: str = "<mission>", base_dir: Path | None
         planner=planner,
         safety=safety,
         timing=timing,
+        environment=environment,
         qps=qps,
     )
 

@@ -31,7 +31,16 @@ def register(subparsers) -> None:
                    help="GCS heartbeat-loss failsafe in wall seconds (0 = off; default 5)")
     p.add_argument("--failsafe-loiter", type=float, default=5.0, metavar="S",
                    help="sim seconds the GCS failsafe loiters before landing (default 5)")
-    p.add_argument("--seed", type=int, default=0, help="seed recorded in the log")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the vehicle's random generator (gusts); in the log")
+    p.add_argument("--wind", metavar="E,N,U",
+                   help="steady wind, the air's ENU velocity in m/s (overrides [environment])")
+    p.add_argument("--gust", type=float, metavar="STD",
+                   help="gust standard deviation per axis, m/s (overrides [environment])")
+    p.add_argument("--drag", type=float, metavar="C",
+                   help="linear body drag N s/m that the wind acts through "
+                   "(overrides [environment]; default 0.3 when --wind/--gust and no mission "
+                   "drag)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S sim seconds")
     p.set_defaults(func=_run)
 
@@ -42,6 +51,7 @@ def config_from_args(args: argparse.Namespace):
         parse_home,
         parse_output,
         parse_speedup,
+        parse_wind,
         read_signing_key,
     )
 
@@ -57,6 +67,9 @@ def config_from_args(args: argparse.Namespace):
         gcs_timeout_s=args.gcs_timeout,
         failsafe_loiter_s=args.failsafe_loiter,
         seed=args.seed,
+        wind_m_s=parse_wind(args.wind) if args.wind else None,
+        gust_std_m_s=args.gust,
+        drag_n_s_m=args.drag,
         duration_s=args.duration,
         command=shlex.join(["qpsfly", *sys.argv[1:]]) if sys.argv else "qpsfly sitl",
     )

@@ -52,6 +52,18 @@ def parse_home(text: str) -> GeoPoint:
         raise SitlError(f"--home {text!r}: {exc}") from None
 
 
+def parse_wind(text: str) -> tuple[float, float, float]:
+    """``"E,N,U"`` (the air's ENU velocity, m/s) -> a tuple."""
+    parts = [p.strip() for p in str(text).split(",")]
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        raise SitlError(f"--wind {text!r}: E,N,U must be numbers (m/s)") from None
+    if len(values) != 3:
+        raise SitlError(f"--wind {text!r}: expected E,N,U (m/s)")
+    return values  # type: ignore[return-value]
+
+
 def parse_output(url: str) -> tuple[str, int]:
     """``udp:HOST:PORT`` / ``udpout:HOST:PORT`` / ``HOST:PORT`` -> (host, port)."""
     text = str(url).strip()
@@ -134,7 +146,9 @@ class SitlConfig:
         A feed-forward setpoint stream with a gap longer than this (sim time; the vehicle
         waits for the stream, see :mod:`sim.vehicle`) fails safe to LOITER.
     seed : int
-        Recorded in the log (the vehicle itself has no noise sources yet).
+        Seeds the vehicle's numpy Generator (the gusts); recorded in the log.
+    wind_m_s, gust_std_m_s, drag_n_s_m : optional
+        ``--wind``, ``--gust``, ``--drag``: override the mission's ``[environment]``.
     duration_s : float or None
         Stop after this much sim time.
     chunk_s : float
@@ -160,6 +174,9 @@ class SitlConfig:
     failsafe_loiter_s: float = 5.0
     offboard_timeout_s: float = 0.5
     seed: int = 0
+    wind_m_s: tuple[float, float, float] | None = None
+    gust_std_m_s: float | None = None
+    drag_n_s_m: float | None = None
     duration_s: float | None = None
     chunk_s: float = 0.02
     stream_wall_cap_hz: float = 50.0
@@ -184,6 +201,12 @@ class SitlConfig:
             math.isfinite(self.duration_s) and self.duration_s > 0
         ):
             raise SitlError(f"--duration {self.duration_s!r}: must be > 0")
+        if self.wind_m_s is not None and (len(self.wind_m_s) != 3 or not all(
+                math.isfinite(w) and abs(w) <= 100 for w in self.wind_m_s)):
+            raise SitlError(f"--wind {self.wind_m_s!r}: need E,N,U within +-100 m/s")
+        for flag, v, hi in (("--gust", self.gust_std_m_s, 50.0), ("--drag", self.drag_n_s_m, 100.0)):
+            if v is not None and not (math.isfinite(v) and 0 <= v <= hi):
+                raise SitlError(f"{flag} {v!r}: must be in [0, {hi:g}]")
         if not (0.001 <= self.chunk_s <= 0.1):
             raise SitlError(f"chunk_s {self.chunk_s!r} outside [0.001, 0.1] s")
         if not (self.stream_wall_cap_hz > 0):

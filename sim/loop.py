@@ -80,6 +80,7 @@ class SitlVehicle:
             params, delta, law, rate = QPSParams.compose(), 0.35, "snap_feedforward", 1000.0
         self.frame = frame
         self.rate_hz = float(rate)
+        self.environment = environment_for(config, m)
         self.terrain_map, self.terrain_error = self._build_terrain()
         terrain_grid = None
         if self.terrain_map is not None:
@@ -94,6 +95,8 @@ class SitlVehicle:
             signing_required=config.signing_key is not None,
             stream_wall_cap_hz=config.stream_wall_cap_hz,
             terrain_grid=terrain_grid,
+            environment=self.environment,
+            rng=np.random.default_rng(config.seed),
         )
         self.vehicle.offboard_lockstep = config.speedup > 1.0
         self.chunk_steps = max(1, round(config.chunk_s * self.rate_hz))
@@ -130,6 +133,12 @@ class SitlVehicle:
                 "sysid": self.config.sysid,
                 "speedup": "max" if self.config.max_speed else self.config.speedup,
                 "control_law": v.law,
+                "environment": {
+                    "wind_m_s": list(self.environment.wind_m_s),
+                    "gust_std_m_s": self.environment.gust_std_m_s,
+                    "gust_time_constant_s": self.environment.gust_time_constant_s,
+                    "drag_n_s_m": self.environment.drag_n_s_m,
+                },
                 "rate_hz": self.rate_hz,
             },
         }
@@ -314,6 +323,31 @@ class SitlVehicle:
             if timeout > 0:
                 self.endpoint.wait(min(timeout, 0.05))
         self.wall_elapsed_s = time.monotonic() - wall0
+
+
+#: Body drag assumed for ``--wind`` / ``--gust`` when nothing gives one, N s/m.
+DEFAULT_WIND_DRAG_N_S_M = 0.3
+
+
+def environment_for(config: SitlConfig, mission):
+    """The mission's ``[environment]`` with the ``--wind/--gust/--drag`` overrides."""
+    from dataclasses import replace
+
+    from qpsfly.mission import EnvironmentSpec
+
+    env = mission.environment if mission is not None else EnvironmentSpec()
+    if config.wind_m_s is not None:
+        env = replace(env, wind_m_s=tuple(float(w) for w in config.wind_m_s))
+    if config.gust_std_m_s is not None:
+        env = replace(env, gust_std_m_s=float(config.gust_std_m_s))
+    if config.drag_n_s_m is not None:
+        env = replace(env, drag_n_s_m=float(config.drag_n_s_m))
+    windy = any(env.wind_m_s) or env.gust_std_m_s > 0
+    if windy and env.drag_n_s_m == 0.0:
+        if config.drag_n_s_m is not None:
+            raise SitlError("--drag 0: wind acts through the body drag; give --drag > 0")
+        env = replace(env, drag_n_s_m=DEFAULT_WIND_DRAG_N_S_M)
+    return env
 
 
 def run_sitl(config: SitlConfig, stop_event: threading.Event | None = None) -> int:

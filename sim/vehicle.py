@@ -222,6 +222,10 @@ class Vehicle:
         Wall-clock cap per telemetry stream.
     terrain_grid : qpsfly.planning.SearchGrid, optional
         The mission's free space; RTL then returns above the terrain.
+    environment : qpsfly.mission.EnvironmentSpec, optional
+        Wind, gusts and body drag of the plant (default calm, no drag).
+    rng : numpy.random.Generator, optional
+        Source of the gusts; required when the environment has wind.
     """
 
     def __init__(
@@ -241,6 +245,8 @@ class Vehicle:
         signing_required: bool = False,
         stream_wall_cap_hz: float = 50.0,
         terrain_grid=None,
+        environment=None,
+        rng: np.random.Generator | None = None,
     ):
         self.params = params
         self.frame = frame
@@ -257,6 +263,14 @@ class Vehicle:
         self.default_speed_m_s = float(default_speed_m_s)
         self.signing_required = bool(signing_required)
         self.terrain_grid = terrain_grid  # qpsfly.planning.SearchGrid: terrain-aware RTL
+        self.environment = environment
+        self._gusts = None
+        if environment is not None and not environment.wind_model().is_calm:
+            from qpsfly.dynamics.wind import Gusts
+
+            if rng is None:
+                raise ValueError("a windy environment needs rng (numpy Generator)")
+            self._gusts = Gusts(environment.wind_model(), rng)
         self.streams = StreamScheduler(stream_wall_cap_hz)
         self.missions = MissionServer(self.sysid, MAV_COMP_ID_AUTOPILOT1,
                                       validate=self._validate_mission)
@@ -303,7 +317,10 @@ class Vehicle:
             self.params,
             rate_hz=self.rate_hz,
             law=ControlLaw(self.law),
-            plant=PlantOptions(ground_altitude_m=self.ground_alt_m),
+            plant=PlantOptions(
+                ground_altitude_m=self.ground_alt_m,
+                linear_drag_n_s_m=self.environment.drag_n_s_m if self.environment else 0.0,
+            ),
             limits=SafetyLimits(
                 rotor_speed_max_rad_s=self.params.rotor_speed_max_rad_s,
                 tracking_error_max_m=self.delta_m,
@@ -389,6 +406,8 @@ class Vehicle:
         """
         self._wall_s = wall_s
         stride = record_stride or n_steps
+        if self._gusts is not None:  # held over the block (the SITL's blocks are 20 ms)
+            self.sim.set_wind(self._gusts.at(self.sim.t_ns))
         block = self.sim.advance(int(n_steps), record_stride=int(stride))
         self._last_block = block
         for v in block.violations:

@@ -9,7 +9,8 @@ Layouts (indices are the module constants below)
 -------------------------------------------------
 state (STATE_SIZE,): r (3), r' (3), euler (3), euler rates (3), p, p' (controller),
     applied rotor speeds (4), on-ground flag, armed flag.
-prm (PRM_SIZE,): physical parameters, plant options, limits, law and thresholds.
+prm (PRM_SIZE,): physical parameters, plant options, limits, law and thresholds, and the
+    wind (ENU velocity of the air, m/s; the SITL updates it between blocks).
 rec (n, REC_SIZE): one row per recorded sample (columns REC_*; time as float ns).
 viol (3, 3): per kind [seen, time_ns, value] of the first violation.
 extrema (3,): max commanded rotor speed, min commanded rotor speed, max tracking error.
@@ -54,8 +55,11 @@ Y_ROTOR = 12
     PRM_STOP_ON_VIOLATION,
     PRM_THRUST_SINGULAR,
     PRM_COS_SINGULAR,
-) = range(20)
-PRM_SIZE = 20
+    PRM_WIND_X,
+    PRM_WIND_Y,
+    PRM_WIND_Z,
+) = range(23)
+PRM_SIZE = 23
 
 # --- record columns
 REC_T_NS = 0
@@ -143,9 +147,10 @@ def derivative(y, target, prm, dy):
     dy[0] = y[3]
     dy[1] = y[4]
     dy[2] = y[5]
-    dy[3] = a * b3x - drag * y[3]
-    dy[4] = a * b3y - drag * y[4]
-    dy[5] = a * b3z - prm[PRM_GRAVITY] - drag * y[5]
+    # linear drag on the velocity relative to the air (wind = the air's ENU velocity)
+    dy[3] = a * b3x - drag * (y[3] - prm[PRM_WIND_X])
+    dy[4] = a * b3y - drag * (y[4] - prm[PRM_WIND_Y])
+    dy[5] = a * b3z - prm[PRM_GRAVITY] - drag * (y[5] - prm[PRM_WIND_Z])
     dy[6] = dphi
     dy[7] = dtheta
     dy[8] = dpsi
@@ -445,6 +450,9 @@ def run(
             vertical = thrust * math.cos(state[ST_EUL]) * math.cos(state[ST_EUL + 1])
             state[ST_R + 2] = prm[PRM_GROUND_Z]
             if vertical < weight:
+                # resting: friction holds it where it was (wind drag must not slide it)
+                state[ST_R] = previous[ST_R]
+                state[ST_R + 1] = previous[ST_R + 1]
                 for i in range(3):
                     state[ST_V + i] = 0.0
                     state[ST_RATE + i] = 0.0

@@ -1,7 +1,7 @@
 """The QPS rigid-body plant (paper "Dynamics"): options and a pure-numpy reference.
 
 Body state q (12,) = [r, r', (phi, theta, psi), (phi', theta', psi')]; input: the four
-applied rotor speeds. m r'' = b sum(s_i^2) b3 - m g e3 - c_drag r';
+applied rotor speeds. m r'' = b sum(s_i^2) b3 - m g e3 - c_drag (r' - w), w the wind;
 J omega'_B = -omega_B x J omega_B + tau_B in body axes (J diagonal there), and the Euler
 accelerations follow from omega_B = W(phi, theta) eta':
 eta'' = W^{-1} (omega'_B - W' eta'). The numba kernel integrates the same equations with
@@ -32,7 +32,10 @@ class PlantOptions:
     motor_time_constant_s : float
         First-order lag of each rotor speed towards its (clipped) command; 0 = none.
     linear_drag_n_s_m : float
-        Translational drag force -c r' (N s/m); 0 = none.
+        Translational drag force -c (r' - w) (N s/m); 0 = none.
+    wind_m_s : tuple of 3 floats
+        w: velocity of the air, ENU m/s (the direction it blows *towards*); it acts only
+        through the drag. The SITL varies it in time (:mod:`qpsfly.dynamics.wind`).
     ground_altitude_m : float or None
         World z of a flat ground. While z <= ground and the vertical thrust is below the
         weight the body rests there (zero velocity, level, zero rates); None = no ground.
@@ -41,8 +44,14 @@ class PlantOptions:
     motor_time_constant_s: float = 0.0
     linear_drag_n_s_m: float = 0.0
     ground_altitude_m: float | None = None
+    wind_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
+        wind = tuple(float(w) for w in np.ravel(self.wind_m_s))
+        if len(wind) != 3 or not all(math.isfinite(w) for w in wind):
+            raise DynamicsError(f"plant option wind_m_s must be 3 finite numbers, got "
+                                f"{self.wind_m_s!r}")
+        object.__setattr__(self, "wind_m_s", wind)
         for name in ("motor_time_constant_s", "linear_drag_n_s_m"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
@@ -61,7 +70,8 @@ def body_derivative(
     thrust, torque = thrust_and_torque(rotor_speed_rad_s, params)
     m = params.mass_kg
     b3 = rotation_matrix(euler)[2]
-    acc = thrust * b3 / m - params.gravity_m_s2 * E3 - options.linear_drag_n_s_m * q[3:6] / m
+    air_velocity = q[3:6] - np.asarray(options.wind_m_s)
+    acc = thrust * b3 / m - params.gravity_m_s2 * E3 - options.linear_drag_n_s_m * air_velocity / m
     j = np.asarray(params.inertia_kg_m2, dtype=float)
     w = euler_rate_matrix(euler)
     omega_body = w @ rates

@@ -230,6 +230,7 @@ def _pack_params(
     prm[kn.PRM_STOP_ON_VIOLATION] = 1.0 if stop_on_violation else 0.0
     prm[kn.PRM_THRUST_SINGULAR] = SINGULAR_THRUST_FRACTION * params.weight_n
     prm[kn.PRM_COS_SINGULAR] = SINGULAR_COS
+    prm[kn.PRM_WIND_X : kn.PRM_WIND_Z + 1] = plant.wind_m_s
     return prm
 
 
@@ -531,6 +532,22 @@ class Simulator:
     def reference_at(self, t_s: float) -> np.ndarray:
         """The current reference (5, 3) at ``t_s``."""
         return self._traj.source.evaluate(t_s)
+
+    # ------------------------------------------------------------------ environment
+    @property
+    def wind_m_s(self) -> np.ndarray:
+        """The air's velocity now, ENU m/s (3,)."""
+        return self._prm[kn.PRM_WIND_X : kn.PRM_WIND_Z + 1].copy()
+
+    def set_wind(self, wind_m_s) -> None:
+        """Set the air's velocity (ENU m/s, (3,)) for the following steps.
+
+        It acts through ``plant.linear_drag_n_s_m`` only.
+        """
+        w = np.asarray(wind_m_s, dtype=float).reshape(-1)
+        if w.shape != (3,) or not np.all(np.isfinite(w)):
+            raise DynamicsError(f"wind must be 3 finite numbers (m/s), got {wind_m_s!r}")
+        self._prm[kn.PRM_WIND_X : kn.PRM_WIND_Z + 1] = w
 
     # ------------------------------------------------------------------ stepping
     def advance(self, n_steps: int, record_stride: int = 1) -> SimResult:

@@ -96,13 +96,15 @@ class MissionClient:
     step_timeout_s : float
         Wall seconds to wait for the vehicle's next protocol message before re-sending.
     max_retries : int
-        Re-sends allowed for any one step before the transfer fails with TIMEOUT.
+        Re-sends allowed for any one step before the transfer fails with TIMEOUT. The
+        default, 20 x 0.25 s = 5 s without an answer, is about the MAVLink spec's budget
+        (1.5 s x 5 attempts at most) while a short timeout keeps lossy links fast.
     window : int
         Download: item requests kept outstanding at once.
     """
 
     def __init__(self, link: MavlinkLink, *, step_timeout_s: float = 0.25,
-                 max_retries: int = 12, window: int = 8) -> None:
+                 max_retries: int = 20, window: int = 8) -> None:
         self.link = link
         self.step_timeout_s = step_timeout_s
         self.max_retries = max_retries

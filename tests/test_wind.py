@@ -1,0 +1,208 @@
+"""Wind (beyond the paper): the gust process, the plant's drag on the air-relative velocity,
+the steady-state offset the feedback-linearising controller leaves, the mission section and
+the SITL flags, and a SITL flight whose log the checker rejects in a wind the tracking
+bound cannot absorb."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from test_sitl import SQUARE, Rig
+
+from qpsfly.cli import main as qpsfly_main
+from qpsfly.dynamics import PlantOptions, QPSParams, SafetyLimits, Simulator, VehicleState
+from qpsfly.dynamics import kernel as kn
+from qpsfly.dynamics.controller import ControlLaw
+from qpsfly.dynamics.plant import body_derivative
+from qpsfly.dynamics.simulate import _pack_params
+from qpsfly.dynamics.wind import Gusts, WindModel
+from qpsfly.errors import DynamicsError, MissionError
+from qpsfly.mavlink.mission_codec import plan_to_items
+from qpsfly.mission import parse_mission
+from qpsfly.telemetry import open_log
+from qpsfly.telemetry.check import check_log
+
+PARAMS = QPSParams.compose()
+
+
+# -- the gust process -------------------------------------------------------------------------
+
+def test_gusts_are_a_seeded_stationary_gauss_markov_process():
+    model = WindModel((2.0, -1.0, 0.0), gust_std_m_s=1.5, gust_time_constant_s=1.0)
+    period = model.update_period_ns
+    fine = Gusts(model, np.random.default_rng(7))
+    coarse = Gusts(model, np.random.default_rng(7))
+    samples = np.array([fine.at(k * period) for k in range(60_000)])
+    # same seed, asked five times less often: the same values at the common times
+    for k in range(0, 1000, 5):
+        np.testing.assert_array_equal(coarse.at(k * period + period // 2), samples[k])
+    assert not np.array_equal(Gusts(model, np.random.default_rng(8)).at(0), samples[0])
+    # mean, standard deviation and one-update correlation exp(-T / tau)
+    g = samples - model.mean_m_s
+    np.testing.assert_allclose(samples.mean(axis=0), model.mean_m_s, atol=0.15)
+    np.testing.assert_allclose(g.std(axis=0), 1.5, rtol=0.06)
+    rho = np.mean(g[1:] * g[:-1], axis=0) / g.var(axis=0)
+    np.testing.assert_allclose(rho, math.exp(-0.02 / 1.0), atol=0.005)
+    # held between updates; time does not run backwards
+    assert np.array_equal(fine.at(60_000 * period - 1), fine.at(0))
+
+
+def test_wind_model_rejects_bad_values():
+    for bad in ({"mean_m_s": (1.0, 2.0)}, {"mean_m_s": (np.nan, 0, 0)},
+                {"gust_std_m_s": -1.0}, {"gust_time_constant_s": 0.0},
+                {"update_period_ns": 0}):
+        with pytest.raises(DynamicsError):
+            WindModel(**bad)
+    assert WindModel().is_calm and not WindModel(gust_std_m_s=0.1).is_calm
+
+
+# -- the plant --------------------------------------------------------------------------------
+
+def test_kernel_drag_acts_on_the_air_relative_velocity():
+    rng = np.random.default_rng(3)
+    opts = PlantOptions(linear_drag_n_s_m=0.4, wind_m_s=(3.0, -2.0, 0.5))
+    prm = _pack_params(PARAMS, opts, SafetyLimits(400.0), ControlLaw.PAPER, False)
+    for _ in range(20):
+        q = np.concatenate([rng.normal(0, 5, 6), rng.uniform(-0.4, 0.4, 3),
+                            rng.normal(0, 1, 3)])
+        speeds = rng.uniform(100, 400, 4)
+        dy = np.empty(16)
+        kn.derivative(np.concatenate([q, speeds]), speeds, prm, dy)
+        np.testing.assert_allclose(dy[:12], body_derivative(q, speeds, PARAMS, opts),
+                                   rtol=1e-10, atol=1e-10)
+    # moving with the air: no drag at all
+    calm = body_derivative(np.r_[0, 0, 0, 3.0, -2.0, 0.5, np.zeros(6)], [255.0] * 4, PARAMS)
+    windy = body_derivative(np.r_[0, 0, 0, 3.0, -2.0, 0.5, np.zeros(6)], [255.0] * 4, PARAMS,
+                            opts)
+    drag_only = body_derivative(np.r_[0, 0, 0, 3.0, -2.0, 0.5, np.zeros(6)], [255.0] * 4,
+                                PARAMS, PlantOptions(linear_drag_n_s_m=0.4))
+    np.testing.assert_allclose(windy, calm, atol=1e-12)
+    assert not np.allclose(drag_only, calm)
+
+
+def test_steady_wind_offsets_a_hover_by_k2_c_w_over_k0_m():
+    """The controller models no drag: at rest in a steady wind w its r'' estimate is off by
+    a = c w / m, and v = K (z_d - z) = 0 leaves the position error e = (K_r'' / K_r) a."""
+    c, w = 0.3, np.array([4.0, -2.5, 0.0])
+    hold = np.array([0.0, 0.0, 30.0])
+    sim = Simulator(PARAMS, initial_state=VehicleState.at_rest(hold, PARAMS, hovering=True),
+                    armed=True, plant=PlantOptions(linear_drag_n_s_m=c))
+    sim.set_wind(w)
+    np.testing.assert_array_equal(sim.wind_m_s, w)
+    sim.advance(40_000)  # 40 s: the slowest pole (-3 rad/s) has long settled
+    k = sim.gains.K
+    for axis in (0, 1):
+        predicted = k[axis, 6 + axis] / k[axis, axis] * c * w[axis] / PARAMS.mass_kg
+        offset = sim.state.position_m[axis] - hold[axis]
+        assert offset == pytest.approx(predicted, rel=1e-3), axis
+    assert np.linalg.norm(sim.state.velocity_m_s) < 1e-6
+    with pytest.raises(DynamicsError):
+        sim.set_wind([1.0, np.inf, 0.0])
+
+
+def test_a_landed_vehicle_does_not_slide_in_the_wind():
+    ground = 700.0
+    start = np.array([1.0, 2.0, ground])
+    sim = Simulator(PARAMS, initial_state=VehicleState.at_rest(start, PARAMS, hovering=False),
+                    plant=PlantOptions(linear_drag_n_s_m=0.5, ground_altitude_m=ground,
+                                       wind_m_s=(15.0, 0.0, 0.0)))
+    sim.advance(5000)
+    np.testing.assert_array_equal(sim.state.position_m, start)
+
+
+# -- mission and SITL configuration ---------------------------------------------------------
+
+BASE = {"mission": {"name": "w", "origin": [32.0, -110.0, 0.0], "start": [32.0, -110.0, 700],
+                    "goal": [32.001, -110.0, 700]},
+        "terrain": {"synthetic": "ua_campus"}}
+
+
+def test_environment_section_parses_and_rejects_wind_without_drag():
+    env = parse_mission({**BASE, "environment": {"wind_m_s": [3, 0, 0], "gust_std_m_s": 0.5,
+                                                 "drag_n_s_m": 0.2}}).environment
+    assert env.wind_m_s == (3.0, 0.0, 0.0) and env.drag_n_s_m == 0.2
+    assert env.wind_model().gust_std_m_s == 0.5
+    assert parse_mission(BASE).environment.wind_model().is_calm
+    for table, words in (({"wind_m_s": [3, 0, 0]}, "drag_n_s_m"),
+                         ({"wind_m_s": [3, 0]}, "wind_m_s"),
+                         ({"gust_std_m_s": -1, "drag_n_s_m": 1}, "gust_std_m_s"),
+                         ({"wind_m_s": [300, 0, 0], "drag_n_s_m": 1}, "wind_m_s"),
+                         ({"breeze": 1}, "breeze")):
+        with pytest.raises(MissionError, match=words) as info:
+            parse_mission({**BASE, "environment": table}, where="w.toml")
+        assert str(info.value).startswith("w.toml: [environment]")
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--wind", "1,2"], "--wind '1,2': expected E,N,U"),
+    (["--wind", "a,b,c"], "must be numbers"),
+    (["--wind", "1,0,0", "--drag", "0"], "--drag 0"),
+    (["--gust", "-2"], "--gust -2"),
+])
+def test_sitl_wind_flags_give_one_line_errors(argv, words, capsys):
+    code = qpsfly_main(["sitl", "--out", "udp:127.0.0.1:9", "--duration", "1", *argv])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and words in lines[0], err
+
+
+# -- the SITL ---------------------------------------------------------------------------------
+
+def _vehicle_states(seed, gust=1.0):
+    from qpsfly.frames import GeoPoint, LocalFrame
+    from qpsfly.mission import EnvironmentSpec
+    from sim.vehicle import Vehicle
+
+    home = GeoPoint(32.0, -110.0, 700.0)
+    env = EnvironmentSpec(wind_m_s=(2.0, 1.0, 0.0), gust_std_m_s=gust, drag_n_s_m=0.3)
+    v = Vehicle(PARAMS, LocalFrame(home), home, environment=env,
+                rng=np.random.default_rng(seed))
+    assert v.set_mode(mavlink.COPTER_MODE_GUIDED)[0] == mavlink.MAV_RESULT_ACCEPTED
+    assert v._arm()[0] == mavlink.MAV_RESULT_ACCEPTED
+    v._cmd_takeoff([0.0] * 6 + [5.0], mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT)
+    out = []
+    for k in range(200):
+        v.step(20, wall_s=k * 0.02)
+        out.append(v.position_m.copy())
+    return np.array(out)
+
+
+def test_sitl_wind_is_deterministic_per_seed():
+    a, b, c = _vehicle_states(5), _vehicle_states(5), _vehicle_states(6)
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, c)
+
+
+def _fly_square(r):
+    r.gcs.start_heartbeats()
+    assert r.gcs.upload(plan_to_items(r.plan(*SQUARE))) == 0
+    assert r.gcs.arm().result == 0
+    assert r.gcs.set_mode(mavlink.COPTER_MODE_AUTO).result == 0
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        if any(m.get_type() == "MISSION_CURRENT" and m.mission_state == 5
+               for m in r.gcs.poll_one_batch()):
+            break
+    else:
+        pytest.fail("mission never completed")
+    r.gcs.collect(0.2)
+    r.close()
+    return check_log(open_log(r.log_path))
+
+
+def test_a_wind_beyond_the_tracking_bound_fails_the_log_check(tmp_path):
+    """The same plan flown calm passes; in a 6 m/s gusty crosswind (0.62 m of steady
+    offset predicted, more than delta = 0.35 m) the log shows the violation."""
+    calm = _fly_square(Rig(tmp_path, log=True))
+    assert calm.passed, calm
+    windy_rig = Rig(tmp_path, log=True, wind_m_s=(0.0, 6.0, 0.0), gust_std_m_s=1.0, seed=4)
+    windy = _fly_square(windy_rig)
+    assert not windy.passed
+    log = open_log(windy_rig.log_path)
+    assert any(v["kind"] == "tracking_error" for v in log.topic("/safety/violations").messages)
+    assert log.metadata["run"]["seed"] == "4"
