@@ -6,6 +6,9 @@
 * MAVProxy (the pip package, headless, driven through its stdin): ``wp load``, ``arm
   throttle``, ``mode AUTO``; a second listener on another vehicle output sees every
   MISSION_ITEM_REACHED.
+* MAVSDK (the pip package ``mavsdk`` >= 4: the native C++ library through ctypes):
+  MissionRaw upload and download of our items, Action arm, MissionRaw start, progress to
+  the end; the vehicle's own MCAP log then passes every check.
 """
 
 from __future__ import annotations
@@ -151,3 +154,59 @@ def test_mavproxy_flies_our_wpl_in_auto(tmp_path):
             assert abs(got.x - want.x) <= 1 and abs(got.y - want.y) <= 1
             assert (got.command, got.param2, got.z) == (want.command, want.param2, want.z)
         assert sitl.alive
+
+
+def test_mavsdk_uploads_and_flies_our_mission(tmp_path):
+    from mavsdk import ComponentType, Configuration, Mavsdk
+    from mavsdk.plugins.action import Action
+    from mavsdk.plugins.mission_raw import MissionItem as MavsdkItem
+    from mavsdk.plugins.mission_raw import MissionRaw
+    from mavsdk.plugins.telemetry import Telemetry
+
+    from qpsfly.frames import LocalFrame
+    from qpsfly.telemetry import open_log
+    from qpsfly.telemetry.check import check_log
+
+    plan = short_plan()
+    items = plan_to_items(plan)
+    fields = ("seq", "frame", "command", "current", "autocontinue", "param1", "param2",
+              "param3", "param4", "x", "y", "z", "mission_type")
+    port = free_udp_port()
+    log_path = tmp_path / "mavsdk.mcap"
+    with SitlProcess(port, 1, speedup="10", log_path=log_path) as sitl:
+        mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+        try:
+            assert int(mavsdk.add_any_connection(f"udpin://127.0.0.1:{port}")) == 0
+            system = mavsdk.first_autopilot(20.0)
+            assert system is not None, "MAVSDK found no autopilot"
+            telemetry = Telemetry(system)  # subscribes now: positions arrive during the flight
+            mission = MissionRaw(system)
+            mission.upload_mission([MavsdkItem(**{f: getattr(it, f) for f in fields})
+                                    for it in items])
+            down = mission.download_mission()
+            assert [tuple(getattr(d, f) for f in fields) for d in down] == [
+                tuple(getattr(it, f) for f in fields) for it in items]
+            Action(system).arm()
+            mission.start_mission()
+            deadline = time.monotonic() + 60
+            progress = mission.mission_progress()
+            while time.monotonic() < deadline and not (
+                    progress.total == len(items) and progress.current == progress.total):
+                time.sleep(0.1)
+                progress = mission.mission_progress()
+            assert progress.current == progress.total == len(items), progress
+            time.sleep(0.5)  # a few telemetry periods at the goal
+            here = telemetry.position()
+        finally:
+            mavsdk.destroy()
+        assert sitl.alive
+    goal = plan.positions_enu[-1]
+    frame = LocalFrame(plan.origin)
+    seen = frame.geodetic_to_enu(here.latitude_deg, here.longitude_deg,
+                                 here.absolute_altitude_m)
+    assert np.linalg.norm(np.asarray(seen, float) - goal) < 0.1  # MAVSDK's own telemetry
+    log = open_log(log_path)
+    report = check_log(log)
+    assert report.passed, report
+    reached = [e.seq for e in log.events if e.event == "waypoint_reached"]
+    assert reached == list(decode_route(items).seqs)

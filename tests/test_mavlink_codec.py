@@ -101,7 +101,7 @@ def test_write_wpl_from_plan_directly(plan, tmp_path):
     items = read_wpl(path)
     assert items == plan_to_items(plan, acceptance_radius_m=0.5, hold_s=1.0)
     assert decode_route(items).hold_s == (1.0,) * (plan.n_waypoints - 1)
-    assert path.read_text().startswith("QGC WPL 110\n0\t0\t5\t16\t")
+    assert path.read_text().startswith("QGC WPL 110\n0\t1\t5\t16\t")  # home is current
 
 
 def test_qgc_plan_round_trip(plan, tmp_path):

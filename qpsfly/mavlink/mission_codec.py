@@ -379,8 +379,10 @@ def plan_to_items(
     durations = plan.durations_s
     nav_frame = MAV_FRAME_GLOBAL_RELATIVE_ALT_INT if relative_alt else MAV_FRAME_GLOBAL_INT
 
+    # home is the one item flagged current, as MAVProxy and QGC write it (MAVSDK refuses a
+    # mission without exactly one current item)
     items = [
-        MissionItem(0, MAV_FRAME_GLOBAL_INT, MAV_CMD_NAV_WAYPOINT, 0, 1,
+        MissionItem(0, MAV_FRAME_GLOBAL_INT, MAV_CMD_NAV_WAYPOINT, 1, 1,
                     0.0, 0.0, 0.0, 0.0, int(lat_e7[0]), int(lon_e7[0]), float(home_alt))
     ]
     for n, (length, duration) in enumerate(zip(lengths, durations)):
@@ -709,8 +711,8 @@ def read_qgc_plan(path: str | Path) -> list[MissionItem]:
         raise MissionCodecError(f"{path}: plannedHomePosition must be [lat, lon, alt]")
     if abs(home[0]) > 90 or abs(home[1]) > 180:
         raise MissionCodecError(f"{path}: plannedHomePosition out of range")
-    items = [
-        MissionItem(0, MAV_FRAME_GLOBAL_INT, MAV_CMD_NAV_WAYPOINT, 0, 1, 0.0, 0.0, 0.0, 0.0,
+    items = [  # home: the current item, as plan_to_items writes it
+        MissionItem(0, MAV_FRAME_GLOBAL_INT, MAV_CMD_NAV_WAYPOINT, 1, 1, 0.0, 0.0, 0.0, 0.0,
                     int(deg_to_e7(home[0])), int(deg_to_e7(home[1])), float(home[2]))
     ]
     entries = mission.get("items")
