@@ -16,6 +16,7 @@ Schema (keys are a contract; every key below is optional unless marked *required
     [safety]   epsilon = 0.65; delta = 0.35; rotor_speed_max = 400.0
     [timing]   delta_t = 0.05; initial_guess_s = 1.0
                control_law = "snap_feedforward" | "paper"; rate_hz = 1000
+               disturbance_observer_rad_s = 0.0   # > 0: the controller estimates drag/wind
     [vehicle]  mass_kg, arm_length_m, inertia_kg_m2 = [Jx, Jy, Jz], thrust_coeff, drag_coeff,
                gravity   (paper Table 1 by default)
     [payload]  mass_kg, inertia_kg_m2, offset_m, composite_inertia_override = [Jx, Jy, Jz]
@@ -109,6 +110,8 @@ class TimingSpec:
     initial_guess_s: float = 1.0
     control_law: str = "snap_feedforward"
     rate_hz: float = 1000.0
+    #: Bandwidth of the controller's disturbance observer, rad/s (0 = off: the paper's).
+    disturbance_observer_rad_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -201,6 +204,7 @@ class Mission:
                 "initial_guess_s": self.timing.initial_guess_s,
                 "control_law": self.timing.control_law,
                 "rate_hz": self.timing.rate_hz,
+                "disturbance_observer_rad_s": self.timing.disturbance_observer_rad_s,
             },
             "environment": {
                 "wind_m_s": list(self.environment.wind_m_s),
@@ -321,7 +325,8 @@ _KEYS = {
     "terrain": {"files", "synthetic", "crs", "resolution", "margin"},
     "planner": {"weight", "weighting", "simplification", "max_altitude_agl", "node_budget"},
     "safety": {"epsilon", "delta", "rotor_speed_max"},
-    "timing": {"delta_t", "initial_guess_s", "control_law", "rate_hz"},
+    "timing": {"delta_t", "initial_guess_s", "control_law", "rate_hz",
+               "disturbance_observer_rad_s"},
     "vehicle": {
         "mass_kg",
         "arm_length_m",
@@ -406,6 +411,8 @@ def parse_mission(data: dict, *, where: str = "<mission>", base_dir: Path | None
         initial_guess_s=tm.number("initial_guess_s", 1.0, lo=0.0, lo_open=True, hi=1e4),
         control_law=tm.string("control_law", "snap_feedforward", choices=CONTROL_LAWS),
         rate_hz=tm.number("rate_hz", 1000.0, lo=50.0, hi=100000.0),
+        disturbance_observer_rad_s=tm.number("disturbance_observer_rad_s", 0.0, lo=0.0,
+                                             hi=100.0),
     )
 
     e = section("environment")

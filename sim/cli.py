@@ -37,6 +37,9 @@ def register(subparsers) -> None:
                    help="steady wind, the air's ENU velocity in m/s (overrides [environment])")
     p.add_argument("--gust", type=float, metavar="STD",
                    help="gust standard deviation per axis, m/s (overrides [environment])")
+    p.add_argument("--disturbance-observer", type=float, metavar="RAD_S",
+                   help="bandwidth of the controller's drag/wind estimator, rad/s (0 = off, "
+                   "the paper's controller; overrides [timing])")
     p.add_argument("--drag", type=float, metavar="C",
                    help="linear body drag N s/m that the wind acts through "
                    "(overrides [environment]; default 0.3 when --wind/--gust and no mission "
@@ -70,6 +73,7 @@ def config_from_args(args: argparse.Namespace):
         wind_m_s=parse_wind(args.wind) if args.wind else None,
         gust_std_m_s=args.gust,
         drag_n_s_m=args.drag,
+        disturbance_observer_rad_s=args.disturbance_observer,
         duration_s=args.duration,
         command=shlex.join(["qpsfly", *sys.argv[1:]]) if sys.argv else "qpsfly sitl",
     )

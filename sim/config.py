@@ -149,6 +149,8 @@ class SitlConfig:
         Seeds the vehicle's numpy Generator (the gusts); recorded in the log.
     wind_m_s, gust_std_m_s, drag_n_s_m : optional
         ``--wind``, ``--gust``, ``--drag``: override the mission's ``[environment]``.
+    disturbance_observer_rad_s : float, optional
+        ``--disturbance-observer``: overrides ``[timing] disturbance_observer_rad_s``.
     duration_s : float or None
         Stop after this much sim time.
     chunk_s : float
@@ -177,6 +179,7 @@ class SitlConfig:
     wind_m_s: tuple[float, float, float] | None = None
     gust_std_m_s: float | None = None
     drag_n_s_m: float | None = None
+    disturbance_observer_rad_s: float | None = None
     duration_s: float | None = None
     chunk_s: float = 0.02
     stream_wall_cap_hz: float = 50.0
@@ -204,7 +207,8 @@ class SitlConfig:
         if self.wind_m_s is not None and (len(self.wind_m_s) != 3 or not all(
                 math.isfinite(w) and abs(w) <= 100 for w in self.wind_m_s)):
             raise SitlError(f"--wind {self.wind_m_s!r}: need E,N,U within +-100 m/s")
-        for flag, v, hi in (("--gust", self.gust_std_m_s, 50.0), ("--drag", self.drag_n_s_m, 100.0)):
+        for flag, v, hi in (("--gust", self.gust_std_m_s, 50.0), ("--drag", self.drag_n_s_m, 100.0),
+                            ("--disturbance-observer", self.disturbance_observer_rad_s, 100.0)):
             if v is not None and not (math.isfinite(v) and 0 <= v <= hi):
                 raise SitlError(f"{flag} {v!r}: must be in [0, {hi:g}]")
         if not (0.001 <= self.chunk_s <= 0.1):

@@ -74,10 +74,14 @@ class SitlVehicle:
         if m is not None:
             params, delta = m.qps, m.safety.delta_m
             law, rate = m.timing.control_law, m.timing.rate_hz
+            dob = m.timing.disturbance_observer_rad_s
         else:
             from qpsfly.dynamics.params import QPSParams
 
             params, delta, law, rate = QPSParams.compose(), 0.35, "snap_feedforward", 1000.0
+            dob = 0.0
+        if config.disturbance_observer_rad_s is not None:
+            dob = config.disturbance_observer_rad_s
         self.frame = frame
         self.rate_hz = float(rate)
         self.environment = environment_for(config, m)
@@ -97,6 +101,7 @@ class SitlVehicle:
             terrain_grid=terrain_grid,
             environment=self.environment,
             rng=np.random.default_rng(config.seed),
+            disturbance_observer_rad_s=dob,
         )
         self.vehicle.offboard_lockstep = config.speedup > 1.0
         self.chunk_steps = max(1, round(config.chunk_s * self.rate_hz))
@@ -133,6 +138,7 @@ class SitlVehicle:
                 "sysid": self.config.sysid,
                 "speedup": "max" if self.config.max_speed else self.config.speedup,
                 "control_law": v.law,
+                "disturbance_observer_rad_s": v.disturbance_observer_rad_s,
                 "environment": {
                     "wind_m_s": list(self.environment.wind_m_s),
                     "gust_std_m_s": self.environment.gust_std_m_s,

@@ -226,6 +226,8 @@ class Vehicle:
         Wind, gusts and body drag of the plant (default calm, no drag).
     rng : numpy.random.Generator, optional
         Source of the gusts; required when the environment has wind.
+    disturbance_observer_rad_s : float
+        The controller's disturbance observer bandwidth (0 = off, the paper's controller).
     """
 
     def __init__(
@@ -247,6 +249,7 @@ class Vehicle:
         terrain_grid=None,
         environment=None,
         rng: np.random.Generator | None = None,
+        disturbance_observer_rad_s: float = 0.0,
     ):
         self.params = params
         self.frame = frame
@@ -264,6 +267,7 @@ class Vehicle:
         self.signing_required = bool(signing_required)
         self.terrain_grid = terrain_grid  # qpsfly.planning.SearchGrid: terrain-aware RTL
         self.environment = environment
+        self.disturbance_observer_rad_s = float(disturbance_observer_rad_s)
         self._gusts = None
         if environment is not None and not environment.wind_model().is_calm:
             from qpsfly.dynamics.wind import Gusts
@@ -328,6 +332,7 @@ class Vehicle:
             initial_state=VehicleState.at_rest(position, self.params, hovering=False),
             t_start_s=t_ns * 1e-9,
             armed=False,
+            disturbance_observer_rad_s=self.disturbance_observer_rad_s,
         )
         self.sim.t_ns = int(t_ns)
         self._set_reference(self._hold_here())

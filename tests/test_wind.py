@@ -1,7 +1,7 @@
 """Wind (beyond the paper): the gust process, the plant's drag on the air-relative velocity,
-the steady-state offset the feedback-linearising controller leaves, the mission section and
-the SITL flags, and a SITL flight whose log the checker rejects in a wind the tracking
-bound cannot absorb."""
+the steady-state offset the feedback-linearising controller leaves, the disturbance
+observer that removes it, the mission section and the SITL flags, and SITL flights in a
+wind the paper's controller cannot hold within delta but the observer can."""
 
 from __future__ import annotations
 
@@ -104,6 +104,44 @@ def test_steady_wind_offsets_a_hover_by_k2_c_w_over_k0_m():
         sim.set_wind([1.0, np.inf, 0.0])
 
 
+def test_disturbance_observer_removes_the_steady_offset_and_estimates_the_drag():
+    c, w = 0.3, np.array([6.0, 0.0, 0.0])
+    hold = np.array([0.0, 0.0, 30.0])
+    errors = {}
+    for omega in (0.0, 2.0, 8.0):
+        sim = Simulator(PARAMS, initial_state=VehicleState.at_rest(hold, PARAMS, hovering=True),
+                        armed=True, plant=PlantOptions(linear_drag_n_s_m=c),
+                        disturbance_observer_rad_s=omega)
+        sim.set_wind(w)  # a step of wind at t = 0
+        res = sim.advance(20_000, record_stride=1000)
+        errors[omega] = res.max_tracking_error_m
+        if omega == 0.0:
+            np.testing.assert_array_equal(sim.disturbance_estimate_m_s2, 0.0)
+            assert sim.state.position_m[0] - hold[0] > 0.7  # k2/k0 c w / m = 0.74 m
+        else:
+            assert np.linalg.norm(sim.state.position_m - hold) < 1e-6
+            np.testing.assert_allclose(sim.disturbance_estimate_m_s2, c * w / PARAMS.mass_kg,
+                                       atol=1e-6)
+    # a faster observer also shrinks the transient of the wind's onset
+    assert errors[8.0] < errors[2.0] < errors[0.0]
+    assert errors[8.0] < 0.35
+
+
+def test_disturbance_observer_leaves_calm_flight_alone():
+    """Calm air, no drag: the observer's estimate stays ~0 (the trapezoid rule integrates
+    the model as accurately as RK4 integrates the plant), so test(T) hardly changes."""
+    from qpsfly.dynamics import PiecewisePolynomial, simulate
+
+    traj = PiecewisePolynomial.from_waypoints(np.array([[0, 0, 0], [10.0, 4.0, 2.0]]),
+                                              [0.0, 5.0])
+    plain = simulate(PARAMS, traj, t_end_s=8.0)
+    observed = simulate(PARAMS, traj, t_end_s=8.0, disturbance_observer_rad_s=8.0)
+    assert abs(observed.max_tracking_error_m - plain.max_tracking_error_m) < 5e-5
+    assert observed.max_tracking_error_m < 2e-4
+    with pytest.raises(DynamicsError):
+        simulate(PARAMS, traj, disturbance_observer_rad_s=-1.0)
+
+
 def test_a_landed_vehicle_does_not_slide_in_the_wind():
     ground = 700.0
     start = np.array([1.0, 2.0, ground])
@@ -137,11 +175,24 @@ def test_environment_section_parses_and_rejects_wind_without_drag():
         assert str(info.value).startswith("w.toml: [environment]")
 
 
+def test_timing_section_carries_the_observer_to_test_T():
+    from qpsfly.planning.temporal import TimingSettings, leg_test
+
+    m = parse_mission({**BASE, "timing": {"disturbance_observer_rad_s": 8.0}})
+    settings = TimingSettings.from_mission(m)
+    assert settings.disturbance_observer_rad_s == 8.0
+    assert m.to_dict()["timing"]["disturbance_observer_rad_s"] == 8.0
+    assert leg_test(settings, [0, 0, 0], [5.0, 0, 0], 4.0).valid
+    with pytest.raises(MissionError, match="disturbance_observer_rad_s"):
+        parse_mission({**BASE, "timing": {"disturbance_observer_rad_s": -1}})
+
+
 @pytest.mark.parametrize("argv, words", [
     (["--wind", "1,2"], "--wind '1,2': expected E,N,U"),
     (["--wind", "a,b,c"], "must be numbers"),
     (["--wind", "1,0,0", "--drag", "0"], "--drag 0"),
     (["--gust", "-2"], "--gust -2"),
+    (["--disturbance-observer", "-1"], "--disturbance-observer -1"),
 ])
 def test_sitl_wind_flags_give_one_line_errors(argv, words, capsys):
     code = qpsfly_main(["sitl", "--out", "udp:127.0.0.1:9", "--duration", "1", *argv])
@@ -206,3 +257,15 @@ def test_a_wind_beyond_the_tracking_bound_fails_the_log_check(tmp_path):
     log = open_log(windy_rig.log_path)
     assert any(v["kind"] == "tracking_error" for v in log.topic("/safety/violations").messages)
     assert log.metadata["run"]["seed"] == "4"
+
+
+def test_the_disturbance_observer_holds_the_bound_in_that_wind(tmp_path):
+    """The flight above, same seed and wind, with --disturbance-observer 8: it passes."""
+    r = Rig(tmp_path, log=True, wind_m_s=(0.0, 6.0, 0.0), gust_std_m_s=1.0, seed=4,
+            disturbance_observer_rad_s=8.0)
+    report = _fly_square(r)
+    assert report.passed, report
+    log = open_log(r.log_path)
+    assert log.metadata["run"]["disturbance_observer_rad_s"] == "8.0"
+    err = log.topic("/safety/extrema").field("max_tracking_error_m")
+    assert 0.05 < float(np.nanmax(err)) < 0.35  # the wind was felt, and held

@@ -8,7 +8,14 @@ a block of steps (SITL) without returning to Python. The maths is the scalar for
 Layouts (indices are the module constants below)
 -------------------------------------------------
 state (STATE_SIZE,): r (3), r' (3), euler (3), euler rates (3), p, p' (controller),
-    applied rotor speeds (4), on-ground flag, armed flag.
+    applied rotor speeds (4), on-ground flag, armed flag, disturbance observer (v hat (3),
+    d hat (3)).
+
+Disturbance observer (beyond the paper; ``prm[PRM_DOB_OMEGA]`` = omega > 0 turns it on):
+per axis  v_hat' = a_model + d_hat + 2 omega (v - v_hat),  d_hat' = omega^2 (v - v_hat),
+a_model = (p/m) b3 - g e3 the acceleration the FL model predicts; d_hat estimates what the
+model leaves out (drag, wind), and the controller's r'' becomes a_model + d_hat, so a
+constant disturbance leaves no steady tracking error. Reset while disarmed or landed.
 prm (PRM_SIZE,): physical parameters, plant options, limits, law and thresholds, and the
     wind (ENU velocity of the air, m/s; the SITL updates it between blocks).
 rec (n, REC_SIZE): one row per recorded sample (columns REC_*; time as float ns).
@@ -29,7 +36,9 @@ ST_P, ST_DP = 12, 13
 ST_ROTOR = 14
 ST_ON_GROUND = 18
 ST_ARMED = 19
-STATE_SIZE = 20
+ST_DOB_V = 20  # disturbance observer: velocity estimate (3)
+ST_DOB_D = 23  # disturbance observer: unmodelled acceleration estimate (3)
+STATE_SIZE = 26
 #: Rotor offset inside the 16-vector [body (12), rotors (4)] that RK4 integrates.
 Y_ROTOR = 12
 
@@ -58,8 +67,9 @@ Y_ROTOR = 12
     PRM_WIND_X,
     PRM_WIND_Y,
     PRM_WIND_Z,
-) = range(23)
-PRM_SIZE = 23
+    PRM_DOB_OMEGA,
+) = range(24)
+PRM_SIZE = 24
 
 # --- record columns
 REC_T_NS = 0
@@ -224,6 +234,9 @@ def controller(state, ref, prm, gains, u, sq, work):
     e[6] = ref[2, 0] - p / m * b3[0]
     e[7] = ref[2, 1] - p / m * b3[1]
     e[8] = ref[2, 2] - (p / m * b3[2] - g)
+    if prm[PRM_DOB_OMEGA] > 0.0:
+        for i in range(3):
+            e[6 + i] -= state[ST_DOB_D + i]
     e[9] = ref[3, 0] - (dp * b3[0] + p * wb0) / m
     e[10] = ref[3, 1] - (dp * b3[1] + p * wb1) / m
     e[11] = ref[3, 2] - (dp * b3[2] + p * wb2) / m
@@ -465,6 +478,34 @@ def run(
                 state[ST_ON_GROUND] = 1.0
         else:
             state[ST_ON_GROUND] = 0.0
+        # ---- disturbance observer: the model's acceleration by the trapezoid rule over
+        # the step (so that v_hat integrates it as accurately as RK4 integrates v and a
+        # calm flight leaves d_hat near zero), the correction terms explicitly
+        omega = prm[PRM_DOB_OMEGA]
+        if omega > 0.0:
+            if armed and state[ST_ON_GROUND] < 0.5:
+                for i in range(3):
+                    work[i] = 0.0
+                for src in range(2):
+                    sv = previous if src == 0 else state
+                    pm = 0.5 * sv[ST_P] / m
+                    pf, pt, pp = sv[ST_EUL], sv[ST_EUL + 1], sv[ST_EUL + 2]
+                    work[0] += pm * (math.cos(pf) * math.sin(pt) * math.cos(pp)
+                                     + math.sin(pf) * math.sin(pp))
+                    work[1] += pm * (math.cos(pf) * math.sin(pt) * math.sin(pp)
+                                     - math.sin(pf) * math.cos(pp))
+                    work[2] += pm * math.cos(pf) * math.cos(pt)
+                work[2] -= prm[PRM_GRAVITY]
+                for i in range(3):
+                    a_i = work[i]
+                    innovation = previous[ST_V + i] - previous[ST_DOB_V + i]
+                    state[ST_DOB_V + i] = previous[ST_DOB_V + i] + dt * (
+                        a_i + previous[ST_DOB_D + i] + 2.0 * omega * innovation)
+                    state[ST_DOB_D + i] = previous[ST_DOB_D + i] + dt * omega * omega * innovation
+            else:
+                for i in range(3):
+                    state[ST_DOB_V + i] = state[ST_V + i]
+                    state[ST_DOB_D + i] = 0.0
         steps_done += 1
         finite = True
         for i in range(18):

@@ -208,7 +208,12 @@ def _pack_params(
     limits: SafetyLimits,
     law: ControlLaw,
     stop_on_violation: bool,
+    disturbance_observer_rad_s: float = 0.0,
 ) -> np.ndarray:
+    if not (math.isfinite(disturbance_observer_rad_s) and 0.0 <= disturbance_observer_rad_s
+            <= 100.0):
+        raise DynamicsError(f"disturbance observer bandwidth must be in [0, 100] rad/s, got "
+                            f"{disturbance_observer_rad_s!r}")
     prm = np.zeros(kn.PRM_SIZE)
     prm[kn.PRM_MASS] = params.mass_kg
     prm[kn.PRM_GRAVITY] = params.gravity_m_s2
@@ -231,6 +236,7 @@ def _pack_params(
     prm[kn.PRM_THRUST_SINGULAR] = SINGULAR_THRUST_FRACTION * params.weight_n
     prm[kn.PRM_COS_SINGULAR] = SINGULAR_COS
     prm[kn.PRM_WIND_X : kn.PRM_WIND_Z + 1] = plant.wind_m_s
+    prm[kn.PRM_DOB_OMEGA] = disturbance_observer_rad_s
     return prm
 
 
@@ -242,6 +248,7 @@ def _kernel_state(initial: VehicleState, params: QPSParams, armed: bool) -> np.n
         max(initial.thrust_n, 0.0) / (4.0 * params.thrust_coeff_n_s2)
     )
     state[kn.ST_ARMED] = 1.0 if armed else 0.0
+    state[kn.ST_DOB_V : kn.ST_DOB_V + 3] = initial.velocity_m_s
     return state
 
 
@@ -345,6 +352,7 @@ def simulate(
     stop_on_violation: bool = False,
     record_stride: int = 1,
     plant: PlantOptions | None = None,
+    disturbance_observer_rad_s: float = 0.0,
 ) -> SimResult:
     """Fly ``trajectory`` from ``trajectory.t_start_s`` to ``t_end_s`` with the FL controller.
 
@@ -371,6 +379,9 @@ def simulate(
         Record every n-th step (the end point is always recorded); maxima still cover
         every step.
     plant : PlantOptions, optional
+    disturbance_observer_rad_s : float
+        Bandwidth omega of the disturbance observer (0 = off, the paper's controller; see
+        :mod:`qpsfly.dynamics.kernel`), rad/s.
 
     Returns
     -------
@@ -397,7 +408,8 @@ def simulate(
     gains = gains or _default_gains()
     limits = limits or SafetyLimits.from_params(params)
     plant = plant or PlantOptions()
-    prm = _pack_params(params, plant, limits, law, stop_on_violation)
+    prm = _pack_params(params, plant, limits, law, stop_on_violation,
+                       disturbance_observer_rad_s)
     state = _kernel_state(initial_state, params, armed=True)
     return _run_block(
         state,
@@ -430,7 +442,7 @@ class Simulator:
     params : QPSParams
     rate_hz : float
         Physics / control rate; the clock advances round(1e9 / rate) ns per step.
-    law, gains, plant, limits
+    law, gains, plant, limits, disturbance_observer_rad_s
         As in :func:`simulate`.
     initial_state : VehicleState
     t_start_s : float
@@ -458,6 +470,7 @@ class Simulator:
         initial_state: VehicleState,
         t_start_s: float = 0.0,
         armed: bool = False,
+        disturbance_observer_rad_s: float = 0.0,
     ):
         self.params = params
         self.law = _control_law(law)
@@ -466,7 +479,8 @@ class Simulator:
         self.limits = limits or SafetyLimits.from_params(params)
         self.dt_ns = _step_ns(rate_hz)
         self.t_ns = round(float(t_start_s) * 1e9)
-        self._prm = _pack_params(params, self.plant, self.limits, self.law, False)
+        self._prm = _pack_params(params, self.plant, self.limits, self.law, False,
+                                 disturbance_observer_rad_s)
         self._state = _kernel_state(initial_state, params, armed=bool(armed))
         if not armed:
             self._state[kn.ST_P] = self._applied_thrust()
@@ -532,6 +546,11 @@ class Simulator:
     def reference_at(self, t_s: float) -> np.ndarray:
         """The current reference (5, 3) at ``t_s``."""
         return self._traj.source.evaluate(t_s)
+
+    @property
+    def disturbance_estimate_m_s2(self) -> np.ndarray:
+        """The observer's unmodelled acceleration d_hat, ENU m/s^2 (3,); zeros when off."""
+        return self._state[kn.ST_DOB_D : kn.ST_DOB_D + 3].copy()
 
     # ------------------------------------------------------------------ environment
     @property

@@ -57,6 +57,8 @@ def simulate_plan(plan: Plan, params, *, rate_hz: float = 1000.0, record_stride:
         rate_hz=rate_hz,
         limits=limits,
         record_stride=record_stride,
+        disturbance_observer_rad_s=float(
+            (plan.parameters or {}).get("temporal", {}).get("disturbance_observer_rad_s", 0.0)),
     )
 
 

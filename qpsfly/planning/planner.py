@@ -375,6 +375,7 @@ def plan_mission_detailed(
             "guess": settings.guess.value,
             "delta_t": settings.delta_t,
             "rate_hz": settings.rate_hz,
+            "disturbance_observer_rad_s": settings.disturbance_observer_rad_s,
             "tests_per_leg": [len(leg.tests) for leg in legs],
             "lower_bounds_s": [leg.lower_bound_s for leg in legs],
         },

@@ -86,6 +86,8 @@ class TimingSettings:
     guess : Guess
     max_duration_s : float
         Give up (PlanningError) when no duration up to this is valid.
+    disturbance_observer_rad_s : float
+        The controller's disturbance observer (0 = off), as the vehicle flies it.
     settle_s : float
         Seconds simulated after the leg's arrival, holding the end point: under the paper's
         law the tracking error keeps growing for a while after T, and the next leg starts
@@ -103,6 +105,7 @@ class TimingSettings:
     guess: Guess = Guess.THRUST
     max_duration_s: float = 3600.0
     settle_s: float = 3.0
+    disturbance_observer_rad_s: float = 0.0
 
     def __post_init__(self) -> None:
         try:
@@ -128,6 +131,7 @@ class TimingSettings:
             "control_law": mission.timing.control_law,
             "rate_hz": mission.timing.rate_hz,
             "initial_guess_s": mission.timing.initial_guess_s,
+            "disturbance_observer_rad_s": mission.timing.disturbance_observer_rad_s,
         }
         kw.update(overrides)
         return cls(**kw)
@@ -215,6 +219,7 @@ def leg_test(settings: TimingSettings, start_m, end_m, duration_s: float) -> Leg
         limits=limits,
         stop_on_violation=True,
         record_stride=max(1, int(settings.rate_hz)),
+        disturbance_observer_rad_s=settings.disturbance_observer_rad_s,
     )
     return LegTest(
         duration_s=float(duration_s),
