@@ -17,11 +17,13 @@ Schema (keys are a contract; every key below is optional unless marked *required
     [timing]   delta_t = 0.05; initial_guess_s = 1.0
                control_law = "snap_feedforward" | "paper"; rate_hz = 1000
                disturbance_observer_rad_s = 0.0   # > 0: the controller estimates drag/wind
+               tracking_reserve_m = 0.0   # test(T) allows delta minus this (room for gusts)
     [vehicle]  mass_kg, arm_length_m, inertia_kg_m2 = [Jx, Jy, Jz], thrust_coeff, drag_coeff,
                gravity   (paper Table 1 by default)
     [payload]  mass_kg, inertia_kg_m2, offset_m, composite_inertia_override = [Jx, Jy, Jz]
                (paper Table 2 by default)
-    [environment]  (beyond the paper; the SITL flies in it, the planner does not assume it)
+    [environment]  (beyond the paper; the SITL flies in all of it, test(T) in the drag and
+                    the steady wind, not the gusts)
                wind_m_s = [e, n, u]       # steady wind: the air's ENU velocity, m/s
                gust_std_m_s = 0.0; gust_time_constant_s = 2.0   # Gauss-Markov gusts
                drag_n_s_m = 0.0           # linear body drag c: F = -c (r' - wind), N s/m
@@ -112,6 +114,8 @@ class TimingSpec:
     rate_hz: float = 1000.0
     #: Bandwidth of the controller's disturbance observer, rad/s (0 = off: the paper's).
     disturbance_observer_rad_s: float = 0.0
+    #: Part of delta test(T) must leave unused (for what it does not simulate: gusts), m.
+    tracking_reserve_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -205,6 +209,7 @@ class Mission:
                 "control_law": self.timing.control_law,
                 "rate_hz": self.timing.rate_hz,
                 "disturbance_observer_rad_s": self.timing.disturbance_observer_rad_s,
+                "tracking_reserve_m": self.timing.tracking_reserve_m,
             },
             "environment": {
                 "wind_m_s": list(self.environment.wind_m_s),
@@ -326,7 +331,7 @@ _KEYS = {
     "planner": {"weight", "weighting", "simplification", "max_altitude_agl", "node_budget"},
     "safety": {"epsilon", "delta", "rotor_speed_max"},
     "timing": {"delta_t", "initial_guess_s", "control_law", "rate_hz",
-               "disturbance_observer_rad_s"},
+               "disturbance_observer_rad_s", "tracking_reserve_m"},
     "vehicle": {
         "mass_kg",
         "arm_length_m",
@@ -413,7 +418,11 @@ def parse_mission(data: dict, *, where: str = "<mission>", base_dir: Path | None
         rate_hz=tm.number("rate_hz", 1000.0, lo=50.0, hi=100000.0),
         disturbance_observer_rad_s=tm.number("disturbance_observer_rad_s", 0.0, lo=0.0,
                                              hi=100.0),
+        tracking_reserve_m=tm.number("tracking_reserve_m", 0.0, lo=0.0),
     )
+    if timing.tracking_reserve_m >= safety.delta_m:
+        tm.fail("tracking_reserve_m", f"must be less than [safety] delta = {safety.delta_m:g} m, "
+                f"got {timing.tracking_reserve_m:g}")
 
     e = section("environment")
     environment = EnvironmentSpec(

@@ -246,26 +246,94 @@ def _fly_square(r):
     return check_log(open_log(r.log_path))
 
 
+# A steady crosswind, so that both flights are deterministic: the paper's controller is
+# left (K_r''/K_r) C w / m = 0.62 m off track by 5 m/s at C = 0.3, beyond delta = 0.35 m.
+CROSSWIND = (0.0, 5.0, 0.0)
+
+
 def test_a_wind_beyond_the_tracking_bound_fails_the_log_check(tmp_path):
-    """The same plan flown calm passes; in a 6 m/s gusty crosswind (0.62 m of steady
-    offset predicted, more than delta = 0.35 m) the log shows the violation."""
+    """The same plan flown calm passes; in the crosswind the log shows the violation."""
     calm = _fly_square(Rig(tmp_path, log=True))
     assert calm.passed, calm
-    windy_rig = Rig(tmp_path, log=True, wind_m_s=(0.0, 6.0, 0.0), gust_std_m_s=1.0, seed=4)
+    windy_rig = Rig(tmp_path, log=True, wind_m_s=CROSSWIND, seed=4)
     windy = _fly_square(windy_rig)
     assert not windy.passed
     log = open_log(windy_rig.log_path)
     assert any(v["kind"] == "tracking_error" for v in log.topic("/safety/violations").messages)
     assert log.metadata["run"]["seed"] == "4"
+    err = float(np.nanmax(log.topic("/safety/extrema").field("max_tracking_error_m")))
+    assert err > 0.45
 
 
 def test_the_disturbance_observer_holds_the_bound_in_that_wind(tmp_path):
-    """The flight above, same seed and wind, with --disturbance-observer 8: it passes."""
-    r = Rig(tmp_path, log=True, wind_m_s=(0.0, 6.0, 0.0), gust_std_m_s=1.0, seed=4,
-            disturbance_observer_rad_s=8.0)
+    """The flight above with --disturbance-observer 8: it passes. What is left is the
+    transient at lift-off, where the wind first acts and the estimate starts from zero."""
+    r = Rig(tmp_path, log=True, wind_m_s=CROSSWIND, seed=4, disturbance_observer_rad_s=8.0)
     report = _fly_square(r)
     assert report.passed, report
     log = open_log(r.log_path)
     assert log.metadata["run"]["disturbance_observer_rad_s"] == "8.0"
     err = log.topic("/safety/extrema").field("max_tracking_error_m")
-    assert 0.05 < float(np.nanmax(err)) < 0.35  # the wind was felt, and held
+    assert 0.05 < float(np.nanmax(err)) < 0.3  # the wind was felt, and held
+
+
+# -- planning in the air ------------------------------------------------------------------------
+
+def _mission(environment=None, **timing):
+    table = {**BASE, "timing": timing}
+    if environment:
+        table["environment"] = environment
+    return parse_mission(table)
+
+
+def test_test_T_flies_in_the_drag_and_the_steady_wind():
+    from qpsfly.planning.temporal import TimingSettings, plant_for
+
+    assert plant_for(_mission()) is None  # drag-free: the paper's plant
+    m = _mission({"wind_m_s": [3.0, 0, 0], "gust_std_m_s": 1.0, "drag_n_s_m": 0.3},
+                 disturbance_observer_rad_s=8.0)
+    plant = TimingSettings.from_mission(m).plant
+    assert plant.linear_drag_n_s_m == 0.3 and plant.wind_m_s == (3.0, 0.0, 0.0)
+
+
+def test_the_observer_makes_legs_in_drag_much_faster():
+    """Unmodelled drag eats the paper controller's delta budget in proportion to speed; the
+    observer estimates it, so Algorithm 2 finds far shorter valid durations."""
+    from qpsfly.planning.temporal import TimingSettings, time_leg
+
+    drag = {"drag_n_s_m": 0.3}
+    a, b = np.zeros(3), np.array([40.0, 0.0, 0.0])
+    paper = time_leg(TimingSettings.from_mission(_mission(drag)), a, b)
+    observed = time_leg(TimingSettings.from_mission(
+        _mission(drag, disturbance_observer_rad_s=8.0)), a, b)
+    calm = time_leg(TimingSettings.from_mission(_mission()), a, b)
+    assert observed.duration_s < paper.duration_s / 3
+    assert calm.duration_s < observed.duration_s  # drag still costs something
+    assert paper.accepted.max_tracking_error_m <= 0.35 and observed.accepted.max_tracking_error_m <= 0.35
+
+
+def test_a_wind_the_controller_cannot_hover_in_is_refused_with_one_line():
+    from qpsfly.errors import PlanningError
+    from qpsfly.planning.temporal import TimingSettings, time_legs
+
+    windy = {"wind_m_s": [0.0, 5.0, 0.0], "drag_n_s_m": 0.3}
+    pts = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
+    with pytest.raises(PlanningError, match="cannot hover within delta") as info:
+        time_legs(TimingSettings.from_mission(_mission(windy)), pts, workers=1)
+    assert "\n" not in str(info.value)
+    legs = time_legs(TimingSettings.from_mission(
+        _mission(windy, disturbance_observer_rad_s=8.0)), pts, workers=1)
+    assert len(legs) == 1
+
+
+def test_tracking_reserve_tightens_test_T():
+    from qpsfly.planning.temporal import TimingSettings, time_leg
+
+    a, b = np.zeros(3), np.array([20.0, 0.0, 0.0])
+    full = TimingSettings.from_mission(_mission())
+    reserved = TimingSettings.from_mission(_mission(tracking_reserve_m=0.2))
+    assert reserved.tracking_error_max_m == pytest.approx(0.15)
+    slow, fast = time_leg(reserved, a, b), time_leg(full, a, b)
+    assert slow.accepted.max_tracking_error_m <= 0.15 and slow.duration_s >= fast.duration_s
+    with pytest.raises(MissionError, match="tracking_reserve_m"):
+        _mission(tracking_reserve_m=0.35)

@@ -462,10 +462,13 @@ def run(
                 thrust += b * s * s
             vertical = thrust * math.cos(state[ST_EUL]) * math.cos(state[ST_EUL + 1])
             state[ST_R + 2] = prm[PRM_GROUND_Z]
+            # in contact, static friction holds it where it was (the wind's drag must not
+            # slide a landed or spooled-up vehicle); it moves sideways once airborne
+            state[ST_R] = previous[ST_R]
+            state[ST_R + 1] = previous[ST_R + 1]
+            state[ST_V] = 0.0
+            state[ST_V + 1] = 0.0
             if vertical < weight:
-                # resting: friction holds it where it was (wind drag must not slide it)
-                state[ST_R] = previous[ST_R]
-                state[ST_R + 1] = previous[ST_R + 1]
                 for i in range(3):
                     state[ST_V + i] = 0.0
                     state[ST_RATE + i] = 0.0

@@ -46,10 +46,20 @@ def format_table3(plan: Plan) -> str:
 def simulate_plan(plan: Plan, params, *, rate_hz: float = 1000.0, record_stride: int = 10,
                   tracking_error_max_m: float | None = None):
     """Fly the whole plan once with the dynamics simulator (returns its SimResult)."""
-    from qpsfly.dynamics import ControlLaw, PiecewisePolynomial, SafetyLimits, simulate
+    from qpsfly.dynamics import (
+        ControlLaw,
+        PiecewisePolynomial,
+        PlantOptions,
+        SafetyLimits,
+        simulate,
+    )
 
     traj = PiecewisePolynomial.from_waypoints(plan.positions_enu, plan.arrival_times_s)
     limits = SafetyLimits(params.rotor_speed_max_rad_s, tracking_error_max_m)
+    temporal = (plan.parameters or {}).get("temporal", {})
+    air = temporal.get("plant") or {}
+    plant = PlantOptions(linear_drag_n_s_m=float(air.get("drag_n_s_m", 0.0)),
+                         wind_m_s=tuple(air.get("wind_m_s", (0.0, 0.0, 0.0))))
     return simulate(
         params,
         traj,
@@ -57,8 +67,8 @@ def simulate_plan(plan: Plan, params, *, rate_hz: float = 1000.0, record_stride:
         rate_hz=rate_hz,
         limits=limits,
         record_stride=record_stride,
-        disturbance_observer_rad_s=float(
-            (plan.parameters or {}).get("temporal", {}).get("disturbance_observer_rad_s", 0.0)),
+        disturbance_observer_rad_s=float(temporal.get("disturbance_observer_rad_s", 0.0)),
+        plant=plant,
     )
 
 

@@ -376,6 +376,9 @@ def plan_mission_detailed(
             "delta_t": settings.delta_t,
             "rate_hz": settings.rate_hz,
             "disturbance_observer_rad_s": settings.disturbance_observer_rad_s,
+            "plant": None if settings.plant is None else {
+                "drag_n_s_m": settings.plant.linear_drag_n_s_m,
+                "wind_m_s": list(settings.plant.wind_m_s)},
             "tests_per_leg": [len(leg.tests) for leg in legs],
             "lower_bounds_s": [leg.lower_bound_s for leg in legs],
         },

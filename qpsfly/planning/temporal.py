@@ -74,7 +74,7 @@ class TimingSettings:
     rotor_speed_max_rad_s : float
         s_max.
     tracking_error_max_m : float
-        delta.
+        delta, less the mission's ``[timing] tracking_reserve_m``.
     delta_t : float
         Relative tolerance of the bisection, (t_max - t_min) / t_mid.
     control_law : str
@@ -88,6 +88,9 @@ class TimingSettings:
         Give up (PlanningError) when no duration up to this is valid.
     disturbance_observer_rad_s : float
         The controller's disturbance observer (0 = off), as the vehicle flies it.
+    plant : PlantOptions or None
+        Body drag and steady wind test(T) flies in (the mission's ``[environment]``;
+        None = the paper's drag-free plant in calm air). Gusts are not simulated here.
     settle_s : float
         Seconds simulated after the leg's arrival, holding the end point: under the paper's
         law the tracking error keeps growing for a while after T, and the next leg starts
@@ -106,6 +109,7 @@ class TimingSettings:
     max_duration_s: float = 3600.0
     settle_s: float = 3.0
     disturbance_observer_rad_s: float = 0.0
+    plant: object = None
 
     def __post_init__(self) -> None:
         try:
@@ -126,12 +130,13 @@ class TimingSettings:
         kw = {
             "params": mission.qps,
             "rotor_speed_max_rad_s": mission.safety.rotor_speed_max_rad_s,
-            "tracking_error_max_m": mission.safety.delta_m,
+            "tracking_error_max_m": mission.safety.delta_m - mission.timing.tracking_reserve_m,
             "delta_t": mission.timing.delta_t,
             "control_law": mission.timing.control_law,
             "rate_hz": mission.timing.rate_hz,
             "initial_guess_s": mission.timing.initial_guess_s,
             "disturbance_observer_rad_s": mission.timing.disturbance_observer_rad_s,
+            "plant": plant_for(mission),
         }
         kw.update(overrides)
         return cls(**kw)
@@ -220,6 +225,7 @@ def leg_test(settings: TimingSettings, start_m, end_m, duration_s: float) -> Leg
         stop_on_violation=True,
         record_stride=max(1, int(settings.rate_hz)),
         disturbance_observer_rad_s=settings.disturbance_observer_rad_s,
+        plant=settings.plant,
     )
     return LegTest(
         duration_s=float(duration_s),
@@ -385,6 +391,44 @@ def estimated_steps(settings: TimingSettings, positions_m) -> int:
     return int(total)
 
 
+def plant_for(mission):
+    """PlantOptions of the mission's ``[environment]`` for test(T), or None when calm and
+    drag-free (the paper's plant)."""
+    env = mission.environment
+    if env.drag_n_s_m == 0.0:
+        return None
+    from qpsfly.dynamics import PlantOptions
+
+    return PlantOptions(linear_drag_n_s_m=env.drag_n_s_m, wind_m_s=env.wind_m_s)
+
+
+def _check_hover(settings: TimingSettings, where_m) -> None:
+    """Fail fast when the vehicle cannot even hover within delta in the steady wind."""
+    from qpsfly.dynamics import PiecewisePolynomial, SafetyLimits, simulate
+
+    hold = simulate(
+        settings.params,
+        PiecewisePolynomial.hold(np.asarray(where_m, float), 0.0),
+        t_end_s=settings.settle_s + 5.0,
+        law=_law(settings.control_law),
+        rate_hz=settings.rate_hz,
+        limits=SafetyLimits(settings.rotor_speed_max_rad_s, settings.tracking_error_max_m),
+        stop_on_violation=True,
+        record_stride=max(1, int(settings.rate_hz)),
+        disturbance_observer_rad_s=settings.disturbance_observer_rad_s,
+        plant=settings.plant,
+    )
+    if not hold.ok:
+        wind = np.asarray(settings.plant.wind_m_s)
+        raise PlanningError(
+            f"in the mission's steady wind ({np.linalg.norm(wind):.1f} m/s, drag "
+            f"{settings.plant.linear_drag_n_s_m:g} N s/m) the vehicle cannot hover within "
+            f"delta = {settings.tracking_error_max_m:g} m (tracking error "
+            f"{hold.max_tracking_error_m:.3g} m): slower wind or [timing] "
+            f"disturbance_observer_rad_s > 0"
+        )
+
+
 def time_legs(
     settings: TimingSettings,
     positions_m,
@@ -411,6 +455,8 @@ def time_legs(
     list of LegTiming, length N - 1
     """
     pts = np.asarray(positions_m, float)
+    if settings.plant is not None and len(pts):
+        _check_hover(settings, pts[0])
     jobs = [(settings, pts[n], pts[n + 1]) for n in range(len(pts) - 1)]
     total = len(jobs)
     out: list[LegTiming] = []
