@@ -168,3 +168,31 @@ def test_short_campus_mission_offboard_end_to_end(short_mission, tmp_path):
     sp = log.topic("/mavlink/in/SET_POSITION_TARGET_LOCAL_NED")
     stamps_s = np.unique([m["time_boot_ms"] for m in sp.messages]) / 1000.0
     assert np.diff(stamps_s).max() <= 0.05  # >= 20 Hz of vehicle time
+
+
+def test_short_campus_mission_in_gusty_wind_with_the_observer(tmp_path):
+    """The short mission with missions/ua_campus_windy.toml's air (half its gusts),
+    controller and reserve: planned in the drag and steady wind, flown by the SITL in seeded
+    gusts, checks pass."""
+    import numpy as np
+    import tomllib
+
+    windy = tomllib.loads((ROOT / "missions" / "ua_campus_windy.toml").read_text())
+    text = SHORT_MISSION.replace("[timing]\ndelta_t = 0.05\n", "")
+    text += "\n[timing]\ndelta_t = 0.05\n" + "".join(
+        f"{k} = {v!r}\n" for k, v in windy["timing"].items() if k != "delta_t")
+    # half the file's gusts: gusts are random and their phase against the flight depends on
+    # when the ground station's commands land, so a CI test keeps a margin to delta
+    windy["environment"]["gust_std_m_s"] = 0.5 * windy["environment"]["gust_std_m_s"]
+    text += "\n[environment]\n" + "".join(
+        f"{k} = {v!r}\n" for k, v in windy["environment"].items())
+    path = tmp_path / "windy.toml"
+    path.write_text(text.replace("'", '"'))
+    result = run_demo(mission_path=path, out_dir=tmp_path / "out", report=False,
+                      quiet_progress=True)
+    assert result.fly_status == "completed" and result.check_passed and result.ok
+    log = open_log(result.outputs["log"])
+    assert log.metadata["run"]["disturbance_observer_rad_s"] == "8.0"
+    assert '"gust_std_m_s":0.5' in log.metadata["run"]["environment"]
+    ext = log.topic("/safety/extrema").field("max_tracking_error_m")
+    assert 0.02 < float(np.nanmax(ext)) <= 0.35

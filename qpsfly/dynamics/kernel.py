@@ -15,7 +15,8 @@ Disturbance observer (beyond the paper; ``prm[PRM_DOB_OMEGA]`` = omega > 0 turns
 per axis  v_hat' = a_model + d_hat + 2 omega (v - v_hat),  d_hat' = omega^2 (v - v_hat),
 a_model = (p/m) b3 - g e3 the acceleration the FL model predicts; d_hat estimates what the
 model leaves out (drag, wind), and the controller's r'' becomes a_model + d_hat, so a
-constant disturbance leaves no steady tracking error. Reset while disarmed or landed.
+constant disturbance leaves no steady tracking error. Reset while disarmed or resting on
+the ground (thrust below the weight).
 prm (PRM_SIZE,): physical parameters, plant options, limits, law and thresholds, and the
     wind (ENU velocity of the air, m/s; the SITL updates it between blocks).
 rec (n, REC_SIZE): one row per recorded sample (columns REC_*; time as float ns).
@@ -455,6 +456,7 @@ def run(
             state[ST_P] = thrust
             state[ST_DP] = 0.0
         # ---- ground contact
+        resting = False
         if prm[PRM_HAS_GROUND] > 0.5 and state[ST_R + 2] <= prm[PRM_GROUND_Z]:
             thrust = 0.0
             for i in range(4):
@@ -462,13 +464,13 @@ def run(
                 thrust += b * s * s
             vertical = thrust * math.cos(state[ST_EUL]) * math.cos(state[ST_EUL + 1])
             state[ST_R + 2] = prm[PRM_GROUND_Z]
-            # in contact, static friction holds it where it was (the wind's drag must not
-            # slide a landed or spooled-up vehicle); it moves sideways once airborne
-            state[ST_R] = previous[ST_R]
-            state[ST_R + 1] = previous[ST_R + 1]
-            state[ST_V] = 0.0
-            state[ST_V + 1] = 0.0
             if vertical < weight:
+                # resting: static friction holds it where it was (the wind's drag must not
+                # slide a landed vehicle). Light on its feet (thrust >= weight) it may move
+                # sideways: a plan's first leg can start almost level from the ground.
+                state[ST_R] = previous[ST_R]
+                state[ST_R + 1] = previous[ST_R + 1]
+                resting = True
                 for i in range(3):
                     state[ST_V + i] = 0.0
                     state[ST_RATE + i] = 0.0
@@ -486,7 +488,9 @@ def run(
         # calm flight leaves d_hat near zero), the correction terms explicitly
         omega = prm[PRM_DOB_OMEGA]
         if omega > 0.0:
-            if armed and state[ST_ON_GROUND] < 0.5:
+            # light on its feet it is flying as far as the observer is concerned (the wind
+            # acts on it); only resting or disarmed is there nothing to estimate
+            if armed and not resting:
                 for i in range(3):
                     work[i] = 0.0
                 for src in range(2):
