@@ -318,7 +318,7 @@ def test_a_wind_the_controller_cannot_hover_in_is_refused_with_one_line():
 
     windy = {"wind_m_s": [0.0, 5.0, 0.0], "drag_n_s_m": 0.3}
     pts = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
-    with pytest.raises(PlanningError, match="cannot hover within delta") as info:
+    with pytest.raises(PlanningError, match="cannot hover within its tracking bound") as info:
         time_legs(TimingSettings.from_mission(_mission(windy)), pts, workers=1)
     assert "\n" not in str(info.value)
     legs = time_legs(TimingSettings.from_mission(

@@ -413,7 +413,7 @@ def _check_hover(settings: TimingSettings, where_m) -> None:
         law=_law(settings.control_law),
         rate_hz=settings.rate_hz,
         limits=SafetyLimits(settings.rotor_speed_max_rad_s, settings.tracking_error_max_m),
-        stop_on_violation=True,
+        stop_on_violation=False,  # run it out: the message gives the real offset
         record_stride=max(1, int(settings.rate_hz)),
         disturbance_observer_rad_s=settings.disturbance_observer_rad_s,
         plant=settings.plant,
@@ -423,8 +423,8 @@ def _check_hover(settings: TimingSettings, where_m) -> None:
         raise PlanningError(
             f"in the mission's steady wind ({np.linalg.norm(wind):.1f} m/s, drag "
             f"{settings.plant.linear_drag_n_s_m:g} N s/m) the vehicle cannot hover within "
-            f"delta = {settings.tracking_error_max_m:g} m (tracking error "
-            f"{hold.max_tracking_error_m:.3g} m): slower wind or [timing] "
+            f"its tracking bound of {settings.tracking_error_max_m:g} m (it drifts "
+            f"{hold.max_tracking_error_m:.3g} m): a weaker wind, or [timing] "
             f"disturbance_observer_rad_s > 0"
         )
 
