@@ -86,11 +86,6 @@ class SitlVehicle:
         self.rate_hz = float(rate)
         self.environment = environment_for(config, m)
         self.terrain_map, self.terrain_error = self._build_terrain()
-        terrain_grid = None
-        if self.terrain_map is not None:
-            from qpsfly.planning.grid import SearchGrid
-
-            terrain_grid = SearchGrid.from_map(self.terrain_map)
         self.vehicle = Vehicle(
             params, frame, home, sysid=config.sysid, delta_m=delta, law=law, rate_hz=rate,
             gcs_timeout_s=config.gcs_timeout_s, failsafe_loiter_s=config.failsafe_loiter_s,
@@ -98,7 +93,8 @@ class SitlVehicle:
             default_speed_m_s=config.default_speed_m_s,
             signing_required=config.signing_key is not None,
             stream_wall_cap_hz=config.stream_wall_cap_hz,
-            terrain_grid=terrain_grid,
+            terrain_map=self.terrain_map,
+            footprint_m=m.safety.epsilon_m if m is not None else 0.65,
             environment=self.environment,
             rng=np.random.default_rng(config.seed),
             disturbance_observer_rad_s=dob,

@@ -47,6 +47,9 @@ Behaviour notes
   the return altitude is also at least 1 m above the free-band floor of every column the
   return crosses (:func:`qpsfly.planning.rtl.rtl_cruise_altitude`); STATUSTEXT says when
   the terrain set it.
+* LAND (also the failsafe's): with a terrain map it touches down on the highest DSM
+  return under the vehicle's footprint (radius epsilon) that is below it -- a roof, the
+  street -- instead of the home altitude; at home and off the map, the home altitude.
 * A mission uploaded or cleared while AUTO is flying one stops it: LOITER (STATUSTEXT).
 * GCS failsafe: once a GCS heartbeat has been seen, losing it for ``gcs_timeout_s`` wall
   seconds while armed in AUTO or GUIDED -> LOITER, then LAND after ``failsafe_loiter_s``
@@ -220,8 +223,11 @@ class Vehicle:
         Refuse unsigned state-changing messages.
     stream_wall_cap_hz : float
         Wall-clock cap per telemetry stream.
-    terrain_grid : qpsfly.planning.SearchGrid, optional
-        The mission's free space; RTL then returns above the terrain.
+    terrain_map : qpsfly.terrain.ElevationMap, optional
+        The mission's map: RTL returns above the terrain, LAND touches down on the DSM
+        under the vehicle (a roof, the street) instead of the home altitude.
+    footprint_m : float
+        Radius of the vehicle for the landing surface (the mission's epsilon).
     environment : qpsfly.mission.EnvironmentSpec, optional
         Wind, gusts and body drag of the plant (default calm, no drag).
     rng : numpy.random.Generator, optional
@@ -246,7 +252,8 @@ class Vehicle:
         default_speed_m_s: float = 2.0,
         signing_required: bool = False,
         stream_wall_cap_hz: float = 50.0,
-        terrain_grid=None,
+        terrain_map=None,
+        footprint_m: float = 0.65,
         environment=None,
         rng: np.random.Generator | None = None,
         disturbance_observer_rad_s: float = 0.0,
@@ -265,7 +272,13 @@ class Vehicle:
         self.offboard_timeout_s = float(offboard_timeout_s)
         self.default_speed_m_s = float(default_speed_m_s)
         self.signing_required = bool(signing_required)
-        self.terrain_grid = terrain_grid  # qpsfly.planning.SearchGrid: terrain-aware RTL
+        self.terrain_map = terrain_map
+        self.footprint_m = float(footprint_m)
+        self.terrain_grid = None  # qpsfly.planning.SearchGrid of the map: terrain-aware RTL
+        if terrain_map is not None:
+            from qpsfly.planning.grid import SearchGrid
+
+            self.terrain_grid = SearchGrid.from_map(terrain_map)
         self.environment = environment
         self.disturbance_observer_rad_s = float(disturbance_observer_rad_s)
         self._gusts = None
@@ -567,10 +580,37 @@ class Vehicle:
             self._event("mode", mode=new.name)
             self._statustext(mavlink.MAV_SEVERITY_INFO, f"Mode {new.name}")
 
+    def landing_surface_m(self, x_m: float, y_m: float, below_z_m: float = math.inf) -> float:
+        """World z a landing at (x, y) touches down on.
+
+        Home altitude at home (the start sits there by definition) and off the map; else
+        the highest DSM return under the vehicle's footprint that is below ``below_z_m``
+        (a wall beside a low vehicle is not under it).
+        """
+        emap = self.terrain_map
+        d_home = math.hypot(x_m - self.home_m[0], y_m - self.home_m[1])
+        if emap is None or d_home <= self.footprint_m + emap.resolution:
+            return float(self.home.alt_m)
+        n = math.ceil(self.footprint_m / emap.resolution)
+        i, j = emap.index_of(x_m, y_m)
+        ii, jj = np.meshgrid(np.arange(i - n, i + n + 1), np.arange(j - n, j + n + 1))
+        heights = np.asarray(emap.elevation_at(ii * emap.resolution, jj * emap.resolution),
+                             dtype=float)
+        if not np.isfinite(heights).all():
+            return float(self.home.alt_m)
+        under = heights[heights < below_z_m]
+        return float(under.max()) if under.size else float(below_z_m)
+
+    def _set_surface(self, z_m: float) -> None:
+        self.ground_alt_m = float(z_m)
+        self.sim.set_ground_altitude(self.ground_alt_m)
+
     def _start_landing(self) -> None:
         if not self.armed:
             return
         ref = self.reference_state()
+        self._set_surface(self.landing_surface_m(float(ref[0, 0]), float(ref[0, 1]),
+                                                 below_z_m=float(self.position_m[2])))
         target = np.array([ref[0, 0], ref[0, 1], self.ground_alt_m - 0.02])
         height = max(float(ref[0, 2] - target[2]), 0.0)
         duration = default_leg_duration_s(height, self.params, _LANDING_SPEED_M_S)
@@ -580,6 +620,7 @@ class Vehicle:
     def _start_rtl(self) -> None:
         if not self.armed:
             return
+        self._set_surface(self.home.alt_m)  # it lands at home
         ref = self.reference_state()
         cruise_z = max(float(ref[0, 2]), float(self.home_m[2]) + _RTL_MIN_CLIMB_M)
         if self.terrain_grid is not None:

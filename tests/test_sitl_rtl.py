@@ -1,4 +1,5 @@
-"""Terrain-aware RTL: the return leg clears every roof between the vehicle and home.
+"""Terrain-aware RTL and LAND: the return leg clears every roof between the vehicle and
+home, and a landing touches down on the roof or street under the vehicle.
 
 The pure altitude rule on hand-made grids, then the SITL with a mission whose LAS tile has
 a 25 m wall between home and the vehicle: RTL climbs over it (a plain RTL at home + 5 m
@@ -134,3 +135,39 @@ def test_rtl_climbs_over_a_wall_between_vehicle_and_home(tmp_path, walled_missio
     inside = np.isfinite(dsm) & (pos[:, 2] > HOME.alt_m + 0.5)  # airborne, over the map
     assert np.all(pos[inside, 2] - dsm[inside] > EPSILON)
     assert any(t.startswith("RTL: climbing to 77") for t in texts), texts
+
+
+def test_land_touches_down_on_the_roof_or_the_street_below(tmp_path, walled_mission):
+    """LAND on top of the wall stops on its top, not at the home altitude inside it; LAND
+    beyond it reaches the street, 3 m below home."""
+    r = Rig(tmp_path, log=True, mission_path=walled_mission)
+    try:
+        r.gcs.start_heartbeats()
+        assert r.gcs.set_mode(mavlink.COPTER_MODE_GUIDED).result == 0
+        assert r.gcs.arm().result == 0
+        assert r.gcs.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 4.0).result == 0
+        home = r.home_enu
+        assert r.gcs.recv("GLOBAL_POSITION_INT", 15, lambda m: m.relative_alt > 3950)
+        _goto(r, home + [0, 0, 30])
+        _goto(r, [20.5, home[1], 780.0])  # over the middle of the wall's top
+        assert r.gcs.set_mode(mavlink.COPTER_MODE_LAND).result == 0
+        landed = r.gcs.recv("HEARTBEAT", 60, lambda m: not m.base_mode & 128)
+        assert landed is not None, "LAND did not disarm"
+        v = r.sitl.vehicle
+        assert v.position_m[2] == pytest.approx(WALL_TOP_M, abs=0.05)
+        # off the roof again, beyond the wall, and down to the street
+        assert r.gcs.set_mode(mavlink.COPTER_MODE_GUIDED).result == 0
+        assert r.gcs.arm().result == 0
+        assert r.gcs.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0).result == 0
+        assert r.gcs.recv("GLOBAL_POSITION_INT", 15,
+                          lambda m: m.alt / 1000 > WALL_TOP_M + 2.9) is not None
+        _goto(r, [35.0, home[1], WALL_TOP_M + 3.0])
+        assert r.gcs.set_mode(mavlink.COPTER_MODE_LAND).result == 0
+        assert r.gcs.recv("HEARTBEAT", 60, lambda m: not m.base_mode & 128) is not None
+        assert v.position_m[2] == pytest.approx(GROUND_M, abs=0.05)
+    finally:
+        r.close()
+    from qpsfly.telemetry import open_log
+
+    names = [e.event for e in open_log(r.log_path).events]
+    assert names.count("landed") == 2 and names.count("takeoff") == 2

@@ -558,6 +558,22 @@ class Simulator:
         """The air's velocity now, ENU m/s (3,)."""
         return self._prm[kn.PRM_WIND_X : kn.PRM_WIND_Z + 1].copy()
 
+    @property
+    def ground_altitude_m(self) -> float | None:
+        """World z of the flat ground contact now, or None for none."""
+        return float(self._prm[kn.PRM_GROUND_Z]) if self._prm[kn.PRM_HAS_GROUND] > 0.5 else None
+
+    def set_ground_altitude(self, z_m: float) -> None:
+        """Move the ground contact to ``z_m`` (metres, world z) for the following steps.
+
+        The SITL sets it to the surface under a landing spot (a roof, the street).
+        """
+        z = float(z_m)
+        if not math.isfinite(z):
+            raise DynamicsError(f"ground altitude must be finite, got {z_m!r}")
+        self._prm[kn.PRM_HAS_GROUND] = 1.0
+        self._prm[kn.PRM_GROUND_Z] = z
+
     def set_wind(self, wind_m_s) -> None:
         """Set the air's velocity (ENU m/s, (3,)) for the following steps.
 
