@@ -127,6 +127,11 @@ class EnvironmentSpec:
     gust_time_constant_s: float = 2.0
     drag_n_s_m: float = 0.0
 
+    def to_dict(self) -> dict[str, Any]:
+        return {"wind_m_s": list(self.wind_m_s), "gust_std_m_s": self.gust_std_m_s,
+                "gust_time_constant_s": self.gust_time_constant_s,
+                "drag_n_s_m": self.drag_n_s_m}
+
     def wind_model(self):
         """The :class:`qpsfly.dynamics.wind.WindModel` of this section."""
         from qpsfly.dynamics.wind import WindModel
@@ -211,12 +216,7 @@ class Mission:
                 "disturbance_observer_rad_s": self.timing.disturbance_observer_rad_s,
                 "tracking_reserve_m": self.timing.tracking_reserve_m,
             },
-            "environment": {
-                "wind_m_s": list(self.environment.wind_m_s),
-                "gust_std_m_s": self.environment.gust_std_m_s,
-                "gust_time_constant_s": self.environment.gust_time_constant_s,
-                "drag_n_s_m": self.environment.drag_n_s_m,
-            },
+            "environment": self.environment.to_dict(),
             "qps": self.qps.to_dict(),
         }
 

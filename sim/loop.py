@@ -135,12 +135,7 @@ class SitlVehicle:
                 "speedup": "max" if self.config.max_speed else self.config.speedup,
                 "control_law": v.law,
                 "disturbance_observer_rad_s": v.disturbance_observer_rad_s,
-                "environment": {
-                    "wind_m_s": list(self.environment.wind_m_s),
-                    "gust_std_m_s": self.environment.gust_std_m_s,
-                    "gust_time_constant_s": self.environment.gust_time_constant_s,
-                    "drag_n_s_m": self.environment.drag_n_s_m,
-                },
+                "environment": self.environment.to_dict(),
                 "rate_hz": self.rate_hz,
             },
         }
