@@ -285,6 +285,19 @@ def controller(state, ref, prm, gains, u, sq, work):
     sq[3] = base + tau_phi / (2.0 * bl) + yaw
 
 
+@njit(cache=True, inline="always")
+def _model_acceleration(state, m, g, out):
+    """a_model = (p/m) b3 - g e3 (3,) of a kernel state: what the FL model predicts."""
+    pm = state[ST_P] / m
+    phi, theta, psi = state[ST_EUL], state[ST_EUL + 1], state[ST_EUL + 2]
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, st = math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    out[0] = pm * (cf * st * cp + sf * sp)
+    out[1] = pm * (cf * st * sp - sf * cp)
+    out[2] = pm * cf * ct - g
+
+
 @njit(cache=True)
 def run(
     state,
@@ -322,6 +335,9 @@ def run(
     sq = np.zeros(4)
     cmd = np.zeros(4)
     work = np.zeros(18)
+    a_start = np.zeros(3)  # disturbance observer: model acceleration at the step's start
+    a_end = np.zeros(3)
+    have_a_start = False
     target = np.zeros(4)
     y0 = np.empty(16)
     previous = np.empty(STATE_SIZE)
@@ -491,25 +507,20 @@ def run(
             # light on its feet it is flying as far as the observer is concerned (the wind
             # acts on it); only resting or disarmed is there nothing to estimate
             if armed and not resting:
+                # the step's start is the previous step's end: evaluate each state once
+                if not have_a_start:
+                    _model_acceleration(previous, m, prm[PRM_GRAVITY], a_start)
+                _model_acceleration(state, m, prm[PRM_GRAVITY], a_end)
                 for i in range(3):
-                    work[i] = 0.0
-                for src in range(2):
-                    sv = previous if src == 0 else state
-                    pm = 0.5 * sv[ST_P] / m
-                    pf, pt, pp = sv[ST_EUL], sv[ST_EUL + 1], sv[ST_EUL + 2]
-                    work[0] += pm * (math.cos(pf) * math.sin(pt) * math.cos(pp)
-                                     + math.sin(pf) * math.sin(pp))
-                    work[1] += pm * (math.cos(pf) * math.sin(pt) * math.sin(pp)
-                                     - math.sin(pf) * math.cos(pp))
-                    work[2] += pm * math.cos(pf) * math.cos(pt)
-                work[2] -= prm[PRM_GRAVITY]
-                for i in range(3):
-                    a_i = work[i]
                     innovation = previous[ST_V + i] - previous[ST_DOB_V + i]
                     state[ST_DOB_V + i] = previous[ST_DOB_V + i] + dt * (
-                        a_i + previous[ST_DOB_D + i] + 2.0 * omega * innovation)
+                        0.5 * (a_start[i] + a_end[i]) + previous[ST_DOB_D + i]
+                        + 2.0 * omega * innovation)
                     state[ST_DOB_D + i] = previous[ST_DOB_D + i] + dt * omega * omega * innovation
+                    a_start[i] = a_end[i]
+                have_a_start = True
             else:
+                have_a_start = False
                 for i in range(3):
                     state[ST_DOB_V + i] = state[ST_V + i]
                     state[ST_DOB_D + i] = 0.0
