@@ -282,12 +282,13 @@ class Vehicle:
         self.environment = environment
         self.disturbance_observer_rad_s = float(disturbance_observer_rad_s)
         self._gusts = None
-        if environment is not None and not environment.wind_model().is_calm:
+        wind = environment.wind_model() if environment is not None else None
+        if wind is not None and not wind.is_calm:
             from qpsfly.dynamics.wind import Gusts
 
             if rng is None:
                 raise ValueError("a windy environment needs rng (numpy Generator)")
-            self._gusts = Gusts(environment.wind_model(), rng)
+            self._gusts = Gusts(wind, rng)
         self.streams = StreamScheduler(stream_wall_cap_hz)
         self.missions = MissionServer(self.sysid, MAV_COMP_ID_AUTOPILOT1,
                                       validate=self._validate_mission)

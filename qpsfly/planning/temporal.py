@@ -31,6 +31,7 @@ from enum import Enum
 import numpy as np
 
 from qpsfly.dynamics.params import QPSParams
+from qpsfly.dynamics.plant import PlantOptions
 from qpsfly.errors import PlanningError
 
 __all__ = [
@@ -109,7 +110,7 @@ class TimingSettings:
     max_duration_s: float = 3600.0
     settle_s: float = 3.0
     disturbance_observer_rad_s: float = 0.0
-    plant: object = None
+    plant: PlantOptions | None = None
 
     def __post_init__(self) -> None:
         try:
@@ -204,29 +205,35 @@ def quantise_duration(duration_s: float) -> float:
     return math.ceil(duration_s / DURATION_QUANTUM_S - 1e-9) * DURATION_QUANTUM_S
 
 
+def _fly(settings: TimingSettings, trajectory, t_end_s: float, *, stop_on_violation: bool):
+    """The simulation test(T) runs: the settings' vehicle, law, observer, limits and air."""
+    from qpsfly.dynamics import SafetyLimits, simulate
+
+    return simulate(
+        settings.params,
+        trajectory,
+        t_end_s=t_end_s,
+        law=_law(settings.control_law),
+        rate_hz=settings.rate_hz,
+        limits=SafetyLimits(settings.rotor_speed_max_rad_s, settings.tracking_error_max_m),
+        stop_on_violation=stop_on_violation,
+        record_stride=max(1, int(settings.rate_hz)),
+        disturbance_observer_rad_s=settings.disturbance_observer_rad_s,
+        plant=settings.plant,
+    )
+
+
 def leg_test(settings: TimingSettings, start_m, end_m, duration_s: float) -> LegTest:
     """test(T): simulate the sigma_3 leg start -> end of duration T from rest.
 
     Valid iff the run completes without breaking s_max or delta, over the leg and
     ``settings.settle_s`` of hold at its end.
     """
-    from qpsfly.dynamics import PiecewisePolynomial, SafetyLimits, simulate
+    from qpsfly.dynamics import PiecewisePolynomial
 
     pts = np.stack([np.asarray(start_m, float), np.asarray(end_m, float)])
     traj = PiecewisePolynomial.from_waypoints(pts, np.array([0.0, float(duration_s)]))
-    limits = SafetyLimits(settings.rotor_speed_max_rad_s, settings.tracking_error_max_m)
-    res = simulate(
-        settings.params,
-        traj,
-        t_end_s=float(duration_s) + settings.settle_s,
-        law=_law(settings.control_law),
-        rate_hz=settings.rate_hz,
-        limits=limits,
-        stop_on_violation=True,
-        record_stride=max(1, int(settings.rate_hz)),
-        disturbance_observer_rad_s=settings.disturbance_observer_rad_s,
-        plant=settings.plant,
-    )
+    res = _fly(settings, traj, float(duration_s) + settings.settle_s, stop_on_violation=True)
     return LegTest(
         duration_s=float(duration_s),
         valid=bool(res.ok),
@@ -404,20 +411,11 @@ def plant_for(mission):
 
 def _check_hover(settings: TimingSettings, where_m) -> None:
     """Fail fast when the vehicle cannot even hover within delta in the steady wind."""
-    from qpsfly.dynamics import PiecewisePolynomial, SafetyLimits, simulate
+    from qpsfly.dynamics import PiecewisePolynomial
 
-    hold = simulate(
-        settings.params,
-        PiecewisePolynomial.hold(np.asarray(where_m, float), 0.0),
-        t_end_s=settings.settle_s + 5.0,
-        law=_law(settings.control_law),
-        rate_hz=settings.rate_hz,
-        limits=SafetyLimits(settings.rotor_speed_max_rad_s, settings.tracking_error_max_m),
-        stop_on_violation=False,  # run it out: the message gives the real offset
-        record_stride=max(1, int(settings.rate_hz)),
-        disturbance_observer_rad_s=settings.disturbance_observer_rad_s,
-        plant=settings.plant,
-    )
+    # run it out (no stop at the first violation): the message gives the real drift
+    hold = _fly(settings, PiecewisePolynomial.hold(np.asarray(where_m, float), 0.0),
+                settings.settle_s + 5.0, stop_on_violation=False)
     if not hold.ok:
         wind = np.asarray(settings.plant.wind_m_s)
         raise PlanningError(
