@@ -95,18 +95,24 @@ def _goto(r, enu, within_m=0.05, timeout=30):
     assert got is not None, f"never reached {enu}"
 
 
+def _climb_above_home(r, height_m):
+    """GUIDED, arm, take off to 4 m, climb to height_m over home; returns home (ENU)."""
+    r.gcs.start_heartbeats()
+    assert r.gcs.set_mode(mavlink.COPTER_MODE_GUIDED).result == 0
+    assert r.gcs.arm().result == 0
+    assert r.gcs.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 4.0).result == 0
+    assert r.gcs.recv("GLOBAL_POSITION_INT", 15, lambda m: m.relative_alt > 3950)
+    home = r.home_enu
+    _goto(r, home + [0, 0, height_m])
+    return home
+
+
 def test_rtl_climbs_over_a_wall_between_vehicle_and_home(tmp_path, walled_mission):
     r = Rig(tmp_path, log=True, mission_path=walled_mission)
     try:
         assert r.sitl.vehicle.terrain_grid is not None
-        r.gcs.start_heartbeats()
-        assert r.gcs.set_mode(mavlink.COPTER_MODE_GUIDED).result == 0
-        assert r.gcs.arm().result == 0
-        assert r.gcs.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 4.0).result == 0
-        home = r.home_enu
-        assert r.gcs.recv("GLOBAL_POSITION_INT", 15, lambda m: m.relative_alt > 3950)
+        home = _climb_above_home(r, 30.0)
         # over the wall and down on the far side, below its top
-        _goto(r, home + [0, 0, 30])
         _goto(r, home + [40, 0, 30])
         _goto(r, home + [40, 0, 4])
         n_before = len(r.gcs.received)
@@ -142,13 +148,7 @@ def test_land_touches_down_on_the_roof_or_the_street_below(tmp_path, walled_miss
     beyond it reaches the street, 3 m below home."""
     r = Rig(tmp_path, log=True, mission_path=walled_mission)
     try:
-        r.gcs.start_heartbeats()
-        assert r.gcs.set_mode(mavlink.COPTER_MODE_GUIDED).result == 0
-        assert r.gcs.arm().result == 0
-        assert r.gcs.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 4.0).result == 0
-        home = r.home_enu
-        assert r.gcs.recv("GLOBAL_POSITION_INT", 15, lambda m: m.relative_alt > 3950)
-        _goto(r, home + [0, 0, 30])
+        home = _climb_above_home(r, 30.0)
         _goto(r, [20.5, home[1], 780.0])  # over the middle of the wall's top
         assert r.gcs.set_mode(mavlink.COPTER_MODE_LAND).result == 0
         landed = r.gcs.recv("HEARTBEAT", 60, lambda m: not m.base_mode & 128)
