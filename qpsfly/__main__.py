@@ -1,3 +1,3 @@
-from qpsfly.cli import main
+from qpsfly.app.cli import main
 
 raise SystemExit(main())

@@ -1,6 +1,7 @@
 """The Plan: timed waypoints, the one value every later stage consumes.
 
-``plan.json`` contract (issue 4)::
+:meth:`Plan.to_dict` / :meth:`Plan.from_dict` are the ``plan.json`` layout; the file itself
+is read and written by :mod:`qpsfly.formats.plan_json`::
 
     {"origin": {"lat", "lon", "alt"},
      "waypoints": [{"lat", "lon", "alt_amsl", "x", "y", "z", "t"}, ...],
@@ -15,19 +16,16 @@ ends, so ``legs[n].duration_s == t[n+1] - t[n]``.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from qpsfly.errors import QpsflyError
-from qpsfly.fileio import write_text_atomic
 from qpsfly.frames import GeoPoint, LocalFrame
 
-__all__ = ["Leg", "Plan", "PlanError", "load_plan"]
+__all__ = ["Leg", "Plan", "PlanError"]
 
 
 class PlanError(QpsflyError):
@@ -177,11 +175,6 @@ class Plan:
             "expansions": int(self.expansions),
         }
 
-    def to_json(self, path: str | Path) -> None:
-        """Write plan.json atomically (a partial file never replaces a good one)."""
-        write_text_atomic(path, json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n",
-                          PlanError, "plan")
-
     @classmethod
     def from_dict(cls, d: dict[str, Any], *, where: str = "plan") -> Plan:
         try:
@@ -221,19 +214,3 @@ class Plan:
 
 def _num(v: Any) -> float:
     return float("nan") if v is None else float(v)
-
-
-def load_plan(path: str | Path) -> Plan:
-    """Read plan.json; a one-line :class:`PlanError` on any problem."""
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise PlanError(f"{path}: plan file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise PlanError(f"{path}: cannot read plan ({exc})") from None
-    except json.JSONDecodeError as exc:
-        raise PlanError(f"{path}: not JSON ({exc.msg} at line {exc.lineno})") from None
-    if not isinstance(data, dict):
-        raise PlanError(f"{path}: plan must be a JSON object")
-    return Plan.from_dict(data, where=str(path))

@@ -26,7 +26,6 @@ __all__ = [
     "parse_home",
     "parse_output",
     "parse_speedup",
-    "read_signing_key",
 ]
 
 #: Home without a mission or ``--home``: the paper's mission start (UA campus, Table 3).
@@ -97,22 +96,6 @@ def parse_speedup(text: str) -> float:
     if not (math.isfinite(value) and value > 0):
         raise SitlError(f"--speedup {text!r}: must be > 0 (or 'max')")
     return value
-
-
-def read_signing_key(path: str | Path) -> bytes:
-    """Read a MAVLink 2 signing key file (see the module docstring) -> 32 bytes.
-
-    The ground link's reader (:func:`qpsfly.mavlink.link.read_signing_key`), so the vehicle
-    and ``qpsfly fly`` derive the same key from the same file; its error becomes a
-    :class:`SitlError` with the same one-line message.
-    """
-    from qpsfly.errors import LinkError
-    from qpsfly.mavlink.link import read_signing_key as read_link_key
-
-    try:
-        return read_link_key(path)
-    except LinkError as exc:
-        raise SitlError(str(exc)) from None
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,7 @@ from typing import Any, ClassVar
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from qpsfly.mavlink.mission_codec import MissionCodecError, MissionItem
+from qpsfly.protocol.mission_items import MissionCodecError, MissionItem
 
 __all__ = [
     "MISSION_TYPES",

@@ -12,7 +12,7 @@ Behaviour notes
 * Arming is refused (COMMAND_ACK FAILED + STATUSTEXT "PreArm: ...") in RTL/LAND, in AUTO
   without a flyable mission, when not on the ground, or after a simulation fault until
   the vehicle is reset. Disarming in the air needs the force magic 21196.
-* AUTO (armed): the sigma_3 route from :func:`qpsfly.mavlink.mission_codec.decode_route`,
+* AUTO (armed): the sigma_3 route from :func:`qpsfly.protocol.mission_items.decode_route`,
   flown from the vehicle's current reference state, full stop at each waypoint, hold at
   NAV_WAYPOINT param1; leg durations are the recovered T_n when the leg starts where the
   mission says it does, else the default timing of :mod:`sim.references`. After the last
@@ -63,7 +63,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from enum import IntEnum
 from typing import Any, ClassVar
 
 import numpy as np
@@ -72,7 +71,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from qpsfly import __version__
 from qpsfly.dynamics.params import QPSParams
 from qpsfly.frames import GeoPoint, LocalFrame, enu_to_ned, ned_to_enu
-from qpsfly.mavlink.mission_codec import MissionCodecError, MissionRoute, decode_route
+from qpsfly.protocol.enums import CopterMode as Mode
+from qpsfly.protocol.enums import LandedState, MissionState
+from qpsfly.protocol.mission_items import MissionCodecError, MissionRoute, decode_route
 from sim.mission_server import (
     MissionCleared,
     MissionServer,
@@ -114,38 +115,6 @@ CAPABILITIES = (
     | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
     | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
 )
-
-
-class Mode(IntEnum):
-    """ArduCopter custom mode numbers."""
-
-    STABILIZE = 0
-    AUTO = 3
-    GUIDED = 4
-    LOITER = 5
-    RTL = 6
-    LAND = 9
-
-
-class MissionState(IntEnum):
-    """MAVLink MISSION_STATE (MISSION_CURRENT.mission_state)."""
-
-    UNKNOWN = 0
-    NO_MISSION = 1
-    NOT_STARTED = 2
-    ACTIVE = 3
-    PAUSED = 4
-    COMPLETE = 5
-
-
-class LandedState(IntEnum):
-    """MAV_LANDED_STATE."""
-
-    UNDEFINED = 0
-    ON_GROUND = 1
-    IN_AIR = 2
-    TAKEOFF = 3
-    LANDING = 4
 
 
 @dataclass(frozen=True)

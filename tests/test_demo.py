@@ -17,8 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from qpsfly.demo import format_comparison, run_demo
-from qpsfly.plan import load_plan
+from qpsfly.app.demo import format_comparison, run_demo
+from qpsfly.formats.plan_json import read_plan
 from qpsfly.telemetry import open_log
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -70,7 +70,7 @@ def test_short_campus_mission_end_to_end(demo_run):
     assert result.ok
     for name in ("map", "plan", "wpl", "qgc_plan", "log", "report"):
         assert result.outputs[name].exists(), name
-    plan = load_plan(result.outputs["plan"])
+    plan = read_plan(result.outputs["plan"])
     assert plan.n_waypoints >= 2
     assert result.n_legs == plan.n_waypoints - 1
     # The vehicle's own log: every planned waypoint reached, in order.
@@ -96,7 +96,7 @@ def test_check_command_agrees_on_the_demo_log(demo_run):
 
 
 def test_comparison_table_names_the_paper(demo_run):
-    text = format_comparison(load_plan(demo_run.outputs["plan"]))
+    text = format_comparison(read_plan(demo_run.outputs["plan"]))
     assert "paper, Table 3" in text and "150.4" in text
     assert "total mission time" in text and "path length" in text
 

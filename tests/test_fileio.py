@@ -7,6 +7,7 @@ import pytest
 
 from qpsfly.errors import QpsflyError
 from qpsfly.fileio import atomic_output, write_text_atomic
+from qpsfly.formats.plan_json import write_plan
 from qpsfly.frames import GeoPoint
 from qpsfly.plan import Plan, PlanError
 
@@ -34,7 +35,7 @@ def test_missing_directory_is_a_one_line_error_of_the_callers_area(tmp_path):
     plan = Plan(GeoPoint(32.2333, -110.9504, 0.0), np.array([[0, 0, 750.0], [10, 0, 751.0]]),
                 np.array([0.0, 5.0]))
     with pytest.raises(PlanError, match="does not exist") as info:
-        plan.to_json(tmp_path / "nope" / "plan.json")
+        write_plan(plan, tmp_path / "nope" / "plan.json")
     assert "\n" not in str(info.value)
     with pytest.raises(QpsflyError, match="cannot write plan"):
         (tmp_path / "ro").mkdir()
@@ -42,6 +43,6 @@ def test_missing_directory_is_a_one_line_error_of_the_callers_area(tmp_path):
         try:
             if os.geteuid() == 0:  # root writes anywhere: make the rename fail instead
                 (tmp_path / "ro" / "plan.json").mkdir()
-            plan.to_json(tmp_path / "ro" / "plan.json")
+            write_plan(plan, tmp_path / "ro" / "plan.json")
         finally:
             (tmp_path / "ro").chmod(0o700)

@@ -23,9 +23,10 @@ import numpy as np
 import pytest
 from test_mavlink_support import SitlProcess, free_udp_port, short_plan
 
+from qpsfly.formats.wpl import write_wpl
 from qpsfly.mavlink.link import MavlinkLink
 from qpsfly.mavlink.mission import MissionClient
-from qpsfly.mavlink.mission_codec import decode_route, plan_to_items, write_wpl
+from qpsfly.protocol.mission_items import decode_route, plan_to_items
 
 pytestmark = pytest.mark.slow
 

@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 from test_mavlink_support import REPO, SitlProcess, free_udp_port, short_plan
 
+from qpsfly.formats.plan_json import read_plan, write_plan
+from qpsfly.formats.qgc_plan import read_qgc_plan
+from qpsfly.formats.wpl import read_wpl
 from qpsfly.mavlink.link import MavlinkLink
-from qpsfly.mavlink.mission_codec import plan_to_items, read_qgc_plan, read_wpl
-from qpsfly.plan import load_plan
+from qpsfly.protocol.mission_items import plan_to_items
 from qpsfly.telemetry import open_log
 
 pytestmark = pytest.mark.slow
@@ -26,7 +28,7 @@ def qpsfly(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
 def plan_file(tmp_path):
     plan = short_plan()
     path = tmp_path / "plan.json"
-    plan.to_json(path)
+    write_plan(plan, path)
     return plan, path
 
 
@@ -49,7 +51,7 @@ def test_upload_download_fly_with_log(tmp_path, plan_file):
             assert r.returncode == 0, r.stderr
         assert read_wpl(tmp_path / "down.waypoints") == items
         assert read_qgc_plan(tmp_path / "down.plan") == items
-        back = load_plan(tmp_path / "down.json")
+        back = read_plan(tmp_path / "down.json")
         np.testing.assert_allclose(back.durations_s, plan.durations_s, atol=1e-3)
         r = qpsfly("download", *to_args)  # WPL text on stdout
         assert r.returncode == 0 and r.stdout.startswith("QGC WPL 110\n")

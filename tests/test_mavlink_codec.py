@@ -10,22 +10,22 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 import qpsfly.mavlink  # noqa: F401  (selects MAVLink 2 before pymavlink loads)
+from qpsfly.formats.qgc_plan import read_qgc_plan, write_qgc_plan
+from qpsfly.formats.wpl import read_wpl, write_wpl
 from qpsfly.frames import GeoPoint, LocalFrame
-from qpsfly.mavlink.mission_codec import (
+from qpsfly.plan import Plan
+from qpsfly.protocol.enums import (
     MAV_CMD_DO_CHANGE_SPEED,
     MAV_CMD_NAV_WAYPOINT,
     MAV_FRAME_GLOBAL_INT,
     MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+)
+from qpsfly.protocol.mission_items import (
     MissionCodecError,
     MissionItem,
     decode_route,
     plan_to_items,
-    read_qgc_plan,
-    read_wpl,
-    write_qgc_plan,
-    write_wpl,
 )
-from qpsfly.plan import Plan
 
 # Paper Table 3: latitude, longitude, AMSL, t_n
 TABLE3 = [

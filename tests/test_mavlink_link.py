@@ -13,15 +13,16 @@ import numpy as np
 import pytest
 from test_mavlink_support import PAPER_ORIGIN, SitlProcess, free_udp_port, short_plan
 
+from qpsfly.app.fly import FlyMode, FlyStatus, fly
 from qpsfly.frames import GeoPoint, LocalFrame
 from qpsfly.mavlink.action import ActionClient, ActionError, CommandResult
-from qpsfly.mavlink.fly import FlyMode, FlyStatus, fly
-from qpsfly.mavlink.link import LinkConnectionError, MavlinkLink, read_signing_key
+from qpsfly.mavlink.link import LinkConnectionError, MavlinkLink
 from qpsfly.mavlink.mission import MissionClient, MissionResult, MissionTransferError
-from qpsfly.mavlink.mission_codec import decode_route, plan_to_items
 from qpsfly.mavlink.offboard import OffboardError, SetpointPacer
 from qpsfly.mavlink.telemetry import Telemetry, status_text_line
 from qpsfly.plan import Plan
+from qpsfly.protocol.mission_items import decode_route, plan_to_items
+from qpsfly.protocol.signing import read_signing_key
 from qpsfly.telemetry import open_log
 
 pytestmark = pytest.mark.slow

@@ -17,7 +17,7 @@ from test_mavlink_support import LossyRelay, SitlProcess, free_udp_port, short_p
 from qpsfly.mavlink.action import ActionClient, CommandResult
 from qpsfly.mavlink.link import MavlinkLink
 from qpsfly.mavlink.mission import MissionClient, MissionResult
-from qpsfly.mavlink.mission_codec import decode_route, plan_to_items
+from qpsfly.protocol.mission_items import decode_route, plan_to_items
 
 pytestmark = pytest.mark.slow
 

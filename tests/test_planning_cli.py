@@ -19,10 +19,10 @@ from test_planning_spatial import (
     write_scene_las,
 )
 
-from qpsfly.cli import main
+from qpsfly.app.cli import main
+from qpsfly.formats.plan_json import read_plan
 from qpsfly.frames import LocalFrame, quantise_enu_for_wire
 from qpsfly.mission import load_mission
-from qpsfly.plan import load_plan
 from qpsfly.planning.temporal import TimingSettings, leg_test
 
 REPO = Path(__file__).resolve().parents[1]
@@ -63,7 +63,7 @@ def test_campus_plan_end_to_end(tmp_path):
     assert data["parameters"]["resolution_m"] == 1.0
 
     mission = load_mission(CAMPUS)
-    plan = load_plan(out)
+    plan = read_plan(out)
     np.testing.assert_allclose(plan.positions_enu[0], mission.start_enu, atol=1e-9)
     np.testing.assert_allclose(plan.positions_enu[-1], mission.goal_enu, atol=1e-9)
     assert np.all(np.diff(plan.arrival_times_s) > 0) and plan.arrival_times_s[0] == 0.0
@@ -154,7 +154,7 @@ def test_las_mission_plans_and_map_reuse(tmp_path, capsys):
     out = tmp_path / "plan.json"
     code, stdout, _ = run_cli(["plan", mission, "-o", out, "--workers", "1"], capsys)
     assert code == 0 and out.exists()
-    plan = load_plan(out)
+    plan = read_plan(out)
     assert plan.timings["terrain_s"] > 0 and "utm y" in stdout
     m = load_mission(mission)
     # The true endpoints, as MAVLink carries them (1e-7 deg, float32 altitude).
@@ -177,7 +177,7 @@ def test_las_mission_plans_and_map_reuse(tmp_path, capsys):
     out2 = tmp_path / "plan2.json"
     code, _, _ = run_cli(["plan", mission, "-o", out2, "--map", saved, "-q"], capsys)
     assert code == 0
-    plan2 = load_plan(out2)
+    plan2 = read_plan(out2)
     assert plan2.timings["terrain_s"] == 0.0
     np.testing.assert_array_equal(plan2.positions_enu, plan.positions_enu)
     np.testing.assert_array_equal(plan2.arrival_times_s, plan.arrival_times_s)
@@ -185,7 +185,7 @@ def test_las_mission_plans_and_map_reuse(tmp_path, capsys):
     code, _, _ = run_cli(["plan", mission, "-o", out3, "--map", saved, "-q", "--guess", "paper"],
                          capsys)
     assert code == 0
-    assert load_plan(out3).parameters["temporal"]["guess"] == "paper"
+    assert read_plan(out3).parameters["temporal"]["guess"] == "paper"
 
 
 def test_cli_errors_are_one_line_exit_2(tmp_path, capsys):

@@ -19,8 +19,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from test_sitl_support import RawGcs, free_udp_port
 
 from qpsfly.frames import GeoPoint
-from qpsfly.mavlink.mission_codec import MissionItem, plan_to_items
 from qpsfly.plan import Plan
+from qpsfly.protocol.mission_items import MissionItem, plan_to_items
 from sim.config import SitlConfig
 from sim.loop import SitlVehicle
 

@@ -15,8 +15,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from test_sitl_support import REPO, RawGcs, free_udp_port, start_sitl_process, stop_process
 
 from qpsfly.frames import GeoPoint, LocalFrame
-from qpsfly.mavlink.mission_codec import plan_to_items
 from qpsfly.plan import Plan
+from qpsfly.protocol.mission_items import plan_to_items
 
 HOME = GeoPoint(32.2318344, -110.9543101, 753.0)
 HOME_ARG = "32.2318344,-110.9543101,753.0"
@@ -141,7 +141,7 @@ def _cli(*args):
 
 
 def test_bad_command_lines_fail_with_one_line(tmp_path, capsys):
-    from qpsfly.cli import main
+    from qpsfly.app.cli import main
 
     bad_mission = tmp_path / "bad.toml"
     bad_mission.write_text("[mission]\nname = 3\n")

@@ -179,7 +179,7 @@ class RawGcs:
 
     def download(self, *, batch: int = 1, reverse: bool = False, timeout: float = 10.0):
         """Download the mission as MissionItems, requesting ``batch`` at once."""
-        from qpsfly.mavlink.mission_codec import MissionItem
+        from qpsfly.protocol.mission_items import MissionItem
 
         ts = self.target_system
         self.send(mavlink.MAVLink_mission_request_list_message(ts, 1, 0))

@@ -20,8 +20,9 @@ import numpy as np
 import pytest
 from jsonschema import Draft202012Validator
 
-from qpsfly.cli import main as qpsfly_main
+from qpsfly.app.cli import main as qpsfly_main
 from qpsfly.dynamics import PiecewisePolynomial, QPSParams, SafetyLimits, Simulator, VehicleState
+from qpsfly.formats.plan_json import write_plan
 from qpsfly.frames import GeoPoint, LocalFrame
 from qpsfly.telemetry import FlightLog, LogError, open_log
 from qpsfly.telemetry.check import CHECK_REPORT_SCHEMA, CheckStatus, TerrainBoxes, check_log
@@ -420,7 +421,7 @@ def test_check_fails_each_bad_log(tmp_path, capsys, kind):
 
         plan = Plan(FRAME.origin, WAYPOINTS, np.array([0.0, 4.5, 10.0]))
         plan_file = tmp_path / "plan.json"
-        plan.to_json(plan_file)
+        write_plan(plan, plan_file)
         code, out, _ = run_cli(capsys, "check", path, "--plan", plan_file, "--json")
         by = {c["name"]: c for c in json.loads(out)["checks"]}
         assert by["waypoint 1 (seq 2) arrival time"]["status"] == "fail"
@@ -468,7 +469,7 @@ def test_check_times_an_offboard_flight_by_its_stream_window(tmp_path, capsys, c
     if case != "no_plan":
         times = np.array([0.0, 4.5, 10.0]) if case == "late" else TIMES
         plan_file = tmp_path / "plan.json"
-        Plan(FRAME.origin, WAYPOINTS, times).to_json(plan_file)
+        write_plan(Plan(FRAME.origin, WAYPOINTS, times), plan_file)
         args += ["--plan", plan_file]
     code, out, _ = run_cli(capsys, *args)
     doc = json.loads(out)

@@ -24,7 +24,8 @@ from jsonschema import Draft202012Validator
 pytest.importorskip("sim.loop", reason="the SITL (sim/) is not importable")
 mavutil = pytest.importorskip("pymavlink.mavutil")
 
-from qpsfly.cli import main as qpsfly_main
+from qpsfly.app.cli import main as qpsfly_main
+from qpsfly.formats.plan_json import read_plan, write_plan
 from qpsfly.frames import GeoPoint, LocalFrame
 from qpsfly.plan import Plan
 from qpsfly.telemetry import LogError, open_log
@@ -104,7 +105,7 @@ class Sitl:
         raise AssertionError(f"no COMMAND_ACK for {command}")
 
     def upload(self, plan: Plan) -> None:
-        from qpsfly.mavlink.mission_codec import plan_to_items
+        from qpsfly.protocol.mission_items import plan_to_items
 
         items = plan_to_items(plan)
         self.gcs.mav.mission_count_send(self.sysid, 1, len(items), 0)
@@ -171,7 +172,7 @@ def flights(tmp_path_factory):
         finally:
             code = sitl.stop()
         plan_file = tmp / f"{name}.json"
-        _plan(times).to_json(plan_file)
+        write_plan(_plan(times), plan_file)
         out[name] = (sitl.log_path, plan_file, completed, code)
     return out
 
@@ -281,9 +282,9 @@ def test_campus_flight_clearance_from_the_logged_dsm(tmp_path, capsys):
                            str(plan_file)], cwd=REPO, capture_output=True, text=True,
                           timeout=600, check=False)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    from qpsfly.plan import load_plan
 
-    plan = load_plan(plan_file)
+
+    plan = read_plan(plan_file)
     sitl = Sitl(tmp_path, 64, "campus.mcap", mission=mission)
     try:
         sitl.wait_ready()

@@ -7,7 +7,7 @@ import laspy
 import numpy as np
 import pytest
 
-from qpsfly.cli import main
+from qpsfly.app.cli import main
 from qpsfly.mission import load_mission
 from qpsfly.terrain import build_mission_map, synthesize_campus
 from qpsfly.terrain.build import synthetic_tile

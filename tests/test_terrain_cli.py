@@ -1,4 +1,4 @@
-"""`qpsfly terrain build | info` end to end through qpsfly.cli.main, and mission maps."""
+"""`qpsfly terrain build | info` end to end through qpsfly.app.cli.main, and mission maps."""
 
 import json
 from pathlib import Path
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from pyproj import CRS, Transformer
 
-from qpsfly.cli import main
+from qpsfly.app.cli import main
 from qpsfly.errors import TerrainError
 from qpsfly.frames import GeoPoint, LocalFrame
 from qpsfly.mission import load_mission

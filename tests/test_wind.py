@@ -13,7 +13,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from test_sitl import SQUARE, Rig
 
-from qpsfly.cli import main as qpsfly_main
+from qpsfly.app.cli import main as qpsfly_main
 from qpsfly.dynamics import PlantOptions, QPSParams, SafetyLimits, Simulator, VehicleState
 from qpsfly.dynamics import kernel as kn
 from qpsfly.dynamics.controller import ControlLaw
@@ -21,8 +21,8 @@ from qpsfly.dynamics.plant import body_derivative
 from qpsfly.dynamics.simulate import _pack_params
 from qpsfly.dynamics.wind import Gusts, WindModel
 from qpsfly.errors import DynamicsError, MissionError
-from qpsfly.mavlink.mission_codec import plan_to_items
 from qpsfly.mission import parse_mission
+from qpsfly.protocol.mission_items import plan_to_items
 from qpsfly.telemetry import open_log
 from qpsfly.telemetry.check import check_log
 

@@ -26,10 +26,11 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-reference", action="store_true", help="skip the pure-Python run")
     args = ap.parse_args(argv)
 
+    from qpsfly.app.pipeline import plan_mission
     from qpsfly.mission import load_mission
     from qpsfly.planning.astar import astar
     from qpsfly.planning.astar_reference import astar_reference
-    from qpsfly.planning.planner import plan_mission, plan_spatial, search_grid_for
+    from qpsfly.planning.planner import plan_spatial, search_grid_for
     from qpsfly.planning.temporal import (
         POOL_MIN_STEPS,
         TimingSettings,

@@ -27,12 +27,13 @@ from pathlib import Path
 import numpy as np
 
 import qpsfly.mavlink  # noqa: F401  (MAVLink 2 before pymavlink.mavutil)
+from qpsfly.app.fly import FlyMode, FlyStatus, fly
+from qpsfly.formats.plan_json import read_plan
 from qpsfly.frames import GeoPoint, LocalFrame
-from qpsfly.mavlink.fly import FlyMode, FlyStatus, fly
 from qpsfly.mavlink.link import MavlinkLink
 from qpsfly.mavlink.mission import MissionClient
-from qpsfly.mavlink.mission_codec import plan_to_items
-from qpsfly.plan import Plan, load_plan
+from qpsfly.plan import Plan
+from qpsfly.protocol.mission_items import plan_to_items
 
 REPO = Path(__file__).resolve().parents[1]
 TABLE3 = [  # latitude, longitude, AMSL, t_n (paper Table 3)
@@ -167,7 +168,7 @@ def main() -> int:
     ap.add_argument("--items", type=int, default=500)
     ap.add_argument("--no-log", action="store_true", help="fly without MCAP logs")
     args = ap.parse_args()
-    plan = load_plan(args.plan) if args.plan else table3_plan()
+    plan = read_plan(args.plan) if args.plan else table3_plan()
     with tempfile.TemporaryDirectory() as tmp:
         bench_mission(plan, not args.no_log, Path(tmp))
     bench_upload(args.items)

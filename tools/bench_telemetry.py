@@ -59,7 +59,7 @@ def _port() -> int:
 def fly_sitl(plan: Plan, sysid: int, log: Path | None, speedup: str = "max"
              ) -> tuple[float, float]:
     """Fly the plan on a fresh SITL; returns (flight wall s, SITL process CPU s)."""
-    from qpsfly.mavlink.mission_codec import plan_to_items
+    from qpsfly.protocol.mission_items import plan_to_items
 
     port = _port()
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250)

@@ -78,9 +78,9 @@ def main(argv=None) -> int:
 
     import dataclasses
 
+    from qpsfly.app.pipeline import plan_mission
     from qpsfly.errors import PlanningError
     from qpsfly.mission import EnvironmentSpec, load_mission
-    from qpsfly.planning.planner import plan_mission
 
     base = load_mission(args.mission)
     # across the straight line start -> goal: the worst direction for a lateral bound

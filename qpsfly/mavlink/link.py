@@ -11,25 +11,21 @@ A :class:`MavlinkLink` wraps a pymavlink ``mavutil`` connection and runs two dae
 The protocol modules (:mod:`.mission`, :mod:`.action`, :mod:`.offboard`, :mod:`.telemetry`)
 build messages with :attr:`MavlinkLink.mav` and send them with :meth:`MavlinkLink.send`.
 
-Signing key files hold 32 raw bytes, 64 hex characters, or a one-line passphrase hashed with
-SHA-256 (MAVProxy's ``signing setup PASSPHRASE``), the same rules as the SITL's
-``--signing-key``.
+Signing key files are read by :func:`qpsfly.protocol.signing.read_signing_key`, the same
+rules as the SITL's ``--signing-key``.
 """
 
 from __future__ import annotations
 
-import hashlib
 import os
 import queue
-import string
 import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
-import qpsfly.mavlink  # noqa: F401  (MAVLINK20=1 before pymavlink.mavutil loads)
+import qpsfly.protocol  # noqa: F401  (MAVLINK20=1 before pymavlink.mavutil loads)
 from qpsfly.errors import LinkError
 
 __all__ = [
@@ -40,7 +36,6 @@ __all__ = [
     "MavlinkLink",
     "Subscription",
     "VehicleIdentity",
-    "read_signing_key",
 ]
 
 DEFAULT_URL = "udpin:0.0.0.0:14550"
@@ -58,33 +53,6 @@ Listener = Callable[[str, Any], None]
 
 class LinkConnectionError(LinkError):
     """The link cannot be opened, no vehicle answered, or the vehicle went silent."""
-
-
-def read_signing_key(path: str | Path) -> bytes:
-    """Read a MAVLink 2 signing key file -> 32 bytes (see the module docstring)."""
-    path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise LinkConnectionError(
-            f"signing key {path}: cannot read ({exc.strerror or exc})"
-        ) from None
-    if len(raw) == 32:
-        return raw
-    try:
-        text = raw.decode("utf-8").strip()
-    except UnicodeDecodeError:
-        raise LinkConnectionError(
-            f"signing key {path}: {len(raw)} bytes of binary; need 32 raw bytes, 64 hex "
-            "characters or a passphrase"
-        ) from None
-    if not text:
-        raise LinkConnectionError(f"signing key {path}: file is empty")
-    if len(text) == 64 and all(c in string.hexdigits for c in text):
-        return bytes.fromhex(text)
-    if "\n" in text:
-        raise LinkConnectionError(f"signing key {path}: a passphrase must be one line")
-    return hashlib.sha256(text.encode("utf-8")).digest()
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,7 @@ from enum import Enum
 
 from qpsfly.errors import LinkError
 from qpsfly.mavlink.link import MavlinkLink
-from qpsfly.mavlink.mission_codec import MissionCodecError, MissionItem
+from qpsfly.protocol.mission_items import MissionCodecError, MissionItem
 
 __all__ = [
     "MissionClient",

@@ -9,7 +9,6 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from enum import Enum
 
 import numpy as np
 
@@ -17,6 +16,7 @@ from qpsfly.errors import LinkError
 from qpsfly.frames import LocalFrame, ned_to_enu
 from qpsfly.mavlink.action import mode_name
 from qpsfly.mavlink.link import MavlinkLink, Subscription, wait_for
+from qpsfly.protocol.enums import MAV_MODE_FLAG_SAFETY_ARMED, MissionState
 
 __all__ = [
     "GlobalPosition",
@@ -29,22 +29,10 @@ __all__ = [
     "status_text_line",
 ]
 
-MAV_MODE_FLAG_SAFETY_ARMED = 128
 
 
 class TelemetryError(LinkError):
     """Expected telemetry did not arrive in time."""
-
-
-class MissionState(Enum):
-    """MISSION_STATE of MISSION_CURRENT (MAVLink common)."""
-
-    UNKNOWN = 0
-    NO_MISSION = 1
-    NOT_STARTED = 2
-    ACTIVE = 3
-    PAUSED = 4
-    COMPLETE = 5
 
 
 @dataclass(frozen=True)

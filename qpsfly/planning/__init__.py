@@ -1,8 +1,8 @@
-"""Spatial and temporal planning (the paper's Planning section, issue 4).
+"""Spatial and temporal planning (the paper's Planning section).
 
 Public API::
 
-    from qpsfly.planning import (plan_mission, plan_mission_detailed, plan_spatial, astar,
+    from qpsfly.planning import (plan_mission_detailed, plan_spatial, astar,
                                  astar_reference, connectable, simplify_path, SearchGrid,
                                  Weighting, time_leg, time_legs, TimingSettings, format_table3)
 
@@ -23,7 +23,6 @@ __all__ = [
     "astar_reference",
     "connectable",
     "format_table3",
-    "plan_mission",
     "plan_mission_detailed",
     "plan_spatial",
     "plot_plan",
@@ -45,7 +44,6 @@ _LAZY = {
     "time_leg": "qpsfly.planning.temporal",
     "time_legs": "qpsfly.planning.temporal",
     "plan_spatial": "qpsfly.planning.planner",
-    "plan_mission": "qpsfly.planning.planner",
     "plan_mission_detailed": "qpsfly.planning.planner",
     "format_table3": "qpsfly.planning.export",
     "plot_plan": "qpsfly.planning.export",

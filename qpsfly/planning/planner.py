@@ -1,4 +1,4 @@
-"""plan_mission: terrain map -> weighted A* -> simplified waypoints -> Algorithm 2 timing.
+"""plan_mission_detailed: terrain map -> weighted A* -> simplified waypoints -> Algorithm 2 timing.
 
 The spatial part turns the mission's true start and goal into grid indices with Eq. F,
 searches the grid (:mod:`qpsfly.planning.astar`), and simplifies the chain
@@ -29,7 +29,6 @@ from qpsfly.planning.temporal import LegTiming, TimingSettings, time_legs
 __all__ = [
     "MissionPlanning",
     "SpatialPlan",
-    "plan_mission",
     "plan_mission_detailed",
     "plan_spatial",
     "search_grid_for",
@@ -245,41 +244,24 @@ def _check_map_fits(elevation_map, mission) -> None:
         )
 
 
-def plan_mission(
-    mission,
-    *,
-    elevation_map=None,
-    progress: Progress | None = None,
-    workers: int = 2,
-    timing_overrides: dict | None = None,
-) -> Plan:
-    """Plan a mission end to end (see :func:`plan_mission_detailed`); returns the Plan."""
-    return plan_mission_detailed(
-        mission,
-        elevation_map=elevation_map,
-        progress=progress,
-        workers=workers,
-        timing_overrides=timing_overrides,
-    ).plan
-
-
 def plan_mission_detailed(
     mission,
+    elevation_map,
     *,
-    elevation_map=None,
     progress: Progress | None = None,
     workers: int = 2,
     timing_overrides: dict | None = None,
 ) -> MissionPlanning:
-    """Plan a mission end to end.
+    """Plan a mission over its elevation map: spatial search, simplification, leg timing.
 
     Parameters
     ----------
     mission : qpsfly.mission.Mission
-    elevation_map : qpsfly.terrain.ElevationMap, optional
-        Use this map instead of building the mission's (``timings.terrain_s`` is then 0).
+    elevation_map : qpsfly.terrain.ElevationMap
+        The mission's map (same resolution and clearance as the mission); building it from
+        the mission's LIDAR is :func:`qpsfly.app.pipeline.plan_mission`'s job.
     progress : callable(stage: str, fraction: float), optional
-        Terrain stages, A* chunks, and one call per timed leg.
+        A* chunks, and one call per timed leg.
     workers : int
         Processes for the leg timing.
     timing_overrides : dict, optional
@@ -291,16 +273,8 @@ def plan_mission_detailed(
         ``.plan`` has ``parameters`` (mission summary, QPS, limits, weighting, D, search and timing
         statistics), ``control_law``, ``timings`` and ``expansions``.
     """
-    timings: dict[str, float] = {}
-    t0 = time.perf_counter()
-    if elevation_map is None:
-        from qpsfly.terrain import build_mission_map
-
-        elevation_map = build_mission_map(mission, progress=progress)
-        timings["terrain_s"] = time.perf_counter() - t0
-    else:
-        timings["terrain_s"] = 0.0
-        _check_map_fits(elevation_map, mission)
+    timings: dict[str, float] = {"terrain_s": 0.0}
+    _check_map_fits(elevation_map, mission)
 
     t1 = time.perf_counter()
     grid = search_grid_for(elevation_map, mission.planner.max_altitude_agl_m)

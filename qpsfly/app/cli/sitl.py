@@ -49,13 +49,13 @@ def register(subparsers) -> None:
 
 
 def config_from_args(args: argparse.Namespace):
+    from qpsfly.protocol.signing import read_signing_key
     from sim.config import (
         SitlConfig,
         parse_home,
         parse_output,
         parse_speedup,
         parse_wind,
-        read_signing_key,
     )
 
     outputs = tuple(parse_output(u) for u in (args.out or ["udp:127.0.0.1:14550"]))

@@ -55,9 +55,10 @@ class _StderrProgress:
 def _plan(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from qpsfly.app.pipeline import run_planning
     from qpsfly.errors import PlanningError, QpsflyError
+    from qpsfly.formats.plan_json import write_plan
     from qpsfly.mission import load_mission
-    from qpsfly.planning.planner import plan_mission_detailed
 
     mission = load_mission(args.mission)
     if args.workers < 1:
@@ -71,7 +72,7 @@ def _plan(args: argparse.Namespace) -> int:
 
         elevation_map = ElevationMap.load(args.map)  # checked against the mission below
     progress = None if args.quiet else _StderrProgress()
-    result = plan_mission_detailed(
+    result = run_planning(
         mission,
         elevation_map=elevation_map,
         progress=progress,
@@ -79,9 +80,10 @@ def _plan(args: argparse.Namespace) -> int:
         timing_overrides={"guess": args.guess},
     )
     plan = result.plan
-    plan.to_json(out)
+    write_plan(plan, out)
     if args.wpl or args.qgc_plan:
-        from qpsfly.mavlink.mission_codec import write_qgc_plan, write_wpl
+        from qpsfly.formats.qgc_plan import write_qgc_plan
+        from qpsfly.formats.wpl import write_wpl
 
         try:
             if args.wpl:

@@ -85,9 +85,9 @@ def load_terrain(path: Path | None) -> Any:
 def load_plan_file(path: Path | None) -> Any:
     if path is None:
         return None
-    from qpsfly.plan import load_plan
+    from qpsfly.formats.plan_json import read_plan
 
-    return load_plan(path)
+    return read_plan(path)
 
 
 def _cmd_check(args: argparse.Namespace) -> int:

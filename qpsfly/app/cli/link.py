@@ -63,7 +63,8 @@ def register(subparsers) -> None:
 
 
 def _open_link(args, on_open=None):
-    from qpsfly.mavlink.link import MavlinkLink, read_signing_key
+    from qpsfly.mavlink.link import MavlinkLink
+    from qpsfly.protocol.signing import read_signing_key
 
     key = read_signing_key(args.signing_key) if args.signing_key else None
     link = MavlinkLink(args.to, target_system=args.target_system, signing_key=key)
@@ -78,7 +79,7 @@ def _open_link(args, on_open=None):
 
 
 def _cmd_upload(args) -> int:
-    from qpsfly.mavlink.fly import load_mission_source
+    from qpsfly.app.fly import load_mission_source
     from qpsfly.mavlink.mission import MissionClient
 
     source = load_mission_source(args.mission, acceptance_radius_m=args.acceptance_radius)
@@ -95,9 +96,12 @@ def _cmd_upload(args) -> int:
 def _cmd_download(args) -> int:
     from pathlib import Path
 
-    from qpsfly.mavlink.fly import _plan_from_items
+    from qpsfly.app.fly import _plan_from_items
+    from qpsfly.formats.plan_json import write_plan
+    from qpsfly.formats.qgc_plan import write_qgc_plan
+    from qpsfly.formats.wpl import write_wpl
     from qpsfly.mavlink.mission import MissionClient
-    from qpsfly.mavlink.mission_codec import MissionCodecError, write_qgc_plan, write_wpl
+    from qpsfly.protocol.mission_items import MissionCodecError
 
     out = Path(args.output) if args.output else None
     if out is not None and out.suffix.lower() not in (".waypoints", ".txt", ".plan", ".json"):
@@ -122,7 +126,7 @@ def _cmd_download(args) -> int:
         if plan is None:
             raise MissionCodecError(
                 f"{out}: the vehicle's mission is not fully timed; save as .waypoints or .plan")
-        plan.to_json(out)
+        write_plan(plan, out)
     else:
         write_wpl(items, out)
     print(f"downloaded {report.n_items} items from system {link.target_system} in "
@@ -131,7 +135,7 @@ def _cmd_download(args) -> int:
 
 
 def _cmd_fly(args) -> int:
-    from qpsfly.mavlink.fly import FlyMode, LogRecorder, fly, load_mission_source
+    from qpsfly.app.fly import FlyMode, LogRecorder, fly, load_mission_source
 
     source = load_mission_source(args.mission)
     mode = FlyMode(args.mode)

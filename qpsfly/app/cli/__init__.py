@@ -20,12 +20,12 @@ from qpsfly.errors import QpsflyError
 
 #: (module, what it adds) in help order.
 AREA_MODULES = (
-    ("qpsfly.terrain.cli", "terrain build|info|synth"),
-    ("qpsfly.planning.cli", "plan"),
-    ("sim.cli", "sitl"),
-    ("qpsfly.mavlink.cli", "upload, download, fly"),
-    ("qpsfly.telemetry.cli", "check, report"),
-    ("qpsfly.demo", "demo"),
+    ("qpsfly.app.cli.terrain", "terrain build|info|synth"),
+    ("qpsfly.app.cli.plan", "plan"),
+    ("qpsfly.app.cli.sitl", "sitl"),
+    ("qpsfly.app.cli.link", "upload, download, fly"),
+    ("qpsfly.app.cli.logs", "check, report"),
+    ("qpsfly.app.cli.demo", "demo"),
 )
 
 

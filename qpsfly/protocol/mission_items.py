@@ -1,6 +1,7 @@
-"""Mission codec: Plan <-> MAVLink mission items <-> QGC WPL 110 / QGroundControl .plan.
+"""Mission items on the wire: Plan <-> MAVLink mission items <-> timed route.
 
-Pure functions and frozen value types, no sockets. The ground link uploads what
+Pure functions and frozen value types, no sockets, shared by both ends of the link: the
+ground side (:mod:`qpsfly.mavlink`) uploads what
 :func:`plan_to_items` makes; the SITL vehicle turns what it received back into a timed route
 with :func:`decode_route`.
 
@@ -26,57 +27,47 @@ vehicle's default timing.
 
 from __future__ import annotations
 
-import json
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from qpsfly.errors import LinkError, QpsflyError
-from qpsfly.fileio import write_text_atomic
 from qpsfly.frames import GeoPoint, LocalFrame, deg_to_e7
 from qpsfly.plan import Plan
+from qpsfly.protocol.enums import (
+    MAV_CMD_DO_CHANGE_SPEED,
+    MAV_CMD_NAV_LAND,
+    MAV_CMD_NAV_LOITER_TIME,
+    MAV_CMD_NAV_LOITER_TURNS,
+    MAV_CMD_NAV_LOITER_UNLIM,
+    MAV_CMD_NAV_SPLINE_WAYPOINT,
+    MAV_CMD_NAV_TAKEOFF,
+    MAV_CMD_NAV_WAYPOINT,
+    MAV_FRAME_GLOBAL,
+    MAV_FRAME_GLOBAL_INT,
+    MAV_FRAME_GLOBAL_RELATIVE_ALT,
+    MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+    MAV_FRAME_GLOBAL_TERRAIN_ALT,
+    MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
+    MAV_FRAME_MISSION,
+)
 
 __all__ = [
-    "MAV_CMD_DO_CHANGE_SPEED",
-    "MAV_CMD_NAV_WAYPOINT",
-    "MAV_FRAME_GLOBAL_INT",
-    "MAV_FRAME_GLOBAL_RELATIVE_ALT_INT",
-    "MAV_FRAME_MISSION",
+    "ABSOLUTE_ALT_FRAMES",
+    "GLOBAL_FRAMES",
+    "RELATIVE_ALT_FRAMES",
+    "ROUTE_NAV_COMMANDS",
     "MissionCodecError",
     "MissionItem",
     "MissionRoute",
     "decode_route",
     "plan_to_items",
     "quantised_leg_lengths_m",
-    "read_qgc_plan",
-    "read_wpl",
-    "write_qgc_plan",
-    "write_wpl",
 ]
 
-# MAVLink common-dialect numbers used here (kept literal so this module needs no dialect
-# import; pymavlink's enums carry the same values).
-MAV_FRAME_GLOBAL = 0
-MAV_FRAME_MISSION = 2
-MAV_FRAME_GLOBAL_RELATIVE_ALT = 3
-MAV_FRAME_GLOBAL_INT = 5
-MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
-MAV_FRAME_GLOBAL_TERRAIN_ALT = 10
-MAV_FRAME_GLOBAL_TERRAIN_ALT_INT = 11
-
-MAV_CMD_NAV_WAYPOINT = 16
-MAV_CMD_NAV_LOITER_UNLIM = 17
-MAV_CMD_NAV_LOITER_TURNS = 18
-MAV_CMD_NAV_LOITER_TIME = 19
-MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
-MAV_CMD_NAV_LAND = 21
-MAV_CMD_NAV_TAKEOFF = 22
-MAV_CMD_NAV_SPLINE_WAYPOINT = 82
-MAV_CMD_DO_CHANGE_SPEED = 178
 
 #: Frames whose x/y are latitude/longitude.
 GLOBAL_FRAMES = frozenset(
@@ -515,236 +506,3 @@ def decode_route(
     geo.setflags(write=False)
     home_geo.setflags(write=False)
     return MissionRoute(tuple(seqs), geo, tuple(durations), tuple(holds), tuple(radii), home_geo)
-
-
-# -- files: QGC WPL 110 -----------------------------------------------------------------
-
-
-def _items_of(plan_or_items: Plan | Sequence[MissionItem], kw: dict) -> list[MissionItem]:
-    if isinstance(plan_or_items, Plan):
-        return plan_to_items(plan_or_items, **kw)
-    if kw:
-        raise MissionCodecError(f"options {sorted(kw)} only apply when writing a Plan")
-    items = list(plan_or_items)
-    for i, it in enumerate(items):
-        if not isinstance(it, MissionItem):
-            raise MissionCodecError(f"item {i} is a {type(it).__name__}, not a MissionItem")
-    return items
-
-
-def _num(v: float) -> str:
-    """Shortest text that reads back to the same float (float32 values stay exact)."""
-    return repr(float(v))
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    write_text_atomic(path, text, MissionCodecError, "mission file")
-
-
-def write_wpl(plan_or_items: Plan | Sequence[MissionItem], path: str | Path, **kw) -> None:
-    """Write a QGC WPL 110 text file (MAVProxy, Mission Planner, pymavlink mavwp).
-
-    Columns: seq, current, frame, command, param1..4, x (lat deg), y (lon deg), z, autocontinue,
-    tab-separated. Latitude/longitude of global frames are written as degrees with enough
-    digits to round back to the same 1e-7 integers. ``kw`` goes to :func:`plan_to_items`.
-    """
-    items = _items_of(plan_or_items, kw)
-    lines = ["QGC WPL 110"]
-    for it in items:
-        if it.is_global:
-            xs, ys = f"{it.x / 1e7:.8f}", f"{it.y / 1e7:.8f}"
-        else:
-            xs, ys = str(it.x), str(it.y)
-        lines.append(
-            "\t".join(
-                [str(it.seq), str(it.current), str(it.frame), str(it.command),
-                 _num(it.param1), _num(it.param2), _num(it.param3), _num(it.param4),
-                 xs, ys, _num(it.z), str(it.autocontinue)]
-            )
-        )
-    _write_atomic(Path(path), "\n".join(lines) + "\n")
-
-
-def _read_text(path: Path, what: str) -> str:
-    try:
-        return path.read_text()
-    except FileNotFoundError:
-        raise MissionCodecError(f"{path}: {what} file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise MissionCodecError(f"{path}: cannot read {what} file ({exc})") from None
-
-
-def _check_sequence(items: list[MissionItem], where: str) -> None:
-    if not items:
-        raise MissionCodecError(f"{where}: no mission items")
-    for i, it in enumerate(items):
-        if it.seq != i:
-            raise MissionCodecError(f"{where}: item {i} has seq {it.seq} (expected {i})")
-
-
-def read_wpl(path: str | Path) -> list[MissionItem]:
-    """Read a QGC WPL 110 file into mission items (seq must run 0, 1, 2, ...).
-
-    Raises :class:`MissionCodecError` naming the file and line on any malformed content.
-    """
-    path = Path(path)
-    text = _read_text(path, "waypoint")
-    lines = text.splitlines()
-    if not lines or lines[0].strip() != "QGC WPL 110":
-        first = lines[0].strip()[:40] if lines else ""
-        raise MissionCodecError(f"{path}: not a QGC WPL 110 file (first line {first!r})")
-    items: list[MissionItem] = []
-    for lineno, line in enumerate(lines[1:], start=2):
-        s = line.strip()
-        if not s or s.startswith("#"):
-            continue
-        a = s.split()
-        if len(a) != 12:
-            raise MissionCodecError(f"{path}:{lineno}: expected 12 columns, got {len(a)}")
-        try:
-            seq, current, frame, command = (int(v) for v in a[0:4])
-            p1, p2, p3, p4 = (float(v) for v in a[4:8])
-            xf, yf, z = float(a[8]), float(a[9]), float(a[10])
-            autocontinue = int(a[11])
-        except ValueError as exc:
-            raise MissionCodecError(f"{path}:{lineno}: bad number ({exc})") from None
-        if not all(math.isfinite(v) for v in (xf, yf, z)):
-            raise MissionCodecError(f"{path}:{lineno}: non-finite coordinate")
-        if frame in GLOBAL_FRAMES:
-            if abs(xf) > 90 or abs(yf) > 180:
-                raise MissionCodecError(f"{path}:{lineno}: latitude/longitude out of range")
-            x, y = int(deg_to_e7(xf)), int(deg_to_e7(yf))
-        else:
-            x, y = round(xf), round(yf)
-        if seq == 0 and command == 0 and not items:
-            command = MAV_CMD_NAV_WAYPOINT  # Mission Planner writes home as command 0
-        try:
-            items.append(
-                MissionItem(seq, frame, command, current, autocontinue,
-                            p1, p2, p3, p4, x, y, z)
-            )
-        except MissionCodecError as exc:
-            raise MissionCodecError(f"{path}:{lineno}: {exc}") from None
-    _check_sequence(items, str(path))
-    return items
-
-
-# -- files: QGroundControl .plan --------------------------------------------------------
-
-
-def _json_num(v: float) -> float | None:
-    return float(v) if math.isfinite(v) else None
-
-
-def write_qgc_plan(plan_or_items: Plan | Sequence[MissionItem], path: str | Path, **kw) -> None:
-    """Write a QGroundControl .plan (JSON, fileType "Plan", version 1, ArduPilot copter).
-
-    Item 0 (home) becomes ``plannedHomePosition``; items 1.. become ``SimpleItem`` entries
-    (params[7] = param1..4, lat deg, lon deg, alt; NaN as null). ``kw`` goes to
-    :func:`plan_to_items`.
-    """
-    items = _items_of(plan_or_items, kw)
-    _check_sequence(items, "mission")
-    home = items[0]
-    if not home.is_global:
-        raise MissionCodecError("item 0 (home) must be in a global frame for a .plan file")
-    speeds = [it.param2 for it in items
-              if it.command == MAV_CMD_DO_CHANGE_SPEED and math.isfinite(it.param2)
-              and it.param2 > 0]
-    cruise = max(speeds) if speeds else 5.0
-    mission_items = []
-    for jump_id, it in enumerate(items[1:], start=1):
-        if it.is_global:
-            p5, p6 = it.x / 1e7, it.y / 1e7
-        else:
-            p5, p6 = float(it.x), float(it.y)
-        mission_items.append(
-            {
-                "type": "SimpleItem",
-                "autoContinue": bool(it.autocontinue),
-                "command": it.command,
-                "doJumpId": jump_id,
-                "frame": it.frame,
-                "params": [_json_num(v) for v in (it.param1, it.param2, it.param3,
-                                                  it.param4, p5, p6, it.z)],
-            }
-        )
-    doc = {
-        "fileType": "Plan",
-        "version": 1,
-        "groundStation": "qpsfly",
-        "geoFence": {"circles": [], "polygons": [], "version": 2},
-        "rallyPoints": {"points": [], "version": 2},
-        "mission": {
-            "version": 2,
-            "firmwareType": 3,
-            "vehicleType": 2,
-            "cruiseSpeed": cruise,
-            "hoverSpeed": cruise,
-            "plannedHomePosition": [home.x / 1e7, home.y / 1e7, home.z],
-            "items": mission_items,
-        },
-    }
-    _write_atomic(Path(path), json.dumps(doc, indent=4, allow_nan=False) + "\n")
-
-
-def read_qgc_plan(path: str | Path) -> list[MissionItem]:
-    """Read a QGroundControl .plan into mission items (home from plannedHomePosition).
-
-    Only ``SimpleItem`` entries are supported (complex survey/corridor items are refused).
-    Raises :class:`MissionCodecError` naming the file and the problem.
-    """
-    path = Path(path)
-    text = _read_text(path, ".plan")
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise MissionCodecError(f"{path}: not JSON ({exc.msg} at line {exc.lineno})") from None
-    if not isinstance(doc, dict) or doc.get("fileType") != "Plan":
-        raise MissionCodecError(f"{path}: not a QGroundControl plan (fileType is not 'Plan')")
-    mission = doc.get("mission")
-    if not isinstance(mission, dict):
-        raise MissionCodecError(f"{path}: no 'mission' object")
-    home = mission.get("plannedHomePosition")
-    if (not isinstance(home, list) or len(home) != 3
-            or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in home)):
-        raise MissionCodecError(f"{path}: plannedHomePosition must be [lat, lon, alt]")
-    if abs(home[0]) > 90 or abs(home[1]) > 180:
-        raise MissionCodecError(f"{path}: plannedHomePosition out of range")
-    items = [  # home: the current item, as plan_to_items writes it
-        MissionItem(0, MAV_FRAME_GLOBAL_INT, MAV_CMD_NAV_WAYPOINT, 1, 1, 0.0, 0.0, 0.0, 0.0,
-                    int(deg_to_e7(home[0])), int(deg_to_e7(home[1])), float(home[2]))
-    ]
-    entries = mission.get("items")
-    if not isinstance(entries, list):
-        raise MissionCodecError(f"{path}: mission.items must be a list")
-    for k, entry in enumerate(entries):
-        where = f"{path}: mission item {k}"
-        if not isinstance(entry, dict):
-            raise MissionCodecError(f"{where} is not an object")
-        if entry.get("type") != "SimpleItem":
-            raise MissionCodecError(f"{where}: type {entry.get('type')!r} unsupported "
-                                    "(only SimpleItem)")
-        try:
-            command = int(entry["command"])
-            frame = int(entry["frame"])
-            params = entry["params"]
-            if not isinstance(params, list) or len(params) != 7:
-                raise ValueError("params must be a list of 7 numbers")
-            vals = [math.nan if v is None else float(v) for v in params]
-            autocontinue = int(bool(entry.get("autoContinue", True)))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise MissionCodecError(f"{where}: malformed ({exc})") from None
-        p5, p6, z = vals[4], vals[5], vals[6]
-        if frame in GLOBAL_FRAMES:
-            if not (math.isfinite(p5) and math.isfinite(p6)) or abs(p5) > 90 or abs(p6) > 180:
-                raise MissionCodecError(f"{where}: latitude/longitude missing or out of range")
-            x, y = int(deg_to_e7(p5)), int(deg_to_e7(p6))
-        else:
-            x = round(p5) if math.isfinite(p5) else 0
-            y = round(p6) if math.isfinite(p6) else 0
-        if not math.isfinite(z):
-            z = 0.0
-        items.append(MissionItem(len(items), frame, command, 0, autocontinue,
-                                 vals[0], vals[1], vals[2], vals[3], x, y, z))
-    return items

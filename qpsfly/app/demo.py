@@ -11,9 +11,7 @@ shortened mission).
 
 from __future__ import annotations
 
-import argparse
 import math
-import os
 import signal
 import socket
 import subprocess
@@ -25,8 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from qpsfly.errors import QpsflyError
+from qpsfly.formats.plan_json import write_plan
 
-__all__ = ["DEFAULT_MISSION", "PAPER_TABLE3", "DemoResult", "register", "run_demo"]
+__all__ = ["DEFAULT_MISSION", "PAPER_TABLE3", "DemoResult", "run_demo"]
 
 #: The campus mission shipped with the repository.
 DEFAULT_MISSION = Path(__file__).resolve().parents[1] / "missions" / "ua_campus.toml"
@@ -187,9 +186,10 @@ def run_demo(
     planning = plan_mission_detailed(mission, elevation_map=emap, progress=progress)
     plan = planning.plan
     plan_path = out_dir / "plan.json"
-    plan.to_json(plan_path)
+    write_plan(plan, plan_path)
     result.outputs["plan"] = plan_path
-    from qpsfly.mavlink.mission_codec import write_qgc_plan, write_wpl
+    from qpsfly.formats.qgc_plan import write_qgc_plan
+    from qpsfly.formats.wpl import write_wpl
 
     wpl_path, qgc_path = out_dir / "plan.waypoints", out_dir / "plan.plan"
     write_wpl(plan, wpl_path, acceptance_radius_m=mission.safety.delta_m)
@@ -267,7 +267,7 @@ def run_demo(
 
 def _fly(plan, port: int, mode: str, timeout_s: float | None, quiet: bool,
          proc: subprocess.Popen, sitl_out: Path):
-    from qpsfly.mavlink.fly import FlyMode, fly
+    from qpsfly.app.fly import FlyMode, fly
     from qpsfly.mavlink.link import LinkConnectionError, MavlinkLink
 
     link = MavlinkLink(f"udpin:127.0.0.1:{port}")
@@ -304,37 +304,3 @@ def _stop(proc: subprocess.Popen) -> None:
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait()
-
-
-# -- CLI ----------------------------------------------------------------------------------
-
-
-def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "demo",
-        help="the paper's campus mission end to end (terrain, plan, SITL, MAVLink, log, check)",
-        description=__doc__.split("\n\n")[1],
-    )
-    p.add_argument("--out", type=Path, default=Path("qpsfly-demo"),
-                   help="output directory (default ./qpsfly-demo)")
-    p.add_argument("--mission", type=Path, default=DEFAULT_MISSION,
-                   help="mission TOML (default: the paper's campus mission)")
-    p.add_argument("--offboard", action="store_true",
-                   help="stream the plan as GUIDED setpoints instead of uploading a mission")
-    p.add_argument("--speedup", default="max", help="SITL speed-up: a number or 'max' (default)")
-    p.add_argument("--no-report", action="store_true", help="skip the report figures")
-    p.set_defaults(func=_cmd_demo)
-
-
-def _cmd_demo(args: argparse.Namespace) -> int:
-    os.environ.setdefault("MPLBACKEND", "Agg")
-    t0 = time.perf_counter()
-    result = run_demo(
-        mission_path=args.mission,
-        out_dir=args.out,
-        offboard=args.offboard,
-        speedup=args.speedup,
-        report=not args.no_report,
-    )
-    _say(f"demo wall time {time.perf_counter() - t0:.1f} s")
-    return 0 if result.ok else 1

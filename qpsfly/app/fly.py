@@ -1,6 +1,6 @@
 """``qpsfly fly``: upload a plan, arm, start, follow progress, report the outcome.
 
-AUTO: upload the mission (:func:`~qpsfly.mavlink.mission_codec.plan_to_items`), arm,
+AUTO: upload the mission (:func:`~qpsfly.protocol.mission_items.plan_to_items`), arm,
 DO_SET_MODE AUTO, MISSION_START when the mission is not already active, then follow
 MISSION_ITEM_REACHED / MISSION_CURRENT until the last NAV item is reached or mission_state is
 COMPLETE. OFFBOARD: align frames, arm, DO_SET_MODE GUIDED, stream the plan's sigma_3
@@ -30,20 +30,21 @@ from typing import Any
 import numpy as np
 
 from qpsfly.errors import LinkError
+from qpsfly.formats.plan_json import read_plan
+from qpsfly.formats.qgc_plan import read_qgc_plan
+from qpsfly.formats.wpl import read_wpl
 from qpsfly.frames import GeoPoint, LocalFrame, enu_to_ned, ned_to_enu
 from qpsfly.mavlink.action import ActionClient, ActionError, CommandResult, mode_name
 from qpsfly.mavlink.link import LinkConnectionError, MavlinkLink
 from qpsfly.mavlink.mission import MissionClient
-from qpsfly.mavlink.mission_codec import (
+from qpsfly.mavlink.telemetry import MissionState, Telemetry
+from qpsfly.plan import Plan
+from qpsfly.protocol.mission_items import (
     MissionCodecError,
     MissionItem,
     decode_route,
     plan_to_items,
-    read_qgc_plan,
-    read_wpl,
 )
-from qpsfly.mavlink.telemetry import MissionState, Telemetry
-from qpsfly.plan import Plan, load_plan
 
 __all__ = [
     "FlyError",
@@ -144,7 +145,7 @@ def load_mission_source(path: str | Path, *, acceptance_radius_m: float = 0.35) 
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".json":
-        plan = load_plan(path)
+        plan = read_plan(path)
         return MissionSource(path, tuple(plan_to_items(plan,
                                                        acceptance_radius_m=acceptance_radius_m)),
                              plan)
