@@ -16,9 +16,10 @@ Every step has a wall-clock timeout and a retry budget, so transfers survive a l
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import Enum
+from typing import Any
 
 from qpsfly.errors import LinkError
 from qpsfly.mavlink.link import MavlinkLink
@@ -115,6 +116,30 @@ class MissionClient:
         target = getattr(msg, "target_system", 0)
         return target in (0, self.link.source_system)
 
+    def _ours(self, msg, mission_type: int) -> bool:
+        return self._for_us(msg) and getattr(msg, "mission_type", 0) == mission_type
+
+    def _exchange(self, sub, request, answer: Callable[[Any], Any], failure: str,
+                  attempts: int | None = None) -> tuple[Any, int]:
+        """Send ``request`` and wait for an answer, re-sending on each step timeout.
+
+        ``answer(msg)`` returns None for a message that is not the answer (keep waiting),
+        anything else to finish, or raises. Returns (that value, re-sends used); after
+        ``attempts`` sends (default ``max_retries + 1``) without an answer, raises TIMEOUT
+        with ``failure`` as the message.
+        """
+        for attempt in range((self.max_retries + 1) if attempts is None else attempts):
+            self.link.send(request)
+            deadline = time.monotonic() + self.step_timeout_s
+            while (left := deadline - time.monotonic()) > 0:
+                msg = sub.get(left)
+                if msg is None:
+                    break
+                value = answer(msg)
+                if value is not None:
+                    return value, attempt
+        raise MissionTransferError(failure, MissionResult.TIMEOUT)
+
     def _target(self) -> tuple[int, int]:
         if self.link.target_system is None:
             raise MissionTransferError("no vehicle on the link", MissionResult.TIMEOUT)
@@ -165,7 +190,7 @@ class MissionClient:
                             MissionResult.TIMEOUT)
                     self.link.send(last_sent)
                     continue
-                if not self._for_us(msg) or getattr(msg, "mission_type", 0) != mission_type:
+                if not self._ours(msg, mission_type):
                     continue
                 if msg.get_type() == "MISSION_ACK":
                     if msg.type == MAV_MISSION_ACCEPTED:
@@ -206,24 +231,16 @@ class MissionClient:
         ts, tc = self._target()
         mav = self.link.mav
         t0 = time.monotonic()
-        retries = 0
         with self.link.subscribe("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM",
                                  "MISSION_ACK") as sub:
-            list_msg = mav.mission_request_list_encode(ts, tc, mission_type)
-            self.link.send(list_msg)
-            count = None
-            while count is None:
-                msg = sub.get(self.step_timeout_s)
-                if msg is None:
-                    retries += 1
-                    if retries > self.max_retries:
-                        raise MissionTransferError("download: no MISSION_COUNT from the vehicle",
-                                                   MissionResult.TIMEOUT)
-                    self.link.send(list_msg)
-                    continue
-                if (msg.get_type() == "MISSION_COUNT" and self._for_us(msg)
-                        and getattr(msg, "mission_type", 0) == mission_type):
-                    count = int(msg.count)
+            def count_of(msg):
+                if msg.get_type() == "MISSION_COUNT" and self._ours(msg, mission_type):
+                    return int(msg.count)
+                return None
+
+            count, retries = self._exchange(
+                sub, mav.mission_request_list_encode(ts, tc, mission_type), count_of,
+                "download: no MISSION_COUNT from the vehicle")
             received: dict[int, MissionItem] = {}
             stalls = 0
             while len(received) < count:
@@ -237,7 +254,7 @@ class MissionClient:
                     if msg is None:
                         break
                     mtype = msg.get_type()
-                    if not self._for_us(msg) or getattr(msg, "mission_type", 0) != mission_type:
+                    if not self._ours(msg, mission_type):
                         continue
                     if mtype == "MISSION_ACK" and msg.type != MAV_MISSION_ACCEPTED:
                         name = MAV_MISSION_RESULT_NAMES.get(msg.type, str(msg.type))
@@ -276,25 +293,21 @@ class MissionClient:
         """Delete the vehicle's mission (MISSION_CLEAR_ALL -> MISSION_ACK)."""
         ts, tc = self._target()
         t0 = time.monotonic()
-        msg_out = self.link.mav.mission_clear_all_encode(ts, tc, mission_type)
+
+        def ack(msg):
+            if not self._ours(msg, mission_type):
+                return None
+            if msg.type == MAV_MISSION_ACCEPTED:
+                return True
+            name = MAV_MISSION_RESULT_NAMES.get(msg.type, str(msg.type))
+            raise MissionTransferError(f"vehicle refused to clear: MAV_MISSION_{name}",
+                                       _ack_result(msg.type))
+
         with self.link.subscribe("MISSION_ACK") as sub:
-            for attempt in range(self.max_retries + 1):
-                self.link.send(msg_out)
-                deadline = time.monotonic() + self.step_timeout_s
-                while (left := deadline - time.monotonic()) > 0:
-                    msg = sub.get(left)
-                    if msg is None:
-                        break
-                    if not self._for_us(msg) or getattr(msg, "mission_type", 0) != mission_type:
-                        continue
-                    if msg.type == MAV_MISSION_ACCEPTED:
-                        return TransferReport(MissionResult.SUCCESS, 0,
-                                              time.monotonic() - t0, attempt)
-                    name = MAV_MISSION_RESULT_NAMES.get(msg.type, str(msg.type))
-                    raise MissionTransferError(f"vehicle refused to clear: MAV_MISSION_{name}",
-                                               _ack_result(msg.type))
-        raise MissionTransferError("clear: no MISSION_ACK from the vehicle",
-                                   MissionResult.TIMEOUT)
+            _, attempts = self._exchange(
+                sub, self.link.mav.mission_clear_all_encode(ts, tc, mission_type), ack,
+                "clear: no MISSION_ACK from the vehicle")
+        return TransferReport(MissionResult.SUCCESS, 0, time.monotonic() - t0, attempts)
 
     def set_current(self, seq: int) -> TransferReport:
         """Make ``seq`` the current mission item; confirmed by MISSION_CURRENT."""
@@ -303,17 +316,10 @@ class MissionClient:
             raise MissionTransferError(f"seq {seq} outside 0..65535",
                                        MissionResult.INVALID_ARGUMENT)
         t0 = time.monotonic()
-        msg_out = self.link.mav.mission_set_current_encode(ts, tc, seq)
         with self.link.subscribe("MISSION_CURRENT", "STATUSTEXT") as sub:
-            for attempt in range(self.max_retries + 1):
-                self.link.send(msg_out)
-                deadline = time.monotonic() + self.step_timeout_s
-                while (left := deadline - time.monotonic()) > 0:
-                    msg = sub.get(left)
-                    if msg is None:
-                        break
-                    if msg.get_type() == "MISSION_CURRENT" and msg.seq == seq:
-                        return TransferReport(MissionResult.SUCCESS, 0,
-                                              time.monotonic() - t0, attempt)
-        raise MissionTransferError(f"set current {seq}: the vehicle did not switch",
-                                   MissionResult.TIMEOUT)
+            _, attempts = self._exchange(
+                sub, self.link.mav.mission_set_current_encode(ts, tc, seq),
+                lambda msg: True if (msg.get_type() == "MISSION_CURRENT"
+                                     and msg.seq == seq) else None,
+                f"set current {seq}: the vehicle did not switch")
+        return TransferReport(MissionResult.SUCCESS, 0, time.monotonic() - t0, attempts)
