@@ -3,12 +3,16 @@
 Every product qpsfly writes for a user (map.npz, plan.json, WPL, .plan, synthetic LAS) goes
 through :func:`atomic_output`: the data is written to a temporary file in the destination's
 directory, given the mode ``open(path, "w")`` would have given, and renamed onto the
-destination only when complete. Failures become one-line errors of the caller's area.
+destination only when complete. Only regular files (or new names) are replaced that way: a
+destination that exists and is something else -- a device such as ``/dev/stdout`` or
+``/dev/full``, a FIFO -- is written in place, as ``open(path, "w")`` would, so it stays what
+it is. Failures become one-line errors of the caller's area.
 """
 
 from __future__ import annotations
 
 import os
+import stat
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -26,6 +30,15 @@ def _default_file_mode() -> int:
     return 0o666 & ~mask
 
 
+def _is_special(path: Path) -> bool:
+    """An existing destination that is neither a regular file nor a directory."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return False
+    return not (stat.S_ISREG(st.st_mode) or stat.S_ISDIR(st.st_mode))
+
+
 @contextmanager
 def atomic_output(path: str | Path, error: type[QpsflyError] = QpsflyError,
                   what: str = "file") -> Iterator[Path]:
@@ -39,6 +52,12 @@ def atomic_output(path: str | Path, error: type[QpsflyError] = QpsflyError,
     directory = path.parent if str(path.parent) else Path(".")
     if not directory.is_dir():
         raise error(f"{path}: directory {directory} does not exist")
+    if _is_special(path):
+        try:
+            yield path
+        except OSError as exc:
+            raise error(f"{path}: cannot write {what} ({exc.strerror or exc})") from None
+        return
     try:
         fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix or ".tmp",
                                     dir=directory)

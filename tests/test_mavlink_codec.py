@@ -181,6 +181,9 @@ BAD_WPL = {
     "nan": "QGC WPL 110\n0\t0\t5\t16\t0\t0\t0\t0\tnan\t-110.9\t753\t1\n",
     "empty": "QGC WPL 110\n",
     "binary": "\x00\x01\x02",
+    "command": "QGC WPL 110\n0\t1\t0\t16\t0\t0\t0\t0\t32.2\t-110.9\t753\t1\n"
+               "1\t0\t3\t70000\t0\t0\t0\t0\t32.2\t-110.9\t20\t1\n",
+    "frame": "QGC WPL 110\n0\t1\t300\t16\t0\t0\t0\t0\t32.2\t-110.9\t753\t1\n",
 }
 
 
@@ -216,6 +219,10 @@ BAD_PLAN = {
         "plannedHomePosition": [32, -110, 700],
         "items": [{"type": "SimpleItem", "command": 16, "frame": 3,
                    "params": [0, 0, 0, None, None, -110, 10]}]}}),
+    "command": json.dumps({"fileType": "Plan", "mission": {
+        "plannedHomePosition": [32, -110, 700],
+        "items": [{"type": "SimpleItem", "command": 70000, "frame": 3,
+                   "params": [0, 0, 0, None, 32.1, -110, 10]}]}}),
 }
 
 
@@ -226,3 +233,14 @@ def test_malformed_qgc_plan_one_line_error(tmp_path, case):
     with pytest.raises(MissionCodecError) as exc_info:
         read_qgc_plan(path)
     assert "\n" not in str(exc_info.value) and str(path) in str(exc_info.value)
+
+
+def test_a_command_the_wire_cannot_carry_is_refused_before_any_upload(tmp_path, capsys):
+    from qpsfly.app.cli import main
+
+    path = tmp_path / "big.waypoints"
+    path.write_text(BAD_WPL["command"])
+    code = main(["upload", str(path), "--to", "udpin:127.0.0.1:9"])  # no vehicle there
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err
+    assert err.strip() == f"qpsfly: error: {path}:3: mission item 1: command 70000 outside 0..65535"

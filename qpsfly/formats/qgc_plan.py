@@ -139,6 +139,9 @@ def read_qgc_plan(path: str | Path) -> list[MissionItem]:
             y = round(p6) if math.isfinite(p6) else 0
         if not math.isfinite(z):
             z = 0.0
-        items.append(MissionItem(len(items), frame, command, 0, autocontinue,
-                                 vals[0], vals[1], vals[2], vals[3], x, y, z))
+        try:
+            items.append(MissionItem(len(items), frame, command, 0, autocontinue,
+                                     vals[0], vals[1], vals[2], vals[3], x, y, z))
+        except MissionCodecError as exc:
+            raise MissionCodecError(f"{where}: {exc}") from None
     return items

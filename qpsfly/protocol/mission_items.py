@@ -155,6 +155,14 @@ class MissionItem:
             object.__setattr__(self, name, _f32(getattr(self, name)))
         if not (0 <= self.seq <= 0xFFFF):
             raise MissionCodecError(f"mission item seq {self.seq} outside 0..65535")
+        # the wire's field widths (uint16 command, uint8 frame/current/autocontinue/type)
+        if not (0 <= self.command <= 0xFFFF):
+            raise MissionCodecError(f"mission item {self.seq}: command {self.command} "
+                                    "outside 0..65535")
+        for name in ("frame", "current", "autocontinue", "mission_type"):
+            if not (0 <= getattr(self, name) <= 0xFF):
+                raise MissionCodecError(f"mission item {self.seq}: {name} "
+                                        f"{getattr(self, name)} outside 0..255")
         if not (_INT32_MIN <= self.x <= _INT32_MAX and _INT32_MIN <= self.y <= _INT32_MAX):
             raise MissionCodecError(f"mission item {self.seq}: x/y outside int32")
 
