@@ -18,9 +18,9 @@ import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from qpsfly.errors import QpsflyError
-from qpsfly.frames import GeoPoint
 from qpsfly.testing.net import free_udp_port
 
 __all__ = ["SitlProcess", "SitlStartError"]
@@ -51,7 +51,7 @@ class SitlProcess:
         ``--speedup``: a number or ``"max"``.
     mission : path, optional
         ``--mission`` TOML (vehicle, limits, terrain, home at its start).
-    home : GeoPoint or (lat, lon, alt), optional
+    home : qpsfly.frames.GeoPoint or (lat, lon, alt), optional
         ``--home`` (degrees, metres AMSL).
     wind : (east, north, up) m/s, optional
     gust : float, optional
@@ -74,7 +74,7 @@ class SitlProcess:
 
     def __init__(self, port: int | None = None, sysid: int = 1, *, speedup: str = "max",
                  mission: str | Path | None = None,
-                 home: GeoPoint | Sequence[float] | None = None,
+                 home: Any = None,
                  wind: Sequence[float] | None = None, gust: float | None = None,
                  drag: float | None = None, seed: int | None = None,
                  signing_key: bytes | str | Path | None = None,
@@ -92,7 +92,7 @@ class SitlProcess:
         if mission is not None:
             options += ["--mission", str(mission)]
         if home is not None:
-            lat, lon, alt = home.as_tuple() if isinstance(home, GeoPoint) else home
+            lat, lon, alt = home.as_tuple() if hasattr(home, "as_tuple") else home
             options.append(f"--home={lat!r},{lon!r},{alt!r}")  # '=': a negative latitude
         if wind is not None:
             options.append("--wind=" + ",".join(repr(float(w)) for w in wind))
