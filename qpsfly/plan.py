@@ -18,12 +18,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from qpsfly.errors import QpsflyError
 from qpsfly.frames import GeoPoint, LocalFrame
+
+if TYPE_CHECKING:
+    from qpsfly.dynamics import ControlLaw
 
 __all__ = ["Leg", "Plan", "PlanError"]
 
@@ -68,8 +71,9 @@ class Plan:
     arrival_times_s : ndarray, shape (N,)
         t_n, seconds, t_0 = 0, strictly increasing.
     legs : tuple of Leg, length N - 1
-    control_law : str
-        The control law the timing was computed for ("snap_feedforward" or "paper").
+    control_law : ControlLaw
+        The control law the timing was computed for (None or its value at construction:
+        ``ControlLaw.SNAP_FEEDFORWARD`` or that member; always the enum afterwards).
     parameters : dict
         Everything needed to reproduce the plan (mission summary, QPS, limits).
     timings : dict
@@ -82,7 +86,7 @@ class Plan:
     positions_enu: np.ndarray
     arrival_times_s: np.ndarray
     legs: tuple[Leg, ...] = ()
-    control_law: str = "snap_feedforward"
+    control_law: ControlLaw | None = None
     parameters: dict[str, Any] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
     expansions: int = 0
@@ -100,6 +104,7 @@ class Plan:
             raise PlanError("plan arrival times must start at 0 and strictly increase")
         if self.legs and len(self.legs) != pos.shape[0] - 1:
             raise PlanError(f"plan has {len(self.legs)} legs for {pos.shape[0]} waypoints")
+        object.__setattr__(self, "control_law", _control_law(self.control_law))
         pos.setflags(write=False)
         t.setflags(write=False)
         object.__setattr__(self, "positions_enu", pos)
@@ -170,7 +175,7 @@ class Plan:
             ],
             "legs": [leg.to_dict() for leg in self.legs],
             "parameters": self.parameters,
-            "control_law": self.control_law,
+            "control_law": self.control_law.value,
             "timings": dict(self.timings),
             "expansions": int(self.expansions),
         }
@@ -203,13 +208,29 @@ class Plan:
                 positions_enu=pos,
                 arrival_times_s=t,
                 legs=legs,
-                control_law=str(d.get("control_law", "snap_feedforward")),
+                control_law=d.get("control_law"),
                 parameters=dict(d.get("parameters", {})),
                 timings=dict(d.get("timings", {})),
                 expansions=int(d.get("expansions", 0)),
             )
         except PlanError as exc:
             raise PlanError(f"{where}: {exc}") from None
+
+
+def _control_law(value: Any) -> ControlLaw:
+    """``value`` as a ControlLaw (None: the default law), or PlanError."""
+    # Imported here, not at the top: qpsfly.dynamics loads numba and scipy.signal, and
+    # `qpsfly --help` loads this module (cli.demo -> app.demo -> formats.plan_json); at the
+    # top it took `qpsfly --help` from 0.2 s to 1.1 s (measured).
+    from qpsfly.dynamics import ControlLaw
+
+    if value is None:
+        return ControlLaw.SNAP_FEEDFORWARD
+    try:
+        return ControlLaw(value)
+    except ValueError:
+        names = ", ".join(law.value for law in ControlLaw)
+        raise PlanError(f"unknown control law {value!r} ({names})") from None
 
 
 def _num(v: Any) -> float:

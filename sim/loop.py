@@ -76,9 +76,9 @@ class SitlVehicle:
             law, rate = m.timing.control_law, m.timing.rate_hz
             dob = m.timing.disturbance_observer_rad_s
         else:
-            from qpsfly.dynamics.params import QPSParams
+            from qpsfly.dynamics import ControlLaw, QPSParams
 
-            params, delta, law, rate = QPSParams.compose(), 0.35, "snap_feedforward", 1000.0
+            params, delta, law, rate = QPSParams.compose(), 0.35, ControlLaw.SNAP_FEEDFORWARD, 1e3
             dob = 0.0
         if config.disturbance_observer_rad_s is not None:
             dob = config.disturbance_observer_rad_s

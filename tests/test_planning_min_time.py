@@ -11,9 +11,15 @@ from test_planning_spatial import assert_collision_free, building_fields
 
 from qpsfly.dynamics.params import QPSParams
 from qpsfly.errors import PlanningError
+from qpsfly.planning.astar import Weighting
 from qpsfly.planning.grid import SearchGrid
 from qpsfly.planning.planner import plan_spatial, search_grid_for
-from qpsfly.planning.simplify import connectable, min_time_indices, simplify_indices
+from qpsfly.planning.simplify import (
+    Simplification,
+    connectable,
+    min_time_indices,
+    simplify_indices,
+)
 from qpsfly.planning.temporal import thrust_lower_bound_s
 
 QPS = QPSParams.compose()
@@ -47,7 +53,8 @@ def test_min_time_is_optimal_connectable_and_no_slower_than_greedy(case):
         return
     grid = SearchGrid.from_map(emap, max_altitude_agl_m=agl)
     try:
-        sp = plan_spatial(grid, start, goal, weight=w, simplification="min_time", vehicle=QPS)
+        sp = plan_spatial(grid, start, goal, weight=w, simplification=Simplification.MIN_TIME,
+                          vehicle=QPS)
     except PlanningError:
         return  # endpoint above a ceiling / unreachable: covered by the A* property test
     wp = sp.waypoints_m
@@ -76,8 +83,9 @@ def test_min_time_no_slower_than_greedy_on_las_scenes(tmp_path):
     for seed in (1, 2, 3):
         emap, _frame, start, goal, _h = las_scene(tmp_path, seed)
         grid = search_grid_for(emap)
-        g = plan_spatial(grid, start, goal, weight=1.1, simplification="greedy")
-        f = plan_spatial(grid, start, goal, weight=1.1, simplification="min_time", vehicle=QPS)
+        g = plan_spatial(grid, start, goal, weight=1.1, simplification=Simplification.GREEDY)
+        f = plan_spatial(grid, start, goal, weight=1.1, simplification=Simplification.MIN_TIME,
+                         vehicle=QPS)
         assert_collision_free(emap, f.waypoints_m, emap.clearance)
         cost_g = sum(thrust_lower_bound_s(QPS, 400.0, a, b)
                      for a, b in itertools.pairwise(g.waypoints_m))
@@ -90,5 +98,14 @@ def test_unknown_simplification_is_an_error(tmp_path):
     from test_planning_spatial import las_scene
 
     emap, _frame, start, goal, _h = las_scene(tmp_path, 1)
-    with pytest.raises(PlanningError, match="unknown simplification"):
+    with pytest.raises(PlanningError,
+                       match=r"unknown simplification 'spline' \(min_time, greedy\)"):
         plan_spatial(search_grid_for(emap), start, goal, simplification="spline")
+    with pytest.raises(PlanningError, match="unknown weighting 'fast'"):
+        plan_spatial(search_grid_for(emap), start, goal, weighting="fast")
+    # The file's values are accepted at the API and mean their enums.
+    by_value = plan_spatial(search_grid_for(emap), start, goal, simplification="greedy",
+                            weighting="paper")
+    by_enum = plan_spatial(search_grid_for(emap), start, goal,
+                           simplification=Simplification.GREEDY, weighting=Weighting.PAPER)
+    np.testing.assert_array_equal(by_value.waypoints_m, by_enum.waypoints_m)

@@ -449,7 +449,7 @@ def test_random_fields_plan_properties(case):
     np.testing.assert_array_equal(sp.grid_path, slow.path)
     assert sp.search.expansions == slow.expansions
     plain = astar(g2, si, gi, weight=1.0)
-    paper = astar(g2, si, gi, weight=w, weighting="paper")
+    paper = astar(g2, si, gi, weight=w, weighting=Weighting.PAPER)
     assert paper.length_m == pytest.approx(plain.length_m, rel=1e-12, abs=1e-12)
     assert sp.search.length_m <= w * plain.length_m + 1e-9
     assert plain.length_m == pytest.approx(dijkstra_length(g2, si, gi), rel=1e-12, abs=1e-12)

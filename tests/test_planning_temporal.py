@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from qpsfly.dynamics import QPSParams
+from qpsfly.dynamics import ControlLaw, QPSParams
 from qpsfly.errors import PlanningError
 from qpsfly.planning.temporal import (
     Guess,
@@ -41,8 +41,8 @@ def check_contract(s: TimingSettings, a, b, timing) -> None:
     assert timing.length_m == pytest.approx(np.linalg.norm(b - a))
 
 
-@pytest.mark.parametrize("law", ["snap_feedforward", "paper"])
-@pytest.mark.parametrize("guess", ["thrust", "paper"])
+@pytest.mark.parametrize("law", list(ControlLaw))
+@pytest.mark.parametrize("guess", list(Guess))
 def test_algorithm_2_contract_on_real_simulations(law, guess):
     s = settings(control_law=law, guess=guess)
     for b in LEGS[:3]:
@@ -53,7 +53,7 @@ def test_algorithm_2_contract_on_real_simulations(law, guess):
 
 
 def test_thrust_guess_saves_simulations_and_agrees_with_the_paper_start():
-    thrust, paper = settings(), settings(guess="paper")
+    thrust, paper = settings(), settings(guess=Guess.PAPER)
     n_thrust = n_paper = 0
     for b in LEGS:
         t1, t2 = time_leg(thrust, A, b), time_leg(paper, A, b)
@@ -70,7 +70,7 @@ def test_bisection_phases_on_a_threshold_test():
     def threshold(T: float) -> LegTest:
         return LegTest(T, T >= t_star, 0.0, 0.0, 0.0, "completed" if T >= t_star else "x")
 
-    s = settings(guess="paper", delta_t=0.05, initial_guess_s=1.0)
+    s = settings(guess=Guess.PAPER, delta_t=0.05, initial_guess_s=1.0)
     timing = time_leg(s, A, LEGS[0], test=threshold)
     tried = [t.duration_s for t in timing.tests]
     assert tried[:3] == [1.0, 2.0, 4.0]  # doubling until valid, t_min = 2
@@ -116,12 +116,16 @@ def test_impossible_and_degenerate_legs_are_planning_errors():
         settings(delta_t=0.0)
     with pytest.raises(PlanningError, match="initial-guess mode"):
         settings(guess="fast")
+    with pytest.raises(PlanningError, match="unknown control law 'pid'"):
+        settings(control_law="pid")
+    # The file's value is accepted at the API and held as the enum.
+    assert settings(control_law="paper").control_law is ControlLaw.PAPER
 
 
 def test_microscopic_leg_terminates():
     # With t_min = 0 and every test valid, bisection would halve forever; it stops at the
     # shortest testable duration and still returns a tested valid t_max.
-    s = settings(guess="paper", initial_guess_s=1.0)
+    s = settings(guess=Guess.PAPER, initial_guess_s=1.0)
     b = A + np.array([1e-6, 0.0, 0.0])
     timing = time_leg(s, A, b)
     assert timing.accepted.valid and timing.duration_s > 0

@@ -60,7 +60,7 @@ def main(argv=None) -> int:
           f"{time.perf_counter() - t0:.2f} s")
     runs = [astar(grid, si, gi, **kw) for _ in range(max(1, args.repeat))]
     fast = min(runs, key=lambda r: r.wall_s)
-    print(f"A* (numba, w = {mission.planner.weight:g}, {mission.planner.weighting}): "
+    print(f"A* (numba, w = {mission.planner.weight:g}, {mission.planner.weighting.value}): "
           f"{fast.wall_s:.3f} s best of {len(runs)} "
           f"({', '.join(f'{r.wall_s:.3f}' for r in runs)}), {fast.expansions} expansions, "
           f"{fast.nodes} nodes, {fast.expansions_per_s:,.0f} expansions/s, "

@@ -137,7 +137,7 @@ def format_comparison(plan) -> str:
     lines.append(f"{'path length (m)':24}{plan.path_length_m:12.1f}{paper_path_length_m():12.1f}")
     lines.append(
         "(the terrain here is the synthetic campus, not the USGS tiles the paper used, so the "
-        f"route differs; legs timed by Algorithm 2 for the {plan.control_law} law; "
+        f"route differs; legs timed by Algorithm 2 for the {plan.control_law.value} law; "
         "tools/bench_baseline.py runs the paper's own configuration on this map)"
     )
     return "\n".join(lines)
@@ -200,7 +200,7 @@ def run_demo(
     result.path_length_m = plan.path_length_m
     _say(f"[2/5] plan: {plan.n_waypoints} waypoints, {plan.total_time_s:.1f} s, "
          f"{plan.path_length_m:.1f} m, {plan.expansions} A* expansions, control law "
-         f"{plan.control_law} -> {plan_path}  ({result.wall_s['plan']:.1f} s)")
+         f"{plan.control_law.value} -> {plan_path}  ({result.wall_s['plan']:.1f} s)")
     _say(format_table3(plan))
 
     # 3. SITL in its own process, ground link over UDP loopback

@@ -9,7 +9,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from qpsfly import figures
+from qpsfly.dynamics import PiecewisePolynomial, PlantOptions, SafetyLimits, simulate
 from qpsfly.errors import PlanningError
+from qpsfly.figures import FigureError
 from qpsfly.plan import Plan
 
 __all__ = ["PlotFiles", "format_table3", "plot_plan", "simulate_plan"]
@@ -46,14 +49,6 @@ def format_table3(plan: Plan) -> str:
 def simulate_plan(plan: Plan, params, *, rate_hz: float = 1000.0, record_stride: int = 10,
                   tracking_error_max_m: float | None = None):
     """Fly the whole plan once with the dynamics simulator (returns its SimResult)."""
-    from qpsfly.dynamics import (
-        ControlLaw,
-        PiecewisePolynomial,
-        PlantOptions,
-        SafetyLimits,
-        simulate,
-    )
-
     traj = PiecewisePolynomial.from_waypoints(plan.positions_enu, plan.arrival_times_s)
     limits = SafetyLimits(params.rotor_speed_max_rad_s, tracking_error_max_m)
     temporal = (plan.parameters or {}).get("temporal", {})
@@ -63,7 +58,7 @@ def simulate_plan(plan: Plan, params, *, rate_hz: float = 1000.0, record_stride:
     return simulate(
         params,
         traj,
-        law=ControlLaw(plan.control_law),
+        law=plan.control_law,
         rate_hz=rate_hz,
         limits=limits,
         record_stride=record_stride,
@@ -89,9 +84,6 @@ def plot_plan(plan: Plan, out_dir, *, params, elevation_map=None, rate_hz: float
     ``position.png``: x, y, z of reference and vehicle vs time;
     ``rotor_speeds.png``: s_1..s_4 vs time with s_max.
     """
-    from qpsfly import figures
-    from qpsfly.figures import FigureError
-
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -110,7 +102,7 @@ def plot_plan(plan: Plan, out_dir, *, params, elevation_map=None, rate_hz: float
         figures.rotor_speeds(sim.t_s, sim.rotor_speed_rad_s, files.rotor_speeds,
                              rotor_speed_max_rad_s=params.rotor_speed_max_rad_s,
                              marks_s=plan.arrival_times_s,
-                             title=f"Rotor speeds ({plan.control_law} law)")
+                             title=f"Rotor speeds ({plan.control_law.value} law)")
     except FigureError as exc:
         raise PlanningError(str(exc)) from None
     return files

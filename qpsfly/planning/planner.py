@@ -23,7 +23,12 @@ from qpsfly.frames import quantise_enu_for_wire
 from qpsfly.plan import Leg, Plan
 from qpsfly.planning.astar import AStarResult, Weighting, astar
 from qpsfly.planning.grid import SearchGrid
-from qpsfly.planning.simplify import connectable, min_time_indices, simplify_indices
+from qpsfly.planning.simplify import (
+    Simplification,
+    connectable,
+    min_time_indices,
+    simplify_indices,
+)
 from qpsfly.planning.temporal import LegTiming, TimingSettings, time_legs
 
 __all__ = [
@@ -123,7 +128,7 @@ def plan_spatial(
     node_budget: int = 5_000_000,
     progress: Progress | None = None,
     frame=None,
-    simplification: str = "greedy",
+    simplification: Simplification | str = Simplification.GREEDY,
     vehicle: QPSParams | None = None,
 ) -> SpatialPlan:
     """Weighted A* between the true endpoints and the greedy simplification.
@@ -135,7 +140,7 @@ def plan_spatial(
         True start and goal, metres ENU (z AMSL).
     weight, weighting, node_budget
         As :func:`qpsfly.planning.astar.astar`.
-    simplification : {"greedy", "min_time"}
+    simplification : Simplification or its value
         ``greedy``: the paper's pass (corrected); ``min_time``: the subset of the chain with
         the least total thrust-limited leg time (:func:`~.simplify.min_time_indices`).
     vehicle : QPSParams, optional
@@ -151,6 +156,16 @@ def plan_spatial(
     PlanningError
         Endpoint outside the map or in expanded obstacle space, goal unreachable, budget.
     """
+    try:
+        simplification = Simplification(simplification)
+    except ValueError:
+        names = ", ".join(s.value for s in Simplification)
+        raise PlanningError(f"unknown simplification {simplification!r} ({names})") from None
+    try:
+        weighting = Weighting(weighting)
+    except ValueError:
+        names = ", ".join(w.value for w in Weighting)
+        raise PlanningError(f"unknown weighting {weighting!r} ({names})") from None
     start = np.asarray(start_m, dtype=float).reshape(3)
     goal = np.asarray(goal_m, dtype=float).reshape(3)
     if not (np.all(np.isfinite(start)) and np.all(np.isfinite(goal))):
@@ -162,7 +177,7 @@ def plan_spatial(
         grid = grid.with_top(max(si[2], gi[2]))
 
     if progress is not None:
-        progress(f"A* from {si} to {gi} (w = {weight:g}, {Weighting(weighting).value})", 0.0)
+        progress(f"A* from {si} to {gi} (w = {weight:g}, {weighting.value})", 0.0)
 
     def on_chunk(expansions: int, nodes: int, fraction: float) -> None:
         if progress is not None:
@@ -180,14 +195,12 @@ def plan_spatial(
     t0 = time.perf_counter()
     D = grid.resolution_m
     chain_units = np.vstack([start / D, search.path.astype(float), goal / D])
-    if simplification == "min_time":
+    if simplification is Simplification.MIN_TIME:
         qps = vehicle or QPSParams.compose()
         keep = min_time_indices(grid, chain_units, accel_thrust_m_s2=qps.max_thrust_n / qps.mass_kg,
                                 gravity_m_s2=qps.gravity_m_s2)
-    elif simplification == "greedy":
-        keep = simplify_indices(grid, chain_units)
     else:
-        raise PlanningError(f"unknown simplification {simplification!r} (greedy, min_time)")
+        keep = simplify_indices(grid, chain_units)
     chain_m = np.vstack([start, search.path * D, goal])
     waypoints = chain_m[keep]
     waypoints = _merge_short_legs(grid, waypoints, start, goal)
@@ -330,7 +343,7 @@ def plan_mission_detailed(
         },
         "resolution_m": grid.resolution_m,
         "weight": mission.planner.weight,
-        "weighting": Weighting(mission.planner.weighting).value,
+        "weighting": mission.planner.weighting.value,
         "max_altitude_agl_m": mission.planner.max_altitude_agl_m,
         "spatial": {
             "start_index": list(spatial.start_index),

@@ -22,13 +22,16 @@ Algorithm 2), exact over all O(N^2) pairs.
 from __future__ import annotations
 
 import math
+from enum import Enum
 
 import numba
 import numpy as np
 
 from qpsfly.planning.grid import SearchGrid
+from qpsfly.planning.temporal import SIGMA3_MAX_ACCEL
 
 __all__ = [
+    "Simplification",
     "connectable",
     "connectable_index",
     "min_time_indices",
@@ -38,6 +41,13 @@ __all__ = [
 ]
 
 _EPS = 1e-12  # slack for entry/exit parameters of a cell only touched at one point
+
+
+class Simplification(str, Enum):
+    """How the A* node chain becomes straight legs."""
+
+    MIN_TIME = "min_time"  # least total thrust-limited leg time (:func:`min_time_indices`)
+    GREEDY = "greedy"  # the paper's pass, corrected (:func:`simplify_indices`)
 
 
 @numba.njit(cache=True)
@@ -205,8 +215,6 @@ def min_time_indices(grid: SearchGrid, points_units, *, accel_thrust_m_s2: float
         is connectable, and the sum of the legs' thrust-limited duration bounds is minimal
         over all such subsets of the chain.
     """
-    from qpsfly.planning.temporal import SIGMA3_MAX_ACCEL
-
     units = np.ascontiguousarray(points_units, dtype=np.float64)
     if units.ndim != 2 or units.shape[1] != 3 or units.shape[0] < 2:
         raise ValueError(f"need at least 2 points of 3 coordinates, got {units.shape}")

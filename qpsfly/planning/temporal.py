@@ -30,8 +30,14 @@ from enum import Enum
 
 import numpy as np
 
-from qpsfly.dynamics.params import QPSParams
-from qpsfly.dynamics.plant import PlantOptions
+from qpsfly.dynamics import (
+    ControlLaw,
+    PiecewisePolynomial,
+    PlantOptions,
+    QPSParams,
+    SafetyLimits,
+    simulate,
+)
 from qpsfly.errors import PlanningError
 
 __all__ = [
@@ -78,8 +84,7 @@ class TimingSettings:
         delta, less the mission's ``[timing] tracking_reserve_m``.
     delta_t : float
         Relative tolerance of the bisection, (t_max - t_min) / t_mid.
-    control_law : str
-        "snap_feedforward" or "paper".
+    control_law : ControlLaw
     rate_hz : float
         Simulation rate.
     initial_guess_s : float
@@ -103,7 +108,7 @@ class TimingSettings:
     rotor_speed_max_rad_s: float
     tracking_error_max_m: float
     delta_t: float = 0.05
-    control_law: str = "snap_feedforward"
+    control_law: ControlLaw = ControlLaw.SNAP_FEEDFORWARD
     rate_hz: float = 1000.0
     initial_guess_s: float = 1.0
     guess: Guess = Guess.THRUST
@@ -117,6 +122,11 @@ class TimingSettings:
             object.__setattr__(self, "guess", Guess(self.guess))
         except ValueError:
             raise PlanningError(f"unknown initial-guess mode {self.guess!r}") from None
+        try:
+            object.__setattr__(self, "control_law", ControlLaw(self.control_law))
+        except ValueError:
+            names = ", ".join(law.value for law in ControlLaw)
+            raise PlanningError(f"unknown control law {self.control_law!r} ({names})") from None
         for name in ("rotor_speed_max_rad_s", "tracking_error_max_m", "delta_t", "rate_hz",
                      "initial_guess_s", "max_duration_s"):
             value = getattr(self, name)
@@ -190,12 +200,6 @@ class LegTiming:
     tests: tuple[LegTest, ...]
 
 
-def _law(name: str):
-    from qpsfly.dynamics import ControlLaw
-
-    return ControlLaw(name)
-
-
 #: Resolution of planned leg durations (s): what MISSION_ITEM speed + coordinates carry.
 DURATION_QUANTUM_S = 1e-3
 
@@ -207,13 +211,11 @@ def quantise_duration(duration_s: float) -> float:
 
 def _fly(settings: TimingSettings, trajectory, t_end_s: float, *, stop_on_violation: bool):
     """The simulation test(T) runs: the settings' vehicle, law, observer, limits and air."""
-    from qpsfly.dynamics import SafetyLimits, simulate
-
     return simulate(
         settings.params,
         trajectory,
         t_end_s=t_end_s,
-        law=_law(settings.control_law),
+        law=settings.control_law,
         rate_hz=settings.rate_hz,
         limits=SafetyLimits(settings.rotor_speed_max_rad_s, settings.tracking_error_max_m),
         stop_on_violation=stop_on_violation,
@@ -229,8 +231,6 @@ def leg_test(settings: TimingSettings, start_m, end_m, duration_s: float) -> Leg
     Valid iff the run completes without breaking s_max or delta, over the leg and
     ``settings.settle_s`` of hold at its end.
     """
-    from qpsfly.dynamics import PiecewisePolynomial
-
     pts = np.stack([np.asarray(start_m, float), np.asarray(end_m, float)])
     traj = PiecewisePolynomial.from_waypoints(pts, np.array([0.0, float(duration_s)]))
     res = _fly(settings, traj, float(duration_s) + settings.settle_s, stop_on_violation=True)
@@ -404,15 +404,11 @@ def plant_for(mission):
     env = mission.environment
     if env.drag_n_s_m == 0.0:
         return None
-    from qpsfly.dynamics import PlantOptions
-
     return PlantOptions(linear_drag_n_s_m=env.drag_n_s_m, wind_m_s=env.wind_m_s)
 
 
 def _check_hover(settings: TimingSettings, where_m) -> None:
     """Fail fast when the vehicle cannot even hover within delta in the steady wind."""
-    from qpsfly.dynamics import PiecewisePolynomial
-
     # run it out (no stop at the first violation): the message gives the real drift
     hold = _fly(settings, PiecewisePolynomial.hold(np.asarray(where_m, float), 0.0),
                 settings.settle_s + 5.0, stop_on_violation=False)

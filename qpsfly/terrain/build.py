@@ -225,7 +225,8 @@ def build_mission_map(
     spec = mission.terrain
     if files is None:
         files = (
-            [synthetic_tile(spec.synthetic, cache_dir, progress)] if spec.synthetic else spec.files
+            [synthetic_tile(spec.synthetic.value, cache_dir, progress)] if spec.synthetic
+            else spec.files
         )
     crs = crs if crs is not None else spec.crs
     resolution = float(resolution if resolution is not None else spec.resolution_m)
