@@ -28,6 +28,9 @@ class FigureError(QpsflyError):
 
 
 def _pyplot():
+    # Lazy: pyplot costs ~0.3 s to import (measured) and this module is loaded by every
+    # `qpsfly plan` (Table 3 lives beside the plots in planning.export), which mostly draws
+    # nothing; use("Agg") must also precede the pyplot import.
     import matplotlib
 
     matplotlib.use("Agg")

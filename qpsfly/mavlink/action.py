@@ -12,6 +12,9 @@ import math
 import time
 from enum import Enum
 
+# qpsfly.mavlink's __init__ has selected MAVLink 2 (qpsfly.protocol) before this loads.
+from pymavlink import mavutil
+
 from qpsfly.errors import LinkError
 from qpsfly.mavlink.link import MavlinkLink
 
@@ -47,8 +50,6 @@ class ActionError(LinkError):
 
 
 def _copter_modes() -> dict[str, int]:
-    from pymavlink import mavutil
-
     return {name: number for number, name in mavutil.mode_mapping_acm.items()}
 
 
@@ -179,13 +180,9 @@ class ActionClient:
 
 
 def _cmd(name: str) -> int:
-    from pymavlink import mavutil
-
     return int(getattr(mavutil.mavlink, name))
 
 
 def _command_name(command: int) -> str:
-    from pymavlink import mavutil
-
     entry = mavutil.mavlink.enums["MAV_CMD"].get(command)
     return entry.name if entry is not None else str(command)

@@ -25,7 +25,9 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
-import qpsfly.protocol  # noqa: F401  (MAVLINK20=1 before pymavlink.mavutil loads)
+# qpsfly.mavlink's __init__ has selected MAVLink 2 (qpsfly.protocol) before this loads.
+from pymavlink import mavutil
+
 from qpsfly.errors import LinkError
 
 __all__ = [
@@ -171,8 +173,6 @@ class MavlinkLink:
         """Open the socket and start the reader and heartbeat threads."""
         if self._conn is not None:
             return self
-        from pymavlink import mavutil
-
         if not mavutil.mavlink20():
             # pymavlink was imported before qpsfly.mavlink chose MAVLink 2: reload the
             # dialect as MAVLink 2 (mission_type extensions and signing need it)
@@ -381,8 +381,6 @@ class MavlinkLink:
                 sub._offer(msg)
 
     def _heartbeat_loop(self) -> None:
-        from pymavlink import mavutil
-
         m = mavutil.mavlink
         while not self._stop.is_set():
             if self._conn is not None and getattr(self._conn, "last_address", True):

@@ -49,6 +49,7 @@ import numpy as np
 from qpsfly.errors import LinkError
 from qpsfly.frames import LocalFrame, enu_to_ned
 from qpsfly.mavlink.link import MavlinkLink
+from qpsfly.mavlink.telemetry import Telemetry, TelemetryError
 
 __all__ = [
     "TYPE_MASK_POS_VEL_ACC",
@@ -179,8 +180,6 @@ def ned_alignment(link: MavlinkLink, frame: LocalFrame, timeout_s: float = 5.0) 
     LOCAL_POSITION_NED pair. Differences below the 1e-7 degree quantisation (5 cm
     horizontally, 1 cm vertically) are snapped so an identical origin gives an exact shift.
     """
-    from qpsfly.mavlink.telemetry import Telemetry, TelemetryError
-
     tel = Telemetry(link)
     try:
         tel.wait_message("HOME_POSITION", min(timeout_s, 2.0), request_id=242)

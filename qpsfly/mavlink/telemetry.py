@@ -14,7 +14,7 @@ import numpy as np
 
 from qpsfly.errors import LinkError
 from qpsfly.frames import LocalFrame, ned_to_enu
-from qpsfly.mavlink.action import mode_name
+from qpsfly.mavlink.action import ActionClient, ActionError, mode_name
 from qpsfly.mavlink.link import MavlinkLink, Subscription, wait_for
 from qpsfly.protocol.enums import MAV_MODE_FLAG_SAFETY_ARMED, MissionState
 
@@ -169,8 +169,6 @@ class Telemetry:
 
     def wait_message(self, msg_type: str, timeout_s: float, request_id: int | None = None):
         """The latest ``msg_type``, waiting (and asking with REQUEST_MESSAGE) if none yet."""
-        from qpsfly.mavlink.action import ActionClient, ActionError
-
         deadline = time.monotonic() + timeout_s
         asked = request_id is None
         while True:

@@ -13,6 +13,7 @@ from qpsfly.frames import LocalFrame
 from qpsfly.terrain.elevation_map import ElevationMap
 from qpsfly.terrain.las import LasTile, parse_crs_override
 from qpsfly.terrain.raster import CellMaxGrid, GridGeometry, fill_holes
+from qpsfly.terrain.synthetic import GENERATOR_VERSION, SYNTHETIC_SEED, synthesize
 
 __all__ = ["MAX_CELLS", "build_map", "build_mission_map", "default_cache_dir"]
 
@@ -174,8 +175,6 @@ def default_cache_dir() -> Path:
 
 def synthetic_tile(name: str, cache_dir=None, progress: Progress | None = None) -> Path:
     """Path of a synthetic site's LAS in the cache, generating it on first use."""
-    from qpsfly.terrain.synthetic import GENERATOR_VERSION, SYNTHETIC_SEED, synthesize
-
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     path = cache / f"{name}-v{GENERATOR_VERSION}-seed{SYNTHETIC_SEED}.las"
     if not path.exists():

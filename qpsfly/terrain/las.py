@@ -19,7 +19,10 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import laspy
 import numpy as np
+from pyproj import CRS, Transformer
+from pyproj.exceptions import CRSError, ProjError
 
 from qpsfly.errors import TerrainError
 from qpsfly.frames import LocalFrame
@@ -32,9 +35,6 @@ NOISE_CLASSES = (7, 18)
 
 def parse_crs_override(crs):
     """A user CRS string (``EPSG:2868``, WKT, PROJ) or pyproj CRS -> pyproj CRS."""
-    from pyproj import CRS
-    from pyproj.exceptions import CRSError
-
     if crs is None or isinstance(crs, CRS):
         return crs
     try:
@@ -130,10 +130,6 @@ class LasTile:
     """
 
     def __init__(self, path, frame: LocalFrame, crs=None):
-        import laspy
-        from pyproj import Transformer
-        from pyproj.exceptions import ProjError
-
         self.path = Path(path)
         self.frame = frame
         if not self.path.exists():
@@ -204,8 +200,6 @@ class LasTile:
     @property
     def bounds_enu(self) -> tuple[float, float, float, float]:
         """(xmin, ymin, xmax, ymax) in ENU metres of the header's extent (densified)."""
-        from pyproj.exceptions import ProjError
-
         mins, maxs = self.header.mins, self.header.maxs
         try:
             e0, n0, e1, n1 = self._transformer.transform_bounds(
@@ -239,8 +233,6 @@ class LasTile:
     # -- points -------------------------------------------------------------------------
     def chunks(self, chunk_size: int = 2_000_000) -> Iterator[PointChunk]:
         """Stream the points as :class:`PointChunk` batches of at most ``chunk_size``."""
-        import laspy
-
         n_read = 0
         try:
             with laspy.open(self.path) as reader:

@@ -26,7 +26,9 @@ import datetime
 from dataclasses import dataclass
 from pathlib import Path
 
+import laspy
 import numpy as np
+from pyproj import CRS, Transformer
 
 from qpsfly.errors import TerrainError
 from qpsfly.fileio import atomic_output
@@ -397,9 +399,6 @@ def synthesize_campus(path, *, seed: int = SYNTHETIC_SEED) -> Path:
     -------
     Path
     """
-    import laspy
-    from pyproj import CRS, Transformer
-
     path = Path(path)
     directory = path.parent if str(path.parent) else Path(".")
     if not directory.is_dir():
