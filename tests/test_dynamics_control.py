@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import scipy.linalg
 import scipy.signal
 
 from qpsfly.dynamics import (
@@ -16,6 +17,7 @@ from qpsfly.dynamics import (
     ViolationKind,
     simulate,
 )
+from qpsfly.dynamics.controller import chain_gains_from_poles, chain_gains_lqr
 from qpsfly.errors import DynamicsError
 
 PARAMS = QPSParams()
@@ -56,6 +58,49 @@ def test_pole_placement_with_complex_poles_and_lqr():
     assert lqr.method == "lqr" and np.all(lqr.closed_loop_eigenvalues.real < 0)
     # LQR gain of a chain with R = 1: k0 = sqrt(q0).
     assert chain_gains(lqr)[0] == pytest.approx(10.0, rel=1e-8)
+
+
+def _chain(order):
+    return np.eye(order, k=1), np.eye(order)[:, -1:]
+
+
+@pytest.mark.parametrize("poles", [
+    (-3.0, -4.0, -5.0, -6.0),
+    (-4.0, -5.0),
+    (-2 + 1j, -2 - 1j, -3.0, -4.0),
+    (-1 + 2j, -1 - 2j, -0.5 + 0.1j, -0.5 - 0.1j),
+    (-0.7,),
+])
+def test_closed_form_pole_placement_equals_scipy_place_poles(poles):
+    ours = chain_gains_from_poles(poles)
+    theirs = scipy.signal.place_poles(*_chain(len(poles)), np.array(poles)).gain_matrix[0]
+    np.testing.assert_allclose(ours, theirs, rtol=1e-9, atol=1e-9)
+    assert ours.dtype == float
+
+
+@pytest.mark.parametrize(("q", "r"), [
+    ((1.0, 1.0, 1.0, 1.0), 1.0),
+    ((100.0, 10.0, 1.0, 0.1), 1.0),
+    ((3.0, 0.0, 0.0, 0.0), 0.01),
+    ((1.0, 2.0), 5.0),
+])
+def test_closed_form_lqr_equals_scipy_care(q, r):
+    a, b = _chain(len(q))
+    x = scipy.linalg.solve_continuous_are(a, b, np.diag(q), np.array([[r]]))
+    np.testing.assert_allclose(chain_gains_lqr(q, r), (b.T @ x / r)[0], rtol=1e-9)
+
+
+def test_closed_form_gains_refuse_what_has_no_real_solution():
+    with pytest.raises(DynamicsError, match="conjugate"):
+        chain_gains_from_poles((-2 + 1j, -3.0))
+    with pytest.raises(DynamicsError, match="finite"):
+        chain_gains_from_poles((float("nan"), -1.0))
+    with pytest.raises(DynamicsError, match="stabilising"):
+        chain_gains_lqr((0.0, 1.0), 1.0)  # position unweighted: not detectable
+    with pytest.raises(DynamicsError, match="r <= 0"):
+        chain_gains_lqr((1.0, 1.0), 0.0)
+    with pytest.raises(DynamicsError):
+        ControllerGains.lqr(q_translation=(1.0, 1.0))
 
 
 def test_non_hurwitz_gains_are_rejected():

@@ -23,6 +23,12 @@ zero-order hold). With the PAPER law the error is the response of
 feed-forward). The fastest pole (6 rad/s) is far below the 1 kHz sample rate and slow enough
 not to drive the rotors into saturation when correcting initial errors of a few decimetres
 (tests/test_dynamics_control.py checks these statements).
+
+Gains are closed-form (numpy only; scipy.signal and scipy.linalg cost half a second of
+import for what is a polynomial product and a 2n x 2n eigenproblem): a chain of n
+integrators under u = -k z has the characteristic polynomial s^n + k_{n-1} s^{n-1} + ... +
+k_0, so pole placement is the coefficients of prod(s - p_i) (:func:`chain_gains_from_poles`);
+LQR is the stable invariant subspace of the Hamiltonian (:func:`chain_gains_lqr`).
 """
 
 from __future__ import annotations
@@ -31,8 +37,6 @@ from dataclasses import dataclass, field
 from enum import Enum
 
 import numpy as np
-import scipy.linalg
-import scipy.signal
 
 from qpsfly.dynamics import kinematics
 from qpsfly.dynamics.mixer import rotor_speeds_squared
@@ -45,6 +49,8 @@ __all__ = [
     "ControlLaw",
     "ControlOutput",
     "ControllerGains",
+    "chain_gains_from_poles",
+    "chain_gains_lqr",
     "control_output",
     "flat_system_matrices",
 ]
@@ -78,6 +84,75 @@ def _chain(order: int) -> tuple[np.ndarray, np.ndarray]:
     b = np.zeros((order, 1))
     b[-1, 0] = 1.0
     return a, b
+
+
+def chain_gains_from_poles(poles) -> np.ndarray:
+    """Gain k (n,) that places the poles of an n-integrator chain under u = -k z.
+
+    Parameters
+    ----------
+    poles : sequence of complex, rad/s
+        Closed-loop poles; complex ones in conjugate pairs. Repeated poles are allowed.
+
+    Returns
+    -------
+    ndarray (n,)
+        [k_0, ..., k_{n-1}] (units s^-n ... s^-1): prod(s - p_i) = s^n + k_{n-1} s^{n-1}
+        + ... + k_0.
+
+    Raises
+    ------
+    DynamicsError
+        Non-finite poles, or complex poles without their conjugates (the gain would be
+        complex).
+    """
+    p = np.asarray(poles, dtype=complex).ravel()
+    if p.size == 0 or not np.all(np.isfinite(p)):
+        raise DynamicsError(f"poles must be finite numbers, got {tuple(poles)}")
+    # numpy.poly returns real coefficients exactly when the roots pair up with conjugates
+    coeffs = np.poly(p)
+    if np.iscomplexobj(coeffs):
+        raise DynamicsError(
+            f"complex poles must come in conjugate pairs, got {tuple(poles)}")
+    return np.asarray(coeffs[1:][::-1], dtype=float)
+
+
+def chain_gains_lqr(q, r: float) -> np.ndarray:
+    """LQR gain k (n,) of an n-integrator chain: minimises the integral of z'Qz + r u^2.
+
+    The stabilising solution X of the continuous algebraic Riccati equation is spanned by
+    the eigenvectors [U1; U2] of the Hamiltonian [[A, -B B'/r], [-Q, -A']] whose
+    eigenvalues have negative real part: X = U2 U1^-1 and k = B' X / r.
+
+    Parameters
+    ----------
+    q : sequence of n float >= 0
+        Diagonal state weights (position, velocity, ... of the chain).
+    r : float > 0
+        Input weight.
+
+    Raises
+    ------
+    DynamicsError
+        Wrong shapes, r <= 0, or no stabilising solution (e.g. q_0 = 0 leaves the chain's
+        position unobserved).
+    """
+    qd = np.asarray(q, dtype=float).ravel()
+    n = qd.size
+    if n == 0 or not np.all(np.isfinite(qd)) or np.any(qd < 0) or not (r > 0):
+        raise DynamicsError("LQR weights have the wrong shape, are negative or r <= 0")
+    a, b = _chain(n)
+    h = np.block([[a, -(b @ b.T) / float(r)], [-np.diag(qd), -a.T]])
+    eig, vec = np.linalg.eig(h)
+    # a Hamiltonian's spectrum is symmetric about the imaginary axis; eigenvalues on it mean
+    # no stabilising solution exists
+    scale = max(1.0, float(np.abs(eig).max()))
+    if np.any(np.abs(eig.real) < 1e-9 * scale):
+        raise DynamicsError("LQR has no stabilising solution for these weights "
+                            "(a state with zero weight is not observable)")
+    stable = vec[:, eig.real < 0]
+    x = np.real(np.linalg.solve(stable[:n].T, stable[n:].T).T)
+    return (b.T @ (0.5 * (x + x.T)) / float(r))[0]
 
 
 def _assemble(k_axis: np.ndarray, k_yaw: np.ndarray) -> np.ndarray:
@@ -136,22 +211,19 @@ class ControllerGains:
         translation_poles=DEFAULT_TRANSLATION_POLES,
         yaw_poles=DEFAULT_YAW_POLES,
     ) -> ControllerGains:
-        """Pole placement per chain with :func:`scipy.signal.place_poles`.
+        """Pole placement per chain, closed form (:func:`chain_gains_from_poles`).
 
         Parameters
         ----------
-        translation_poles : sequence of 4 distinct complex, rad/s
+        translation_poles : sequence of 4 complex, rad/s
             Poles of each translational chain (x, y and z alike); conjugate pairs for complex.
-        yaw_poles : sequence of 2 distinct complex, rad/s
+        yaw_poles : sequence of 2 complex, rad/s
         """
         tp, yp = tuple(translation_poles), tuple(yaw_poles)
         if len(tp) != 4 or len(yp) != 2:
             raise DynamicsError("need 4 translational and 2 yaw poles")
-        try:
-            k_axis = scipy.signal.place_poles(*_chain(4), np.array(tp)).gain_matrix[0]
-            k_yaw = scipy.signal.place_poles(*_chain(2), np.array(yp)).gain_matrix[0]
-        except ValueError as exc:
-            raise DynamicsError(f"pole placement failed: {exc}") from None
+        k_axis = chain_gains_from_poles(tp)
+        k_yaw = chain_gains_from_poles(yp)
         return cls(_assemble(k_axis, k_yaw), "poles", tp, yp)
 
     @classmethod
@@ -162,7 +234,7 @@ class ControllerGains:
         q_yaw=(1.0, 1.0),
         r_yaw: float = 1.0,
     ) -> ControllerGains:
-        """LQR per chain with :func:`scipy.linalg.solve_continuous_are`.
+        """LQR per chain (:func:`chain_gains_lqr`).
 
         Parameters
         ----------
@@ -175,12 +247,9 @@ class ControllerGains:
         """
         gains = []
         for order, q, r in ((4, q_translation, r_translation), (2, q_yaw, r_yaw)):
-            a, b = _chain(order)
-            q = np.diag(np.asarray(q, dtype=float))
-            if q.shape != (order, order) or r <= 0:
+            if np.size(q) != order:
                 raise DynamicsError("LQR weights have the wrong shape or r <= 0")
-            x = scipy.linalg.solve_continuous_are(a, b, q, np.array([[float(r)]]))
-            gains.append((b.T @ x / float(r))[0])
+            gains.append(chain_gains_lqr(q, r))
         k = _assemble(gains[0], gains[1])
         tp = tuple(np.linalg.eigvals(_chain(4)[0] - _chain(4)[1] @ gains[0][None, :]))
         yp = tuple(np.linalg.eigvals(_chain(2)[0] - _chain(2)[1] @ gains[1][None, :]))
