@@ -11,7 +11,6 @@ shortened mission).
 
 from __future__ import annotations
 
-import math
 import signal
 import socket
 import subprocess
@@ -22,13 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
+from qpsfly.app.progress import Progress
+from qpsfly.app.resources import shipped_mission
 from qpsfly.errors import QpsflyError
 from qpsfly.formats.plan_json import write_plan
 
-__all__ = ["DEFAULT_MISSION", "PAPER_TABLE3", "DemoResult", "run_demo"]
-
-#: The campus mission shipped with the repository.
-DEFAULT_MISSION = Path(__file__).resolve().parents[1] / "missions" / "ua_campus.toml"
+__all__ = ["PAPER_TABLE3", "DemoResult", "run_demo"]
 
 #: The paper's Table 3: lat, lon, AMSL, utm x, utm y, t_n.
 PAPER_TABLE3 = (
@@ -68,32 +66,6 @@ class DemoResult:
 
 
 # -- small helpers ------------------------------------------------------------------------
-
-
-class _Progress:
-    """Stage progress on stderr: a live line on a terminal, sparse lines otherwise."""
-
-    def __init__(self, prefix: str) -> None:
-        self.prefix = prefix
-        self.tty = sys.stderr.isatty()
-        self._last: tuple[str, int] | None = None
-
-    def __call__(self, stage: str, fraction: float) -> None:
-        pct = int(100 * fraction) if math.isfinite(fraction) else -1
-        key = (stage.split(" ")[0], pct // 25)
-        if not self.tty and key == self._last and fraction < 1.0:
-            return
-        self._last = key
-        text = f"  {self.prefix}: {stage}" + (f" [{pct:3d}%]" if pct >= 0 else "")
-        if self.tty:
-            sys.stderr.write("\r\033[K" + text[:150] + ("\n" if fraction >= 1.0 else ""))
-        else:
-            sys.stderr.write(text + "\n")
-        sys.stderr.flush()
-
-
-def _say(text: str) -> None:
-    print(text, flush=True)
 
 
 def free_udp_port() -> int:
@@ -148,7 +120,7 @@ def format_comparison(plan) -> str:
 
 def run_demo(
     *,
-    mission_path: Path = DEFAULT_MISSION,
+    mission_path: Path | None = None,
     out_dir: Path = Path("qpsfly-demo"),
     offboard: bool = False,
     speedup: str = "max",
@@ -156,34 +128,44 @@ def run_demo(
     quiet_progress: bool = False,
     timeout_s: float | None = None,
 ) -> DemoResult:
-    """Run the whole pipeline; see the module docstring. Raises QpsflyError on a failed step."""
+    """Run the whole pipeline; see the module docstring. Raises QpsflyError on a failed step.
+
+    ``mission_path`` defaults to the shipped campus mission
+    (:func:`qpsfly.app.resources.shipped_mission`); ``quiet_progress`` silences the stage
+    progress, not the report on stdout.
+    """
     from qpsfly.mission import load_mission
     from qpsfly.planning.export import format_table3
     from qpsfly.planning.planner import plan_mission_detailed
 
+    if mission_path is None:
+        mission_path = shipped_mission()
+    ui = Progress(quiet=quiet_progress)
+    say = ui.say
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     result = DemoResult(out_dir=out_dir)
     mission = load_mission(mission_path)
-    _say(f"qpsfly demo: mission {mission.name!r} ({mission_path})")
+    say(f"qpsfly demo: mission {mission.name!r} ({mission_path})")
 
     # 1-2. terrain + plan
     t0 = time.perf_counter()
     from qpsfly.terrain import build_mission_map
 
-    progress = None if quiet_progress else _Progress("terrain")
-    emap = build_mission_map(mission, progress=progress)
+    ui.prefix = "  terrain: "
+    emap = build_mission_map(mission, progress=ui)
     map_path = out_dir / "map.npz"
     emap.save(map_path)
     result.outputs["map"] = map_path
     result.wall_s["terrain"] = time.perf_counter() - t0
     ny, nx = emap.shape
-    _say(f"[1/5] terrain: {nx} x {ny} cells at {emap.resolution:g} m, expanded by "
+    say(f"[1/5] terrain: {nx} x {ny} cells at {emap.resolution:g} m, expanded by "
          f"{emap.clearance:g} m -> {map_path}  ({result.wall_s['terrain']:.1f} s)")
 
     t0 = time.perf_counter()
-    progress = None if quiet_progress else _Progress("plan")
-    planning = plan_mission_detailed(mission, elevation_map=emap, progress=progress)
+    ui.prefix = "  plan: "
+    planning = plan_mission_detailed(mission, elevation_map=emap, progress=ui)
+    ui.close()
     plan = planning.plan
     plan_path = out_dir / "plan.json"
     write_plan(plan, plan_path)
@@ -198,10 +180,10 @@ def run_demo(
     result.wall_s["plan"] = time.perf_counter() - t0
     result.plan_total_s, result.n_legs = plan.total_time_s, plan.n_waypoints - 1
     result.path_length_m = plan.path_length_m
-    _say(f"[2/5] plan: {plan.n_waypoints} waypoints, {plan.total_time_s:.1f} s, "
+    say(f"[2/5] plan: {plan.n_waypoints} waypoints, {plan.total_time_s:.1f} s, "
          f"{plan.path_length_m:.1f} m, {plan.expansions} A* expansions, control law "
          f"{plan.control_law} -> {plan_path}  ({result.wall_s['plan']:.1f} s)")
-    _say(format_table3(plan))
+    say(format_table3(plan))
 
     # 3. SITL in its own process, ground link over UDP loopback
     port = free_udp_port()
@@ -220,7 +202,7 @@ def run_demo(
     with open(sitl_out, "wb") as sitl_file:
         proc = subprocess.Popen(cmd, stdout=sitl_file, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL)
-        _say(f"[3/5] SITL pid {proc.pid}: {' '.join(cmd[2:])}  (output -> {sitl_out}); "
+        say(f"[3/5] SITL pid {proc.pid}: {' '.join(cmd[2:])}  (output -> {sitl_out}); "
              f"flying in {mode.upper()} over udp:127.0.0.1:{port}")
         try:
             fly_result = _fly(plan, port, mode, timeout_s, quiet_progress, proc, sitl_out)
@@ -228,7 +210,7 @@ def run_demo(
             _stop(proc)
     result.wall_s["flight"] = time.perf_counter() - t0
     result.fly_status = fly_result.status.value
-    _say(f"      SITL exited {proc.returncode}; flight {fly_result.status.value}: "
+    say(f"      SITL exited {proc.returncode}; flight {fly_result.status.value}: "
          f"{fly_result.message} ({fly_result.vehicle_time_s:.1f} s vehicle time in "
          f"{fly_result.wall_s:.1f} s wall)")
     if proc.returncode not in (0, -signal.SIGINT):
@@ -242,8 +224,8 @@ def run_demo(
     terrain = TerrainBoxes.from_map(emap, str(map_path))
     check = check_log(log, plan=plan, terrain=terrain)
     result.check_passed = bool(check.passed)
-    _say(f"[4/5] qpsfly check {log_path} --plan {plan_path} --map {map_path}")
-    _say(check.format_table())
+    say(f"[4/5] qpsfly check {log_path} --plan {plan_path} --map {map_path}")
+    say(check.format_table())
 
     # 5. figures
     if report:
@@ -251,16 +233,16 @@ def run_demo(
 
         rep = write_report(log, out_dir / "report", plan=plan, terrain=terrain)
         result.outputs["report"] = out_dir / "report"
-        _say(f"[5/5] report -> {out_dir / 'report'} ({len(getattr(rep, 'files', ()) or ())} files)")
+        say(f"[5/5] report -> {out_dir / 'report'} ({len(getattr(rep, 'files', ()) or ())} files)")
 
-    _say("")
-    _say(format_comparison(plan))
-    _say("")
-    _say("outputs:")
+    say("")
+    say(format_comparison(plan))
+    say("")
+    say("outputs:")
     for name, path in result.outputs.items():
-        _say(f"  {name:<12} {path}")
+        say(f"  {name:<12} {path}")
     verdict = "PASS" if result.ok else "FAIL"
-    _say(f"demo {verdict}: flight {result.fly_status}, checks "
+    say(f"demo {verdict}: flight {result.fly_status}, checks "
          f"{'passed' if result.check_passed else 'FAILED'}")
     return result
 

@@ -18,7 +18,6 @@ setpoint at its stamp, so that is the reference it flew).
 from __future__ import annotations
 
 import math
-import sys
 import threading
 import time
 from collections.abc import Sequence
@@ -29,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from qpsfly.app.progress import Progress, WaypointProgress
 from qpsfly.errors import LinkError
 from qpsfly.formats.plan_json import read_plan
 from qpsfly.formats.qgc_plan import read_qgc_plan
@@ -327,7 +327,7 @@ def fly(
         Instead of ``log``: a recorder already attached to the link (to log the connection
         phase too); it is left attached.
     progress : bool
-        Show a progress bar on stderr.
+        Show the waypoints reached on stderr (:mod:`qpsfly.app.progress`).
     rate_hz : float
         OFFBOARD setpoint rate in vehicle time.
     """
@@ -454,22 +454,9 @@ def _start_mission_if_needed(actions: ActionClient, telemetry: Telemetry) -> Non
         pass  # refused: the mode change is what starts missions on this vehicle
 
 
-class _NoBar:
-    def update(self, n: int = 1) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-
-def _progress_bar(total: int, enabled: bool, desc: str):
-    """A tqdm bar on stderr (none when disabled or tqdm is not installed)."""
-    try:
-        from tqdm import tqdm
-    except ImportError:
-        return _NoBar()
-    return tqdm(total=total, file=sys.stderr, disable=not enabled, unit="wp", desc=desc,
-                leave=True, dynamic_ncols=True)
+def _progress_bar(total: int, enabled: bool, desc: str) -> WaypointProgress:
+    """Waypoints reached, on stderr (:mod:`qpsfly.app.progress`; silent when disabled)."""
+    return WaypointProgress(total, desc, Progress(quiet=not enabled))
 
 
 def _plan_log_payload(plan: Plan | None, route, start_ns: int) -> dict:

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import math
-import sys
 
 __all__ = ["register"]
 
@@ -31,31 +29,11 @@ def register(subparsers) -> None:
     p.set_defaults(func=_plan)
 
 
-class _StderrProgress:
-    """One line per stage on stderr; A* chunks overwrite their line on a terminal."""
-
-    def __init__(self) -> None:
-        self.tty = sys.stderr.isatty()
-        self.last_stage = None
-
-    def __call__(self, stage: str, fraction: float) -> None:
-        key = stage.split(" ")[0]
-        if key in ("read", "fill", "expand"):
-            if fraction not in (0.0, 1.0):
-                return
-            stage = f"terrain {stage}"
-        text = f"{stage} [{100.0 * fraction:5.1f}%]" if math.isfinite(fraction) else stage
-        if self.tty:
-            sys.stderr.write("\r\033[K" + text + ("\n" if not fraction < 1.0 else ""))
-        else:
-            sys.stderr.write(text + "\n")
-        sys.stderr.flush()
-
-
 def _plan(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from qpsfly.app.pipeline import run_planning
+    from qpsfly.app.progress import Progress
     from qpsfly.errors import PlanningError, QpsflyError
     from qpsfly.formats.plan_json import write_plan
     from qpsfly.mission import load_mission
@@ -71,14 +49,17 @@ def _plan(args: argparse.Namespace) -> int:
         from qpsfly.terrain import ElevationMap
 
         elevation_map = ElevationMap.load(args.map)  # checked against the mission below
-    progress = None if args.quiet else _StderrProgress()
-    result = run_planning(
-        mission,
-        elevation_map=elevation_map,
-        progress=progress,
-        workers=args.workers,
-        timing_overrides={"guess": args.guess},
-    )
+    progress = Progress(quiet=args.quiet)
+    try:
+        result = run_planning(
+            mission,
+            elevation_map=elevation_map,
+            progress=progress,
+            workers=args.workers,
+            timing_overrides={"guess": args.guess},
+        )
+    finally:
+        progress.close()
     plan = result.plan
     write_plan(plan, out)
     if args.wpl or args.qgc_plan:

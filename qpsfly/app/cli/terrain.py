@@ -83,26 +83,6 @@ def _positive(name: str, value, allow_zero=False):
     return value
 
 
-class _StderrProgress:
-    def __init__(self, enabled: bool):
-        self.enabled = enabled
-        self.last = None
-
-    def __call__(self, stage: str, fraction: float) -> None:
-        if not self.enabled:
-            return
-        shown = (stage, int(fraction * 100))
-        if shown != self.last:
-            self.last = shown
-            sys.stderr.write(f"\rterrain: {stage:<6} {fraction * 100:5.1f}%")
-            sys.stderr.flush()
-
-    def close(self) -> None:
-        if self.enabled and self.last is not None:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
-
-
 def _check_output_dir(output: str) -> None:
     from pathlib import Path
 
@@ -112,12 +92,13 @@ def _check_output_dir(output: str) -> None:
 
 
 def _cmd_build(args: argparse.Namespace) -> int:
+    from qpsfly.app.progress import Progress
     from qpsfly.terrain.build import build_map, build_mission_map
 
     _check_output_dir(args.output)
     resolution = _positive("resolution", args.resolution)
     clearance = _positive("clearance", args.clearance, allow_zero=True)
-    progress = _StderrProgress(args.progress or sys.stderr.isatty())
+    progress = Progress("terrain: ", quiet=not (args.progress or sys.stderr.isatty()))
     try:
         if args.mission:
             from qpsfly.mission import load_mission
