@@ -123,7 +123,9 @@ def _hash_find(hkeys, hvals, bits, kshift, key):
         s = (s + 1) & mask
 
 
-@numba.njit(cache=True)
+# One explicit signature: the start node's int32 value and the int64 node numbers of a
+# rehash would otherwise compile (and cache) this function twice.
+@numba.njit("void(int64[::1], int32[::1], int64, int64, int64, int64)", cache=True)
 def _hash_insert(hkeys, hvals, bits, kshift, key, val):
     mask = hkeys.shape[0] - 1
     s = _slot(key, bits, kshift)

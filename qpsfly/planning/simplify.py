@@ -54,7 +54,21 @@ def _clip(p0, dp, lo, hi):
     return max(t0, 0.0), min(t1, 1.0)
 
 
-@numba.njit(cache=True)
+# One explicit signature: Python callers pass a bool and nested jitted callers a literal
+# False, which would otherwise compile (and cache) this function twice.
+_SEGMENT_OK_SIG = numba.types.Tuple((numba.types.boolean, numba.types.int64))(
+    numba.types.Array(numba.types.int32, 2, "C", readonly=True),
+    numba.types.Array(numba.types.int32, 2, "C", readonly=True),
+    numba.types.int64,
+    numba.types.int64,
+    numba.types.Array(numba.types.float64, 1, "A", readonly=True),
+    numba.types.Array(numba.types.float64, 1, "A", readonly=True),
+    numba.types.Array(numba.types.float64, 2, "A"),
+    numba.types.boolean,
+)
+
+
+@numba.njit(_SEGMENT_OK_SIG, cache=True)
 def _segment_ok(discrete, ceiling, i0, j0, a, b, out_cells, want_cells):
     """Core of :func:`connectable`; a, b in index units (x / D). Optionally lists cells.
 
