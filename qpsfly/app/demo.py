@@ -160,7 +160,7 @@ def run_demo(
     result.wall_s["terrain"] = time.perf_counter() - t0
     ny, nx = emap.shape
     say(f"[1/5] terrain: {nx} x {ny} cells at {emap.resolution:g} m, expanded by "
-         f"{emap.clearance:g} m -> {map_path}  ({result.wall_s['terrain']:.1f} s)")
+        f"{emap.clearance:g} m -> {map_path}  ({result.wall_s['terrain']:.1f} s)")
 
     t0 = time.perf_counter()
     ui.prefix = "  plan: "
@@ -181,8 +181,8 @@ def run_demo(
     result.plan_total_s, result.n_legs = plan.total_time_s, plan.n_waypoints - 1
     result.path_length_m = plan.path_length_m
     say(f"[2/5] plan: {plan.n_waypoints} waypoints, {plan.total_time_s:.1f} s, "
-         f"{plan.path_length_m:.1f} m, {plan.expansions} A* expansions, control law "
-         f"{plan.control_law} -> {plan_path}  ({result.wall_s['plan']:.1f} s)")
+        f"{plan.path_length_m:.1f} m, {plan.expansions} A* expansions, control law "
+        f"{plan.control_law} -> {plan_path}  ({result.wall_s['plan']:.1f} s)")
     say(format_table3(plan))
 
     # 3. SITL in its own process, ground link over UDP loopback
@@ -203,7 +203,7 @@ def run_demo(
         proc = subprocess.Popen(cmd, stdout=sitl_file, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL)
         say(f"[3/5] SITL pid {proc.pid}: {' '.join(cmd[2:])}  (output -> {sitl_out}); "
-             f"flying in {mode.upper()} over udp:127.0.0.1:{port}")
+            f"flying in {mode.upper()} over udp:127.0.0.1:{port}")
         try:
             fly_result = _fly(plan, port, mode, timeout_s, quiet_progress, proc, sitl_out)
         finally:
@@ -211,8 +211,8 @@ def run_demo(
     result.wall_s["flight"] = time.perf_counter() - t0
     result.fly_status = fly_result.status.value
     say(f"      SITL exited {proc.returncode}; flight {fly_result.status.value}: "
-         f"{fly_result.message} ({fly_result.vehicle_time_s:.1f} s vehicle time in "
-         f"{fly_result.wall_s:.1f} s wall)")
+        f"{fly_result.message} ({fly_result.vehicle_time_s:.1f} s vehicle time in "
+        f"{fly_result.wall_s:.1f} s wall)")
     if proc.returncode not in (0, -signal.SIGINT):
         raise DemoError(f"SITL exited with {proc.returncode}: {_tail(sitl_out)}")
 
@@ -243,7 +243,7 @@ def run_demo(
         say(f"  {name:<12} {path}")
     verdict = "PASS" if result.ok else "FAIL"
     say(f"demo {verdict}: flight {result.fly_status}, checks "
-         f"{'passed' if result.check_passed else 'FAILED'}")
+        f"{'passed' if result.check_passed else 'FAILED'}")
     return result
 
 
