@@ -45,6 +45,7 @@ from qpsfly.protocol.mission_items import (
     decode_route,
     plan_to_items,
 )
+from qpsfly.telemetry.records import MissionPlanRecord, mission_plan_record
 
 __all__ = [
     "FlyError",
@@ -472,21 +473,17 @@ def _progress_bar(total: int, enabled: bool, desc: str):
                 leave=True, dynamic_ncols=True)
 
 
-def _plan_log_payload(plan: Plan | None, route, start_ns: int) -> dict:
-    """/mission/plan payload; ``seq`` is the mission seq (home 0, then the NAV items) when
-    the route matches the plan, else the waypoint index (OFFBOARD)."""
-    if plan is not None:
-        seqs = list(range(plan.n_waypoints))
-        if route is not None and route.n_waypoints == plan.n_waypoints - 1:
-            seqs = [0, *route.seqs]
-        wps = [{"seq": int(q), "x": float(p[0]), "y": float(p[1]), "z": float(p[2]),
-                "t": float(t)}
-               for q, p, t in zip(seqs, plan.positions_enu, plan.arrival_times_s)]
-        return {"waypoints": wps, "leg_durations_s": [float(d) for d in plan.durations_s],
-                "parameters": dict(plan.parameters), "mission_start_ns": int(start_ns)}
-    return {"waypoints": [], "leg_durations_s": [d for d in route.leg_durations_s
-                                                 if d is not None],
-            "mission_start_ns": int(start_ns)}
+def _plan_log_record(plan: Plan | None, route, start_ns: int) -> MissionPlanRecord | None:
+    """/mission/plan of this flight; ``seq`` is the mission seq (home 0, then the NAV
+    items) when the route matches the plan, else the waypoint index (OFFBOARD). None
+    without a plan (a .waypoints / .plan file has no timed ENU waypoints to log)."""
+    if plan is None:
+        return None
+    seqs = list(range(plan.n_waypoints))
+    if route is not None and route.n_waypoints == plan.n_waypoints - 1:
+        seqs = [0, *route.seqs]
+    return mission_plan_record(seqs, plan.positions_enu, plan.arrival_times_s,
+                               plan.durations_s, plan.parameters, start_ns)
 
 
 def _fly_auto(link, source, route, timeout_s, bridge, tracking, progress):
@@ -522,7 +519,9 @@ def _fly_auto(link, source, route, timeout_s, bridge, tracking, progress):
         start_ns = link.vehicle_time_ns
         if bridge is not None:
             bridge.event("mission_start", mode="AUTO")
-            bridge.log.plan(start_ns, _plan_log_payload(source.plan, route, start_ns))
+            record = _plan_log_record(source.plan, route, start_ns)
+            if record is not None:
+                bridge.log.plan(start_ns, record)
         tracking.active = True
         reached: list[int] = []
         seen_active = False
@@ -646,7 +645,7 @@ def _fly_offboard(link, source, route, timeout_s, bridge, tracking, progress, ra
             start_ns = t0_box[0] * 1_000_000
             if bridge is not None:
                 bridge.event("mission_start", mode="GUIDED")
-                bridge.log.plan(start_ns, _plan_log_payload(plan, None, start_ns))
+                bridge.log.plan(start_ns, _plan_log_record(plan, None, start_ns))
         while len(reached) < n_wp and t_rel_s >= plan.arrival_times_s[len(reached) + 1]:
             reached.append(len(reached) + 1)
             bar.update(1)

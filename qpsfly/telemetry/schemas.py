@@ -1,6 +1,7 @@
 """JSON schemas of every log topic (the MCAP contract in DESIGN.md).
 
-Custom topics have hand-written ``jsonschema`` schemas named ``qpsfly.<Name>``; Foxglove's
+Custom topics have ``jsonschema`` schemas named ``qpsfly.<Name>``, generated from their
+declarations in :mod:`qpsfly.telemetry.records`; Foxglove's
 well-known schemas (``foxglove.FrameTransform``, ``PoseInFrame``, ``LocationFix``, ``Grid``,
 ``Log``) follow Foxglove's published JSON schemas, so Foxglove's panels (3D, Map, Log, Plot)
 understand them. MAVLink topics get one schema per message type, derived from pymavlink's
@@ -21,6 +22,20 @@ import json
 from functools import cache
 from typing import Any
 
+from qpsfly.telemetry.records import (
+    CUSTOM_RECORDS,
+    TIME_SCHEMA,
+    MissionEventRecord,
+    MissionPlanRecord,
+    RotorSpeedsRecord,
+    SafetyExtremaRecord,
+    SafetyViolationRecord,
+    SetpointStateRecord,
+    TrackingErrorRecord,
+    VehicleStateRecord,
+    json_schema,
+)
+
 __all__ = [
     "NUMBER",
     "SCHEMAS",
@@ -30,15 +45,7 @@ __all__ = [
 ]
 
 NUMBER: dict[str, Any] = {"type": ["number", "null"]}
-INTEGER: dict[str, Any] = {"type": "integer"}
 STRING: dict[str, Any] = {"type": "string"}
-
-
-def _vec(n: int, description: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {"type": "array", "items": NUMBER, "minItems": n, "maxItems": n}
-    if description:
-        out["description"] = description
-    return out
 
 
 def _obj(properties: dict[str, Any], *, title: str, description: str = "") -> dict[str, Any]:
@@ -53,15 +60,7 @@ def _obj(properties: dict[str, Any], *, title: str, description: str = "") -> di
 
 
 # -- Foxglove building blocks (as in foxglove/schemas' JSON schemas) ---------------------
-_TIME = {
-    "type": "object",
-    "title": "time",
-    "properties": {
-        "sec": {"type": "integer", "minimum": 0},
-        "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
-    },
-    "required": ["sec", "nsec"],
-}
+_TIME = TIME_SCHEMA
 _VECTOR3 = {
     "type": "object",
     "title": "foxglove.Vector3",
@@ -161,89 +160,15 @@ FOXGLOVE_LOG = _obj(
     description="A log message",
 )
 
-# -- custom topics ------------------------------------------------------------------------
-VEHICLE_STATE = _obj(
-    {
-        "timestamp": _TIME,
-        "position_m": _vec(3, "local ENU, z AMSL"),
-        "velocity_m_s": _vec(3),
-        "euler_rad": _vec(3, "[phi, theta, psi], 3-2-1"),
-        "angular_velocity_rad_s": _vec(3, "body axes"),
-        "thrust_n": NUMBER,
-    },
-    title="qpsfly.VehicleState",
-)
-SETPOINT_STATE = _obj(
-    {
-        "timestamp": _TIME,
-        "position_m": _vec(3),
-        "velocity_m_s": _vec(3),
-        "acceleration_m_s2": _vec(3),
-        "jerk_m_s3": _vec(3),
-        "snap_m_s4": _vec(3),
-    },
-    title="qpsfly.SetpointState",
-)
-TRACKING_ERROR = _obj(
-    {"timestamp": _TIME, "error_m": _vec(3, "position minus reference"), "norm_m": NUMBER},
-    title="qpsfly.TrackingError",
-)
-ROTOR_SPEEDS = _obj(
-    {
-        "timestamp": _TIME,
-        "speeds_rad_s": _vec(4, "applied (after the plant's clip)"),
-        "commanded_rad_s": _vec(4, "commanded; negative = -sqrt|s^2| of an infeasible s^2"),
-    },
-    title="qpsfly.RotorSpeeds",
-)
-SAFETY_EXTREMA = _obj(
-    {
-        "timestamp": _TIME,
-        "max_rotor_speed_rad_s": NUMBER,
-        "min_rotor_speed_rad_s": NUMBER,
-        "max_tracking_error_m": NUMBER,
-    },
-    title="qpsfly.SafetyExtrema",
-    description="extrema over every physics step of the block ending at this time",
-)
-MISSION_EVENT = _obj(
-    {
-        "timestamp": _TIME,
-        "event": STRING,
-        "seq": {"type": ["integer", "null"]},
-        "mode": STRING,
-        "text": STRING,
-    },
-    title="qpsfly.MissionEvent",
-)
-SAFETY_VIOLATION = _obj(
-    {"timestamp": _TIME, "kind": STRING, "value": NUMBER, "limit": NUMBER},
-    title="qpsfly.SafetyViolation",
-)
-_WAYPOINT = {
-    "type": "object",
-    "properties": {
-        "seq": {"type": ["integer", "null"]},
-        "x": {"type": "number"},
-        "y": {"type": "number"},
-        "z": {"type": "number"},
-        "t": {"type": "number", "description": "planned arrival, s after mission start"},
-    },
-    "required": ["x", "y", "z", "t"],
-}
-MISSION_PLAN = {
-    **_obj(
-        {
-            "timestamp": _TIME,
-            "waypoints": {"type": "array", "items": _WAYPOINT, "minItems": 1},
-            "leg_durations_s": {"type": "array", "items": {"type": "number"}},
-            "parameters": {"type": "object"},
-            "mission_start_ns": {"type": "integer"},
-        },
-        title="qpsfly.MissionPlan",
-    ),
-    "required": ["timestamp", "waypoints", "mission_start_ns"],
-}
+# -- custom topics: generated from the record declarations ------------------------------
+VEHICLE_STATE = json_schema(VehicleStateRecord)
+SETPOINT_STATE = json_schema(SetpointStateRecord)
+TRACKING_ERROR = json_schema(TrackingErrorRecord)
+ROTOR_SPEEDS = json_schema(RotorSpeedsRecord)
+SAFETY_EXTREMA = json_schema(SafetyExtremaRecord)
+MISSION_EVENT = json_schema(MissionEventRecord)
+SAFETY_VIOLATION = json_schema(SafetyViolationRecord)
+MISSION_PLAN = json_schema(MissionPlanRecord)
 
 #: schema name -> schema (dict).
 SCHEMAS: dict[str, dict[str, Any]] = {
@@ -267,17 +192,10 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 
 #: fixed topic -> schema name.
 TOPIC_SCHEMA: dict[str, str] = {
-    "/vehicle/state": "qpsfly.VehicleState",
-    "/setpoint/state": "qpsfly.SetpointState",
-    "/control/tracking_error": "qpsfly.TrackingError",
-    "/actuators/rotor_speeds": "qpsfly.RotorSpeeds",
+    **{r.TOPIC: r.SCHEMA for r in CUSTOM_RECORDS},
     "/vehicle/pose": "foxglove.PoseInFrame",
     "/tf": "foxglove.FrameTransform",
     "/vehicle/gps": "foxglove.LocationFix",
-    "/safety/extrema": "qpsfly.SafetyExtrema",
-    "/safety/violations": "qpsfly.SafetyViolation",
-    "/mission/events": "qpsfly.MissionEvent",
-    "/mission/plan": "qpsfly.MissionPlan",
     "/terrain/grid": "foxglove.Grid",
     "/log": "foxglove.Log",
 }

@@ -72,6 +72,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 from qpsfly import __version__
 from qpsfly.errors import LogError
 from qpsfly.telemetry.fastjson import SampleRecordEncoder, warm_up
+from qpsfly.telemetry.records import MissionPlanRecord
 from qpsfly.telemetry.schemas import SCHEMAS, TOPIC_SCHEMA, mavlink_schema, schema_bytes
 
 __all__ = ["DEFAULT_CHUNK_SIZE", "FlightLog", "LogError", "euler_to_quaternion"]
@@ -950,13 +951,17 @@ class FlightLog:
         self._one("/safety/violations", t_ns,
                   {"kind": str(kind), "value": float(value), "limit": float(limit)})
 
-    def plan(self, t_ns: Any, plan: Mapping[str, Any]) -> None:
+    def plan(self, t_ns: Any, plan: MissionPlanRecord | Mapping[str, Any]) -> None:
         """The plan flown from this mission start (/mission/plan).
 
+        A :class:`~qpsfly.telemetry.records.MissionPlanRecord` (built by
+        :func:`~qpsfly.telemetry.records.mission_plan_record`), or its payload as a dict:
         ``{"waypoints": [{"seq", "x", "y", "z", "t"}, ...], "leg_durations_s": [...],
         "parameters": {...}, "mission_start_ns": int}``; ENU metres, ``t`` seconds after
         mission start.
         """
+        if isinstance(plan, MissionPlanRecord):
+            plan = plan.to_payload()
         if not isinstance(plan, Mapping):
             raise LogError(f"plan must be a dict, got {type(plan).__name__}")
         payload = _finite_or_none(dict(plan))
