@@ -757,13 +757,14 @@ def test_fixed_width_numbers_parse_back_within_resolution():
 def test_compiled_encoder_matches_the_numpy_reference_byte_for_byte():
     import re
 
+    from qpsfly.telemetry.encoding import EXTREMA_T as _EXTREMA_T
+    from qpsfly.telemetry.encoding import STATE_T as _STATE_T
     from qpsfly.telemetry.fastjson import (
         NUMBER_WIDTH,
         SampleRecordEncoder,
         _timestamp_chars,
         fixed_width_numbers,
     )
-    from qpsfly.telemetry.writer import _EXTREMA_T, _STATE_T
 
     rng = np.random.default_rng(23)
     n = 300

@@ -13,6 +13,9 @@ from mcap.records import Chunk
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, IndexType, Writer
 
+from qpsfly.telemetry.encoding import ERROR_T as _ERROR_T
+from qpsfly.telemetry.encoding import ROTOR_T as _ROTOR_T
+from qpsfly.telemetry.encoding import STATE_T as _STATE_T
 from qpsfly.telemetry.fastjson import SampleRecordEncoder
 from qpsfly.telemetry.mcap_compat import (
     PRIVATE_ATTRIBUTES,
@@ -20,7 +23,6 @@ from qpsfly.telemetry.mcap_compat import (
     fast_zstd_compressor,
     missing_private_api,
 )
-from qpsfly.telemetry.writer import _ERROR_T, _ROTOR_T, _STATE_T
 
 
 def test_installed_mcap_has_the_private_api_the_batched_writer_uses():

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from jsonschema import Draft202012Validator
+from telemetry_v1_flight import check_report_json, write_v1_flight
 
 from qpsfly.telemetry import FlightLog, LogError, open_log
-from qpsfly.telemetry.check import check_log
 from qpsfly.telemetry.records import (
     NAN_CHECKED_FIELDS,
     MissionPlanRecord,
@@ -80,12 +80,18 @@ def test_mission_plan_builder_writes_todays_keys(tmp_path):
 
 def test_a_log_written_before_the_records_refactor_reads_and_checks_as_then():
     """``flight_log_v1.mcap`` was written by the writer of format version 1 before the
-    record declarations existed; its ``qpsfly check`` report was saved with it."""
-    log = open_log(DATA / "flight_log_v1.mcap")
-    report = check_log(log)
-    got = report.to_dict()
-    got["file"] = ""
+    record declarations existed (tests/telemetry_v1_flight.py); its check report was saved
+    with it."""
+    path = DATA / "flight_log_v1.mcap"
     expected = json.loads((DATA / "flight_log_v1.check.json").read_text())
-    assert json.loads(json.dumps(got, sort_keys=True)) == expected
-    assert not report.passed  # the fixture holds a NaN, a violation and rotor excursions
+    assert check_report_json(path) == expected
+    assert not expected["passed"]  # the fixture holds a NaN, a violation, rotor excursions
+    log = open_log(path)
     assert np.isnan(log.topic("/vehicle/state").field("velocity_m_s")[40, 1])
+    assert log.has_topic("/terrain/grid") and log.has_topic("/mavlink/out/HEARTBEAT")
+
+
+def test_todays_writer_writes_the_v1_fixture_byte_for_byte(tmp_path):
+    path = tmp_path / "again.mcap"
+    write_v1_flight(path)
+    assert path.read_bytes() == (DATA / "flight_log_v1.mcap").read_bytes()

@@ -1,11 +1,12 @@
-"""The flight-log writer: one MCAP file per run (the interface of /work/briefs/logger_api.md).
+"""The flight-log writer: one MCAP file per run (the MCAP section of the README lists the topics).
 
 File layout
 -----------
 mcap ``Writer``, zstd-compressed chunks of ``chunk_size`` bytes (default 256 KiB, so a
 process killed mid-flight loses at most the chunk being built; zstd settings of
-:func:`fast_zstd_compressor`), JSON messages with
-``jsonschema`` schemas (:mod:`qpsfly.telemetry.schemas`), ``log_time == publish_time ==``
+:func:`~qpsfly.telemetry.mcap_compat.fast_zstd_compressor`), JSON messages with
+``jsonschema`` schemas (:mod:`qpsfly.telemetry.schemas`, generated from the record
+declarations of :mod:`qpsfly.telemetry.records`), ``log_time == publish_time ==``
 integer nanoseconds of *simulated* time, index types CHUNK | MESSAGE | METADATA, profile
 ``"qpsfly"``. File metadata records: ``mission``, ``parameters``, ``limits``, ``run`` (each a
 string-to-string map; non-string values are stored as compact JSON) and ``qpsfly_log``.
@@ -33,14 +34,16 @@ exact everywhere.
 Speed
 -----
 Schemas and channels are registered once. ``samples()`` gathers its n samples' values in
-one matrix, encodes them for the 7 (8 with /safety/extrema) topics in one compiled pass
+one matrix (:func:`~qpsfly.telemetry.encoding.sample_values`), encodes them for the 7 (8
+with /safety/extrema) topics in one compiled pass
 (:class:`~qpsfly.telemetry.fastjson.SampleRecordEncoder`) and hands the finished Message
-records to :class:`_BatchWriter`, which keeps mcap's chunk, index and statistics
-bookkeeping byte-identical to ``Writer.add_message``. ``block_extrema()`` calls (scalars
-once per SITL block, or arrays) are queued and encoded with the next ``samples()`` call
-of as many samples; single messages (MAVLink, events, ...) are queued too and written, in
-call order, before anything else. jsonschema and the encoder kernel are loaded when the
-log is opened, not mid-flight.
+records to :class:`~qpsfly.telemetry.mcap_compat.BatchWriter`, which keeps mcap's chunk,
+index and statistics bookkeeping byte-identical to ``Writer.add_message``.
+``block_extrema()`` calls (scalars once per SITL block, or arrays) are queued
+(:mod:`qpsfly.telemetry.batching`) and encoded with the next ``samples()`` call of as many
+samples; single messages (MAVLink, events, ...) are queued too and written, in call order,
+before anything else. The /mission/plan validator and the encoder kernel are loaded when
+the log is opened, not mid-flight.
 
 NaN and infinity
 ----------------
@@ -55,17 +58,28 @@ from __future__ import annotations
 import atexit
 import base64
 import json
-import math
 import threading
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from jsonschema import Draft202012Validator
 from mcap.writer import CompressionType, IndexType
 
 from qpsfly import __version__
 from qpsfly.errors import LogError
+from qpsfly.telemetry.batching import ExtremaQueue, MessageQueue
+from qpsfly.telemetry.encoding import (
+    EXTREMA_TOPIC,
+    dumps,
+    euler_to_quaternion,
+    finite_or_none,
+    metadata_record,
+    rows,
+    sample_values,
+    stamp,
+)
 from qpsfly.telemetry.fastjson import SampleRecordEncoder, warm_up
 from qpsfly.telemetry.mcap_compat import BatchWriter, fast_zstd_compressor
 from qpsfly.telemetry.records import MissionPlanRecord
@@ -76,7 +90,6 @@ __all__ = ["DEFAULT_CHUNK_SIZE", "FlightLog", "LogError", "euler_to_quaternion"]
 DEFAULT_CHUNK_SIZE = 256 * 1024
 PROFILE = "qpsfly"
 LOG_FORMAT_VERSION = "1"
-_NS = 1_000_000_000
 _LOG_LEVELS = {"debug": 1, "info": 2, "warning": 3, "warn": 3, "error": 4, "fatal": 5}
 #: Event names the SITL emits (others are accepted and logged too).
 EVENT_NAMES = (
@@ -117,153 +130,8 @@ class _UnbufferedFile:
 
 
 
-_SINGLES_BATCH = 128  # queued single messages (MAVLink, events) written together
-_EXTREMA_QUEUE = 1024  # queued /safety/extrema rows written on their own
 _SCALARS = (int, float, np.integer, np.floating)
-
-
-def euler_to_quaternion(euler_rad: np.ndarray) -> np.ndarray:
-    """3-2-1 Euler angles [phi, theta, psi] (..., 3) -> unit quaternion [x, y, z, w] (..., 4).
-
-    The body-to-world rotation R = Rz(psi) Ry(theta) Rx(phi) of the paper's bases.
-    """
-    e = np.asarray(euler_rad, dtype=float)
-    cr, sr = np.cos(e[..., 0] / 2), np.sin(e[..., 0] / 2)
-    cp, sp = np.cos(e[..., 1] / 2), np.sin(e[..., 1] / 2)
-    cy, sy = np.cos(e[..., 2] / 2), np.sin(e[..., 2] / 2)
-    return np.stack(
-        [
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-            cr * cp * cy + sr * sp * sy,
-        ],
-        axis=-1,
-    )
-
-
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, (bytes, bytearray, memoryview)):
-        return list(bytes(obj))
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
-
-
-def _finite_or_none(obj: Any) -> Any:
-    """Recursively replace non-finite floats with None (JSON null)."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite_or_none(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite_or_none(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _finite_or_none(obj.tolist())
-    if isinstance(obj, np.floating):
-        return _finite_or_none(float(obj))
-    return obj
-
-
-_JSON = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_json_default)
-
-
-def dumps(obj: Any) -> bytes:
-    """Compact JSON with ``allow_nan=False``; non-finite floats become null."""
-    try:
-        text = _JSON.encode(obj)
-    except ValueError:
-        text = _JSON.encode(_finite_or_none(obj))
-    return text.encode()
-
-
-_PLAN_VALIDATOR: list = []
-
-
-def _plan_validator() -> Any:
-    """The /mission/plan schema's validator, built once (jsonschema imported lazily)."""
-    if not _PLAN_VALIDATOR:
-        from jsonschema import Draft202012Validator
-
-        _PLAN_VALIDATOR.append(Draft202012Validator(SCHEMAS["qpsfly.MissionPlan"]))
-    return _PLAN_VALIDATOR[0]
-
-
-def _stamp(t_ns: int) -> dict[str, int]:
-    return {"sec": t_ns // _NS, "nsec": t_ns % _NS}
-
-
-def _metadata_record(value: Any) -> dict[str, str]:
-    if value is None:
-        return {}
-    if not isinstance(value, Mapping):
-        raise LogError(f"log metadata must map names to dicts, got {type(value).__name__}")
-    out = {}
-    for key, v in value.items():
-        out[str(key)] = v if isinstance(v, str) else dumps(_finite_or_none(v)).decode()
-    return out
-
-
-# Per-topic %-templates, used by the bulk encoder (fastjson) and, for blocks it cannot
-# take, row by row with floats as "%.12g" (12 significant digits; valid JSON when finite).
-_F = "%.12g"
-_TS = '{"timestamp":{"sec":%d,"nsec":%d},'
-_V3 = "[%s,%s,%s]"
-_STATE_T = (
-    _TS + '"position_m":' + _V3 + ',"velocity_m_s":' + _V3 + ',"euler_rad":' + _V3
-    + ',"angular_velocity_rad_s":' + _V3 + ',"thrust_n":%s}'
-)
-_SETPOINT_T = (
-    _TS + '"position_m":' + _V3 + ',"velocity_m_s":' + _V3 + ',"acceleration_m_s2":' + _V3
-    + ',"jerk_m_s3":' + _V3 + ',"snap_m_s4":' + _V3 + "}"
-)
-_ERROR_T = _TS + '"error_m":' + _V3 + ',"norm_m":%s}'
-_ROTOR_T = _TS + '"speeds_rad_s":[%s,%s,%s,%s],"commanded_rad_s":[%s,%s,%s,%s]}'
-_POSE_T = (
-    _TS + '"frame_id":"world","pose":{"position":{"x":%s,"y":%s,"z":%s},'
-    '"orientation":{"x":%s,"y":%s,"z":%s,"w":%s}}}'
-)
-_TF_T = (
-    _TS + '"parent_frame_id":"world","child_frame_id":"base_link",'
-    '"translation":{"x":%s,"y":%s,"z":%s},"rotation":{"x":%s,"y":%s,"z":%s,"w":%s}}'
-)
-_GPS_T = (
-    _TS + '"frame_id":"gps","latitude":%s,"longitude":%s,"altitude":%s,'
-    '"position_covariance":[0,0,0,0,0,0,0,0,0],"position_covariance_type":0}'
-)
-_EXTREMA_T = (
-    _TS + '"max_rotor_speed_rad_s":%s,"min_rotor_speed_rad_s":%s,"max_tracking_error_m":%s}'
-)
-
-
-def _template(text: str) -> str:
-    """A %s template whose float slots become %.12g (the two timestamp %d stay)."""
-    return text.replace("%s", _F)
-
-
-def _rows(template: str, t_ns: np.ndarray, values: np.ndarray, *, nullable: bool) -> list:
-    """Format one JSON document per row; None where a non-nullable row is not finite."""
-    sec = (t_ns // _NS).tolist()
-    nsec = (t_ns % _NS).tolist()
-    finite = np.isfinite(values).all(axis=1)
-    rows = values.tolist()
-    fast = _template(template)
-    if finite.all():
-        return [(fast % (s, ns, *row)).encode() for s, ns, row in zip(sec, nsec, rows)]
-    out: list[bytes | None] = []
-    for s, ns, row, ok in zip(sec, nsec, rows, finite.tolist()):
-        if ok:
-            out.append((fast % (s, ns, *row)).encode())
-        elif nullable:
-            cells = [_F % v if math.isfinite(v) else "null" for v in row]
-            out.append((template % (s, ns, *cells)).encode())
-        else:
-            out.append(None)
-    return out
+_PLAN_VALIDATOR = Draft202012Validator(SCHEMAS[MissionPlanRecord.SCHEMA])
 
 
 class FlightLog:
@@ -302,14 +170,10 @@ class FlightLog:
         self._schemas: dict[str, int] = {}
         self._encoders: dict[tuple, SampleRecordEncoder] = {}
         # /safety/extrema queued for the next samples() call: scalar rows, and arrays
-        self._pending_extrema: list[tuple[int, float, float, float]] = []
-        self._pending_extrema_blocks: list[tuple[np.ndarray, np.ndarray]] = []
-        self._pending_extrema_count = 0
-        self._single_ids: list[int] = []
-        self._single_times: list[int] = []
-        self._single_data: list[bytes] = []
+        self._extrema = ExtremaQueue()
+        self._singles = MessageQueue()
         metadata = dict(metadata or {})
-        records = {name: _metadata_record(value) for name, value in metadata.items()}
+        records = {name: metadata_record(value) for name, value in metadata.items()}
         run = records.setdefault("run", {})
         run.setdefault("qpsfly_version", __version__)
         records["qpsfly_log"] = {
@@ -331,9 +195,7 @@ class FlightLog:
             compressor=fast_zstd_compressor(),
         )
         self._writer.start(profile=PROFILE, library=f"qpsfly {__version__}")
-        # load now what the first plan() / samples() would otherwise load mid-flight
-        _plan_validator()
-        warm_up()
+        warm_up()  # load the encoder kernel now, not at the first samples() mid-flight
         for name, record in records.items():
             self._writer.add_metadata(str(name), record)
         self._closed = False
@@ -390,18 +252,13 @@ class FlightLog:
     def _add(self, cid: int, t_ns: int, data: bytes) -> None:
         """Queue one message; queued ones are written, in order, before anything else is
         (one ``add_messages`` call for many MAVLink messages)."""
-        self._single_ids.append(cid)
-        self._single_times.append(t_ns)
-        self._single_data.append(data)
         self.message_count += 1
-        if len(self._single_ids) >= _SINGLES_BATCH:
+        if self._singles.add(cid, t_ns, data):
             self._flush_singles()
 
     def _flush_singles(self) -> None:
-        if self._single_ids:
-            ids, times, data = self._single_ids, self._single_times, self._single_data
-            self._single_ids, self._single_times, self._single_data = [], [], []
-            self._writer.add_messages(ids, times, data)
+        if len(self._singles):
+            self._writer.add_messages(*self._singles.take())
 
     def _one(self, topic: str, t_ns: Any, payload: dict[str, Any],
              schema: dict[str, Any] | None = None) -> None:
@@ -410,7 +267,7 @@ class FlightLog:
             if self._closed:
                 self.dropped_after_close += 1
                 return
-            data = dumps({"timestamp": _stamp(t), **payload})
+            data = dumps({"timestamp": stamp(t), **payload})
             self._add(self._channel(topic, schema), t, data)
 
     # -- the per-sample topics ------------------------------------------------------------
@@ -466,51 +323,25 @@ class FlightLog:
         rot = arr("rotor_speed_rad_s", rotor_speed_rad_s, (4,))
         cmd = arr("rotor_command_rad_s", rotor_command_rad_s, (4,))
 
-        # every value of a sample in one (n, columns) matrix, in topic order: the encoder's
-        # layout (state 13 | setpoint 15 | error 4 | rotors 8 | pose 7 | tf 7 | gps 3 |
-        # extrema 3); the per-topic blocks below are views of it
-        n_gps = 3 if self.frame is not None else 0
-        vals = np.empty((n, 54 + n_gps + 3))
-        vals[:, 0:3] = pos
-        vals[:, 3:6] = vel
-        vals[:, 6:9] = eul
-        vals[:, 9:12] = omg
-        vals[:, 12] = thr
-        vals[:, 13:28] = ref.reshape(n, 15)
-        err = np.subtract(pos, ref[:, 0, :], out=vals[:, 28:31])
-        with np.errstate(invalid="ignore", over="ignore"):
-            vals[:, 31] = np.sqrt(np.sum(err * err, axis=1))
-        vals[:, 32:36] = rot
-        vals[:, 36:40] = cmd
-        vals[:, 40:43] = pos
-        vals[:, 43:47] = euler_to_quaternion(eul)
-        vals[:, 47:54] = vals[:, 40:47]
-        if n_gps:
-            with np.errstate(invalid="ignore"):
-                lat, lon, alt = self.frame.enu_to_geodetic(pos[:, 0], pos[:, 1], pos[:, 2])
-            vals[:, 54] = np.asarray(lat, float).reshape(n)
-            vals[:, 55] = np.asarray(lon, float).reshape(n)
-            vals[:, 56] = np.asarray(alt, float).reshape(n)
-        blocks: list[tuple[str, str, np.ndarray, bool]] = [
-            ("/vehicle/state", _STATE_T, vals[:, 0:13], True),
-            ("/setpoint/state", _SETPOINT_T, vals[:, 13:28], True),
-            ("/control/tracking_error", _ERROR_T, vals[:, 28:32], True),
-            ("/actuators/rotor_speeds", _ROTOR_T, vals[:, 32:40], True),
-            ("/vehicle/pose", _POSE_T, vals[:, 40:47], False),
-            ("/tf", _TF_T, vals[:, 47:54], False),
-        ]
-        if n_gps:
-            blocks.append(("/vehicle/gps", _GPS_T, vals[:, 54:57], False))
-        n_topic_values = 54 + n_gps
+        # every value of a sample in one (n, columns) matrix, topic after topic (the
+        # encoder's layout), then 3 columns for /safety/extrema; the blocks are views of it
+        vals, topics = sample_values(pos, vel, eul, omg, thr, ref, rot, cmd, self.frame)
+        blocks: list[tuple[str, str, np.ndarray, bool]] = []
+        k = 0
+        for topic in topics:
+            blocks.append((topic.topic, topic.template, vals[:, k:k + topic.n_values],
+                           topic.nullable))
+            k += topic.n_values
+        n_topic_values = k
         with self._lock:
             if self._closed:
                 self.dropped_after_close += n * len(blocks)
                 return
             self._flush_singles()
             # the SITL queues one /safety/extrema block per sample: encode them together
-            merged = self._pending_extrema_count == n
+            merged = len(self._extrema) == n
             if merged:
-                ext_t, ext = self._take_extrema()
+                ext_t, ext = self._extrema.take()
                 vals[:, n_topic_values:] = ext
             else:
                 self._flush_extrema()
@@ -522,11 +353,11 @@ class FlightLog:
                 nullable = [flag for *_, flag in blocks]
                 columns = [0] * len(blocks)
                 if merged:
-                    templates.append(_EXTREMA_T)
+                    templates.append(EXTREMA_TOPIC.template)
                     nullable.append(True)
                     columns.append(1)
                 encoder = self._encoders[key] = SampleRecordEncoder(
-                    templates, cids + ([self._channel("/safety/extrema")] if merged else []),
+                    templates, cids + ([self._channel(EXTREMA_TOPIC.topic)] if merged else []),
                     nullable=nullable, time_columns=columns)
             if merged:
                 records = encoder.encode([t, ext_t], [vals])
@@ -543,7 +374,7 @@ class FlightLog:
                 records = encoder.encode(t, [vals[:, :n_topic_values]])
             if records is not None:
                 if merged:
-                    all_cids = [*cids, self._channel("/safety/extrema")]
+                    all_cids = [*cids, self._channel(EXTREMA_TOPIC.topic)]
                     stamps = np.concatenate([np.repeat(t[:, None], len(cids), axis=1),
                                              ext_t[:, None]], axis=1)
                     self._writer.add_record_block(all_cids, stamps, records,
@@ -553,14 +384,14 @@ class FlightLog:
                     self._writer.add_record_block(cids, t, records, encoder.record_lengths)
                     self.message_count += n * len(blocks)
                 return
-            streams = [_rows(template, t, values, nullable=nullable)
+            streams = [rows(template, t, values, nullable=nullable)
                        for _, template, values, nullable in blocks]
             ids: list[int] = []
             stamps: list[int] = []
             payloads: list[bytes] = []
             for i, ti in enumerate(t.tolist()):
-                for cid, rows in zip(cids, streams):
-                    data = rows[i]
+                for cid, stream in zip(cids, streams):
+                    data = stream[i]
                     if data is not None:
                         ids.append(cid)
                         stamps.append(ti)
@@ -589,9 +420,8 @@ class FlightLog:
                 if self._closed:
                     self.dropped_after_close += 1
                     return
-                self._pending_extrema.append((t, *map(float, values)))
-                self._pending_extrema_count += 1
-                if self._pending_extrema_count >= _EXTREMA_QUEUE:
+                self._extrema.add_row(t, *map(float, values))
+                if self._extrema.full:
                     self._flush_extrema()
             return
         t = np.atleast_1d(np.asarray(t_ns))
@@ -611,51 +441,30 @@ class FlightLog:
                 return
             if not t.size:
                 return
-            self._rows_to_extrema_block()
-            self._pending_extrema_blocks.append((t, vals))
-            self._pending_extrema_count += t.size
-            if self._pending_extrema_count >= _EXTREMA_QUEUE:
+            self._extrema.add_block(t, vals)
+            if self._extrema.full:
                 self._flush_extrema()
 
-    def _rows_to_extrema_block(self) -> None:
-        if self._pending_extrema:
-            rows, self._pending_extrema = self._pending_extrema, []
-            self._pending_extrema_blocks.append(
-                (np.array([r[0] for r in rows], dtype=np.int64),
-                 np.array([r[1:] for r in rows], dtype=float).reshape(-1, 3)))
-
-    def _take_extrema(self) -> tuple[np.ndarray, np.ndarray]:
-        """The queued /safety/extrema, in call order: (m,) ns and (m, 3); queue emptied."""
-        self._rows_to_extrema_block()
-        blocks, self._pending_extrema_blocks = self._pending_extrema_blocks, []
-        self._pending_extrema_count = 0
-        if len(blocks) == 1:
-            return blocks[0]
-        if not blocks:
-            return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
-        return (np.concatenate([b[0] for b in blocks]),
-                np.concatenate([b[1] for b in blocks]))
-
     def _flush_extrema(self) -> None:
-        if self._pending_extrema_count:
-            self._write_extrema(*self._take_extrema())
+        if len(self._extrema):
+            self._write_extrema(*self._extrema.take())
 
     def _write_extrema(self, t: np.ndarray, vals: np.ndarray) -> None:
         """Write (n,) times and (n, 3) extrema to /safety/extrema; lock held."""
         if not t.size:
             return
-        cid = self._channel("/safety/extrema")
+        cid = self._channel(EXTREMA_TOPIC.topic)
         self._flush_singles()
         encoder = self._encoders.get(("extrema", cid))
         if encoder is None:
             encoder = self._encoders[("extrema", cid)] = SampleRecordEncoder(
-                [_EXTREMA_T], [cid], nullable=[True])
+                [EXTREMA_TOPIC.template], [cid], nullable=[True])
         records = encoder.encode(t, [vals])
         if records is not None:
             self._writer.add_record_block([cid], t, records, encoder.record_lengths)
         else:
-            rows = _rows(_EXTREMA_T, t, vals, nullable=True)
-            self._writer.add_messages([cid] * t.size, t.tolist(), rows)
+            data = rows(EXTREMA_TOPIC.template, t, vals, nullable=True)
+            self._writer.add_messages([cid] * t.size, t.tolist(), data)
         self.message_count += int(t.size)
 
     # -- occasional topics ----------------------------------------------------------------
@@ -706,12 +515,12 @@ class FlightLog:
             plan = plan.to_payload()
         if not isinstance(plan, Mapping):
             raise LogError(f"plan must be a dict, got {type(plan).__name__}")
-        payload = _finite_or_none(dict(plan))
+        payload = finite_or_none(dict(plan))
         payload.setdefault("mission_start_ns", _time_ns(t_ns))
         payload.setdefault("leg_durations_s", [])
         payload.setdefault("parameters", {})
-        doc = {"timestamp": _stamp(_time_ns(t_ns)), **payload}
-        errors = sorted(_plan_validator().iter_errors(json.loads(dumps(doc))),
+        doc = {"timestamp": stamp(_time_ns(t_ns)), **payload}
+        errors = sorted(_PLAN_VALIDATOR.iter_errors(json.loads(dumps(doc))),
                         key=lambda e: list(e.path))
         if errors:
             where = "/".join(str(p) for p in errors[0].path) or "plan"
