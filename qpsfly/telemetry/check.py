@@ -26,11 +26,18 @@ SKIP without one).
 
 Rows whose input is absent are SKIP (a note says why); the log passes when no row FAILs
 and at least the sample topics were present.
+
+The checks are a registry (:data:`CHECKS`, in row order): each :class:`Check` has a name,
+the condition it asserts and what it measures, and is callable on its own as
+``check(log, limits, terrain, plan)`` giving its rows; :func:`check_log` runs them all.
+Field names come from the record declarations (:mod:`qpsfly.telemetry.records`).
 """
 
 from __future__ import annotations
 
+import base64
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import Any
@@ -39,9 +46,21 @@ import numpy as np
 
 from qpsfly.errors import LogError
 from qpsfly.telemetry.reader import FlightLogData, RecoveryInfo
+from qpsfly.telemetry.records import (
+    NAN_CHECKED_FIELDS,
+    SAMPLE_RECORDS,
+    RotorSpeedsRecord,
+    SafetyExtremaRecord,
+    SafetyViolationRecord,
+    TrackingErrorRecord,
+    VehicleStateRecord,
+    field_names,
+)
 
 __all__ = [
+    "CHECKS",
     "CHECK_REPORT_SCHEMA",
+    "Check",
     "CheckLimits",
     "CheckReport",
     "CheckRow",
@@ -52,20 +71,13 @@ __all__ = [
     "WaypointArrival",
     "check_log",
     "flight_window",
+    "get_check",
     "planned_entry_time_s",
     "planned_waypoints",
     "waypoint_arrivals",
 ]
 
-SAMPLE_TOPICS = ("/vehicle/state", "/setpoint/state", "/control/tracking_error",
-                 "/actuators/rotor_speeds")
-_NUMERIC_FIELDS = {
-    "/vehicle/state": ("position_m", "velocity_m_s", "euler_rad", "angular_velocity_rad_s",
-                       "thrust_n"),
-    "/setpoint/state": ("position_m", "velocity_m_s", "acceleration_m_s2", "jerk_m_s3"),
-    "/control/tracking_error": ("error_m", "norm_m"),
-    "/actuators/rotor_speeds": ("speeds_rad_s", "commanded_rad_s"),
-}
+SAMPLE_TOPICS = tuple(r.TOPIC for r in SAMPLE_RECORDS)
 
 
 class CheckStatus(str, Enum):
@@ -153,8 +165,6 @@ class TerrainBoxes:
     def from_grid_message(cls, msg: dict[str, Any], source: str = "/terrain/grid"
                           ) -> TerrainBoxes:
         """Decode the writer's /terrain/grid (foxglove.Grid, one float32 field)."""
-        import base64
-
         try:
             nx = int(msg["column_count"])
             res = float(msg["cell_size"]["x"])
@@ -550,152 +560,244 @@ def _offboard_completion(log: FlightLogData, waypoints: list[PlannedWaypoint],
 
 
 # -- the checks ---------------------------------------------------------------------------
-def check_log(
-    log: FlightLogData,
-    *,
-    plan: Any | None = None,
-    terrain: TerrainBoxes | None = None,
-    limits: CheckLimits | None = None,
-) -> CheckReport:
-    """Run every assertion on a log (see module docs)."""
-    lim = limits if limits is not None else CheckLimits.from_log(log)
-    rows: list[CheckRow] = []
-    smax, smin = lim.rotor_speed_max_rad_s, lim.rotor_speed_min_rad_s
-    delta, eps = lim.tracking_error_max_m, lim.epsilon_m
+CheckFunction = Callable[[FlightLogData, CheckLimits, "TerrainBoxes | None", Any], "list[CheckRow]"]
 
+
+@dataclass(frozen=True)
+class Check:
+    """One registered check: a function of (log, limits, terrain, plan) giving its rows.
+
+    Attributes
+    ----------
+    name : str
+        Short identifier of the check (its rows carry their own, more specific names).
+    asserts : str
+        The condition its rows assert.
+    measures : str
+        What it measures from the log (the rows' ``value``), with units.
+    run : callable
+        ``run(log, limits, terrain, plan) -> list[CheckRow]``; ``terrain`` (TerrainBoxes)
+        and ``plan`` (qpsfly.plan.Plan) may be None.
+    """
+
+    name: str
+    asserts: str
+    measures: str
+    run: CheckFunction
+
+    def __call__(self, log: FlightLogData, limits: CheckLimits | None = None,
+                 terrain: TerrainBoxes | None = None, plan: Any | None = None
+                 ) -> list[CheckRow]:
+        """The check's rows on its own; ``limits`` default to the log's metadata."""
+        lim = limits if limits is not None else CheckLimits.from_log(log)
+        return self.run(log, lim, terrain, plan)
+
+
+#: Every check ``qpsfly check`` runs, in the order of its rows.
+CHECKS: list[Check] = []
+
+
+def _register(name: str, asserts: str, measures: str
+              ) -> Callable[[CheckFunction], CheckFunction]:
+    def add(run: CheckFunction) -> CheckFunction:
+        if any(c.name == name for c in CHECKS):
+            raise ValueError(f"check {name!r} registered twice")
+        CHECKS.append(Check(name, asserts, measures, run))
+        return run
+    return add
+
+
+def get_check(name: str) -> Check:
+    """The registered check called ``name``; a LogError naming the others if none is."""
+    for c in CHECKS:
+        if c.name == name:
+            return c
+    raise LogError(f"no check {name!r} (checks: {', '.join(c.name for c in CHECKS)})")
+
+
+_ROTORS = field_names(RotorSpeedsRecord)
+_EXTREMA = field_names(SafetyExtremaRecord)
+_TRACK = field_names(TrackingErrorRecord)
+_STATE = field_names(VehicleStateRecord)
+_VIOLATION = field_names(SafetyViolationRecord)
+
+
+@_register("sample topics present", "every per-sample topic has messages",
+           "number of per-sample topics with messages")
+def check_sample_topics(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes | None,
+                        plan: Any) -> list[CheckRow]:
     present = [t for t in SAMPLE_TOPICS if log.has_topic(t) and len(log.topic(t))]
     missing = [t for t in SAMPLE_TOPICS if t not in present]
-    rows.append(CheckRow("sample topics present", CheckStatus.FAIL if missing else
-                         CheckStatus.PASS, float(len(present)), float(len(SAMPLE_TOPICS)), "==",
-                         "topics", f"missing: {', '.join(missing)}" if missing else ""))
+    return [CheckRow("sample topics present", CheckStatus.FAIL if missing else
+                     CheckStatus.PASS, float(len(present)), float(len(SAMPLE_TOPICS)), "==",
+                     "topics", f"missing: {', '.join(missing)}" if missing else "")]
 
-    # rotor speeds at the samples (applied and commanded)
-    rotors = log.get("/actuators/rotor_speeds")
-    if rotors is not None and len(rotors):
-        both = np.hstack([rotors.field("speeds_rad_s"), rotors.field("commanded_rad_s")])
-        finite = np.isfinite(both)
-        hi = float(np.max(both[finite])) if finite.any() else math.nan
-        lo = float(np.min(both[finite])) if finite.any() else math.nan
-        if smax is None:
-            rows.append(CheckRow("rotor speed max (samples)", CheckStatus.SKIP, hi, None, "<=",
-                                 "rad/s", "no s_max in log metadata; pass --s-max"))
-        else:
-            bad = np.nonzero((both > smax).any(axis=1))[0]
-            rows.append(CheckRow(
-                "rotor speed max (samples)", CheckStatus.FAIL if bad.size else CheckStatus.PASS,
-                hi, smax, "<=", "rad/s",
-                f"{bad.size} samples over, first at {_fmt_t(int(rotors.t_ns[bad[0]]))}"
-                if bad.size else ""))
-        bad = np.nonzero((both < smin).any(axis=1))[0]
+
+@_register("rotor speed (samples)",
+           "s_min <= every applied and commanded rotor speed <= s_max at every sample",
+           "largest and smallest applied or commanded rotor speed over the samples, rad/s")
+def check_rotor_speed_samples(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes | None,
+                              plan: Any) -> list[CheckRow]:
+    smax, smin = lim.rotor_speed_max_rad_s, lim.rotor_speed_min_rad_s
+    rotors = log.get(RotorSpeedsRecord.TOPIC)
+    if rotors is None or not len(rotors):
+        return [CheckRow("rotor speed max (samples)", CheckStatus.FAIL, None, smax, "<=",
+                         "rad/s", "no /actuators/rotor_speeds")]
+    rows = []
+    both = np.hstack([rotors.field(_ROTORS.speeds_rad_s), rotors.field(_ROTORS.commanded_rad_s)])
+    finite = np.isfinite(both)
+    hi = float(np.max(both[finite])) if finite.any() else math.nan
+    lo = float(np.min(both[finite])) if finite.any() else math.nan
+    if smax is None:
+        rows.append(CheckRow("rotor speed max (samples)", CheckStatus.SKIP, hi, None, "<=",
+                             "rad/s", "no s_max in log metadata; pass --s-max"))
+    else:
+        bad = np.nonzero((both > smax).any(axis=1))[0]
         rows.append(CheckRow(
-            "rotor speed min (samples)", CheckStatus.FAIL if bad.size else CheckStatus.PASS,
-            lo, smin, ">=", "rad/s",
-            f"{bad.size} samples under, first at {_fmt_t(int(rotors.t_ns[bad[0]]))}"
+            "rotor speed max (samples)", CheckStatus.FAIL if bad.size else CheckStatus.PASS,
+            hi, smax, "<=", "rad/s",
+            f"{bad.size} samples over, first at {_fmt_t(int(rotors.t_ns[bad[0]]))}"
             if bad.size else ""))
-    else:
-        rows.append(CheckRow("rotor speed max (samples)", CheckStatus.FAIL, None, smax, "<=",
-                             "rad/s", "no /actuators/rotor_speeds"))
+    bad = np.nonzero((both < smin).any(axis=1))[0]
+    rows.append(CheckRow(
+        "rotor speed min (samples)", CheckStatus.FAIL if bad.size else CheckStatus.PASS,
+        lo, smin, ">=", "rad/s",
+        f"{bad.size} samples under, first at {_fmt_t(int(rotors.t_ns[bad[0]]))}"
+        if bad.size else ""))
+    return rows
 
-    extrema = log.get("/safety/extrema")
-    if extrema is not None and len(extrema):
-        emax = extrema.field("max_rotor_speed_rad_s")
-        emin = extrema.field("min_rotor_speed_rad_s")
-        eerr = extrema.field("max_tracking_error_m")
-        for name, vals, lim_v, op in (
-            ("rotor speed max (every step)", emax, smax, "<="),
-            ("rotor speed min (every step)", emin, smin, ">="),
-            ("tracking error (every step)", eerr, delta, "<="),
-        ):
-            ok = np.isfinite(vals)
-            v = (float(vals[ok].max() if op == "<=" else vals[ok].min()) if ok.any()
-                 else math.nan)
-            if lim_v is None:
-                rows.append(CheckRow(name, CheckStatus.SKIP, v, None, op, "", "no limit"))
-                continue
-            # NaN/null = nothing measured in that block (e.g. disarmed): not a violation;
-            # NaN states themselves fail the "no NaN" row on the samples
-            with np.errstate(invalid="ignore"):
-                bad = np.nonzero(ok & ((vals > lim_v) if op == "<=" else (vals < lim_v)))[0]
-            unit = "m" if "tracking" in name else "rad/s"
-            unmeasured = int((~ok).sum())
-            note = f"{ok.sum()} blocks measured" + (f", {unmeasured} without data"
-                                                     if unmeasured else "")
-            if bad.size:
-                note = (f"{bad.size} of {ok.sum()} blocks, first ending "
-                        f"{_fmt_t(int(extrema.t_ns[bad[0]]))}; " + note)
-            rows.append(CheckRow(name, CheckStatus.FAIL if bad.size else CheckStatus.PASS,
-                                 v, lim_v, op, unit, note))
-    else:
-        rows.append(CheckRow("rotor speed / tracking (every step)", CheckStatus.SKIP,
-                             detail="no /safety/extrema in log"))
 
-    # tracking error at the samples
-    track = log.get("/control/tracking_error")
-    if track is not None and len(track):
-        norm = track.field("norm_m")
-        ok = np.isfinite(norm)
-        v = float(norm[ok].max()) if ok.any() else math.nan
-        if delta is None:
-            rows.append(CheckRow("tracking error (samples)", CheckStatus.SKIP, v, None, "<=", "m",
-                                 "no delta in log metadata; pass --delta"))
-        else:
-            bad = np.nonzero(norm > delta)[0]
-            rows.append(CheckRow(
-                "tracking error (samples)", CheckStatus.FAIL if bad.size else CheckStatus.PASS,
-                v, delta, "<=", "m",
-                f"{bad.size} samples over, first at {_fmt_t(int(track.t_ns[bad[0]]))}"
-                if bad.size else ""))
-    else:
-        rows.append(CheckRow("tracking error (samples)", CheckStatus.FAIL, None, delta, "<=",
-                             "m", "no /control/tracking_error"))
+@_register("every physics step",
+           "s_min <= rotor speed <= s_max and tracking error <= delta at every physics step "
+           "(the /safety/extrema of each block)",
+           "largest / smallest rotor speed (rad/s) and largest tracking error (m) over the "
+           "blocks")
+def check_every_step(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes | None,
+                     plan: Any) -> list[CheckRow]:
+    extrema = log.get(SafetyExtremaRecord.TOPIC)
+    if extrema is None or not len(extrema):
+        return [CheckRow("rotor speed / tracking (every step)", CheckStatus.SKIP,
+                         detail="no /safety/extrema in log")]
+    rows = []
+    for name, vals, lim_v, op in (
+        ("rotor speed max (every step)", extrema.field(_EXTREMA.max_rotor_speed_rad_s),
+         lim.rotor_speed_max_rad_s, "<="),
+        ("rotor speed min (every step)", extrema.field(_EXTREMA.min_rotor_speed_rad_s),
+         lim.rotor_speed_min_rad_s, ">="),
+        ("tracking error (every step)", extrema.field(_EXTREMA.max_tracking_error_m),
+         lim.tracking_error_max_m, "<="),
+    ):
+        ok = np.isfinite(vals)
+        v = (float(vals[ok].max() if op == "<=" else vals[ok].min()) if ok.any()
+             else math.nan)
+        if lim_v is None:
+            rows.append(CheckRow(name, CheckStatus.SKIP, v, None, op, "", "no limit"))
+            continue
+        # NaN/null = nothing measured in that block (e.g. disarmed): not a violation;
+        # NaN states themselves fail the "no NaN" row on the samples
+        with np.errstate(invalid="ignore"):
+            bad = np.nonzero(ok & ((vals > lim_v) if op == "<=" else (vals < lim_v)))[0]
+        unit = "m" if "tracking" in name else "rad/s"
+        unmeasured = int((~ok).sum())
+        note = f"{ok.sum()} blocks measured" + (f", {unmeasured} without data"
+                                                 if unmeasured else "")
+        if bad.size:
+            note = (f"{bad.size} of {ok.sum()} blocks, first ending "
+                    f"{_fmt_t(int(extrema.t_ns[bad[0]]))}; " + note)
+        rows.append(CheckRow(name, CheckStatus.FAIL if bad.size else CheckStatus.PASS,
+                             v, lim_v, op, unit, note))
+    return rows
 
-    # clearance against the terrain
-    state = log.get("/vehicle/state")
+
+@_register("tracking error (samples)", "tracking error norm <= delta at every sample",
+           "largest tracking error norm over the samples, m")
+def check_tracking_samples(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes | None,
+                           plan: Any) -> list[CheckRow]:
+    delta = lim.tracking_error_max_m
+    track = log.get(TrackingErrorRecord.TOPIC)
+    if track is None or not len(track):
+        return [CheckRow("tracking error (samples)", CheckStatus.FAIL, None, delta, "<=",
+                         "m", "no /control/tracking_error")]
+    norm = track.field(_TRACK.norm_m)
+    ok = np.isfinite(norm)
+    v = float(norm[ok].max()) if ok.any() else math.nan
+    if delta is None:
+        return [CheckRow("tracking error (samples)", CheckStatus.SKIP, v, None, "<=", "m",
+                         "no delta in log metadata; pass --delta")]
+    bad = np.nonzero(norm > delta)[0]
+    return [CheckRow(
+        "tracking error (samples)", CheckStatus.FAIL if bad.size else CheckStatus.PASS,
+        v, delta, "<=", "m",
+        f"{bad.size} samples over, first at {_fmt_t(int(track.t_ns[bad[0]]))}"
+        if bad.size else "")]
+
+
+@_register("clearance",
+           "distance from every sample of the flight window to the DSM cell boxes > epsilon, "
+           "and every sample on the map",
+           "smallest distance to the DSM boxes, m (--map, else the logged /terrain/grid)")
+def check_clearance(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes | None,
+                    plan: Any) -> list[CheckRow]:
+    eps = lim.epsilon_m
+    state = log.get(VehicleStateRecord.TOPIC)
     start_ns, end_ns = _mission_window(log)
     if terrain is None and log.has_topic("/terrain/grid") and len(log.topic("/terrain/grid")):
         terrain = TerrainBoxes.from_grid_message(log.topic("/terrain/grid").messages[-1])
     if terrain is None:
-        rows.append(CheckRow("clearance", CheckStatus.SKIP, None, eps, ">", "m",
-                             "no terrain: pass --map (no /terrain/grid in log)"))
-    elif eps is None:
-        rows.append(CheckRow("clearance", CheckStatus.SKIP, None, None, ">", "m",
-                             "no epsilon in log metadata; pass --epsilon"))
-    elif state is None or not len(state):
-        rows.append(CheckRow("clearance", CheckStatus.FAIL, None, eps, ">", "m", "no samples"))
-    else:
-        t = state.t_ns
-        sel = np.ones(t.shape, bool)
-        window = "all samples (no mission_start event)"
-        if start_ns is not None:
-            sel &= t >= start_ns
-            window = ("offboard window" if flight_window(log)[2] is FlightKind.OFFBOARD
-                      else "mission window")
-            if end_ns is not None:
-                sel &= t <= end_ns
-        pts = state.field("position_m")[sel]
-        pts = pts[np.isfinite(pts).all(axis=1)]
-        if not len(pts):
-            rows.append(CheckRow("clearance", CheckStatus.FAIL, None, eps, ">", "m",
-                                 f"no finite samples in the {window}"))
-        else:
-            radius = max(2.0 * eps, eps + 2.0 * terrain.resolution_m)
-            dist, on_map = terrain.clearance(pts, radius)
-            v = float(dist.min())
-            n_off = int((~on_map).sum())
-            n_bad = int((dist <= eps).sum())
-            detail = f"{window}, {len(pts)} samples, terrain {terrain.source}"
-            if v >= radius:
-                detail += f"; >= {radius:g} m searched"
-            if n_off:
-                detail += f"; {n_off} samples off the map"
-            if n_bad:
-                detail += f"; {n_bad} samples within epsilon"
-            rows.append(CheckRow("clearance", CheckStatus.FAIL if (n_bad or n_off) else
-                                 CheckStatus.PASS, v, eps, ">", "m", detail))
+        return [CheckRow("clearance", CheckStatus.SKIP, None, eps, ">", "m",
+                         "no terrain: pass --map (no /terrain/grid in log)")]
+    if eps is None:
+        return [CheckRow("clearance", CheckStatus.SKIP, None, None, ">", "m",
+                         "no epsilon in log metadata; pass --epsilon")]
+    if state is None or not len(state):
+        return [CheckRow("clearance", CheckStatus.FAIL, None, eps, ">", "m", "no samples")]
+    t = state.t_ns
+    sel = np.ones(t.shape, bool)
+    window = "all samples (no mission_start event)"
+    if start_ns is not None:
+        sel &= t >= start_ns
+        window = ("offboard window" if flight_window(log)[2] is FlightKind.OFFBOARD
+                  else "mission window")
+        if end_ns is not None:
+            sel &= t <= end_ns
+    pts = state.field(_STATE.position_m)[sel]
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    if not len(pts):
+        return [CheckRow("clearance", CheckStatus.FAIL, None, eps, ">", "m",
+                         f"no finite samples in the {window}")]
+    radius = max(2.0 * eps, eps + 2.0 * terrain.resolution_m)
+    dist, on_map = terrain.clearance(pts, radius)
+    v = float(dist.min())
+    n_off = int((~on_map).sum())
+    n_bad = int((dist <= eps).sum())
+    detail = f"{window}, {len(pts)} samples, terrain {terrain.source}"
+    if v >= radius:
+        detail += f"; >= {radius:g} m searched"
+    if n_off:
+        detail += f"; {n_off} samples off the map"
+    if n_bad:
+        detail += f"; {n_bad} samples within epsilon"
+    return [CheckRow("clearance", CheckStatus.FAIL if (n_bad or n_off) else
+                     CheckStatus.PASS, v, eps, ">", "m", detail)]
 
-    # waypoints
+
+def _arrivals(log: FlightLogData, lim: CheckLimits, plan: Any | None
+              ) -> tuple[list[PlannedWaypoint], list[WaypointArrival], str]:
     wps, wp_start, wp_source = planned_waypoints(log, plan)
-    arrivals = waypoint_arrivals(log, wps, wp_start, delta) if wps else []
+    arrivals = (waypoint_arrivals(log, wps, wp_start, lim.tracking_error_max_m) if wps
+                else [])
+    return wps, arrivals, wp_source
+
+
+@_register("waypoints",
+           "each planned waypoint reached within delta, at its planned time t_n after the "
+           "mission start within max(time_tolerance_s, time_tolerance_rel * t_n)",
+           "distance at arrival, m, and |flown - planned| arrival time, s, per waypoint")
+def check_waypoints(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes | None,
+                    plan: Any) -> list[CheckRow]:
+    delta = lim.tracking_error_max_m
+    wps, arrivals, wp_source = _arrivals(log, lim, plan)
+    rows = []
     if not wps:
         rows.append(CheckRow("waypoints", CheckStatus.SKIP,
                              detail="no plan: pass --plan (no /mission/plan in log)"))
@@ -719,22 +821,31 @@ def check_log(
             f"planned {a.planned_t_s:.3f} s, flown "
             + ("-" if a.flown_t_s is None else f"{a.flown_t_s:.3f} s")
             + " after mission start"))
+    return rows
 
-    # mission completed
+
+@_register("mission complete",
+           "a mission_complete event (offboard: the stream ended within delta of the goal)",
+           "number of mission_complete events (offboard: distance to the goal at the end, m)")
+def check_mission_complete(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes | None,
+                           plan: Any) -> list[CheckRow]:
     complete = [e for e in log.events if e.event == "mission_complete"]
     kind = flight_window(log)[2]
     if kind is FlightKind.OFFBOARD and not complete:
-        rows.append(_offboard_completion(log, wps, delta))
-    else:
-        rows.append(CheckRow("mission complete", CheckStatus.PASS if complete else
-                             CheckStatus.FAIL, float(len(complete)), 1.0, ">=", "events",
-                             _fmt_t(complete[0].t_ns) if complete else
-                             "no mission_complete event"))
+        wps, _, _ = planned_waypoints(log, plan)
+        return [_offboard_completion(log, wps, lim.tracking_error_max_m)]
+    return [CheckRow("mission complete", CheckStatus.PASS if complete else
+                     CheckStatus.FAIL, float(len(complete)), 1.0, ">=", "events",
+                     _fmt_t(complete[0].t_ns) if complete else "no mission_complete event")]
 
-    # NaN
+
+@_register("no NaN", "every numeric field of the per-sample topics is finite (no null)",
+           "number of samples with a non-finite value, summed over fields")
+def check_no_nan(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes | None,
+                 plan: Any) -> list[CheckRow]:
     n_nan = 0
     first_nan: int | None = None
-    for topic, names in _NUMERIC_FIELDS.items():
+    for topic, names in NAN_CHECKED_FIELDS.items():
         td = log.get(topic)
         if td is None or not len(td):
             continue
@@ -745,43 +856,73 @@ def check_log(
                 n_nan += int(bad.sum())
                 t_bad = int(td.t_ns[np.argmax(bad)])
                 first_nan = t_bad if first_nan is None else min(first_nan, t_bad)
-    rows.append(CheckRow("no NaN", CheckStatus.FAIL if n_nan else CheckStatus.PASS,
-                         float(n_nan), 0.0, "==", "values",
-                         f"first at {_fmt_t(first_nan)}" if first_nan is not None else ""))
+    return [CheckRow("no NaN", CheckStatus.FAIL if n_nan else CheckStatus.PASS,
+                     float(n_nan), 0.0, "==", "values",
+                     f"first at {_fmt_t(first_nan)}" if first_nan is not None else "")]
 
-    # gaps
-    if state is not None and len(state) > 1:
-        dt = np.diff(state.t_ns) / 1e9
-        period = lim.sample_period_s
-        note = ""
-        if period is None:
-            period = float(np.median(dt))
-            note = "sample period = median spacing (none in metadata); "
-        worst = float(dt.max())
-        bad = np.nonzero(dt > 2.0 * period + 1e-9)[0]
-        rows.append(CheckRow(
-            "no gaps in /vehicle/state", CheckStatus.FAIL if bad.size else CheckStatus.PASS,
-            worst, 2.0 * period, "<=", "s",
-            note + (f"{bad.size} gaps, first after {_fmt_t(int(state.t_ns[bad[0]]))}"
-                    if bad.size else "")))
-    else:
-        rows.append(CheckRow("no gaps in /vehicle/state", CheckStatus.FAIL, None, None, "<=",
-                             "s", "fewer than 2 samples"))
 
-    # monotonic log_time per topic
+@_register("no gaps in /vehicle/state",
+           "no spacing of /vehicle/state samples over 2 sample periods",
+           "largest spacing between consecutive samples, s")
+def check_gaps(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes | None,
+               plan: Any) -> list[CheckRow]:
+    state = log.get(VehicleStateRecord.TOPIC)
+    if state is None or len(state) <= 1:
+        return [CheckRow("no gaps in /vehicle/state", CheckStatus.FAIL, None, None, "<=",
+                         "s", "fewer than 2 samples")]
+    dt = np.diff(state.t_ns) / 1e9
+    period = lim.sample_period_s
+    note = ""
+    if period is None:
+        period = float(np.median(dt))
+        note = "sample period = median spacing (none in metadata); "
+    worst = float(dt.max())
+    bad = np.nonzero(dt > 2.0 * period + 1e-9)[0]
+    return [CheckRow(
+        "no gaps in /vehicle/state", CheckStatus.FAIL if bad.size else CheckStatus.PASS,
+        worst, 2.0 * period, "<=", "s",
+        note + (f"{bad.size} gaps, first after {_fmt_t(int(state.t_ns[bad[0]]))}"
+                if bad.size else ""))]
+
+
+@_register("log_time monotonic per topic",
+           "log_time never decreases within a topic, in file order",
+           "number of decreases, summed over topics")
+def check_monotonic(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes | None,
+                    plan: Any) -> list[CheckRow]:
     bad_topics = {k: v for k, v in log.order_violations.items() if v}
-    rows.append(CheckRow(
+    return [CheckRow(
         "log_time monotonic per topic", CheckStatus.FAIL if bad_topics else CheckStatus.PASS,
         float(sum(bad_topics.values())), 0.0, "==", "decreases",
-        ", ".join(f"{k} ({v})" for k, v in sorted(bad_topics.items()))))
+        ", ".join(f"{k} ({v})" for k, v in sorted(bad_topics.items())))]
 
-    # safety violations
-    viol = log.get("/safety/violations")
+
+@_register("no /safety/violations", "the vehicle's monitor logged no /safety/violations",
+           "number of /safety/violations messages")
+def check_violations(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes | None,
+                     plan: Any) -> list[CheckRow]:
+    viol = log.get(SafetyViolationRecord.TOPIC)
     n_viol = len(viol) if viol is not None else 0
-    kinds = sorted({str(m.get("kind")) for m in viol.messages}) if n_viol else []
-    rows.append(CheckRow(
+    kinds = sorted({str(m.get(_VIOLATION.kind)) for m in viol.messages}) if n_viol else []
+    return [CheckRow(
         "no /safety/violations", CheckStatus.FAIL if n_viol else CheckStatus.PASS,
         float(n_viol), 0.0, "==", "messages",
-        (f"kinds: {', '.join(kinds)}; first at {_fmt_t(int(viol.t_ns[0]))}") if n_viol else ""))
+        (f"kinds: {', '.join(kinds)}; first at {_fmt_t(int(viol.t_ns[0]))}") if n_viol
+        else "")]
 
+
+def check_log(
+    log: FlightLogData,
+    *,
+    plan: Any | None = None,
+    terrain: TerrainBoxes | None = None,
+    limits: CheckLimits | None = None,
+    checks: Sequence[Check] | None = None,
+) -> CheckReport:
+    """Run every registered check (:data:`CHECKS`, or ``checks``) on a log (module docs)."""
+    lim = limits if limits is not None else CheckLimits.from_log(log)
+    rows: list[CheckRow] = []
+    for c in (CHECKS if checks is None else checks):
+        rows.extend(c.run(log, lim, terrain, plan))
+    _, arrivals, _ = _arrivals(log, lim, plan)
     return CheckReport(str(log.path), tuple(rows), lim, log.recovery, tuple(arrivals))

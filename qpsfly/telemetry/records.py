@@ -25,6 +25,7 @@ import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import Enum
+from types import SimpleNamespace
 from typing import Any, ClassVar
 
 import numpy as np
@@ -45,6 +46,7 @@ __all__ = [
     "SetpointStateRecord",
     "TrackingErrorRecord",
     "VehicleStateRecord",
+    "field_names",
     "json_schema",
     "mission_plan_record",
     "record_fields",
@@ -304,6 +306,12 @@ CUSTOM_RECORDS: tuple[type, ...] = (*SAMPLE_RECORDS, SafetyExtremaRecord, Missio
 def record_fields(record: type) -> list[tuple[str, FieldSpec]]:
     """(name, spec) of each JSON field of a record class, in message order."""
     return [(f.name, f.metadata[_META]) for f in dataclasses.fields(record)]
+
+
+def field_names(record: type) -> SimpleNamespace:
+    """The record's JSON field names as attributes (``field_names(R).norm_m == "norm_m"``),
+    so that users of a field name it through its declaration: a typo is an AttributeError."""
+    return SimpleNamespace(**{name: name for name, _ in record_fields(record)})
 
 
 def value_columns(record: type) -> dict[str, slice]:
