@@ -433,6 +433,9 @@ def planned_entry_time_s(p_from: np.ndarray, p_to: np.ndarray, t_from_s: float, 
     is ``L (1 - sigma_3(u))``: the root of ``sigma_3(u) = 1 - r / L`` (sigma_3 is monotone).
     None when the leg starts inside the ball (``L <= r``).
     """
+    # imported here, not at the top: scipy.optimize and the dynamics' numba kernels cost
+    # ~0.8 s to import (-X importtime), which qpsfly check pays only for an arrival
+    # without a waypoint_reached event
     from scipy.optimize import brentq
 
     from qpsfly.dynamics.trajectory import sigma3

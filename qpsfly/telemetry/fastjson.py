@@ -203,10 +203,11 @@ _RENDER = None
 
 
 def _render_kernel():
-    """The numba-compiled :func:`_render_records_py` (numba imported on first use only, so
-    that readers of logs do not pay for it)."""
+    """The numba-compiled :func:`_render_records_py`."""
     global _RENDER
     if _RENDER is None:
+        # imported here, not at the top: importing numba costs ~0.13 s (measured with
+        # -X importtime) that readers of logs (qpsfly check, report) never need
         from numba import njit
 
         _RENDER = njit(cache=True, nogil=True)(_render_records_py)

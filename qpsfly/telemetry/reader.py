@@ -21,23 +21,22 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
+from zstandard import ZstdError  # the decompressor mcap uses: its errors are LogErrors too
 
 from qpsfly.errors import LogError
+from qpsfly.telemetry.records import MissionEventRecord, field_names
 
 __all__ = ["FlightLogData", "LogEvent", "RecoveryInfo", "TopicData", "open_log"]
 
-try:  # the decompressor mcap uses; its errors must become LogError too
-    from zstandard import ZstdError
-except ImportError:  # pragma: no cover - mcap requires zstandard for zstd chunks
-    ZstdError = ValueError  # type: ignore[misc,assignment]
-
+_EVENT = field_names(MissionEventRecord)
 _READ_ERRORS = (McapError, CRCValidationError, struct.error, ZstdError, ValueError,
                 UnicodeDecodeError, EOFError, KeyError)
 
 
 @dataclass(frozen=True)
 class LogEvent:
-    """One /mission/events record."""
+    """One /mission/events record (fields of
+    :class:`~qpsfly.telemetry.records.MissionEventRecord`)."""
 
     t_ns: int
     event: str
@@ -210,15 +209,16 @@ class FlightLogData:
     @cached_property
     def events(self) -> list[LogEvent]:
         """/mission/events as records, in file order."""
-        td = self._topics.get("/mission/events")
+        td = self._topics.get(MissionEventRecord.TOPIC)
         if td is None:
             return []
+        f = _EVENT
         out = []
         for t, m in zip(td.t_ns.tolist(), td.messages):
-            seq = m.get("seq")
-            out.append(LogEvent(int(t), str(m.get("event", "")),
+            seq = m.get(f.seq)
+            out.append(LogEvent(int(t), str(m.get(f.event, "")),
                                 None if seq is None else int(seq),
-                                str(m.get("mode", "")), str(m.get("text", ""))))
+                                str(m.get(f.mode, "")), str(m.get(f.text, ""))))
         return out
 
     def limits(self) -> dict[str, float]:

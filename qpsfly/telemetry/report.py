@@ -17,7 +17,9 @@ from typing import Any
 
 import numpy as np
 
+from qpsfly import figures
 from qpsfly.errors import LogError
+from qpsfly.figures import FigureError
 from qpsfly.telemetry.check import (
     CheckLimits,
     TerrainBoxes,
@@ -84,9 +86,6 @@ def write_report(
         terrain = TerrainBoxes.from_grid_message(log.topic("/terrain/grid").messages[-1])
     wps, start_ns, _ = planned_waypoints(log, plan)
     arrivals = waypoint_arrivals(log, wps, start_ns) if wps else []
-
-    from qpsfly import figures
-    from qpsfly.figures import FigureError
 
     rotors = log.get("/actuators/rotor_speeds")
     setpoint = log.get("/setpoint/state")

@@ -57,6 +57,7 @@ from __future__ import annotations
 
 import atexit
 import base64
+import dataclasses
 import json
 import threading
 from collections.abc import Mapping
@@ -82,7 +83,7 @@ from qpsfly.telemetry.encoding import (
 )
 from qpsfly.telemetry.fastjson import SampleRecordEncoder, warm_up
 from qpsfly.telemetry.mcap_compat import BatchWriter, fast_zstd_compressor
-from qpsfly.telemetry.records import MissionPlanRecord
+from qpsfly.telemetry.records import MissionEventRecord, MissionPlanRecord, SafetyViolationRecord
 from qpsfly.telemetry.schemas import SCHEMAS, TOPIC_SCHEMA, mavlink_schema, schema_bytes
 
 __all__ = ["DEFAULT_CHUNK_SIZE", "FlightLog", "LogError", "euler_to_quaternion"]
@@ -490,17 +491,14 @@ class FlightLog:
         ``waypoint_reached`` (with ``seq``) and ``mission_complete``."""
         if not isinstance(event, str) or not event:
             raise LogError(f"event name must be a non-empty string, got {event!r}")
-        self._one(
-            "/mission/events",
-            t_ns,
-            {"event": event, "seq": None if seq is None else int(seq), "mode": str(mode),
-             "text": str(text)},
-        )
+        record = MissionEventRecord(event, None if seq is None else int(seq), str(mode),
+                                    str(text))
+        self._one(record.TOPIC, t_ns, dataclasses.asdict(record))
 
     def violation(self, t_ns: Any, kind: str, value: float, limit: float) -> None:
         """A safety-bound violation seen by the monitor (/safety/violations)."""
-        self._one("/safety/violations", t_ns,
-                  {"kind": str(kind), "value": float(value), "limit": float(limit)})
+        record = SafetyViolationRecord(str(kind), float(value), float(limit))
+        self._one(record.TOPIC, t_ns, dataclasses.asdict(record))
 
     def plan(self, t_ns: Any, plan: MissionPlanRecord | Mapping[str, Any]) -> None:
         """The plan flown from this mission start (/mission/plan).
@@ -525,7 +523,7 @@ class FlightLog:
         if errors:
             where = "/".join(str(p) for p in errors[0].path) or "plan"
             raise LogError(f"plan message invalid at {where}: {errors[0].message}")
-        self._one("/mission/plan", t_ns, payload)
+        self._one(MissionPlanRecord.TOPIC, t_ns, payload)
 
     def terrain_grid(self, t_ns: Any, elevation_map: Any) -> None:
         """The DSM M of an ElevationMap as foxglove.Grid (/terrain/grid), float32 LE.
