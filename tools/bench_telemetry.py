@@ -10,13 +10,21 @@
    produced them.
 3. `qpsfly check` on the campus-length SITL log: in-process time (read + all checks) and
    the whole command as a subprocess. Target < 3 s.
+4. Encoders: the per-sample messages of that flight encoded and written into an in-memory
+   MCAP (the writer's zstd settings, the batched adds of mcap_compat) by the compiled
+   fixed-width encoder the writer uses (fastjson.py, numba) and by msgspec and orjson
+   (one JSON document per message, keys from the record declarations), best of
+   ``--repeat``; printed as seconds, ratios to numba, and as a share of the wall time of
+   the same flight at ``--speedup max`` without a log. The writer keeps the simpler
+   (msgspec/orjson) unless it costs more than 10 % of that flight's wall time.
 
-Usage: python tools/bench_telemetry.py [--repeat N] [--keep DIR]
+Usage: python tools/bench_telemetry.py [--repeat N] [--keep DIR] [--encoders-only]
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import socket
@@ -175,6 +183,177 @@ def writer_only(plan: Plan, out: Path) -> tuple[float, float, float, int]:
     return t_sim, t_open, time.perf_counter() - t0, log.message_count
 
 
+def _flight_blocks(plan: Plan) -> list:
+    """The dynamics-core blocks (20 ms, one sample each) of the flight, as the SITL has them."""
+    from qpsfly.dynamics import (
+        PiecewisePolynomial,
+        QPSParams,
+        SafetyLimits,
+        Simulator,
+        VehicleState,
+    )
+
+    params = QPSParams()
+    sim = Simulator(params, limits=SafetyLimits(400.0, 0.35), armed=True,
+                    initial_state=VehicleState.at_rest(plan.positions_enu[0], params,
+                                                       hovering=True))
+    sim.set_reference(PiecewisePolynomial.from_waypoints(plan.positions_enu,
+                                                         plan.arrival_times_s))
+    return [sim.advance(20, record_stride=20) for _ in range(int(plan.total_time_s / 0.02))]
+
+
+def encoder_comparison(plan: Plan, repeat: int) -> dict[str, tuple[float, int]]:
+    """Seconds (best of ``repeat``) and bytes written for each encoder on the flight's
+    per-sample messages (7 topics with /vehicle/gps, plus /safety/extrema)."""
+    import io
+
+    from mcap.writer import CompressionType, IndexType
+
+    from qpsfly.telemetry.encoding import EXTREMA_TOPIC, sample_values
+    from qpsfly.telemetry.fastjson import SampleRecordEncoder, warm_up
+    from qpsfly.telemetry.mcap_compat import BatchWriter, fast_zstd_compressor
+    from qpsfly.telemetry.records import (
+        RotorSpeedsRecord,
+        SafetyExtremaRecord,
+        SetpointStateRecord,
+        TrackingErrorRecord,
+        VehicleStateRecord,
+        value_columns,
+    )
+
+    blocks = _flight_blocks(plan)
+    frame = LocalFrame(HOME)
+    mats = []  # (times, extrema times, values incl. the 3 extrema columns) per 500 samples
+    for k in range(0, len(blocks), 500):
+        chunk = blocks[k:k + 500]
+
+        def cat(name, chunk=chunk):
+            return np.concatenate([getattr(b, name) for b in chunk])
+
+        t = np.rint(cat("t_s") * 1e9).astype(np.int64)
+        vals, topics = sample_values(
+            cat("position_m"), cat("velocity_m_s"), cat("euler_rad"), cat("omega_body_rad_s"),
+            cat("thrust_n"), cat("reference"), cat("rotor_speed_rad_s"),
+            cat("rotor_command_rad_s"), frame)
+        vals[:, -3:] = np.array([[b.max_rotor_speed_rad_s, b.min_rotor_speed_rad_s,
+                                  b.max_tracking_error_m] for b in chunk])
+        mats.append((t, t + 20_000_000, vals))
+    all_topics = [*topics, EXTREMA_TOPIC]
+
+    def new_writer() -> tuple[BatchWriter, io.BytesIO, list[int]]:
+        buf = io.BytesIO()
+        w = BatchWriter(buf, chunk_size=256 * 1024, compression=CompressionType.ZSTD,
+                        index_types=IndexType.CHUNK | IndexType.MESSAGE | IndexType.METADATA,
+                        enable_data_crcs=True, compressor=fast_zstd_compressor())
+        w.start(profile="qpsfly", library="bench")
+        sid = w.register_schema(name="s", encoding="jsonschema", data=b"{}")
+        cids = [w.register_channel(topic=tp.topic, message_encoding="json", schema_id=sid)
+                for tp in all_topics]
+        return w, buf, cids
+
+    def run_numba() -> int:
+        w, buf, cids = new_writer()
+        enc = SampleRecordEncoder([tp.template for tp in all_topics], cids,
+                                  nullable=[tp.nullable for tp in all_topics],
+                                  time_columns=[0] * len(topics) + [1])
+        for t, t_ext, vals in mats:
+            records = enc.encode([t, t_ext], [vals])
+            stamps = np.concatenate([np.repeat(t[:, None], len(topics), axis=1),
+                                     t_ext[:, None]], axis=1)
+            w.add_record_block(cids, stamps, records, enc.record_lengths)
+        w.finish()
+        return len(buf.getvalue())
+
+    # one document per message for the general encoders: (key, start, stop, vector?) of
+    # each field, from the record declarations (Foxglove's nested topics written out)
+    custom = {r.TOPIC: [(name, c.start, c.stop, c.stop - c.start > 1)
+                        for name, c in value_columns(r).items()]
+              for r in (VehicleStateRecord, SetpointStateRecord, TrackingErrorRecord,
+                        RotorSpeedsRecord, SafetyExtremaRecord)}
+    offsets, k = [], 0
+    for tp in all_topics:
+        offsets.append(k)
+        k += tp.n_values
+
+    def documents(t: np.ndarray, t_ext: np.ndarray, vals: np.ndarray):
+        for ti, te, row in zip(t.tolist(), t_ext.tolist(), vals.tolist()):
+            for tp, o in zip(all_topics, offsets):
+                tt = te if tp is EXTREMA_TOPIC else ti
+                ts = {"sec": tt // 1_000_000_000, "nsec": tt % 1_000_000_000}
+                fields = custom.get(tp.topic)
+                if fields is not None:
+                    doc = {"timestamp": ts}
+                    for name, a, b, vec in fields:
+                        doc[name] = row[o + a:o + b] if vec else row[o + a]
+                elif tp.topic == "/vehicle/gps":
+                    doc = {"timestamp": ts, "frame_id": "gps", "latitude": row[o],
+                           "longitude": row[o + 1], "altitude": row[o + 2],
+                           "position_covariance": [0] * 9, "position_covariance_type": 0}
+                else:
+                    p = dict(zip("xyz", row[o:o + 3]))
+                    q = dict(zip("xyzw", row[o + 3:o + 7]))
+                    doc = ({"timestamp": ts, "frame_id": "world",
+                            "pose": {"position": p, "orientation": q}}
+                           if tp.topic == "/vehicle/pose" else
+                           {"timestamp": ts, "parent_frame_id": "world",
+                            "child_frame_id": "base_link", "translation": p, "rotation": q})
+                yield tt, doc
+
+    def run_general(encode) -> int:
+        w, buf, cids = new_writer()
+        for t, t_ext, vals in mats:
+            stamps, payloads = [], []
+            for tt, doc in documents(t, t_ext, vals):
+                stamps.append(tt)
+                payloads.append(encode(doc))
+            w.add_messages(cids * t.size, stamps, payloads)  # sample-major, as numba
+        w.finish()
+        return len(buf.getvalue())
+
+    warm_up()
+    runners = {"numba (fastjson, the writer's)": run_numba}
+    try:
+        import msgspec
+
+        runners["msgspec"] = lambda: run_general(msgspec.json.Encoder().encode)
+    except ImportError:
+        print("msgspec not installed (pip install msgspec): not measured")
+    try:
+        import orjson
+
+        runners["orjson"] = lambda: run_general(orjson.dumps)
+    except ImportError:
+        print("orjson not installed (pip install orjson): not measured")
+    out = {}
+    for name, run in runners.items():
+        best, size = math.inf, 0
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            size = run()
+            best = min(best, time.perf_counter() - t0)
+        out[name] = (best, size)
+    n = sum(t.size for t, _, _ in mats)
+    print(f"encoders on the flight's {n} samples x {len(all_topics)} topics "
+          f"({n * len(all_topics)} messages), encode + write, best of {repeat}:")
+    return out
+
+
+def print_encoder_figures(figures: dict[str, tuple[float, int]], flight_s: float) -> None:
+    base = next(iter(figures.values()))[0]
+    for name, (secs, size) in figures.items():
+        print(f"  {name:32s} {secs:.3f} s  ({secs / base:5.1f}x numba; "
+              f"{100 * secs / flight_s:5.1f} % of the {flight_s:.3f} s flight; "
+              f"+{100 * (secs - base) / flight_s:5.1f} % over numba; {size / 1e6:.2f} MB)")
+    simpler = min((s for n, (s, _) in figures.items() if not n.startswith("numba")),
+                  default=None)
+    if simpler is not None:
+        extra = (simpler - base) / flight_s
+        verdict = ("numba stays (the simpler encoder would cost more than 10 % of a flight)"
+                   if extra > 0.10 else "the simpler encoder would do (<= 10 % of a flight)")
+        print(f"ENCODER VERDICT: best general encoder costs +{100 * extra:.1f} % of the "
+              f"flight's wall time over numba: {verdict}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5,
@@ -182,6 +361,9 @@ def main() -> int:
     ap.add_argument("--keep", type=Path, help="keep the logs in this directory")
     ap.add_argument("--paced-speedup", type=float, default=20.0,
                     help="speed-up of the paced comparison run (default 20)")
+    ap.add_argument("--encoders-only", action="store_true",
+                    help="only the encoder comparison (and the flights without a log it "
+                         "is measured against)")
     args = ap.parse_args()
     plan = campus_length_plan()
     tmp = Path(args.keep or tempfile.mkdtemp(prefix="bench_telemetry_"))
@@ -191,6 +373,14 @@ def main() -> int:
 
     # warm the numba caches (dynamics and log encoder) and the imports once
     fly_sitl(plan, 90, tmp / "warm.mcap")
+    if args.encoders_only:
+        flight_s = min(fly_sitl(plan, 91 + k, None)[0] for k in range(args.repeat))
+        print(f"SITL --speedup max, flight wall time without --log: best {flight_s:.3f} s")
+        print_encoder_figures(encoder_comparison(plan, args.repeat), flight_s)
+        for p in tmp.iterdir():
+            p.unlink()
+        tmp.rmdir()
+        return 0
     with_log, without = [], []
     for k in range(args.repeat):
         without.append(fly_sitl(plan, 91 + 2 * k, None))
@@ -216,6 +406,8 @@ def main() -> int:
     l_paced = fly_sitl(plan, 99, tmp / "paced.mcap", str(paced))[0]
     print(f"LOGGING OVERHEAD RATIO at --speedup {paced:g} (paced): "
           f"{l_paced / w_paced:.2f} ({w_paced:.2f} s without, {l_paced:.2f} s with --log)")
+
+    print_encoder_figures(encoder_comparison(plan, args.repeat), best_without)
 
     t_sim, t_open, t_write, n_msgs = writer_only(plan, tmp / "writer_only.mcap")
     print(f"writer alone: {n_msgs} messages in {t_write:.3f} s "
