@@ -278,6 +278,18 @@ def mission_plan_record(
     ------
     LogError
         Lengths disagree, positions are not (n, 3), or a value is not a number.
+
+    Examples
+    --------
+    The ground station (``qpsfly fly``), from a Plan::
+
+        mission_plan_record([0, *route.seqs], plan.positions_enu, plan.arrival_times_s,
+                            plan.durations_s, plan.parameters, start_ns)
+
+    The vehicle at a mission start (times made relative to it)::
+
+        mission_plan_record(seqs[first:], wps, np.asarray(arrivals_s) - t_start_s,
+                            durations, {"params": ..., "law": ..., "delta_m": ...}, t_ns)
     """
     try:
         pos = np.asarray(positions_m, dtype=float).reshape(-1, 3) if len(seqs) else \

@@ -28,8 +28,20 @@ from qpsfly.telemetry.check import (
     waypoint_arrivals,
 )
 from qpsfly.telemetry.reader import FlightLogData
+from qpsfly.telemetry.records import (
+    RotorSpeedsRecord,
+    SetpointStateRecord,
+    TrackingErrorRecord,
+    VehicleStateRecord,
+    field_names,
+)
 
 __all__ = ["ReportResult", "write_report"]
+
+_STATE = field_names(VehicleStateRecord)
+_SETPOINT = field_names(SetpointStateRecord)
+_ROTORS = field_names(RotorSpeedsRecord)
+_TRACK = field_names(TrackingErrorRecord)
 
 
 @dataclass(frozen=True)
@@ -74,12 +86,12 @@ def write_report(
     except OSError as exc:
         raise LogError(f"{out}: cannot create report directory ({exc.strerror or exc})") \
             from None
-    state = log.get("/vehicle/state")
+    state = log.get(VehicleStateRecord.TOPIC)
     if state is None or not len(state):
         raise LogError(f"{log.path}: no /vehicle/state samples to report on")
     limits = CheckLimits.from_log(log)
     t = state.t_s
-    pos = state.field("position_m")
+    pos = state.field(_STATE.position_m)
     files: list[Path] = []
 
     if terrain is None and log.has_topic("/terrain/grid") and len(log.topic("/terrain/grid")):
@@ -87,25 +99,25 @@ def write_report(
     wps, start_ns, _ = planned_waypoints(log, plan)
     arrivals = waypoint_arrivals(log, wps, start_ns) if wps else []
 
-    rotors = log.get("/actuators/rotor_speeds")
-    setpoint = log.get("/setpoint/state")
-    track = log.get("/control/tracking_error")
+    rotors = log.get(RotorSpeedsRecord.TOPIC)
+    setpoint = log.get(SetpointStateRecord.TOPIC)
+    track = log.get(TrackingErrorRecord.TOPIC)
     wp_pos = np.array([p.position_m for p in wps]) if wps else None
     try:
         files.append(figures.path_over_terrain(pos, out / "path3d.png", waypoints_m=wp_pos,
                                                elevation_map=terrain))
         files.append(figures.rotor_speeds(
-            rotors.t_s if rotors is not None else [], rotors.field("speeds_rad_s")
+            rotors.t_s if rotors is not None else [], rotors.field(_ROTORS.speeds_rad_s)
             if rotors is not None and len(rotors) else np.empty((0, 4)),
             out / "rotor_speeds.png", rotor_speed_max_rad_s=limits.rotor_speed_max_rad_s))
         has_ref = setpoint is not None and len(setpoint)
         files.append(figures.position_vs_time(
             t, pos, out / "position.png",
             reference_t_s=setpoint.t_s if has_ref else None,
-            reference_m=setpoint.field("position_m") if has_ref else None))
+            reference_m=setpoint.field(_SETPOINT.position_m) if has_ref else None))
         files.append(figures.tracking_error(
             track.t_s if track is not None else [],
-            track.field("norm_m") if track is not None and len(track) else [],
+            track.field(_TRACK.norm_m) if track is not None and len(track) else [],
             out / "tracking_error.png", tracking_error_max_m=limits.tracking_error_max_m))
     except FigureError as exc:
         raise LogError(str(exc)) from None
