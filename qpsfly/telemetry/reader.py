@@ -14,7 +14,7 @@ import struct
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from mcap.exceptions import McapError
@@ -26,7 +26,7 @@ from zstandard import ZstdError  # the decompressor mcap uses: its errors are Lo
 from qpsfly.errors import LogError
 from qpsfly.telemetry.records import MissionEventRecord, field_names
 
-__all__ = ["FlightLogData", "LogEvent", "RecoveryInfo", "TopicData", "open_log"]
+__all__ = ["FlightLogData", "LogEvent", "RecoveryInfo", "Series", "TopicData", "open_log"]
 
 _EVENT = field_names(MissionEventRecord)
 _READ_ERRORS = (McapError, CRCValidationError, struct.error, ZstdError, ValueError,
@@ -153,6 +153,13 @@ class TopicData:
                 from None
 
 
+class Series(NamedTuple):
+    """A numeric field over simulated time (:meth:`FlightLogData.series`)."""
+
+    t_s: np.ndarray
+    values: np.ndarray
+
+
 @dataclass(frozen=True, eq=False)
 class FlightLogData:
     """A flight log read back.
@@ -201,6 +208,34 @@ class FlightLogData:
 
     def get(self, name: str) -> TopicData | None:
         return self._topics.get(name)
+
+    def series(self, topic: str, field_name: str, *, t0: float | None = None,
+               t1: float | None = None) -> Series:
+        """One numeric field of a topic over simulated time.
+
+        Parameters
+        ----------
+        topic : str
+            e.g. ``"/vehicle/state"``; a LogError naming the topics present if absent.
+        field_name : str
+            e.g. ``"velocity_m_s"`` (dotted path for nested fields); JSON null -> NaN.
+        t0, t1 : float, optional
+            Keep samples with ``t0 <= t <= t1``, simulated seconds (log_time / 1e9).
+
+        Returns
+        -------
+        Series
+            ``t_s`` (n,) seconds and ``values`` (n, ...) as float64 arrays.
+        """
+        td = self.topic(topic)
+        t = td.t_s
+        values = td.field(field_name)
+        keep = np.ones(t.shape, dtype=bool)
+        if t0 is not None:
+            keep &= t >= t0
+        if t1 is not None:
+            keep &= t <= t1
+        return Series(t[keep], values[keep] if len(values) else values)
 
     @property
     def message_counts(self) -> dict[str, int]:
