@@ -1,0 +1,207 @@
+"""AUTO: the mission route being flown, its progress and its reached events.
+
+Pure (no sockets, no clock of its own): sim time in seconds is passed in.
+
+* :func:`plan_route` turns the uploaded :class:`qpsfly.protocol.mission_items.MissionRoute`
+  into an :class:`ActiveRoute` flown from the vehicle's reference state: full stop at each
+  waypoint, hold at NAV_WAYPOINT param1. A leg takes its recovered T_n when it starts where
+  the mission says it does (the first leg: the reference within max(delta, 0.5 m) of the
+  previous waypoint, or of home, and at rest), else the default timing of
+  :mod:`sim.references`.
+* :func:`progress` advances it: a waypoint is reached when the reference has arrived and
+  the vehicle is within its acceptance radius (default delta); it is missed a quarter of
+  the next leg after the reference left it.
+* :func:`plan_payload` is the ``/mission/plan`` event payload (one function, so the
+  typed record the log will take can replace it in one place).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from qpsfly.dynamics.params import QPSParams
+from qpsfly.dynamics.trajectory import PiecewisePolynomial
+from qpsfly.frames import GeoPoint, LocalFrame
+from qpsfly.protocol.mission_items import MissionRoute
+from sim.references import RouteReference, default_leg_duration_s
+
+__all__ = [
+    "ActiveRoute",
+    "RouteComplete",
+    "WaypointMissed",
+    "WaypointReached",
+    "plan_payload",
+    "plan_route",
+    "progress",
+]
+
+#: The first leg keeps its planned T_n when the reference is at rest (m/s) ...
+_AT_REST_M_S = 0.05
+#: ... within max(delta, this) of where the mission says the leg starts (m).
+_START_MATCH_MIN_M = 0.5
+#: Duration (s) assumed for the leg after the last waypoint (the missed-waypoint deadline).
+_LAST_LEG_S = 2.0
+
+
+@dataclass(frozen=True, eq=False)
+class ActiveRoute:
+    """The route AUTO flies: waypoints from ``seqs[0]`` on, in absolute sim time.
+
+    Attributes
+    ----------
+    seqs : tuple of int
+        Mission seq of each waypoint.
+    positions_m : ndarray, shape (n, 3)
+        Local ENU waypoints (m).
+    arrivals_s, departures_s, durations_s : tuple of float
+        When the reference arrives at and leaves each waypoint (sim s), each leg's duration.
+    radii_m : tuple of float
+        Acceptance radius of each waypoint (m).
+    t0_s : float
+        Sim time the route started.
+    trajectory : PiecewisePolynomial
+        The reference.
+    next_index : int
+        The first waypoint not reached (or missed) yet.
+    """
+
+    seqs: tuple[int, ...]
+    positions_m: np.ndarray
+    arrivals_s: tuple[float, ...]
+    departures_s: tuple[float, ...]
+    durations_s: tuple[float, ...]
+    radii_m: tuple[float, ...]
+    t0_s: float
+    trajectory: PiecewisePolynomial
+    next_index: int = 0
+
+    @property
+    def complete(self) -> bool:
+        return self.next_index >= len(self.seqs)
+
+    @property
+    def current_seq(self) -> int:
+        """The seq flown to now (the last one once complete)."""
+        return self.seqs[min(self.next_index, len(self.seqs) - 1)]
+
+
+@dataclass(frozen=True)
+class WaypointReached:
+    seq: int
+    next_seq: int | None  # None: it was the last
+
+
+@dataclass(frozen=True)
+class WaypointMissed:
+    seq: int
+    distance_m: float
+    next_seq: int | None
+
+
+@dataclass(frozen=True)
+class RouteComplete:
+    seq: int
+
+
+def plan_route(route: MissionRoute, start_seq: int, *, frame: LocalFrame, ref: np.ndarray,
+               t_s: float, params: QPSParams, delta_m: float,
+               speed_m_s: float) -> ActiveRoute | None:
+    """The route from the first waypoint at or after ``start_seq`` (None: no waypoints).
+
+    Parameters
+    ----------
+    route : MissionRoute
+    start_seq : int
+        Mission seq to start at (the first waypoint when beyond the last).
+    frame : LocalFrame
+    ref : ndarray, shape (5, 3)
+        The reference state now (the first leg starts from it).
+    t_s : float
+        Sim seconds now.
+    params : QPSParams
+    delta_m : float
+        The tracking bound: default acceptance radius, first-leg start tolerance.
+    speed_m_s : float
+        Speed of the default timing.
+    """
+    if route is None or route.n_waypoints == 0:
+        return None
+    seqs = list(route.seqs)
+    first = next((i for i, s in enumerate(seqs) if s >= start_seq), 0)
+    wps_all = route.positions_enu(frame)
+    home_geo = route.home_geo
+    prev_point = (frame.to_enu(GeoPoint(*map(float, home_geo)))
+                  if np.all(np.isfinite(home_geo)) else None)
+    if first > 0:
+        prev_point = wps_all[first - 1]
+    durations = []
+    for k, i in enumerate(range(first, route.n_waypoints)):
+        start = ref[0] if k == 0 else wps_all[i - 1]
+        length = float(np.linalg.norm(wps_all[i] - start))
+        recovered = route.leg_durations_s[i]
+        matches = k > 0 or (
+            prev_point is not None
+            and float(np.linalg.norm(ref[0] - prev_point)) <= max(delta_m, _START_MATCH_MIN_M)
+            and float(np.linalg.norm(ref[1])) < _AT_REST_M_S
+        )
+        if recovered is not None and recovered > 0 and matches:
+            durations.append(float(recovered))
+        else:
+            durations.append(default_leg_duration_s(length, params, speed_m_s))
+    wps = wps_all[first:]
+    plan = RouteReference(t_s, ref, wps, durations, route.hold_s[first:])
+    radii = [r if r > 0 else delta_m for r in route.acceptance_radius_m[first:]]
+    return ActiveRoute(
+        seqs=tuple(int(s) for s in seqs[first:]), positions_m=wps,
+        arrivals_s=tuple(float(t) for t in plan.arrival_times_s),
+        departures_s=tuple(float(t) for t in plan.departure_times_s),
+        durations_s=tuple(durations), radii_m=tuple(float(r) for r in radii),
+        t0_s=float(t_s), trajectory=plan.trajectory,
+    )
+
+
+def progress(active: ActiveRoute, t_s: float, position_m: np.ndarray
+             ) -> tuple[ActiveRoute, list]:
+    """Advance ``active`` at sim time ``t_s`` with the vehicle at ``position_m``.
+
+    Returns the route with its new ``next_index`` and the events, in order:
+    :class:`WaypointReached`, :class:`WaypointMissed`, then :class:`RouteComplete`.
+    """
+    n = len(active.seqs)
+    k = active.next_index
+    events: list = []
+    while k < n:
+        if t_s < active.arrivals_s[k] - 1e-9:
+            break
+        dist = float(np.linalg.norm(position_m - active.positions_m[k]))
+        next_seq = active.seqs[k + 1] if k + 1 < n else None
+        if dist <= active.radii_m[k]:
+            events.append(WaypointReached(active.seqs[k], next_seq))
+            k += 1
+            continue
+        next_leg = active.durations_s[k + 1] if k + 1 < n else _LAST_LEG_S
+        if t_s > active.departures_s[k] + 0.25 * next_leg:
+            events.append(WaypointMissed(active.seqs[k], dist, next_seq))
+            k += 1
+            continue
+        break
+    if k >= n and active.next_index < n:
+        events.append(RouteComplete(active.seqs[-1]))
+    return replace(active, next_index=k), events
+
+
+def plan_payload(active: ActiveRoute, *, t_ns: int, params: QPSParams, law: str,
+                 delta_m: float) -> dict:
+    """The ``/mission/plan`` payload of a route started at ``t_ns`` (ns of sim time)."""
+    return {
+        "waypoints": [
+            {"seq": int(s), "x": float(p[0]), "y": float(p[1]), "z": float(p[2]),
+             "t": float(t - active.t0_s)}
+            for s, p, t in zip(active.seqs, active.positions_m, active.arrivals_s)
+        ],
+        "leg_durations_s": [float(d) for d in active.durations_s],
+        "parameters": {"params": params.to_dict(), "law": law, "delta_m": delta_m},
+        "mission_start_ns": int(t_ns),
+    }

@@ -1,0 +1,215 @@
+"""Landing: the surface a landing touches down on, the RTL route and altitude, touchdown.
+
+Pure (no sockets, no clock of its own): sim time in seconds is passed in.
+
+* :class:`LandingSite` is home and the mission's terrain map: LAND touches down on the
+  highest DSM return under the vehicle's footprint (radius epsilon) below it -- a roof,
+  the street -- and at the home altitude at home and off the map.
+* :func:`landing_reference` and :func:`rtl_plan` are the references LAND and RTL fly.
+  RTL climbs over its reference to max(current altitude, home + 5 m) -- with a terrain
+  grid also at least 1 m above the free-band floor of every column on the way
+  (:func:`qpsfly.planning.rtl.rtl_cruise_altitude`) -- flies straight to above home and
+  lands.
+* :class:`Touchdown` says when a landing has settled (reference at rest, on the ground for
+  0.25 s of sim time: disarm); :class:`GroundTracker` gives the takeoff and landed events.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from qpsfly.dynamics.params import QPSParams
+from qpsfly.dynamics.trajectory import PiecewisePolynomial
+from qpsfly.protocol.enums import LandedState
+from sim.references import RouteReference, default_leg_duration_s, transition
+
+__all__ = [
+    "GroundTracker",
+    "LandingSite",
+    "RtlPlan",
+    "Touchdown",
+    "landed_state",
+    "landing_reference",
+    "rtl_plan",
+]
+
+LANDING_SPEED_M_S = 0.75
+RTL_MIN_CLIMB_M = 5.0
+#: Above the terrain floor of the return corridor: RTL legs are timed by the default
+#: speed profile, not verified by simulation like a planned leg.
+RTL_TERRAIN_MARGIN_M = 1.0
+#: The reference ends this far below the surface, so the ground contact takes the weight.
+TOUCHDOWN_DEPTH_M = 0.02
+#: Sim seconds a landing must stay settled before it disarms.
+TOUCHDOWN_SETTLE_S = 0.25
+
+
+@dataclass(frozen=True, eq=False)
+class LandingSite:
+    """Home and the terrain under the vehicle.
+
+    Parameters
+    ----------
+    home_m : ndarray, shape (3,)
+        Home in local ENU (m).
+    home_alt_m : float
+        Home altitude AMSL (m): the ground at home and off the map.
+    footprint_m : float
+        The vehicle's radius for the landing surface (the mission's epsilon), m.
+    terrain_map : qpsfly.terrain.ElevationMap, optional
+        The mission's map (None: the ground is the home altitude everywhere).
+    """
+
+    home_m: np.ndarray
+    home_alt_m: float
+    footprint_m: float = 0.65
+    terrain_map: object = None
+
+    def surface_m(self, x_m: float, y_m: float, below_z_m: float = math.inf) -> float:
+        """World z a landing at (x, y) touches down on.
+
+        Home altitude at home (the start sits there by definition) and off the map; else
+        the highest DSM return under the footprint that is below ``below_z_m`` (a wall
+        beside a low vehicle is not under it).
+        """
+        emap = self.terrain_map
+        d_home = math.hypot(x_m - self.home_m[0], y_m - self.home_m[1])
+        if emap is None or d_home <= self.footprint_m + emap.resolution:
+            return float(self.home_alt_m)
+        n = math.ceil(self.footprint_m / emap.resolution)
+        i, j = emap.index_of(x_m, y_m)
+        ii, jj = np.meshgrid(np.arange(i - n, i + n + 1), np.arange(j - n, j + n + 1))
+        heights = np.asarray(emap.elevation_at(ii * emap.resolution, jj * emap.resolution),
+                             dtype=float)
+        if not np.isfinite(heights).all():
+            return float(self.home_alt_m)
+        under = heights[heights < below_z_m]
+        return float(under.max()) if under.size else float(below_z_m)
+
+
+def landing_reference(t_s: float, ref: np.ndarray, surface_z_m: float,
+                      params: QPSParams) -> PiecewisePolynomial:
+    """Straight down from the reference state ``ref`` (5, 3) to ``surface_z_m`` at 0.75 m/s."""
+    target = np.array([ref[0, 0], ref[0, 1], surface_z_m - TOUCHDOWN_DEPTH_M])
+    height = max(float(ref[0, 2] - target[2]), 0.0)
+    duration = default_leg_duration_s(height, params, LANDING_SPEED_M_S)
+    return transition(t_s, ref, target, duration)
+
+
+@dataclass(frozen=True, eq=False)
+class RtlPlan:
+    """The RTL reference and why its altitude is what it is."""
+
+    trajectory: PiecewisePolynomial
+    cruise_z_m: float
+    terrain_limited: bool = False  # the terrain, not home + 5 m, set the altitude
+    leaves_map: bool = False  # the way home leaves the terrain map
+
+
+def rtl_plan(t_s: float, ref: np.ndarray, home_m: np.ndarray, params: QPSParams,
+             speed_m_s: float, terrain_grid=None) -> RtlPlan:
+    """Climb, fly straight to above home, land at home (module docstring).
+
+    Parameters
+    ----------
+    t_s : float
+        Sim seconds now.
+    ref : ndarray, shape (5, 3)
+        The reference state now (local ENU).
+    home_m : ndarray, shape (3,)
+        Home (local ENU, m; its z is the surface it lands on).
+    params : QPSParams
+    speed_m_s : float
+        Cruise speed for the default timing.
+    terrain_grid : qpsfly.planning.SearchGrid, optional
+        The mission's free band: the return altitude clears it.
+    """
+    cruise_z = max(float(ref[0, 2]), float(home_m[2]) + RTL_MIN_CLIMB_M)
+    limited = leaves = False
+    if terrain_grid is not None:
+        from qpsfly.planning.rtl import rtl_cruise_altitude
+
+        alt = rtl_cruise_altitude(terrain_grid, ref[0], home_m, min_z_m=cruise_z,
+                                  margin_m=RTL_TERRAIN_MARGIN_M)
+        cruise_z, limited, leaves = alt.cruise_z_m, alt.terrain_limited, alt.leaves_map
+    above_here = np.array([ref[0, 0], ref[0, 1], cruise_z])
+    above_home = np.array([home_m[0], home_m[1], cruise_z])
+    down = np.array([home_m[0], home_m[1], home_m[2] - TOUCHDOWN_DEPTH_M])
+    wps = np.stack([above_here, above_home, down])
+    prev = np.vstack([ref[0], wps[:-1]])
+    lengths = np.linalg.norm(wps - prev, axis=1)
+    speeds = (speed_m_s, speed_m_s, LANDING_SPEED_M_S)
+    durations = [default_leg_duration_s(L, params, v) for L, v in zip(lengths, speeds)]
+    route = RouteReference(t_s, ref, wps, durations, [0.0, 0.0, 0.0])
+    return RtlPlan(route.trajectory, float(cruise_z), bool(limited), bool(leaves))
+
+
+class Touchdown:
+    """Whether a landing (LAND, RTL, the failsafe) is under way, and when it has settled."""
+
+    def __init__(self):
+        self.landing = False
+        self._settled_since_s: float | None = None
+
+    def start(self) -> None:
+        self.landing = True
+
+    def cancel(self) -> None:
+        self.landing = False
+        self._settled_since_s = None
+
+    def update(self, t_s: float, armed: bool, reference_speed_m_s: float,
+               on_ground: bool) -> bool:
+        """True once the landing has been settled for 0.25 s of sim time (disarm now)."""
+        if not (self.landing and armed):
+            self._settled_since_s = None
+            return False
+        if not (reference_speed_m_s < 1e-3 and on_ground):
+            self._settled_since_s = None
+            return False
+        if self._settled_since_s is None:
+            self._settled_since_s = float(t_s)
+            return False
+        if t_s - self._settled_since_s >= TOUCHDOWN_SETTLE_S:
+            self.cancel()
+            return True
+        return False
+
+
+class GroundTracker:
+    """Airborne or not (the takeoff and landed events) and a takeoff's target altitude."""
+
+    def __init__(self):
+        self.airborne = False
+        self.takeoff_target_z: float | None = None
+
+    def update(self, z_m: float, ground_z_m: float, armed: bool, contact: bool,
+               on_ground: bool) -> str | None:
+        """``"takeoff"`` or ``"landed"`` when that just happened, else None.
+
+        ``contact`` is the plant's ground contact, ``on_ground`` the vehicle's view (in
+        contact, or within 5 cm of the ground and slower than 0.2 m/s).
+        """
+        event = None
+        if not self.airborne and armed and z_m - ground_z_m > 0.1 and not contact:
+            self.airborne, event = True, "takeoff"
+        elif self.airborne and on_ground:
+            self.airborne, event = False, "landed"
+        if self.takeoff_target_z is not None and z_m > self.takeoff_target_z - 0.2:
+            self.takeoff_target_z = None
+        return event
+
+
+def landed_state(tracker: GroundTracker, touchdown: Touchdown,
+                 on_ground: bool) -> LandedState:
+    """EXTENDED_SYS_STATE.landed_state."""
+    if not tracker.airborne and on_ground:
+        return LandedState.ON_GROUND
+    if touchdown.landing:
+        return LandedState.LANDING
+    if tracker.takeoff_target_z is not None:
+        return LandedState.TAKEOFF
+    return LandedState.IN_AIR
