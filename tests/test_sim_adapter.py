@@ -1,0 +1,249 @@
+"""sim.adapter: real MAVLink 2 frames packed and parsed in process (no sockets), handed to a
+Vehicle with the wall time the test chooses."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from test_sim_support import Wire, make_vehicle
+
+from qpsfly.protocol.enums import CopterMode as Mode
+from sim.adapter import CAPABILITIES
+
+KEY = hashlib.sha256(b"qpsfly test key").digest()
+
+
+def _types(out):
+    return [m.get_type() for m in out]
+
+
+def _text(m) -> str:
+    return m.text.decode() if isinstance(m.text, bytes) else m.text
+
+
+def _telemetry_for(v, sim_s):
+    """Types of the telemetry ``sim_s`` seconds of chunks send (wall time = sim time)."""
+    names = []
+    t_end = v.t_s + sim_s
+    while v.t_s < t_end - 1e-9:
+        v.step(20, v.t_s)
+        names += _types(v.telemetry(v.t_s))
+    return names
+
+
+def test_identity_heartbeat_and_autopilot_version():
+    v = make_vehicle(sysid=7)
+    hb = v.heartbeat()
+    assert (hb.type, hb.autopilot) == (mavlink.MAV_TYPE_QUADROTOR,
+                                       mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA)
+    assert hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    assert not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    assert hb.custom_mode == 0 and hb.system_status == mavlink.MAV_STATE_STANDBY
+    wire = Wire(v)
+    ack, out = wire.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 148)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    ver = next(m for m in out if m.get_type() == "AUTOPILOT_VERSION")
+    assert ver.capabilities == CAPABILITIES
+    for bit in (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT,
+                mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT,
+                mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED,
+                mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2):
+        assert ver.capabilities & bit, bit
+    assert ver.uid == 0x5150_0000 + 7 and ver.flight_sw_version & 0xFF == 0xFF
+    ack, out = wire.command(mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1)
+    assert ack.result == 0 and "AUTOPILOT_VERSION" in _types(out)
+    ack, out = wire.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+    home = next(m for m in out if m.get_type() == "HOME_POSITION")
+    assert (home.latitude, home.longitude, home.altitude) == (322318344, -1109543101, 753000)
+    ack, out = wire.command(mavlink.MAV_CMD_GET_HOME_POSITION)
+    assert ack.result == 0 and "HOME_POSITION" in _types(out)
+    ack, _ = wire.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 9999)
+    assert ack.result == mavlink.MAV_RESULT_DENIED
+    assert v.arm().accepted and v.set_mode(Mode.GUIDED).accepted
+    hb = v.heartbeat()
+    assert hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    assert hb.base_mode & mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+    assert hb.custom_mode == 4 and hb.system_status == mavlink.MAV_STATE_ACTIVE
+
+
+def test_command_acks():
+    v = make_vehicle()
+    wire = Wire(v)
+    ack, _ = wire.command(31999)  # not a command this vehicle knows
+    assert ack.result == mavlink.MAV_RESULT_UNSUPPORTED
+    ack, _ = wire.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5)
+    assert ack.result == mavlink.MAV_RESULT_FAILED  # not armed
+    ack, _ = wire.command(mavlink.MAV_CMD_DO_SET_MODE, 1, mavlink.COPTER_MODE_LAND)
+    assert ack.result == 0
+    ack, out = wire.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert ack.result == mavlink.MAV_RESULT_FAILED  # refused, with the reason as text
+    assert any(m.get_type() == "STATUSTEXT" and _text(m).startswith("PreArm") for m in out)
+    ack, _ = wire.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 77)
+    assert ack.result == mavlink.MAV_RESULT_DENIED and v.mode == Mode.LAND
+    ack, _ = wire.command(mavlink.MAV_CMD_DO_SET_MODE, 0, mavlink.COPTER_MODE_GUIDED)
+    assert ack.result == mavlink.MAV_RESULT_DENIED  # no CUSTOM_MODE_ENABLED flag
+    # COMMAND_INT works too, SET_MODE (the message) is answered with an ACK as well
+    out = wire.send(mavlink.MAVLink_command_int_message(
+        v.sysid, 1, 0, mavlink.MAV_CMD_DO_SET_MODE, 0, 0, 1, mavlink.COPTER_MODE_GUIDED,
+        0, 0, 0, 0, 0))
+    assert [m.result for m in out if m.get_type() == "COMMAND_ACK"] == [0]
+    assert v.mode == Mode.GUIDED
+    out = wire.send(mavlink.MAVLink_set_mode_message(v.sysid, 1, mavlink.COPTER_MODE_LOITER))
+    ack = next(m for m in out if m.get_type() == "COMMAND_ACK")
+    assert ack.command == mavlink.MAVLINK_MSG_ID_SET_MODE and ack.result == 0
+    assert v.mode == Mode.LOITER
+    # DO_CHANGE_SPEED sets the default speed within 0.1 .. 30 m/s
+    ack, _ = wire.command(mavlink.MAV_CMD_DO_CHANGE_SPEED, 1, 5.0)
+    assert ack.result == 0 and v.default_speed_m_s == 5.0
+    ack, _ = wire.command(mavlink.MAV_CMD_DO_CHANGE_SPEED, 1, 31.0)
+    assert ack.result == mavlink.MAV_RESULT_DENIED and v.default_speed_m_s == 5.0
+
+
+def test_message_intervals_and_data_streams():
+    v = make_vehicle()
+    wire = Wire(v)
+    att = mavlink.MAVLINK_MSG_ID_ATTITUDE
+    ack, _ = wire.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, att, -1)
+    assert ack.result == 0 and v.streams.interval_us(att) == -1
+    ack, out = wire.command(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, att)
+    assert next(m for m in out if m.get_type() == "MESSAGE_INTERVAL").interval_us == -1
+    ack, out = wire.command(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL,
+                            mavlink.MAVLINK_MSG_ID_HEARTBEAT)
+    assert next(m for m in out if m.get_type() == "MESSAGE_INTERVAL").interval_us == 1_000_000
+    ack, _ = wire.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1000)
+    assert ack.result == mavlink.MAV_RESULT_DENIED
+    assert "ATTITUDE" not in _telemetry_for(v, 1.0)
+    ack, _ = wire.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, att, 0)  # 0: the default
+    assert ack.result == 0 and "ATTITUDE" in _telemetry_for(v, 0.2)
+    # REQUEST_DATA_STREAM (no ack): stop POSITION, start it again at 4 Hz
+    gpi = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+    assert wire.send(mavlink.MAVLink_request_data_stream_message(
+        v.sysid, 1, mavlink.MAV_DATA_STREAM_POSITION, 4, 0)) == []
+    assert v.streams.interval_us(gpi) == -1
+    assert "GLOBAL_POSITION_INT" not in _telemetry_for(v, 1.0)
+    wire.send(mavlink.MAVLink_request_data_stream_message(
+        v.sysid, 1, mavlink.MAV_DATA_STREAM_POSITION, 4, 1))
+    assert v.streams.interval_us(gpi) == 250_000
+    assert _telemetry_for(v, 1.0).count("GLOBAL_POSITION_INT") in (4, 5)
+
+
+def test_parameters_are_read_only_and_ftp_is_naked():
+    v = make_vehicle(sysid=9)
+    wire = Wire(v)
+    out = wire.send(mavlink.MAVLink_param_request_list_message(v.sysid, 1))
+    values = {m.param_id: m for m in out if m.get_type() == "PARAM_VALUE"}
+    assert values["SYSID_THISMAV"].param_value == 9 and len(values) >= 5
+    assert all(m.param_count == len(values) for m in values.values())
+    assert values["QPS_DELTA"].param_value == pytest.approx(0.35)
+    out = wire.send(mavlink.MAVLink_param_request_read_message(v.sysid, 1, b"QPS_MASS", -1))
+    assert [m.param_id for m in out] == ["QPS_MASS"]
+    out = wire.send(mavlink.MAVLink_param_request_read_message(v.sysid, 1, b"", 0))
+    assert [m.param_id for m in out] == ["SYSID_THISMAV"]
+    out = wire.send(mavlink.MAVLink_param_set_message(
+        v.sysid, 1, b"QPS_DELTA", 9.0, mavlink.MAV_PARAM_TYPE_REAL32))
+    assert out[0].param_value == pytest.approx(0.35) and v.delta_m == 0.35  # unchanged
+    assert wire.send(mavlink.MAVLink_param_request_list_message(v.sysid + 1, 1)) == []
+
+    ftp_open = bytearray(251)
+    ftp_open[0:2] = (7).to_bytes(2, "little")
+    ftp_open[3], ftp_open[4] = 4, 18  # OpenFileRO, name length
+    ftp_open[12:30] = b"@PARAM/param.pck\x00\x00"
+    out = wire.send(mavlink.MAVLink_file_transfer_protocol_message(0, v.sysid, 1,
+                                                                   list(ftp_open)))
+    (nak,) = out
+    assert list(nak.payload[:6]) == [8, 0, 0, 129, 1, 4]
+    assert nak.payload[12] == 10  # ERR_FileNotFound
+    assert (nak.target_system, nak.target_component) == (255, 190)
+    terminate = bytearray(251)
+    terminate[3] = 1  # TerminateSession: ACKed
+    (ack,) = wire.send(mavlink.MAVLink_file_transfer_protocol_message(0, v.sysid, 1,
+                                                                      list(terminate)))
+    assert list(ack.payload[:6]) == [1, 0, 0, 128, 0, 1]
+    other = bytearray(251)
+    other[3] = 9  # an opcode without a file: Unknown
+    (nak,) = wire.send(mavlink.MAVLink_file_transfer_protocol_message(0, v.sysid, 1,
+                                                                      list(other)))
+    assert nak.payload[12] == 7
+    reply = bytearray(251)
+    reply[3] = 128  # an ACK from the other side: nothing to answer
+    assert wire.send(mavlink.MAVLink_file_transfer_protocol_message(0, v.sysid, 1,
+                                                                    list(reply))) == []
+
+
+def test_signing_gate():
+    v = make_vehicle(signing_required=True)
+    unsigned = Wire(v, vehicle_key=KEY)
+    ack, _ = unsigned.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert ack.result == mavlink.MAV_RESULT_DENIED and not v.armed
+    ack, _ = unsigned.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 148)  # read-only: allowed
+    assert ack.result == 0
+    # state-changing messages other than commands are dropped without an answer
+    assert unsigned.send(mavlink.MAVLink_set_mode_message(v.sysid, 1, 4)) == []
+    assert v.mode == Mode.STABILIZE
+    assert unsigned.send(mavlink.MAVLink_mission_count_message(v.sysid, 1, 3, 0)) == []
+    wrong = Wire(v, key=hashlib.sha256(b"wrong").digest(), vehicle_key=KEY)
+    ack, _ = wrong.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert ack.result == mavlink.MAV_RESULT_DENIED
+    good = Wire(v, key=KEY, vehicle_key=KEY)
+    ack, _ = good.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED and v.armed
+
+
+def test_hostile_and_foreign_messages():
+    v = make_vehicle()
+    wire = Wire(v)
+    # a command for another system or component: ignored, no ACK
+    ack, out = wire.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, sysid=v.sysid + 1)
+    assert ack is None and out == [] and not v.armed
+    out = wire.send(mavlink.MAVLink_command_long_message(v.sysid, 50, 400, 0, 1, 0, 0, 0, 0,
+                                                         0, 0))
+    assert out == []
+    # NaN and infinite parameters
+    for cmd, params in ((400, (math.nan,)), (400, (0.5,)),
+                        (mavlink.MAV_CMD_DO_SET_MODE, (1, math.nan)),
+                        (mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (math.inf, math.nan)),
+                        (mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, math.nan)),
+                        (mavlink.MAV_CMD_MISSION_START, (math.nan,)),
+                        (mavlink.MAV_CMD_DO_SET_MISSION_CURRENT, (math.inf,))):
+        ack, _ = wire.command(cmd, *params)
+        assert ack.result == mavlink.MAV_RESULT_DENIED, cmd
+    # our own echo (same sysid, autopilot component) is not obeyed
+    echo = Wire(v, sysid=v.sysid)
+    echo.gcs.srcComponent = mavlink.MAV_COMP_ID_AUTOPILOT1
+    assert echo.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == (None, [])
+    # NaN setpoints in GUIDED, out-of-range global positions
+    assert v.set_mode(Mode.GUIDED).accepted and v.arm().accepted
+    before = v.reference_state()
+    wire.send(mavlink.MAVLink_set_position_target_local_ned_message(
+        0, v.sysid, 1, 1, 0, math.nan, 0, -3, math.inf, 0, 0, 0, 0, 0, 0, 0))
+    wire.send(mavlink.MAVLink_set_position_target_global_int_message(
+        0, v.sysid, 1, mavlink.MAV_FRAME_GLOBAL_INT, 0b110111111000, 950000000, 0, 760.0,
+        0, 0, 0, 0, 0, 0, 0, 0))
+    assert (v.reference_state() == before).all()
+    v.step(20, 0.1)
+    assert math.isfinite(v.position_m.sum())
+
+
+def test_global_and_offset_setpoints_are_gotos_in_the_local_frame():
+    v = make_vehicle()
+    wire = Wire(v)
+    assert v.set_mode(Mode.GUIDED).accepted and v.arm().accepted
+    lat, lon, _ = v.frame.to_geo(v.home_m + [10.0, 5.0, 0.0]).as_tuple()
+    wire.send(mavlink.MAVLink_set_position_target_global_int_message(
+        0, v.sysid, 1, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0b110111111000,
+        round(lat * 1e7), round(lon * 1e7), 6.0, 0, 0, 0, 0, 0, 0, 0, 0))
+    want_ned = v.frame.enu_to_local_ned(v.home_m + [10.0, 5.0, 6.0])
+    assert v.setpoint_echo.position_ned == pytest.approx(want_ned, abs=0.02)
+    here_ned = v.frame.enu_to_local_ned(v.reference_state()[0])
+    wire.send(mavlink.MAVLink_set_position_target_local_ned_message(
+        0, v.sysid, 1, mavlink.MAV_FRAME_LOCAL_OFFSET_NED, 0b110111111000, 1.0, 2.0, -3.0,
+        0, 0, 0, 0, 0, 0, 0, 0))
+    assert v.setpoint_echo.position_ned == pytest.approx(here_ned + [1, 2, -3], abs=1e-6)
+    # a body frame is not one this vehicle flies: ignored
+    wire.send(mavlink.MAVLink_set_position_target_local_ned_message(
+        0, v.sysid, 1, mavlink.MAV_FRAME_BODY_NED, 0b110111111000, 50.0, 0, 0,
+        0, 0, 0, 0, 0, 0, 0, 0))
+    assert v.setpoint_echo.position_ned == pytest.approx(here_ned + [1, 2, -3], abs=1e-6)

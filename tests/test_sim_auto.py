@@ -1,0 +1,171 @@
+"""sim.auto on its own (ActiveRoute, progress, the plan payload), then an AUTO flight of a
+Vehicle driven chunk by chunk with a fake wall clock, no sockets."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from test_sim_support import HOME, Wire, make_vehicle, square_items
+
+from qpsfly.dynamics.params import QPSParams
+from qpsfly.frames import LocalFrame
+from qpsfly.protocol.enums import CopterMode as Mode
+from qpsfly.protocol.enums import MissionState, mavlink
+from qpsfly.protocol.mission_items import decode_route
+from sim.auto import (
+    RouteComplete,
+    WaypointMissed,
+    WaypointReached,
+    plan_payload,
+    plan_route,
+    progress,
+)
+from sim.references import default_leg_duration_s
+
+PARAMS = QPSParams.compose()
+FRAME = LocalFrame(HOME)
+H = FRAME.to_enu(HOME)
+SQUARE = ([[0, 0, 0], [0, 0, 4], [8, 0, 4], [8, 8, 4]], [0, 4, 8, 12])
+
+
+def _route(offsets=SQUARE[0], times=SQUARE[1]):
+    v = make_vehicle()
+    return decode_route(square_items(v, offsets, times), home_alt_m=HOME.alt_m)
+
+
+def _at_rest(p):
+    ref = np.zeros((5, 3))
+    ref[0] = p
+    return ref
+
+
+def _plan(route, start_seq=1, ref=None, t_s=10.0):
+    return plan_route(route, start_seq, frame=FRAME, ref=_at_rest(H) if ref is None else ref,
+                      t_s=t_s, params=PARAMS, delta_m=0.35, speed_m_s=2.0)
+
+
+def test_a_route_from_home_keeps_the_planned_leg_durations():
+    active = _plan(_route())
+    assert active.seqs == (2, 4, 6)  # DO_CHANGE_SPEED items sit between the waypoints
+    np.testing.assert_allclose(active.durations_s, [4, 4, 4], atol=1e-3)
+    np.testing.assert_allclose(np.array(active.arrivals_s) - 10.0, [4, 8, 12], atol=1e-3)
+    np.testing.assert_allclose(active.positions_m, H + np.array(SQUARE[0][1:], float),
+                               atol=0.01)
+    assert active.radii_m == pytest.approx((0.35, 0.35, 0.35))  # param2, float32
+    no_radius = replace(_route(), acceptance_radius_m=(0.0, 0.0, 0.0))
+    assert plan_route(no_radius, 1, frame=FRAME, ref=_at_rest(H), t_s=0.0, params=PARAMS,
+                      delta_m=0.25, speed_m_s=2.0).radii_m == (0.25, 0.25, 0.25)  # delta
+    assert active.t0_s == 10.0 and active.next_index == 0 and not active.complete
+    assert active.current_seq == 2
+    np.testing.assert_allclose(active.trajectory.evaluate(14.0)[0], active.positions_m[0],
+                               atol=1e-9)
+
+
+def test_a_first_leg_that_does_not_start_where_the_mission_says_gets_default_timing():
+    away = H + [3.0, 0.0, 0.0]
+    active = _plan(_route(), ref=_at_rest(away))
+    length = float(np.linalg.norm(active.positions_m[0] - away))
+    assert active.durations_s[0] == pytest.approx(default_leg_duration_s(length, PARAMS, 2.0))
+    np.testing.assert_allclose(active.durations_s[1:], [4, 4], atol=1e-3)
+    moving = _at_rest(H)
+    moving[1] = [0.1, 0, 0]  # not at rest: default timing too
+    assert _plan(_route(), ref=moving).durations_s[0] != pytest.approx(4.0, abs=1e-3)
+
+
+def test_start_seq_picks_the_first_waypoint_at_or_after_it():
+    route = _route()
+    wp4 = _plan(route).positions_m[1]
+    active = _plan(route, start_seq=3, ref=_at_rest(_plan(route).positions_m[0]))
+    assert active.seqs == (4, 6)
+    np.testing.assert_allclose(active.positions_m[0], wp4)
+    np.testing.assert_allclose(active.durations_s, [4, 4], atol=1e-3)  # starts at seq 2
+    assert _plan(route, start_seq=99).seqs == (2, 4, 6)  # beyond the end: from the start
+    assert plan_route(None, 1, frame=FRAME, ref=_at_rest(H), t_s=0.0, params=PARAMS,
+                      delta_m=0.35, speed_m_s=2.0) is None
+
+
+def test_progress_reaches_misses_and_completes():
+    active = _plan(_route())
+    a, events = progress(active, 13.9, active.positions_m[0])
+    assert events == [] and a.next_index == 0  # the reference has not arrived
+    a, events = progress(active, 14.0, active.positions_m[0] + [0.3, 0, 0])
+    assert events == [WaypointReached(2, 4)] and a.next_index == 1
+    # far off at the arrival: waits until a quarter of the next leg after the departure
+    far = active.positions_m[1] + [1.0, 0, 0]
+    a2, events = progress(a, 18.9, far)
+    assert events == [] and a2.next_index == 1
+    a2, events = progress(a, 19.01, far)
+    assert events == [WaypointMissed(4, pytest.approx(1.0), 6)]
+    a3, events = progress(a2, 22.0, active.positions_m[2])
+    assert events == [WaypointReached(6, None), RouteComplete(6)] and a3.complete
+    assert progress(a3, 30.0, active.positions_m[2])[1] == []  # complete stays quiet
+
+
+def test_plan_payload_keys_and_times():
+    active = _plan(_route())
+    payload = plan_payload(active, t_ns=10_000_000_000, params=PARAMS, law="snap_feedforward",
+                           delta_m=0.35)
+    assert set(payload) == {"waypoints", "leg_durations_s", "parameters", "mission_start_ns"}
+    assert [set(w) for w in payload["waypoints"]] == [{"seq", "x", "y", "z", "t"}] * 3
+    assert [w["seq"] for w in payload["waypoints"]] == [2, 4, 6]
+    assert np.allclose([w["t"] for w in payload["waypoints"]], [4, 8, 12], atol=1e-3)
+    assert payload["parameters"] == {"params": PARAMS.to_dict(), "law": "snap_feedforward",
+                                     "delta_m": 0.35}
+    assert payload["mission_start_ns"] == 10_000_000_000
+
+
+# -- an AUTO flight of the Vehicle ---------------------------------------------------------------
+
+def test_auto_flight_arrives_on_time_and_loiters_at_the_goal():
+    v = make_vehicle()
+    wire = Wire(v)
+    items = square_items(v, *SQUARE)
+    assert wire.upload(items) == mavlink.MAV_MISSION_ACCEPTED
+    assert (v.mission_seq, v.mission_state) == (1, MissionState.NOT_STARTED)
+    assert v.arm().accepted
+    ack, _ = wire.command(mavlink.MAV_CMD_DO_SET_MODE, 1, mavlink.COPTER_MODE_AUTO)
+    assert ack.result == 0
+    # DO_SET_MODE + MISSION_START (as `qpsfly fly` sends both) must not restart the mission
+    ack, _ = wire.command(mavlink.MAV_CMD_MISSION_START, 0, 0)
+    assert ack.result == 0
+    out = []
+    while v.mode == Mode.AUTO and v.t_s < 30.0:
+        v.step(20, v.t_s)
+        o, events = v.drain()
+        out += o
+        wire.events += events
+    assert v.mission_state == MissionState.COMPLETE and v.mode == Mode.LOITER
+    assert [m.seq for m in out if m.get_type() == "MISSION_ITEM_REACHED"] == [2, 4, 6]
+    assert np.linalg.norm(v.position_m - (v.home_m + SQUARE[0][-1])) < 0.05
+    events = wire.events
+    plans = [e for e in events if e.name == "plan"]
+    assert len(plans) == 1
+    assert np.allclose([w["t"] for w in plans[0].data["waypoints"]], [4, 8, 12], atol=1e-3)
+    start = next(e.t_ns for e in events if e.name == "mission_start")
+    arrivals = [(e.t_ns - start) / 1e9 for e in events if e.name == "waypoint_reached"]
+    assert np.allclose(arrivals, [4, 8, 12], atol=0.03)
+    names = [e.name for e in events]
+    for needed in ("armed", "mode", "mission_uploaded", "mission_start", "takeoff",
+                   "waypoint_reached", "mission_complete"):
+        assert needed in names, needed
+    current = [m for m in out if m.get_type() == "MISSION_CURRENT"]
+    assert (current[-1].seq, current[-1].mission_state) == (6, mavlink.MISSION_STATE_COMPLETE)
+
+
+def test_a_mission_changed_in_flight_stops_it():
+    v = make_vehicle()
+    wire = Wire(v)
+    assert wire.upload(square_items(v, [[0, 0, 0], [0, 0, 3], [20, 0, 3]], [0, 3, 20])) == 0
+    assert v.arm().accepted and v.set_mode(Mode.AUTO).accepted
+    while v.mission_seq < 4:
+        v.step(20, v.t_s)
+    v.drain()
+    new = square_items(v, [[0, 0, 0], [-5, 0, 3]], [0, 5])
+    assert wire.upload(new) == 0
+    assert any(e.name == "statustext" and "Mission changed" in e.text for e in wire.events)
+    assert v.mode == Mode.LOITER and v.active is None
+    snap = v.snapshot()
+    assert (snap.mission_seq, snap.mission_total, snap.mission_state) == (1, 2, 2)
+    assert v.missions.mission == tuple(new)

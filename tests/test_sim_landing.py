@@ -1,0 +1,169 @@
+"""sim.landing on its own (surface, RTL plan, touchdown, ground tracking), then LAND and RTL
+of a Vehicle over a hand-made map, chunk by chunk with sim time passed in, no sockets."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from test_sim_support import HOME, make_vehicle
+
+from qpsfly.dynamics.params import QPSParams
+from qpsfly.frames import LocalFrame
+from qpsfly.planning.grid import SearchGrid
+from qpsfly.protocol.enums import CopterMode as Mode
+from qpsfly.protocol.enums import LandedState
+from qpsfly.terrain import ElevationMap
+from sim.landing import (
+    RTL_MIN_CLIMB_M,
+    GroundTracker,
+    LandingSite,
+    Touchdown,
+    landed_state,
+    landing_reference,
+    rtl_plan,
+)
+from sim.offboard import GOTO_MASK, SetpointRequest
+
+PARAMS = QPSParams.compose()
+H = LocalFrame(HOME).to_enu(HOME)
+GROUND_M, ROOF_M = 750.0, 775.0
+
+
+def _walled_map():
+    """Ground at 750 m around home, a 2 m wide roof at x = 20..21 m up to 775 m."""
+    nx, ny, i0, j0 = 70, 24, -12, -12
+    heights = np.full((ny, nx), GROUND_M)
+    heights[:, 20 - i0:22 - i0] = ROOF_M
+    return ElevationMap.from_elevation(heights, i0 + round(H[0]), j0 + round(H[1]), 1.0, 1.0)
+
+
+def _at_rest(p):
+    ref = np.zeros((5, 3))
+    ref[0] = p
+    return ref
+
+
+def test_home_altitude_without_a_map_at_home_and_off_the_map():
+    plain = LandingSite(H, HOME.alt_m)
+    assert plain.surface_m(H[0] + 30, H[1] - 7) == HOME.alt_m
+    site = LandingSite(H, HOME.alt_m, 0.65, _walled_map())
+    assert site.surface_m(H[0] + 1.0, H[1]) == HOME.alt_m  # within footprint + D of home
+    assert site.surface_m(H[0] + 500, H[1]) == HOME.alt_m  # off the map
+
+
+def test_the_surface_is_the_highest_return_under_the_footprint_below_the_vehicle():
+    site = LandingSite(H, HOME.alt_m, 0.65, _walled_map())
+    x_roof = round(H[0]) + 20.5
+    assert site.surface_m(x_roof, H[1], below_z_m=780.0) == ROOF_M  # on the roof
+    assert site.surface_m(x_roof, H[1], below_z_m=760.0) == GROUND_M  # a roof beside it
+    assert site.surface_m(round(H[0]) + 35, H[1]) == GROUND_M  # the street, 3 m below home
+    assert site.surface_m(round(H[0]) + 18.6, H[1], below_z_m=780.0) == ROOF_M  # footprint
+
+
+def test_landing_reference_goes_straight_down_below_the_surface():
+    ref = _at_rest(H + [3, 4, 10])
+    traj = landing_reference(5.0, ref, 751.0, PARAMS)
+    end = traj.evaluate(1e3)
+    np.testing.assert_allclose(end[0], [H[0] + 3, H[1] + 4, 751.0 - 0.02], atol=1e-9)
+    np.testing.assert_allclose(traj.evaluate(5.0)[0], ref[0], atol=1e-9)
+
+
+def test_rtl_climbs_to_home_plus_5_m_or_over_the_terrain():
+    low = rtl_plan(0.0, _at_rest(H + [10, 0, 1]), H, PARAMS, 2.0)
+    assert low.cruise_z_m == pytest.approx(H[2] + RTL_MIN_CLIMB_M)
+    assert not low.terrain_limited and not low.leaves_map
+    np.testing.assert_allclose(low.trajectory.evaluate(1e3)[0], H - [0, 0, 0.02], atol=1e-9)
+    high = rtl_plan(0.0, _at_rest(H + [10, 0, 12]), H, PARAMS, 2.0)
+    assert high.cruise_z_m == pytest.approx(H[2] + 12)  # never descends to cruise
+    grid = SearchGrid.from_map(_walled_map())
+    over = rtl_plan(0.0, _at_rest([round(H[0]) + 40, H[1], 754.0]), H, PARAMS, 2.0, grid)
+    assert over.terrain_limited and over.cruise_z_m > ROOF_M + 1.0
+    # the reference crosses the wall above the cruise altitude's floor
+    ts = np.linspace(0.0, 200.0, 4001)
+    p = over.trajectory.sample(ts)[:, 0]
+    on_wall = (p[:, 0] > round(H[0]) + 19.5) & (p[:, 0] < round(H[0]) + 21.5)
+    assert on_wall.any() and p[on_wall, 2].min() >= over.cruise_z_m - 1e-6
+    offmap = rtl_plan(0.0, _at_rest(H + [500, 0, 5]), H, PARAMS, 2.0, grid)
+    assert offmap.leaves_map
+
+
+def test_touchdown_needs_a_quarter_second_settled():
+    td = Touchdown()
+    assert not td.update(1.0, True, 0.0, True)  # no landing under way
+    td.start()
+    assert not td.update(1.0, True, 0.5, True)  # reference still moving
+    assert not td.update(1.02, True, 0.0, True)
+    assert not td.update(1.26, True, 0.0, True)
+    assert td.update(1.27, True, 0.0, True) and not td.landing
+    td.start()
+    assert not td.update(2.0, True, 0.0, True)
+    assert not td.update(2.1, True, 0.0, False)  # bounced: start over
+    assert not td.update(2.2, True, 0.0, True)
+    assert not td.update(2.44, True, 0.0, True)
+    assert not td.update(2.45, False, 0.0, True)  # disarmed meanwhile
+    assert td.landing
+
+
+def test_ground_tracker_events_and_landed_state():
+    g, td = GroundTracker(), Touchdown()
+    assert landed_state(g, td, on_ground=True) == LandedState.ON_GROUND
+    g.takeoff_target_z = 757.0
+    assert g.update(753.05, 753.0, True, False, True) is None  # not 10 cm up yet
+    assert g.update(753.2, 753.0, True, False, False) == "takeoff" and g.airborne
+    assert landed_state(g, td, on_ground=False) == LandedState.TAKEOFF
+    assert g.update(756.81, 753.0, True, False, False) is None
+    assert g.takeoff_target_z is None  # within 0.2 m of the target
+    assert landed_state(g, td, False) == LandedState.IN_AIR
+    td.start()
+    assert landed_state(g, td, False) == LandedState.LANDING
+    assert g.update(753.0, 753.0, True, True, True) == "landed" and not g.airborne
+    assert g.update(753.2, 753.0, False, False, False) is None  # disarmed: no takeoff
+
+
+# -- through the Vehicle --------------------------------------------------------------------------
+
+def _goto(v, enu, within_m=0.05, max_s=120.0):
+    """A position-only setpoint (the vehicle's own timing); steps until it is there."""
+    pos_ned = v.frame.enu_to_local_ned(np.asarray(enu, float))
+    v.setpoint(SetpointRequest(0, GOTO_MASK, pos_ned, np.zeros(3), np.zeros(3)), v.t_s)
+    t_end = v.t_s + max_s
+    while np.linalg.norm(v.position_m - enu) > within_m:
+        assert v.t_s < t_end, f"never reached {enu}"
+        v.step(20, v.t_s)
+
+
+def test_takeoff_then_land_on_the_roof_and_rtl_home():
+    v = make_vehicle(terrain_map=_walled_map())
+    assert v.set_mode(Mode.GUIDED).accepted and v.arm().accepted
+    assert v.takeoff(4.0).accepted
+    assert v.landed_state() == LandedState.ON_GROUND
+    while v.position_m[2] < H[2] + 3.95:
+        v.step(20, v.t_s)
+        assert v.t_s < 30
+    assert v.disarm().result != 0  # in the air: refused without the force
+    roof = np.array([round(H[0]) + 20.5, H[1], 780.0])
+    _goto(v, roof)
+    assert v.set_mode(Mode.LAND).accepted
+    assert v.landed_state() == LandedState.LANDING
+    while v.armed:
+        v.step(20, v.t_s)
+        assert v.t_s < 200
+    assert v.position_m[2] == pytest.approx(ROOF_M, abs=0.05)
+    # off the roof, RTL over the street home: lands at the home altitude again
+    assert v.set_mode(Mode.GUIDED).accepted and v.arm().accepted
+    assert v.takeoff(3.0).accepted
+    while v.position_m[2] < ROOF_M + 2.9:
+        v.step(20, v.t_s)
+    _, events = v.drain()
+    assert v.set_mode(Mode.RTL).accepted
+    while v.armed:
+        v.step(20, v.t_s)
+        assert v.t_s < 400
+    assert np.linalg.norm(v.position_m - H) < 0.1
+    _, more = v.drain()
+    names = [e.name for e in events + more if e.name != "statustext"]
+    assert names.count("takeoff") == 2 and names.count("landed") == 2  # both flights
+    assert names[-1] == "disarmed"
+    assert v.ground_alt_m == HOME.alt_m and math.isfinite(v.t_s)
