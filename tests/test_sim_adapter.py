@@ -6,9 +6,10 @@ from __future__ import annotations
 import hashlib
 import math
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
-from test_sim_support import Wire, make_vehicle
+from test_sim_support import Wire, make_vehicle, square_items
 
 from qpsfly.protocol.enums import CopterMode as Mode
 from sim.adapter import CAPABILITIES
@@ -247,3 +248,29 @@ def test_global_and_offset_setpoints_are_gotos_in_the_local_frame():
         0, v.sysid, 1, mavlink.MAV_FRAME_BODY_NED, 0b110111111000, 50.0, 0, 0,
         0, 0, 0, 0, 0, 0, 0, 0))
     assert v.setpoint_echo.position_ned == pytest.approx(here_ned + [1, 2, -3], abs=1e-6)
+
+
+def test_a_silent_upload_is_re_requested_then_cancelled_in_wall_time():
+    """The mission protocol's timeouts are wall-clock (the ground station's pace): every
+    0.5 s a re-request, after six a cancel ACK, and the old mission stays."""
+    v = make_vehicle()
+    wire = Wire(v)
+    old = square_items(v, [[0, 0, 0], [0, 0, 4], [8, 0, 4]], [0, 4, 8])
+    assert wire.upload(old) == 0
+    out = wire.send(mavlink.MAVLink_mission_count_message(v.sysid, 1, 5, 0), wall_s=10.0)
+    assert [(m.get_type(), m.seq) for m in out] == [("MISSION_REQUEST_INT", 0)]
+    repeats, cancel_at = [], None
+    wall = 10.0
+    while cancel_at is None and wall < 20.0:
+        wall = round(wall + 0.01, 2)
+        v.poll(wall)
+        got, events = v.drain()
+        wire.events += events
+        repeats += [wall for m in got if m.get_type() == "MISSION_REQUEST_INT"]
+        if any(m.get_type() == "MISSION_ACK" and m.type == mavlink.MAV_MISSION_OPERATION_CANCELLED
+               for m in got):
+            cancel_at = wall
+    assert np.allclose(np.diff([10.0, *repeats]), 0.5)  # one every 0.5 s of wall time
+    assert len(repeats) == 6 and cancel_at == pytest.approx(13.5)  # well within 8 s
+    assert v.missions.mission == tuple(old)
+    assert any(e.name == "statustext" and "timed out" in e.text for e in wire.events)

@@ -232,16 +232,30 @@ def test_vehicle_waits_for_the_stream_and_tracks_it_in_lockstep():
     assert np.linalg.norm(v.position_m - (h + [8, -3, 4])) < 0.05
 
 
-def test_stream_loss_fails_safe_to_loiter_after_half_a_second_of_sim_time():
+def test_stream_flight_then_loss_fails_safe_to_loiter_after_half_a_second_of_sim_time():
+    """A 20 Hz stream (speed-up 1: no lockstep) is tracked within delta and echoed; when it
+    stops the vehicle holds in LOITER 0.5 s of sim time after the last sample."""
     v, wall = _guided_vehicle(lockstep=False)
     h = v.home_m
-    traj = PiecewisePolynomial.from_waypoints(np.array([h, h + [0, 0, 3]]), [0.0, 2.5])
-    t0 = v.t_s
-    while v.t_s < t0 + 3.0:
-        _send(v, traj, t0, v.t_s, wall.tick(0.02))
-        last_sp_s = v.t_s  # the watchdog counts from the arrival
-        v.step(20, wall.t_s)
-    v.drain()
+    waypoints = np.array([h, h + [0, 0, 3], h + [4, 2, 3]])
+    t0 = v.t_s + 0.2
+    traj = PiecewisePolynomial.from_waypoints(waypoints, [t0, t0 + 2.5, t0 + 5.5])
+    sent, worst, last_sp_s = 0, 0.0, -1.0
+    while v.t_s < t0 + 6.0:
+        if v.t_s - last_sp_s >= 1.0 / 20 - 0.011:  # >= 20 Hz of vehicle time, 20 ms chunks
+            ref = traj.evaluate(v.t_s + 0.02)  # aim at where the vehicle will be
+            v.setpoint(SetpointRequest(round(v.t_s * 1000), PVA,
+                                       FRAME.enu_to_local_ned(ref[0]), enu_to_ned(ref[1]),
+                                       enu_to_ned(ref[2])), wall.t_s)
+            sent += v.t_s >= t0
+            last_sp_s = v.t_s  # the watchdog counts from the arrival
+        v.step(20, wall.tick(0.02))
+        worst = max(worst, float(np.linalg.norm(v.position_m - traj.evaluate(v.t_s)[0])))
+    assert sent >= 20 * 5.8 - 3 and worst <= 0.35
+    echo = v.snapshot()
+    assert echo.target_type_mask == PVA
+    assert np.allclose(echo.target_position_ned[:2] - FRAME.enu_to_local_ned(h)[:2], [2, 4],
+                       atol=0.05)  # NED of the last setpoint
     while v.mode == Mode.GUIDED and v.t_s < last_sp_s + 2.0:
         v.step(20, wall.tick(0.02))
     out, events = v.drain()
@@ -256,7 +270,18 @@ def test_stream_loss_fails_safe_to_loiter_after_half_a_second_of_sim_time():
     assert any(e.name == "statustext" and e.text.startswith("Offboard") for e in events)
     for _ in range(50):  # it holds where the stream left it
         v.step(20, wall.tick(0.02))
-    assert np.linalg.norm(v.position_m - (h + [0, 0, 3])) < 0.1
+    assert np.linalg.norm(v.position_m - waypoints[-1]) < 0.1
+
+
+def test_modes_of_an_offboard_flight():
+    v = Vehicle(QPSParams.compose(), FRAME, HOME, offboard_timeout_s=0.5)
+    v.offboard_lockstep = False
+    assert v.arm().accepted and v.set_mode(Mode.GUIDED).accepted
+    v.setpoint(_req(FRAME.enu_to_local_ned(v.home_m), vel=(0, 0, 0), stamp_ms=0), 0.0)
+    for k in range(40):
+        v.step(20, 0.02 * k)
+    _, events = v.drain()
+    assert [e.mode for e in events if e.name == "mode"] == ["GUIDED", "LOITER"]
 
 
 def test_a_goto_ends_the_stream_and_the_same_goto_again_keeps_its_transition():

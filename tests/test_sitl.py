@@ -1,8 +1,10 @@
-"""SITL vehicle protocol tests: the vehicle runs in a thread (SitlVehicle.run), a raw
-pymavlink ground station talks to it over real UDP sockets on 127.0.0.1.
+"""SITL interop tests: the vehicle runs in a thread (SitlVehicle.run), a raw pymavlink
+ground station talks to it over real UDP sockets on 127.0.0.1.
 
-Each test gets its own port and sysid. Flights use short missions at ``--speedup max``
-(or a small speed-up where the client paces itself by the vehicle's clock).
+Each test gets its own port and sysid. Flights use short missions at ``--speedup max``;
+their waits are counted in the vehicle's reported time (``RawGcs.recv_sim``), with a wall
+clock guard only against a hang. Each part's logic (commands, modes, failsafes, AUTO,
+offboard, landing) is unit-tested without sockets in tests/test_sim_*.py.
 """
 
 from __future__ import annotations
@@ -205,12 +207,12 @@ def test_aborted_upload_keeps_old_mission(rig):
     r.gcs.send(new[2].to_message(r.gcs.mav, r.sysid, 1))
     assert r.gcs.recv("MISSION_REQUEST_INT", 3, lambda m: m.seq == 0) is not None
 
-    # 3. ... and then the ground station goes silent: re-requests, then a cancel ACK
-    t0 = time.monotonic()
-    ack = r.gcs.recv("MISSION_ACK", 8)
+    # 3. ... and then the ground station goes silent: re-requests, then a cancel ACK (its
+    # wall-clock timing: tests/test_sim_adapter.py)
+    ack = r.gcs.recv("MISSION_ACK", 30)
     assert ack.type == mavlink.MAV_MISSION_OPERATION_CANCELLED
     repeats = [m for m in r.gcs.received if m.get_type() == "MISSION_REQUEST_INT"]
-    assert len(repeats) >= 5 and time.monotonic() - t0 < 8
+    assert len(repeats) >= 5
     assert r.gcs.download()[0] == old
 
 
@@ -252,52 +254,6 @@ def test_mission_error_acks(rig):
         other.close()
 
 
-# -- commands ---------------------------------------------------------------------------------
-
-def test_command_acks_and_rates(rig):
-    r = rig()
-    ack = r.gcs.command(31999)  # not a command this vehicle knows
-    assert ack.result == mavlink.MAV_RESULT_UNSUPPORTED
-    assert r.gcs.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5).result == (
-        mavlink.MAV_RESULT_FAILED)  # not armed
-    assert r.gcs.set_mode(mavlink.COPTER_MODE_LAND).result == 0
-    ack = r.gcs.arm()
-    assert ack.result == mavlink.MAV_RESULT_FAILED  # refused, with the reason as text
-    assert any(m.get_type() == "STATUSTEXT" and m.text.startswith("PreArm")
-               for m in r.gcs.received)
-    assert r.gcs.set_mode(77).result == mavlink.MAV_RESULT_DENIED
-    assert r.mode() == mavlink.COPTER_MODE_LAND
-
-    # COMMAND_INT works too
-    r.gcs.send(mavlink.MAVLink_command_int_message(
-        r.sysid, 1, 0, mavlink.MAV_CMD_DO_SET_MODE, 0, 0, 1, mavlink.COPTER_MODE_GUIDED,
-        0, 0, 0, 0, 0))
-    ack = r.gcs.recv("COMMAND_ACK", 3, lambda m: m.command == mavlink.MAV_CMD_DO_SET_MODE)
-    assert ack.result == 0
-    assert r.gcs.recv("HEARTBEAT", 3, lambda m: m.custom_mode == 4) is not None
-
-    # SET_MESSAGE_INTERVAL: disable ATTITUDE, then restore it; GET_MESSAGE_INTERVAL
-    att = mavlink.MAVLINK_MSG_ID_ATTITUDE
-    assert r.gcs.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, att, -1).result == 0
-    r.gcs.collect(0.2)
-    assert not any(m.get_type() == "ATTITUDE" for m in r.gcs.collect(1.0))
-    assert r.gcs.command(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, att).result == 0
-    assert r.gcs.recv("MESSAGE_INTERVAL", 3).interval_us == -1
-    assert r.gcs.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, att, 0).result == 0
-    assert r.gcs.recv("ATTITUDE", 3) is not None
-    assert r.gcs.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1000).result == (
-        mavlink.MAV_RESULT_DENIED)
-
-    # REQUEST_DATA_STREAM (no ack): stop POSITION, start it again
-    r.gcs.send(mavlink.MAVLink_request_data_stream_message(
-        r.sysid, 1, mavlink.MAV_DATA_STREAM_POSITION, 4, 0))
-    r.gcs.collect(0.2)
-    assert not any(m.get_type() == "GLOBAL_POSITION_INT" for m in r.gcs.collect(1.0))
-    r.gcs.send(mavlink.MAVLink_request_data_stream_message(
-        r.sysid, 1, mavlink.MAV_DATA_STREAM_POSITION, 4, 1))
-    assert r.gcs.recv("GLOBAL_POSITION_INT", 3) is not None
-
-
 # -- flights ----------------------------------------------------------------------------------
 
 def _extrema(log_path):
@@ -318,13 +274,8 @@ def test_auto_flight_reaches_goal_with_item_reached(rig):
     assert r.gcs.set_mode(mavlink.COPTER_MODE_AUTO).result == 0
     # DO_SET_MODE + MISSION_START (as `qpsfly fly` sends both) must not restart the mission
     assert r.gcs.command(mavlink.MAV_CMD_MISSION_START, 0, 0).result == 0
-    done = None
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline and done is None:
-        for m in r.gcs.poll_one_batch():
-            if m.get_type() == "MISSION_CURRENT" and m.mission_state == 5:
-                done = m
-    assert done is not None, "mission never completed"
+    done = r.gcs.recv_sim("MISSION_CURRENT", 30.0, lambda m: m.mission_state == 5)
+    assert done is not None, "mission never completed"  # a 12 s mission
     # Everything the GCS received, including what arrived while it waited for a command's
     # ACK (a fast vehicle may reach the first waypoint by then).
     reached = [m.seq for m in r.gcs.received if m.get_type() == "MISSION_ITEM_REACHED"]
@@ -351,22 +302,6 @@ def test_auto_flight_reaches_goal_with_item_reached(rig):
         assert needed in names, needed
     assert data.has_topic("/mavlink/in/MISSION_ITEM_INT")
     assert data.has_topic("/mavlink/out/HEARTBEAT")
-
-
-def test_mission_changed_in_flight_loiters(rig):
-    r = rig(speedup=4.0)
-    items = plan_to_items(r.plan([[0, 0, 0], [0, 0, 3], [20, 0, 3]], [0, 3, 20]))
-    assert r.gcs.upload(items) == 0
-    assert r.gcs.arm().result == 0
-    assert r.gcs.set_mode(mavlink.COPTER_MODE_AUTO).result == 0
-    assert r.gcs.recv("MISSION_ITEM_REACHED", 10) is not None
-    new = plan_to_items(r.plan([[0, 0, 0], [-5, 0, 3]], [0, 5]))
-    assert r.gcs.upload(new) == 0
-    assert r.gcs.recv("STATUSTEXT", 3, lambda m: "Mission changed" in m.text) is not None
-    assert r.gcs.recv("HEARTBEAT", 3, lambda m: m.custom_mode == 5) is not None
-    cur = r.gcs.recv("MISSION_CURRENT", 3)
-    assert (cur.seq, cur.total, cur.mission_state) == (1, 2, 2)  # new mission, not started
-    assert r.gcs.download()[0] == new
 
 
 def _stream_setpoints(r, traj, t_start_s, t_end_s, rate_hz=20.0, stop_after_s=None):
@@ -396,45 +331,6 @@ def _stream_setpoints(r, traj, t_start_s, t_end_s, rate_hz=20.0, stop_after_s=No
             sent += t_now >= t_start_s
             last_t = t_now
     raise AssertionError("vehicle clock stopped")
-
-
-def test_offboard_flight_and_stream_loss(rig):
-    from qpsfly.dynamics import PiecewisePolynomial
-
-    r = rig(speedup=1.0, log=True)
-    r.gcs.start_heartbeats()
-    # LOCAL_POSITION_NED at 50 Hz of sim time: the client's clock
-    r.gcs.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
-                  mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20000)
-    assert r.gcs.arm().result == 0
-    assert r.gcs.set_mode(mavlink.COPTER_MODE_GUIDED).result == 0
-    t0 = r.gcs.recv("LOCAL_POSITION_NED", 3).time_boot_ms / 1000.0 + 0.2
-    h = r.home_enu
-    waypoints = np.array([h, h + [0, 0, 3], h + [4, 2, 3]])
-    traj = PiecewisePolynomial.from_waypoints(waypoints, [t0, t0 + 2.5, t0 + 5.5])
-    sent, _t_end = _stream_setpoints(r, traj, t0, t0 + 6.0)
-    assert sent >= 20 * 5.8 - 3  # 20 Hz of vehicle time
-    echo = r.gcs.recv("POSITION_TARGET_LOCAL_NED", 3)
-    assert echo.type_mask == 0b110000000000
-    assert np.allclose([echo.x, echo.y], [2, 4], atol=0.05)  # NED of the last setpoint
-    # the stream stops: LOITER within offboard_timeout (0.5 s sim and wall), holding
-    assert r.gcs.recv("HEARTBEAT", 4, lambda m: m.custom_mode == 5) is not None
-    r.gcs.collect(1.0)
-    v = r.sitl.vehicle
-    assert np.linalg.norm(v.position_m - waypoints[-1]) < 0.1
-    assert any(m.get_type() == "STATUSTEXT" and "Offboard" in m.text
-               for m in r.gcs.received)
-    r.close()
-    data, max_err = _extrema(r.log_path)
-    assert max_err <= DELTA
-    last_sp_ns = data.topic("/mavlink/in/SET_POSITION_TARGET_LOCAL_NED").t_ns.max()
-    failsafe = [e for e in data.events if e.event == "failsafe"]
-    assert len(failsafe) == 1 and 0.5 <= (failsafe[0].t_ns - last_sp_ns) / 1e9 < 0.6
-    modes = [e.mode for e in data.events if e.event == "mode"]
-    assert modes == ["GUIDED", "LOITER"]
-    ends = [e for e in data.events if e.event == "offboard_end"]
-    assert len(ends) == 1 and ends[0].mode == "LOITER" and "lost" in ends[0].text
-    assert ends[0].t_ns == failsafe[0].t_ns
 
 
 def test_offboard_lockstep_at_max_speedup(rig):
@@ -561,49 +457,6 @@ def test_offboard_answer_driven_stream_at_max_speedup(rig):
     assert np.linalg.norm(flown - want, axis=1).max() <= DELTA
 
 
-def test_stream_feedforward_recovers_jerk_and_snap():
-    """Three samples of a quadratic acceleration: the parabola fit is exact."""
-    from sim.references import stream_feedforward
-
-    jerk0, snap = np.array([1.0, -2.0, 0.5]), np.array([3.0, 0.0, -1.0])
-
-    def accel(t):
-        return 0.2 + jerk0 * t + snap * t * t / 2
-
-    ts = [1.0, 1.02, 1.05]
-    j, s = stream_feedforward([(t, accel(t)) for t in ts])
-    np.testing.assert_allclose(s, snap, rtol=1e-6, atol=1e-6)
-    np.testing.assert_allclose(j, jerk0 + snap * ts[-1], rtol=1e-6, atol=1e-6)
-    j, s = stream_feedforward([(1.0, accel(1.0)), (1.02, accel(1.02))])
-    np.testing.assert_allclose(s, 0.0)  # two samples: a difference quotient
-    assert np.all(np.isfinite(j))
-    # a jumpy stream (a 5 m/s^2 step in 20 ms) is not differenced
-    j, s = stream_feedforward([(0.0, np.zeros(3)), (0.02, np.zeros(3)), (0.04, np.full(3, 5.0))])
-    assert not j.any() and not s.any()
-    assert not np.any(stream_feedforward([(0.0, np.ones(3))])[0])
-
-
-def test_gcs_heartbeat_loss_failsafe_loiter_then_land(rig):
-    r = rig(gcs_timeout_s=1.5, failsafe_loiter_s=1.0, speedup=4.0)
-    r.gcs.start_heartbeats(hz=5)
-    items = plan_to_items(r.plan([[0, 0, 0], [0, 0, 3], [30, 0, 3]], [0, 3, 30]))
-    assert r.gcs.upload(items) == 0
-    assert r.gcs.arm().result == 0
-    assert r.gcs.set_mode(mavlink.COPTER_MODE_AUTO).result == 0
-    assert r.gcs.recv("MISSION_ITEM_REACHED", 10) is not None  # climbed, on the long leg
-    r.gcs.stop_heartbeats()
-    t0 = time.monotonic()
-    lost = r.gcs.recv("STATUSTEXT", 5, lambda m: "GCS heartbeat lost" in m.text)
-    assert lost is not None and time.monotonic() - t0 > 1.3  # 1.5 s of wall time
-    assert r.gcs.recv("STATUSTEXT", 3, lambda m: m.text == "Mode LOITER") is not None
-    assert r.gcs.recv("STATUSTEXT", 10, lambda m: m.text == "Mode LAND") is not None
-    assert r.gcs.recv("HEARTBEAT", 3, lambda m: m.custom_mode == 9) is not None
-    disarmed = r.gcs.recv("HEARTBEAT", 20, lambda m: not m.base_mode & 128)
-    assert disarmed is not None
-    ext = r.gcs.recv("EXTENDED_SYS_STATE", 3)
-    assert ext.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
-
-
 # -- security and hostile input ------------------------------------------------------------
 
 def test_signing_refuses_unsigned_arm(rig):
@@ -693,16 +546,17 @@ def test_takeoff_rtl_lands_and_disarms(rig):
     assert r.gcs.arm().result == 0
     ack = r.gcs.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 4.0)
     assert ack.result == mavlink.MAV_RESULT_ACCEPTED
-    assert r.gcs.recv("EXTENDED_SYS_STATE", 5,
-                      lambda m: m.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR) is not None
-    assert r.gcs.recv("GLOBAL_POSITION_INT", 10, lambda m: m.relative_alt > 3950) is not None
+    assert r.gcs.recv_sim("EXTENDED_SYS_STATE", 30,
+                          lambda m: m.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR) is not None
+    assert r.gcs.recv_sim("GLOBAL_POSITION_INT", 30, lambda m: m.relative_alt > 3950) is not None
     # disarming in the air is refused without the force magic
     assert r.gcs.arm(False).result == mavlink.MAV_RESULT_FAILED
     # a goto setpoint (position only), then RTL: back to home, land, disarm
     p = r.sitl.vehicle.frame.enu_to_local_ned(r.home_enu + [3, 4, 4])
     r.gcs.send(mavlink.MAVLink_set_position_target_local_ned_message(
         0, r.sysid, 1, mavlink.MAV_FRAME_LOCAL_NED, 0b110111111000, *p, 0, 0, 0, 0, 0, 0, 0, 0))
-    assert r.gcs.recv("LOCAL_POSITION_NED", 15, lambda m: abs(m.x - 4) + abs(m.y - 3) < 0.05)
+    assert r.gcs.recv_sim("LOCAL_POSITION_NED", 60,
+                          lambda m: abs(m.x - 4) + abs(m.y - 3) < 0.05)
     assert r.gcs.command(mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH).result == 0
     assert r.gcs.recv("HEARTBEAT", 30, lambda m: m.custom_mode == 6 and not m.base_mode & 128)
     v = r.sitl.vehicle
@@ -722,7 +576,7 @@ def test_safety_violation_reported(rig):
     assert r.gcs.upload(items) == 0
     assert r.gcs.arm().result == 0
     assert r.gcs.set_mode(mavlink.COPTER_MODE_AUTO).result == 0
-    text = r.gcs.recv("STATUSTEXT", 10, lambda m: m.text.startswith("Safety:"))
+    text = r.gcs.recv_sim("STATUSTEXT", 30, lambda m: m.text.startswith("Safety:"))
     assert text is not None and text.severity == mavlink.MAV_SEVERITY_CRITICAL
     assert "rotor_speed" in text.text or "tracking_error" in text.text
     r.gcs.collect(0.5)

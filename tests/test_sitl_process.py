@@ -76,15 +76,9 @@ def test_auto_flight_in_a_process_logged(tmp_path):
         assert gcs.upload(items) == 0
         assert gcs.arm().result == 0
         assert gcs.set_mode(mavlink.COPTER_MODE_AUTO).result == 0
-        reached = []
-        done = False
-        deadline = time.monotonic() + 30
-        while not done and time.monotonic() < deadline:
-            for m in gcs.poll_one_batch():
-                if m.get_type() == "MISSION_ITEM_REACHED":
-                    reached.append(m.seq)
-                done |= m.get_type() == "MISSION_CURRENT" and m.mission_state == 5
-        assert done and reached == [2, 4, 6]
+        done = gcs.recv_sim("MISSION_CURRENT", 40.0, lambda m: m.mission_state == 5)
+        reached = [m.seq for m in gcs.received if m.get_type() == "MISSION_ITEM_REACHED"]
+        assert done is not None and reached == [2, 4, 6]  # a 14 s mission
         gpos = gcs.recv("GLOBAL_POSITION_INT", 3)
         goal = plan.geodetic()[-1]
         assert abs(gpos.lat / 1e7 - goal[0]) < 1e-6 and abs(gpos.lon / 1e7 - goal[1]) < 1e-6

@@ -86,12 +86,13 @@ delta = 0.35
     return path
 
 
-def _goto(r, enu, within_m=0.05, timeout=30):
+def _goto(r, enu, within_m=0.05, sim_s=120.0):
     p = r.sitl.vehicle.frame.enu_to_local_ned(enu)
     r.gcs.send(mavlink.MAVLink_set_position_target_local_ned_message(
         0, r.sysid, 1, mavlink.MAV_FRAME_LOCAL_NED, 0b110111111000, *p, 0, 0, 0, 0, 0, 0, 0, 0))
-    got = r.gcs.recv("LOCAL_POSITION_NED", timeout,
-                     lambda m: np.linalg.norm([m.x - p[0], m.y - p[1], m.z - p[2]]) < within_m)
+    got = r.gcs.recv_sim(
+        "LOCAL_POSITION_NED", sim_s,
+        lambda m: np.linalg.norm([m.x - p[0], m.y - p[1], m.z - p[2]]) < within_m)
     assert got is not None, f"never reached {enu}"
 
 
@@ -101,7 +102,7 @@ def _climb_above_home(r, height_m):
     assert r.gcs.set_mode(mavlink.COPTER_MODE_GUIDED).result == 0
     assert r.gcs.arm().result == 0
     assert r.gcs.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 4.0).result == 0
-    assert r.gcs.recv("GLOBAL_POSITION_INT", 15, lambda m: m.relative_alt > 3950)
+    assert r.gcs.recv_sim("GLOBAL_POSITION_INT", 30, lambda m: m.relative_alt > 3950)
     home = r.home_enu
     _goto(r, home + [0, 0, height_m])
     return home
@@ -159,8 +160,8 @@ def test_land_touches_down_on_the_roof_or_the_street_below(tmp_path, walled_miss
         assert r.gcs.set_mode(mavlink.COPTER_MODE_GUIDED).result == 0
         assert r.gcs.arm().result == 0
         assert r.gcs.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0).result == 0
-        assert r.gcs.recv("GLOBAL_POSITION_INT", 15,
-                          lambda m: m.alt / 1000 > WALL_TOP_M + 2.9) is not None
+        assert r.gcs.recv_sim("GLOBAL_POSITION_INT", 30,
+                              lambda m: m.alt / 1000 > WALL_TOP_M + 2.9) is not None
         _goto(r, [35.0, home[1], WALL_TOP_M + 3.0])
         assert r.gcs.set_mode(mavlink.COPTER_MODE_LAND).result == 0
         assert r.gcs.recv("HEARTBEAT", 60, lambda m: not m.base_mode & 128) is not None

@@ -17,6 +17,8 @@ from pathlib import Path
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 REPO = Path(__file__).resolve().parents[1]
+#: Wall seconds a sim-time wait may take before it counts as a hang (a guard, not a bound).
+WALL_HANG_GUARD_S = 120.0
 
 
 def free_udp_port() -> int:
@@ -47,6 +49,7 @@ class RawGcs:
         self.target_system = target_system
         self.vehicle_addr = None
         self.received: list = []
+        self.vehicle_ms: int | None = None  # newest time_boot_ms the vehicle reported
         self._hb_stop = threading.Event()
         self._hb_thread = None
         self._lock = threading.Lock()
@@ -80,6 +83,8 @@ class RawGcs:
             self.sock.settimeout(0.0)
         self.sock.settimeout(0.05)
         self.received.extend(out)
+        for m in out:
+            self._clock(m)
         return out
 
     def recv(self, types, timeout: float = 5.0, cond=None):
@@ -101,7 +106,51 @@ class RawGcs:
         self.vehicle_addr = addr
         msgs = [m for m in (self.mav.parse_buffer(data) or []) if m.get_type() != "BAD_DATA"]
         self.received.extend(msgs)
+        for m in msgs:
+            self._clock(m)
         return msgs
+
+    def _clock(self, m) -> None:
+        t = getattr(m, "time_boot_ms", None)
+        if t is not None and m.get_srcSystem() == self.target_system:
+            self.vehicle_ms = t if self.vehicle_ms is None else max(self.vehicle_ms, t)
+
+    def recv_sim(self, types, sim_s: float, cond=None,
+                 wall_guard_s: float = WALL_HANG_GUARD_S):
+        """The next message of ``types`` satisfying ``cond`` within ``sim_s`` seconds of the
+        vehicle's clock (its reported time_boot_ms, as ArduPilot's autotest counts), or None.
+
+        The wall-clock guard only stops a hung vehicle: a loaded host slows the vehicle's
+        clock and this wait alike. For messages of the sim-time streams and event-driven ones
+        (STATUSTEXT, MISSION_CURRENT on change); HEARTBEAT is a wall-clock stream, and at
+        ``--speedup max`` at most one or two arrive in any span of sim time a flight takes,
+        so waits for it stay in wall time. Note the wall cap on each stream thins a sim-time
+        stream at a large speed-up (one message per 20 ms of wall time), so give ``sim_s``
+        room for that granularity.
+        """
+        if isinstance(types, str):
+            types = {types}
+        start_ms = self.vehicle_ms
+        wall_end = time.monotonic() + wall_guard_s
+        while time.monotonic() < wall_end:
+            for m in self.poll_one_batch():
+                if m.get_type() in types and (cond is None or cond(m)):
+                    return m
+            if start_ms is None:
+                start_ms = self.vehicle_ms
+            elif self.vehicle_ms - start_ms > sim_s * 1000.0:
+                return None
+        raise AssertionError(f"vehicle clock hung waiting for {sorted(types)}")
+
+    def wait_vehicle_time(self, until_ms: int, wall_guard_s: float = WALL_HANG_GUARD_S) -> list:
+        """Collect messages until the vehicle reports time_boot_ms >= ``until_ms``."""
+        out = []
+        wall_end = time.monotonic() + wall_guard_s
+        while self.vehicle_ms is None or self.vehicle_ms < until_ms:
+            if time.monotonic() > wall_end:
+                raise AssertionError(f"vehicle clock hung before {until_ms} ms")
+            out.extend(self.poll_one_batch())
+        return out
 
     def collect(self, seconds: float) -> list:
         end = time.monotonic() + seconds
