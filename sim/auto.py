@@ -24,11 +24,13 @@ import numpy as np
 from qpsfly.dynamics.params import QPSParams
 from qpsfly.dynamics.trajectory import PiecewisePolynomial
 from qpsfly.frames import GeoPoint, LocalFrame
-from qpsfly.protocol.mission_items import MissionRoute
+from qpsfly.protocol.enums import MissionState, mavlink
+from qpsfly.protocol.mission_items import MissionCodecError, MissionRoute, decode_route
 from sim.references import RouteReference, default_leg_duration_s
 
 __all__ = [
     "ActiveRoute",
+    "AutoMission",
     "RouteComplete",
     "WaypointMissed",
     "WaypointReached",
@@ -205,3 +207,71 @@ def plan_payload(active: ActiveRoute, *, t_ns: int, params: QPSParams, law: str,
         "parameters": {"params": params.to_dict(), "law": law, "delta_m": delta_m},
         "mission_start_ns": int(t_ns),
     }
+
+
+class AutoMission:
+    """The uploaded mission as AUTO flies it: the decoded route, the current seq (what
+    MISSION_CURRENT reports), the MISSION_STATE and the :class:`ActiveRoute` being flown.
+
+    Parameters
+    ----------
+    home_alt_m : float
+        Home altitude AMSL (m), for items with relative altitudes.
+    """
+
+    def __init__(self, home_alt_m: float):
+        self.home_alt_m = float(home_alt_m)
+        self.route: MissionRoute | None = None
+        self.seq = 0
+        self.state = MissionState.NO_MISSION
+        self.active: ActiveRoute | None = None
+
+    @property
+    def flyable(self) -> bool:
+        """There are waypoints to fly."""
+        return self.route is not None and self.route.n_waypoints > 0
+
+    def validate(self, items) -> tuple[int, str] | None:
+        """None, or (MAV_MISSION_RESULT, text) for an upload this vehicle cannot fly."""
+        try:
+            decode_route(items, home_alt_m=self.home_alt_m)
+        except MissionCodecError as exc:
+            return mavlink.MAV_MISSION_ERROR, f"Mission rejected: {exc}"
+        return None
+
+    def load(self, items) -> None:
+        """A new mission (item 0 is home): not started, AUTO starts at seq 1."""
+        self.route = decode_route(items, home_alt_m=self.home_alt_m)
+        self.seq = 1 if len(items) > 1 else 0
+        self.state = MissionState.NOT_STARTED if self.route.n_waypoints else (
+            MissionState.NO_MISSION)
+
+    def clear(self) -> None:
+        self.route, self.seq, self.state = None, 0, MissionState.NO_MISSION
+
+    def pause(self) -> bool:
+        """An ACTIVE mission is PAUSED (the route stops); True when it was active."""
+        self.active = None
+        if self.state == MissionState.ACTIVE:
+            self.state = MissionState.PAUSED
+            return True
+        return False
+
+    def start(self, start_seq: int, **plan) -> ActiveRoute | None:
+        """Fly from ``start_seq`` (:func:`plan_route` keywords); None: nothing to fly."""
+        active = plan_route(self.route, start_seq, **plan)
+        if active is not None:
+            self.active, self.seq, self.state = active, active.seqs[0], MissionState.ACTIVE
+        return active
+
+    def advance(self, t_s: float, position_m: np.ndarray):
+        """:func:`progress` of the active route, event by event (a generator): the seq
+        follows each event as it is taken, so a MISSION_CURRENT sent for it reports it;
+        COMPLETE at the end."""
+        self.active, events = progress(self.active, t_s, position_m)
+        for ev in events:
+            if isinstance(ev, RouteComplete):
+                self.active, self.state = None, MissionState.COMPLETE
+            elif ev.next_seq is not None:
+                self.seq = ev.next_seq
+            yield ev

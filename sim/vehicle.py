@@ -31,7 +31,6 @@ from qpsfly.dynamics.params import QPSParams
 from qpsfly.frames import GeoPoint, LocalFrame
 from qpsfly.protocol.enums import CopterMode as Mode
 from qpsfly.protocol.enums import LandedState, MavResult, MissionState, mavlink
-from qpsfly.protocol.mission_items import MissionCodecError, MissionRoute, decode_route
 from sim import auto, landing
 from sim.adapter import CAPABILITIES, MAV_COMP_ID_AUTOPILOT1, MavlinkAdapter
 from sim.commander import FORCE_DISARM_MAGIC, Commander, Failsafe, Outcome
@@ -149,14 +148,11 @@ class Vehicle:
         self.offboard = OffboardStream(offboard_timeout_s)
         self.touchdown, self.ground = landing.Touchdown(), landing.GroundTracker()
         self.streams = StreamScheduler(stream_wall_cap_hz)
+        self.mission = auto.AutoMission(home.alt_m)
         self.missions = MissionServer(self.sysid, MAV_COMP_ID_AUTOPILOT1,
-                                      validate=self._validate_mission)
+                                      validate=self.mission.validate)
         self.outbox: list = []
         self.events: list[VehicleEvent] = []
-        self.mission_seq = 0
-        self.mission_state = MissionState.NO_MISSION
-        self._route: MissionRoute | None = None
-        self.active: auto.ActiveRoute | None = None  # the AUTO route being flown
         self.setpoint_echo = Setpoint()
         self._wall_s = 0.0  # the wall time of the message or chunk being handled
         self._events_ns = 0  # newest event stamp (offboard_start is clamped to it)
@@ -188,7 +184,10 @@ class Vehicle:
     t_s = property(lambda self: self.sim.t_ns * 1e-9)
     armed = property(lambda self: bool(self.sim.armed))
     position_m = property(lambda self: np.asarray(self.sim.state.position_m, dtype=float))
-    has_mission = property(lambda self: self._route is not None and self._route.n_waypoints > 0)
+    has_mission = property(lambda self: self.mission.flyable)
+    mission_seq = property(lambda self: self.mission.seq)
+    mission_state = property(lambda self: self.mission.state)
+    active = property(lambda self: self.mission.active)  # the AUTO route being flown
 
     @property
     def offboard_lockstep(self) -> bool:
@@ -272,7 +271,7 @@ class Vehicle:
         self._end_stream("simulation fault")
         if was_armed:
             self._event("disarmed")
-        self.active = None
+        self.mission.active = None
         self.touchdown.cancel()
         self.ground.airborne = False
 
@@ -319,11 +318,9 @@ class Vehicle:
         if new != Mode.GUIDED or self.offboard.active:
             self._end_stream(f"mode {new.name}", new)
         self._enter_mode(new)
-        self.active = None
         self.ground.takeoff_target_z = None
         self.touchdown.cancel()
-        if self.mission_state == MissionState.ACTIVE:
-            self.mission_state = MissionState.PAUSED
+        if self.mission.pause():
             self._send_mission_current()
         if not self.armed:
             return outcome
@@ -391,11 +388,9 @@ class Vehicle:
             return outcome
         self.sim.armed = False
         self._hold_here()
-        self.active = None
+        self.mission.pause()
         self.touchdown.cancel()
         self._end_stream("disarmed")
-        if self.mission_state == MissionState.ACTIVE:
-            self.mission_state = MissionState.PAUSED
         self._event("disarmed", text=why)
         self._statustext(mavlink.MAV_SEVERITY_INFO, "Disarming motors")
         return outcome
@@ -463,33 +458,21 @@ class Vehicle:
             self._event("offboard_end", mode=mode.name, text=reason)
 
     # ================================================================== mission / AUTO
-    def _validate_mission(self, items) -> tuple[int, str] | None:
-        try:
-            decode_route(items, home_alt_m=self.home.alt_m)
-        except MissionCodecError as exc:
-            return mavlink.MAV_MISSION_ERROR, f"Mission rejected: {exc}"
-        return None
-
     def on_mission_replies(self, replies: list) -> None:
         """Send the mission server's replies, then act on its events and texts."""
         self.outbox.extend(replies)
         for ev in self.missions.drain_events():
             mission = isinstance(ev, (MissionUploaded, MissionCleared)) and ev.mission_type == 0
-            if mission and self.active is not None:
+            if mission and self.mission.active is not None:
                 # the route being flown no longer exists: stop and hold, let the GCS decide
                 self._statustext(mavlink.MAV_SEVERITY_WARNING, "Mission changed in flight: LOITER")
                 self.set_mode(Mode.LOITER)
             if mission and isinstance(ev, MissionUploaded):
-                items = self.missions.mission
-                self._route = decode_route(items, home_alt_m=self.home.alt_m)
-                self.mission_seq = 1 if len(items) > 1 else 0
-                self.mission_state = (MissionState.NOT_STARTED if self._route.n_waypoints
-                                      else MissionState.NO_MISSION)
+                self.mission.load(self.missions.mission)
                 self._event("mission_uploaded", text=f"{ev.count} items")
                 self._send_mission_current()
             elif mission:
-                self._route, self.mission_seq = None, 0
-                self.mission_state = MissionState.NO_MISSION
+                self.mission.clear()
                 self._send_mission_current()
             elif isinstance(ev, SetCurrentRequest):
                 self.set_current(ev.seq)
@@ -499,69 +482,62 @@ class Vehicle:
 
     def mission_start(self, first: int) -> Outcome:
         """MISSION_START from ``first`` (0 = the current seq, or 1 after completion)."""
-        if not self.has_mission:
+        m = self.mission
+        if not m.flyable:
             return Outcome(MavResult.FAILED, "no mission to fly")
-        running = self.mode == Mode.AUTO and self.mission_state == MissionState.ACTIVE
-        if running and first in (0, self.mission_seq):
+        running = self.mode == Mode.AUTO and m.state == MissionState.ACTIVE
+        if running and first in (0, m.seq):
             return Outcome(MavResult.ACCEPTED)  # already flying it (DO_SET_MODE + START)
         if first > 0:
             if first >= len(self.missions.mission):
                 return Outcome(MavResult.DENIED, f"mission seq {first} out of range")
-            self.mission_seq = first
-        elif self.mission_state == MissionState.COMPLETE:
-            self.mission_seq = 1
+            m.seq = first
+        elif m.state == MissionState.COMPLETE:
+            m.seq = 1
         if self.mode == Mode.AUTO and self.armed:
-            self._start_route(self.mission_seq)
+            self._start_route(m.seq)
             return Outcome(MavResult.ACCEPTED)
         return self.set_mode(Mode.AUTO)
 
     def set_current(self, seq: int) -> bool:
+        """MISSION_SET_CURRENT / DO_SET_MISSION_CURRENT; False when out of range."""
         count = len(self.missions.mission)
         if not 0 <= seq < count:
             self._statustext(mavlink.MAV_SEVERITY_WARNING, f"Mission seq {seq} out of range")
             return False
-        self.mission_seq = max(seq, 1) if count > 1 else seq
+        self.mission.seq = max(seq, 1) if count > 1 else seq
         if self.mode == Mode.AUTO and self.armed:
-            self._start_route(self.mission_seq)
-        elif self.mission_state == MissionState.COMPLETE:
-            self.mission_state = MissionState.NOT_STARTED
+            self._start_route(self.mission.seq)
+        elif self.mission.state == MissionState.COMPLETE:
+            self.mission.state = MissionState.NOT_STARTED
         self._send_mission_current()
         return True
 
     def _start_route(self, start_seq: int) -> None:
-        active = auto.plan_route(self._route, start_seq, frame=self.frame,
-                                 ref=self.reference_state(), t_s=self.t_s, params=self.params,
-                                 delta_m=self.delta_m, speed_m_s=self.default_speed_m_s)
+        active = self.mission.start(start_seq, frame=self.frame, ref=self.reference_state(),
+                                    t_s=self.t_s, params=self.params, delta_m=self.delta_m,
+                                    speed_m_s=self.default_speed_m_s)
         if active is None:
             return
         self.sim.set_reference(active.trajectory)
-        self.active = active
-        self.mission_seq = active.seqs[0]
-        self.mission_state = MissionState.ACTIVE
-        self._event("mission_start", seq=self.mission_seq)
+        self._event("mission_start", seq=self.mission.seq)
         self.events.append(VehicleEvent(self.t_ns, "plan", data=auto.plan_payload(
             active, t_ns=self.t_ns, params=self.params, law=self.law, delta_m=self.delta_m)))
         self._send_mission_current()
 
     def _progress_route(self) -> None:
-        self.active, events = auto.progress(self.active, self.t_s, self.position_m)
-        for ev in events:
+        for ev in self.mission.advance(self.t_s, self.position_m):
             if isinstance(ev, auto.RouteComplete):
-                self.active = None
-                self.mission_state = MissionState.COMPLETE
-                self._event("mission_complete", seq=self.mission_seq)
+                self._event("mission_complete", seq=self.mission.seq)
                 self._statustext(mavlink.MAV_SEVERITY_INFO, "Mission complete: holding (LOITER)")
                 self._enter_mode(Mode.LOITER)
-                self._send_mission_current()
-                continue
-            if isinstance(ev, auto.WaypointReached):
+            elif isinstance(ev, auto.WaypointReached):
                 self.outbox.append(mavlink.MAVLink_mission_item_reached_message(ev.seq))
                 self._event("waypoint_reached", seq=ev.seq)
             else:
                 self._statustext(mavlink.MAV_SEVERITY_WARNING,
                                  f"Missed waypoint {ev.seq} by {ev.distance_m:.2f} m")
-            if ev.next_seq is not None:
-                self.mission_seq = ev.next_seq
+            if isinstance(ev, auto.RouteComplete) or ev.next_seq is not None:
                 self._send_mission_current()
 
     # ================================================================== messages

@@ -15,6 +15,7 @@ from qpsfly.protocol.enums import CopterMode as Mode
 from qpsfly.protocol.enums import MissionState, mavlink
 from qpsfly.protocol.mission_items import decode_route
 from sim.auto import (
+    AutoMission,
     RouteComplete,
     WaypointMissed,
     WaypointReached,
@@ -169,3 +170,33 @@ def test_a_mission_changed_in_flight_stops_it():
     snap = v.snapshot()
     assert (snap.mission_seq, snap.mission_total, snap.mission_state) == (1, 2, 2)
     assert v.missions.mission == tuple(new)
+
+
+def test_auto_mission_state_follows_load_start_advance_and_pause():
+    m = AutoMission(HOME.alt_m)
+    assert (m.seq, m.state, m.flyable) == (0, MissionState.NO_MISSION, False)
+    items = square_items(make_vehicle(), *SQUARE)
+    assert m.validate(items) is None
+    bad = list(items)
+    bad[-1] = replace(bad[-1], x=950_000_000)  # latitude 95 degrees
+    code, text = m.validate(bad)
+    assert code == mavlink.MAV_MISSION_ERROR and text.startswith("Mission rejected:")
+    m.load(items)
+    assert (m.seq, m.state, m.flyable) == (1, MissionState.NOT_STARTED, True)
+    active = m.start(1, frame=FRAME, ref=_at_rest(H), t_s=10.0, params=PARAMS, delta_m=0.35,
+                     speed_m_s=2.0)
+    assert m.active is active and (m.seq, m.state) == (2, MissionState.ACTIVE)
+    seqs = []
+    for ev in m.advance(14.0, active.positions_m[0]):
+        seqs.append(m.seq)  # the seq has followed the event when it is taken
+        assert ev == WaypointReached(2, 4)
+    assert seqs == [4]
+    assert m.pause() and m.state == MissionState.PAUSED and m.active is None
+    assert not m.pause()
+    m.start(4, frame=FRAME, ref=_at_rest(active.positions_m[0]), t_s=20.0, params=PARAMS,
+            delta_m=0.35, speed_m_s=2.0)
+    events = list(m.advance(30.0, m.active.positions_m[-1]))
+    assert events[-1] == RouteComplete(6) and m.state == MissionState.COMPLETE
+    assert m.active is None and m.seq == 6
+    m.clear()
+    assert (m.seq, m.state, m.flyable, m.route) == (0, MissionState.NO_MISSION, False, None)
