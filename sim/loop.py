@@ -31,9 +31,10 @@ import numpy as np
 
 from qpsfly import __version__
 from qpsfly.frames import LocalFrame
+from sim.adapter import MAV_COMP_ID_AUTOPILOT1
 from sim.config import DEFAULT_HOME, SitlConfig, SitlError
 from sim.endpoint import MavlinkEndpoint
-from sim.vehicle import MAV_COMP_ID_AUTOPILOT1, Vehicle
+from sim.vehicle import Vehicle
 
 __all__ = ["SitlVehicle"]
 

@@ -363,6 +363,7 @@ class Vehicle:
         return self.commander.prearm_failure(self.has_mission, self._on_ground_now())
 
     def arm(self) -> Outcome:
+        """Arm (rotors to hover thrust at once); AUTO starts its route, GUIDED waits for a stream."""
         if self.armed:
             return Outcome(MavResult.ACCEPTED)
         outcome = self.commander.arm_request(self.armed, self.has_mission, self._on_ground_now())
@@ -380,6 +381,7 @@ class Vehicle:
         return outcome
 
     def disarm(self, why: str = "", force: bool = False) -> Outcome:
+        """Disarm (in the air only when ``force``d); ``why`` goes into the log's event."""
         if not self.armed:
             return Outcome(MavResult.ACCEPTED)
         outcome = self.commander.disarm_request(self.armed, self._on_ground_now(), force)
@@ -395,7 +397,8 @@ class Vehicle:
         self._statustext(mavlink.MAV_SEVERITY_INFO, "Disarming motors")
         return outcome
 
-    _arm = arm  # the former private names, for callers that drive a Vehicle directly
+    # the former private names, for callers that drive a Vehicle directly (tests/test_wind.py)
+    _arm = arm
     _disarm = disarm
 
     def takeoff(self, alt_m: float, absolute: bool = False) -> Outcome:
@@ -553,10 +556,8 @@ class Vehicle:
             self.on_mission_replies(replies)
 
     def heartbeat(self):
+        """HEARTBEAT now (the loop sends it at 1 Hz of wall time)."""
         return self.adapter.heartbeat()
-
-    def autopilot_version(self):
-        return self.adapter.autopilot_version()
 
     def _event(self, name: str, *, seq: int | None = None, mode: str = "", text: str = "",
                t_ns: int | None = None) -> None:
