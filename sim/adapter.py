@@ -63,10 +63,10 @@ _PARAM_MESSAGES = {"PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"}
 
 # MAVLink FTP (the ftp payload: seq u16, session, opcode, size, req_opcode, burst, pad, offset)
 _FTP_HEADER = 12
-_FTP_ACK, _FTP_NAK = 128, 129
-_FTP_TERMINATE_SESSION, _FTP_RESET_SESSIONS = 1, 2
-_FTP_OPEN_OPS = (4, 5, 6, 7)  # OpenFileRO, ReadFile, CreateFile, WriteFile
-_FTP_ERR_FAIL_FILE_NOT_FOUND, _FTP_ERR_UNKNOWN_COMMAND = 10, 7
+_FTP_ACK, _FTP_NAK = mavlink.MAV_FTP_OPCODE_ACK, mavlink.MAV_FTP_OPCODE_NAK
+_FTP_ACKED = (mavlink.MAV_FTP_OPCODE_TERMINATESESSION, mavlink.MAV_FTP_OPCODE_RESETSESSION)
+_FTP_FILE_OPS = (mavlink.MAV_FTP_OPCODE_OPENFILERO, mavlink.MAV_FTP_OPCODE_READFILE,
+                 mavlink.MAV_FTP_OPCODE_CREATEFILE, mavlink.MAV_FTP_OPCODE_WRITEFILE)
 
 
 def _finite(*values) -> bool:
@@ -289,9 +289,9 @@ class MavlinkAdapter:
         seq, session, opcode = payload[0] | payload[1] << 8, payload[2], payload[3]
         if opcode >= _FTP_ACK:  # an ACK/NAK from the other side: nothing to answer
             return
-        terminate = opcode in (_FTP_TERMINATE_SESSION, _FTP_RESET_SESSIONS)  # ACK these
-        error = (_FTP_ERR_FAIL_FILE_NOT_FOUND if opcode in _FTP_OPEN_OPS
-                 else _FTP_ERR_UNKNOWN_COMMAND)
+        terminate = opcode in _FTP_ACKED
+        error = (mavlink.MAV_FTP_ERR_FILENOTFOUND if opcode in _FTP_FILE_OPS
+                 else mavlink.MAV_FTP_ERR_UNKNOWNCOMMAND)
         reply = bytearray(251)
         reply[0:2] = ((seq + 1) & 0xFFFF).to_bytes(2, "little")
         reply[2], reply[3] = session, _FTP_ACK if terminate else _FTP_NAK
