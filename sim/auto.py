@@ -11,8 +11,8 @@ Pure (no sockets, no clock of its own): sim time in seconds is passed in.
 * :func:`progress` advances it: a waypoint is reached when the reference has arrived and
   the vehicle is within its acceptance radius (default delta); it is missed a quarter of
   the next leg after the reference left it.
-* :func:`plan_payload` is the ``/mission/plan`` event payload (one function, so the
-  typed record the log will take can replace it in one place).
+* :func:`plan_record` is the ``/mission/plan`` record of a started route, built by the one
+  builder :func:`qpsfly.telemetry.records.mission_plan_record`.
 """
 
 from __future__ import annotations
@@ -21,11 +21,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from qpsfly.dynamics.controller import ControlLaw
 from qpsfly.dynamics.params import QPSParams
 from qpsfly.dynamics.trajectory import PiecewisePolynomial
 from qpsfly.frames import GeoPoint, LocalFrame
 from qpsfly.protocol.enums import MissionState, mavlink
 from qpsfly.protocol.mission_items import MissionCodecError, MissionRoute, decode_route
+from qpsfly.telemetry.records import MissionPlanRecord, mission_plan_record
 from sim.references import RouteReference, default_leg_duration_s
 
 __all__ = [
@@ -34,7 +36,7 @@ __all__ = [
     "RouteComplete",
     "WaypointMissed",
     "WaypointReached",
-    "plan_payload",
+    "plan_record",
     "plan_route",
     "progress",
 ]
@@ -194,19 +196,14 @@ def progress(active: ActiveRoute, t_s: float, position_m: np.ndarray
     return replace(active, next_index=k), events
 
 
-def plan_payload(active: ActiveRoute, *, t_ns: int, params: QPSParams, law: str,
-                 delta_m: float) -> dict:
-    """The ``/mission/plan`` payload of a route started at ``t_ns`` (ns of sim time)."""
-    return {
-        "waypoints": [
-            {"seq": int(s), "x": float(p[0]), "y": float(p[1]), "z": float(p[2]),
-             "t": float(t - active.t0_s)}
-            for s, p, t in zip(active.seqs, active.positions_m, active.arrivals_s)
-        ],
-        "leg_durations_s": [float(d) for d in active.durations_s],
-        "parameters": {"params": params.to_dict(), "law": law, "delta_m": delta_m},
-        "mission_start_ns": int(t_ns),
-    }
+def plan_record(active: ActiveRoute, *, t_ns: int, params: QPSParams, law: ControlLaw | str,
+                 delta_m: float) -> MissionPlanRecord:
+    """The ``/mission/plan`` record of a route started at ``t_ns`` (ns of sim time)."""
+    return mission_plan_record(
+        active.seqs, active.positions_m, np.asarray(active.arrivals_s) - active.t0_s,
+        active.durations_s, {"params": params.to_dict(), "law": ControlLaw(law).value,
+                             "delta_m": delta_m},
+        int(t_ns))
 
 
 class AutoMission:

@@ -524,7 +524,7 @@ class Vehicle:
             return
         self.sim.set_reference(active.trajectory)
         self._event("mission_start", seq=self.mission.seq)
-        self.events.append(VehicleEvent(self.t_ns, "plan", data=auto.plan_payload(
+        self.events.append(VehicleEvent(self.t_ns, "plan", data=auto.plan_record(
             active, t_ns=self.t_ns, params=self.params, law=self.law, delta_m=self.delta_m)))
         self._send_mission_current()
 

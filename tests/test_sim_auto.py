@@ -19,7 +19,7 @@ from sim.auto import (
     RouteComplete,
     WaypointMissed,
     WaypointReached,
-    plan_payload,
+    plan_record,
     plan_route,
     progress,
 )
@@ -104,10 +104,10 @@ def test_progress_reaches_misses_and_completes():
     assert progress(a3, 30.0, active.positions_m[2])[1] == []  # complete stays quiet
 
 
-def test_plan_payload_keys_and_times():
+def test_plan_record_keys_and_times():
     active = _plan(_route())
-    payload = plan_payload(active, t_ns=10_000_000_000, params=PARAMS, law="snap_feedforward",
-                           delta_m=0.35)
+    payload = plan_record(active, t_ns=10_000_000_000, params=PARAMS, law="snap_feedforward",
+                          delta_m=0.35).to_payload()
     assert set(payload) == {"waypoints", "leg_durations_s", "parameters", "mission_start_ns"}
     assert [set(w) for w in payload["waypoints"]] == [{"seq", "x", "y", "z", "t"}] * 3
     assert [w["seq"] for w in payload["waypoints"]] == [2, 4, 6]
@@ -143,7 +143,7 @@ def test_auto_flight_arrives_on_time_and_loiters_at_the_goal():
     events = wire.events
     plans = [e for e in events if e.name == "plan"]
     assert len(plans) == 1
-    assert np.allclose([w["t"] for w in plans[0].data["waypoints"]], [4, 8, 12], atol=1e-3)
+    assert np.allclose([w["t"] for w in plans[0].data.to_payload()["waypoints"]], [4, 8, 12], atol=1e-3)
     start = next(e.t_ns for e in events if e.name == "mission_start")
     arrivals = [(e.t_ns - start) / 1e9 for e in events if e.name == "waypoint_reached"]
     assert np.allclose(arrivals, [4, 8, 12], atol=0.03)
