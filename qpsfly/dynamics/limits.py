@@ -217,9 +217,9 @@ def trajectory_extrema(
     return TrajectoryExtrema(
         horizontal_speed_m_s=float(speed[i_s]),
         t_horizontal_speed_s=float(t[i_s]),
-        climb_rate_m_s=max(float(v[i_c, 2]), 0.0),
+        climb_rate_m_s=max(0.0, float(v[i_c, 2])),  # 0.0 first: never -0.0
         t_climb_rate_s=float(t[i_c]),
-        descent_rate_m_s=max(float(-v[i_d, 2]), 0.0),
+        descent_rate_m_s=max(0.0, float(-v[i_d, 2])),
         t_descent_rate_s=float(t[i_d]),
         tilt_deg=float(tilt[i_t]),
         t_tilt_s=float(t[i_t]),
