@@ -230,7 +230,9 @@ def min_snap_trajectory(waypoints_m, durations_s, t0_s: float = 0.0) -> Piecewis
     Raises
     ------
     DynamicsError
-        Fewer than 2 waypoints, wrong shapes, non-finite values, durations <= 0.
+        Fewer than 2 waypoints, wrong shapes, non-finite values, durations <= 0, or
+        durations so unequal that a piece misses its end waypoint in floating point by
+        more than ``END_TOLERANCE_M`` (see "Range" in the module docstring).
     """
     waypoints, durations, t0 = _check_inputs(waypoints_m, durations_s, t0_s)
     return _assemble(waypoints, _optimal_states(waypoints, durations), durations, t0)
@@ -240,9 +242,9 @@ def normalised_coefficients(waypoints_m, durations_s) -> np.ndarray:
     """The min-snap pieces in normalised time: ascending coefficients of ``q_k(s)``.
 
     ``p(t_k + s T_k) = q_k(s)`` for s in [0, 1]; the k-th velocity is ``q_k'(s) / T_k``,
-    the acceleration ``q_k''(s) / T_k^2``. Same inputs and checks as
-    :func:`min_snap_trajectory`, shape (N - 1, 3, 8); the time allocation's inner loop
-    uses this to skip building a trajectory.
+    the acceleration ``q_k''(s) / T_k^2``. Same inputs and input checks as
+    :func:`min_snap_trajectory` (not its end-waypoint check), shape (N - 1, 3, 8); the time
+    allocation's inner loop uses this to skip building a trajectory.
     """
     waypoints, durations, _ = _check_inputs(waypoints_m, durations_s, 0.0)
     e = _end_states(_optimal_states(waypoints, durations), durations)
