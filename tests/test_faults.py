@@ -25,4 +25,4 @@ def test_a_flight_through_a_lossy_duplicating_reordering_link_completes_and_chec
     assert run.relay_stats["dropped"] > 0.2 * run.relay_stats["in"]  # the link was bad
     assert run.relay_stats["duplicated"] > 0 and run.relay_stats["reordered"] > 0
     assert run.completed, run.fly_tail
-    assert run.passed, run.check_tail
+    assert run.passed, "\n".join([run.check_tail, *run.check_failures])

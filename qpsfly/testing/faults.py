@@ -42,6 +42,7 @@ class FaultRun:
     relay_stats: dict
     fly_tail: str
     check_tail: str
+    check_failures: tuple[str, ...] = ()
 
     @property
     def completed(self) -> bool:
@@ -81,5 +82,6 @@ def fly_through_faults(mission: Path | None, plan_path: Path, map_path: Path | N
     wall = time.monotonic() - t0
     map_args = ("--map", str(map_path)) if map_path is not None else ()
     check = run_qpsfly("check", str(log_path), "--plan", str(plan_path), *map_args, timeout_s=300)
+    failures = tuple(ln for ln in check.stdout.splitlines() if " FAIL " in f" {ln} ")
     return FaultRun(seed, fly.returncode, check.returncode, wall, stats, _tail(fly.stderr),
-                    _tail(check.stdout))
+                    _tail(check.stdout), failures)
