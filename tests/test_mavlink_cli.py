@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 
@@ -10,7 +11,7 @@ import pytest
 from test_mavlink_support import REPO, SitlProcess, free_udp_port, short_plan
 
 from qpsfly.formats.plan_json import read_plan, write_plan
-from qpsfly.formats.qgc_plan import read_qgc_plan
+from qpsfly.formats.qgc_plan import QGC_FRAME, read_qgc_plan
 from qpsfly.formats.wpl import read_wpl
 from qpsfly.mavlink.link import MavlinkLink
 from qpsfly.protocol.mission_items import plan_to_items
@@ -50,7 +51,9 @@ def test_upload_download_fly_with_log(tmp_path, plan_file):
             r = qpsfly("download", "-o", str(out), *to_args)
             assert r.returncode == 0, r.stderr
         assert read_wpl(tmp_path / "down.waypoints") == items
-        assert read_qgc_plan(tmp_path / "down.plan") == items
+        # a .plan carries frames as QGC writes them (GLOBAL for GLOBAL_INT)
+        assert read_qgc_plan(tmp_path / "down.plan") == [
+            dataclasses.replace(it, frame=QGC_FRAME.get(it.frame, it.frame)) for it in items]
         back = read_plan(tmp_path / "down.json")
         np.testing.assert_allclose(back.durations_s, plan.durations_s, atol=1e-3)
         r = qpsfly("download", *to_args)  # WPL text on stdout

@@ -10,7 +10,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 import qpsfly.mavlink  # noqa: F401  (selects MAVLink 2 before pymavlink loads)
-from qpsfly.formats.qgc_plan import read_qgc_plan, write_qgc_plan
+from qpsfly.formats.qgc_plan import QGC_FRAME, read_qgc_plan, write_qgc_plan
 from qpsfly.formats.wpl import read_wpl, write_wpl
 from qpsfly.frames import GeoPoint, LocalFrame
 from qpsfly.plan import Plan
@@ -104,8 +104,9 @@ def test_write_wpl_from_plan_directly(plan, tmp_path):
     assert path.read_text().startswith("QGC WPL 110\n0\t1\t5\t16\t")  # home is current
 
 
-def test_qgc_plan_round_trip(plan, tmp_path):
-    items = plan_to_items(plan)
+@pytest.mark.parametrize("relative_alt", [False, True])
+def test_qgc_plan_round_trip(plan, tmp_path, relative_alt):
+    items = plan_to_items(plan, relative_alt=relative_alt)
     path = tmp_path / "m.plan"
     write_qgc_plan(items, path)
     doc = json.loads(path.read_text())
@@ -116,9 +117,22 @@ def test_qgc_plan_round_trip(plan, tmp_path):
     assert len(m["items"]) == len(items) - 1
     assert m["items"][0]["type"] == "SimpleItem" and len(m["items"][0]["params"]) == 7
     assert [e["doJumpId"] for e in m["items"]] == list(range(1, len(items)))
+    # what QGC writes: frames 0 / 3 with their AltitudeMode, never 5 / 6
+    nav = m["items"][1]
+    assert nav["frame"] == (3 if relative_alt else 0)
+    assert nav["AltitudeMode"] == (1 if relative_alt else 2)
+    assert nav["Altitude"] == nav["params"][6] and nav["AMSLAltAboveTerrain"] is None
+    assert m["globalPlanAltitudeMode"] == nav["AltitudeMode"]
+    assert "AltitudeMode" not in m["items"][0]  # DO_CHANGE_SPEED has no coordinate
+    assert (m["cruiseSpeed"], m["hoverSpeed"]) == (10.0, 10.0)  # ArduCopter's WPNAV_SPEED
     back = read_qgc_plan(path)
-    assert back == items
-    np.testing.assert_allclose(decode_route(back).leg_durations_s, plan.durations_s, atol=1e-3)
+    assert back == [dataclasses.replace(it, frame=QGC_FRAME.get(it.frame, it.frame))
+                    for it in items]
+    sent, got = decode_route(items), decode_route(back)
+    assert got.seqs == sent.seqs
+    np.testing.assert_array_equal(got.positions_geo, sent.positions_geo)
+    assert got.leg_durations_s == sent.leg_durations_s
+    np.testing.assert_allclose(got.leg_durations_s, plan.durations_s, atol=1e-3)
 
 
 def test_message_round_trip_int_and_float(plan):
@@ -244,3 +258,12 @@ def test_a_command_the_wire_cannot_carry_is_refused_before_any_upload(tmp_path, 
     err = capsys.readouterr().err
     assert code == 2 and "Traceback" not in err
     assert err.strip() == f"qpsfly: error: {path}:3: mission item 1: command 70000 outside 0..65535"
+
+
+def test_items_with_nan_params_equal_as_on_the_wire():
+    """QGC leaves yaw unset (NaN); an item must still equal its own copy (upload checks)."""
+    a = MissionItem(1, 3, 16, 0, 1, 0, 0, 0, float("nan"), 322318344, -1109543101, 10.0)
+    b = MissionItem(1, 3, 16, 0, 1, 0, 0, 0, float("nan"), 322318344, -1109543101, 10.0)
+    assert a == b and hash(a) == hash(b) and len({a, b}) == 1
+    assert a != dataclasses.replace(b, param4=0.0)
+    assert a != dataclasses.replace(b, z=10.5)

@@ -31,14 +31,24 @@ import numpy as np
 
 from qpsfly.errors import LinkError
 from qpsfly.formats.plan_json import read_plan
-from qpsfly.formats.qgc_plan import read_qgc_plan
+from qpsfly.formats.qgc_plan import load_qgc_plan
 from qpsfly.formats.wpl import read_wpl
 from qpsfly.frames import GeoPoint, LocalFrame, enu_to_ned, ned_to_enu
 from qpsfly.mavlink.action import ActionClient, ActionError, CommandResult, mode_name
 from qpsfly.mavlink.link import LinkConnectionError, MavlinkLink
-from qpsfly.mavlink.mission import MissionClient
+from qpsfly.mavlink.mission import MissionClient, MissionResult, MissionTransferError
 from qpsfly.mavlink.telemetry import MissionState, Telemetry
 from qpsfly.plan import Plan
+from qpsfly.protocol.fence import (
+    MAV_MISSION_TYPE_FENCE,
+    MAV_MISSION_TYPE_RALLY,
+    Fence,
+    RallyPoint,
+    fence_to_items,
+    items_to_fence,
+    items_to_rally,
+    rally_to_items,
+)
 from qpsfly.protocol.mission_items import (
     MissionCodecError,
     MissionItem,
@@ -53,8 +63,11 @@ __all__ = [
     "FlyStatus",
     "LogRecorder",
     "MissionSource",
+    "download_fence_and_rally",
     "fly",
+    "geofence_items",
     "load_mission_source",
+    "upload_fence_and_rally",
 ]
 
 MAV_MODE_FLAG_SAFETY_ARMED = 128
@@ -129,11 +142,18 @@ class FlyResult:
 
 @dataclass(frozen=True)
 class MissionSource:
-    """What a mission file gave: the items to upload and, when timed, the Plan."""
+    """What a mission file gave: the items to upload and, when timed, the Plan.
+
+    ``fence`` and ``rally`` are None for files that cannot hold them (plan.json, WPL): the
+    vehicle's own are then left alone. A .plan always defines both (empty = none), and
+    uploading it replaces the vehicle's, as QGroundControl does.
+    """
 
     path: Path
     items: tuple[MissionItem, ...]
     plan: Plan | None
+    fence: Fence | None = None
+    rally: tuple[RallyPoint, ...] | None = None
 
 
 def load_mission_source(path: str | Path, *, acceptance_radius_m: float = 0.35) -> MissionSource:
@@ -150,8 +170,9 @@ def load_mission_source(path: str | Path, *, acceptance_radius_m: float = 0.35) 
                                                        acceptance_radius_m=acceptance_radius_m)),
                              plan)
     if suffix == ".plan":
-        items = read_qgc_plan(path)
-    elif suffix in (".waypoints", ".txt", ".wpl", ".mission"):
+        doc = load_qgc_plan(path)
+        return MissionSource(path, doc.items, _plan_from_items(doc.items), doc.fence, doc.rally)
+    if suffix in (".waypoints", ".txt", ".wpl", ".mission"):
         items = read_wpl(path)
     else:
         raise MissionCodecError(
@@ -160,7 +181,12 @@ def load_mission_source(path: str | Path, *, acceptance_radius_m: float = 0.35) 
 
 
 def _plan_from_items(items: Sequence[MissionItem]) -> Plan | None:
-    route = decode_route(items)
+    try:
+        route = decode_route(items)
+    except MissionCodecError:
+        # e.g. a terrain-frame waypoint: no timed Plan, but the items still go to the
+        # vehicle, which is the one to accept or refuse them
+        return None
     if (route.n_waypoints == 0 or not np.all(np.isfinite(route.home_geo))
             or any(d is None or d <= 0 for d in route.leg_durations_s)):
         return None
@@ -175,6 +201,63 @@ def _plan_from_items(items: Sequence[MissionItem]) -> Plan | None:
         return None
     except Exception:  # noqa: BLE001  a degenerate route (e.g. repeated points) has no Plan
         return None
+
+
+# -- geofence and rally points -----------------------------------------------------------
+
+
+def geofence_items(source: MissionSource) -> list[tuple[int, list[MissionItem]]]:
+    """(mission_type, items) for the source's fence and rally points, fence first.
+
+    Empty for files without them; an empty list for a .plan without a fence (uploading it
+    clears the vehicle's, as QGC does). Encoding them here, before anything is sent, lets a
+    fence that cannot travel (a ceiling) be refused before the mission is uploaded.
+    """
+    out: list[tuple[int, list[MissionItem]]] = []
+    if source.fence is not None:
+        try:
+            out.append((MAV_MISSION_TYPE_FENCE, fence_to_items(source.fence)))
+        except MissionCodecError as exc:
+            raise MissionCodecError(f"{source.path}: {exc}") from None
+    if source.rally is not None:
+        out.append((MAV_MISSION_TYPE_RALLY, rally_to_items(source.rally)))
+    return out
+
+
+def upload_fence_and_rally(client: MissionClient,
+                           typed_items: list[tuple[int, list[MissionItem]]]) -> dict[str, int]:
+    """Upload each (mission_type, items) of :func:`geofence_items`; item counts by name."""
+    names = {MAV_MISSION_TYPE_FENCE: "fence", MAV_MISSION_TYPE_RALLY: "rally"}
+    counts = {}
+    for mission_type, items in typed_items:
+        try:
+            client.upload(items, mission_type=mission_type)
+        except MissionTransferError as exc:
+            raise MissionTransferError(f"{names[mission_type]} upload: {exc}",
+                                       exc.result) from None
+        counts[names[mission_type]] = len(items)
+    return counts
+
+
+def download_fence_and_rally(client: MissionClient, *, home_alt_m: float | None = None
+                             ) -> tuple[Fence, tuple[RallyPoint, ...]]:
+    """Download the vehicle's fence and rally points (a vehicle answering UNSUPPORTED for a
+    type keeps none of it). Items that are no fence / rally data are refused, not dropped."""
+    fence_items: tuple[MissionItem, ...] = ()
+    rally_items: tuple[MissionItem, ...] = ()
+    for mission_type in (MAV_MISSION_TYPE_FENCE, MAV_MISSION_TYPE_RALLY):
+        try:
+            got = client.download(mission_type=mission_type).items
+        except MissionTransferError as exc:
+            if exc.result is not MissionResult.UNSUPPORTED:
+                raise
+            got = ()
+        if mission_type == MAV_MISSION_TYPE_FENCE:
+            fence_items = got
+        else:
+            rally_items = got
+    return (items_to_fence(fence_items, home_alt_m=home_alt_m),
+            items_to_rally(rally_items, home_alt_m=home_alt_m))
 
 
 # -- log bridge ---------------------------------------------------------------------------
@@ -493,7 +576,9 @@ def _fly_auto(link, source, route, timeout_s, bridge, tracking, progress):
     actions = ActionClient(link)
     telemetry = Telemetry(link)
     missions = MissionClient(link)
+    extra = geofence_items(source)
     report = missions.upload(source.items)
+    upload_fence_and_rally(missions, extra)
     if bridge is not None:
         bridge.event("mission_uploaded", text=f"{report.n_items} items")
     nav_seqs = list(route.seqs)

@@ -111,7 +111,7 @@ def _f32(v: float) -> float:
     return float(np.float32(v))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class MissionItem:
     """One MAVLink mission item, quantised as on the wire.
 
@@ -165,6 +165,22 @@ class MissionItem:
                                         f"{getattr(self, name)} outside 0..255")
         if not (_INT32_MIN <= self.x <= _INT32_MAX and _INT32_MIN <= self.y <= _INT32_MAX):
             raise MissionCodecError(f"mission item {self.seq}: x/y outside int32")
+
+    # NaN params are common (QGC writes an unset yaw as null), and an item equals itself:
+    # compare as the wire does, NaN equal to NaN
+    def _key(self) -> tuple:
+        return tuple("nan" if isinstance(v, float) and math.isnan(v) else v
+                     for v in (self.seq, self.frame, self.command, self.current,
+                               self.autocontinue, self.param1, self.param2, self.param3,
+                               self.param4, self.x, self.y, self.z, self.mission_type))
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, MissionItem):
+            return NotImplemented
+        return self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
 
     # -- derived ------------------------------------------------------------------------
     @property

@@ -79,16 +79,20 @@ def _open_link(args, on_open=None):
 
 
 def _cmd_upload(args) -> int:
-    from qpsfly.app.fly import load_mission_source
+    from qpsfly.app.fly import geofence_items, load_mission_source, upload_fence_and_rally
     from qpsfly.mavlink.mission import MissionClient
 
     source = load_mission_source(args.mission, acceptance_radius_m=args.acceptance_radius)
+    extra = geofence_items(source)  # a fence that cannot travel is refused before sending
     link = _open_link(args)
     try:
-        report = MissionClient(link).upload(source.items)
+        client = MissionClient(link)
+        report = client.upload(source.items)
+        counts = upload_fence_and_rally(client, extra)
     finally:
         link.close()
-    print(f"uploaded {report.n_items} items to system {link.target_system} in "
+    also = "".join(f", {n} {name} items" for name, n in counts.items())
+    print(f"uploaded {report.n_items} items{also} to system {link.target_system} in "
           f"{report.elapsed_s:.3f} s ({report.retries} retries)", file=sys.stderr)
     return 0
 
@@ -96,19 +100,25 @@ def _cmd_upload(args) -> int:
 def _cmd_download(args) -> int:
     from pathlib import Path
 
-    from qpsfly.app.fly import _plan_from_items
+    from qpsfly.app.fly import _plan_from_items, download_fence_and_rally
     from qpsfly.formats.plan_json import write_plan
     from qpsfly.formats.qgc_plan import write_qgc_plan
     from qpsfly.formats.wpl import write_wpl
     from qpsfly.mavlink.mission import MissionClient
-    from qpsfly.protocol.mission_items import MissionCodecError
+    from qpsfly.protocol.mission_items import ABSOLUTE_ALT_FRAMES, MissionCodecError
 
     out = Path(args.output) if args.output else None
     if out is not None and out.suffix.lower() not in (".waypoints", ".txt", ".plan", ".json"):
         raise MissionCodecError(f"{out}: unknown output type (use .waypoints, .plan or .json)")
     link = _open_link(args)
+    fence, rally = None, ()
     try:
-        report = MissionClient(link).download()
+        client = MissionClient(link)
+        report = client.download()
+        if out is not None and out.suffix.lower() == ".plan":  # the one format that holds them
+            home = report.items[0] if report.items else None
+            home_alt = home.z if home is not None and home.frame in ABSOLUTE_ALT_FRAMES else None
+            fence, rally = download_fence_and_rally(client, home_alt_m=home_alt)
     finally:
         link.close()
     items = list(report.items)
@@ -120,7 +130,7 @@ def _cmd_download(args) -> int:
             write_wpl(items, path)
             sys.stdout.write(path.read_text())
     elif out.suffix.lower() == ".plan":
-        write_qgc_plan(items, out)
+        write_qgc_plan(items, out, fence=fence, rally=rally)
     elif out.suffix.lower() == ".json":
         plan = _plan_from_items(items)
         if plan is None:
