@@ -46,14 +46,24 @@ from qpsfly.errors import MissionError, QpsflyError
 from qpsfly.frames import GeoPoint, LocalFrame
 from qpsfly.planning.astar import Weighting
 from qpsfly.planning.simplify import Simplification
+from qpsfly.protocol.fence import (
+    Fence,
+    FenceCircle,
+    FenceError,
+    FencePolygon,
+    FenceZone,
+    RallyPoint,
+)
 
 __all__ = [
     "SYNTHETIC_SITES",
     "EnvironmentSpec",
+    "FenceSpec",
     "Key",
     "Mission",
     "PayloadSpec",
     "PlannerSpec",
+    "RallySpec",
     "SafetySpec",
     "SyntheticSite",
     "TerrainSpec",
@@ -296,6 +306,54 @@ class EnvironmentSpec(_Spec):
         return WindModel(self.wind_m_s, self.gust_std_m_s, self.gust_time_constant_s)
 
 
+#: Types of the [fence] / [rally] keys: polygons of [lat, lon] vertices, [lat, lon, value]s.
+Polygons = tuple[tuple[tuple[float, float], ...], ...]
+Triples = tuple[tuple[float, float, float], ...]
+
+
+@dataclass(frozen=True)
+class FenceSpec(_Spec):
+    """Geofence (beyond the paper): the planner keeps epsilon + delta inside every inclusion
+    zone, outside every exclusion zone and below the ceiling; a .plan carries the zones."""
+
+    inclusion_polygons: Polygons = field(default=(), metadata=key(
+        help="polygons the vehicle must stay inside, each [[lat, lon], ...] (>= 3 vertices)"))
+    exclusion_polygons: Polygons = field(default=(), metadata=key(
+        help="polygons the vehicle must stay outside"))
+    inclusion_circles: Triples = field(default=(), metadata=key(
+        unit="m", lo=0.0, lo_open=True,
+        help="circles [lat, lon, radius] the vehicle must stay inside"))
+    exclusion_circles: Triples = field(default=(), metadata=key(
+        unit="m", lo=0.0, lo_open=True, help="circles [lat, lon, radius] to stay outside"))
+    ceiling_m: float | None = field(default=None, metadata=key(
+        name="ceiling", unit="m AMSL", lo=-1000.0, hi=20000.0,
+        help="altitude to stay below (a vehicle parameter, not a fence item: no .plan)"))
+
+    def fence(self) -> Fence:
+        """The :class:`~qpsfly.protocol.fence.Fence` of this section."""
+        inc, exc = FenceZone.INCLUSION, FenceZone.EXCLUSION
+        return Fence(
+            polygons=tuple(FencePolygon(p, inc) for p in self.inclusion_polygons)
+            + tuple(FencePolygon(p, exc) for p in self.exclusion_polygons),
+            circles=tuple(FenceCircle((c[0], c[1]), c[2], inc) for c in self.inclusion_circles)
+            + tuple(FenceCircle((c[0], c[1]), c[2], exc) for c in self.exclusion_circles),
+            ceiling_m=self.ceiling_m,
+        )
+
+
+@dataclass(frozen=True)
+class RallySpec(_Spec):
+    """Rally points (beyond the paper): written to the .plan with the mission, uploaded
+    from there."""
+
+    points: Triples = field(default=(), metadata=key(
+        unit="m", help="[lat, lon, altitude above home] per rally point"))
+
+    def rally_points(self) -> tuple[RallyPoint, ...]:
+        """The :class:`~qpsfly.protocol.fence.RallyPoint` of this section."""
+        return tuple(RallyPoint(*p) for p in self.points)
+
+
 @dataclass(frozen=True)
 class Mission:
     """A validated mission: the ``[mission]`` keys, one field per section, and the source.
@@ -306,7 +364,7 @@ class Mission:
     origin, start, goal : GeoPoint
         Local-frame origin and the transport's endpoints (WGS84 degrees, metres AMSL).
     description : str or None
-    terrain, planner, safety, timing, vehicle, payload, environment
+    terrain, planner, safety, timing, vehicle, payload, environment, fence, rally
         The sections (defaults where the file has none).
     source : Path or None
         The file it was read from.
@@ -325,6 +383,8 @@ class Mission:
     payload: PayloadSpec = field(default_factory=PayloadSpec, metadata=section("payload"))
     environment: EnvironmentSpec = field(default_factory=EnvironmentSpec,
                                          metadata=section("environment"))
+    fence: FenceSpec = field(default_factory=FenceSpec, metadata=section("fence"))
+    rally: RallySpec = field(default_factory=RallySpec, metadata=section("rally"))
     source: Path | None = None
 
     @property
@@ -440,6 +500,49 @@ def _read_paths(t: _Table, k: Key, v: Any) -> tuple[Path, ...]:
     return tuple(Path(f) if Path(f).is_absolute() else t.base_dir / f for f in v)
 
 
+def _read_latlon(t: _Table, k: Key, v: Any, what: str) -> tuple[float, float]:
+    if not isinstance(v, list) or len(v) < 2 or not all(_is_number(c) for c in v):
+        t.fail(k.name, f"{what} must start with [lat, lon], got {v!r}")
+    lat, lon = float(v[0]), float(v[1])
+    if not (math.isfinite(lat) and -90 <= lat <= 90):
+        t.fail(k.name, f"{what}: latitude must be in [-90, 90], got {v[0]!r}")
+    if not (math.isfinite(lon) and -180 <= lon <= 180):
+        t.fail(k.name, f"{what}: longitude must be in [-180, 180], got {v[1]!r}")
+    return lat, lon
+
+
+def _read_polygons(t: _Table, k: Key, v: Any) -> Polygons:
+    if not isinstance(v, list) or not all(isinstance(p, list) for p in v):
+        t.fail(k.name, f"must be a list of polygons [[lat, lon], ...], got {v!r}")
+    out = []
+    for n, poly in enumerate(v):
+        if len(poly) < 3:
+            t.fail(k.name, f"polygon {n} needs at least 3 vertices, got {len(poly)}")
+        verts = []
+        for vert in poly:
+            if not isinstance(vert, list) or len(vert) != 2:
+                t.fail(k.name, f"polygon {n}: vertex must be [lat, lon], got {vert!r}")
+            verts.append(_read_latlon(t, k, vert, f"polygon {n} vertex"))
+        out.append(tuple(verts))
+    return tuple(out)
+
+
+def _read_triples(t: _Table, k: Key, v: Any) -> Triples:
+    if not isinstance(v, list):
+        t.fail(k.name, f"must be a list of [lat, lon, number], got {v!r}")
+    out = []
+    for n, row in enumerate(v):
+        if not isinstance(row, list) or len(row) != 3:
+            t.fail(k.name, f"entry {n} must be [lat, lon, number], got {row!r}")
+        lat, lon = _read_latlon(t, k, row, f"entry {n}")
+        if not _is_number(row[2]) or not math.isfinite(row[2]):
+            t.fail(k.name, f"entry {n}: third value must be a finite number, got {row[2]!r}")
+        if problem := _bounds_problem(k, float(row[2])):
+            t.fail(k.name, f"entry {n}: third value {problem}, got {row[2]:g}")
+        out.append((lat, lon, float(row[2])))
+    return tuple(out)
+
+
 def _choice_reader(enum: type[Enum]) -> Callable[[_Table, Key, Any], Enum]:
     def read(t: _Table, k: Key, v: Any) -> Enum:
         values = [m.value for m in enum]
@@ -479,6 +582,12 @@ def _kind(hint: Any) -> tuple[_Kind, bool]:
     if hint is GeoPoint:
         return _Kind(_read_geopoint, lambda g: list(g.as_tuple()),
                      "[lat deg, lon deg, alt m AMSL]"), optional
+    if hint == Polygons:
+        return _Kind(_read_polygons, lambda ps: [[list(v) for v in p] for p in ps],
+                     "list of [[lat deg, lon deg], ...]"), optional
+    if hint == Triples:
+        return _Kind(_read_triples, lambda rows: [list(r) for r in rows],
+                     "list of [lat deg, lon deg, number]"), optional
     if get_origin(hint) is tuple and get_args(hint) == (Path, ...):
         return _Kind(_read_paths, lambda ps: [str(p) for p in ps], "list of paths"), optional
     if get_origin(hint) is tuple and all(a is float for a in get_args(hint)):
@@ -652,6 +761,12 @@ def _check_across_keys(m: Mission, tables: dict[str, _Table], where: str) -> Non
     if env.drag_n_s_m == 0.0 and (any(env.wind_m_s) or env.gust_std_m_s > 0.0):
         tables["environment"].fail("drag_n_s_m",
                                    "wind acts through the body drag: give drag_n_s_m > 0")
+
+    try:
+        m.fence.fence()
+        m.rally.rally_points()
+    except FenceError as exc:  # the value types' own checks, should a reader miss one
+        raise MissionError(f"{where}: [fence]: {exc}") from None
 
     try:
         qps = m.qps

@@ -47,6 +47,11 @@ class SearchGrid:
         D, metres.
     has_ceiling : bool
         Whether ``ceiling_k`` comes from a ``max_altitude_agl`` ceiling.
+    blocked : ndarray of bool, shape (ny, nx), or None
+        Columns with no free k at all (a geofence, :mod:`qpsfly.planning.geofence`): their
+        ``ceiling_k`` is ``M_E' - 1``, an empty band.
+    cap_k : int or None
+        A global cap on ``ceiling_k`` (the fence ceiling).
     """
 
     discrete: np.ndarray
@@ -55,6 +60,8 @@ class SearchGrid:
     j0: int
     resolution_m: float
     has_ceiling: bool = False
+    blocked: np.ndarray | None = None
+    cap_k: int | None = None
 
     @classmethod
     def build(
@@ -126,12 +133,50 @@ class SearchGrid:
         )
 
     def with_top(self, top_k: int) -> SearchGrid:
-        """Without a ceiling: raise the top layer to at least ``top_k``."""
-        if self.has_ceiling or top_k <= int(self.ceiling_k.flat[0]):
+        """Without a ceiling: raise the top layer to at least ``top_k`` (blocked columns and
+        the cap stay)."""
+        if self.has_ceiling or top_k <= self._top:
             return self
         ceiling = np.full(self.discrete.shape, int(top_k), dtype=np.int32)
+        return SearchGrid(self.discrete, ceiling, self.i0, self.j0, self.resolution_m,
+                          False)._restrict(self.blocked, self.cap_k)
+
+    @property
+    def _top(self) -> int:
+        """The uniform top layer of a grid without ceiling, before any restriction."""
+        free = self.ceiling_k if self.blocked is None else self.ceiling_k[~self.blocked]
+        return int(free.max()) if free.size else int(self.ceiling_k.max())
+
+    def restricted(self, blocked: np.ndarray | None, cap_k: int | None) -> SearchGrid:
+        """This grid with ``blocked`` columns emptied and ``ceiling_k`` capped at ``cap_k``
+        (both kept by :meth:`with_top`); combines with earlier restrictions."""
+        if blocked is not None:
+            blocked = np.asarray(blocked, dtype=bool)
+            if blocked.shape != self.discrete.shape:
+                raise PlanningError(f"blocked {blocked.shape} and discrete "
+                                    f"{self.discrete.shape} differ")
+            if self.blocked is not None:
+                blocked = blocked | self.blocked
+        else:
+            blocked = self.blocked
+        if self.cap_k is not None:
+            cap_k = self.cap_k if cap_k is None else min(cap_k, self.cap_k)
+        return self._restrict(blocked, cap_k)
+
+    def _restrict(self, blocked: np.ndarray | None, cap_k: int | None) -> SearchGrid:
+        if blocked is None and cap_k is None:
+            return self
+        ceiling = self.ceiling_k.copy()
+        if cap_k is not None:
+            # when the cap is below the top layer, the cap is the top of the search
+            ceiling = np.minimum(ceiling, np.int32(max(min(cap_k, 2**30), -(2**30))))
+        if blocked is not None:
+            ceiling = np.where(blocked, self.discrete - 1, ceiling).astype(np.int32)
+            blocked = blocked.copy()
+            blocked.setflags(write=False)
         ceiling.setflags(write=False)
-        return SearchGrid(self.discrete, ceiling, self.i0, self.j0, self.resolution_m, False)
+        return SearchGrid(self.discrete, ceiling, self.i0, self.j0, self.resolution_m,
+                          self.has_ceiling, blocked, cap_k)
 
     # -- queries ------------------------------------------------------------------------
     @property

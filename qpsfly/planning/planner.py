@@ -22,6 +22,7 @@ from qpsfly.errors import PlanningError
 from qpsfly.frames import quantise_enu_for_wire
 from qpsfly.plan import Leg, Plan
 from qpsfly.planning.astar import AStarResult, Weighting, astar
+from qpsfly.planning.geofence import apply_fence
 from qpsfly.planning.grid import SearchGrid
 from qpsfly.planning.simplify import (
     Simplification,
@@ -257,6 +258,22 @@ def _check_map_fits(elevation_map, mission) -> None:
         )
 
 
+def _check_endpoints_in_fence(grid: SearchGrid, fence, mission) -> None:
+    """Say which fence rule an endpoint breaks (A* would only call it obstacle space)."""
+    r = mission.safety.clearance_m
+    for what, point in (("start", mission.start_enu), ("goal", mission.goal_enu)):
+        i, j, k = grid.index_of(point)
+        if grid.blocked is not None and grid.contains(i, j) and \
+                grid.blocked[j - grid.j0, i - grid.i0]:
+            raise PlanningError(
+                f"{what} is within epsilon + delta = {r:g} m of a fence exclusion zone or of "
+                "the outside of an inclusion zone")
+        if grid.cap_k is not None and k > grid.cap_k:
+            raise PlanningError(
+                f"{what} at {point[2]:g} m AMSL is less than epsilon + delta = {r:g} m below "
+                f"the fence ceiling {fence.ceiling_m:g} m")
+
+
 def plan_mission_detailed(
     mission,
     elevation_map,
@@ -291,6 +308,9 @@ def plan_mission_detailed(
 
     t1 = time.perf_counter()
     grid = search_grid_for(elevation_map, mission.planner.max_altitude_agl_m)
+    fence = mission.fence.fence()
+    grid = apply_fence(grid, fence, mission.frame, mission.safety.clearance_m)
+    _check_endpoints_in_fence(grid, fence, mission)
     spatial = plan_spatial(
         grid,
         mission.start_enu,
