@@ -89,7 +89,8 @@ def _plan(args: argparse.Namespace) -> int:
             if args.wpl:
                 write_wpl(plan, args.wpl, acceptance_radius_m=mission.safety.delta_m)
             if args.qgc_plan:
-                write_qgc_plan(plan, args.qgc_plan, acceptance_radius_m=mission.safety.delta_m)
+                write_qgc_plan(plan, args.qgc_plan, acceptance_radius_m=mission.safety.delta_m,
+                               fence=mission.fence.fence(), rally=mission.rally.rally_points())
         except OSError as exc:
             raise PlanningError(f"cannot write mission export ({exc})") from None
     if args.plot:
