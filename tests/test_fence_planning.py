@@ -212,3 +212,39 @@ def test_with_top_keeps_the_fence():
     assert g.ceiling_k[1, 2] == 2 and not g.is_free(2, 1, 4)  # empty band: M_E' - 1
     assert g.ceiling_k[0, 0] == 9 and g.is_free(0, 0, 9) and not g.is_free(0, 0, 10)
     assert apply_fence(grid, Fence(), FRAME, 1.0) is grid
+
+
+def test_plan_cli_writes_fence_and_rally_into_the_qgc_plan(tmp_path, capsys):
+    from test_planning_cli import las_mission
+
+    from qpsfly.app.cli import main
+    from qpsfly.formats.plan_json import read_plan
+    from qpsfly.formats.qgc_plan import load_qgc_plan
+
+    centre = geo(9.0, 8.0)[:2]
+    extra = (f"[fence]\nexclusion_circles = [[{centre[0]}, {centre[1]}, 3.0]]\n"
+             "[rally]\npoints = [[32.2333, -110.9504, 30.0]]\n")
+    mission = las_mission(tmp_path, extra=extra)
+    out, qgc = tmp_path / "plan.json", tmp_path / "plan.plan"
+    code = main(["plan", str(mission), "-o", str(out), "--qgc-plan", str(qgc), "--workers", "1"])
+    assert code == 0, capsys.readouterr().err
+    doc = load_qgc_plan(qgc)
+    (circle,) = doc.fence.circles
+    assert circle.zone is FenceZone.EXCLUSION and circle.radius_m == 3.0
+    assert circle.center_deg == tuple(centre)
+    assert doc.rally == (RallyPoint(32.2333, -110.9504, 30.0),)
+    wps = read_plan(out).positions_enu
+    c = np.array([*FRAME.geodetic_to_enu(*circle.center_deg, 0.0)])
+    c[2] = 0.0
+    flat = np.column_stack([wps[:, :2], np.zeros(len(wps))])
+    assert min(segment_point_distance(a, b, c) for a, b in itertools.pairwise(flat)) \
+        >= 3.0 + 1.0 - 1e-9
+
+    with_ceiling = las_mission(tmp_path, extra="[fence]\nceiling = 760.0\n", name="ceil")
+    code = main(["plan", str(with_ceiling), "-o", str(tmp_path / "c.json"),
+                 "--qgc-plan", str(tmp_path / "c.plan"), "--workers", "1"])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err
+    assert [ln for ln in err.splitlines() if ln.startswith("qpsfly: error:")] == [
+        ("qpsfly: error: the fence ceiling (760 m AMSL) has no place in a .plan file (QGC keeps "
+        "it as the vehicle's FENCE_ALT_MAX parameter)")]
