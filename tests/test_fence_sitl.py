@@ -48,6 +48,8 @@ def test_plan_with_fence_and_rally_up_and_down(tmp_path):
         out = tmp_path / "down.plan"
         r = qpsfly("download", "-o", str(out), *args)
         assert r.returncode == 0, r.stderr
+        assert ("downloaded 9 items, 1 fence polygons, 1 fence circles, 1 rally points "
+                "from system 62") in r.stderr
         back = load_qgc_plan(out)
         assert back.fence == sent.fence and back.rally == sent.rally
         # the vehicle stores what it was sent; QGC's frames survive the file
@@ -75,6 +77,15 @@ def test_plan_with_fence_and_rally_up_and_down(tmp_path):
         again = load_qgc_plan(out)
         assert (again.items, again.fence, again.rally) == (sent.items, sent.fence, sent.rally)
 
+        # qpsfly fly uploads the fence and rally with the mission, then flies QGC's items
+        # (takeoff, speed, ROI, loiter, spline, calc.-above-terrain waypoint, land)
+        r = qpsfly("fly", str(plan_path), *args, "--timeout", "90", "--no-progress")
+        assert r.returncode == 0, r.stderr
+        assert "completed: mission complete; reached 6/6 waypoints" in r.stderr
+        with MavlinkLink(to, heartbeat_period_s=0) as link:
+            link.wait_vehicle(30.0)
+            assert download_fence_and_rally(MissionClient(link)) == (sent.fence, sent.rally)
+
         # a plan without fence and rally clears them, as QGC's upload does
         empty = qgc_plan_doc(terrain_waypoint=False)
         empty["geoFence"] = {"circles": [], "polygons": [], "version": 2}
@@ -83,6 +94,7 @@ def test_plan_with_fence_and_rally_up_and_down(tmp_path):
         r = qpsfly("upload", str(plan_path), *args)
         assert r.returncode == 0, r.stderr
         r = qpsfly("download", "-o", str(out), *args)
+        assert r.returncode == 0, r.stderr
         cleared = load_qgc_plan(out)
         assert cleared.fence.is_empty and cleared.rally == ()
         assert dataclasses.replace(cleared, fence=sent.fence, rally=sent.rally,

@@ -230,7 +230,7 @@ def write_qgc_plan(
     path: str | Path,
     *,
     fence: Fence | None = None,
-    rally: Sequence[RallyPoint] = (),
+    rally: Sequence[RallyPoint] | None = None,
     cruise_speed_m_s: float | None = None,
     hover_speed_m_s: float | None = None,
     **kw,
@@ -250,7 +250,7 @@ def write_qgc_plan(
     fence : Fence, optional
         Written to ``geoFence``; a fence with a ceiling is refused (a .plan has no place for
         it).
-    rally : sequence of RallyPoint
+    rally : sequence of RallyPoint, optional
         Written to ``rallyPoints`` (altitude above home, as QGC keeps it).
     cruise_speed_m_s, hover_speed_m_s : float, optional
         The mission's speed limit, m/s, when it has one; default
@@ -260,7 +260,7 @@ def write_qgc_plan(
         doc_plan = plan_or_items
         plan_or_items = list(doc_plan.items)
         fence = doc_plan.fence if fence is None else fence
-        rally = rally or doc_plan.rally
+        rally = doc_plan.rally if rally is None else rally
         cruise_speed_m_s = (doc_plan.cruise_speed_m_s if cruise_speed_m_s is None
                             else cruise_speed_m_s)
         hover_speed_m_s = doc_plan.hover_speed_m_s if hover_speed_m_s is None \
@@ -271,7 +271,7 @@ def write_qgc_plan(
     if not home.is_global:
         raise MissionCodecError("item 0 (home) must be in a global frame for a .plan file")
     fence = Fence() if fence is None else fence
-    rally = tuple(rally)
+    rally = () if rally is None else tuple(rally)
     for p in rally:
         if not isinstance(p, RallyPoint):
             raise FenceError(f"rally: {type(p).__name__} is not a RallyPoint")

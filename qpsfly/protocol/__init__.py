@@ -7,6 +7,8 @@ cannot disagree on a number or an item layout:
   pymavlink's dialect;
 * :mod:`qpsfly.protocol.mission_items` -- :class:`MissionItem` (one item as quantised on the
   wire), :func:`plan_to_items` and :func:`decode_route` (the timed-waypoint contract);
+* :mod:`qpsfly.protocol.fence` -- geofence and rally points as values and as
+  MAV_MISSION_TYPE_FENCE / _RALLY items;
 * :mod:`qpsfly.protocol.signing` -- signing key files.
 
 Importing this package selects MAVLink 2 for pymavlink (``MAVLINK20=1``) unless the

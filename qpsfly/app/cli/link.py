@@ -139,7 +139,10 @@ def _cmd_download(args) -> int:
         write_plan(plan, out)
     else:
         write_wpl(items, out)
-    print(f"downloaded {report.n_items} items from system {link.target_system} in "
+    also = "" if fence is None else (
+        f", {len(fence.polygons)} fence polygons, {len(fence.circles)} fence circles, "
+        f"{len(rally)} rally points")
+    print(f"downloaded {report.n_items} items{also} from system {link.target_system} in "
           f"{report.elapsed_s:.3f} s", file=sys.stderr)
     return 0
 
