@@ -31,7 +31,7 @@ def test_a_short_hop_from_the_campus_start_is_safe(make_sitl, flight_log, tmp_pa
     vehicle = make_sitl(mission=shipped_mission("ua_campus"))  # terrain, limits, home
     fly = subprocess.run([sys.executable, "-m", "qpsfly", "fly", str(plan_file),
                           "--to", vehicle.url, "--no-progress"],
-                         capture_output=True, text=True, timeout=300)
+                         capture_output=True, text=True, timeout=300, check=False)
     assert fly.returncode == 0, fly.stderr
 
     log = flight_log(vehicle)
@@ -41,5 +41,5 @@ def test_a_short_hop_from_the_campus_start_is_safe(make_sitl, flight_log, tmp_pa
         .clearance_above(None, mission.safety.epsilon_m)  # None: the log's own terrain grid
         .reached(plan, within_s=0.1)
         .topic_rate("/vehicle/state", at_least_hz=50))
-    t, speed = log.series("/vehicle/state", "velocity_m_s")
-    assert np.linalg.norm(speed, axis=1).max() < 5.0  # a gentle hop
+    velocity = log.series("/vehicle/state", "velocity_m_s").values  # (n, 3) m/s, ENU
+    assert np.linalg.norm(velocity, axis=1).max() < 5.0  # a gentle hop
