@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 
 from qpsfly import __version__
@@ -29,8 +30,25 @@ AREA_MODULES = (
 )
 
 
+#: A negative number, or a comma-separated list that starts with one (``-35.36,149.17,584``).
+_NEGATIVE_VALUE = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?(,[-+]?[\d.eE+-]*)*$")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a value such as ``-35.363261,149.16523,584`` (a southern latitude, a
+    western longitude, a wind component) is a value, not an unknown option.
+
+    argparse only recognises plain negative numbers (``-35.3``); coordinates travel as
+    comma-separated lists, so the matcher is widened. Subparsers inherit the class.
+    """
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = _NEGATIVE_VALUE
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="qpsfly",
         description="Fast and safe aerial payload transport: terrain, planning, SITL, logs.",
     )
