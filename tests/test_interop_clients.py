@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 import pytest
-from test_mavlink_support import SitlProcess, free_udp_port, short_plan
+from test_mavlink_support import free_udp_port, short_plan
 
 from qpsfly.formats.wpl import write_wpl
 from qpsfly.mavlink.link import MavlinkLink
@@ -56,7 +56,7 @@ def _mavwp_upload(conn, loader, *, as_int: bool, timeout_s: float = 10.0):
 
 
 @pytest.mark.parametrize("as_int", [False, True], ids=["float_items", "int_items"])
-def test_mavwp_loader_uploads_our_wpl(tmp_path, as_int):
+def test_mavwp_loader_uploads_our_wpl(tmp_path, as_int, make_sitl):
     # qpsfly.mavlink (imported above) has selected MAVLink 2 before mavutil loads
     from pymavlink import mavutil, mavwp
 
@@ -66,19 +66,17 @@ def test_mavwp_loader_uploads_our_wpl(tmp_path, as_int):
     write_wpl(plan, path)
     loader = mavwp.MAVWPLoader()
     assert loader.load(str(path)) == len(items)
-    port = free_udp_port()
-    sysid = 51 if as_int else 52
-    with SitlProcess(port, sysid):
-        conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
-        try:
-            assert conn.wait_heartbeat(timeout=20) is not None
-            assert conn.target_system == sysid
-            assert _mavwp_upload(conn, loader, as_int=as_int) == 0  # MAV_MISSION_ACCEPTED
-        finally:
-            conn.close()
-        with MavlinkLink(f"udpin:127.0.0.1:{port}") as link:
-            link.wait_vehicle(10.0)
-            down = list(MissionClient(link).download().items)
+    vehicle = make_sitl(sysid=51 if as_int else 52)
+    conn = mavutil.mavlink_connection(vehicle.url, source_system=255)
+    try:
+        assert conn.wait_heartbeat(timeout=20) is not None
+        assert conn.target_system == vehicle.sysid
+        assert _mavwp_upload(conn, loader, as_int=as_int) == 0  # MAV_MISSION_ACCEPTED
+    finally:
+        conn.close()
+    with MavlinkLink(vehicle.url) as link:
+        link.wait_vehicle(10.0)
+        down = list(MissionClient(link).download().items)
     assert len(down) == len(items)
     if as_int:
         assert down == items
@@ -92,16 +90,16 @@ def test_mavwp_loader_uploads_our_wpl(tmp_path, as_int):
             assert abs(got.x - want.x) <= 20 and abs(got.y - want.y) <= 40
 
 
-def test_mavproxy_flies_our_wpl_in_auto(tmp_path):
+def test_mavproxy_flies_our_wpl_in_auto(tmp_path, make_sitl):
     plan = short_plan()
     items = plan_to_items(plan)
     nav_seqs = decode_route(items).seqs
     path = tmp_path / "mission.waypoints"
     write_wpl(plan, path)
-    port, listen_port = free_udp_port(), free_udp_port()
-    sysid = 53
-    with SitlProcess(port, sysid, extra_ports=(listen_port,), speedup="5") as sitl, \
-            MavlinkLink(f"udpin:127.0.0.1:{listen_port}", heartbeat_period_s=0) as listener:
+    listen_port = free_udp_port()
+    sitl = make_sitl(sysid=53, speedup="5", args=("--out", f"udp:127.0.0.1:{listen_port}"))
+    port, sysid = sitl.port, sitl.sysid
+    with MavlinkLink(f"udpin:127.0.0.1:{listen_port}", heartbeat_period_s=0) as listener:
         listener.wait_vehicle(20.0)
         reached = listener.subscribe("MISSION_ITEM_REACHED")
         proc = subprocess.Popen(
@@ -154,10 +152,10 @@ def test_mavproxy_flies_our_wpl_in_auto(tmp_path):
         for got, want in zip(down, items):
             assert abs(got.x - want.x) <= 1 and abs(got.y - want.y) <= 1
             assert (got.command, got.param2, got.z) == (want.command, want.param2, want.z)
-        assert sitl.alive
+        assert sitl.running
 
 
-def test_mavsdk_uploads_and_flies_our_mission(tmp_path):
+def test_mavsdk_uploads_and_flies_our_mission(make_sitl, flight_log):
     from mavsdk import ComponentType, Configuration, Mavsdk
     from mavsdk.plugins.action import Action
     from mavsdk.plugins.mission_raw import MissionItem as MavsdkItem
@@ -165,48 +163,45 @@ def test_mavsdk_uploads_and_flies_our_mission(tmp_path):
     from mavsdk.plugins.telemetry import Telemetry
 
     from qpsfly.frames import LocalFrame
-    from qpsfly.telemetry import open_log
     from qpsfly.telemetry.check import check_log
 
     plan = short_plan()
     items = plan_to_items(plan)
     fields = ("seq", "frame", "command", "current", "autocontinue", "param1", "param2",
               "param3", "param4", "x", "y", "z", "mission_type")
-    port = free_udp_port()
-    log_path = tmp_path / "mavsdk.mcap"
-    with SitlProcess(port, 1, speedup="10", log_path=log_path) as sitl:
-        mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
-        try:
-            assert int(mavsdk.add_any_connection(f"udpin://127.0.0.1:{port}")) == 0
-            system = mavsdk.first_autopilot(20.0)
-            assert system is not None, "MAVSDK found no autopilot"
-            telemetry = Telemetry(system)  # subscribes now: positions arrive during the flight
-            mission = MissionRaw(system)
-            mission.upload_mission([MavsdkItem(**{f: getattr(it, f) for f in fields})
-                                    for it in items])
-            down = mission.download_mission()
-            assert [tuple(getattr(d, f) for f in fields) for d in down] == [
-                tuple(getattr(it, f) for f in fields) for it in items]
-            Action(system).arm()
-            mission.start_mission()
-            deadline = time.monotonic() + 60
+    vehicle = make_sitl(sysid=1, speedup="10")
+    mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+    try:
+        assert int(mavsdk.add_any_connection(f"udpin://127.0.0.1:{vehicle.port}")) == 0
+        system = mavsdk.first_autopilot(20.0)
+        assert system is not None, "MAVSDK found no autopilot"
+        telemetry = Telemetry(system)  # subscribes now: positions arrive during the flight
+        mission = MissionRaw(system)
+        mission.upload_mission([MavsdkItem(**{f: getattr(it, f) for f in fields})
+                                for it in items])
+        down = mission.download_mission()
+        assert [tuple(getattr(d, f) for f in fields) for d in down] == [
+            tuple(getattr(it, f) for f in fields) for it in items]
+        Action(system).arm()
+        mission.start_mission()
+        deadline = time.monotonic() + 60
+        progress = mission.mission_progress()
+        while time.monotonic() < deadline and not (
+                progress.total == len(items) and progress.current == progress.total):
+            time.sleep(0.1)
             progress = mission.mission_progress()
-            while time.monotonic() < deadline and not (
-                    progress.total == len(items) and progress.current == progress.total):
-                time.sleep(0.1)
-                progress = mission.mission_progress()
-            assert progress.current == progress.total == len(items), progress
-            time.sleep(0.5)  # a few telemetry periods at the goal
-            here = telemetry.position()
-        finally:
-            mavsdk.destroy()
-        assert sitl.alive
+        assert progress.current == progress.total == len(items), progress
+        time.sleep(0.5)  # a few telemetry periods at the goal
+        here = telemetry.position()
+    finally:
+        mavsdk.destroy()
+    assert vehicle.running
     goal = plan.positions_enu[-1]
     frame = LocalFrame(plan.origin)
     seen = frame.geodetic_to_enu(here.latitude_deg, here.longitude_deg,
                                  here.absolute_altitude_m)
     assert np.linalg.norm(np.asarray(seen, float) - goal) < 0.1  # MAVSDK's own telemetry
-    log = open_log(log_path)
+    log = flight_log(vehicle)
     report = check_log(log)
     assert report.passed, report
     reached = [e.seq for e in log.events if e.event == "waypoint_reached"]
