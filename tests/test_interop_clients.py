@@ -1,5 +1,7 @@
 """Third-party clients fly our exported missions on the SITL over real UDP.
 
+Vehicles come from the project's own pytest plugin (``make_sitl``, ``flight_log``).
+
 * pymavlink's ``mavwp.MAVWPLoader`` loads our QGC WPL 110 export; a small driver loop using
   only pymavlink answers the vehicle's requests (the standard mission protocol), once with
   the loader's float MISSION_ITEMs and once converted to MISSION_ITEM_INT (as MAVProxy does).
