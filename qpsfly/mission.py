@@ -630,8 +630,24 @@ def parse_mission(data: dict, *, where: str = "<mission>", base_dir: Path | None
     return mission
 
 
+#: Farthest a start or goal may lie from the origin, metres (horizontal, in the origin's
+#: UTM zone). Local ENU is UTM easting/northing minus the origin's: far from the origin the
+#: zone's scale distortion shows in every leg (an origin at [0, 0, 0] makes the campus legs
+#: 1.57x their true length), and within 50 km of it the scale error stays below 1e-4.
+MAX_ORIGIN_DISTANCE_M = 50_000.0
+
+
 def _check_across_keys(m: Mission, tables: dict[str, _Table], where: str) -> None:
     """What no single key's declaration can say."""
+    frame = m.frame
+    for name in ("start", "goal"):
+        east, north, _ = frame.to_enu(getattr(m, name))
+        distance = math.hypot(east, north)
+        if not distance <= MAX_ORIGIN_DISTANCE_M:  # also NaN/inf from a far-off zone
+            tables["mission"].fail(
+                name, f"{distance / 1000:.1f} km from the origin (at most "
+                f"{MAX_ORIGIN_DISTANCE_M / 1000:g} km: local ENU distorts beyond that); "
+                "move origin near start and goal")
     t = tables["terrain"]
     if m.terrain.files and m.terrain.synthetic:
         t.fail("synthetic", "give either files or synthetic, not both")

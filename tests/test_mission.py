@@ -88,6 +88,9 @@ def test_relative_terrain_files_resolve_against_mission_dir(tmp_path):
         (lambda s: s.replace('synthetic = "ua_campus"', 'files = []'), "[terrain] files: must be a non-empty list"),
         (lambda s: s + "\ncrs = \"EPSG:0\"\n", "[terrain] crs: not a CRS"),
         (lambda s: s.replace('name = "t"', 'name = "t"\ndescription = 7'), "[mission] description: must be a non-empty string"),
+        # local ENU is the origin's UTM zone: far from it every leg is distorted (1.57x here)
+        (lambda s: s.replace("[32.2333, -110.9504, 0]", "[0, 0, 0]"), "[mission] start: 14992.0 km from the origin (at most 50 km"),
+        (lambda s: s.replace("[32.2380538, -110.9486297, 758]", "[32.69, -110.9486297, 758]"), "[mission] goal: 50.6 km from the origin"),
     ],
 )
 def test_bad_mission_one_line_error(tmp_path, edit, fragment):
