@@ -3,6 +3,7 @@
 import json
 import os
 import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ import pytest
 from qpsfly.errors import TerrainError
 from qpsfly.terrain import ElevationMap
 from qpsfly.terrain.elevation_map import OUTSIDE_DISCRETE
+from qpsfly.terrain.expand import discretise
 
 
 @pytest.fixture
@@ -140,3 +142,73 @@ def test_from_elevation_rejects_bad_input():
         ElevationMap.from_elevation(np.zeros((2, 2)), 0, 0, 0.0, 1.0)
     with pytest.raises(TerrainError, match="clearance"):
         ElevationMap.from_elevation(np.zeros((2, 2)), 0, 0, 1.0, -1.0)
+
+
+def _tampered(tmp_path, emap, name, **layers):
+    """emap saved, then its npz rewritten with some layers replaced (a real file)."""
+    path = emap.save(tmp_path / "good.npz")
+    with np.load(path) as npz:
+        items = {k: npz[k] for k in npz.files}
+    items.update(layers)
+    out = tmp_path / f"{name}.npz"
+    np.savez(out, **items)
+    return out
+
+
+def test_load_refuses_layers_that_contradict_each_other(tmp_path, emap):
+    e = emap.expanded
+    flat = ElevationMap.from_elevation(np.full(emap.shape, 740.0), emap.i0, emap.j0,
+                                       emap.resolution, emap.clearance)
+    lower = e.copy()
+    lower[2, 3] -= 0.01  # a centimetre under the exact expansion
+    cases = {
+        # elevation with the buildings, expanded/discrete of bare ground: plans through them
+        "bare": ({"expanded": flat.expanded, "discrete": flat.discrete},
+                 r"bare\.npz: expanded \(M_E\) is below elevation \(M\) at \d+ of 54 cells"),
+        "lower": ({"expanded": lower, "discrete": discretise(lower, emap.resolution)},
+                  (r"expanded \(M_E\) is below the expansion of elevation \(M\) by clearance "
+                  r"1 m at 1 of 54 cells, first \(i, j\) = \(-1, 12\)")),
+        "discrete": ({"discrete": emap.discrete - 1},
+                     r"discrete \(M_E'\) is not floor\(M_E / 0.5 \+ 1/2\) at 54 of 54 cells"),
+        "clearance": ({"clearance": np.float64(0.5)},
+                      (r"clearance 0.5 m disagrees with expanded - elevation = 1 m at flat "
+                      r"cells: \d+ of 54 cells")),
+        "epsg": ({"meta": np.array(json.dumps({"origin": [32.2333, -110.9504, 0.0],
+                                                "utm_epsg": 32613}))},
+                 ("meta utm_epsg 32613 is not the UTM zone of meta origin "
+                 r"\(32.2333, -110.95\): EPSG:32612")),
+        "origin": ({"meta": np.array(json.dumps({"origin": [132.0, 0.0, 0.0]}))},
+                   r"meta origin must be \[lat, lon, alt\] \(latitude 132.0 outside"),
+    }
+    for name, (layers, message) in cases.items():
+        with pytest.raises(TerrainError, match=message) as info:
+            ElevationMap.load(_tampered(tmp_path, emap, name, **layers))
+        assert "\n" not in str(info.value), name
+    # a conservative M_E (higher than the exact expansion, M_E' to match) is accepted: here
+    # at the lowest cell, which no ball leaves flat
+    higher = e.copy()
+    higher[np.unravel_index(np.argmin(emap.elevation), emap.shape)] += np.float32(0.5)
+    back = ElevationMap.load(_tampered(tmp_path, emap, "higher", expanded=higher,
+                                       discrete=discretise(higher, emap.resolution)))
+    assert np.array_equal(back.expanded, higher)
+
+
+def test_a_contradictory_map_file_is_refused_by_plan_in_one_line(tmp_path, capsys):
+    """The campus map with M_E and M_E' of bare ground under its buildings: before the load
+    check, ``qpsfly plan --map`` planned straight through the roofs."""
+    from qpsfly.app.cli import main as qpsfly_main
+    from qpsfly.mission import load_mission
+    from qpsfly.terrain import build_mission_map
+
+    mission = Path(__file__).resolve().parents[1] / "missions" / "ua_campus.toml"
+    campus = build_mission_map(load_mission(mission))
+    ground = np.full(campus.shape, float(campus.elevation.min()))
+    bare = ElevationMap.from_elevation(ground, campus.i0, campus.j0, campus.resolution,
+                                       campus.clearance)
+    bad = _tampered(tmp_path, campus, "campus", expanded=bare.expanded, discrete=bare.discrete)
+    code = qpsfly_main(["plan", str(mission), "--map", str(bad), "-o", str(tmp_path / "p.json"),
+                        "-q"])
+    _out, err = capsys.readouterr()
+    assert code == 2 and not (tmp_path / "p.json").exists()
+    assert err.count("\n") == 1 and err.startswith("qpsfly: error: "), err
+    assert "campus.npz: expanded (M_E) is below elevation (M)" in err

@@ -20,10 +20,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy import ndimage
 
-from qpsfly.errors import TerrainError
+from qpsfly.errors import QpsflyError, TerrainError
 from qpsfly.fileio import atomic_output
-from qpsfly.terrain.expand import discretise, float32_ceil, minkowski_expand
+from qpsfly.frames import GeoPoint, utm_epsg_for
+from qpsfly.terrain.expand import cap_structure, discretise, float32_ceil, minkowski_expand
 
 __all__ = ["OUTSIDE_DISCRETE", "ElevationMap"]
 
@@ -276,12 +278,75 @@ class ElevationMap:
         if not isinstance(meta, dict):
             raise TerrainError(f"{path}: 'meta' must be a JSON object")
         try:
-            return cls(
+            emap = cls(
                 elevation=data["elevation"],
                 expanded=data["expanded"],
                 discrete=data["discrete"],
                 meta=meta,
                 **scalars,
             )
+            emap.check_consistent()
         except TerrainError as exc:
             raise TerrainError(f"{path}: {exc}") from None
+        return emap
+
+    def check_consistent(self) -> None:
+        """Refuse layers that contradict each other (a map file is input, not a promise).
+
+        The planner reads only M_E'; the check reads M. A file whose layers disagree
+        would plan through what the check calls a building. Exact tests, cheap (one grey
+        dilation and one maximum filter, ~30 ms for the campus map):
+
+        * M_E >= M in every cell;
+        * M_E' == floor(M_E / D + 1/2) in every cell (Eq. M_E');
+        * M_E >= the Minkowski expansion of M by ``clearance`` in every cell (a larger
+          M_E is conservative, hence accepted);
+        * M_E == M + clearance (rounded up to float32) at every cell that is the highest
+          within reach of its ball ("flat" cells: there the expansion is exactly M + r, so
+          a stated clearance that M_E - M does not show is refused);
+        * ``meta`` origin a [lat, lon, alt] and its ``utm_epsg`` that origin's zone.
+
+        Raises
+        ------
+        TerrainError
+            One line naming the layer that disagrees and the first cell (i, j) where.
+        """
+        m = self.elevation.astype(np.float64)
+        e = self.expanded.astype(np.float64)
+        d, r = self.resolution, self.clearance
+
+        def first(bad: np.ndarray) -> str:
+            jj, ii = np.unravel_index(int(np.argmax(bad)), bad.shape)
+            return (f"{int(bad.sum())} of {bad.size} cells, first (i, j) = "
+                    f"({ii + self.i0}, {jj + self.j0})")
+
+        bad = e < m
+        if bad.any():
+            raise TerrainError(f"expanded (M_E) is below elevation (M) at {first(bad)}")
+        bad = self.discrete != discretise(self.expanded, d)
+        if bad.any():
+            raise TerrainError(f"discrete (M_E') is not floor(M_E / {d:g} + 1/2) at {first(bad)}")
+        bad = self.expanded < minkowski_expand(self.elevation, d, r)
+        if bad.any():
+            raise TerrainError(f"expanded (M_E) is below the expansion of elevation (M) by "
+                               f"clearance {r:g} m at {first(bad)}")
+        footprint, _ = cap_structure(d, r)
+        top = m >= ndimage.maximum_filter(m, footprint=footprint, mode="nearest")
+        bad = top & (self.expanded != float32_ceil(m + r))
+        if bad.any():
+            jj, ii = np.unravel_index(int(np.argmax(bad)), bad.shape)
+            raise TerrainError(
+                f"clearance {r:g} m disagrees with expanded - elevation = "
+                f"{e[jj, ii] - m[jj, ii]:.6g} m at flat cells: {first(bad)}")
+        origin = self.meta.get("origin")
+        if origin is not None:
+            try:
+                geo = GeoPoint(*(float(v) for v in origin))
+            except (TypeError, ValueError, QpsflyError) as exc:
+                raise TerrainError(f"meta origin must be [lat, lon, alt] ({exc})") from None
+            epsg = self.meta.get("utm_epsg")
+            if epsg is not None and epsg != utm_epsg_for(geo.lat_deg, geo.lon_deg):
+                raise TerrainError(
+                    f"meta utm_epsg {epsg} is not the UTM zone of meta origin "
+                    f"({geo.lat_deg:g}, {geo.lon_deg:g}): EPSG:"
+                    f"{utm_epsg_for(geo.lat_deg, geo.lon_deg)}")
