@@ -118,16 +118,18 @@ class SitlVehicle:
         }
         mission["home"] = list(v.home.as_tuple())
         mission["origin"] = list(self.frame.origin.as_tuple())
+        limits = {
+            "rotor_speed_max_rad_s": v.params.rotor_speed_max_rad_s,
+            "tracking_error_max_m": v.delta_m,
+            "epsilon_m": self.mission.safety.epsilon_m if self.mission else 0.65,
+            "sample_period_s": self.chunk_steps / self.rate_hz,
+        }
         return {
             "mission": mission,
             "parameters": v.params.to_dict(),
-            "limits": {
-                "rotor_speed_max_rad_s": v.params.rotor_speed_max_rad_s,
-                "tracking_error_max_m": v.delta_m,
-                "epsilon_m": self.mission.safety.epsilon_m if self.mission else 0.65,
-                "sample_period_s": self.chunk_steps / self.rate_hz,
-            },
+            "limits": limits,
             "run": {
+                "limits": limits,  # second copy: qpsfly check compares the two
                 "qpsfly_version": __version__,
                 "seed": self.config.seed,
                 "command": self.config.command or "qpsfly sitl",

@@ -66,7 +66,7 @@ def demo_run(short_mission, tmp_path_factory):
 def test_short_campus_mission_end_to_end(demo_run):
     result = demo_run
     assert result.fly_status == "completed"
-    assert result.check_passed
+    assert result.check_passed and result.check_verdict == "pass"
     assert result.ok
     for name in ("map", "plan", "wpl", "qgc_plan", "log", "report"):
         assert result.outputs[name].exists(), name
@@ -93,6 +93,13 @@ def test_check_command_agrees_on_the_demo_log(demo_run):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     report = json.loads(proc.stdout)
     assert report["passed"] is True
+    # every safety condition measured: the map, the plan's limits equal to the vehicle's
+    assert report["verdict"] == "pass" and report["unmeasured"] == []
+    by = {c["name"]: c for c in report["checks"]}
+    assert by["limits: plan vs log"]["status"] == "pass"
+    assert by["limits recorded consistently"]["status"] == "pass"
+    assert by["clearance"]["status"] == "pass"
+    assert report["limit_sources"]["rotor_speed_max_rad_s"] == "plan"
 
 
 def test_comparison_table_names_the_paper(demo_run):

@@ -166,7 +166,7 @@ def test_mavsdk_uploads_and_flies_our_mission(tmp_path):
 
     from qpsfly.frames import LocalFrame
     from qpsfly.telemetry import open_log
-    from qpsfly.telemetry.check import check_log
+    from qpsfly.telemetry.check import SafetyCondition, check_log
 
     plan = short_plan()
     items = plan_to_items(plan)
@@ -208,6 +208,7 @@ def test_mavsdk_uploads_and_flies_our_mission(tmp_path):
     assert np.linalg.norm(np.asarray(seen, float) - goal) < 0.1  # MAVSDK's own telemetry
     log = open_log(log_path)
     report = check_log(log)
-    assert report.passed, report
+    # no terrain (no mission): everything but the clearance measured, nothing failing
+    assert not report.failed and report.unmeasured == [SafetyCondition.CLEARANCE], report
     reached = [e.seq for e in log.events if e.event == "waypoint_reached"]
     assert reached == list(decode_route(items).seqs)

@@ -165,7 +165,7 @@ def test_offboard_flight_at_max_speedup_tracks_the_plan(tmp_path):
     the vehicle applies each setpoint at its stamp, and its own log shows the plan flown
     within delta (and passes ``qpsfly check`` with the plan)."""
     from qpsfly.dynamics.trajectory import PiecewisePolynomial
-    from qpsfly.telemetry.check import CheckStatus, check_log
+    from qpsfly.telemetry.check import CheckStatus, SafetyCondition, check_log
 
     # the paper's frame origin (the vehicle's LOCAL_NED origin is its home: frames differ);
     # a fast second leg (peak ~5 m/s) so that a lagging reference would show
@@ -208,7 +208,8 @@ def test_offboard_flight_at_max_speedup_tracks_the_plan(tmp_path):
     assert np.linalg.norm(flown - planned, axis=1).max() <= TRACKING_BOUND_M
     report = check_log(log, plan=vehicle_plan)
     failed = [r.name for r in report.rows if r.status is CheckStatus.FAIL]
-    assert report.passed, failed
+    # no terrain (no mission): everything but the clearance measured, nothing failing
+    assert not report.failed and report.unmeasured == [SafetyCondition.CLEARANCE], failed
     rows = {r.name: r for r in report.rows}
     assert rows["mission complete"].status is CheckStatus.PASS
     assert rows["waypoint 2 arrival time"].status is CheckStatus.PASS

@@ -24,6 +24,7 @@ from qpsfly.app.cli import main as qpsfly_main
 from qpsfly.dynamics import PiecewisePolynomial, QPSParams, SafetyLimits, Simulator, VehicleState
 from qpsfly.formats.plan_json import write_plan
 from qpsfly.frames import GeoPoint, LocalFrame
+from qpsfly.plan import Plan
 from qpsfly.telemetry import FlightLog, LogError, open_log
 from qpsfly.telemetry.check import CHECK_REPORT_SCHEMA, CheckStatus, TerrainBoxes, check_log
 
@@ -49,10 +50,11 @@ def _metadata(seed: int = 7) -> dict:
 
 def fly(path: Path, waypoints=WAYPOINTS, times=TIMES, *, hold_s: float = 1.0,
         mutate=None, events: bool = True, terrain=None, chunk_size: int | None = None,
-        extra=None) -> dict:
+        extra=None, metadata: dict | None = None) -> dict:
     """Fly the real dynamics along sigma_3 legs and log it; returns the raw arrays.
 
-    ``mutate(arrays)`` may edit the sample arrays before they are logged (to make bad logs).
+    ``mutate(arrays)`` may edit the sample arrays before they are logged (to make bad logs);
+    ``metadata`` replaces the log's metadata (default :func:`_metadata`).
     """
     params = QPSParams()
     sim = Simulator(params, limits=SafetyLimits(S_MAX, DELTA),
@@ -78,7 +80,8 @@ def fly(path: Path, waypoints=WAYPOINTS, times=TIMES, *, hold_s: float = 1.0,
     if mutate is not None:
         mutate(cat)
     kw = {} if chunk_size is None else {"chunk_size": chunk_size}
-    with FlightLog(path, metadata=_metadata(), frame=FRAME, **kw) as log:
+    meta = _metadata() if metadata is None else metadata
+    with FlightLog(path, metadata=meta, frame=FRAME, **kw) as log:
         if terrain is not None:
             log.terrain_grid(0, terrain)
         if events:
@@ -346,15 +349,26 @@ def _rows(report) -> dict:
     return {r.name: r for r in report.rows}
 
 
-def test_check_passes_a_good_flight(good_log, capsys):
+def _clear_map_file(tmp_path) -> Path:
+    path = tmp_path / "clear.npz"
+    _campus_block_map(False).save(path)
+    return path
+
+
+def test_check_passes_a_good_flight(good_log, tmp_path, capsys):
     path, _ = good_log
-    code, out, err = run_cli(capsys, "check", path)
+    map_file = _clear_map_file(tmp_path)
+    code, out, err = run_cli(capsys, "check", path, "--map", map_file)
     assert code == 0, out + err
     assert "FAIL" not in out.split("\n")[-1] and "PASS" in out
-    code, out, _ = run_cli(capsys, "check", path, "--json")
+    assert out.rstrip().split("\n")[-1].endswith(
+        ": PASS (19 pass, 0 fail, 1 not measured, 2 not applicable)")  # limits in 1 place
+    assert "s_max 400 rad/s (log metadata (limits))" in out
+    code, out, _ = run_cli(capsys, "check", path, "--map", map_file, "--json")
     assert code == 0
     doc = json.loads(out)
     Draft202012Validator(CHECK_REPORT_SCHEMA).validate(doc)
+    assert doc["verdict"] == "pass" and doc["passed"] is True and doc["unmeasured"] == []
     names = {c["name"]: c for c in doc["checks"]}
     assert names["rotor speed max (samples)"]["status"] == "pass"
     assert names["rotor speed max (samples)"]["limit"] == S_MAX
@@ -362,8 +376,21 @@ def test_check_passes_a_good_flight(good_log, capsys):
     assert names["tracking error (every step)"]["status"] == "pass"
     assert names["waypoint 2 (seq 4) arrival time"]["status"] == "pass"
     assert names["mission complete"]["status"] == "pass"
-    assert names["clearance"]["status"] == "skip"  # no terrain in this log
+    assert names["clearance"]["status"] == "pass" and names["clearance"]["value"] > EPS
+    assert names["altitude AGL"]["status"] == "n/a"  # no ceiling configured: not a pass
     assert [w["source"] for w in doc["waypoints"]] == ["mission start", "event", "event"]
+    # without terrain the clearance was not measured: not a PASS, whatever else held
+    code, out, _ = run_cli(capsys, "check", path)
+    assert code == 3, out
+    assert out.rstrip().split("\n")[-1].endswith(
+        ": INCONCLUSIVE (18 pass, 0 fail, 2 not measured, 2 not applicable); "
+        "not measured: clearance > epsilon")
+    code, out, _ = run_cli(capsys, "check", path, "--json")
+    doc = json.loads(out)
+    Draft202012Validator(CHECK_REPORT_SCHEMA).validate(doc)
+    assert code == 3 and doc["verdict"] == "inconclusive" and doc["passed"] is False
+    assert doc["unmeasured"] == ["clearance > epsilon"]
+    assert {c["name"]: c for c in doc["checks"]}["clearance"]["status"] == "skip"
 
 
 def test_check_rejects_a_too_short_leg(tmp_path, capsys):
@@ -378,6 +405,175 @@ def test_check_rejects_a_too_short_leg(tmp_path, capsys):
     assert by["rotor speed max (every step)"]["value"] > S_MAX
     assert by["no /safety/violations"]["status"] == "fail"
     assert doc["passed"] is False
+    # the first violating sample, on the log's time axis, for the assertion API
+    step = by["rotor speed max (every step)"]
+    assert step["first_value"] > S_MAX and 0.0 < step["first_t_s"] < 2.8
+    sample = by["rotor speed max (samples)"]
+    assert sample["first_value"] > S_MAX and sample["first_t_s"] >= step["first_t_s"] - 0.1 - 1e-9
+    log = open_log(path)
+    rot = log.topic("/actuators/rotor_speeds")
+    k = int(np.searchsorted(rot.t_ns, round(sample["first_t_s"] * 1e9)))
+    assert rot.t_ns[k] == round(sample["first_t_s"] * 1e9)
+    assert sample["first_value"] == pytest.approx(max(
+        rot.field("speeds_rad_s")[k].max(), rot.field("commanded_rad_s")[k].max()))
+    assert np.all(rot.field("speeds_rad_s")[:k] <= S_MAX)  # none before it
+    assert np.all(rot.field("commanded_rad_s")[:k] <= S_MAX)
+    viol = by["no /safety/violations"]
+    assert viol["first_t_s"] == log.topic("/safety/violations").t_ns[0] / 1e9
+    track = by["tracking error (samples)"]  # over delta too: first sample and its error
+    assert track["status"] == "fail" and track["first_value"] > DELTA
+    norm = log.topic("/control/tracking_error").field("norm_m")
+    assert norm[log.topic("/control/tracking_error").t_ns < track["first_t_s"] * 1e9].max() \
+        <= DELTA
+    low = by["rotor speed min (samples)"]  # an infeasible command is logged as negative
+    assert low["status"] == "fail" and low["first_value"] < 0.0 and low["first_t_s"] >= 0.0
+
+
+def test_a_row_that_measured_nothing_is_never_a_pass(tmp_path, capsys):
+    """/safety/extrema blocks without data (null): they showed nan and counted as PASS."""
+    def no_data(cat):
+        for name in ("block_max", "block_min", "block_err"):
+            cat[name][:] = np.nan
+
+    path = tmp_path / "blank.mcap"
+    fly(path, mutate=no_data, terrain=_campus_block_map(False))
+    code, out, _ = run_cli(capsys, "check", path, "--json")
+    doc = json.loads(out)
+    by = {c["name"]: c for c in doc["checks"]}
+    for name in ("rotor speed max (every step)", "rotor speed min (every step)",
+                 "tracking error (every step)"):
+        assert by[name]["status"] == "skip" and by[name]["value"] is None, by[name]
+        assert "nothing measured" in by[name]["detail"]
+    assert by["clearance"]["status"] == "pass"
+    assert code == 3 and doc["verdict"] == "inconclusive"
+    assert doc["unmeasured"] == ["rotor speed <= s_max", "tracking error <= delta"]
+    report = check_log(open_log(path))
+    assert not report.passed and not report.failed
+    assert all(r.status is not CheckStatus.PASS or np.isfinite(r.value) for r in report.rows)
+
+
+def test_a_log_without_limits_is_inconclusive(tmp_path, capsys):
+    meta = _metadata()
+    del meta["limits"]
+    path = tmp_path / "nolimits.mcap"
+    fly(path, terrain=_campus_block_map(False), metadata=meta)
+    code, out, _ = run_cli(capsys, "check", path, "--json")
+    doc = json.loads(out)
+    by = {c["name"]: c for c in doc["checks"]}
+    assert code == 3 and doc["verdict"] == "inconclusive", out
+    assert doc["unmeasured"] == ["rotor speed <= s_max", "tracking error <= delta",
+                                 "clearance > epsilon"]
+    for name in ("rotor speed max (samples)", "tracking error (samples)", "clearance"):
+        assert by[name]["status"] == "skip" and "pass --" in by[name]["detail"], by[name]
+    assert by["limits recorded consistently"]["detail"] == "the log records no limits"
+    assert doc["limit_sources"]["rotor_speed_max_rad_s"] == "not configured"
+    # the same limits from the command line: measured, and said so
+    code, out, _ = run_cli(capsys, "check", path, "--s-max", str(S_MAX), "--delta", str(DELTA),
+                           "--epsilon", str(EPS))
+    assert code == 0, out
+    assert ("limits: s_max 400 rad/s (command line), delta 0.35 m (command line), "
+            "epsilon 0.65 m (command line), max_altitude_agl not configured") in out
+
+
+def _plan_with_limits(**limits) -> Plan:
+    from qpsfly.plan import Plan
+
+    params = {"limits": {"rotor_speed_max_rad_s": S_MAX, "delta_m": DELTA,
+                         "tracking_error_max_m": DELTA, "epsilon_m": EPS, **limits},
+              "max_altitude_agl_m": limits.pop("max_altitude_agl_m", None)}
+    return Plan(FRAME.origin, WAYPOINTS, TIMES, parameters=params)
+
+
+def test_limits_command_line_over_plan_over_log_and_the_plan_compared(good_log, tmp_path,
+                                                                       capsys):
+    path, _ = good_log
+    map_file = _clear_map_file(tmp_path)
+    same, other = tmp_path / "same.json", tmp_path / "other.json"
+    write_plan(_plan_with_limits(), same)
+    write_plan(_plan_with_limits(rotor_speed_max_rad_s=450.0, epsilon_m=0.5), other)
+    code, out, _ = run_cli(capsys, "check", path, "--map", map_file, "--plan", same, "--json")
+    doc = json.loads(out)
+    by = {c["name"]: c for c in doc["checks"]}
+    assert code == 0, out
+    assert by["limits: plan vs log"]["status"] == "pass"
+    assert doc["limit_sources"]["rotor_speed_max_rad_s"] == "plan"
+    assert doc["limit_sources"]["sample_period_s"] == "log metadata (limits)"
+    # a plan made for other limits than the vehicle logged: a failing row, the plan's used
+    code, out, _ = run_cli(capsys, "check", path, "--map", map_file, "--plan", other, "--json")
+    doc = json.loads(out)
+    by = {c["name"]: c for c in doc["checks"]}
+    assert code == 1
+    row = by["limits: plan vs log"]
+    assert row["status"] == "fail" and row["value"] == 2.0
+    assert row["detail"] == ("s_max: plan 450, log limits 400; "
+                             "epsilon: plan 0.5, log limits 0.65")
+    assert by["rotor speed max (samples)"]["limit"] == 450.0
+    assert by["clearance"]["limit"] == 0.5
+    # the command line wins over both, and the table says where each limit came from
+    code, out, _ = run_cli(capsys, "check", path, "--map", map_file, "--plan", other,
+                           "--s-max", "300")
+    assert code == 1
+    assert ("limits: s_max 300 rad/s (command line), delta 0.35 m (plan), epsilon 0.5 m "
+            "(plan), max_altitude_agl not configured") in out
+
+
+def test_altitude_agl_limit_is_checked_when_configured(good_log, tmp_path, capsys):
+    """The mission's max_altitude_agl: n/a when not configured, measured against the DSM
+    cell under the vehicle when it is (the good flight is 10-12 m above the 740 m ground)."""
+    path, cat = good_log
+    map_file = _clear_map_file(tmp_path)
+    high = tmp_path / "high.json"
+    write_plan(_plan_with_limits(max_altitude_agl_m=20.0), high)
+    code, out, _ = run_cli(capsys, "check", path, "--map", map_file, "--plan", high, "--json")
+    row = {c["name"]: c for c in json.loads(out)["checks"]}["altitude AGL"]
+    assert code == 0 and row["status"] == "pass" and row["limit"] == 20.0
+    assert 11.9 < row["value"] < 12.1 and row["condition"] == "altitude AGL <= max_altitude_agl"
+    code, out, _ = run_cli(capsys, "check", path, "--map", map_file, "--plan", high,
+                           "--max-altitude-agl", "11", "--json")
+    doc = json.loads(out)
+    row = {c["name"]: c for c in doc["checks"]}["altitude AGL"]
+    assert code == 1 and row["status"] == "fail"
+    pos = cat["position_m"]
+    first = int(np.argmax(pos[:, 2] - 740.0 > 11.0))
+    assert row["first_t_s"] == cat["t_ns"][first] / 1e9
+    assert row["first_value"] == pytest.approx(pos[first, 2] - 740.0, abs=1e-6)
+    assert doc["limit_sources"]["max_altitude_agl_m"] == "command line"
+    # configured but no terrain to measure it against: inconclusive, not a pass
+    code, out, _ = run_cli(capsys, "check", path, "--plan", high, "--json")
+    doc = json.loads(out)
+    assert code == 3 and "altitude AGL <= max_altitude_agl" in doc["unmeasured"]
+
+
+def test_a_map_with_another_origin_is_placed_through_wgs84(good_log, tmp_path, capsys):
+    """A map whose origin is 200 m east of the log's: in raw local metres the flight would
+    hit the tower the map has 200 m east of the flight (and a good flight failed)."""
+    from qpsfly.terrain import ElevationMap
+
+    path, _ = good_log
+    shifted = FRAME.to_geo([200.0, 0.0, 0.0])
+    frame = LocalFrame(GeoPoint(shifted.lat_deg, shifted.lon_deg, 0.0))
+    # the flight, in the map's own frame
+    flown = frame.geodetic_to_enu(*np.array(FRAME.enu_to_geodetic(
+        WAYPOINTS[:, 0], WAYPOINTS[:, 1], WAYPOINTS[:, 2])))
+    assert -201.0 < float(np.min(flown[0])) < -199.0
+    i0, j0 = -240, -30
+    elev = np.full((80, 290), 740.0, dtype=np.float32)
+    elev[-5 - j0:15 - j0, -5 - i0:15 - i0] = 800.0  # a tower where raw local metres put it
+    emap = ElevationMap.from_elevation(elev, i0, j0, 1.0, EPS + DELTA,
+                                       meta={"origin": [frame.origin.lat_deg,
+                                                        frame.origin.lon_deg, 0.0]})
+    map_file = emap.save(tmp_path / "shifted.npz")
+    code, out, _ = run_cli(capsys, "check", path, "--map", map_file, "--json")
+    by = {c["name"]: c for c in json.loads(out)["checks"]}
+    assert code == 0, out
+    assert by["clearance"]["status"] == "pass"
+    # distances are searched out to eps + 2 D: the tower is far beyond that
+    assert by["clearance"]["value"] == pytest.approx(EPS + 2.0)
+    assert "samples re-expressed via WGS84; >= 2.65 m searched" in by["clearance"]["detail"]
+    # a map without an origin cannot be placed: bad input, one line
+    bare = ElevationMap.from_elevation(elev, i0, j0, 1.0, EPS + DELTA).save(tmp_path / "o.npz")
+    code, out, err = run_cli(capsys, "check", path, "--map", bare)
+    assert code == 2 and err.count("\n") == 1 and "meta has no origin" in err
 
 
 def test_check_finds_a_violation_between_samples(tmp_path):
@@ -465,7 +661,7 @@ def test_check_times_an_offboard_flight_by_its_stream_window(tmp_path, capsys, c
 
     path = tmp_path / "offboard.mcap"
     fly(path, events=False, extra=extra)
-    args = ["check", path, "--json"]
+    args = ["check", path, "--json", "--map", _clear_map_file(tmp_path)]
     if case != "no_plan":
         times = np.array([0.0, 4.5, 10.0]) if case == "late" else TIMES
         plan_file = tmp_path / "plan.json"
@@ -658,7 +854,8 @@ def _campus_block_map(building_under_path: bool):
     if building_under_path:
         # a roof at 749.8 m under the first leg (x 4..6 m, y -1..1 m): 0.2 m below the path
         elev[(-1 - j0):(2 - j0), (4 - i0):(7 - i0)] = 749.8
-    return ElevationMap.from_elevation(elev, i0, j0, D, EPS + DELTA)
+    return ElevationMap.from_elevation(elev, i0, j0, D, EPS + DELTA,
+                                       meta={"origin": list(FRAME.origin.as_tuple())})
 
 
 def test_clearance_against_map_and_logged_grid(tmp_path, capsys):

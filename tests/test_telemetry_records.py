@@ -81,11 +81,13 @@ def test_mission_plan_builder_writes_todays_keys(tmp_path):
 def test_a_log_written_before_the_records_refactor_reads_and_checks_as_then():
     """``flight_log_v1.mcap`` was written by the writer of format version 1 before the
     record declarations existed (tests/telemetry_v1_flight.py); its check report was saved
-    with it."""
+    with it, and saved again when the check gained its verdict, the limit rows and each
+    row's condition and first violating sample (every field saved before kept its value)."""
     path = DATA / "flight_log_v1.mcap"
     expected = json.loads((DATA / "flight_log_v1.check.json").read_text())
     assert check_report_json(path) == expected
     assert not expected["passed"]  # the fixture holds a NaN, a violation, rotor excursions
+    assert expected["verdict"] == "fail"
     log = open_log(path)
     assert np.isnan(log.topic("/vehicle/state").field("velocity_m_s")[40, 1])
     assert log.has_topic("/terrain/grid") and log.has_topic("/mavlink/out/HEARTBEAT")

@@ -202,8 +202,21 @@ def test_sitl_flight_log_passes_check(flights, capsys):
     plan_msg = log.topic("/mission/plan").messages[-1]
     assert [round(w["t"], 3) for w in plan_msg["waypoints"]] == [5.0, 10.0, 15.0]
     assert log.metadata_json("run")["seed"] == 42
+    # the vehicle records its limits twice (limits and run.limits), and they agree
+    assert log.metadata_json("run")["limits"] == log.metadata_json("limits")
+    # --home only: no terrain in the log, so clearance was not measured -- inconclusive
     code, doc, by = _check_json(capsys, log_path)
+    assert code == 3 and doc["verdict"] == "inconclusive", doc
+    assert doc["unmeasured"] == ["clearance > epsilon"]
+    assert by["clearance"]["status"] == "skip"
+    assert by["limits recorded consistently"]["status"] == "pass"
+    # with a map (whose origin is not the log's home): every condition measured, PASS
+    map_file = _shifted_map(log_path.parent / "shifted.npz")
+    code, doc, by = _check_json(capsys, log_path, "--map", map_file)
     assert code == 0, [c for c in doc["checks"] if c["status"] == "fail"]
+    assert doc["verdict"] == "pass" and doc["passed"] is True
+    assert by["clearance"]["status"] == "pass" and by["clearance"]["value"] > 1.9
+    assert "re-expressed via WGS84" in by["clearance"]["detail"]
     assert by["tracking error (every step)"]["status"] == "pass"
     assert by["rotor speed max (every step)"]["value"] < 400.0
     arrivals = {w["seq"]: w for w in doc["waypoints"]}
@@ -211,12 +224,83 @@ def test_sitl_flight_log_passes_check(flights, capsys):
     assert all(abs(w["time_error_s"]) <= 0.05 for w in arrivals.values())
     # and against the plan.json it was flown from: its waypoint 0 is home (t = 0, the
     # mission start), the others map to the NAV items' reached events in order
-    code, doc, by = _check_json(capsys, log_path, "--plan", plan_file)
+    code, doc, by = _check_json(capsys, log_path, "--plan", plan_file, "--map", map_file)
     assert code == 0, [c for c in doc["checks"] if c["status"] == "fail"]
     assert [w["seq"] for w in doc["waypoints"]] == [None, 2, 4, 6]
     assert [w["source"] for w in doc["waypoints"]] == ["mission start", "event", "event",
                                                        "event"]
     assert by["waypoint 3 (seq 6) arrival time"]["status"] == "pass"
+
+
+def _shifted_map(path: Path) -> Path:
+    """Ground at 738 m (home is 740 m) around the flight, in a frame whose origin is 200 m
+    east of home, with an 800 m tower where the flight's raw local metres would put it."""
+    from qpsfly.terrain import ElevationMap
+
+    east = FRAME.to_geo([200.0, 0.0, 0.0])
+    i0, j0 = -240, -30
+    elev = np.full((80, 290), 738.0, dtype=np.float32)
+    elev[-5 - j0:15 - j0, -5 - i0:15 - i0] = 800.0
+    emap = ElevationMap.from_elevation(elev, i0, j0, 1.0, 1.0,
+                                       meta={"origin": [east.lat_deg, east.lon_deg, 0.0]})
+    return emap.save(path)
+
+
+def _edit_metadata(src: Path, dst: Path, name: str, edit) -> None:
+    """Copy an MCAP file record by record, with metadata record ``name`` edited."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        writer = Writer(g)
+        writer.start(profile=reader.get_header().profile, library="an editor")
+        sids = {k: writer.register_schema(v.name, v.encoding, v.data)
+                for k, v in summary.schemas.items()}
+        cids = {k: writer.register_channel(v.topic, v.message_encoding, sids[v.schema_id],
+                                           v.metadata) for k, v in summary.channels.items()}
+        for md in reader.iter_metadata():
+            writer.add_metadata(md.name, edit(dict(md.metadata)) if md.name == name
+                                else dict(md.metadata))
+        for _, channel, msg in reader.iter_messages(log_time_order=False):
+            writer.add_message(cids[channel.id], msg.log_time, msg.data, msg.publish_time,
+                               msg.sequence)
+        writer.finish()
+
+
+def test_edited_limits_in_the_metadata_do_not_make_a_pass(flights, tmp_path, capsys):
+    """The fast flight (rotor speeds > 450 rad/s) with its metadata's s_max edited to 500:
+    the vehicle's other records of its limits disagree (a failing row), and the strictest
+    recorded s_max is the one applied."""
+    log_path, *_ = flights["fast"]
+    edited = tmp_path / "edited.mcap"
+    _edit_metadata(log_path, edited, "limits",
+                   lambda md: dict(md, rotor_speed_max_rad_s="500.0"))
+    assert open_log(edited).limits()["rotor_speed_max_rad_s"] == 500.0
+    code, doc, by = _check_json(capsys, edited)
+    assert code == 1
+    row = by["limits recorded consistently"]
+    assert row["status"] == "fail" and row["value"] == 1.0
+    assert row["detail"].startswith("disagree: s_max: limits 500, run.limits 400, "
+                                    "parameters 400"), row
+    assert "/mission/plan 400" in row["detail"]
+    for name in ("rotor speed max (samples)", "rotor speed max (every step)"):
+        assert by[name]["status"] == "fail" and by[name]["limit"] == 400.0, by[name]
+        assert by[name]["first_value"] > 450.0
+    assert doc["limit_sources"]["rotor_speed_max_rad_s"].startswith(
+        "log metadata (run.limits, the strictest of 4 disagreeing places)"), doc
+    # both copies edited alike: the /mission/plan and parameters records still disagree
+    both = tmp_path / "both.mcap"
+
+    def edit_run(md):
+        limits = json.loads(md["limits"])
+        return dict(md, limits=json.dumps(dict(limits, rotor_speed_max_rad_s=500.0)))
+
+    _edit_metadata(edited, both, "run", edit_run)
+    code, _, by = _check_json(capsys, both)
+    assert code == 1 and by["limits recorded consistently"]["status"] == "fail"
+    assert by["rotor speed max (every step)"]["limit"] == 400.0
 
 
 def test_sitl_log_messages_validate_against_their_schemas(flights):
@@ -268,7 +352,9 @@ def test_sitl_killed_mid_flight_is_recovered(tmp_path, capsys):
     assert by["no gaps in /vehicle/state"].status.value == "pass"
     code = qpsfly_main(["check", str(sitl.log_path), "--recover"])
     out, _ = capsys.readouterr()
-    assert code in (0, 1) and out.startswith("recovery: recovered")
+    # fail if the kill cut the mission short, else inconclusive: --home gives no terrain
+    assert code in (1, 3) and out.startswith("recovery: recovered"), out
+    assert code == 1 or out.rstrip().endswith("not measured: clearance > epsilon")
 
 
 def test_campus_flight_clearance_from_the_logged_dsm(tmp_path, capsys):

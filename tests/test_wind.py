@@ -24,7 +24,7 @@ from qpsfly.errors import DynamicsError, MissionError
 from qpsfly.mission import parse_mission
 from qpsfly.protocol.mission_items import plan_to_items
 from qpsfly.telemetry import open_log
-from qpsfly.telemetry.check import check_log
+from qpsfly.telemetry.check import SafetyCondition, check_log
 
 PARAMS = QPSParams.compose()
 
@@ -254,10 +254,11 @@ CROSSWIND = (0.0, 5.0, 0.0)
 def test_a_wind_beyond_the_tracking_bound_fails_the_log_check(tmp_path):
     """The same plan flown calm passes; in the crosswind the log shows the violation."""
     calm = _fly_square(Rig(tmp_path, log=True))
-    assert calm.passed, calm
+    # no terrain (--home only): everything but the clearance measured, nothing failing
+    assert not calm.failed and calm.unmeasured == [SafetyCondition.CLEARANCE], calm
     windy_rig = Rig(tmp_path, log=True, wind_m_s=CROSSWIND, seed=4)
     windy = _fly_square(windy_rig)
-    assert not windy.passed
+    assert windy.failed
     log = open_log(windy_rig.log_path)
     assert any(v["kind"] == "tracking_error" for v in log.topic("/safety/violations").messages)
     assert log.metadata["run"]["seed"] == "4"
@@ -270,7 +271,7 @@ def test_the_disturbance_observer_holds_the_bound_in_that_wind(tmp_path):
     transient at lift-off, where the wind first acts and the estimate starts from zero."""
     r = Rig(tmp_path, log=True, wind_m_s=CROSSWIND, seed=4, disturbance_observer_rad_s=8.0)
     report = _fly_square(r)
-    assert report.passed, report
+    assert not report.failed and report.unmeasured == [SafetyCondition.CLEARANCE], report
     log = open_log(r.log_path)
     assert log.metadata["run"]["disturbance_observer_rad_s"] == "8.0"
     err = log.topic("/safety/extrema").field("max_tracking_error_m")

@@ -55,6 +55,7 @@ class DemoResult:
     outputs: dict[str, Path] = field(default_factory=dict)
     fly_status: str = ""
     check_passed: bool = False
+    check_verdict: str = ""  # "pass", "fail" or "inconclusive" (CheckVerdict value)
     plan_total_s: float = float("nan")
     n_legs: int = 0
     path_length_m: float = float("nan")
@@ -216,7 +217,8 @@ def run_demo(
     log = open_log(log_path)
     terrain = TerrainBoxes.from_map(emap, str(map_path))
     check = check_log(log, plan=plan, terrain=terrain)
-    result.check_passed = bool(check.passed)
+    result.check_passed = bool(check.passed)  # PASS: every safety condition measured
+    result.check_verdict = check.verdict.value
     say(f"[4/5] qpsfly check {log_path} --plan {plan_path} --map {map_path}")
     say(check.format_table())
 
@@ -235,8 +237,8 @@ def run_demo(
     for name, path in result.outputs.items():
         say(f"  {name:<12} {path}")
     verdict = "PASS" if result.ok else "FAIL"
-    say(f"demo {verdict}: flight {result.fly_status}, checks "
-        f"{'passed' if result.check_passed else 'FAILED'}")
+    say(f"demo {verdict}: flight {result.fly_status}, check "
+        f"{result.check_verdict.upper() or 'not run'}")
     return result
 
 

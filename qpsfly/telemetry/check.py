@@ -24,8 +24,37 @@ arrivals are closest approaches, and "mission complete" means the stream ended w
 vehicle within delta of the plan's goal (the last waypoint of ``--plan`` or /mission/plan;
 SKIP without one).
 
-Rows whose input is absent are SKIP (a note says why); the log passes when no row FAILs
-and at least the sample topics were present.
+Verdict
+-------
+The safety conditions (:class:`SafetyCondition`) are the paper's three -- rotor speed <=
+s_max, tracking error <= delta, clearance > epsilon -- plus every limit the mission
+configures (``[planner] max_altitude_agl``: height above the DSM cell under the vehicle); a
+limit that is not configured gives a row NOT_APPLICABLE ("n/a"), never PASS. Rows whose input
+is absent are SKIP (not measured; a note says why), and a row that measured nothing (no
+value, or NaN) is never PASS. The verdict (:class:`CheckVerdict`) is FAIL if any row fails,
+otherwise INCONCLUSIVE if a required condition has a row not measured (or none), otherwise
+PASS; ``qpsfly check`` exits 1, 3, 0 (2 stays for bad input).
+
+Limits and where they come from
+-------------------------------
+The command line wins, then ``--plan`` (plan.json ``parameters.limits``), then the log.
+The log's metadata can be edited by anyone, so every place the log records a limit is
+compared (:func:`recorded_limits`: metadata ``limits``, the SITL's ``run.limits``, the
+vehicle ``parameters``, the mission's ``[safety]``/``[planner]`` keys, each /mission/plan):
+a disagreement fails "limits recorded consistently" and the strictest value is used; with
+``--plan`` a plan limit that differs from the log's fails "limits: plan vs log". The output
+names each limit's source (:class:`LimitSource`). A log that records no limits is
+INCONCLUSIVE (the paper's conditions cannot be checked without them).
+
+Frames
+------
+A ``--map`` (or ``--plan``) whose origin differs from the log's (``mission.origin``
+metadata) is reconciled through WGS84 with :mod:`qpsfly.frames`: the samples (the plan's
+waypoints) are re-expressed in the other frame, never compared in raw local metres.
+
+Sample-wise rows (rotor speeds, tracking error, clearance, altitude AGL, violations) give
+the first violating sample as ``first_t_s`` (seconds on the log's own time axis,
+``log_time / 1e9`` = simulated time) and ``first_value``.
 
 The checks are a registry (:data:`CHECKS`, in row order): each :class:`Check` has a name,
 the condition it asserts and what it measures, and is callable on its own as
@@ -44,7 +73,8 @@ from typing import Any
 
 import numpy as np
 
-from qpsfly.errors import LogError
+from qpsfly.errors import LogError, QpsflyError
+from qpsfly.frames import GeoPoint, LocalFrame
 from qpsfly.telemetry.reader import FlightLogData, RecoveryInfo
 from qpsfly.telemetry.records import (
     NAN_CHECKED_FIELDS,
@@ -60,20 +90,29 @@ from qpsfly.telemetry.records import (
 __all__ = [
     "CHECKS",
     "CHECK_REPORT_SCHEMA",
+    "PAPER_CONDITIONS",
     "Check",
     "CheckLimits",
     "CheckReport",
     "CheckRow",
     "CheckStatus",
+    "CheckVerdict",
     "FlightKind",
+    "LimitProvenance",
+    "LimitSource",
     "PlannedWaypoint",
+    "SafetyCondition",
     "TerrainBoxes",
     "WaypointArrival",
     "check_log",
     "flight_window",
     "get_check",
+    "log_origin",
+    "plan_limits",
     "planned_entry_time_s",
     "planned_waypoints",
+    "recorded_limits",
+    "to_frame",
     "waypoint_arrivals",
 ]
 
@@ -81,14 +120,67 @@ SAMPLE_TOPICS = tuple(r.TOPIC for r in SAMPLE_RECORDS)
 
 
 class CheckStatus(str, Enum):
+    """A row's result. Only PASS and FAIL measured something."""
+
     PASS = "pass"
     FAIL = "fail"
-    SKIP = "skip"
+    SKIP = "skip"  # not measured: its input (samples, terrain, a limit) is absent
+    NOT_APPLICABLE = "n/a"  # its limit is not configured (by the mission, plan or flags)
+
+
+class CheckVerdict(str, Enum):
+    """The log's verdict: FAIL if a row fails, else INCONCLUSIVE if a safety condition
+    was not measured, else PASS."""
+
+    PASS = "pass"
+    FAIL = "fail"
+    INCONCLUSIVE = "inconclusive"
+
+    @property
+    def exit_code(self) -> int:
+        """``qpsfly check``'s exit status: 0 pass, 1 fail, 3 inconclusive (2 is bad input)."""
+        return {CheckVerdict.PASS: 0, CheckVerdict.FAIL: 1, CheckVerdict.INCONCLUSIVE: 3}[self]
+
+
+class SafetyCondition(str, Enum):
+    """What a flight must be shown to satisfy: the paper's three, and the mission's limits."""
+
+    ROTOR_SPEED = "rotor speed <= s_max"
+    TRACKING = "tracking error <= delta"
+    CLEARANCE = "clearance > epsilon"
+    ALTITUDE_AGL = "altitude AGL <= max_altitude_agl"
+
+
+#: The paper's safety conditions: required of every flight.
+PAPER_CONDITIONS: tuple[SafetyCondition, ...] = (
+    SafetyCondition.ROTOR_SPEED, SafetyCondition.TRACKING, SafetyCondition.CLEARANCE)
+
+
+class LimitSource(str, Enum):
+    """Where a limit came from (command line > plan > log metadata)."""
+
+    COMMAND_LINE = "command line"
+    PLAN = "plan"
+    LOG = "log metadata"
+    DEFAULT = "default"
+    NONE = "not configured"
 
 
 @dataclass(frozen=True)
 class CheckRow:
-    """One assertion: ``value op limit`` (e.g. max rotor speed <= s_max)."""
+    """One assertion: ``value op limit`` (e.g. max rotor speed <= s_max).
+
+    Attributes
+    ----------
+    condition : SafetyCondition or None
+        The safety condition the row measures (None: a row about the log or the mission).
+    first_t_s : float or None
+        Time of the first violating sample, s on the log's own time axis (log_time / 1e9,
+        i.e. simulated time since the vehicle's boot; for /safety/extrema the end of the
+        block). None when nothing violates or the row is not sample-wise.
+    first_value : float or None
+        The measured value of that sample (same unit as ``value``).
+    """
 
     name: str
     status: CheckStatus
@@ -97,6 +189,13 @@ class CheckRow:
     op: str = ""
     unit: str = ""
     detail: str = ""
+    condition: SafetyCondition | None = None
+    first_t_s: float | None = None
+    first_value: float | None = None
+
+    @property
+    def measured(self) -> bool:
+        return self.status in (CheckStatus.PASS, CheckStatus.FAIL)
 
     def to_dict(self) -> dict[str, Any]:
         def num(v: float | None) -> float | None:
@@ -104,50 +203,225 @@ class CheckRow:
 
         return {"name": self.name, "status": self.status.value, "value": num(self.value),
                 "limit": num(self.limit), "op": self.op, "unit": self.unit,
-                "detail": self.detail}
+                "detail": self.detail,
+                "condition": None if self.condition is None else self.condition.value,
+                "first_t_s": num(self.first_t_s), "first_value": num(self.first_value)}
+
+
+def _unmeasured_pass_is_skip(row: CheckRow) -> CheckRow:
+    """A PASS with nothing measured (no value, or NaN) is not a pass: SKIP, saying so."""
+    if row.status is CheckStatus.PASS and (row.value is None or not math.isfinite(row.value)):
+        return replace(row, status=CheckStatus.SKIP,
+                       detail="; ".join(x for x in (row.detail, "nothing measured") if x))
+    return row
+
+
+#: The limits a source may set: CheckLimits field -> (plan.parameters path, flag name).
+LIMIT_NAMES = ("rotor_speed_max_rad_s", "tracking_error_max_m", "epsilon_m",
+               "max_altitude_agl_m", "sample_period_s")
+
+
+@dataclass(frozen=True)
+class LimitProvenance:
+    """Where one limit came from: the source, and the place within it (e.g. which record)."""
+
+    name: str
+    source: LimitSource
+    where: str = ""
+
+    def describe(self) -> str:
+        return self.source.value + (f" ({self.where})" if self.where else "")
 
 
 @dataclass(frozen=True)
 class CheckLimits:
-    """The bounds checked; ``None`` = unknown (rows needing it are skipped)."""
+    """The bounds checked; ``None`` = unknown (rows needing it are skipped) or, for
+    ``max_altitude_agl_m``, not configured (its row is not applicable).
+
+    ``provenance`` says where each came from (:meth:`source`); :meth:`from_log` fills it.
+    """
 
     rotor_speed_max_rad_s: float | None = None
     rotor_speed_min_rad_s: float = 0.0
     tracking_error_max_m: float | None = None
     epsilon_m: float | None = None
+    max_altitude_agl_m: float | None = None
     sample_period_s: float | None = None
     time_tolerance_s: float = 0.05
     time_tolerance_rel: float = 0.01
+    provenance: tuple[LimitProvenance, ...] = ()
 
     @classmethod
-    def from_log(cls, log: FlightLogData, **overrides: float | None) -> CheckLimits:
-        """Limits from the log's ``limits`` metadata; non-None overrides win."""
-        meta = log.limits()
-        base = cls(
-            rotor_speed_max_rad_s=meta.get("rotor_speed_max_rad_s"),
-            rotor_speed_min_rad_s=meta.get("rotor_speed_min_rad_s", 0.0),
-            tracking_error_max_m=meta.get("tracking_error_max_m"),
-            epsilon_m=meta.get("epsilon_m"),
-            sample_period_s=meta.get("sample_period_s"),
-        )
+    def from_log(cls, log: FlightLogData, plan: Any | None = None,
+                 **overrides: float | None) -> CheckLimits:
+        """Limits by precedence: non-None ``overrides`` (the command line), then ``plan``'s
+        ``parameters`` (plan.json), then the log (:func:`recorded_limits`; where the log's
+        places disagree, the strictest value, and the "limits recorded consistently" row
+        fails)."""
         given = {k: float(v) for k, v in overrides.items() if v is not None}
         for k, v in given.items():
             if not math.isfinite(v) or v < 0:
                 raise LogError(f"limit {k} must be a finite number >= 0, got {v}")
-        return replace(base, **given)
+        planned = plan_limits(plan)
+        recorded = recorded_limits(log)
+        values: dict[str, float | None] = {}
+        prov = []
+        for name in LIMIT_NAMES:
+            if name in given:
+                values[name] = given[name]
+                prov.append(LimitProvenance(name, LimitSource.COMMAND_LINE))
+            elif name in planned:
+                values[name] = planned[name]
+                prov.append(LimitProvenance(name, LimitSource.PLAN))
+            elif recorded.get(name):
+                places = recorded[name]
+                pick = min if name != "epsilon_m" else max  # the strictest
+                where = pick(places, key=lambda w: places[w])
+                values[name] = places[where]
+                agree = len({v for v in places.values()}) == 1
+                prov.append(LimitProvenance(name, LimitSource.LOG, where if agree else
+                                            f"{where}, the strictest of {len(places)} "
+                                            "disagreeing places"))
+            else:
+                values[name] = None
+                prov.append(LimitProvenance(name, LimitSource.NONE))
+        rest = {k: given[k] for k in given if k not in LIMIT_NAMES}
+        return cls(**values, **rest, provenance=tuple(prov))
+
+    def source(self, name: str) -> LimitProvenance:
+        """Where limit ``name`` came from (DEFAULT for limits no source sets)."""
+        for p in self.provenance:
+            if p.name == name:
+                return p
+        return LimitProvenance(name, LimitSource.DEFAULT if getattr(self, name) is not None
+                               else LimitSource.NONE)
 
     def time_tolerance(self, t_s: float) -> float:
         return max(self.time_tolerance_s, self.time_tolerance_rel * abs(t_s))
 
     def to_dict(self) -> dict[str, float | None]:
-        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+        return {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "provenance"}
+
+    def sources_dict(self) -> dict[str, str]:
+        return {name: self.source(name).describe() for name in LIMIT_NAMES}
+
+    def describe(self) -> str:
+        """One line: each limit, its value and where it came from."""
+        short = {"rotor_speed_max_rad_s": ("s_max", "rad/s"),
+                 "tracking_error_max_m": ("delta", "m"), "epsilon_m": ("epsilon", "m"),
+                 "max_altitude_agl_m": ("max_altitude_agl", "m")}
+        parts = []
+        for name, (label, unit) in short.items():
+            v = getattr(self, name)
+            parts.append(f"{label} {v:g} {unit} ({self.source(name).describe()})"
+                         if v is not None else f"{label} {self.source(name).describe()}")
+        return "limits: " + ", ".join(parts)
+
+
+def _number(v: Any) -> float | None:
+    if isinstance(v, bool):
+        return None
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return None
+    return f if math.isfinite(f) else None
+
+
+def _dig(d: Any, *path: str) -> Any:
+    for key in path:
+        if not isinstance(d, dict):
+            return None
+        d = d.get(key)
+    return d
+
+
+def plan_limits(plan: Any | None) -> dict[str, float]:
+    """The limits a plan (qpsfly.plan.Plan, from plan.json) was made for.
+
+    ``parameters.limits`` of the planner: ``rotor_speed_max_rad_s``, ``delta_m`` (the
+    tracking bound; ``tracking_error_max_m`` there is what test(T) used, delta minus the
+    reserve), ``epsilon_m``; ``parameters.max_altitude_agl_m`` when configured.
+    """
+    params = getattr(plan, "parameters", None) or {}
+    out = {}
+    for name, path in (("rotor_speed_max_rad_s", ("limits", "rotor_speed_max_rad_s")),
+                       ("tracking_error_max_m", ("limits", "delta_m")),
+                       ("epsilon_m", ("limits", "epsilon_m")),
+                       ("max_altitude_agl_m", ("max_altitude_agl_m",))):
+        v = _number(_dig(params, *path))
+        if v is not None:
+            out[name] = v
+    return out
+
+
+def recorded_limits(log: FlightLogData) -> dict[str, dict[str, float]]:
+    """Every place the log records each limit: limit -> {place: value}.
+
+    The metadata ``limits`` record (what the checker has always read); the SITL's second
+    copy in the ``run`` record (``run.limits``); the vehicle parameters
+    (``parameters.rotor_speed_max_rad_s``); the mission's ``[safety]`` and ``[planner]``
+    keys in the ``mission`` record; and each /mission/plan (the vehicle's
+    ``parameters.params.rotor_speed_max_rad_s`` and ``parameters.delta_m``).
+    """
+    out: dict[str, dict[str, float]] = {name: {} for name in LIMIT_NAMES}
+
+    def put(name: str, place: str, value: Any) -> None:
+        v = _number(value)
+        if v is not None:
+            out[name][place] = v
+
+    limits = log.metadata.get("limits", {})
+    run = log.metadata_json("run")
+    run_limits = run.get("limits") if isinstance(run.get("limits"), dict) else {}
+    for name in LIMIT_NAMES:
+        put(name, "limits", limits.get(name))
+        put(name, "run.limits", run_limits.get(name))
+    put("rotor_speed_max_rad_s", "parameters",
+        log.metadata_json("parameters").get("rotor_speed_max_rad_s"))
+    mission = log.metadata_json("mission")
+    for name, path in (("rotor_speed_max_rad_s", ("safety", "rotor_speed_max")),
+                       ("tracking_error_max_m", ("safety", "delta")),
+                       ("epsilon_m", ("safety", "epsilon")),
+                       ("max_altitude_agl_m", ("planner", "max_altitude_agl"))):
+        put(name, "mission [" + "] ".join(path), _dig(mission, *path))
+    plans = log.get("/mission/plan")
+    for msg in (plans.messages if plans is not None else ()):
+        params = msg.get("parameters") if isinstance(msg, dict) else None
+        put("rotor_speed_max_rad_s", "/mission/plan", _dig(params, "params",
+                                                            "rotor_speed_max_rad_s"))
+        put("tracking_error_max_m", "/mission/plan", _dig(params, "delta_m"))
+    return {k: v for k, v in out.items() if v}
+
+
+def log_origin(log: FlightLogData) -> GeoPoint | None:
+    """The origin of the log's local ENU frame (``mission.origin`` metadata), or None."""
+    origin = log.metadata_json("mission").get("origin")
+    try:
+        return GeoPoint(*(float(v) for v in origin))
+    except (TypeError, ValueError, QpsflyError):
+        return None
+
+
+def to_frame(points_m: np.ndarray, source: GeoPoint, target: GeoPoint) -> np.ndarray:
+    """ENU points of the frame at ``source`` re-expressed in the frame at ``target``,
+    through WGS84 (:mod:`qpsfly.frames`); z is AMSL in both, so only x, y move."""
+    p = np.asarray(points_m, dtype=float).reshape(-1, 3)
+    if source == target:
+        return p
+    lat, lon, alt = LocalFrame(source).enu_to_geodetic(p[:, 0], p[:, 1], p[:, 2])
+    x, y, z = LocalFrame(target).geodetic_to_enu(lat, lon, alt)
+    return np.column_stack([x, y, z])
 
 
 @dataclass(frozen=True)
 class TerrainBoxes:
     """The DSM as boxes: cell (i, j) = [(i-1/2)D, (i+1/2)D] x [(j-1/2)D, (j+1/2)D] x (-inf, M].
 
-    ``elevation`` (ny, nx) float, metres AMSL, indexed ``[j - j0, i - i0]``.
+    ``elevation`` (ny, nx) float, metres AMSL, indexed ``[j - j0, i - i0]``, in the local
+    ENU frame at ``origin``; ``origin`` None = the log's own frame (its /terrain/grid).
+    The checks re-express the log's samples in this frame through WGS84 when the origins
+    differ (:func:`to_frame`), never compare raw local metres of two frames.
     """
 
     elevation: np.ndarray
@@ -155,11 +429,51 @@ class TerrainBoxes:
     j0: int
     resolution_m: float
     source: str = ""
+    origin: GeoPoint | None = None
 
     @classmethod
     def from_map(cls, elevation_map: Any, source: str = "") -> TerrainBoxes:
+        """From an :class:`~qpsfly.terrain.ElevationMap`, in the frame of its meta origin.
+
+        Raises
+        ------
+        LogError
+            The map's meta has no usable origin (it could not be placed in a log's frame).
+        """
+        origin = (elevation_map.meta or {}).get("origin")
+        try:
+            geo = GeoPoint(*(float(v) for v in origin))
+        except (TypeError, ValueError, QpsflyError):
+            raise LogError(f"{source or 'map'}: meta has no origin [lat, lon, alt] (got "
+                           f"{origin!r}): cannot place the map in the log's frame") from None
         return cls(np.asarray(elevation_map.elevation, dtype=float), int(elevation_map.i0),
-                   int(elevation_map.j0), float(elevation_map.resolution), source)
+                   int(elevation_map.j0), float(elevation_map.resolution), source, geo)
+
+    def points_from_log(self, log: FlightLogData, points_m: np.ndarray
+                        ) -> tuple[np.ndarray | None, str]:
+        """The log's ENU points in this map's frame, and how (None: cannot be placed)."""
+        if self.origin is None:
+            return np.asarray(points_m, dtype=float), ""
+        here = log_origin(log)
+        if here is None:
+            return None, "the log records no origin (mission.origin): the map cannot be placed"
+        if here == self.origin:
+            return np.asarray(points_m, dtype=float), ""
+        return to_frame(points_m, here, self.origin), (
+            f"map origin ({self.origin.lat_deg:g}, {self.origin.lon_deg:g}) != log origin "
+            f"({here.lat_deg:g}, {here.lon_deg:g}): samples re-expressed via WGS84")
+
+    def elevation_under(self, points_m: np.ndarray) -> np.ndarray:
+        """M of the cell under each point (this map's frame); NaN off the map."""
+        p = np.asarray(points_m, dtype=float)
+        D = self.resolution_m
+        ny, nx = self.elevation.shape
+        ci = np.floor(p[:, 0] / D + 0.5).astype(np.int64) - self.i0
+        cj = np.floor(p[:, 1] / D + 0.5).astype(np.int64) - self.j0
+        on = (ci >= 0) & (ci < nx) & (cj >= 0) & (cj < ny)
+        out = np.full(p.shape[0], np.nan)
+        out[on] = self.elevation[cj[on], ci[on]]
+        return out
 
     @classmethod
     def from_grid_message(cls, msg: dict[str, Any], source: str = "/terrain/grid"
@@ -264,15 +578,47 @@ class WaypointArrival:
 
 @dataclass(frozen=True)
 class CheckReport:
+    """The rows of one log and its verdict.
+
+    ``conditions`` are the safety conditions the flight must be shown to satisfy (the
+    paper's three, and the mission's configured limits); one not measured (a SKIP row, or
+    no row) makes the verdict INCONCLUSIVE unless some row FAILs.
+    """
+
     path: str
     rows: tuple[CheckRow, ...]
     limits: CheckLimits
     recovery: RecoveryInfo | None = None
     arrivals: tuple[WaypointArrival, ...] = field(default=())
+    conditions: tuple[SafetyCondition, ...] = PAPER_CONDITIONS
+
+    @property
+    def unmeasured(self) -> list[SafetyCondition]:
+        """Required conditions without a measurement in every row that asserts them."""
+        out = []
+        for c in self.conditions:
+            rows = [r for r in self.rows if r.condition is c]
+            if not rows or not all(r.measured for r in rows):
+                out.append(c)
+        return out
+
+    @property
+    def verdict(self) -> CheckVerdict:
+        if self.failed:
+            return CheckVerdict.FAIL
+        if self.unmeasured:
+            return CheckVerdict.INCONCLUSIVE
+        return CheckVerdict.PASS
 
     @property
     def passed(self) -> bool:
-        return all(r.status is not CheckStatus.FAIL for r in self.rows)
+        """Every required safety condition measured, and no row failing."""
+        return self.verdict is CheckVerdict.PASS
+
+    @property
+    def failed(self) -> bool:
+        """Some row fails (whatever was or was not measured)."""
+        return any(r.status is CheckStatus.FAIL for r in self.rows)
 
     @property
     def failed_rows(self) -> list[CheckRow]:
@@ -281,16 +627,29 @@ class CheckReport:
     def to_dict(self) -> dict[str, Any]:
         return {
             "file": self.path,
+            "verdict": self.verdict.value,
             "passed": self.passed,
+            "unmeasured": [c.value for c in self.unmeasured],
             "recovery": None if self.recovery is None else self.recovery.to_dict(),
             "limits": self.limits.to_dict(),
+            "limit_sources": self.limits.sources_dict(),
             "checks": [r.to_dict() for r in self.rows],
             "waypoints": [a.to_dict() for a in self.arrivals],
         }
 
+    def summary(self) -> str:
+        """The verdict line: ``PATH: VERDICT (n pass, n fail, n not measured, n n/a)``."""
+        n = {s: sum(r.status is s for r in self.rows) for s in CheckStatus}
+        line = (f"{self.path}: {self.verdict.value.upper()} ({n[CheckStatus.PASS]} pass, "
+                f"{n[CheckStatus.FAIL]} fail, {n[CheckStatus.SKIP]} not measured, "
+                f"{n[CheckStatus.NOT_APPLICABLE]} not applicable)")
+        if self.unmeasured:
+            line += "; not measured: " + ", ".join(c.value for c in self.unmeasured)
+        return line
+
     def format_table(self) -> str:
         def fmt(v: float | None) -> str:
-            if v is None:
+            if v is None or not math.isfinite(v):
                 return "-"
             return f"{v:.6g}"
 
@@ -301,12 +660,11 @@ class CheckReport:
         lines = []
         if self.recovery is not None:
             lines.append(f"recovery: {self.recovery.describe()}")
+        lines.append(self.limits.describe())
         for row in [head, *body]:
             cells = [str(row[i]).ljust(widths[i]) for i in range(6)]
             lines.append("  ".join(cells + [row[6]]).rstrip())
-        n_fail = len(self.failed_rows)
-        lines.append(f"{self.path}: {'PASS' if self.passed else 'FAIL'} "
-                     f"({len(self.rows) - n_fail} of {len(self.rows)} rows not failing)")
+        lines.append(self.summary())
         return "\n".join(lines)
 
 
@@ -315,25 +673,33 @@ CHECK_REPORT_SCHEMA: dict[str, Any] = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": "qpsfly check --json",
     "type": "object",
-    "required": ["file", "passed", "recovery", "limits", "checks", "waypoints"],
+    "required": ["file", "verdict", "passed", "unmeasured", "recovery", "limits",
+                 "limit_sources", "checks", "waypoints"],
     "properties": {
         "file": {"type": "string"},
+        "verdict": {"enum": [v.value for v in CheckVerdict]},
         "passed": {"type": "boolean"},
+        "unmeasured": {"type": "array", "items": {"enum": [c.value for c in SafetyCondition]}},
         "recovery": {"type": ["object", "null"]},
         "limits": {"type": "object", "additionalProperties": _NUM},
+        "limit_sources": {"type": "object", "additionalProperties": {"type": "string"}},
         "checks": {
             "type": "array",
             "items": {
                 "type": "object",
-                "required": ["name", "status", "value", "limit", "op", "unit", "detail"],
+                "required": ["name", "status", "value", "limit", "op", "unit", "detail",
+                             "condition", "first_t_s", "first_value"],
                 "properties": {
                     "name": {"type": "string"},
-                    "status": {"enum": ["pass", "fail", "skip"]},
+                    "status": {"enum": [s.value for s in CheckStatus]},
                     "value": _NUM,
                     "limit": _NUM,
                     "op": {"type": "string"},
                     "unit": {"type": "string"},
                     "detail": {"type": "string"},
+                    "condition": {"enum": [None, *(c.value for c in SafetyCondition)]},
+                    "first_t_s": _NUM,
+                    "first_value": _NUM,
                 },
                 "additionalProperties": False,
             },
@@ -385,7 +751,8 @@ def planned_waypoints(log: FlightLogData, plan: Any | None = None
                       ) -> tuple[list[PlannedWaypoint], int | None, str]:
     """The waypoints to check, the mission start (ns) and where they came from.
 
-    ``plan`` (a :class:`qpsfly.plan.Plan`) wins over the log's last /mission/plan; its
+    ``plan`` (a :class:`qpsfly.plan.Plan`) wins over the log's last /mission/plan (its
+    positions re-expressed in the log's frame when its origin differs); its
     waypoints get mission seqs from the log's plan when the counts agree, else from the
     order of ``waypoint_reached`` events.
     """
@@ -400,6 +767,10 @@ def planned_waypoints(log: FlightLogData, plan: Any | None = None
         start_ns = start_ev
     if plan is not None:
         pos = np.asarray(plan.positions_enu, dtype=float)
+        here = log_origin(log)
+        plan_origin = getattr(plan, "origin", None)
+        if here is not None and isinstance(plan_origin, GeoPoint) and len(pos):
+            pos = to_frame(pos, plan_origin, here)  # a plan with another origin, via WGS84
         times = np.asarray(plan.arrival_times_s, dtype=float)
         seqs: list[int | None] = [None] * len(times)
         if log_plan is not None and len(log_plan["waypoints"]) == len(times):
@@ -591,9 +962,10 @@ class Check:
     def __call__(self, log: FlightLogData, limits: CheckLimits | None = None,
                  terrain: TerrainBoxes | None = None, plan: Any | None = None
                  ) -> list[CheckRow]:
-        """The check's rows on its own; ``limits`` default to the log's metadata."""
-        lim = limits if limits is not None else CheckLimits.from_log(log)
-        return self.run(log, lim, terrain, plan)
+        """The check's rows on its own; ``limits`` default to :meth:`CheckLimits.from_log`
+        (the plan's, else the log's). A row that measured nothing is never PASS."""
+        lim = limits if limits is not None else CheckLimits.from_log(log, plan)
+        return [_unmeasured_pass_is_skip(r) for r in self.run(log, lim, terrain, plan)]
 
 
 #: Every check ``qpsfly check`` runs, in the order of its rows.
@@ -636,37 +1008,111 @@ def check_sample_topics(log: FlightLogData, lim: CheckLimits, terrain: TerrainBo
                      "topics", f"missing: {', '.join(missing)}" if missing else "")]
 
 
+_LABEL = {"rotor_speed_max_rad_s": "s_max", "tracking_error_max_m": "delta",
+          "epsilon_m": "epsilon", "max_altitude_agl_m": "max_altitude_agl",
+          "sample_period_s": "sample period"}
+_CLOSE = 1e-9  # relative: limits written as text by one writer and read back agree to this
+
+
+def _disagree(a: float, b: float) -> bool:
+    return abs(a - b) > _CLOSE * max(1.0, abs(a), abs(b))
+
+
+@_register("limits recorded consistently",
+           "every place the log records a limit holds the same value (metadata limits, "
+           "run.limits, parameters, mission, /mission/plan)",
+           "number of limits whose recorded values disagree")
+def check_limits_recorded(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes | None,
+                          plan: Any) -> list[CheckRow]:
+    name = "limits recorded consistently"
+    recorded = recorded_limits(log)
+    compared = {k: v for k, v in recorded.items() if len(v) > 1}
+    bad = {k: v for k, v in compared.items()
+           if any(_disagree(x, next(iter(v.values()))) for x in v.values())}
+    if bad:
+        detail = "; ".join(f"{_LABEL[k]}: " + ", ".join(f"{w} {x:g}" for w, x in v.items())
+                           for k, v in bad.items())
+        return [CheckRow(name, CheckStatus.FAIL, float(len(bad)), 0.0, "==", "limits",
+                         "disagree: " + detail)]
+    if not compared:
+        return [CheckRow(name, CheckStatus.SKIP, None, 0.0, "==", "limits",
+                         "no limit recorded in two places" if recorded
+                         else "the log records no limits")]
+    return [CheckRow(name, CheckStatus.PASS, 0.0, 0.0, "==", "limits",
+                     ", ".join(f"{_LABEL[k]} in {len(v)} places" for k, v in compared.items()))]
+
+
+@_register("limits: plan vs log",
+           "the plan's limits (--plan) are the ones the log records",
+           "number of limits where plan and log differ")
+def check_limits_plan(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes | None,
+                      plan: Any) -> list[CheckRow]:
+    name = "limits: plan vs log"
+    if plan is None:
+        return [CheckRow(name, CheckStatus.NOT_APPLICABLE, None, 0.0, "==", "limits",
+                         "no --plan")]
+    planned, recorded = plan_limits(plan), recorded_limits(log)
+    both = [k for k in planned if recorded.get(k)]
+    if not both:
+        return [CheckRow(name, CheckStatus.SKIP, None, 0.0, "==", "limits",
+                         "plan has no limits" if not planned else "log records none of the "
+                         "plan's limits")]
+    bad = [k for k in both if any(_disagree(planned[k], x) for x in recorded[k].values())]
+    if bad:
+        return [CheckRow(name, CheckStatus.FAIL, float(len(bad)), 0.0, "==", "limits",
+                         "; ".join(f"{_LABEL[k]}: plan {planned[k]:g}, log " + ", ".join(
+                             f"{w} {x:g}" for w, x in recorded[k].items()) for k in bad))]
+    return [CheckRow(name, CheckStatus.PASS, 0.0, 0.0, "==", "limits",
+                     "agree: " + ", ".join(_LABEL[k] for k in both))]
+
+
+def _no_limit(what: str, flag: str) -> str:
+    return f"no {what} (not in the log, plan or command line): pass {flag}"
+
+
 @_register("rotor speed (samples)",
            "s_min <= every applied and commanded rotor speed <= s_max at every sample",
            "largest and smallest applied or commanded rotor speed over the samples, rad/s")
 def check_rotor_speed_samples(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes | None,
                               plan: Any) -> list[CheckRow]:
     smax, smin = lim.rotor_speed_max_rad_s, lim.rotor_speed_min_rad_s
+    cond = SafetyCondition.ROTOR_SPEED
     rotors = log.get(RotorSpeedsRecord.TOPIC)
     if rotors is None or not len(rotors):
         return [CheckRow("rotor speed max (samples)", CheckStatus.FAIL, None, smax, "<=",
-                         "rad/s", "no /actuators/rotor_speeds")]
+                         "rad/s", "no /actuators/rotor_speeds", cond)]
     rows = []
     both = np.hstack([rotors.field(_ROTORS.speeds_rad_s), rotors.field(_ROTORS.commanded_rad_s)])
     finite = np.isfinite(both)
     hi = float(np.max(both[finite])) if finite.any() else math.nan
     lo = float(np.min(both[finite])) if finite.any() else math.nan
+    none = "" if finite.any() else "no finite sample"
     if smax is None:
         rows.append(CheckRow("rotor speed max (samples)", CheckStatus.SKIP, hi, None, "<=",
-                             "rad/s", "no s_max in log metadata; pass --s-max"))
+                             "rad/s", _no_limit("s_max", "--s-max"), cond))
     else:
-        bad = np.nonzero((both > smax).any(axis=1))[0]
+        with np.errstate(invalid="ignore"):
+            bad = np.nonzero((both > smax).any(axis=1))[0]
+        first = {}
+        if bad.size:
+            first = {"first_t_s": int(rotors.t_ns[bad[0]]) / 1e9,
+                     "first_value": float(np.nanmax(both[bad[0]]))}
         rows.append(CheckRow(
             "rotor speed max (samples)", CheckStatus.FAIL if bad.size else CheckStatus.PASS,
             hi, smax, "<=", "rad/s",
             f"{bad.size} samples over, first at {_fmt_t(int(rotors.t_ns[bad[0]]))}"
-            if bad.size else ""))
-    bad = np.nonzero((both < smin).any(axis=1))[0]
+            if bad.size else none, cond, **first))
+    with np.errstate(invalid="ignore"):
+        bad = np.nonzero((both < smin).any(axis=1))[0]
+    first = {}
+    if bad.size:
+        first = {"first_t_s": int(rotors.t_ns[bad[0]]) / 1e9,
+                 "first_value": float(np.nanmin(both[bad[0]]))}
     rows.append(CheckRow(
         "rotor speed min (samples)", CheckStatus.FAIL if bad.size else CheckStatus.PASS,
         lo, smin, ">=", "rad/s",
         f"{bad.size} samples under, first at {_fmt_t(int(rotors.t_ns[bad[0]]))}"
-        if bad.size else ""))
+        if bad.size else none, cond, **first))
     return rows
 
 
@@ -679,36 +1125,44 @@ def check_every_step(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes
                      plan: Any) -> list[CheckRow]:
     extrema = log.get(SafetyExtremaRecord.TOPIC)
     if extrema is None or not len(extrema):
-        return [CheckRow("rotor speed / tracking (every step)", CheckStatus.SKIP,
-                         detail="no /safety/extrema in log")]
+        return [CheckRow("rotor speed (every step)", CheckStatus.SKIP,
+                         detail="no /safety/extrema in log",
+                         condition=SafetyCondition.ROTOR_SPEED),
+                CheckRow("tracking error (every step)", CheckStatus.SKIP,
+                         detail="no /safety/extrema in log",
+                         condition=SafetyCondition.TRACKING)]
     rows = []
-    for name, vals, lim_v, op in (
+    for name, vals, lim_v, op, cond, flag in (
         ("rotor speed max (every step)", extrema.field(_EXTREMA.max_rotor_speed_rad_s),
-         lim.rotor_speed_max_rad_s, "<="),
+         lim.rotor_speed_max_rad_s, "<=", SafetyCondition.ROTOR_SPEED, ("s_max", "--s-max")),
         ("rotor speed min (every step)", extrema.field(_EXTREMA.min_rotor_speed_rad_s),
-         lim.rotor_speed_min_rad_s, ">="),
+         lim.rotor_speed_min_rad_s, ">=", SafetyCondition.ROTOR_SPEED, None),
         ("tracking error (every step)", extrema.field(_EXTREMA.max_tracking_error_m),
-         lim.tracking_error_max_m, "<="),
+         lim.tracking_error_max_m, "<=", SafetyCondition.TRACKING, ("delta", "--delta")),
     ):
         ok = np.isfinite(vals)
         v = (float(vals[ok].max() if op == "<=" else vals[ok].min()) if ok.any()
              else math.nan)
+        unit = "m" if "tracking" in name else "rad/s"
         if lim_v is None:
-            rows.append(CheckRow(name, CheckStatus.SKIP, v, None, op, "", "no limit"))
+            rows.append(CheckRow(name, CheckStatus.SKIP, v, None, op, unit,
+                                 _no_limit(*flag) if flag else "no limit", cond))
             continue
         # NaN/null = nothing measured in that block (e.g. disarmed): not a violation;
         # NaN states themselves fail the "no NaN" row on the samples
         with np.errstate(invalid="ignore"):
             bad = np.nonzero(ok & ((vals > lim_v) if op == "<=" else (vals < lim_v)))[0]
-        unit = "m" if "tracking" in name else "rad/s"
         unmeasured = int((~ok).sum())
         note = f"{ok.sum()} blocks measured" + (f", {unmeasured} without data"
                                                  if unmeasured else "")
+        first = {}
         if bad.size:
             note = (f"{bad.size} of {ok.sum()} blocks, first ending "
                     f"{_fmt_t(int(extrema.t_ns[bad[0]]))}; " + note)
+            first = {"first_t_s": int(extrema.t_ns[bad[0]]) / 1e9,
+                     "first_value": float(vals[bad[0]])}
         rows.append(CheckRow(name, CheckStatus.FAIL if bad.size else CheckStatus.PASS,
-                             v, lim_v, op, unit, note))
+                             v, lim_v, op, unit, note, cond, **first))
     return rows
 
 
@@ -717,43 +1171,35 @@ def check_every_step(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes
 def check_tracking_samples(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes | None,
                            plan: Any) -> list[CheckRow]:
     delta = lim.tracking_error_max_m
+    cond = SafetyCondition.TRACKING
     track = log.get(TrackingErrorRecord.TOPIC)
     if track is None or not len(track):
         return [CheckRow("tracking error (samples)", CheckStatus.FAIL, None, delta, "<=",
-                         "m", "no /control/tracking_error")]
+                         "m", "no /control/tracking_error", cond)]
     norm = track.field(_TRACK.norm_m)
     ok = np.isfinite(norm)
     v = float(norm[ok].max()) if ok.any() else math.nan
     if delta is None:
         return [CheckRow("tracking error (samples)", CheckStatus.SKIP, v, None, "<=", "m",
-                         "no delta in log metadata; pass --delta")]
-    bad = np.nonzero(norm > delta)[0]
+                         _no_limit("delta", "--delta"), cond)]
+    with np.errstate(invalid="ignore"):
+        bad = np.nonzero(norm > delta)[0]
+    first = {}
+    if bad.size:
+        first = {"first_t_s": int(track.t_ns[bad[0]]) / 1e9, "first_value": float(norm[bad[0]])}
     return [CheckRow(
         "tracking error (samples)", CheckStatus.FAIL if bad.size else CheckStatus.PASS,
         v, delta, "<=", "m",
         f"{bad.size} samples over, first at {_fmt_t(int(track.t_ns[bad[0]]))}"
-        if bad.size else "")]
+        if bad.size else ("" if ok.any() else "no finite sample"), cond, **first)]
 
 
-@_register("clearance",
-           "distance from every sample of the flight window to the DSM cell boxes > epsilon, "
-           "and every sample on the map",
-           "smallest distance to the DSM boxes, m (--map, else the logged /terrain/grid)")
-def check_clearance(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes | None,
-                    plan: Any) -> list[CheckRow]:
-    eps = lim.epsilon_m
+def _window_samples(log: FlightLogData) -> tuple[np.ndarray, np.ndarray, str]:
+    """(t_ns, positions) of the finite /vehicle/state samples in the flight window."""
     state = log.get(VehicleStateRecord.TOPIC)
-    start_ns, end_ns = _mission_window(log)
-    if terrain is None and log.has_topic("/terrain/grid") and len(log.topic("/terrain/grid")):
-        terrain = TerrainBoxes.from_grid_message(log.topic("/terrain/grid").messages[-1])
-    if terrain is None:
-        return [CheckRow("clearance", CheckStatus.SKIP, None, eps, ">", "m",
-                         "no terrain: pass --map (no /terrain/grid in log)")]
-    if eps is None:
-        return [CheckRow("clearance", CheckStatus.SKIP, None, None, ">", "m",
-                         "no epsilon in log metadata; pass --epsilon")]
     if state is None or not len(state):
-        return [CheckRow("clearance", CheckStatus.FAIL, None, eps, ">", "m", "no samples")]
+        return np.zeros(0, np.int64), np.zeros((0, 3)), "no samples"
+    start_ns, end_ns = _mission_window(log)
     t = state.t_ns
     sel = np.ones(t.shape, bool)
     window = "all samples (no mission_start event)"
@@ -764,24 +1210,103 @@ def check_clearance(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes 
         if end_ns is not None:
             sel &= t <= end_ns
     pts = state.field(_STATE.position_m)[sel]
-    pts = pts[np.isfinite(pts).all(axis=1)]
+    t = t[sel]
+    finite = np.isfinite(pts).all(axis=1)
+    return t[finite], pts[finite], window
+
+
+def _logged_terrain(log: FlightLogData, terrain: TerrainBoxes | None) -> TerrainBoxes | None:
+    """``terrain`` (--map), else the log's own /terrain/grid (in the log's frame)."""
+    if terrain is None and log.has_topic("/terrain/grid") and len(log.topic("/terrain/grid")):
+        return TerrainBoxes.from_grid_message(log.topic("/terrain/grid").messages[-1])
+    return terrain
+
+
+@_register("clearance",
+           "distance from every sample of the flight window to the DSM cell boxes > epsilon, "
+           "and every sample on the map",
+           "smallest distance to the DSM boxes, m (--map, else the logged /terrain/grid)")
+def check_clearance(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes | None,
+                    plan: Any) -> list[CheckRow]:
+    eps = lim.epsilon_m
+    cond = SafetyCondition.CLEARANCE
+    terrain = _logged_terrain(log, terrain)
+    if terrain is None:
+        return [CheckRow("clearance", CheckStatus.SKIP, None, eps, ">", "m",
+                         "no terrain: pass --map (no /terrain/grid in log)", cond)]
+    if eps is None:
+        return [CheckRow("clearance", CheckStatus.SKIP, None, None, ">", "m",
+                         _no_limit("epsilon", "--epsilon"), cond)]
+    t, pts, window = _window_samples(log)
     if not len(pts):
         return [CheckRow("clearance", CheckStatus.FAIL, None, eps, ">", "m",
-                         f"no finite samples in the {window}")]
+                         f"no finite samples in the {window}", cond)]
+    placed, how = terrain.points_from_log(log, pts)
+    if placed is None:
+        return [CheckRow("clearance", CheckStatus.SKIP, None, eps, ">", "m", how, cond)]
     radius = max(2.0 * eps, eps + 2.0 * terrain.resolution_m)
-    dist, on_map = terrain.clearance(pts, radius)
+    dist, on_map = terrain.clearance(placed, radius)
     v = float(dist.min())
     n_off = int((~on_map).sum())
+    bad = (dist <= eps) | ~on_map
     n_bad = int((dist <= eps).sum())
     detail = f"{window}, {len(pts)} samples, terrain {terrain.source}"
+    if how:
+        detail += f"; {how}"
     if v >= radius:
         detail += f"; >= {radius:g} m searched"
     if n_off:
         detail += f"; {n_off} samples off the map"
     if n_bad:
         detail += f"; {n_bad} samples within epsilon"
-    return [CheckRow("clearance", CheckStatus.FAIL if (n_bad or n_off) else
-                     CheckStatus.PASS, v, eps, ">", "m", detail)]
+    first = {}
+    if bad.any():
+        k = int(np.argmax(bad))
+        first = {"first_t_s": int(t[k]) / 1e9, "first_value": float(dist[k])}
+    return [CheckRow("clearance", CheckStatus.FAIL if bad.any() else CheckStatus.PASS,
+                     v, eps, ">", "m", detail, cond, **first)]
+
+
+@_register("altitude AGL",
+           "height above the DSM cell under every sample of the flight window <= the "
+           "mission's max_altitude_agl (when configured)",
+           "largest height above the DSM cell under the vehicle, m")
+def check_altitude_agl(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes | None,
+                       plan: Any) -> list[CheckRow]:
+    name, cond = "altitude AGL", SafetyCondition.ALTITUDE_AGL
+    ceiling = lim.max_altitude_agl_m
+    if ceiling is None:
+        return [CheckRow(name, CheckStatus.NOT_APPLICABLE, None, None, "<=", "m",
+                         "no max_altitude_agl configured (mission, plan or --max-altitude-agl)",
+                         cond)]
+    terrain = _logged_terrain(log, terrain)
+    if terrain is None:
+        return [CheckRow(name, CheckStatus.SKIP, None, ceiling, "<=", "m",
+                         "no terrain: pass --map (no /terrain/grid in log)", cond)]
+    t, pts, window = _window_samples(log)
+    if not len(pts):
+        return [CheckRow(name, CheckStatus.FAIL, None, ceiling, "<=", "m",
+                         f"no finite samples in the {window}", cond)]
+    placed, how = terrain.points_from_log(log, pts)
+    if placed is None:
+        return [CheckRow(name, CheckStatus.SKIP, None, ceiling, "<=", "m", how, cond)]
+    agl = placed[:, 2] - terrain.elevation_under(placed)
+    off = ~np.isfinite(agl)
+    with np.errstate(invalid="ignore"):
+        bad = off | (agl > ceiling)
+    v = float(np.nanmax(agl)) if (~off).any() else math.nan
+    detail = f"{window}, {len(pts)} samples, terrain {terrain.source}"
+    if how:
+        detail += f"; {how}"
+    if off.any():
+        detail += f"; {int(off.sum())} samples off the map"
+    first = {}
+    if bad.any():
+        k = int(np.argmax(bad))
+        detail += f"; {int(bad.sum())} samples over, first at {_fmt_t(int(t[k]))}"
+        first = {"first_t_s": int(t[k]) / 1e9, "first_value": float(agl[k])}
+    return [CheckRow(name, CheckStatus.FAIL if bad.any() else CheckStatus.PASS, v, ceiling,
+                     "<=", "m", detail, cond, **first)]
 
 
 def _arrivals(log: FlightLogData, lim: CheckLimits, plan: Any | None
@@ -848,10 +1373,12 @@ def check_no_nan(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes | N
                  plan: Any) -> list[CheckRow]:
     n_nan = 0
     first_nan: int | None = None
+    looked = 0
     for topic, names in NAN_CHECKED_FIELDS.items():
         td = log.get(topic)
         if td is None or not len(td):
             continue
+        looked += 1
         for name in names:
             vals = td.field(name).reshape(len(td), -1)
             bad = ~np.isfinite(vals).all(axis=1)
@@ -859,9 +1386,13 @@ def check_no_nan(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes | N
                 n_nan += int(bad.sum())
                 t_bad = int(td.t_ns[np.argmax(bad)])
                 first_nan = t_bad if first_nan is None else min(first_nan, t_bad)
+    if not looked:
+        return [CheckRow("no NaN", CheckStatus.SKIP, None, 0.0, "==", "values",
+                         "no per-sample topic in the log")]
     return [CheckRow("no NaN", CheckStatus.FAIL if n_nan else CheckStatus.PASS,
                      float(n_nan), 0.0, "==", "values",
-                     f"first at {_fmt_t(first_nan)}" if first_nan is not None else "")]
+                     f"first at {_fmt_t(first_nan)}" if first_nan is not None else "",
+                     first_t_s=None if first_nan is None else first_nan / 1e9)]
 
 
 @_register("no gaps in /vehicle/state",
@@ -906,12 +1437,17 @@ def check_violations(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes
                      plan: Any) -> list[CheckRow]:
     viol = log.get(SafetyViolationRecord.TOPIC)
     n_viol = len(viol) if viol is not None else 0
+    if not n_viol and not any(log.has_topic(t) and len(log.topic(t)) for t in SAMPLE_TOPICS):
+        # no samples: no sign the vehicle's monitor was running, so its silence proves nothing
+        return [CheckRow("no /safety/violations", CheckStatus.SKIP, None, 0.0, "==",
+                         "messages", "no per-sample topic in the log")]
     kinds = sorted({str(m.get(_VIOLATION.kind)) for m in viol.messages}) if n_viol else []
     return [CheckRow(
         "no /safety/violations", CheckStatus.FAIL if n_viol else CheckStatus.PASS,
         float(n_viol), 0.0, "==", "messages",
         (f"kinds: {', '.join(kinds)}; first at {_fmt_t(int(viol.t_ns[0]))}") if n_viol
-        else "")]
+        else "", first_t_s=int(viol.t_ns[0]) / 1e9 if n_viol else None,
+        first_value=_number(viol.messages[0].get(_VIOLATION.value)) if n_viol else None)]
 
 
 def check_log(
@@ -922,10 +1458,17 @@ def check_log(
     limits: CheckLimits | None = None,
     checks: Sequence[Check] | None = None,
 ) -> CheckReport:
-    """Run every registered check (:data:`CHECKS`, or ``checks``) on a log (module docs)."""
-    lim = limits if limits is not None else CheckLimits.from_log(log)
+    """Run every registered check (:data:`CHECKS`, or ``checks``) on a log (module docs).
+
+    ``limits`` default to :meth:`CheckLimits.from_log` with ``plan``. The report's
+    required conditions are the paper's three and, when configured, max_altitude_agl.
+    """
+    lim = limits if limits is not None else CheckLimits.from_log(log, plan)
     rows: list[CheckRow] = []
     for c in (CHECKS if checks is None else checks):
-        rows.extend(c.run(log, lim, terrain, plan))
+        rows.extend(c(log, lim, terrain, plan))
     _, arrivals, _ = _arrivals(log, lim, plan)
-    return CheckReport(str(log.path), tuple(rows), lim, log.recovery, tuple(arrivals))
+    conditions = PAPER_CONDITIONS + ((SafetyCondition.ALTITUDE_AGL,)
+                                     if lim.max_altitude_agl_m is not None else ())
+    return CheckReport(str(log.path), tuple(rows), lim, log.recovery, tuple(arrivals),
+                       conditions)

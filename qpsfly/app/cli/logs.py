@@ -1,6 +1,8 @@
 """`qpsfly check` and `qpsfly report`: thin wrappers over check.py and report.py.
 
-Exit codes of ``check``: 0 every row holds, 1 some row fails, 2 unreadable input (one line).
+Exit codes of ``check``: 0 every safety condition measured and no row fails, 1 some row
+fails, 3 inconclusive (no row fails but a safety condition was not measured: no terrain, no
+limits...), 2 unreadable input or bad usage (one line).
 """
 
 from __future__ import annotations
@@ -29,15 +31,21 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "check", help="assert the safety conditions on a flight log",
-        description="Check a flight log: rotor speeds, tracking error, clearance, waypoint "
-        "arrivals, mission completion, NaN, gaps, log-time order, safety violations. "
-        "Exit 0 all hold, 1 a check fails, 2 unreadable input.",
+        description="Check a flight log: the paper's safety conditions (rotor speed <= "
+        "s_max, tracking error <= delta, clearance > epsilon) and the mission's limits, "
+        "waypoint arrivals, mission completion, NaN, gaps, log-time order, safety violations, "
+        "and that the limits the log records agree. Limits: command line, else --plan, else "
+        "the log. Exit 0 pass, 1 a row fails, 3 inconclusive (a safety condition not "
+        "measured, e.g. no terrain: pass --map), 2 bad input.",
     )
     _add_common(p)
     p.add_argument("--json", action="store_true", help="machine-readable output on stdout")
     p.add_argument("--s-max", type=float, help="rotor speed bound, rad/s (default: log)")
     p.add_argument("--delta", type=float, help="tracking-error bound, m (default: log)")
     p.add_argument("--epsilon", type=float, help="clearance bound, m (default: log)")
+    p.add_argument("--max-altitude-agl", type=float, metavar="M",
+                   help="ceiling above the DSM, m (default: plan, else the log's mission; "
+                   "none: not applicable)")
     p.add_argument("--sample-period", type=float, help="sample period, s (default: log)")
     p.add_argument("--time-tolerance", type=float, default=0.05,
                    help="absolute arrival-time tolerance, s (default 0.05; the tolerance "
@@ -97,19 +105,20 @@ def _cmd_check(args: argparse.Namespace) -> int:
     plan = load_plan_file(args.plan)
     terrain = load_terrain(args.map_path)
     log = open_log(args.log, recover=args.recover)
-    limits = CheckLimits.from_log(
-        log, rotor_speed_max_rad_s=args.s_max, tracking_error_max_m=args.delta,
-        epsilon_m=args.epsilon, sample_period_s=args.sample_period,
-        time_tolerance_s=args.time_tolerance, time_tolerance_rel=args.time_tolerance_rel,
-    )
     with _malformed_as_log_error(args.log):
+        limits = CheckLimits.from_log(
+            log, plan, rotor_speed_max_rad_s=args.s_max, tracking_error_max_m=args.delta,
+            epsilon_m=args.epsilon, max_altitude_agl_m=args.max_altitude_agl,
+            sample_period_s=args.sample_period, time_tolerance_s=args.time_tolerance,
+            time_tolerance_rel=args.time_tolerance_rel,
+        )
         report = check_log(log, plan=plan, terrain=terrain, limits=limits)
     if args.json:
         json.dump(report.to_dict(), sys.stdout, indent=2, allow_nan=False)
         sys.stdout.write("\n")
     else:
         print(report.format_table())
-    return 0 if report.passed else 1
+    return report.verdict.exit_code
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
