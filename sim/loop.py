@@ -17,6 +17,9 @@ violations, ``/mission/plan`` at each mission start and ``/terrain/grid`` once w
 mission has terrain. Time stamps are sim time. Blocks are handed to the log in batches
 (``_FLUSH_BLOCKS`` / ``_FLUSH_WALL_S``): FlightLog's cost is mostly per call, and at
 ``--speedup max`` logging one block at a time would cost more than simulating it.
+A write the OS refuses (disk full) stops the log by itself
+(:class:`~qpsfly.telemetry.FlightLog`); the loop says so once, on stderr and as a
+STATUSTEXT, and flies on (the file so far reads with ``qpsfly check --recover``).
 """
 
 from __future__ import annotations
@@ -202,6 +205,9 @@ class SitlVehicle:
             euler_rad=eul, omega_rad_s=omg, thrust_n=thrust, reference=ref,
             rotor_speed_rad_s=rot, rotor_command_rad_s=cmd,
         )
+        if (why := self.log.take_failure()) is not None:  # a write refused: warn once, fly on
+            print(f"qpsfly sitl: warning: {why}", file=sys.stderr, flush=True)
+            self.vehicle._statustext(4, f"Log stopped: {self.log.failure_reason}")  # WARNING
 
     def _log_events(self, events) -> None:
         if self.log is None:

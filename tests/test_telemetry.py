@@ -844,6 +844,69 @@ def test_recover_after_a_real_sigkill(tmp_path):
     assert rows["mission complete"].status is CheckStatus.FAIL
 
 
+FULL_DISK_WRITER = textwrap.dedent("""
+    import json, sys
+    import numpy as np
+    from qpsfly.telemetry import FlightLog
+    log = FlightLog(sys.argv[1], metadata={"limits": {"sample_period_s": "0.02"}},
+                    chunk_size=8192)
+    log.event(0, "mission_start")
+    written = 0
+    for k in range(0, 20000, 10):  # ~2 MB of samples: far beyond the file size limit
+        t = (np.arange(k, k + 10) * 20_000_000).astype(np.int64)
+        x = np.column_stack([t / 1e9, np.zeros(10), np.full(10, 750.0)])
+        z = np.zeros((10, 3))
+        log.samples(t, position_m=x, velocity_m_s=z, euler_rad=z, omega_rad_s=z,
+                    thrust_n=np.full(10, 7.8), reference=np.repeat(x[:, None, :], 5, axis=1),
+                    rotor_speed_rad_s=np.full((10, 4), 255.7),
+                    rotor_command_rad_s=np.full((10, 4), 255.7))
+        log.text(int(t[-1]), "info", "still flying")
+        if log.failure is None:
+            written = k + 10
+    first, again = log.take_failure(), log.take_failure()
+    log.close()
+    print(json.dumps({"failure": log.failure, "first": first, "again": again,
+                      "dropped": log.dropped_after_close, "written": written}))
+""")
+
+
+def _file_size_limited(limit_bytes: int):
+    """preexec_fn: the child may not write files beyond ``limit_bytes``; with SIGXFSZ
+    ignored, the write that would cross the limit fails with EFBIG (a full disk, no root)."""
+    import resource
+
+    def limit() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+    return limit
+
+
+def test_a_full_disk_stops_the_log_and_keeps_it_recoverable(tmp_path):
+    path = tmp_path / "full.mcap"
+    limit = 200_000
+    proc = subprocess.run([sys.executable, "-c", FULL_DISK_WRITER, str(path)],
+                          preexec_fn=_file_size_limited(limit), capture_output=True, text=True,
+                          timeout=120, check=False)
+    assert proc.returncode == 0, proc.stderr  # no traceback: the writer degraded by itself
+    out = json.loads(proc.stdout)
+    assert "logging stopped, File too large after" in out["failure"]
+    assert "--recover" in out["failure"]
+    assert out["first"] == out["failure"] and out["again"] is None  # handed over once
+    assert out["dropped"] > 10_000 and 0 < out["written"] < 20_000
+    assert path.stat().st_size == limit  # written up to the limit, nothing after
+    with pytest.raises(LogError, match="--recover"):
+        open_log(path)
+    log = open_log(path, recover=True)
+    assert log.recovery.footer_missing and log.recovery.chunks_read >= 3
+    st = log.topic("/vehicle/state")
+    # every sample up to the last complete chunk, in order, none invented (the call whose
+    # write failed may have completed a chunk with some of its 10 samples first)
+    assert 100 < len(st) <= out["written"] + 10
+    np.testing.assert_array_equal(np.diff(st.t_ns), 20_000_000)
+    np.testing.assert_allclose(st.field("position_m")[:, 0], st.t_ns / 1e9)
+    assert [e.event for e in log.events] == ["mission_start"]
+
+
 # -- clearance and terrain --------------------------------------------------------------
 def _campus_block_map(building_under_path: bool):
     from qpsfly.terrain import ElevationMap

@@ -53,7 +53,7 @@ class Sitl:
     """A `qpsfly sitl` process and a pymavlink ground station talking to it."""
 
     def __init__(self, tmp: Path, sysid: int, log_name: str = "run.mcap",
-                 mission: Path | None = None) -> None:
+                 mission: Path | None = None, preexec_fn=None) -> None:
         self.port = _free_udp_port()
         self.sysid = sysid
         self.log_path = tmp / log_name
@@ -68,7 +68,9 @@ class Sitl:
             [sys.executable, "-m", "qpsfly", "sitl", *where, "--out",
              f"udp:127.0.0.1:{self.port}", "--sysid", str(sysid), "--speedup", "max",
              "--gcs-timeout", "0", "--seed", "42", "--log", str(self.log_path)],
-            stdout=subprocess.DEVNULL, stderr=self._errfile, text=True, cwd=REPO, env=env)
+            stdout=subprocess.DEVNULL, stderr=self._errfile, text=True, cwd=REPO, env=env,
+            # only setrlimit and signal run in the child (resource imported before the fork)
+            preexec_fn=preexec_fn)  # noqa: PLW1509
         self._last_hb = 0.0
 
     # -- ground station ---------------------------------------------------------------
@@ -355,6 +357,53 @@ def test_sitl_killed_mid_flight_is_recovered(tmp_path, capsys):
     # fail if the kill cut the mission short, else inconclusive: --home gives no terrain
     assert code in (1, 3) and out.startswith("recovery: recovered"), out
     assert code == 1 or out.rstrip().endswith("not measured: clearance > epsilon")
+
+
+def test_a_full_disk_stops_the_log_and_the_vehicle_flies_on(tmp_path, capsys):
+    """The SITL logging to a file it may not grow beyond 300 kB (RLIMIT_FSIZE, SIGXFSZ
+    ignored: the write fails with EFBIG, as on a full disk). It died with a traceback; now
+    the log stops with a STATUSTEXT and a line on stderr, the mission is flown to the end,
+    and what was written reads with --recover."""
+    from test_telemetry import _file_size_limited
+
+    limit = 300_000
+    sitl = Sitl(tmp_path, 65, "full.mcap", preexec_fn=_file_size_limited(limit))
+    try:
+        heard, stopped = False, None
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and not (heard and stopped):
+            msg = sitl.recv(["HEARTBEAT", "STATUSTEXT"], 1.0)
+            if msg is None:
+                continue
+            if msg.get_type() == "HEARTBEAT" and not heard:
+                heard = True
+                sitl._last_hb = 0.0  # udpin: greet the vehicle now (as wait_ready does)
+                sitl._heartbeat()
+            elif msg.get_type() == "STATUSTEXT" and msg.text.startswith("Log stopped"):
+                stopped = (msg.text, msg.severity)
+        assert stopped == ("Log stopped: File too large", 4)  # MAV_SEVERITY_WARNING
+        completed = sitl.fly(_plan([0.0, 5.0, 10.0, 15.0]))
+        time.sleep(0.3)
+    finally:
+        code = sitl.stop()
+    assert completed and code == 0  # flew on, and exited cleanly on SIGINT
+    err = (tmp_path / "sitl_65.err").read_text()
+    assert "Traceback" not in err, err
+    (line,) = [x for x in err.splitlines() if "logging stopped" in x]
+    assert line.startswith(f"qpsfly sitl: warning: {sitl.log_path}: logging stopped, File "
+                           "too large after ") and "--recover" in line
+    assert sitl.log_path.stat().st_size == limit
+    with pytest.raises(LogError, match="--recover"):
+        open_log(sitl.log_path)
+    log = open_log(sitl.log_path, recover=True)
+    assert log.recovery.footer_missing and len(log.topic("/vehicle/state")) > 100
+    assert np.all(np.diff(log.topic("/vehicle/state").t_ns) == 20_000_000)
+    code = qpsfly_main(["check", str(sitl.log_path), "--recover"])
+    out, _ = capsys.readouterr()
+    assert out.startswith("recovery: recovered")
+    # the log stopped before the mission did: its end is missing, and the check says so
+    assert code == 1
+    assert any(r.startswith("mission complete") and " FAIL " in r for r in out.splitlines())
 
 
 def test_campus_flight_clearance_from_the_logged_dsm(tmp_path, capsys):

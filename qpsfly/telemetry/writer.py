@@ -23,6 +23,12 @@ exit) writes the summary and footer. Writes after ``close()`` are dropped silent
 handler may close the log while the simulation loop is still stepping) and counted in
 :attr:`FlightLog.dropped_after_close`.
 
+A write the operating system refuses (disk full, file size limit, I/O error) does not
+raise: the log stops by itself -- the file is closed as it is (every chunk written before
+stays readable with ``qpsfly check --recover``), later calls are dropped and counted like
+writes after ``close()``, and :attr:`FlightLog.failure` says why (:meth:`take_failure`
+hands it to the caller once, e.g. for the SITL's STATUSTEXT). The flight goes on.
+
 Numbers
 -------
 The per-sample topics are encoded in bulk by :mod:`qpsfly.telemetry.fastjson`: every float
@@ -60,7 +66,8 @@ import base64
 import dataclasses
 import json
 import threading
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -99,6 +106,15 @@ EVENT_NAMES = (
 )
 
 
+class _WriteFailed(Exception):
+    """The operating system refused a write (disk full, file size limit): raised through
+    mcap's writer to the :class:`FlightLog` call that caused it, which stops logging."""
+
+    def __init__(self, error: OSError) -> None:
+        super().__init__(str(error))
+        self.error = error
+
+
 class _UnbufferedFile:
     """A write-through file for mcap's Writer: each record group reaches the OS at once.
 
@@ -115,7 +131,11 @@ class _UnbufferedFile:
             return 0
         view = memoryview(data)
         while view:
-            n = self._raw.write(view)
+            try:
+                n = self._raw.write(view)
+            except OSError as exc:  # ENOSPC, EFBIG (RLIMIT_FSIZE), EIO...
+                self._pos += len(data) - len(view)
+                raise _WriteFailed(exc) from exc
             view = view[n:]
         self._pos += len(data)
         return len(data)
@@ -165,6 +185,9 @@ class FlightLog:
         self.frame = frame
         self.dropped_after_close = 0
         self.message_count = 0
+        self.failure: str | None = None  # why logging stopped, if a write failed
+        self.failure_reason: str | None = None  # the same, short: the OS's error text
+        self._failure_taken = False
         self._lock = threading.RLock()
         self._closed = True
         self._channels: dict[str, int] = {}
@@ -195,10 +218,15 @@ class FlightLog:
             enable_data_crcs=True,
             compressor=fast_zstd_compressor(),
         )
-        self._writer.start(profile=PROFILE, library=f"qpsfly {__version__}")
-        warm_up()  # load the encoder kernel now, not at the first samples() mid-flight
-        for name, record in records.items():
-            self._writer.add_metadata(str(name), record)
+        try:
+            self._writer.start(profile=PROFILE, library=f"qpsfly {__version__}")
+            warm_up()  # load the encoder kernel now, not at the first samples() mid-flight
+            for name, record in records.items():
+                self._writer.add_metadata(str(name), record)
+        except _WriteFailed as exc:
+            self._file.close()
+            raise LogError(f"{self.path}: cannot write log "
+                           f"({exc.error.strerror or exc.error})") from None
         self._closed = False
         atexit.register(self.close)
 
@@ -215,7 +243,7 @@ class FlightLog:
 
     def close(self) -> None:
         """Write summary and footer and close the file. Idempotent, thread-safe."""
-        with self._lock:
+        with self._lock, self._stop_on_write_failure():
             if self._closed:
                 return
             try:
@@ -230,6 +258,31 @@ class FlightLog:
                 atexit.unregister(self.close)
 
     finish = close
+
+    @contextmanager
+    def _stop_on_write_failure(self) -> Iterator[None]:
+        """Turn a refused write into a stopped log (module notes); lock held."""
+        try:
+            yield
+        except _WriteFailed as exc:
+            err = exc.error
+            self.failure_reason = str(err.strerror or err)
+            self.failure = (f"{self.path}: logging stopped, {err.strerror or err} after "
+                            f"{self._file.tell()} bytes (qpsfly check --recover reads them)")
+            self._closed = True
+            try:
+                self._file.close()
+            except OSError:
+                pass  # nothing more can be written anyway
+            atexit.unregister(self.close)
+
+    def take_failure(self) -> str | None:
+        """:attr:`failure` the first time it is asked for after a write failed, else None."""
+        with self._lock:
+            if self.failure is None or self._failure_taken:
+                return None
+            self._failure_taken = True
+            return self.failure
 
     # -- channels -------------------------------------------------------------------------
     def _channel(self, topic: str, schema: dict[str, Any] | None = None) -> int:
@@ -264,7 +317,7 @@ class FlightLog:
     def _one(self, topic: str, t_ns: Any, payload: dict[str, Any],
              schema: dict[str, Any] | None = None) -> None:
         t = _time_ns(t_ns)
-        with self._lock:
+        with self._lock, self._stop_on_write_failure():
             if self._closed:
                 self.dropped_after_close += 1
                 return
@@ -334,7 +387,7 @@ class FlightLog:
                            topic.nullable))
             k += topic.n_values
         n_topic_values = k
-        with self._lock:
+        with self._lock, self._stop_on_write_failure():
             if self._closed:
                 self.dropped_after_close += n * len(blocks)
                 return
@@ -417,7 +470,7 @@ class FlightLog:
         values = (max_rotor_speed_rad_s, min_rotor_speed_rad_s, max_tracking_error_m)
         if isinstance(t_ns, _SCALARS) and all(isinstance(v, _SCALARS) for v in values):
             t = _time_ns(t_ns)
-            with self._lock:
+            with self._lock, self._stop_on_write_failure():
                 if self._closed:
                     self.dropped_after_close += 1
                     return
@@ -436,7 +489,7 @@ class FlightLog:
         )
         if t.size and t.min() < 0:
             raise LogError("block_extrema times must be >= 0 ns")
-        with self._lock:
+        with self._lock, self._stop_on_write_failure():
             if self._closed:
                 self.dropped_after_close += t.size
                 return
@@ -476,7 +529,7 @@ class FlightLog:
         t = _time_ns(t_ns)
         name = msg.get_type()
         topic = f"/mavlink/{direction}/{name}"
-        with self._lock:
+        with self._lock, self._stop_on_write_failure():
             if self._closed:
                 self.dropped_after_close += 1
                 return
