@@ -1,6 +1,6 @@
 """ElevationMap: the DSM M, its expansion M_E, the discrete M_E', and the map.npz contract.
 
-map.npz (issue 2 contract; other tools read it)::
+map.npz (a contract: other tools read it; :meth:`ElevationMap.load` checks its layers agree)::
 
     elevation   float32 (ny, nx)  M,   metres AMSL, indexed [j - j0, i - i0]
     expanded    float32 (ny, nx)  M_E, metres AMSL (Minkowski expansion by r = clearance)
