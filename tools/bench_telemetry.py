@@ -431,7 +431,7 @@ def main() -> int:
     print(f"QPSFLY CHECK on the campus-length SITL log ({n} messages, "
           f"{len(log.topic('/vehicle/state'))} samples): {t_check:.2f} s in process, "
           f"{t_cmd:.2f} s as a command (exit {proc.returncode}, "
-          f"{'PASS' if report.passed else 'FAIL'}) (target < 3 s)")
+          f"{report.verdict.value.upper()}) (target < 3 s)")
     if not args.keep:
         for p in tmp.iterdir():
             p.unlink()
