@@ -216,7 +216,7 @@ def _unmeasured_pass_is_skip(row: CheckRow) -> CheckRow:
     return row
 
 
-#: The limits a source may set: CheckLimits field -> (plan.parameters path, flag name).
+#: The CheckLimits fields a source (command line, plan, log) may set, with provenance.
 LIMIT_NAMES = ("rotor_speed_max_rad_s", "tracking_error_max_m", "epsilon_m",
                "max_altitude_agl_m", "sample_period_s")
 
@@ -278,7 +278,7 @@ class CheckLimits:
                 pick = min if name != "epsilon_m" else max  # the strictest
                 where = pick(places, key=lambda w: places[w])
                 values[name] = places[where]
-                agree = len({v for v in places.values()}) == 1
+                agree = len(set(places.values())) == 1
                 prov.append(LimitProvenance(name, LimitSource.LOG, where if agree else
                                             f"{where}, the strictest of {len(places)} "
                                             "disagreeing places"))
