@@ -165,7 +165,7 @@ def test_mavsdk_uploads_and_flies_our_mission(make_sitl, flight_log):
     from mavsdk.plugins.telemetry import Telemetry
 
     from qpsfly.frames import LocalFrame
-    from qpsfly.telemetry.check import check_log
+    from qpsfly.telemetry.check import SafetyCondition, check_log
 
     plan = short_plan()
     items = plan_to_items(plan)
@@ -205,6 +205,7 @@ def test_mavsdk_uploads_and_flies_our_mission(make_sitl, flight_log):
     assert np.linalg.norm(np.asarray(seen, float) - goal) < 0.1  # MAVSDK's own telemetry
     log = flight_log(vehicle)
     report = check_log(log)
-    assert report.passed, report
+    # no terrain (no mission): everything but the clearance measured, nothing failing
+    assert not report.failed and report.unmeasured == [SafetyCondition.CLEARANCE], report
     reached = [e.seq for e in log.events if e.event == "waypoint_reached"]
     assert reached == list(decode_route(items).seqs)
