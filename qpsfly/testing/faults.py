@@ -58,8 +58,9 @@ def fly_through_faults(mission: Path | None, plan_path: Path, map_path: Path | N
                        reorder: float, sysid: int = 41) -> FaultRun:
     """One run: vehicle <-> relay <-> ``qpsfly fly``; then ``qpsfly check`` on the log.
 
-    Without a mission the vehicle starts at its default home and the check has no map
-    beyond what the log holds.
+    Without a mission the vehicle starts at its default home (the campus start) with no
+    terrain of its own; give ``map_path`` then, or the check cannot measure the clearance
+    and the run is inconclusive (``check_code`` 3), not passed.
     """
     plan_s = json.loads(plan_path.read_text())["waypoints"][-1]["t"]
     speed = 1000.0 if speedup == "max" else float(speedup)
