@@ -40,6 +40,9 @@ def register(subparsers: Any) -> None:
     )
     _add_common(p)
     p.add_argument("--json", action="store_true", help="machine-readable output on stdout")
+    p.add_argument("--junit-xml", type=Path, metavar="FILE",
+                   help="also write the rows as JUnit XML test cases (FAIL = failure, "
+                   "SKIP / n/a / INCONCLUSIVE = skipped) for CI systems")
     p.add_argument("--s-max", type=float, help="rotor speed bound, rad/s (default: log)")
     p.add_argument("--delta", type=float, help="tracking-error bound, m (default: log)")
     p.add_argument("--epsilon", type=float, help="clearance bound, m (default: log)")
@@ -113,6 +116,10 @@ def _cmd_check(args: argparse.Namespace) -> int:
             time_tolerance_rel=args.time_tolerance_rel,
         )
         report = check_log(log, plan=plan, terrain=terrain, limits=limits)
+    if args.junit_xml is not None:
+        from qpsfly.telemetry.junit import write_junit_xml
+
+        write_junit_xml(report, args.junit_xml)
     if args.json:
         json.dump(report.to_dict(), sys.stdout, indent=2, allow_nan=False)
         sys.stdout.write("\n")
