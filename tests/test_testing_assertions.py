@@ -33,7 +33,8 @@ def test_rotor_bound_violation_names_the_sample_and_the_limit(log):
         assert_log(log).rotor_speeds_below(400.0)
     text = str(info.value)
     assert text.startswith("rotor speeds below 400 rad/s: rotor speed max (samples)")
-    assert "417.125 rad/s" in text and "<= 400 rad/s" in text and "3 samples over" in text
+    assert "417.125 rad/s at t = 0.000 s" in text and "<= 400 rad/s" in text
+    assert "3 samples over" in text
     assert_log(log).rotor_speeds_below(420.0)
 
 

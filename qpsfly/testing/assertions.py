@@ -147,8 +147,7 @@ class LogAssertions:
 
     @staticmethod
     def _describe(row: CheckRow) -> str:
-        first_t = getattr(row, "first_t_s", None)
-        first_v = getattr(row, "first_value", None)
+        first_t, first_v = row.first_t_s, row.first_value
         limit = _fmt(row.limit, row.unit)
         if first_t is not None and first_v is not None:
             return (f"{row.name}: {_fmt(first_v, row.unit)} at t = {first_t:.3f} s, limit "
