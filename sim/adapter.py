@@ -3,14 +3,20 @@
 This is the only module of the vehicle that reads MAVLink message fields (the mission
 protocol's own messages go to :class:`sim.mission_server.MissionServer`). It owns:
 
-* the signing gate: when a key is configured, state-changing messages (commands other than
-  requests, SET_MODE, setpoints, mission uploads/clears/set-current, PARAM_SET) must be
-  validly signed; unsigned commands get COMMAND_ACK DENIED, other messages are dropped;
+* the signing gate: when a key is configured, nothing unsigned changes any state. Only
+  read-only requests are served unsigned (mission download, parameter reads, FTP, and the
+  read-only commands); other unsigned commands get COMMAND_ACK DENIED, and every other
+  unsigned message (HEARTBEAT, MISSION_ACK, REQUEST_DATA_STREAM, SET_MODE, setpoints,
+  uploads, ...) is dropped -- an unsigned HEARTBEAT does not count as a ground station;
 * the command table (COMMAND_LONG and COMMAND_INT), each answered with one COMMAND_ACK
   (NaN/inf parameters DENIED, unknown commands UNSUPPORTED);
 * MAVLink FTP (no file system: every request NAKed at once, so MAVProxy falls back to the
   plain parameter protocol instead of timing out) and the read-only parameter table;
 * GCS heartbeats (the failsafe's input), HEARTBEAT and AUTOPILOT_VERSION going out.
+
+Direct replies (COMMAND_ACK and what a command returns, PARAM_VALUE, FTP, the mission
+protocol's answers) go to the address the request came from alone (:mod:`sim.routing`);
+broadcasts (STATUSTEXT, MISSION_CURRENT, telemetry) go to everyone.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ from qpsfly.protocol.enums import MavResult, mavlink
 from sim.commander import FORCE_DISARM_MAGIC
 from sim.mission_server import MissionServer
 from sim.offboard import POS_IGNORE, SetpointRequest
+from sim.routing import reply_to, source_address
 from sim.streams import StreamScheduler, build_message
 
 if TYPE_CHECKING:
@@ -54,10 +61,11 @@ _READ_ONLY_COMMANDS = {
     mavlink.MAV_CMD_GET_HOME_POSITION,
     mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
 }
-_SIGNED_MESSAGES = {
-    "SET_MODE", "SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT",
-    "MISSION_COUNT", "MISSION_ITEM", "MISSION_ITEM_INT", "MISSION_CLEAR_ALL",
-    "MISSION_SET_CURRENT", "PARAM_SET",
+# Messages served unsigned when signing is on: requests that change nothing (commands are
+# then sorted by _READ_ONLY_COMMANDS). Everything else unsigned is dropped.
+_UNSIGNED_ALLOWED = {
+    "COMMAND_LONG", "COMMAND_INT", "MISSION_REQUEST_LIST", "MISSION_REQUEST_INT",
+    "MISSION_REQUEST", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "FILE_TRANSFER_PROTOCOL",
 }
 _PARAM_MESSAGES = {"PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"}
 
@@ -89,15 +97,15 @@ class MavlinkAdapter:
             return
         if msg.get_srcSystem() == v.sysid and msg.get_srcComponent() == MAV_COMP_ID_AUTOPILOT1:
             return  # our own echo
+        signed_ok = (not self.signing_required) or bool(getattr(msg, "_signed", False))
+        if not signed_ok and mtype not in _UNSIGNED_ALLOWED:
+            return
         if mtype == "HEARTBEAT":
             if msg.type == mavlink.MAV_TYPE_GCS or msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
                 v.commander.gcs_heartbeat(wall_s)
             return
-        signed_ok = (not self.signing_required) or bool(getattr(msg, "_signed", False))
         if mtype in ("COMMAND_LONG", "COMMAND_INT"):
             self._on_command(msg, signed_ok)
-            return
-        if not signed_ok and mtype in _SIGNED_MESSAGES:
             return
         for_us = getattr(msg, "target_system", 0) in (0, v.sysid)
         if mtype in MissionServer.MESSAGE_TYPES:
@@ -106,7 +114,7 @@ class MavlinkAdapter:
             if msg.target_system != v.sysid:
                 return
             result = v.set_mode(msg.custom_mode).result
-            v.outbox.append(self._ack(mavlink.MAVLINK_MSG_ID_SET_MODE, result, msg))
+            self._reply(msg, self._ack(mavlink.MAVLINK_MSG_ID_SET_MODE, result, msg))
         elif mtype == "SET_POSITION_TARGET_LOCAL_NED":
             self._on_setpoint_local(msg, wall_s)
         elif mtype == "SET_POSITION_TARGET_GLOBAL_INT":
@@ -158,6 +166,11 @@ class MavlinkAdapter:
             np.array([msg.vx, msg.vy, msg.vz], dtype=float),
             np.array([msg.afx, msg.afy, msg.afz], dtype=float))
 
+    def _reply(self, request, *replies) -> None:
+        """Queue ``replies`` for the sender of ``request`` alone."""
+        address = source_address(request)
+        self.vehicle.outbox.extend(reply_to(r, address) for r in replies)
+
     # -- commands ---------------------------------------------------------------------------
     @staticmethod
     def _ack(command: int, result: int, msg, progress: int = 0, param2: int = 0):
@@ -181,15 +194,14 @@ class MavlinkAdapter:
                  msg.z]
             frame = int(msg.frame)
         if not signed_ok and cmd not in _READ_ONLY_COMMANDS:
-            v.outbox.append(self._ack(cmd, MavResult.DENIED, msg))
+            self._reply(msg, self._ack(cmd, MavResult.DENIED, msg))
             return
         handler = self._COMMANDS.get(cmd)
         if handler is None:
-            v.outbox.append(self._ack(cmd, MavResult.UNSUPPORTED, msg))
+            self._reply(msg, self._ack(cmd, MavResult.UNSUPPORTED, msg))
             return
         result, follow_up = handler(self, p, frame)
-        v.outbox.append(self._ack(cmd, result, msg))
-        v.outbox.extend(follow_up)
+        self._reply(msg, self._ack(cmd, result, msg), *follow_up)
 
     def _cmd_arm(self, p, frame):
         if not _finite(p[0], p[1]) or p[0] not in (0.0, 1.0):
@@ -298,7 +310,7 @@ class MavlinkAdapter:
         reply[4], reply[5] = 0 if terminate else 1, opcode
         if not terminate:
             reply[_FTP_HEADER] = error
-        self.vehicle.outbox.append(mavlink.MAVLink_file_transfer_protocol_message(
+        self._reply(msg, mavlink.MAVLink_file_transfer_protocol_message(
             0, msg.get_srcSystem(), msg.get_srcComponent(), list(reply)))
 
     # -- parameters -------------------------------------------------------------------------
@@ -328,7 +340,7 @@ class MavlinkAdapter:
 
         mtype = msg.get_type()
         if mtype == "PARAM_REQUEST_LIST":
-            self.vehicle.outbox.extend(value(i) for i in range(n))
+            self._reply(msg, *(value(i) for i in range(n)))
             return
         wanted = msg.param_id
         if isinstance(wanted, bytes):
@@ -337,7 +349,7 @@ class MavlinkAdapter:
         idx = getattr(msg, "param_index", -1) if mtype == "PARAM_REQUEST_READ" else -1
         for i, (name, _, _) in enumerate(table):
             if name == wanted or i == idx:
-                self.vehicle.outbox.append(value(i))
+                self._reply(msg, value(i))
                 return
 
     # ================================================================== out

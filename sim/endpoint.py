@@ -8,14 +8,23 @@ in one parse buffer. Hostile input -- random bytes, truncated frames, bad CRCs -
 dropped by the parser (robust parsing) and never raises out of :meth:`receive`.
 
 Signing: with a key, outgoing packets are signed (link id 0, timestamps in 10 us since
-2015-01-01 per the MAVLink 2 spec). Incoming packets are accepted signed or not, and each
-message's ``_signed`` attribute says whether its signature verified; the vehicle decides
-what an unsigned message may do.
+2015-01-01 per the MAVLink 2 spec). Incoming packets are accepted signed or not; each
+message's ``_signed`` attribute says whether its signature verified under
+:class:`SignatureCheck`: one replay window per (link id, sysid, compid) stream, shared by
+every source address, so a captured packet replayed from another port is as stale as from
+the first. The vehicle decides what an unsigned message may do; the endpoint itself only
+remembers the address of a sender whose packet verified (an unsigned flood cannot push a
+ground station out of the peer table), and still answers any sender's requests directly.
+
+Routing: every parsed message carries its source address (:mod:`sim.routing`); a reply
+stamped with an address goes to that address alone.
 """
 
 from __future__ import annotations
 
 import errno
+import hashlib
+import hmac
 import select
 import socket
 import time
@@ -24,8 +33,9 @@ from collections import OrderedDict
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sim.config import SitlError
+from sim.routing import destination, stamp_source
 
-__all__ = ["MavlinkEndpoint", "signing_timestamp"]
+__all__ = ["MavlinkEndpoint", "SignatureCheck", "signing_timestamp"]
 
 _EPOCH_2015 = 1420070400.0
 _MAX_DATAGRAM = 65535
@@ -35,6 +45,59 @@ def signing_timestamp(unix_s: float | None = None) -> int:
     """MAVLink 2 signing timestamp: units of 10 us since 2015-01-01 00:00 UTC."""
     now = time.time() if unix_s is None else unix_s
     return int((now - _EPOCH_2015) * 100_000)
+
+
+class SignatureCheck:
+    """Verifies incoming MAVLink 2 signatures, with replay protection per stream.
+
+    A stream is one (link id, system id, component id); its timestamps must increase
+    strictly, whatever address the packets come from (MAVLink signing spec). A stream
+    not seen before is accepted when its timestamp is at most one minute behind the local
+    signing clock. The state changes only for packets whose signature is valid, so a
+    forged packet cannot move a stream's timestamp (pymavlink's own check records the
+    timestamp before it checks the signature).
+
+    Parameters
+    ----------
+    key : bytes
+        The 32-byte secret key.
+    """
+
+    #: How far behind the local clock a new stream may start, in 10 us units (60 s).
+    NEW_STREAM_WINDOW = 6_000_000
+    _SIGNED_FLAG = 0x01
+    _HEADER_LEN = 10
+    _SIGNATURE_LEN = 13
+
+    def __init__(self, key: bytes):
+        self.key = bytes(key)
+        self.streams: dict[tuple[int, int, int], int] = {}
+        self.newest = 0  # the newest accepted timestamp (10 us units)
+
+    def verify(self, frame: bytes, now: int) -> tuple[bool, int | None]:
+        """(signature valid and fresh, link id) for one whole MAVLink 2 frame.
+
+        ``now`` is the local signing clock, in 10 us units since 2015-01-01.
+        """
+        frame = bytes(frame)
+        if (len(frame) < self._HEADER_LEN + 2 + self._SIGNATURE_LEN or frame[0] != 0xFD
+                or not frame[2] & self._SIGNED_FLAG):
+            return False, None
+        digest = hashlib.sha256(self.key + frame[:-6]).digest()[:6]
+        if not hmac.compare_digest(digest, frame[-6:]):
+            return False, None
+        link_id = frame[-13]
+        timestamp = int.from_bytes(frame[-12:-6], "little")
+        stream = (link_id, frame[5], frame[6])
+        last = self.streams.get(stream)
+        if last is not None:
+            if timestamp <= last:
+                return False, link_id  # a replay, or a reordered duplicate
+        elif timestamp + self.NEW_STREAM_WINDOW < max(int(now), self.newest):
+            return False, link_id
+        self.streams[stream] = timestamp
+        self.newest = max(self.newest, timestamp)
+        return True, link_id
 
 
 class MavlinkEndpoint:
@@ -64,6 +127,7 @@ class MavlinkEndpoint:
                 raise SitlError(f"--out udp:{host}:{port}: cannot resolve ({exc})") from None
             self._outputs.append(infos[0][4][:2])
         self.signing_key = signing_key
+        self.signatures = SignatureCheck(signing_key) if signing_key is not None else None
         self.max_peers = int(max_peers)
         self._peers: OrderedDict[tuple[str, int], None] = OrderedDict()
         self._parsers: OrderedDict[tuple[str, int], mavlink.MAVLink] = OrderedDict()
@@ -100,13 +164,10 @@ class MavlinkEndpoint:
     def _parser(self, addr) -> mavlink.MAVLink:
         parser = self._parsers.get(addr)
         if parser is None:
+            # no key in the parser: signatures are checked by self.signatures, whose
+            # replay state is one for all addresses
             parser = mavlink.MAVLink(None, srcSystem=0, srcComponent=0)
             parser.robust_parsing = True
-            if self.signing_key is not None:
-                parser.signing.secret_key = self.signing_key
-                parser.signing.timestamp = signing_timestamp()
-                # accept everything at the framing level; the vehicle checks msg._signed
-                parser.signing.allow_unsigned_callback = lambda _mav, _msg_id: True
             self._parsers[addr] = parser
             while len(self._parsers) > 4 * self.max_peers:
                 self._parsers.popitem(last=False)
@@ -142,10 +203,19 @@ class MavlinkEndpoint:
                 continue
             valid = [m for m in msgs if m.get_type() != "BAD_DATA"]
             self.bad_packets += len(msgs) - len(valid)
-            if valid:
-                self.packets_in += len(valid)
+            if not valid:
+                continue
+            trusted = self.signatures is None
+            for m in valid:
+                stamp_source(m, addr)
+                if self.signatures is not None:
+                    ok, link_id = self.signatures.verify(m.get_msgbuf(), signing_timestamp())
+                    m._signed, m._link_id = ok, (link_id if ok else None)
+                    trusted = trusted or ok
+            self.packets_in += len(valid)
+            if trusted:
                 self._remember(addr)
-                out.extend(valid)
+            out.extend(valid)
         return out
 
     def _remember(self, addr) -> None:
@@ -158,10 +228,12 @@ class MavlinkEndpoint:
 
     # -- send -------------------------------------------------------------------------------
     def send(self, msg) -> bytes:
-        """Pack ``msg`` (seq, signature) and send it to every output and peer."""
+        """Pack ``msg`` (seq, signature) and send it to every output and peer, or only to
+        the address it is a reply for (:func:`sim.routing.reply_to`)."""
         buf = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
-        for addr in self._outputs + list(self._peers):
+        dest = destination(msg)
+        for addr in ([dest] if dest is not None else self._outputs + list(self._peers)):
             try:
                 self.sock.sendto(buf, addr)
             except BlockingIOError:

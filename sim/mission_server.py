@@ -5,13 +5,23 @@ message objects for the endpoint to send. No sockets, no sim time.
 
 Behaviour (MAVLink mission microservice, ArduPilot conventions)
 ---------------------------------------------------------------
+* Partners: a client is its MAVLink ids *and* its UDP address (:class:`sim.routing.Peer`;
+  every ground station defaults to 255/190), and every reply goes to that address alone.
+* One transfer at a time. While an upload is active, another client's MISSION_COUNT,
+  MISSION_CLEAR_ALL or download request gets MISSION_ACK MAV_MISSION_DENIED ("not
+  accepting mission commands from this communication partner"), its items and ACKs are
+  ignored; while downloads are active, another client's upload or clear is DENIED (so a
+  download never straddles a commit). A download session starts with the client's
+  MISSION_REQUEST_LIST (or item request) and ends with its MISSION_ACK or after
+  ``stall_s`` without a request.
 * Upload: MISSION_COUNT -> MISSION_REQUEST_INT(0..n-1) <- MISSION_ITEM_INT or float
   MISSION_ITEM -> MISSION_ACK. Items out of order are dropped and the expected one is
-  re-requested; with no answer the request is repeated every ``item_timeout_s`` up to
-  ``max_retries`` times, then the transfer is cancelled (MISSION_ACK OPERATION_CANCELLED).
-  An error ACK (either side) or a timeout keeps the previous mission intact: items are
-  only committed when the last one arrives and the whole mission validates.
-  ``MISSION_COUNT`` with count 0 clears the mission.
+  re-requested; with nothing from the partner the request is repeated every
+  ``item_timeout_s`` up to ``max_retries`` times, then the transfer is cancelled
+  (MISSION_ACK OPERATION_CANCELLED): by default a silent partner frees the vehicle after
+  1.5 s (``stall_s``). An error ACK (either side) or a timeout keeps the previous mission
+  intact: items are only committed when the last one arrives and the whole mission
+  validates. ``MISSION_COUNT`` with count 0 clears the mission.
 * Download: MISSION_REQUEST_LIST -> MISSION_COUNT; MISSION_REQUEST_INT or legacy
   MISSION_REQUEST(seq), in any order and in batches, are each answered with
   MISSION_ITEM_INT (stateless, so lost or repeated requests need no bookkeeping).
@@ -32,6 +42,7 @@ from typing import Any, ClassVar
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from qpsfly.protocol.mission_items import MissionCodecError, MissionItem
+from sim.routing import Peer, peer_of, reply_to
 
 __all__ = [
     "MISSION_TYPES",
@@ -84,7 +95,7 @@ Validator = Callable[[Sequence[MissionItem]], "tuple[int, str] | None"]
 
 @dataclass
 class _Upload:
-    partner: tuple[int, int]
+    partner: Peer
     mission_type: int
     count: int
     items: list
@@ -104,9 +115,13 @@ class MissionServer:
     sysid, compid : int
         This vehicle's ids (messages for other targets are ignored).
     item_timeout_s : float
-        Wall seconds without an expected item before it is re-requested.
+        Wall seconds without a message from the uploading partner before the expected
+        item is re-requested.
     max_retries : int
-        Re-requests before the upload is cancelled.
+        Re-requests, with nothing from the partner in between, before the upload is
+        cancelled: a stalled upload frees the vehicle after ``item_timeout_s *
+        (max_retries + 1)`` wall seconds, which is also how long an idle download
+        session lasts.
     max_items : int
         Largest accepted mission (larger counts get MAV_MISSION_NO_SPACE).
     validate : callable, optional
@@ -119,8 +134,8 @@ class MissionServer:
         sysid: int,
         compid: int = 1,
         *,
-        item_timeout_s: float = 0.5,
-        max_retries: int = 6,
+        item_timeout_s: float = 0.25,
+        max_retries: int = 5,
         max_items: int = 10000,
         validate: Validator | None = None,
     ):
@@ -131,6 +146,7 @@ class MissionServer:
         self.validate = validate
         self.missions: dict[int, tuple[MissionItem, ...]] = {t: () for t in MISSION_TYPES}
         self._upload: _Upload | None = None
+        self._downloads: dict[Peer, float] = {}  # partner -> wall s of its last request
         self.events: list[Any] = []
         self.status_texts: list[tuple[int, str]] = []
 
@@ -143,6 +159,23 @@ class MissionServer:
     @property
     def uploading(self) -> bool:
         return self._upload is not None
+
+    @property
+    def stall_s(self) -> float:
+        """Wall seconds of silence after which a transfer no longer holds the vehicle."""
+        return self.item_timeout_s * (self.max_retries + 1)
+
+    def busy_for(self, peer: Peer, now_s: float) -> bool:
+        """True when a transfer of another client holds the vehicle."""
+        if self._upload is not None and self._upload.partner != peer:
+            return True
+        self._expire_downloads(now_s)
+        return any(p != peer for p in self._downloads)
+
+    def _expire_downloads(self, now_s: float) -> None:
+        for p, last in list(self._downloads.items()):
+            if now_s - last >= self.stall_s:
+                del self._downloads[p]
 
     def drain_events(self) -> list[Any]:
         events, self.events = self.events, []
@@ -180,18 +213,19 @@ class MissionServer:
 
     # -- message builders ------------------------------------------------------------------
     @staticmethod
-    def _ack(partner, result: int, mission_type: int):
-        return mavlink.MAVLink_mission_ack_message(partner[0], partner[1], result, mission_type)
+    def _ack(partner: Peer, result: int, mission_type: int):
+        return reply_to(mavlink.MAVLink_mission_ack_message(
+            partner.sysid, partner.compid, result, mission_type), partner.address)
 
     @staticmethod
     def _request(up: _Upload):
-        return mavlink.MAVLink_mission_request_int_message(
-            up.partner[0], up.partner[1], up.expected_seq, up.mission_type
-        )
+        return reply_to(mavlink.MAVLink_mission_request_int_message(
+            up.partner.sysid, up.partner.compid, up.expected_seq, up.mission_type
+        ), up.partner.address)
 
     @staticmethod
-    def _partner(msg) -> tuple[int, int]:
-        return (msg.get_srcSystem(), msg.get_srcComponent())
+    def _partner(msg) -> Peer:
+        return peer_of(msg)
 
     # -- upload -----------------------------------------------------------------------------
     def _on_count(self, msg, now_s):
@@ -199,8 +233,9 @@ class MissionServer:
         mission_type = int(getattr(msg, "mission_type", 0) or 0)
         if mission_type not in MISSION_TYPES:
             return [self._ack(partner, mavlink.MAV_MISSION_UNSUPPORTED, mission_type)]
-        if self._upload is not None and self._upload.partner != partner:
+        if self.busy_for(partner, now_s):
             return [self._ack(partner, mavlink.MAV_MISSION_DENIED, mission_type)]
+        self._downloads.pop(partner, None)  # its own download (if any) is over
         count = int(msg.count)
         if count > self.max_items:
             self._upload = None
@@ -222,9 +257,10 @@ class MissionServer:
         if mission_type != up.mission_type:
             return [self._request(up)]
         seq = int(msg.seq)
+        up.last_activity_s = now_s
+        up.retries = 0  # the partner is alive: only its silence counts towards a cancel
         if seq != up.expected_seq:
             # duplicate or out-of-order: drop it and ask again for the one we need
-            up.last_activity_s = now_s
             return [self._request(up)]
         try:
             item = MissionItem.from_message(msg)
@@ -239,8 +275,6 @@ class MissionServer:
             )
             return [self._ack(up.partner, result, up.mission_type)]
         up.items.append(item)
-        up.last_activity_s = now_s
-        up.retries = 0
         if up.expected_seq < up.count:
             return [self._request(up)]
         self._upload = None
@@ -257,7 +291,9 @@ class MissionServer:
 
     def _on_ack(self, msg, now_s):
         up = self._upload
-        if up is not None and self._partner(msg) == up.partner:
+        partner = self._partner(msg)
+        self._downloads.pop(partner, None)  # the end of its download
+        if up is not None and partner == up.partner:
             # the ground station gave up (error or cancel): keep the old mission
             self._upload = None
             self.status_texts.append(
@@ -271,36 +307,51 @@ class MissionServer:
             self.events.append(MissionCleared(mission_type))
 
     # -- download ---------------------------------------------------------------------------
+    def _start_download(self, partner: Peer, mission_type: int, now_s: float):
+        """None when ``partner`` may read now (its session refreshed), else the reply."""
+        if mission_type not in MISSION_TYPES:
+            return [self._ack(partner, mavlink.MAV_MISSION_UNSUPPORTED, mission_type)]
+        if self._upload is not None and self._upload.partner != partner:
+            # the mission may change under it at any moment: not now
+            return [self._ack(partner, mavlink.MAV_MISSION_DENIED, mission_type)]
+        self._downloads[partner] = now_s
+        return None
+
     def _on_request_list(self, msg, now_s):
         partner = self._partner(msg)
         mission_type = int(getattr(msg, "mission_type", 0) or 0)
-        if mission_type not in MISSION_TYPES:
-            return [self._ack(partner, mavlink.MAV_MISSION_UNSUPPORTED, mission_type)]
+        refused = self._start_download(partner, mission_type, now_s)
+        if refused is not None:
+            return refused
         count = len(self.missions[mission_type])
-        return [mavlink.MAVLink_mission_count_message(partner[0], partner[1], count,
-                                                      mission_type)]
+        return [reply_to(mavlink.MAVLink_mission_count_message(
+            partner.sysid, partner.compid, count, mission_type), partner.address)]
 
     def _on_request(self, msg, now_s):
         partner = self._partner(msg)
         if self._upload is not None and self._upload.partner == partner:
             return []
         mission_type = int(getattr(msg, "mission_type", 0) or 0)
-        if mission_type not in MISSION_TYPES:
-            return [self._ack(partner, mavlink.MAV_MISSION_UNSUPPORTED, mission_type)]
+        refused = self._start_download(partner, mission_type, now_s)
+        if refused is not None:
+            return refused
         items = self.missions[mission_type]
         seq = int(msg.seq)
         if not 0 <= seq < len(items):
             return [self._ack(partner, mavlink.MAV_MISSION_INVALID_SEQUENCE, mission_type)]
         it = items[seq]
-        return [mavlink.MAVLink_mission_item_int_message(
-            partner[0], partner[1], it.seq, it.frame, it.command, it.current, it.autocontinue,
-            it.param1, it.param2, it.param3, it.param4, it.x, it.y, it.z, it.mission_type,
-        )]
+        return [reply_to(mavlink.MAVLink_mission_item_int_message(
+            partner.sysid, partner.compid, it.seq, it.frame, it.command, it.current,
+            it.autocontinue, it.param1, it.param2, it.param3, it.param4, it.x, it.y, it.z,
+            it.mission_type,
+        ), partner.address)]
 
     # -- clear / set current -----------------------------------------------------------------
     def _on_clear_all(self, msg, now_s):
         partner = self._partner(msg)
         mission_type = int(getattr(msg, "mission_type", 0) or 0)
+        if self.busy_for(partner, now_s):
+            return [self._ack(partner, mavlink.MAV_MISSION_DENIED, mission_type)]
         if mission_type == mavlink.MAV_MISSION_TYPE_ALL:
             for t in MISSION_TYPES:
                 self._commit(t, ())

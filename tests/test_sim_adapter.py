@@ -193,6 +193,73 @@ def test_signing_gate():
     assert ack.result == mavlink.MAV_RESULT_ACCEPTED and v.armed
 
 
+def test_with_signing_nothing_unsigned_changes_state():
+    """An unsigned HEARTBEAT is no ground station, an unsigned REQUEST_DATA_STREAM changes
+    no rate and an unsigned MISSION_ACK with the uploader's ids does not abort a signed
+    upload; unsigned reads are still served."""
+    v = make_vehicle(signing_required=True)
+    good = Wire(v, key=KEY, vehicle_key=KEY)
+    spoof = Wire(v, vehicle_key=KEY)  # the same ids (255/190), no key
+    spoof.send(mavlink.MAVLink_heartbeat_message(
+        mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
+    assert not v.commander.gcs_seen
+    good.send(mavlink.MAVLink_heartbeat_message(
+        mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3), wall_s=1.0)
+    assert v.commander.gcs_seen and v.commander.last_gcs_wall_s == 1.0
+
+    rates = dict(v.streams.interval_s)
+    assert "ATTITUDE" in _telemetry_for(v, 1.0)
+    spoof.send(mavlink.MAVLink_request_data_stream_message(
+        v.sysid, 1, mavlink.MAV_DATA_STREAM_ALL, 0, 0))
+    assert v.streams.interval_s == rates
+    assert "ATTITUDE" in _telemetry_for(v, 1.0)
+    good.send(mavlink.MAVLink_request_data_stream_message(
+        v.sysid, 1, mavlink.MAV_DATA_STREAM_ALL, 0, 0))
+    assert "ATTITUDE" not in _telemetry_for(v, 1.0)  # signed, it is obeyed
+
+    items = square_items(v, [[0, 0, 0], [0, 0, 4], [8, 0, 4]], [0, 4, 8])
+    out = good.send(mavlink.MAVLink_mission_count_message(v.sysid, 1, len(items), 0))
+    assert [(m.get_type(), m.seq) for m in out] == [("MISSION_REQUEST_INT", 0)]
+    assert spoof.send(mavlink.MAVLink_mission_ack_message(
+        v.sysid, 1, mavlink.MAV_MISSION_OPERATION_CANCELLED, 0)) == []
+    assert v.missions.uploading
+    for it in items:
+        out = good.send(it.to_message(good.gcs, v.sysid, 1))
+    assert [m.type for m in out if m.get_type() == "MISSION_ACK"] == [0]
+    assert v.missions.mission == tuple(items)
+    # a download needs no key
+    out = spoof.send(mavlink.MAVLink_mission_request_list_message(v.sysid, 1, 0))
+    assert [(m.get_type(), m.count) for m in out] == [("MISSION_COUNT", len(items))]
+
+
+def test_direct_replies_go_to_the_sender_alone():
+    """COMMAND_ACK, PARAM_VALUE and the mission replies carry the requester's address
+    (the endpoint sends them there only); broadcasts carry none."""
+    from sim.routing import destination, stamp_source
+
+    v = make_vehicle()
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    parser = mavlink.MAVLink(None)
+
+    def send(msg, addr):
+        (m,) = parser.parse_buffer(msg.pack(gcs))
+        stamp_source(m, addr)
+        v.handle(m, 0.0)
+        return v.drain()[0]
+
+    a, b = ("127.0.0.1", 40001), ("127.0.0.1", 40002)
+    out = send(mavlink.MAVLink_command_long_message(v.sysid, 1, 512, 0, 148, 0, 0, 0, 0, 0,
+                                                    0), a)
+    assert [(m.get_type(), destination(m)) for m in out] == [
+        ("COMMAND_ACK", a), ("AUTOPILOT_VERSION", a)]
+    out = send(mavlink.MAVLink_param_request_read_message(v.sysid, 1, b"QPS_MASS", -1), b)
+    assert [(m.get_type(), destination(m)) for m in out] == [("PARAM_VALUE", b)]
+    out = send(mavlink.MAVLink_mission_request_list_message(v.sysid, 1, 0), b)
+    assert [(m.get_type(), destination(m)) for m in out] == [("MISSION_COUNT", b)]
+    out = send(mavlink.MAVLink_mission_set_current_message(v.sysid, 1, 0), a)
+    assert [destination(m) for m in out] == [None] * len(out)  # STATUSTEXT: everyone
+
+
 def test_hostile_and_foreign_messages():
     v = make_vehicle()
     wire = Wire(v)
@@ -252,7 +319,8 @@ def test_global_and_offset_setpoints_are_gotos_in_the_local_frame():
 
 def test_a_silent_upload_is_re_requested_then_cancelled_in_wall_time():
     """The mission protocol's timeouts are wall-clock (the ground station's pace): every
-    0.5 s a re-request, after six a cancel ACK, and the old mission stays."""
+    0.25 s a re-request, after five a cancel ACK -- the vehicle is free for other ground
+    stations within 2 s -- and the old mission stays."""
     v = make_vehicle()
     wire = Wire(v)
     old = square_items(v, [[0, 0, 0], [0, 0, 4], [8, 0, 4]], [0, 4, 8])
@@ -270,7 +338,7 @@ def test_a_silent_upload_is_re_requested_then_cancelled_in_wall_time():
         if any(m.get_type() == "MISSION_ACK" and m.type == mavlink.MAV_MISSION_OPERATION_CANCELLED
                for m in got):
             cancel_at = wall
-    assert np.allclose(np.diff([10.0, *repeats]), 0.5)  # one every 0.5 s of wall time
-    assert len(repeats) == 6 and cancel_at == pytest.approx(13.5)  # well within 8 s
+    assert np.allclose(np.diff([10.0, *repeats]), 0.25)  # one every 0.25 s of wall time
+    assert len(repeats) == 5 and cancel_at == pytest.approx(11.5)  # within 2 s
     assert v.missions.mission == tuple(old)
     assert any(e.name == "statustext" and "timed out" in e.text for e in wire.events)
