@@ -59,6 +59,9 @@ __all__ = [
 ]
 
 MAV_MODE_FLAG_SAFETY_ARMED = 128
+#: Default wall seconds without a vehicle HEARTBEAT before a flight is given up: five
+#: missed 1 Hz beats, the vehicle's own GCS-loss failsafe default.
+HEARTBEAT_TIMEOUT_S = 5.0
 #: ATTITUDE and LOCAL_POSITION_NED: the vehicle-clock reports the offboard stream paces by.
 CLOCK_STREAM_IDS = (30, 32)
 
@@ -311,6 +314,7 @@ def fly(
     recorder: LogRecorder | None = None,
     progress: bool = True,
     rate_hz: float = 50.0,
+    heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S,
 ) -> FlyResult:
     """Fly a plan on the connected vehicle and wait for the outcome.
 
@@ -331,6 +335,9 @@ def fly(
         Show the waypoints reached on stderr (:mod:`qpsfly.app.progress`).
     rate_hz : float
         OFFBOARD setpoint rate in vehicle time.
+    heartbeat_timeout_s : float
+        Wall seconds without the vehicle's HEARTBEAT (1 Hz of wall time) before the
+        flight is given up with :class:`LinkConnectionError`.
     """
     if isinstance(source, Plan):
         source = MissionSource(Path("<plan>"), tuple(plan_to_items(source)), source)
@@ -359,10 +366,11 @@ def fly(
     link.add_listener(on_text)
     try:
         if mode is FlyMode.AUTO:
-            outcome = _fly_auto(link, source, route, timeout_s, bridge, tracking, progress)
+            outcome = _fly_auto(link, source, route, timeout_s, bridge, tracking, progress,
+                                heartbeat_timeout_s)
         else:
             outcome = _fly_offboard(link, source, route, timeout_s, bridge, tracking, progress,
-                                    rate_hz)
+                                    rate_hz, heartbeat_timeout_s)
         status, reached, n_wp, t_start_ms, message, goal_enu, shift = outcome
         t_end_ms = link.vehicle_time_ms or 0
         goal_distance = math.nan
@@ -404,8 +412,8 @@ def _wait_telemetry(link: MavlinkLink, timeout_s: float) -> None:
         raise FlyError(f"vehicle sends no position telemetry: {exc}") from None
 
 
-def _check_link(link: MavlinkLink) -> None:
-    if link.seconds_since_heartbeat() > 3.0:
+def _check_link(link: MavlinkLink, heartbeat_timeout_s: float) -> None:
+    if link.seconds_since_heartbeat() > heartbeat_timeout_s:
         raise LinkConnectionError(
             f"vehicle heartbeat lost ({link.seconds_since_heartbeat():.1f} s without one)")
 
@@ -473,11 +481,11 @@ def _plan_log_record(plan: Plan | None, route, start_ns: int) -> MissionPlanReco
                                plan.durations_s, plan.parameters, start_ns)
 
 
-def _fly_auto(link, source, route, timeout_s, bridge, tracking, progress):
+def _fly_auto(link, source, route, timeout_s, bridge, tracking, progress, heartbeat_timeout_s):
     actions = ActionClient(link)
     telemetry = Telemetry(link)
     missions = MissionClient(link)
-    report = missions.upload(source.items)
+    report = missions.upload_when_free(source.items)
     if bridge is not None:
         bridge.event("mission_uploaded", text=f"{report.n_items} items")
     nav_seqs = list(route.seqs)
@@ -520,7 +528,7 @@ def _fly_auto(link, source, route, timeout_s, bridge, tracking, progress):
         try:
             while time.monotonic() < deadline:
                 msg = sub.get(0.1)
-                _check_link(link)
+                _check_link(link, heartbeat_timeout_s)
                 for hb in heartbeats.drain():
                     if hb.get_srcComponent() != link.target_component:
                         continue
@@ -570,7 +578,8 @@ def _fly_auto(link, source, route, timeout_s, bridge, tracking, progress):
     return status, reached, len(nav_seqs), t_start_ms, message, goal_enu, shift
 
 
-def _fly_offboard(link, source, route, timeout_s, bridge, tracking, progress, rate_hz):
+def _fly_offboard(link, source, route, timeout_s, bridge, tracking, progress, rate_hz,
+                  heartbeat_timeout_s):
     from qpsfly.dynamics.trajectory import PiecewisePolynomial
     from qpsfly.mavlink.offboard import OffboardError, OffboardStreamer, ned_alignment
 
@@ -650,7 +659,7 @@ def _fly_offboard(link, source, route, timeout_s, bridge, tracking, progress, ra
             failure.append(f"no completion within {timeout_s:g} s")
             stop.set()
         try:
-            _check_link(link)
+            _check_link(link, heartbeat_timeout_s)
         except LinkConnectionError as exc:
             failure.append(str(exc))
             stop.set()

@@ -11,12 +11,17 @@ The MAVLink mission protocol as a GCS speaks it (https://mavlink.io/en/services/
 Every step has a wall-clock timeout and a retry budget, so transfers survive a lossy link
 (drops, duplicates, reordering). Failures raise :class:`MissionTransferError` carrying a
 :class:`MissionResult`.
+
+A vehicle serves one transfer at a time and answers another ground station's attempt
+with MISSION_ACK MAV_MISSION_DENIED (result DENIED); :meth:`MissionClient.upload_when_free`
+and :meth:`MissionClient.download_when_free` retry that a few times with a doubling
+backoff.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from enum import Enum
 from typing import Any
@@ -33,6 +38,7 @@ __all__ = [
 ]
 
 MAV_MISSION_ACCEPTED = 0
+MAV_MISSION_DENIED = 14
 
 #: MAV_MISSION_RESULT code -> name (common dialect).
 MAV_MISSION_RESULT_NAMES = {
@@ -73,6 +79,19 @@ class TransferReport:
     elapsed_s: float
     retries: int
     items: tuple[MissionItem, ...] = ()
+
+
+#: Busy-vehicle retries: attempts and the first backoff (doubled each time), wall s. The
+#: waits (0.5 + 1 + 2 s) outlast a vehicle's 1.5 s stall timeout of another client.
+BUSY_ATTEMPTS = 4
+BUSY_FIRST_BACKOFF_S = 0.5
+
+
+def busy_backoffs(attempts: int = BUSY_ATTEMPTS,
+                  first_backoff_s: float = BUSY_FIRST_BACKOFF_S) -> Iterator[float]:
+    """Wall seconds to wait before each retry of a DENIED transfer (attempts - 1 of them)."""
+    for i in range(max(attempts, 1) - 1):
+        yield first_backoff_s * 2.0 ** i
 
 
 def _ack_result(code: int) -> MissionResult:
@@ -140,6 +159,53 @@ class MissionClient:
                     return value, attempt
         raise MissionTransferError(failure, MissionResult.TIMEOUT)
 
+    def _when_free(self, transfer: Callable[[], TransferReport], what: str,
+                   attempts: int, first_backoff_s: float,
+                   on_busy: Callable[[str, float], None] | None) -> TransferReport:
+        backoffs = busy_backoffs(attempts, first_backoff_s)
+        while True:
+            try:
+                return transfer()
+            except MissionTransferError as exc:
+                if exc.result is not MissionResult.DENIED:
+                    raise
+                wait_s = next(backoffs, None)
+                if wait_s is None:
+                    raise MissionTransferError(
+                        f"{exc} ({attempts} attempts: another ground station holds the "
+                        f"vehicle's mission protocol)", MissionResult.DENIED) from None
+                if on_busy is not None:
+                    on_busy(f"{what}: {exc}", wait_s)
+                time.sleep(wait_s)
+
+    def upload_when_free(self, items: Sequence[MissionItem], *, mission_type: int = 0,
+                         attempts: int = BUSY_ATTEMPTS,
+                         first_backoff_s: float = BUSY_FIRST_BACKOFF_S,
+                         on_busy: Callable[[str, float], None] | None = None
+                         ) -> TransferReport:
+        """:meth:`upload`, retried while the vehicle answers DENIED (busy with another
+        ground station's transfer).
+
+        Parameters
+        ----------
+        attempts : int
+            Uploads tried in all.
+        first_backoff_s : float
+            Wall seconds before the first retry; doubled before each next one.
+        on_busy : callable, optional
+            ``on_busy(text, wait_s)`` before each wait (e.g. to tell the user).
+        """
+        return self._when_free(lambda: self.upload(items, mission_type=mission_type),
+                               "upload", attempts, first_backoff_s, on_busy)
+
+    def download_when_free(self, *, mission_type: int = 0, attempts: int = BUSY_ATTEMPTS,
+                           first_backoff_s: float = BUSY_FIRST_BACKOFF_S,
+                           on_busy: Callable[[str, float], None] | None = None
+                           ) -> TransferReport:
+        """:meth:`download`, retried like :meth:`upload_when_free`."""
+        return self._when_free(lambda: self.download(mission_type=mission_type),
+                               "download", attempts, first_backoff_s, on_busy)
+
     def _target(self) -> tuple[int, int]:
         if self.link.target_system is None:
             raise MissionTransferError("no vehicle on the link", MissionResult.TIMEOUT)
@@ -199,8 +265,11 @@ class MissionClient:
                                                   time.monotonic() - t0, retries,
                                                   tuple(items))
                         continue  # stale ACK (duplicated from an earlier exchange)
-                    if highest_requested < 0 and early_errors == 0:
-                        # may be stale (from an earlier exchange): believe it when repeated
+                    if (highest_requested < 0 and early_errors == 0
+                            and msg.type != MAV_MISSION_DENIED):
+                        # may be stale (from an earlier exchange): believe it when repeated;
+                        # DENIED (busy with another client) is believed at once, so the
+                        # caller can report it and back off (a stale one costs one retry)
                         early_errors += 1
                         continue
                     name = MAV_MISSION_RESULT_NAMES.get(msg.type, str(msg.type))
@@ -234,8 +303,16 @@ class MissionClient:
         with self.link.subscribe("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM",
                                  "MISSION_ACK") as sub:
             def count_of(msg):
-                if msg.get_type() == "MISSION_COUNT" and self._ours(msg, mission_type):
+                if not self._ours(msg, mission_type):
+                    return None
+                if msg.get_type() == "MISSION_COUNT":
                     return int(msg.count)
+                if msg.get_type() == "MISSION_ACK" and msg.type in (14, 15):
+                    # DENIED (busy with another client) or CANCELLED: say so, do not wait
+                    name = MAV_MISSION_RESULT_NAMES[msg.type]
+                    raise MissionTransferError(
+                        f"vehicle refused the mission download: MAV_MISSION_{name}",
+                        _ack_result(msg.type))
                 return None
 
             count, retries = self._exchange(

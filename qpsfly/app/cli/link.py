@@ -2,7 +2,10 @@
 
 All three take ``--to URL`` (pymavlink connection string; default ``udpin:0.0.0.0:14550``,
 where a SITL or ArduPilot sends by default), ``--target-system N`` (default: the first
-vehicle heard), ``--signing-key FILE`` and ``--connect-timeout S``.
+vehicle heard), ``--sysid N`` / ``--compid N`` (this ground station's own ids, default
+255 / 190), ``--signing-key FILE`` and ``--connect-timeout S``. A vehicle busy with another
+ground station's mission transfer answers DENIED: upload and download say so on stderr
+and retry with a doubling backoff (0.5, 1, 2 s) before failing.
 """
 
 from __future__ import annotations
@@ -12,6 +15,8 @@ import math
 import sys
 
 DEFAULT_URL = "udpin:0.0.0.0:14550"
+#: ``qpsfly fly --heartbeat-timeout`` default, wall s (qpsfly.app.fly.HEARTBEAT_TIMEOUT_S).
+DEFAULT_HEARTBEAT_TIMEOUT_S = 5.0
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -19,6 +24,10 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help=f"MAVLink connection (pymavlink syntax, default {DEFAULT_URL})")
     p.add_argument("--target-system", type=int, default=None, metavar="N",
                    help="vehicle system id (default: the first vehicle heard)")
+    p.add_argument("--sysid", type=int, default=255, metavar="N",
+                   help="this ground station's MAVLink system id (1-255, default 255)")
+    p.add_argument("--compid", type=int, default=190, metavar="N",
+                   help="this ground station's MAVLink component id (1-255, default 190)")
     p.add_argument("--signing-key", default=None, metavar="FILE",
                    help="MAVLink 2 signing key file (32 bytes, 64 hex chars or a passphrase)")
     p.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
@@ -58,16 +67,25 @@ def register(subparsers) -> None:
     fl.add_argument("--rate", type=float, default=50.0, metavar="HZ",
                     help="offboard setpoints per second of vehicle time (>= 20, default 50)")
     fl.add_argument("--no-progress", action="store_true", help="no progress bar")
+    fl.add_argument("--heartbeat-timeout", type=float, default=DEFAULT_HEARTBEAT_TIMEOUT_S,
+                    metavar="S", help="wall seconds without a vehicle heartbeat before the "
+                    f"flight is given up (default {DEFAULT_HEARTBEAT_TIMEOUT_S:g})")
     _common(fl)
     fl.set_defaults(func=_cmd_fly)
 
 
 def _open_link(args, on_open=None):
+    from qpsfly.errors import LinkError
     from qpsfly.mavlink.link import MavlinkLink
     from qpsfly.protocol.signing import read_signing_key
 
+    for name in ("sysid", "compid"):
+        value = getattr(args, name)
+        if not 1 <= value <= 255:
+            raise LinkError(f"--{name} {value}: must be 1..255")
     key = read_signing_key(args.signing_key) if args.signing_key else None
-    link = MavlinkLink(args.to, target_system=args.target_system, signing_key=key)
+    link = MavlinkLink(args.to, target_system=args.target_system, signing_key=key,
+                       source_system=args.sysid, source_component=args.compid)
     try:
         if on_open is not None:
             on_open(link)
@@ -78,6 +96,10 @@ def _open_link(args, on_open=None):
     return link
 
 
+def _say_busy(text: str, wait_s: float) -> None:
+    print(f"qpsfly: {text}; retrying in {wait_s:g} s", file=sys.stderr, flush=True)
+
+
 def _cmd_upload(args) -> int:
     from qpsfly.app.fly import load_mission_source
     from qpsfly.mavlink.mission import MissionClient
@@ -85,7 +107,7 @@ def _cmd_upload(args) -> int:
     source = load_mission_source(args.mission, acceptance_radius_m=args.acceptance_radius)
     link = _open_link(args)
     try:
-        report = MissionClient(link).upload(source.items)
+        report = MissionClient(link).upload_when_free(source.items, on_busy=_say_busy)
     finally:
         link.close()
     print(f"uploaded {report.n_items} items to system {link.target_system} in "
@@ -108,7 +130,7 @@ def _cmd_download(args) -> int:
         raise MissionCodecError(f"{out}: unknown output type (use .waypoints, .plan or .json)")
     link = _open_link(args)
     try:
-        report = MissionClient(link).download()
+        report = MissionClient(link).download_when_free(on_busy=_say_busy)
     finally:
         link.close()
     items = list(report.items)
@@ -136,7 +158,10 @@ def _cmd_download(args) -> int:
 
 def _cmd_fly(args) -> int:
     from qpsfly.app.fly import FlyMode, LogRecorder, fly, load_mission_source
+    from qpsfly.errors import LinkError
 
+    if not (math.isfinite(args.heartbeat_timeout) and args.heartbeat_timeout > 0):
+        raise LinkError(f"--heartbeat-timeout {args.heartbeat_timeout:g}: must be > 0 s")
     source = load_mission_source(args.mission)
     mode = FlyMode(args.mode)
     log = _open_log(args, source) if args.log else None
@@ -147,7 +172,8 @@ def _cmd_fly(args) -> int:
         try:
             result = fly(link, source, mode=mode, timeout_s=args.timeout,
                          recorder=recorders[0] if recorders else None,
-                         progress=not args.no_progress, rate_hz=args.rate)
+                         progress=not args.no_progress, rate_hz=args.rate,
+                         heartbeat_timeout_s=args.heartbeat_timeout)
         finally:
             link.close()
     finally:

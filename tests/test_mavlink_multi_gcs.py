@@ -1,0 +1,215 @@
+"""What ground stations do to the vehicle, over real UDP against the SITL subprocess:
+signing holes (replays from another port, unsigned spoofs), two ``qpsfly upload`` at
+once, and a vehicle that goes quiet for a few seconds under ``qpsfly fly``."""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from test_mavlink_support import REPO, SitlProcess, free_udp_port, short_plan
+from test_sitl_support import RawGcs
+
+from qpsfly.app.fly import load_mission_source
+from qpsfly.formats.plan_json import write_plan
+from qpsfly.mavlink.link import MavlinkLink
+from qpsfly.mavlink.mission import MissionClient
+from qpsfly.telemetry import open_log
+
+pytestmark = pytest.mark.slow
+
+KEY = hashlib.sha256(b"qpsfly multi-gcs key").digest()
+ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+
+
+def _qpsfly(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "qpsfly", *args], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_vehicle(port: int) -> None:
+    # the vehicle may take a while to start on a loaded host (numba cache, imports)
+    with MavlinkLink(f"udpin:127.0.0.1:{port}", heartbeat_period_s=0) as probe:
+        probe.wait_vehicle(60.0)
+
+
+def test_signing_holes_closed_over_udp():
+    """With signing on: (a) a captured signed ARM replayed from another UDP port is refused,
+    (b) an unsigned MISSION_ACK with the uploader's ids does not abort its signed upload,
+    (c) an unsigned REQUEST_DATA_STREAM does not cut anybody's telemetry."""
+    sysid = 73
+    p1, p2 = free_udp_port(), free_udp_port()
+    with SitlProcess(p1, sysid, signing_key=KEY, extra_ports=(p2,),
+                     args=("--gcs-timeout", "0")):
+        signed = RawGcs(p1, target_system=sysid, signing_key=KEY)
+        spoof = RawGcs(p2, target_system=sysid)  # no key, the same ids 255/190
+        try:
+            signed.wait_heartbeat(60.0)
+            spoof.wait_heartbeat(10.0)
+            # (a) capture a signed ARM that the vehicle accepts, disarm, replay it elsewhere
+            deadline = time.monotonic() + 20.0
+            while True:
+                frame = bytes(mavlink.MAVLink_command_long_message(
+                    sysid, 1, ARM, 0, 1, 0, 0, 0, 0, 0, 0).pack(signed.mav))
+                signed.send_bytes(frame)
+                ack = signed.recv("COMMAND_ACK", 3.0, lambda m: m.command == ARM)
+                if ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED:
+                    break
+                assert time.monotonic() < deadline, "the vehicle never armed"
+                time.sleep(0.2)  # temporarily rejected while it starts up
+            assert signed.arm(False).result == mavlink.MAV_RESULT_ACCEPTED
+            spoof.send_bytes(frame)
+            ack = spoof.recv("COMMAND_ACK", 3.0, lambda m: m.command == ARM)
+            assert ack is not None and ack.result == mavlink.MAV_RESULT_DENIED
+            hb = signed.recv("HEARTBEAT", 3.0, lambda m: m.get_srcSystem() == sysid)
+            assert not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+
+            # (b) a signed upload, and an unsigned cancel with its ids half way
+            items = load_mission_source_items()
+            signed.send(mavlink.MAVLink_mission_count_message(sysid, 1, len(items), 0))
+            req = signed.recv("MISSION_REQUEST_INT", 3.0)
+            assert req is not None and req.seq == 0
+            spoof.send(mavlink.MAVLink_mission_ack_message(
+                sysid, 1, mavlink.MAV_MISSION_OPERATION_CANCELLED, 0))
+            time.sleep(0.2)  # the spoof is in before the rest of the upload
+            result = None
+            while result is None:
+                signed.send(items[req.seq].to_message(signed.mav, sysid, 1))
+                req = signed.recv({"MISSION_REQUEST_INT", "MISSION_ACK"}, 3.0)
+                assert req is not None, "the upload was abandoned"
+                if req.get_type() == "MISSION_ACK":
+                    result = req.type
+            assert result == mavlink.MAV_MISSION_ACCEPTED
+
+            # (c) an unsigned "stop all streams": telemetry keeps coming to everyone
+            spoof.send(mavlink.MAVLink_request_data_stream_message(
+                sysid, 1, mavlink.MAV_DATA_STREAM_ALL, 0, 0))
+            time.sleep(0.5)
+            for gcs in (signed, spoof):
+                gcs.poll()
+                types = {m.get_type() for m in gcs.collect(1.5)}
+                assert {"ATTITUDE", "LOCAL_POSITION_NED"} <= types, types
+        finally:
+            signed.close()
+            spoof.close()
+
+
+def load_mission_source_items():
+    from qpsfly.protocol.mission_items import plan_to_items
+
+    return plan_to_items(short_plan())
+
+
+def test_two_concurrent_uploads_leave_exactly_one_mission(tmp_path):
+    """Two ``qpsfly upload`` of different files at once, from two ground ports with the
+    same ids, three times: the vehicle always holds exactly one of the files, each commit
+    is one client's printed success, and the last success is what the vehicle holds."""
+    sysid = 74
+    p1, p2 = free_udp_port(), free_udp_port()
+    log_path = tmp_path / "sitl.mcap"
+    rounds = [(18, 19), (20, 21), (22, 23)]  # legs: item counts differ in every file
+    outcomes = []
+    with SitlProcess(p1, sysid, extra_ports=(p2,), log_path=log_path) as sitl:
+        _wait_vehicle(p1)
+        for k, legs in enumerate(rounds):
+            files, items = [], []
+            for n, dx in zip(legs, (1.0, -1.0), strict=True):
+                path = tmp_path / f"r{k}_{n}.json"
+                write_plan(short_plan(legs=[(dx, 0.5, 0.1, 2.0)] * n), path)
+                files.append(path)
+                items.append(list(load_mission_source(path).items))
+            procs = [_qpsfly("upload", str(f), "--to", f"udpin:127.0.0.1:{p}",
+                             "--connect-timeout", "30")
+                     for f, p in zip(files, (p1, p2), strict=True)]
+            errs = [proc.communicate(timeout=120)[1] for proc in procs]
+            printed = []
+            for proc, err, its in zip(procs, errs, items, strict=True):
+                ok = re.search(r"uploaded (\d+) items to system 74", err)
+                if proc.returncode == 0:
+                    assert ok and int(ok.group(1)) == len(its), err
+                    printed.append(len(its))
+                else:  # a clean failure: one error line, the vehicle was busy
+                    assert proc.returncode == 2 and not ok, err
+                    assert err.strip().splitlines()[-1].startswith("qpsfly: error: "), err
+                    assert "DENIED" in err and "Traceback" not in err, err
+            with MavlinkLink(f"udpin:127.0.0.1:{p1}") as link:
+                link.wait_vehicle(10.0)
+                held = list(MissionClient(link).download().items)
+            assert sum(held == its for its in items) == 1, "the vehicle holds a mixed mission"
+            assert printed, errs
+            outcomes.append((legs, [len(i) for i in items], printed, len(held),
+                             any("DENIED" in e for e in errs)))
+        assert sitl.alive
+    log = open_log(log_path)
+    commits = [int(e.text.split()[0]) for e in log.events if e.event == "mission_uploaded"]
+    for _, counts, printed, held_count, _ in outcomes:
+        mine = [n for n in commits if n in counts]
+        # every commit is a printed success and vice versa; the last one is what it holds
+        assert sorted(mine) == sorted(printed) and mine[-1] == held_count, (commits, outcomes)
+    # the uploads really ran into each other (both waited for the same heartbeat): the
+    # vehicle said DENIED, and the client it said it to told its user
+    acks = log.topic("/mavlink/out/MISSION_ACK").messages
+    assert any(m["type"] == mavlink.MAV_MISSION_DENIED for m in acks), acks
+    assert any(denied for *_, denied in outcomes), outcomes
+
+
+def _pause_when_auto(sitl: SitlProcess, port: int, pause_s: float, done: threading.Event):
+    """On the vehicle's extra output: once it flies AUTO, freeze the SITL for pause_s."""
+    gcs = RawGcs(port, target_system=sitl.sysid)
+    try:
+        hb = gcs.recv("HEARTBEAT", 60.0, lambda m: m.get_srcSystem() == sitl.sysid
+                      and m.custom_mode == 3 and m.base_mode & 128)
+        if hb is not None:
+            sitl.proc.send_signal(signal.SIGSTOP)
+            time.sleep(pause_s)
+            sitl.proc.send_signal(signal.SIGCONT)
+            done.set()
+    finally:
+        gcs.close()
+
+
+@pytest.mark.parametrize(("timeout_args", "survives"), [((), True),
+                                                        (("--heartbeat-timeout", "2"), False)])
+def test_fly_heartbeat_timeout(tmp_path, timeout_args, survives):
+    """The vehicle goes quiet for 4 s of wall time mid-flight: ``qpsfly fly`` rides it out
+    with the default heartbeat timeout (5 s) and gives up with ``--heartbeat-timeout 2``."""
+    path = tmp_path / "plan.json"
+    write_plan(short_plan(), path)
+    p1, p2 = free_udp_port(), free_udp_port()
+    paused = threading.Event()
+    with SitlProcess(p1, 75 + int(survives), speedup="1", extra_ports=(p2,),
+                     args=("--gcs-timeout", "0")) as sitl:
+        _wait_vehicle(p1)
+        watcher = threading.Thread(target=_pause_when_auto, args=(sitl, p2, 4.0, paused),
+                                   daemon=True)
+        watcher.start()
+        proc = _qpsfly("fly", str(path), "--to", f"udpin:127.0.0.1:{p1}", "--connect-timeout",
+                       "30", "--timeout", "90", "--no-progress", *timeout_args)
+        _, err = proc.communicate(timeout=150)
+        watcher.join(10.0)
+    assert paused.is_set(), err
+    if survives:
+        assert proc.returncode == 0, err
+        assert "completed: mission complete; reached 2/2 waypoints" in err
+    else:
+        assert proc.returncode == 2, err
+        lines = err.strip().splitlines()
+        assert lines[-1].startswith("qpsfly: error: vehicle heartbeat lost"), err
+
+
+def test_fly_heartbeat_timeout_must_be_positive(tmp_path):
+    path = tmp_path / "plan.json"
+    write_plan(short_plan(), path)
+    for bad in ("0", "-1", "nan"):
+        proc = _qpsfly("fly", str(path), "--heartbeat-timeout", bad, "--to",
+                       f"udpin:127.0.0.1:{free_udp_port()}", "--connect-timeout", "0.5")
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 2 and err.strip().splitlines() == [
+            f"qpsfly: error: --heartbeat-timeout {float(bad):g}: must be > 0 s"], err
