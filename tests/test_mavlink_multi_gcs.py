@@ -1,6 +1,7 @@
 """What ground stations do to the vehicle, over real UDP against the SITL subprocess:
 signing holes (replays from another port, unsigned spoofs), two ``qpsfly upload`` at
-once, and a vehicle that goes quiet for a few seconds under ``qpsfly fly``."""
+once, and a vehicle that goes quiet for a few seconds under ``qpsfly fly``. The parts'
+own rules: tests/test_sim_endpoint.py, test_sim_adapter.py, test_sim_mission_server.py."""
 
 from __future__ import annotations
 
@@ -40,65 +41,90 @@ def _wait_vehicle(port: int) -> None:
         probe.wait_vehicle(60.0)
 
 
-def test_signing_holes_closed_over_udp():
-    """With signing on: (a) a captured signed ARM replayed from another UDP port is refused,
-    (b) an unsigned MISSION_ACK with the uploader's ids does not abort its signed upload,
-    (c) an unsigned REQUEST_DATA_STREAM does not cut anybody's telemetry."""
-    sysid = 73
-    p1, p2 = free_udp_port(), free_udp_port()
-    with SitlProcess(p1, sysid, signing_key=KEY, extra_ports=(p2,),
-                     args=("--gcs-timeout", "0")):
-        signed = RawGcs(p1, target_system=sysid, signing_key=KEY)
-        spoof = RawGcs(p2, target_system=sysid)  # no key, the same ids 255/190
-        try:
-            signed.wait_heartbeat(60.0)
-            spoof.wait_heartbeat(10.0)
-            # (a) capture a signed ARM that the vehicle accepts, disarm, replay it elsewhere
-            deadline = time.monotonic() + 20.0
-            while True:
-                frame = bytes(mavlink.MAVLink_command_long_message(
-                    sysid, 1, ARM, 0, 1, 0, 0, 0, 0, 0, 0).pack(signed.mav))
-                signed.send_bytes(frame)
-                ack = signed.recv("COMMAND_ACK", 3.0, lambda m: m.command == ARM)
-                if ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED:
-                    break
-                assert time.monotonic() < deadline, "the vehicle never armed"
-                time.sleep(0.2)  # temporarily rejected while it starts up
-            assert signed.arm(False).result == mavlink.MAV_RESULT_ACCEPTED
-            spoof.send_bytes(frame)
-            ack = spoof.recv("COMMAND_ACK", 3.0, lambda m: m.command == ARM)
-            assert ack is not None and ack.result == mavlink.MAV_RESULT_DENIED
-            hb = signed.recv("HEARTBEAT", 3.0, lambda m: m.get_srcSystem() == sysid)
-            assert not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+class _SignedRig:
+    """A signed SITL process; a signed ground station and an unsigned one with the same
+    ids (255/190) on two of its output ports."""
 
-            # (b) a signed upload, and an unsigned cancel with its ids half way
-            items = load_mission_source_items()
-            signed.send(mavlink.MAVLink_mission_count_message(sysid, 1, len(items), 0))
-            req = signed.recv("MISSION_REQUEST_INT", 3.0)
-            assert req is not None and req.seq == 0
-            spoof.send(mavlink.MAVLink_mission_ack_message(
-                sysid, 1, mavlink.MAV_MISSION_OPERATION_CANCELLED, 0))
-            time.sleep(0.2)  # the spoof is in before the rest of the upload
-            result = None
-            while result is None:
-                signed.send(items[req.seq].to_message(signed.mav, sysid, 1))
-                req = signed.recv({"MISSION_REQUEST_INT", "MISSION_ACK"}, 3.0)
-                assert req is not None, "the upload was abandoned"
-                if req.get_type() == "MISSION_ACK":
-                    result = req.type
-            assert result == mavlink.MAV_MISSION_ACCEPTED
+    def __init__(self, sysid: int):
+        p1, p2 = free_udp_port(), free_udp_port()
+        self.sysid = sysid
+        self.sitl = SitlProcess(p1, sysid, signing_key=KEY, extra_ports=(p2,),
+                                args=("--gcs-timeout", "0")).start()
+        self.signed = RawGcs(p1, target_system=sysid, signing_key=KEY)
+        self.spoof = RawGcs(p2, target_system=sysid)
+        self.signed.wait_heartbeat(60.0)
+        self.spoof.wait_heartbeat(10.0)
 
-            # (c) an unsigned "stop all streams": telemetry keeps coming to everyone
-            spoof.send(mavlink.MAVLink_request_data_stream_message(
-                sysid, 1, mavlink.MAV_DATA_STREAM_ALL, 0, 0))
-            time.sleep(0.5)
-            for gcs in (signed, spoof):
-                gcs.poll()
-                types = {m.get_type() for m in gcs.collect(1.5)}
-                assert {"ATTITUDE", "LOCAL_POSITION_NED"} <= types, types
-        finally:
-            signed.close()
-            spoof.close()
+    def close(self) -> None:
+        self.signed.close()
+        self.spoof.close()
+        self.sitl.stop()
+
+
+@pytest.fixture
+def signed_rig():
+    rigs = []
+
+    def make(sysid: int) -> _SignedRig:
+        rigs.append(_SignedRig(sysid))
+        return rigs[-1]
+
+    yield make
+    for r in rigs:
+        r.close()
+
+
+def test_signing_a_signed_arm_replayed_from_another_port_is_refused(signed_rig):
+    r = signed_rig(73)
+    deadline = time.monotonic() + 20.0
+    while True:  # capture a signed ARM that the vehicle accepts
+        frame = bytes(mavlink.MAVLink_command_long_message(
+            r.sysid, 1, ARM, 0, 1, 0, 0, 0, 0, 0, 0).pack(r.signed.mav))
+        r.signed.send_bytes(frame)
+        ack = r.signed.recv("COMMAND_ACK", 3.0, lambda m: m.command == ARM)
+        if ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED:
+            break
+        assert time.monotonic() < deadline, "the vehicle never armed"
+        time.sleep(0.2)  # temporarily rejected while it starts up
+    assert r.signed.arm(False).result == mavlink.MAV_RESULT_ACCEPTED
+    r.signed.send_bytes(frame)  # replayed from the same port: refused ...
+    ack = r.signed.recv("COMMAND_ACK", 3.0, lambda m: m.command == ARM)
+    assert ack is not None and ack.result == mavlink.MAV_RESULT_DENIED
+    r.spoof.send_bytes(frame)  # ... and from another port too
+    ack = r.spoof.recv("COMMAND_ACK", 3.0, lambda m: m.command == ARM)
+    assert ack is not None and ack.result == mavlink.MAV_RESULT_DENIED
+    hb = r.signed.recv("HEARTBEAT", 3.0, lambda m: m.get_srcSystem() == r.sysid)
+    assert not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+
+
+def test_signing_an_unsigned_mission_ack_does_not_abort_a_signed_upload(signed_rig):
+    r = signed_rig(72)
+    items = load_mission_source_items()
+    r.signed.send(mavlink.MAVLink_mission_count_message(r.sysid, 1, len(items), 0))
+    req = r.signed.recv("MISSION_REQUEST_INT", 3.0)
+    assert req is not None and req.seq == 0
+    r.spoof.send(mavlink.MAVLink_mission_ack_message(
+        r.sysid, 1, mavlink.MAV_MISSION_OPERATION_CANCELLED, 0))
+    time.sleep(0.2)  # the spoof is in before the rest of the upload
+    result = None
+    while result is None:
+        r.signed.send(items[req.seq].to_message(r.signed.mav, r.sysid, 1))
+        req = r.signed.recv({"MISSION_REQUEST_INT", "MISSION_ACK"}, 3.0)
+        assert req is not None, "the upload was abandoned"
+        if req.get_type() == "MISSION_ACK":
+            result = req.type
+    assert result == mavlink.MAV_MISSION_ACCEPTED
+
+
+def test_signing_an_unsigned_request_data_stream_cuts_nobodys_telemetry(signed_rig):
+    r = signed_rig(71)
+    r.spoof.send(mavlink.MAVLink_request_data_stream_message(
+        r.sysid, 1, mavlink.MAV_DATA_STREAM_ALL, 0, 0))
+    time.sleep(0.5)
+    for gcs in (r.signed, r.spoof):
+        gcs.poll()
+        types = {m.get_type() for m in gcs.collect(1.5)}
+        assert {"ATTITUDE", "LOCAL_POSITION_NED"} <= types, types
 
 
 def load_mission_source_items():

@@ -193,20 +193,27 @@ def test_signing_gate():
     assert ack.result == mavlink.MAV_RESULT_ACCEPTED and v.armed
 
 
-def test_with_signing_nothing_unsigned_changes_state():
-    """An unsigned HEARTBEAT is no ground station, an unsigned REQUEST_DATA_STREAM changes
-    no rate and an unsigned MISSION_ACK with the uploader's ids does not abort a signed
-    upload; unsigned reads are still served."""
-    v = make_vehicle(signing_required=True)
-    good = Wire(v, key=KEY, vehicle_key=KEY)
-    spoof = Wire(v, vehicle_key=KEY)  # the same ids (255/190), no key
-    spoof.send(mavlink.MAVLink_heartbeat_message(
-        mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
-    assert not v.commander.gcs_seen
-    good.send(mavlink.MAVLink_heartbeat_message(
-        mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3), wall_s=1.0)
-    assert v.commander.gcs_seen and v.commander.last_gcs_wall_s == 1.0
+def _signed_and_spoof(v):
+    """A ground station with the key, and one with the same ids (255/190) and none."""
+    return Wire(v, key=KEY, vehicle_key=KEY), Wire(v, vehicle_key=KEY)
 
+
+def test_with_signing_an_unsigned_heartbeat_is_no_ground_station():
+    v = make_vehicle(signing_required=True)
+    good, spoof = _signed_and_spoof(v)
+    gcs_hb = mavlink.MAVLink_heartbeat_message(
+        mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
+    spoof.send(gcs_hb)
+    assert not v.commander.gcs_seen  # the link-loss failsafe is not armed by it
+    good.send(gcs_hb, wall_s=1.0)
+    assert v.commander.gcs_seen and v.commander.last_gcs_wall_s == 1.0
+    spoof.send(gcs_hb, wall_s=9.0)
+    assert v.commander.last_gcs_wall_s == 1.0  # nor does it keep a lost link alive
+
+
+def test_with_signing_an_unsigned_request_data_stream_changes_no_rate():
+    v = make_vehicle(signing_required=True)
+    good, spoof = _signed_and_spoof(v)
     rates = dict(v.streams.interval_s)
     assert "ATTITUDE" in _telemetry_for(v, 1.0)
     spoof.send(mavlink.MAVLink_request_data_stream_message(
@@ -217,6 +224,10 @@ def test_with_signing_nothing_unsigned_changes_state():
         v.sysid, 1, mavlink.MAV_DATA_STREAM_ALL, 0, 0))
     assert "ATTITUDE" not in _telemetry_for(v, 1.0)  # signed, it is obeyed
 
+
+def test_with_signing_an_unsigned_mission_ack_does_not_abort_a_signed_upload():
+    v = make_vehicle(signing_required=True)
+    good, spoof = _signed_and_spoof(v)
     items = square_items(v, [[0, 0, 0], [0, 0, 4], [8, 0, 4]], [0, 4, 8])
     out = good.send(mavlink.MAVLink_mission_count_message(v.sysid, 1, len(items), 0))
     assert [(m.get_type(), m.seq) for m in out] == [("MISSION_REQUEST_INT", 0)]
@@ -227,7 +238,7 @@ def test_with_signing_nothing_unsigned_changes_state():
         out = good.send(it.to_message(good.gcs, v.sysid, 1))
     assert [m.type for m in out if m.get_type() == "MISSION_ACK"] == [0]
     assert v.missions.mission == tuple(items)
-    # a download needs no key
+    # reads need no key
     out = spoof.send(mavlink.MAVLink_mission_request_list_message(v.sysid, 1, 0))
     assert [(m.get_type(), m.count) for m in out] == [("MISSION_COUNT", len(items))]
 

@@ -102,20 +102,21 @@ def test_a_stalled_upload_frees_the_vehicle_within_two_seconds():
 
 
 def test_a_slow_partner_that_keeps_talking_is_not_cancelled():
-    """Only silence counts: duplicates every 0.2 s (a lossy link's resends) for 6 s keep
-    the upload alive, and it completes."""
+    """Only silence counts: a duplicate every 0.3 s (a lossy link's resends; each gap
+    longer than the 0.25 s re-request time) for 9 s keeps the upload alive."""
     server = MissionServer(1, 1)
     a = Client(server, A)
     mission = _items(2, 4.0)
     a.count(len(mission), 0.0)
     a.item(mission[0], 0.1)
     for k in range(30):
-        now = 0.3 + 0.2 * k
-        server.poll(now)
+        now = round(0.4 + 0.3 * k, 2)
+        assert [(m.get_type(), m.seq) for m in server.poll(now)] == [
+            ("MISSION_REQUEST_INT", 1)]  # a re-request, never a cancel
         replies = a.item(mission[0], now)  # a duplicate: item 1 is asked again
         assert [(m.get_type(), m.seq) for m in replies] == [("MISSION_REQUEST_INT", 1)]
     for it in mission[1:]:
-        reply = a.item(it, 6.5)[0]
+        reply = a.item(it, 9.5)[0]
     assert reply.type == mavlink.MAV_MISSION_ACCEPTED and server.mission == tuple(mission)
 
 
