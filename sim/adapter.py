@@ -109,7 +109,9 @@ class MavlinkAdapter:
             return
         for_us = getattr(msg, "target_system", 0) in (0, v.sysid)
         if mtype in MissionServer.MESSAGE_TYPES:
-            v.on_mission_replies(v.missions.handle(msg, wall_s))
+            v.on_mission_replies(v.missions.handle(msg, wall_s,
+                                                   trusted=bool(getattr(msg, "_signed", False))
+                                                   or not self.signing_required))
         elif mtype == "SET_MODE":
             if msg.target_system != v.sysid:
                 return

@@ -24,7 +24,7 @@ Behaviour (MAVLink mission microservice, ArduPilot conventions)
   validates. ``MISSION_COUNT`` with count 0 clears the mission.
 * Download: MISSION_REQUEST_LIST -> MISSION_COUNT; MISSION_REQUEST_INT or legacy
   MISSION_REQUEST(seq), in any order and in batches, are each answered with
-  MISSION_ITEM_INT (stateless, so lost or repeated requests need no bookkeeping).
+  MISSION_ITEM_INT (no per-item bookkeeping, so lost or repeated requests are fine).
   Requests beyond the count get MISSION_ACK INVALID_SEQUENCE. An empty mission downloads
   as count 0.
 * MISSION_CLEAR_ALL (mission_type 255 clears all), mission_type 0 mission, 1 fence,
@@ -147,6 +147,7 @@ class MissionServer:
         self.missions: dict[int, tuple[MissionItem, ...]] = {t: () for t in MISSION_TYPES}
         self._upload: _Upload | None = None
         self._downloads: dict[Peer, float] = {}  # partner -> wall s of its last request
+        self._trusted = True  # the message being handled may hold a download session
         self.events: list[Any] = []
         self.status_texts: list[tuple[int, str]] = []
 
@@ -187,13 +188,21 @@ class MissionServer:
         tc = getattr(msg, "target_component", 0)
         return ts in (0, self.sysid) and tc in (0, self.compid)
 
-    def handle(self, msg, now_s: float) -> list:
-        """Process one mission-protocol message; return the replies to send."""
+    def handle(self, msg, now_s: float, *, trusted: bool = True) -> list:
+        """Process one mission-protocol message; return the replies to send.
+
+        ``trusted`` False (an unsigned read when signing is on): a download is served but
+        holds nothing, so unsigned requests cannot keep the vehicle from a signed upload.
+        """
         mtype = msg.get_type()
         handler = self._HANDLERS.get(mtype)
         if handler is None or not self._for_us(msg):
             return []
-        return handler(self, msg, float(now_s))
+        self._trusted = bool(trusted)
+        try:
+            return handler(self, msg, float(now_s))
+        finally:
+            self._trusted = True
 
     def poll(self, now_s: float) -> list:
         """Timeouts: re-request the expected item, or cancel a stalled upload."""
@@ -314,7 +323,9 @@ class MissionServer:
         if self._upload is not None and self._upload.partner != partner:
             # the mission may change under it at any moment: not now
             return [self._ack(partner, mavlink.MAV_MISSION_DENIED, mission_type)]
-        self._downloads[partner] = now_s
+        self._expire_downloads(now_s)  # only partners heard within stall_s are kept
+        if self._trusted:
+            self._downloads[partner] = now_s
         return None
 
     def _on_request_list(self, msg, now_s):

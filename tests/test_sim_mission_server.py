@@ -141,3 +141,16 @@ def test_a_download_in_progress_holds_off_an_upload():
     assert _only(a.count(len(second), 2.0 + server.stall_s - 0.01), A).type == DENIED
     assert _only(a.count(len(second), 2.0 + server.stall_s), A).get_type() \
         == "MISSION_REQUEST_INT"
+
+
+def test_an_untrusted_download_is_served_but_holds_nothing():
+    """With signing on, an unsigned download (the adapter says trusted=False) cannot keep
+    a signed client from uploading."""
+    server = MissionServer(1, 1)
+    a, b = Client(server, A), Client(server, B)
+    mission = _items(2, 4.0)
+    (m,) = b.parser.parse_buffer(
+        mavlink.MAVLink_mission_request_list_message(1, 1, 0).pack(b.mav))
+    stamp_source(m, B)
+    assert _only(server.handle(m, 1.0, trusted=False), B).count == 0
+    assert _only(a.count(len(mission), 1.1), A).get_type() == "MISSION_REQUEST_INT"
