@@ -239,3 +239,27 @@ def test_fly_heartbeat_timeout_must_be_positive(tmp_path):
         _, err = proc.communicate(timeout=60)
         assert proc.returncode == 2 and err.strip().splitlines() == [
             f"qpsfly: error: --heartbeat-timeout {float(bad):g}: must be > 0 s"], err
+
+
+def test_upload_as_another_ground_station_id(tmp_path):
+    """``--sysid/--compid`` are the ids the vehicle sees (and answers)."""
+    path = tmp_path / "plan.json"
+    write_plan(short_plan(), path)
+    port = free_udp_port()
+    log_path = tmp_path / "sitl.mcap"
+    with SitlProcess(port, 77, log_path=log_path):
+        _wait_vehicle(port)
+        proc = _qpsfly("upload", str(path), "--to", f"udpin:127.0.0.1:{port}",
+                       "--connect-timeout", "30", "--sysid", "201", "--compid", "7")
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 0 and "uploaded" in err, err
+    log = open_log(log_path)
+    acks = log.topic("/mavlink/out/MISSION_ACK").messages
+    assert [(m["target_system"], m["target_component"], m["type"]) for m in acks] == [
+        (201, 7, mavlink.MAV_MISSION_ACCEPTED)]
+    for bad in (("--sysid", "0"), ("--compid", "256")):
+        proc = _qpsfly("upload", str(path), *bad, "--to", f"udpin:127.0.0.1:{port}",
+                       "--connect-timeout", "0.5")
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 2 and err.strip().splitlines() == [
+            f"qpsfly: error: {bad[0]} {bad[1]}: must be 1..255"], err
