@@ -204,8 +204,9 @@ def _pause_when_auto(sitl: SitlProcess, port: int, pause_s: float, done: threadi
 @pytest.mark.parametrize(("timeout_args", "survives"), [((), True),
                                                         (("--heartbeat-timeout", "2"), False)])
 def test_fly_heartbeat_timeout(tmp_path, timeout_args, survives):
-    """The vehicle goes quiet for 4 s of wall time mid-flight: ``qpsfly fly`` rides it out
-    with the default heartbeat timeout (5 s) and gives up with ``--heartbeat-timeout 2``."""
+    """The vehicle goes quiet for 3.6 s of wall time mid-flight (beyond the old fixed 3 s):
+    ``qpsfly fly`` rides it out with the default heartbeat timeout (5 s) and gives up with
+    ``--heartbeat-timeout 2``."""
     path = tmp_path / "plan.json"
     write_plan(short_plan(), path)
     p1, p2 = free_udp_port(), free_udp_port()
@@ -213,7 +214,7 @@ def test_fly_heartbeat_timeout(tmp_path, timeout_args, survives):
     with SitlProcess(p1, 75 + int(survives), speedup="1", extra_ports=(p2,),
                      args=("--gcs-timeout", "0")) as sitl:
         _wait_vehicle(p1)
-        watcher = threading.Thread(target=_pause_when_auto, args=(sitl, p2, 4.0, paused),
+        watcher = threading.Thread(target=_pause_when_auto, args=(sitl, p2, 3.6, paused),
                                    daemon=True)
         watcher.start()
         proc = _qpsfly("fly", str(path), "--to", f"udpin:127.0.0.1:{p1}", "--connect-timeout",
@@ -263,3 +264,39 @@ def test_upload_as_another_ground_station_id(tmp_path):
         _, err = proc.communicate(timeout=60)
         assert proc.returncode == 2 and err.strip().splitlines() == [
             f"qpsfly: error: {bad[0]} {bad[1]}: must be 1..255"], err
+
+
+def test_a_stranger_that_stalls_holds_the_vehicle_under_two_seconds():
+    """One MISSION_COUNT from a stranger, then silence: the vehicle cancels that transfer
+    within 2 s of wall time, and another ground station, told DENIED meanwhile, backs off
+    and gets its upload in."""
+    p1, p2 = free_udp_port(), free_udp_port()
+    items = load_mission_source_items()
+    with SitlProcess(p1, 78, extra_ports=(p2,)):
+        stranger = RawGcs(p2, target_system=78)
+        try:
+            stranger.wait_heartbeat(60.0)
+            with MavlinkLink(f"udpin:127.0.0.1:{p1}") as link:
+                link.wait_vehicle(10.0)
+                stranger.send(mavlink.MAVLink_mission_count_message(78, 1, 5, 0))
+                t0 = time.monotonic()
+                assert stranger.recv("MISSION_REQUEST_INT", 3.0) is not None
+                cancelled: list[float] = []
+
+                def listen():
+                    ack = stranger.recv("MISSION_ACK", 5.0)
+                    if ack is not None and ack.type == mavlink.MAV_MISSION_OPERATION_CANCELLED:
+                        cancelled.append(time.monotonic() - t0)
+
+                listener = threading.Thread(target=listen, daemon=True)
+                listener.start()
+                busy: list[tuple[str, float]] = []
+                report = MissionClient(link).upload_when_free(
+                    items, on_busy=lambda text, wait_s: busy.append((text, wait_s)))
+                listener.join(6.0)
+                assert list(MissionClient(link).download().items) == items
+        finally:
+            stranger.close()
+    assert cancelled and cancelled[0] <= 2.0, cancelled
+    assert busy and "MAV_MISSION_DENIED" in busy[0][0] and busy[0][1] == 0.5, busy
+    assert report.result.value == "success" and report.n_items == len(items)
