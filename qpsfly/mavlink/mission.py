@@ -31,10 +31,13 @@ from qpsfly.mavlink.link import MavlinkLink
 from qpsfly.protocol.mission_items import MissionCodecError, MissionItem
 
 __all__ = [
+    "BUSY_ATTEMPTS",
+    "BUSY_FIRST_BACKOFF_S",
     "MissionClient",
     "MissionResult",
     "MissionTransferError",
     "TransferReport",
+    "busy_backoffs",
 ]
 
 MAV_MISSION_ACCEPTED = 0
