@@ -20,8 +20,15 @@ the ground (thrust below the weight).
 prm (PRM_SIZE,): physical parameters, plant options, limits, law and thresholds, and the
     wind (ENU velocity of the air, m/s; the SITL updates it between blocks).
 rec (n, REC_SIZE): one row per recorded sample (columns REC_*; time as float ns).
-viol (3, 3): per kind [seen, time_ns, value] of the first violation.
-extrema (3,): max commanded rotor speed, min commanded rotor speed, max tracking error.
+viol (N_VIOLATION_KINDS, 3): per kind [seen, time_ns, value] of the first violation.
+extrema (N_EXTREMA,): max commanded rotor speed, min commanded rotor speed, max tracking
+    error, max flown horizontal ground speed, climb rate, descent rate (m/s), and the least
+    cos(tilt) = b3 . e3 of the flown attitude.
+
+Body drag (beyond the paper) acts on the air-relative velocity v_air = r' - wind:
+F = -(c1 + c2 |v_air|) v_air, c1 = prm[PRM_DRAG] (N s/m), c2 = prm[PRM_DRAG_QUAD]
+(N s^2/m^2). The kinematic limits (prm[PRM_LIM_*]; inf, or -2 for the tilt cosine, when not
+configured) are checked on the flown state, like the rotor and tracking bounds.
 """
 
 from __future__ import annotations
@@ -69,8 +76,13 @@ Y_ROTOR = 12
     PRM_WIND_Y,
     PRM_WIND_Z,
     PRM_DOB_OMEGA,
-) = range(24)
-PRM_SIZE = 24
+    PRM_DRAG_QUAD,
+    PRM_LIM_HSPEED,
+    PRM_LIM_CLIMB,
+    PRM_LIM_DESCENT,
+    PRM_LIM_TILT_COS,
+) = range(29)
+PRM_SIZE = 29
 
 # --- record columns
 REC_T_NS = 0
@@ -94,6 +106,17 @@ CODE_NONFINITE = 4
 VK_ROTOR_HIGH = 0
 VK_ROTOR_LOW = 1
 VK_TRACKING = 2
+VK_HSPEED = 3
+VK_CLIMB = 4
+VK_DESCENT = 5
+VK_TILT = 6
+N_VIOLATION_KINDS = 7
+
+# --- extrema slots (every armed step)
+EX_ROTOR_MAX, EX_ROTOR_MIN, EX_TRACKING = 0, 1, 2
+EX_HSPEED, EX_CLIMB, EX_DESCENT = 3, 4, 5
+EX_TILT_COS = 6  # the smallest cos(tilt) = b3 . e3 seen
+N_EXTREMA = 7
 
 
 @njit(cache=True, inline="always")
@@ -154,14 +177,20 @@ def derivative(y, target, prm, dy):
     b3y = cf * st * sp - sf * cp
     b3z = cf * ct
     a = thrust / m
+    # drag on the velocity relative to the air (wind = the air's ENU velocity):
+    # F = -(c1 + c2 |v_air|) v_air
+    vax = y[3] - prm[PRM_WIND_X]
+    vay = y[4] - prm[PRM_WIND_Y]
+    vaz = y[5] - prm[PRM_WIND_Z]
     drag = prm[PRM_DRAG] / m
+    if prm[PRM_DRAG_QUAD] > 0.0:
+        drag += prm[PRM_DRAG_QUAD] / m * math.sqrt(vax * vax + vay * vay + vaz * vaz)
     dy[0] = y[3]
     dy[1] = y[4]
     dy[2] = y[5]
-    # linear drag on the velocity relative to the air (wind = the air's ENU velocity)
-    dy[3] = a * b3x - drag * (y[3] - prm[PRM_WIND_X])
-    dy[4] = a * b3y - drag * (y[4] - prm[PRM_WIND_Y])
-    dy[5] = a * b3z - prm[PRM_GRAVITY] - drag * (y[5] - prm[PRM_WIND_Z])
+    dy[3] = a * b3x - drag * vax
+    dy[4] = a * b3y - drag * vay
+    dy[5] = a * b3z - prm[PRM_GRAVITY] - drag * vaz
     dy[6] = dphi
     dy[7] = dtheta
     dy[8] = dpsi
@@ -416,6 +445,23 @@ def run(
                     viol[VK_TRACKING, 1] = t_ns
                     viol[VK_TRACKING, 2] = err
                 stop = stop_on_violation
+            # kinematic limits on the flown state (ground speed, vertical rate, tilt)
+            hs = math.sqrt(state[ST_V] * state[ST_V] + state[ST_V + 1] * state[ST_V + 1])
+            vz = state[ST_V + 2]
+            tilt_cos = cf * ct
+            extrema[EX_HSPEED] = max(extrema[EX_HSPEED], hs)
+            extrema[EX_CLIMB] = max(extrema[EX_CLIMB], vz)
+            extrema[EX_DESCENT] = max(extrema[EX_DESCENT], -vz)
+            extrema[EX_TILT_COS] = min(extrema[EX_TILT_COS], tilt_cos)
+            if hs > prm[PRM_LIM_HSPEED]:
+                stop = _flag(viol, VK_HSPEED, t_ns, hs) or stop
+            if vz > prm[PRM_LIM_CLIMB]:
+                stop = _flag(viol, VK_CLIMB, t_ns, vz) or stop
+            if -vz > prm[PRM_LIM_DESCENT]:
+                stop = _flag(viol, VK_DESCENT, t_ns, -vz) or stop
+            if tilt_cos < prm[PRM_LIM_TILT_COS]:
+                stop = _flag(viol, VK_TILT, t_ns, tilt_cos) or stop
+            stop = stop and stop_on_violation
         if k % stride == 0 or (final_eval and k == last) or stop:
             rec[n_rec, REC_T_NS] = t_ns
             for i in range(12):
@@ -537,6 +583,16 @@ def run(
             code = CODE_NONFINITE
             break
     return code, steps_done, n_rec
+
+
+@njit(cache=True, inline="always")
+def _flag(viol, kind, t_ns, value):
+    """Record the first violation of ``kind``; always True (a violation happened)."""
+    if viol[kind, 0] == 0.0:
+        viol[kind, 0] = 1.0
+        viol[kind, 1] = t_ns
+        viol[kind, 2] = value
+    return True
 
 
 @njit(cache=True, inline="always")

@@ -1,8 +1,10 @@
 """Safety monitor vocabulary: limits, violations and how a run ended.
 
 The checks themselves run inside the kernel at every physics step (rotor commands against
-[rotor_speed_min, rotor_speed_max], ||r - p|| against delta); clearance against a terrain
-map is checked post hoc on recorded samples by the planner / log checker.
+[rotor_speed_min, rotor_speed_max], ||r - p|| against delta, and the configured kinematic
+limits against the *flown* state: horizontal ground speed, climb and descent rate, tilt of
+b3 from vertical); clearance against a terrain map is checked post hoc on recorded samples
+by the planner / log checker.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import math
 from dataclasses import dataclass
 from enum import Enum
 
+from qpsfly.dynamics.limits import KinematicLimits
 from qpsfly.dynamics.params import QPSParams
 from qpsfly.errors import DynamicsError
 
@@ -37,6 +40,10 @@ class ViolationKind(str, Enum):
     ROTOR_SPEED_HIGH = "rotor_speed_high"
     ROTOR_SPEED_LOW = "rotor_speed_low"
     TRACKING_ERROR = "tracking_error"
+    HORIZONTAL_SPEED = "horizontal_speed"
+    CLIMB_RATE = "climb_rate"
+    DESCENT_RATE = "descent_rate"
+    TILT = "tilt"
 
 
 #: Kernel index of each kind (order of the kernel's violation arrays).
@@ -44,7 +51,22 @@ VIOLATION_KINDS = (
     ViolationKind.ROTOR_SPEED_HIGH,
     ViolationKind.ROTOR_SPEED_LOW,
     ViolationKind.TRACKING_ERROR,
+    ViolationKind.HORIZONTAL_SPEED,
+    ViolationKind.CLIMB_RATE,
+    ViolationKind.DESCENT_RATE,
+    ViolationKind.TILT,
 )
+
+#: Unit of each kind's value and limit.
+_UNITS = {
+    ViolationKind.ROTOR_SPEED_HIGH: "rad/s",
+    ViolationKind.ROTOR_SPEED_LOW: "rad/s",
+    ViolationKind.TRACKING_ERROR: "m",
+    ViolationKind.HORIZONTAL_SPEED: "m/s",
+    ViolationKind.CLIMB_RATE: "m/s",
+    ViolationKind.DESCENT_RATE: "m/s",
+    ViolationKind.TILT: "deg",
+}
 
 
 @dataclass(frozen=True)
@@ -59,11 +81,15 @@ class SafetyLimits:
         delta: ||r - p|| above it is a violation; None = not checked.
     rotor_speed_min_rad_s : float
         Lower bound; a negative commanded s^2 shows as a negative speed, below 0.
+    kinematic : KinematicLimits or None
+        Horizontal ground speed, climb rate, descent rate and tilt checked on the flown
+        state at every step (each configured one; None = none of them).
     """
 
     rotor_speed_max_rad_s: float
     tracking_error_max_m: float | None = None
     rotor_speed_min_rad_s: float = 0.0
+    kinematic: KinematicLimits | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rotor_speed_max_rad_s) and self.rotor_speed_max_rad_s > 0):
@@ -77,6 +103,8 @@ class SafetyLimits:
             math.isfinite(self.tracking_error_max_m) and self.tracking_error_max_m > 0
         ):
             raise DynamicsError("tracking_error_max_m must be finite and > 0, or None")
+        if self.kinematic is not None and not isinstance(self.kinematic, KinematicLimits):
+            raise DynamicsError("kinematic must be a KinematicLimits or None")
 
     @classmethod
     def from_params(
@@ -93,11 +121,12 @@ class Violation:
     Attributes
     ----------
     kind : ViolationKind
-        (a str enum: "rotor_speed_high", "rotor_speed_low" or "tracking_error").
+        (a str enum: "rotor_speed_high", "rotor_speed_low", "tracking_error",
+        "horizontal_speed", "climb_rate", "descent_rate" or "tilt").
     time_s : float
         Simulated time of that step, seconds.
     value : float
-        The offending value then (rad/s or m).
+        The offending value then (rad/s, m, m/s or deg: :attr:`unit`).
     limit : float
         The bound it broke.
     """
@@ -107,8 +136,13 @@ class Violation:
     value: float
     limit: float
 
+    @property
+    def unit(self) -> str:
+        """Unit of ``value`` and ``limit``."""
+        return _UNITS[ViolationKind(self.kind)]
+
     def __str__(self) -> str:
-        unit = "m" if self.kind is ViolationKind.TRACKING_ERROR else "rad/s"
+        unit = self.unit
         return (
             f"{self.kind.value} at t={self.time_s:.3f} s: {self.value:.4g} {unit} "
             f"(limit {self.limit:.4g} {unit})"

@@ -161,6 +161,11 @@ class SimResult:
         State at the end of the run (after the last physics step).
     n_steps : int
         Physics steps taken.
+    max_horizontal_speed_m_s, max_climb_rate_m_s, max_descent_rate_m_s : float
+        Largest flown horizontal ground speed, upward and downward speed over every armed
+        step, m/s (>= 0); nan if no armed step ran.
+    max_tilt_deg : float
+        Largest flown tilt of b3 from vertical over every armed step, degrees.
     """
 
     t_s: np.ndarray
@@ -180,6 +185,10 @@ class SimResult:
     max_tracking_error_m: float
     final_state: VehicleState
     n_steps: int = 0
+    max_horizontal_speed_m_s: float = math.nan
+    max_climb_rate_m_s: float = math.nan
+    max_descent_rate_m_s: float = math.nan
+    max_tilt_deg: float = math.nan
 
     @property
     def ok(self) -> bool:
@@ -237,7 +246,19 @@ def _pack_params(
     prm[kn.PRM_COS_SINGULAR] = SINGULAR_COS
     prm[kn.PRM_WIND_X : kn.PRM_WIND_Z + 1] = plant.wind_m_s
     prm[kn.PRM_DOB_OMEGA] = disturbance_observer_rad_s
+    prm[kn.PRM_DRAG_QUAD] = plant.quadratic_drag_n_s2_m2
+    kin = limits.kinematic
+    prm[kn.PRM_LIM_HSPEED] = _limit_or_inf(None if kin is None else kin.horizontal_speed_max_m_s)
+    prm[kn.PRM_LIM_CLIMB] = _limit_or_inf(None if kin is None else kin.climb_rate_max_m_s)
+    prm[kn.PRM_LIM_DESCENT] = _limit_or_inf(None if kin is None else kin.descent_rate_max_m_s)
+    # tilt as the least allowed b3 . e3; -2 is below every cosine: not checked
+    prm[kn.PRM_LIM_TILT_COS] = (-2.0 if kin is None or kin.tilt_max_deg is None
+                                else math.cos(math.radians(kin.tilt_max_deg)))
     return prm
+
+
+def _limit_or_inf(value: float | None) -> float:
+    return math.inf if value is None else float(value)
 
 
 def _kernel_state(initial: VehicleState, params: QPSParams, armed: bool) -> np.ndarray:
@@ -277,8 +298,8 @@ def _run_block(
 ) -> SimResult:
     n_cap = n_steps // stride + 2
     rec = np.empty((n_cap, kn.REC_SIZE))
-    viol = np.zeros((3, 3))
-    extrema = np.array([-np.inf, np.inf, -np.inf])
+    viol = np.zeros((kn.N_VIOLATION_KINDS, 3))
+    extrema = np.array([-np.inf, np.inf, -np.inf, 0.0, -np.inf, -np.inf, np.inf])
     code, steps_done, n_rec = kn.run(
         state,
         prm,
@@ -294,15 +315,23 @@ def _run_block(
         viol,
         extrema,
     )
+    kin = limits.kinematic
     limit_values = (
         limits.rotor_speed_max_rad_s,
         limits.rotor_speed_min_rad_s,
         limits.tracking_error_max_m if limits.tracking_error_max_m is not None else np.inf,
+        _limit_or_inf(None if kin is None else kin.horizontal_speed_max_m_s),
+        _limit_or_inf(None if kin is None else kin.climb_rate_max_m_s),
+        _limit_or_inf(None if kin is None else kin.descent_rate_max_m_s),
+        _limit_or_inf(None if kin is None else kin.tilt_max_deg),
     )
+    # the kernel records the tilt as cos(tilt); the Violation carries degrees
+    values = viol[:, 2].copy()
+    values[kn.VK_TILT] = _tilt_deg(values[kn.VK_TILT])
     violations = tuple(
         sorted(
             (
-                Violation(kind, int(viol[i, 1]) * 1e-9, float(viol[i, 2]), float(limit_values[i]))
+                Violation(kind, int(viol[i, 1]) * 1e-9, float(values[i]), float(limit_values[i]))
                 for i, kind in enumerate(VIOLATION_KINDS)
                 if viol[i, 0] > 0.0
             ),
@@ -330,7 +359,16 @@ def _run_block(
         max_tracking_error_m=float(extrema[2]) if ran else math.nan,
         final_state=VehicleState._from_kernel(state),
         n_steps=int(steps_done),
+        max_horizontal_speed_m_s=float(extrema[kn.EX_HSPEED]) if ran else math.nan,
+        max_climb_rate_m_s=max(0.0, float(extrema[kn.EX_CLIMB])) if ran else math.nan,
+        max_descent_rate_m_s=max(0.0, float(extrema[kn.EX_DESCENT])) if ran else math.nan,
+        max_tilt_deg=_tilt_deg(float(extrema[kn.EX_TILT_COS])) if ran else math.nan,
     )
+
+
+def _tilt_deg(cos_tilt: float) -> float:
+    """Tilt of b3 from vertical, degrees, from its cosine (clipped: float noise at 1)."""
+    return math.degrees(math.acos(min(1.0, max(-1.0, float(cos_tilt)))))
 
 
 def _step_ns(rate_hz: float) -> int:
