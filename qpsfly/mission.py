@@ -36,14 +36,18 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
+import numpy as np
 from pyproj import CRS
 from pyproj.exceptions import CRSError
 
 from qpsfly.dynamics import ControlLaw
+from qpsfly.dynamics.limits import KinematicLimits
 from qpsfly.dynamics.params import PayloadParams, QPSParams, QuadcopterParams
+from qpsfly.dynamics.plant import ESTIMATED_LINEAR_DRAG_N_S_M, ESTIMATED_QUADRATIC_DRAG_N_S2_M2
 from qpsfly.dynamics.wind import WindModel
 from qpsfly.errors import MissionError, QpsflyError
 from qpsfly.frames import GeoPoint, LocalFrame
+from qpsfly.plan import TrajectoryKind
 from qpsfly.planning.astar import Weighting
 from qpsfly.planning.simplify import Simplification
 
@@ -51,6 +55,7 @@ __all__ = [
     "SYNTHETIC_SITES",
     "EnvironmentSpec",
     "Key",
+    "LimitsSpec",
     "Mission",
     "PayloadSpec",
     "PlannerSpec",
@@ -179,6 +184,8 @@ class PlannerSpec(_Spec):
         help="ceiling above M under each cell (none: the endpoints' highest level)"))
     node_budget: int = field(default=5_000_000, metadata=key(
         lo=1, help="A* gives up after generating this many nodes"))
+    trajectory: TrajectoryKind = field(default=TrajectoryKind.FULL_STOP, metadata=key(
+        help="full_stop: the paper's sigma_3 legs; non_stop: one certified min-snap curve"))
 
 
 @dataclass(frozen=True)
@@ -285,7 +292,13 @@ class EnvironmentSpec(_Spec):
     gust_time_constant_s: float = field(default=2.0, metadata=key(
         unit="s", lo=0.0, lo_open=True, hi=3600.0, help="correlation time of the gusts"))
     drag_n_s_m: float = field(default=0.0, metadata=key(
-        unit="N s/m", lo=0.0, hi=100.0, help="linear body drag c: F = -c (r' - wind)"))
+        unit="N s/m", lo=0.0, hi=100.0,
+        help=f"linear body drag c1 of F = -(c1 + c2 |v_a|) v_a, v_a = r' - wind "
+             f"(paper's vehicle, estimated: {ESTIMATED_LINEAR_DRAG_N_S_M:g})"))
+    drag_quadratic_n_s2_m2: float = field(default=0.0, metadata=key(
+        unit="N s^2/m^2", lo=0.0, hi=100.0,
+        help=f"quadratic body drag c2 = C_d rho A / 2 (paper's vehicle, estimated: "
+             f"{ESTIMATED_QUADRATIC_DRAG_N_S2_M2:g})"))
 
     def to_dict(self) -> dict[str, Any]:
         """The section as the file writes it."""
@@ -294,6 +307,43 @@ class EnvironmentSpec(_Spec):
     def wind_model(self) -> WindModel:
         """The :class:`qpsfly.dynamics.wind.WindModel` of this section."""
         return WindModel(self.wind_m_s, self.gust_std_m_s, self.gust_time_constant_s)
+
+    @property
+    def has_drag(self) -> bool:
+        """Whether any drag term is on (wind acts only through it)."""
+        return self.drag_n_s_m > 0.0 or self.drag_quadratic_n_s2_m2 > 0.0
+
+
+@dataclass(frozen=True)
+class LimitsSpec(_Spec):
+    """Kinematic limits (beyond the paper) test(T) enforces on the flown state; a key left
+    out is not configured and nothing checks it. PX4's MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP /
+    _DN and MPC_TILTMAX_AIR play the same roles (suggested: 15, 3, 1.5 m/s, 35 deg)."""
+
+    horizontal_speed_max_m_s: float | None = field(default=None, metadata=key(
+        name="horizontal_speed_max", unit="m/s", lo=0.0, lo_open=True, hi=1000.0,
+        help="horizontal ground speed"))
+    climb_rate_max_m_s: float | None = field(default=None, metadata=key(
+        name="climb_rate_max", unit="m/s", lo=0.0, lo_open=True, hi=1000.0,
+        help="upward speed"))
+    descent_rate_max_m_s: float | None = field(default=None, metadata=key(
+        name="descent_rate_max", unit="m/s", lo=0.0, lo_open=True, hi=1000.0,
+        help="downward speed"))
+    tilt_max_deg: float | None = field(default=None, metadata=key(
+        name="tilt_max", unit="deg", lo=0.0, lo_open=True,
+        help="tilt of the thrust axis from vertical, < 90"))
+
+    def kinematic(self) -> KinematicLimits:
+        """The :class:`~qpsfly.dynamics.limits.KinematicLimits` of this section."""
+        return KinematicLimits(self.horizontal_speed_max_m_s, self.climb_rate_max_m_s,
+                               self.descent_rate_max_m_s, self.tilt_max_deg)
+
+    @property
+    def configured(self) -> bool:
+        """Whether any limit is configured."""
+        return any(v is not None for v in (self.horizontal_speed_max_m_s,
+                                           self.climb_rate_max_m_s,
+                                           self.descent_rate_max_m_s, self.tilt_max_deg))
 
 
 @dataclass(frozen=True)
@@ -306,7 +356,7 @@ class Mission:
     origin, start, goal : GeoPoint
         Local-frame origin and the transport's endpoints (WGS84 degrees, metres AMSL).
     description : str or None
-    terrain, planner, safety, timing, vehicle, payload, environment
+    terrain, planner, safety, timing, vehicle, payload, environment, limits
         The sections (defaults where the file has none).
     source : Path or None
         The file it was read from.
@@ -325,6 +375,7 @@ class Mission:
     payload: PayloadSpec = field(default_factory=PayloadSpec, metadata=section("payload"))
     environment: EnvironmentSpec = field(default_factory=EnvironmentSpec,
                                          metadata=section("environment"))
+    limits: LimitsSpec = field(default_factory=LimitsSpec, metadata=section("limits"))
     source: Path | None = None
 
     @property
@@ -649,9 +700,10 @@ def _check_across_keys(m: Mission, tables: dict[str, _Table], where: str) -> Non
             f"got {m.timing.tracking_reserve_m:g}")
 
     env = m.environment
-    if env.drag_n_s_m == 0.0 and (any(env.wind_m_s) or env.gust_std_m_s > 0.0):
+    if not env.has_drag and (any(env.wind_m_s) or env.gust_std_m_s > 0.0):
         tables["environment"].fail("drag_n_s_m",
                                    "wind acts through the body drag: give drag_n_s_m > 0")
+    _check_limits(m, tables)
 
     try:
         qps = m.qps
@@ -662,6 +714,28 @@ def _check_across_keys(m: Mission, tables: dict[str, _Table], where: str) -> Non
             f"{where}: [safety] rotor_speed_max: {m.safety.rotor_speed_max_rad_s:g} rad/s gives "
             f"{qps.max_thrust_n:.3g} N, not more than the weight {qps.weight_n:.3g} N"
         )
+
+
+def _check_limits(m: Mission, tables: dict[str, _Table]) -> None:
+    """[limits] tilt_max: below 90 deg, and enough to hold position in the steady wind."""
+    t = tables["limits"]
+    tilt = m.limits.tilt_max_deg
+    if tilt is None:
+        return
+    if tilt >= 90.0:
+        t.fail("tilt_max", f"must be < 90, got {tilt:g}")
+    env = m.environment
+    wind = np.asarray(env.wind_m_s, dtype=float)
+    speed = float(np.linalg.norm(wind))
+    if speed == 0.0 or not env.has_drag:
+        return
+    # hovering in wind w the drag pushes with (c1 + c2 |w|) w; the thrust must cancel it
+    push = (env.drag_n_s_m + env.drag_quadratic_n_s2_m2 * speed) * wind
+    weight = m.qps.weight_n
+    needed = math.degrees(math.atan2(math.hypot(push[0], push[1]), weight + push[2]))
+    if needed >= tilt:
+        t.fail("tilt_max", f"{tilt:g} deg cannot hold position in the steady wind of "
+               f"{speed:.3g} m/s (needs {needed:.3g} deg)")
 
 
 def load_mission(path: str | Path) -> Mission:

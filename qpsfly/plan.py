@@ -5,19 +5,29 @@ is read and written by :mod:`qpsfly.formats.plan_json`::
 
     {"origin": {"lat", "lon", "alt"},
      "waypoints": [{"lat", "lon", "alt_amsl", "x", "y", "z", "t"}, ...],
-     "legs": [{"duration_s", "length_m", "max_rotor_speed", "max_tracking_error"}, ...],
+     "legs": [{"duration_s", "length_m", "max_rotor_speed", "max_tracking_error"
+               [, "duration_ms"]}, ...],
+     "trajectory": "full_stop" | "non_stop",
      "parameters": {...}, "control_law": "...",
      "timings": {"terrain_s", "spatial_s", "temporal_s"}, "expansions": N}
 
 x, y, z are local ENU metres (z = AMSL, DESIGN.md); ``t`` is the arrival time t_n in
-seconds with t_0 = 0. ``legs[n]`` joins waypoint n to n+1 with a sigma_3 full stop at both
-ends, so ``legs[n].duration_s == t[n+1] - t[n]``.
+seconds with t_0 = 0, and ``legs[n].duration_s == t[n+1] - t[n]``.
+
+``trajectory`` says what joins the waypoints (absent = ``full_stop``, the layout before it
+existed). ``full_stop``: ``legs[n]`` is a sigma_3 leg from rest to rest. ``non_stop``: one
+minimum-snap polynomial through all waypoints, at rest only at the ends
+(:func:`qpsfly.dynamics.min_snap.min_snap_trajectory`); its inputs are the waypoints' x, y, z
+exactly as written (already wire-quantised) and the integer ``legs[n].duration_ms``, so a
+vehicle rebuilds the identical polynomial with
+``min_snap_trajectory(positions, duration_ms / 1000)`` (:meth:`Plan.reference`).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from enum import Enum
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -26,13 +36,22 @@ from qpsfly.errors import QpsflyError
 from qpsfly.frames import GeoPoint, LocalFrame
 
 if TYPE_CHECKING:
-    from qpsfly.dynamics import ControlLaw
+    from qpsfly.dynamics import ControlLaw, PiecewisePolynomial
 
-__all__ = ["Leg", "Plan", "PlanError"]
+__all__ = ["Leg", "Plan", "PlanError", "TrajectoryKind"]
 
 
 class PlanError(QpsflyError):
     """A plan file is missing, malformed or inconsistent."""
+
+
+class TrajectoryKind(str, Enum):
+    """What joins a plan's waypoints."""
+
+    #: The paper's sigma_3 legs, each from rest to rest.
+    FULL_STOP = "full_stop"
+    #: One minimum-snap polynomial through every waypoint, at rest only at the ends.
+    NON_STOP = "non_stop"
 
 
 @dataclass(frozen=True)
@@ -71,6 +90,9 @@ class Plan:
     arrival_times_s : ndarray, shape (N,)
         t_n, seconds, t_0 = 0, strictly increasing.
     legs : tuple of Leg, length N - 1
+        For ``NON_STOP`` every duration is a whole number of milliseconds.
+    trajectory : TrajectoryKind
+        Full-stop sigma_3 legs (the default) or one non-stop min-snap curve.
     control_law : ControlLaw
         The control law the timing was computed for (None or its value at construction:
         ``ControlLaw.SNAP_FEEDFORWARD`` or that member; always the enum afterwards).
@@ -90,8 +112,14 @@ class Plan:
     parameters: dict[str, Any] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
     expansions: int = 0
+    trajectory: TrajectoryKind = TrajectoryKind.FULL_STOP
 
     def __post_init__(self) -> None:
+        try:
+            object.__setattr__(self, "trajectory", TrajectoryKind(self.trajectory))
+        except ValueError:
+            names = ", ".join(k.value for k in TrajectoryKind)
+            raise PlanError(f"unknown trajectory kind {self.trajectory!r} ({names})") from None
         pos = np.asarray(self.positions_enu, dtype=float)
         t = np.asarray(self.arrival_times_s, dtype=float)
         if pos.ndim != 2 or pos.shape[1] != 3 or pos.shape[0] < 2:
@@ -109,6 +137,10 @@ class Plan:
         t.setflags(write=False)
         object.__setattr__(self, "positions_enu", pos)
         object.__setattr__(self, "arrival_times_s", t)
+        if self.trajectory is TrajectoryKind.NON_STOP and self.legs:
+            ms = np.array([leg.duration_s * 1000.0 for leg in self.legs])
+            if np.any(np.abs(ms - np.round(ms)) > 1e-6) or np.any(np.round(ms) < 1):
+                raise PlanError("a non-stop plan's leg durations must be whole milliseconds")
         if not self.legs:
             object.__setattr__(
                 self,
@@ -130,8 +162,28 @@ class Plan:
 
     @property
     def durations_s(self) -> np.ndarray:
-        """T_n = t_{n+1} - t_n, shape (N-1,)."""
+        """T_n = t_{n+1} - t_n, shape (N-1,); for a non-stop plan the legs' exact
+        millisecond durations (what the polynomial is built from)."""
+        if self.trajectory is TrajectoryKind.NON_STOP:
+            return self.durations_ms() / 1000.0
         return np.diff(self.arrival_times_s)
+
+    def durations_ms(self) -> np.ndarray:
+        """Leg durations as whole milliseconds, int64 (N-1,)."""
+        return np.array([round(leg.duration_s * 1000.0) for leg in self.legs], dtype=np.int64)
+
+    def reference(self) -> PiecewisePolynomial:
+        """The reference p(t) the plan was certified with, from t = 0.
+
+        ``FULL_STOP``: sigma_3 legs through the timed waypoints; ``NON_STOP``:
+        ``min_snap_trajectory(positions_enu, durations_ms / 1000)``.
+        """
+        from qpsfly.dynamics import PiecewisePolynomial
+        from qpsfly.dynamics.min_snap import min_snap_trajectory
+
+        if self.trajectory is TrajectoryKind.NON_STOP:
+            return min_snap_trajectory(self.positions_enu, self.durations_ms() / 1000.0)
+        return PiecewisePolynomial.from_waypoints(self.positions_enu, self.arrival_times_s)
 
     @property
     def lengths_m(self) -> np.ndarray:
@@ -173,12 +225,20 @@ class Plan:
                 }
                 for g, p, t in zip(geo, self.positions_enu, self.arrival_times_s)
             ],
-            "legs": [leg.to_dict() for leg in self.legs],
+            "legs": self._legs_dicts(),
+            "trajectory": self.trajectory.value,
             "parameters": self.parameters,
             "control_law": self.control_law.value,
             "timings": dict(self.timings),
             "expansions": int(self.expansions),
         }
+
+    def _legs_dicts(self) -> list[dict[str, Any]]:
+        out = [leg.to_dict() for leg in self.legs]
+        if self.trajectory is TrajectoryKind.NON_STOP:
+            for leg, ms in zip(out, self.durations_ms()):
+                leg["duration_ms"] = int(ms)
+        return out
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], *, where: str = "plan") -> Plan:
@@ -188,9 +248,12 @@ class Plan:
             wps = d["waypoints"]
             pos = np.array([[w["x"], w["y"], w["z"]] for w in wps], dtype=float)
             t = np.array([w["t"] for w in wps], dtype=float)
+            kind = d.get("trajectory", TrajectoryKind.FULL_STOP.value)
+            non_stop = kind == TrajectoryKind.NON_STOP.value
             legs = tuple(
                 Leg(
-                    float(leg["duration_s"]),
+                    # a non-stop polynomial is built from the integer milliseconds
+                    int(leg["duration_ms"]) / 1000.0 if non_stop else float(leg["duration_s"]),
                     float(leg["length_m"]),
                     _num(leg.get("max_rotor_speed")),
                     _num(leg.get("max_tracking_error")),
@@ -212,6 +275,7 @@ class Plan:
                 parameters=dict(d.get("parameters", {})),
                 timings=dict(d.get("timings", {})),
                 expansions=int(d.get("expansions", 0)),
+                trajectory=kind,
             )
         except PlanError as exc:
             raise PlanError(f"{where}: {exc}") from None

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from qpsfly import figures
-from qpsfly.dynamics import PiecewisePolynomial, PlantOptions, SafetyLimits, simulate
+from qpsfly.dynamics import PlantOptions, SafetyLimits, simulate
 from qpsfly.errors import PlanningError
 from qpsfly.figures import FigureError
 from qpsfly.plan import Plan
@@ -48,12 +48,17 @@ def format_table3(plan: Plan) -> str:
 
 def simulate_plan(plan: Plan, params, *, rate_hz: float = 1000.0, record_stride: int = 10,
                   tracking_error_max_m: float | None = None):
-    """Fly the whole plan once with the dynamics simulator (returns its SimResult)."""
-    traj = PiecewisePolynomial.from_waypoints(plan.positions_enu, plan.arrival_times_s)
+    """Fly the whole plan once with the dynamics simulator (returns its SimResult).
+
+    The reference is the plan's own (:meth:`Plan.reference`: sigma_3 full stops or the
+    non-stop min-snap curve), in the air its timing was tested in.
+    """
+    traj = plan.reference()
     limits = SafetyLimits(params.rotor_speed_max_rad_s, tracking_error_max_m)
     temporal = (plan.parameters or {}).get("temporal", {})
     air = temporal.get("plant") or {}
     plant = PlantOptions(linear_drag_n_s_m=float(air.get("drag_n_s_m", 0.0)),
+                         quadratic_drag_n_s2_m2=float(air.get("drag_quadratic_n_s2_m2", 0.0)),
                          wind_m_s=tuple(air.get("wind_m_s", (0.0, 0.0, 0.0))))
     return simulate(
         params,

@@ -20,7 +20,7 @@ import numpy as np
 from qpsfly.dynamics.params import QPSParams
 from qpsfly.errors import PlanningError
 from qpsfly.frames import quantise_enu_for_wire
-from qpsfly.plan import Leg, Plan
+from qpsfly.plan import Leg, Plan, TrajectoryKind
 from qpsfly.planning.astar import AStarResult, Weighting, astar
 from qpsfly.planning.grid import SearchGrid
 from qpsfly.planning.simplify import (
@@ -231,7 +231,10 @@ class MissionPlanning:
     grid : SearchGrid
     spatial : SpatialPlan
     legs : tuple of LegTiming
+        The full-stop legs' bisections (empty for a non-stop plan).
     settings : TimingSettings
+    non_stop : NonStopTiming or None
+        The non-stop timing (None for a full-stop plan).
     """
 
     plan: Plan
@@ -240,6 +243,7 @@ class MissionPlanning:
     spatial: SpatialPlan
     legs: tuple
     settings: TimingSettings
+    non_stop: object = None
 
 
 def _check_map_fits(elevation_map, mission) -> None:
@@ -316,6 +320,9 @@ def plan_mission_detailed(
                 done / total,
             )
 
+    if mission.planner.trajectory is TrajectoryKind.NON_STOP:
+        return _plan_non_stop(mission, elevation_map, grid, spatial, settings, timings, t2,
+                              progress)
     legs = time_legs(settings, spatial.waypoints_m, workers=workers, progress=on_leg)
     timings["temporal_s"] = time.perf_counter() - t2
 
@@ -331,7 +338,54 @@ def plan_mission_detailed(
         )
         for leg in legs
     )
-    parameters = {
+    parameters = _common_parameters(mission, grid, spatial, settings)
+    parameters.update({
+        "temporal": {
+            "algorithm": "bisection (Algorithm 2), test(T) = simulate one sigma_3 leg from rest",
+            "guess": settings.guess.value,
+            "delta_t": settings.delta_t,
+            "rate_hz": settings.rate_hz,
+            "disturbance_observer_rad_s": settings.disturbance_observer_rad_s,
+            "plant": _plant_dict(settings),
+            "tests_per_leg": [len(leg.tests) for leg in legs],
+            "lower_bounds_s": [leg.lower_bound_s for leg in legs],
+        },
+    })
+    plan = Plan(
+        origin=mission.origin,
+        positions_enu=spatial.waypoints_m,
+        arrival_times_s=arrival,
+        legs=plan_legs,
+        control_law=settings.control_law,
+        parameters=parameters,
+        timings=timings,
+        expansions=spatial.search.expansions,
+    )
+    return MissionPlanning(plan, elevation_map, grid, spatial, tuple(legs), settings)
+
+
+def _plant_dict(settings: TimingSettings) -> dict | None:
+    """The air test(T) flew in, as plan.json records it (None: drag-free, calm)."""
+    if settings.plant is None:
+        return None
+    out = {"drag_n_s_m": settings.plant.linear_drag_n_s_m,
+           "wind_m_s": list(settings.plant.wind_m_s)}
+    if settings.plant.quadratic_drag_n_s2_m2 > 0.0:
+        out["drag_quadratic_n_s2_m2"] = settings.plant.quadratic_drag_n_s2_m2
+    return out
+
+
+def _kinematic_dict(settings: TimingSettings) -> dict:
+    """The configured kinematic limits (None = not configured), as plan.json records them."""
+    kin = settings.kinematic
+    names = ("horizontal_speed_max_m_s", "climb_rate_max_m_s", "descent_rate_max_m_s",
+             "tilt_max_deg")
+    return {n: None if kin is None else getattr(kin, n) for n in names}
+
+
+def _common_parameters(mission, grid: SearchGrid, spatial: SpatialPlan,
+                       settings: TimingSettings) -> dict:
+    return {
         "mission": mission.to_dict(),
         "qps": mission.qps.to_dict(),
         "limits": {
@@ -340,6 +394,7 @@ def plan_mission_detailed(
             "epsilon_m": mission.safety.epsilon_m,
             "delta_m": mission.safety.delta_m,
             "clearance_m": mission.safety.clearance_m,
+            **_kinematic_dict(settings),
         },
         "resolution_m": grid.resolution_m,
         "weight": mission.planner.weight,
@@ -357,27 +412,64 @@ def plan_mission_detailed(
             "map_shape": list(grid.shape),
             "map_origin_index": [grid.i0, grid.j0],
         },
-        "temporal": {
-            "algorithm": "bisection (Algorithm 2), test(T) = simulate one sigma_3 leg from rest",
-            "guess": settings.guess.value,
-            "delta_t": settings.delta_t,
-            "rate_hz": settings.rate_hz,
-            "disturbance_observer_rad_s": settings.disturbance_observer_rad_s,
-            "plant": None if settings.plant is None else {
-                "drag_n_s_m": settings.plant.linear_drag_n_s_m,
-                "wind_m_s": list(settings.plant.wind_m_s)},
-            "tests_per_leg": [len(leg.tests) for leg in legs],
-            "lower_bounds_s": [leg.lower_bound_s for leg in legs],
-        },
+    }
+
+
+def _plan_non_stop(mission, elevation_map, grid: SearchGrid, spatial: SpatialPlan,
+                   settings: TimingSettings, timings: dict, t2: float,
+                   progress: Progress | None) -> MissionPlanning:
+    """The non-stop branch of :func:`plan_mission_detailed` (:mod:`.nonstop`)."""
+    from qpsfly.planning.nonstop import CLEARANCE_DT_S, time_non_stop
+
+    ns = time_non_stop(settings, grid, spatial.waypoints_m, mission.frame, progress=progress)
+    timings["temporal_s"] = time.perf_counter() - t2
+    wp = ns.waypoints_m
+    lengths = np.linalg.norm(np.diff(wp, axis=0), axis=1)
+    legs = tuple(
+        Leg(duration_s=int(ms) / 1000.0, length_m=float(length),
+            max_rotor_speed=float(rmax), max_tracking_error=float(err),
+            min_rotor_speed=float(rmin))
+        for ms, length, rmax, err, rmin in zip(
+            ns.durations_ms, lengths, ns.per_leg_max_rotor_speed_rad_s,
+            ns.per_leg_max_tracking_error_m, ns.per_leg_min_rotor_speed_rad_s)
+    )
+    # integer milliseconds summed exactly, then seconds
+    arrival = np.concatenate([[0], np.cumsum(ns.durations_ms)]) / 1000.0
+    acc = ns.accepted
+    lb = ns.allocation.lower_bound
+    parameters = _common_parameters(mission, grid, spatial, settings)
+    parameters["temporal"] = {
+        "algorithm": "non-stop minimum-snap curve through the wire-quantised waypoints, "
+                     "whole-ms durations by allocate_durations, certified by simulating the "
+                     "whole curve (rotor, tracking and kinematic limits on the flown state)",
+        "rate_hz": settings.rate_hz,
+        "settle_s": settings.settle_s,
+        "disturbance_observer_rad_s": settings.disturbance_observer_rad_s,
+        "plant": _plant_dict(settings),
+        "certifications": ns.certifications,
+        "allocation_evaluations": ns.allocation.evaluations,
+        "inserted_midpoints": ns.inserted,
+        "clearance": {"dt_s": CLEARANCE_DT_S, "samples": ns.clearance.samples,
+                      "max_deviation_m": ns.clearance.max_deviation_m},
+        "lower_bound": {"T_lb_s": lb.T_lb, "T_h_s": lb.T_h, "T_up_s": lb.T_up,
+                        "T_down_s": lb.T_down, "ratio": ns.allocation.ratio},
+        "flown": {"max_rotor_speed_rad_s": acc.max_rotor_speed_rad_s,
+                  "min_rotor_speed_rad_s": acc.min_rotor_speed_rad_s,
+                  "max_tracking_error_m": acc.max_tracking_error_m,
+                  "max_horizontal_speed_m_s": acc.max_horizontal_speed_m_s,
+                  "max_climb_rate_m_s": acc.max_climb_rate_m_s,
+                  "max_descent_rate_m_s": acc.max_descent_rate_m_s,
+                  "max_tilt_deg": acc.max_tilt_deg},
     }
     plan = Plan(
         origin=mission.origin,
-        positions_enu=spatial.waypoints_m,
+        positions_enu=wp,
         arrival_times_s=arrival,
-        legs=plan_legs,
+        legs=legs,
         control_law=settings.control_law,
         parameters=parameters,
         timings=timings,
         expansions=spatial.search.expansions,
+        trajectory=TrajectoryKind.NON_STOP,
     )
-    return MissionPlanning(plan, elevation_map, grid, spatial, tuple(legs), settings)
+    return MissionPlanning(plan, elevation_map, grid, spatial, (), settings, ns)

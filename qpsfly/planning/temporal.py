@@ -2,7 +2,8 @@
 
 ``test(T)`` simulates one leg p_n -> p_{n+1} of duration T from rest (hovering at p_n) with
 the dynamics package's plant and controller, the same code the SITL runs, and is valid iff
-neither the rotor bound s_max nor the tracking bound delta is broken.
+neither the rotor bound s_max nor the tracking bound delta nor any configured kinematic
+limit (flown horizontal speed, climb rate, descent rate, tilt) is broken.
 
 Algorithm 2, per leg: double from an initial guess until ``test`` is valid (t_min = the
 last invalid guess), then bisect until ``(t_max - t_min) / t_mid <= delta_t`` and return
@@ -38,6 +39,7 @@ from qpsfly.dynamics import (
     SafetyLimits,
     simulate,
 )
+from qpsfly.dynamics.limits import KinematicLimits
 from qpsfly.errors import PlanningError
 
 __all__ = [
@@ -47,6 +49,7 @@ __all__ = [
     "LegTiming",
     "TimingSettings",
     "leg_test",
+    "safety_limits",
     "thrust_lower_bound_s",
     "time_leg",
     "time_legs",
@@ -97,6 +100,9 @@ class TimingSettings:
     plant : PlantOptions or None
         Body drag and steady wind test(T) flies in (the mission's ``[environment]``;
         None = the paper's drag-free plant in calm air). Gusts are not simulated here.
+    kinematic : KinematicLimits or None
+        The mission's ``[limits]``, checked on the flown state at every step (None or an
+        unconfigured limit: not checked).
     settle_s : float
         Seconds simulated after the leg's arrival, holding the end point: under the paper's
         law the tracking error keeps growing for a while after T, and the next leg starts
@@ -116,6 +122,7 @@ class TimingSettings:
     settle_s: float = 3.0
     disturbance_observer_rad_s: float = 0.0
     plant: PlantOptions | None = None
+    kinematic: KinematicLimits | None = None
 
     def __post_init__(self) -> None:
         try:
@@ -148,6 +155,7 @@ class TimingSettings:
             "initial_guess_s": mission.timing.initial_guess_s,
             "disturbance_observer_rad_s": mission.timing.disturbance_observer_rad_s,
             "plant": plant_for(mission),
+            "kinematic": mission.limits.kinematic() if mission.limits.configured else None,
         }
         kw.update(overrides)
         return cls(**kw)
@@ -165,6 +173,10 @@ class LegTest:
         Over the simulated part (up to the first violation when invalid).
     status : str
         The simulation's exit status.
+    max_horizontal_speed_m_s, max_climb_rate_m_s, max_descent_rate_m_s, max_tilt_deg : float
+        Flown maxima of the kinematic quantities (m/s, deg), same span.
+    violation : str
+        The first violation, or "" when there was none.
     """
 
     duration_s: float
@@ -173,6 +185,28 @@ class LegTest:
     min_rotor_speed_rad_s: float
     max_tracking_error_m: float
     status: str
+    max_horizontal_speed_m_s: float = math.nan
+    max_climb_rate_m_s: float = math.nan
+    max_descent_rate_m_s: float = math.nan
+    max_tilt_deg: float = math.nan
+    violation: str = ""
+
+    @classmethod
+    def of(cls, duration_s: float, res) -> LegTest:
+        """The test record of one simulation result."""
+        return cls(
+            duration_s=float(duration_s),
+            valid=bool(res.ok),
+            max_rotor_speed_rad_s=float(res.max_rotor_speed_rad_s),
+            min_rotor_speed_rad_s=float(res.min_rotor_speed_rad_s),
+            max_tracking_error_m=float(res.max_tracking_error_m),
+            status=str(getattr(res.status, "value", res.status)),
+            max_horizontal_speed_m_s=float(res.max_horizontal_speed_m_s),
+            max_climb_rate_m_s=float(res.max_climb_rate_m_s),
+            max_descent_rate_m_s=float(res.max_descent_rate_m_s),
+            max_tilt_deg=float(res.max_tilt_deg),
+            violation=str(res.violations[0]) if res.violations else "",
+        )
 
 
 @dataclass(frozen=True)
@@ -209,6 +243,12 @@ def quantise_duration(duration_s: float) -> float:
     return math.ceil(duration_s / DURATION_QUANTUM_S - 1e-9) * DURATION_QUANTUM_S
 
 
+def safety_limits(settings: TimingSettings) -> SafetyLimits:
+    """What test(T) enforces: s_max, delta (less the reserve) and the kinematic limits."""
+    return SafetyLimits(settings.rotor_speed_max_rad_s, settings.tracking_error_max_m,
+                        kinematic=settings.kinematic)
+
+
 def _fly(settings: TimingSettings, trajectory, t_end_s: float, *, stop_on_violation: bool):
     """The simulation test(T) runs: the settings' vehicle, law, observer, limits and air."""
     return simulate(
@@ -217,7 +257,7 @@ def _fly(settings: TimingSettings, trajectory, t_end_s: float, *, stop_on_violat
         t_end_s=t_end_s,
         law=settings.control_law,
         rate_hz=settings.rate_hz,
-        limits=SafetyLimits(settings.rotor_speed_max_rad_s, settings.tracking_error_max_m),
+        limits=safety_limits(settings),
         stop_on_violation=stop_on_violation,
         record_stride=max(1, int(settings.rate_hz)),
         disturbance_observer_rad_s=settings.disturbance_observer_rad_s,
@@ -228,20 +268,13 @@ def _fly(settings: TimingSettings, trajectory, t_end_s: float, *, stop_on_violat
 def leg_test(settings: TimingSettings, start_m, end_m, duration_s: float) -> LegTest:
     """test(T): simulate the sigma_3 leg start -> end of duration T from rest.
 
-    Valid iff the run completes without breaking s_max or delta, over the leg and
-    ``settings.settle_s`` of hold at its end.
+    Valid iff the run completes without breaking s_max, delta or a configured kinematic
+    limit, over the leg and ``settings.settle_s`` of hold at its end.
     """
     pts = np.stack([np.asarray(start_m, float), np.asarray(end_m, float)])
     traj = PiecewisePolynomial.from_waypoints(pts, np.array([0.0, float(duration_s)]))
     res = _fly(settings, traj, float(duration_s) + settings.settle_s, stop_on_violation=True)
-    return LegTest(
-        duration_s=float(duration_s),
-        valid=bool(res.ok),
-        max_rotor_speed_rad_s=float(res.max_rotor_speed_rad_s),
-        min_rotor_speed_rad_s=float(res.min_rotor_speed_rad_s),
-        max_tracking_error_m=float(res.max_tracking_error_m),
-        status=str(getattr(res.status, "value", res.status)),
-    )
+    return LegTest.of(duration_s, res)
 
 
 def thrust_lower_bound_s(params: QPSParams, rotor_speed_max_rad_s: float, start_m, end_m) -> float:
@@ -402,9 +435,14 @@ def plant_for(mission):
     """PlantOptions of the mission's ``[environment]`` for test(T), or None when calm and
     drag-free (the paper's plant)."""
     env = mission.environment
-    if env.drag_n_s_m == 0.0:
+    if not env.has_drag:
         return None
-    return PlantOptions(linear_drag_n_s_m=env.drag_n_s_m, wind_m_s=env.wind_m_s)
+    return PlantOptions(linear_drag_n_s_m=env.drag_n_s_m,
+                        quadratic_drag_n_s2_m2=env.drag_quadratic_n_s2_m2, wind_m_s=env.wind_m_s)
+
+
+def _first_violation(result) -> str:
+    return str(result.violations[0]) if result.violations else str(result.status.value)
 
 
 def _check_hover(settings: TimingSettings, where_m) -> None:
@@ -416,10 +454,11 @@ def _check_hover(settings: TimingSettings, where_m) -> None:
         wind = np.asarray(settings.plant.wind_m_s)
         raise PlanningError(
             f"in the mission's steady wind ({np.linalg.norm(wind):.1f} m/s, drag "
-            f"{settings.plant.linear_drag_n_s_m:g} N s/m) the vehicle cannot hover within "
-            f"its tracking bound of {settings.tracking_error_max_m:g} m (it drifts "
-            f"{hold.max_tracking_error_m:.3g} m): a weaker wind, or [timing] "
-            f"disturbance_observer_rad_s > 0"
+            f"{settings.plant.linear_drag_n_s_m:g} N s/m + "
+            f"{settings.plant.quadratic_drag_n_s2_m2:g} N s^2/m^2) the vehicle cannot hover "
+            f"within its tracking bound of {settings.tracking_error_max_m:g} m and limits (it "
+            f"drifts {hold.max_tracking_error_m:.3g} m; {_first_violation(hold)}): a weaker "
+            f"wind, or [timing] disturbance_observer_rad_s > 0"
         )
 
 
