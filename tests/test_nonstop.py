@@ -128,8 +128,8 @@ def test_limits_and_drag_parse_and_unconfigured_limits_are_none(tmp_path):
     ("[limits]\ntilt_max = 90\n", "[limits] tilt_max: must be < 90"),
     ("[limits]\ntilt_max = 120\n", "[limits] tilt_max: must be < 90"),
     ("[limits]\ntilt_max = 0\n", "[limits] tilt_max: must be > 0"),
-    ("[limits]\ntilt_max = 5\n[environment]\nwind_m_s = [8, 0, 0]\ndrag_n_s_m = 0.08\n"
-     "drag_quadratic_n_s2_m2 = 0.018\n", "cannot hold position in the steady wind"),
+    (("[limits]\ntilt_max = 5\n[environment]\nwind_m_s = [8, 0, 0]\ndrag_n_s_m = 0.08\n"
+      "drag_quadratic_n_s2_m2 = 0.018\n"), "cannot hold position in the steady wind"),
     ("[limits]\nspeed = 3\n", "[limits] speed: unknown key"),
     ("[planner]\ntrajectory = \"fast\"\n", "[planner] trajectory: must be one of"),
     ("[environment]\ndrag_quadratic_n_s2_m2 = -1\n",
@@ -321,3 +321,60 @@ def test_curve_clearance_finds_a_curve_that_cuts_a_corner(non_stop_las):
     assert not curve_clearance(grid, traj).ok
     assert len(subdivide(wp, 1.0)) > len(wp)
     np.testing.assert_allclose(subdivide(wp, 1.0)[[0, -1]], wp[[0, -1]])
+
+
+# -- the campus missions ---------------------------------------------------------------------
+
+#: missions/ua_campus.toml's plan on main before it flew under limits (drag-free, no
+#: limits, sigma_3 full stops): waypoints (ENU m) and leg durations (s).
+OLD_CAMPUS_WAYPOINTS = np.array([
+    [-368.3225590871298, -162.62009054236114, 753.0],
+    [-197.99681157886516, 7.0046973787248135, 776.0],
+    [-70.99572875496233, 134.00317099690437, 783.0],
+    [136.0004427426029, 455.0004238355905, 782.0],
+    [166.53753000678262, 527.0209769229405, 758.0],
+])
+OLD_CAMPUS_DURATIONS_S = [9.763, 8.317, 12.026, 5.94]
+
+
+@pytest.fixture(scope="module")
+def campus_map():
+    return build_mission_map(load_mission(ROOT / "missions" / "ua_campus_nolimits.toml"))
+
+
+@pytest.mark.slow
+def test_ua_campus_nolimits_reproduces_the_old_campus_plan(campus_map):
+    mission = load_mission(ROOT / "missions" / "ua_campus_nolimits.toml")
+    assert not mission.limits.configured and not mission.environment.has_drag
+    assert mission.planner.trajectory is TrajectoryKind.FULL_STOP
+    plan = plan_mission_detailed(mission, campus_map).plan
+    assert plan.trajectory is TrajectoryKind.FULL_STOP
+    np.testing.assert_allclose(plan.positions_enu, OLD_CAMPUS_WAYPOINTS, rtol=0, atol=1e-9)
+    assert [leg.duration_s for leg in plan.legs] == pytest.approx(OLD_CAMPUS_DURATIONS_S,
+                                                                  abs=1e-12)
+    assert plan.total_time_s == pytest.approx(36.046, abs=1e-9)
+
+
+@pytest.mark.slow
+def test_shipped_campus_mission_flies_non_stop_under_real_limits(campus_map):
+    mission = load_mission(ROOT / "missions" / "ua_campus.toml")
+    assert mission.planner.trajectory is TrajectoryKind.NON_STOP
+    assert mission.environment.has_drag
+    assert mission.limits.kinematic() == KinematicLimits.defaults()
+    result = plan_mission_detailed(mission, campus_map)
+    plan = result.plan
+    assert plan.trajectory is TrajectoryKind.NON_STOP
+    traj = plan.reference()
+    settings = TimingSettings.from_mission(mission)
+    res = simulate(mission.qps, traj, t_end_s=traj.t_end_s + settings.settle_s,
+                   law=settings.control_law, plant=settings.plant,
+                   limits=SafetyLimits(400.0, 0.35, kinematic=settings.kinematic),
+                   disturbance_observer_rad_s=settings.disturbance_observer_rad_s)
+    assert res.ok, res.violations
+    lo, hi = dsm_boxes(campus_map)
+    assert _dense_curve_distance(traj, lo, hi, dt_s=0.02) >= mission.safety.clearance_m - 1e-6
+    # the same route and end points as the baseline, the polyline only cut into pieces
+    np.testing.assert_allclose(plan.positions_enu[[0, -1]], OLD_CAMPUS_WAYPOINTS[[0, -1]],
+                               atol=1e-9)
+    lb = result.non_stop.lower_bound
+    assert plan.total_time_s >= lb.T_lb

@@ -26,7 +26,9 @@ from qpsfly.mission import load_mission
 from qpsfly.planning.temporal import TimingSettings, leg_test
 
 REPO = Path(__file__).resolve().parents[1]
-CAMPUS = REPO / "missions" / "ua_campus.toml"
+# the paper's configuration (full stops, no drag, no limits): this test times each sigma_3
+# leg again; the shipped non-stop campus mission is tested in test_nonstop.py
+CAMPUS = REPO / "missions" / "ua_campus_nolimits.toml"
 
 
 def near_boxes(lo, hi, a, b, reach):

@@ -273,10 +273,11 @@ def test_sitl_killed_mid_flight_is_recovered(tmp_path, capsys):
 
 def test_campus_flight_clearance_from_the_logged_dsm(tmp_path, capsys):
     """The paper's campus mission: planned, flown by the SITL with its terrain; the log
-    carries the DSM (/terrain/grid) and the clearance row is computed against it."""
-    mission = REPO / "missions" / "ua_campus.toml"
+    carries the DSM (/terrain/grid) and the clearance row is computed against it. (The
+    paper's full-stop configuration: the vehicle flies sigma_3 legs.)"""
+    mission = REPO / "missions" / "ua_campus_nolimits.toml"
     if not mission.exists():
-        pytest.skip("missions/ua_campus.toml not present")
+        pytest.skip("missions/ua_campus_nolimits.toml not present")
     plan_file = tmp_path / "campus.json"
     proc = subprocess.run([sys.executable, "-m", "qpsfly", "plan", str(mission), "-o",
                            str(plan_file)], cwd=REPO, capture_output=True, text=True,

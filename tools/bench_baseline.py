@@ -13,11 +13,16 @@ Algorithm 2, and planning wall time.
 5. ``+ min-time simplification``: as 4 with the minimum-time simplification (the default).
 6. ``plain A* + min-time``: as 5 with Algorithm 1's ordering (optimal path, slower search).
 
-Every plan is then re-simulated whole (all legs back to back) with the law it was timed for,
+It runs the paper's configuration of the campus mission, ``missions/ua_campus_nolimits.toml``
+(drag-free plant, no kinematic limits, sigma_3 full stops; the shipped ``ua_campus.toml``
+flies a non-stop curve under drag and limits: ``tools/bench_trajectory.py``). Every plan is
+then re-simulated whole (all legs back to back) with the law it was timed for,
 and the rotor and tracking maxima are printed: a faster plan that broke a bound would not
 count. Benchmarks measure; nothing here gates CI.
 
     python tools/bench_baseline.py [MISSION.toml] [--skip-paper-weighting]
+
+A mission given here is planned with full stops whatever its ``[planner] trajectory``.
 """
 
 from __future__ import annotations
@@ -32,13 +37,15 @@ REPO = Path(__file__).resolve().parents[1]
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("mission", nargs="?", default=str(REPO / "missions" / "ua_campus.toml"))
+    ap.add_argument("mission", nargs="?",
+                    default=str(REPO / "missions" / "ua_campus_nolimits.toml"))
     ap.add_argument("--skip-paper-weighting", action="store_true",
                     help="skip configuration 1 (plain-A* ordering expands millions of nodes)")
     args = ap.parse_args(argv)
 
     from qpsfly.dynamics import ControlLaw, PiecewisePolynomial, SafetyLimits, simulate
     from qpsfly.mission import load_mission
+    from qpsfly.plan import TrajectoryKind
     from qpsfly.planning.planner import plan_mission_detailed
     from qpsfly.terrain import build_mission_map
 
@@ -62,7 +69,8 @@ def main(argv=None) -> int:
         mission = dataclasses.replace(
             base,
             planner=dataclasses.replace(base.planner, weighting=weighting,
-                                        simplification=simplification),
+                                        simplification=simplification,
+                                        trajectory=TrajectoryKind.FULL_STOP),
             timing=dataclasses.replace(base.timing, control_law=law),
         )
         t0 = time.perf_counter()

@@ -91,7 +91,8 @@ def _plan(args: argparse.Namespace) -> int:
         t = plan.timings
         print(
             f"{plan.n_waypoints} waypoints, {plan.path_length_m:.1f} m, "
-            f"{plan.total_time_s:.2f} s ({plan.control_law.value} law); {plan.expansions} A* "
+            f"{plan.total_time_s:.2f} s ({plan.trajectory.value}, {plan.control_law.value} law); "
+            f"{plan.expansions} A* "
             f"expansions; terrain {t['terrain_s']:.2f} s, spatial {t['spatial_s']:.2f} s, "
             f"temporal {t['temporal_s']:.2f} s -> {out}"
         )
