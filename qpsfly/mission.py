@@ -5,10 +5,11 @@ Every key of the file is declared once, as a field of one section dataclass belo
 unit, range and help. The parser, the validation, :meth:`Mission.to_dict` and the schema
 listing (:func:`schema_text`, also ``python -m qpsfly.mission``) are derived from those
 declarations; what no single key can say (files or synthetic, reserve below delta, wind
-needs drag, thrust above weight) is checked after. Choices are enums
-(:class:`~qpsfly.planning.astar.Weighting`, :class:`~qpsfly.planning.simplify.Simplification`,
-:class:`~qpsfly.dynamics.ControlLaw`, :class:`SyntheticSite`); their string values exist only
-in the file and in ``to_dict``.
+needs drag, thrust above weight, a tilt limit that holds position in the wind) is checked
+after. Choices are enums (:class:`~qpsfly.planning.astar.Weighting`,
+:class:`~qpsfly.planning.simplify.Simplification`, :class:`~qpsfly.dynamics.ControlLaw`,
+:class:`~qpsfly.plan.TrajectoryKind`, :class:`SyntheticSite`); their string values exist
+only in the file and in ``to_dict``.
 
 Unknown sections and keys, wrong types and out-of-range values raise :class:`MissionError`
 with one line naming the file and the key, e.g.

@@ -250,6 +250,12 @@ class Plan:
             t = np.array([w["t"] for w in wps], dtype=float)
             kind = d.get("trajectory", TrajectoryKind.FULL_STOP.value)
             non_stop = kind == TrajectoryKind.NON_STOP.value
+            ms = [leg.get("duration_ms") if isinstance(leg, dict) else None
+                  for leg in d.get("legs", [])]
+            if non_stop and not (ms and all(isinstance(v, int) and not isinstance(v, bool)
+                                            for v in ms)):
+                # the vehicle builds the polynomial from these: no float may stand in
+                raise PlanError("a non-stop plan needs an integer duration_ms on every leg")
             legs = tuple(
                 Leg(
                     # a non-stop polynomial is built from the integer milliseconds

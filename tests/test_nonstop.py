@@ -378,3 +378,22 @@ def test_shipped_campus_mission_flies_non_stop_under_real_limits(campus_map):
                                atol=1e-9)
     lb = result.non_stop.lower_bound
     assert plan.total_time_s >= lb.T_lb
+
+
+def test_a_non_stop_plan_file_without_integer_milliseconds_is_refused(non_stop_las, tmp_path):
+    from qpsfly.plan import PlanError
+
+    data = non_stop_las[2].plan.to_dict()
+    path = tmp_path / "bad.json"
+    for bad in (1.5, "12", None):
+        broken = json.loads(json.dumps(data))
+        broken["legs"][0]["duration_ms"] = bad
+        path.write_text(json.dumps(broken))
+        with pytest.raises(PlanError, match="integer duration_ms") as info:
+            read_plan(path)
+        assert "\n" not in str(info.value) and str(path) in str(info.value)
+    broken = json.loads(json.dumps(data))
+    broken["trajectory"] = "zigzag"
+    path.write_text(json.dumps(broken))
+    with pytest.raises(PlanError, match="unknown trajectory kind"):
+        read_plan(path)

@@ -4,7 +4,8 @@ Public API::
 
     from qpsfly.planning import (plan_mission_detailed, plan_spatial, astar,
                                  astar_reference, connectable, simplify_path, SearchGrid,
-                                 Weighting, time_leg, time_legs, TimingSettings, format_table3)
+                                 Weighting, time_leg, time_legs, TimingSettings, format_table3,
+                                 time_non_stop, curve_clearance, NonStopTiming)
 
 Names load lazily so that ``qpsfly --help`` does not import numba.
 """
@@ -16,12 +17,14 @@ import importlib
 __all__ = [
     "AStarResult",
     "LegTiming",
+    "NonStopTiming",
     "SearchGrid",
     "TimingSettings",
     "Weighting",
     "astar",
     "astar_reference",
     "connectable",
+    "curve_clearance",
     "format_table3",
     "plan_mission_detailed",
     "plan_spatial",
@@ -29,6 +32,7 @@ __all__ = [
     "simplify_path",
     "time_leg",
     "time_legs",
+    "time_non_stop",
 ]
 
 _LAZY = {
@@ -47,6 +51,9 @@ _LAZY = {
     "plan_mission_detailed": "qpsfly.planning.planner",
     "format_table3": "qpsfly.planning.export",
     "plot_plan": "qpsfly.planning.export",
+    "NonStopTiming": "qpsfly.planning.nonstop",
+    "curve_clearance": "qpsfly.planning.nonstop",
+    "time_non_stop": "qpsfly.planning.nonstop",
 }
 
 
