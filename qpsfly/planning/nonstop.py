@@ -19,9 +19,11 @@ identical polynomial with :func:`qpsfly.dynamics.min_snap.min_snap_trajectory`.
    (M_E' and the ceiling, which contain M_E: ``(M_E' + 1/2) D >= M_E``), conservatively:
    dense samples at most ``CLEARANCE_DT_S`` apart; between two samples the curve stays within
    ``dev = h^2 / 8 * a_bound`` of their chord (linear interpolation error; ``a_bound`` the
-   larger end acceleration plus ``h`` times the largest sampled jerk), so the chord's
-   bounding box grown by ``dev`` must lie in the band of every cell it touches
-   (:func:`curve_clearance`).
+   larger end acceleration plus ``h`` times the largest sampled jerk: a bound up to the
+   sampling of the jerk, the deviations themselves being sub-millimetre), so the
+   chord's bounding box grown by ``dev`` must lie in the band of every cell it touches
+   (:func:`curve_clearance`). The box covers the chord's whole z range over every cell of
+   its footprint, which is conservative for chords shorter than a cell.
 4. **Repair.** Where the curve leaves the band on segment k, the midpoint of the straight
    segment k (free: it is on a connectable segment) becomes an extra waypoint, the durations
    are allocated again and re-certified. A violation is never accepted: after
