@@ -397,3 +397,29 @@ def test_a_non_stop_plan_file_without_integer_milliseconds_is_refused(non_stop_l
     path.write_text(json.dumps(broken))
     with pytest.raises(PlanError, match="unknown trajectory kind"):
         read_plan(path)
+
+
+@pytest.mark.slow
+def test_ridge_mission_repairs_a_curve_that_cuts_into_m_e(monkeypatch):
+    """Over the ridge of missions/bench_scene.laz the first curve cuts into M_E where the
+    descent starts: midpoints go in until the curve clears, and it still certifies."""
+    mission = load_mission(ROOT / "missions" / "ridge.toml")
+    emap = build_mission_map(mission)
+    result = plan_mission_detailed(mission, emap, workers=1)
+    ns = result.non_stop
+    assert ns.inserted >= 1
+    traj = result.plan.reference()
+    assert curve_clearance(result.grid, traj).ok
+    lo, hi = dsm_boxes(emap)
+    assert _dense_curve_distance(traj, lo, hi) >= mission.safety.clearance_m - 1e-6
+    assert ns.lower_bound.climb_m >= 40.0 and ns.lower_bound.descent_m >= 40.0
+    flown = result.plan.parameters["temporal"]["flown"]
+    assert flown["max_climb_rate_m_s"] <= 3.0 and flown["max_descent_rate_m_s"] <= 1.5
+    # with no repair allowed the planner refuses the first curve instead of accepting it
+    from qpsfly.errors import PlanningError
+    from qpsfly.planning import nonstop
+
+    monkeypatch.setattr(nonstop, "MAX_INSERTIONS", 0)
+    with pytest.raises(PlanningError, match="still leaves the free space"):
+        nonstop.time_non_stop(result.settings, result.grid, result.spatial.waypoints_m,
+                              mission.frame)
