@@ -36,6 +36,7 @@ __all__ = [
     "RouteComplete",
     "WaypointMissed",
     "WaypointReached",
+    "first_waypoint_seq",
     "plan_record",
     "plan_route",
     "progress",
@@ -166,6 +167,15 @@ def plan_route(route: MissionRoute, start_seq: int, *, frame: LocalFrame, ref: n
     )
 
 
+def first_waypoint_seq(route: MissionRoute | None, seq: int) -> int | None:
+    """The seq of the first waypoint at or after ``seq`` (the first one when beyond the
+    last, as :func:`plan_route` starts), None without waypoints."""
+    if route is None or route.n_waypoints == 0:
+        return None
+    seqs = [int(s) for s in route.seqs]
+    return next((s for s in seqs if s >= seq), seqs[0])
+
+
 def progress(active: ActiveRoute, t_s: float, position_m: np.ndarray
              ) -> tuple[ActiveRoute, list]:
     """Advance ``active`` at sim time ``t_s`` with the vehicle at ``position_m``.
@@ -219,6 +229,7 @@ class AutoMission:
     def __init__(self, home_alt_m: float):
         self.home_alt_m = float(home_alt_m)
         self.route: MissionRoute | None = None
+        self.items: tuple = ()  # the uploaded items the route was decoded from
         self.seq = 0
         self.state = MissionState.NO_MISSION
         self.active: ActiveRoute | None = None
@@ -239,12 +250,22 @@ class AutoMission:
     def load(self, items) -> None:
         """A new mission (item 0 is home): not started, AUTO starts at seq 1."""
         self.route = decode_route(items, home_alt_m=self.home_alt_m)
+        self.items = tuple(items)
         self.seq = 1 if len(items) > 1 else 0
         self.state = MissionState.NOT_STARTED if self.route.n_waypoints else (
             MissionState.NO_MISSION)
 
     def clear(self) -> None:
         self.route, self.seq, self.state = None, 0, MissionState.NO_MISSION
+        self.items = ()
+
+    def same_items(self, items) -> bool:
+        """Whether ``items`` is the loaded mission again (the current flags aside: a
+        ground station may set it on another item when it uploads again)."""
+        def key(seq):
+            return tuple(replace(it, current=0) for it in seq)
+
+        return self.route is not None and key(items) == key(self.items)
 
     def pause(self) -> bool:
         """An ACTIVE mission is PAUSED (the route stops); True when it was active."""

@@ -7,7 +7,9 @@ heartbeat, the wall time (seconds) it should use. What a decision *does* to the 
 
 * Modes: ArduCopter custom modes STABILIZE 0, AUTO 3, GUIDED 4, LOITER 5, RTL 6, LAND 9
   (:class:`qpsfly.protocol.enums.CopterMode`); another number is DENIED, AUTO without a
-  flyable mission FAILED.
+  flyable mission FAILED. The current mode again is ACCEPTED and changes nothing (as in
+  ArduPilot): a ground station retrying a DO_SET_MODE whose ACK it lost must not restart
+  the route, the landing or the brake the mode is flying.
 * Arming is refused (FAILED, with a "PreArm: ..." reason) in RTL/LAND, in AUTO without a
   mission and when not on the ground. Disarming in the air is refused (FAILED) unless
   forced (COMPONENT_ARM_DISARM param2 = 21196).
@@ -81,11 +83,16 @@ class Commander:
 
     # -- modes ------------------------------------------------------------------------------
     def mode_request(self, number: int, has_mission: bool) -> tuple[Outcome, Mode | None]:
-        """Whether mode ``number`` may be entered; the Mode when it may."""
+        """Whether mode ``number`` may be entered; the Mode when it is a change.
+
+        Returns ``(ACCEPTED, None)`` for the current mode: nothing to do.
+        """
         try:
             new = Mode(int(number))
         except ValueError:
             return Outcome(MavResult.DENIED, f"unknown mode {number}"), None
+        if new == self.mode:
+            return ACCEPTED, None
         if new == Mode.AUTO and not has_mission:
             return Outcome(MavResult.FAILED, "no mission to fly"), None
         return ACCEPTED, new

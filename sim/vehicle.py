@@ -305,7 +305,7 @@ class Vehicle:
 
     # ================================================================== modes and arming
     def set_mode(self, number: int) -> Outcome:
-        """Change mode (a custom mode number)."""
+        """Change mode (a custom mode number); the current mode again changes nothing."""
         outcome, new = self.commander.mode_request(number, self.has_mission)
         if new is None:
             return outcome
@@ -408,10 +408,17 @@ class Vehicle:
         target_z = float(alt_m) if absolute else self.ground_alt_m + float(alt_m)
         if not 0.5 <= target_z - self.ground_alt_m <= 500.0:
             return Outcome(MavResult.DENIED, "takeoff altitude out of range")
-        if self.mode != Mode.GUIDED:
-            self.set_mode(Mode.GUIDED)
         ref = self.reference_state()
         target = np.array([ref[0, 0], ref[0, 1], target_z])
+        echo = self.setpoint_echo
+        if (self.mode == Mode.GUIDED and not self.offboard.active and echo.uses_position
+                and np.allclose(echo.position_ned, self.frame.enu_to_local_ned(target),
+                                atol=1e-3)):
+            return Outcome(MavResult.ACCEPTED)  # the same takeoff again: keep climbing
+        if self.mode != Mode.GUIDED:
+            self.set_mode(Mode.GUIDED)
+            ref = self.reference_state()
+            target = np.array([ref[0, 0], ref[0, 1], target_z])
         duration = default_leg_duration_s(abs(target_z - ref[0, 2]), self.params,
                                           self.default_speed_m_s)
         self.sim.set_reference(transition(self.t_s, ref, target, duration))
@@ -466,6 +473,12 @@ class Vehicle:
         self.outbox.extend(replies)
         for ev in self.missions.drain_events():
             mission = isinstance(ev, (MissionUploaded, MissionCleared)) and ev.mission_type == 0
+            if (mission and isinstance(ev, MissionUploaded) and self.mission.active is not None
+                    and self.mission.same_items(self.missions.mission)):
+                # the mission being flown, uploaded again (a retry): keep flying it
+                self._event("mission_uploaded", text=f"{ev.count} items (unchanged)")
+                self._send_mission_current()
+                continue
             if mission and self.mission.active is not None:
                 # the route being flown no longer exists: stop and hold, let the GCS decide
                 self._statustext(mavlink.MAV_SEVERITY_WARNING, "Mission changed in flight: LOITER")
@@ -488,9 +501,10 @@ class Vehicle:
         m = self.mission
         if not m.flyable:
             return Outcome(MavResult.FAILED, "no mission to fly")
-        running = self.mode == Mode.AUTO and m.state == MissionState.ACTIVE
-        if running and first in (0, m.seq):
-            return Outcome(MavResult.ACCEPTED)  # already flying it (DO_SET_MODE + START)
+        if self.mode == Mode.AUTO and m.state == MissionState.ACTIVE:
+            # already flying it: a repeated or re-ordered START (DO_SET_MODE + START, a
+            # retry) changes nothing, whatever its first item (ArduPilot ignores it too)
+            return Outcome(MavResult.ACCEPTED)
         if first > 0:
             if first >= len(self.missions.mission):
                 return Outcome(MavResult.DENIED, f"mission seq {first} out of range")
@@ -508,7 +522,14 @@ class Vehicle:
         if not 0 <= seq < count:
             self._statustext(mavlink.MAV_SEVERITY_WARNING, f"Mission seq {seq} out of range")
             return False
-        self.mission.seq = max(seq, 1) if count > 1 else seq
+        seq = max(seq, 1) if count > 1 else seq
+        active = self.mission.active
+        if (self.mode == Mode.AUTO and self.armed and active is not None
+                and auto.first_waypoint_seq(self.mission.route, seq) == active.current_seq):
+            # the item being flown to already: a retry must not restart its leg
+            self._send_mission_current()
+            return True
+        self.mission.seq = seq
         if self.mode == Mode.AUTO and self.armed:
             self._start_route(self.mission.seq)
         elif self.mission.state == MissionState.COMPLETE:

@@ -200,3 +200,51 @@ def test_auto_mission_state_follows_load_start_advance_and_pause():
     assert m.active is None and m.seq == 6
     m.clear()
     assert (m.seq, m.state, m.flyable, m.route) == (0, MissionState.NO_MISSION, False, None)
+
+
+def test_repeated_and_reordered_commands_never_restart_the_route():
+    """A ground station retrying after a lost ACK: DO_SET_MODE AUTO, SET_MODE, MISSION_START
+    (also with an explicit first item), ARM, MISSION_SET_CURRENT / DO_SET_MISSION_CURRENT
+    to the item being flown to, the same mission uploaded again: the route is not
+    restarted and the flight arrives on time."""
+    v = make_vehicle()
+    wire = Wire(v)
+    items = square_items(v, *SQUARE)
+    assert wire.upload(items) == mavlink.MAV_MISSION_ACCEPTED
+    assert v.arm().accepted
+    ack, _ = wire.command(mavlink.MAV_CMD_DO_SET_MODE, 1, mavlink.COPTER_MODE_AUTO)
+    assert ack.result == 0
+    route = v.sim.reference
+    t0 = v.t_s
+
+    def retry_everything():
+        for cmd, params in ((mavlink.MAV_CMD_DO_SET_MODE, (1, mavlink.COPTER_MODE_AUTO)),
+                            (mavlink.MAV_CMD_MISSION_START, (0, 0)),
+                            (mavlink.MAV_CMD_MISSION_START, (1, 0)),
+                            (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1,)),
+                            (mavlink.MAV_CMD_DO_SET_MISSION_CURRENT, (v.mission_seq,)),
+                            (mavlink.MAV_CMD_DO_SET_MISSION_CURRENT, (v.mission_seq - 1,))):
+            ack, _ = wire.command(cmd, *params)
+            assert ack.result == mavlink.MAV_RESULT_ACCEPTED, cmd
+        out = wire.send(mavlink.MAVLink_set_mode_message(
+            v.sysid, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mavlink.COPTER_MODE_AUTO))
+        assert [m.result for m in out if m.get_type() == "COMMAND_ACK"] == [0]
+        wire.send(mavlink.MAVLink_mission_set_current_message(v.sysid, 1, v.mission_seq))
+        assert wire.upload(items) == mavlink.MAV_MISSION_ACCEPTED
+        assert v.sim.reference is route and v.mode == Mode.AUTO
+
+    retried = set()
+    while v.mode == Mode.AUTO and v.t_s < t0 + 30.0:
+        for at in (0.5, 6.0):
+            if at not in retried and v.t_s >= t0 + at:
+                retried.add(at)
+                retry_everything()
+        v.step(20, v.t_s)
+        wire.events += v.drain()[1]
+    assert retried == {0.5, 6.0}
+    assert v.mission_state == MissionState.COMPLETE and v.mode == Mode.LOITER
+    names = [e.name for e in wire.events]
+    assert names.count("mission_start") == 1 and names.count("plan") == 1
+    start = next(e.t_ns for e in wire.events if e.name == "mission_start")
+    arrivals = [(e.t_ns - start) / 1e9 for e in wire.events if e.name == "waypoint_reached"]
+    assert np.allclose(arrivals, [4, 8, 12], atol=0.03)

@@ -144,3 +144,35 @@ def test_gcs_failsafe_loiters_then_lands_and_disarms():
     hb = v.heartbeat()
     assert hb.custom_mode == mavlink.COPTER_MODE_LAND
     assert not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+
+
+def test_the_current_mode_again_is_accepted_and_changes_nothing():
+    c = Commander()
+    c.enter(Mode.AUTO)
+    outcome, new = c.mode_request(mavlink.COPTER_MODE_AUTO, has_mission=True)
+    assert outcome.accepted and new is None  # nothing to do
+    outcome, new = c.mode_request(mavlink.COPTER_MODE_GUIDED, has_mission=True)
+    assert outcome.accepted and new == Mode.GUIDED
+    outcome, new = c.mode_request(99, has_mission=True)
+    assert outcome.result == MavResult.DENIED and new is None
+
+
+@pytest.mark.parametrize("mode", [Mode.LOITER, Mode.LAND, Mode.RTL, Mode.GUIDED])
+def test_repeating_a_flying_mode_keeps_its_reference(mode):
+    """LOITER's brake, LAND's descent, RTL's return and GUIDED's hold are not restarted."""
+    v = make_vehicle()
+    wire = Wire(v)
+    assert v.set_mode(Mode.GUIDED).accepted and v.arm().accepted
+    assert v.takeoff(4.0).accepted
+    while v.t_s < 3.0:
+        v.step(20, v.t_s)
+    v.set_mode(mode)
+    v.step(20, v.t_s)
+    reference, n_events = v.sim.reference, len(v.drain()[1])
+    for _ in range(3):
+        ack, _ = wire.command(mavlink.MAV_CMD_DO_SET_MODE, 1, int(mode))
+        assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+        v.step(20, v.t_s)
+    assert v.sim.reference is reference and v.mode == mode
+    assert not [e for e in wire.events if e.name in ("mode", "offboard_end")]
+    assert n_events >= 1
