@@ -11,6 +11,11 @@ Everything is a :class:`qpsfly.dynamics.PiecewisePolynomial` in absolute sim tim
 * An *offboard stream piece* (:func:`stream_piece`) is one SET_POSITION_TARGET sample held
   open-ended from its stamp: ``p + v tau + a tau^2/2`` plus jerk and snap terms that
   :func:`stream_feedforward` estimates from the last three samples' accelerations.
+* A *catch-up* (:func:`catch_up`) joins the reference state to such a piece: the piece
+  plus a correction that starts at the difference (position, velocity, acceleration, jerk)
+  and dies out at rest in a given time, degree 7 -- or degree 6 with the position left
+  free when the sample ignores position (a velocity command). :mod:`sim.offboard` times
+  it within the shaping limits.
 
 Default timing (legs without a DO_CHANGE_SPEED item, LAND, RTL, TAKEOFF, goto setpoints)
 ----------------------------------------------------------------------------------------
@@ -33,8 +38,11 @@ __all__ = [
     "RouteReference",
     "brake",
     "brake_target",
+    "catch_up",
+    "catch_up_correction",
     "default_leg_duration_s",
     "route_reference",
+    "shift_coeffs",
     "stream_feedforward",
     "stream_piece",
     "transition",
@@ -268,3 +276,85 @@ def stream_piece(t_now_s: float, t_sample_s: float, position_m, velocity_m_s, ac
     coeffs[0, :, 3] = (j + s * tau) / 6
     coeffs[0, :, 4] = s / 24
     return PiecewisePolynomial(np.array([float(t_now_s), np.inf]), coeffs)
+
+
+def shift_coeffs(coeffs: np.ndarray, dt_s: float) -> np.ndarray:
+    """Coefficients (3, 8) of the same polynomials re-expanded about ``tau = dt_s``.
+
+    ``sum_i c_i (tau + dt)^i = sum_k c'_k tau^k`` with ``c'_k = sum_{i>=k} C(i, k) dt^(i-k) c_i``.
+    """
+    c = np.asarray(coeffs, dtype=float)
+    n = c.shape[-1]
+    out = np.zeros_like(c)
+    for k in range(n):
+        for i in range(k, n):
+            out[..., k] += math.comb(i, k) * dt_s ** (i - k) * c[..., i]
+    return out
+
+
+def catch_up_correction(difference: np.ndarray, duration_s: float,
+                        free_position: bool) -> np.ndarray:
+    """Coefficients (3, 8) of a correction from ``difference`` to rest in ``duration_s``.
+
+    Parameters
+    ----------
+    difference : ndarray, shape (>=4, 3)
+        Reference minus command at the start: position (m), velocity (m/s), acceleration
+        (m/s^2), jerk (m/s^3).
+    duration_s : float
+        T > 0.
+    free_position : bool
+        True: the position part starts at 0 and ends wherever it ends (velocity,
+        acceleration and jerk zero at T; degree 6). False: everything zero at T (degree 7,
+        :func:`transition_coeffs` to the origin).
+    """
+    d = np.asarray(difference, dtype=float)
+    if not free_position:
+        return transition_coeffs(d, np.zeros(3), duration_s)
+    T = float(duration_s)
+    v0, a0, j0 = d[1], d[2], d[3]
+    c = np.zeros((3, _N_COEFFS))
+    c[:, 1], c[:, 2], c[:, 3] = v0, a0 / 2.0, j0 / 6.0
+    k = np.arange(4, 7, dtype=float)
+    A = np.stack([k * T ** (k - 1), k * (k - 1) * T ** (k - 2),
+                  k * (k - 1) * (k - 2) * T ** (k - 3)])
+    rhs = np.stack([-(v0 + a0 * T + j0 * T**2 / 2), -(a0 + j0 * T), -j0])
+    c[:, 4:7] = np.linalg.solve(A, rhs).T
+    return c
+
+
+def catch_up(t_now_s: float, state: np.ndarray, command: PiecewisePolynomial,
+             durations_s, free_position: bool) -> PiecewisePolynomial:
+    """From the reference ``state`` (5, 3) at ``t_now_s`` onto ``command``.
+
+    ``command`` is one open piece starting at ``t_now_s`` (:func:`stream_piece`);
+    ``durations_s`` is one duration (s) or one per axis (E, N, U): the horizontal and the
+    vertical catch-up are timed apart, so a slow climb does not stretch a quick stop. Each
+    axis is ``command + correction`` (:func:`catch_up_correction`) for its duration and then
+    ``command`` (plus the correction's end position when ``free_position``, whose command
+    position is taken as the reference's now): continuous in position, velocity,
+    acceleration and jerk.
+    """
+    T = np.broadcast_to(np.asarray(durations_s, dtype=float), (3,)).copy()
+    cmd = np.array(command.coeffs[0], dtype=float)
+    start = np.asarray(command.evaluate(t_now_s), dtype=float)
+    diff = np.asarray(state, dtype=float)[:4] - start[:4]
+    if free_position:
+        diff[0] = 0.0
+        cmd[:, 0] = np.asarray(state, dtype=float)[0]
+    heads, tails = np.zeros((3, _N_COEFFS)), np.zeros((3, _N_COEFFS))
+    for axis in range(3):
+        corr = catch_up_correction(diff, T[axis], free_position)[axis]
+        heads[axis] = cmd[axis] + corr
+        tails[axis] = shift_coeffs(cmd[axis], T[axis])
+        tails[axis, 0] += np.polynomial.polynomial.polyval(T[axis], corr)
+    offsets = [0.0, *sorted({float(x) for x in T})]
+    coeffs = []
+    for o in offsets:
+        piece = np.zeros((3, _N_COEFFS))
+        for axis in range(3):
+            piece[axis] = (shift_coeffs(heads[axis], o) if o < T[axis]
+                           else shift_coeffs(tails[axis], o - T[axis]))
+        coeffs.append(piece)
+    breaks = np.array([float(t_now_s) + o for o in offsets] + [np.inf])
+    return PiecewisePolynomial(breaks, np.stack(coeffs))

@@ -35,7 +35,14 @@ from sim import auto, landing
 from sim.adapter import CAPABILITIES, MAV_COMP_ID_AUTOPILOT1, MavlinkAdapter
 from sim.commander import FORCE_DISARM_MAGIC, Commander, Failsafe, Outcome
 from sim.mission_server import MissionCleared, MissionServer, MissionUploaded, SetCurrentRequest
-from sim.offboard import OffboardStream, Setpoint, SetpointRequest, resolve_setpoint
+from sim.offboard import (
+    OffboardStream,
+    Setpoint,
+    SetpointRequest,
+    ShapingLimits,
+    refusal,
+    resolve_setpoint,
+)
 from sim.references import (
     brake,
     brake_target,
@@ -146,6 +153,8 @@ class Vehicle:
         self.adapter = MavlinkAdapter(self, signing_required)
         self.commander = Commander(gcs_timeout_s, failsafe_loiter_s)
         self.offboard = OffboardStream(offboard_timeout_s)
+        self.shaping_limits = ShapingLimits.from_params(params)
+        self._refusal_text_wall = -np.inf
         self.touchdown, self.ground = landing.Touchdown(), landing.GroundTracker()
         self.streams = StreamScheduler(stream_wall_cap_hz)
         self.mission = auto.AutoMission(home.alt_m)
@@ -439,13 +448,24 @@ class Vehicle:
         ref = self.reference_state()
         target = resolve_setpoint(req, ref[0], self.frame)
         if target is None:
+            why = refusal(req, ref[0], self.frame)
+            if why and wall_s - self._refusal_text_wall >= 1.0:  # 1 Hz of wall time
+                self._refusal_text_wall = wall_s
+                self._statustext(mavlink.MAV_SEVERITY_WARNING, why)
             return
         if target.is_stream:
             t_sample, honoured = self.offboard.sample_time(req.time_boot_ms, self.t_s)
             jerk, snap = self.offboard.feedforward(t_sample, target.accel_m_s2, honoured)
-            self.sim.set_reference(stream_piece(self.t_s, t_sample, target.position_m,
-                                                target.velocity_m_s, target.accel_m_s2,
-                                                jerk, snap))
+            command = stream_piece(self.t_s, t_sample, target.position_m, target.velocity_m_s,
+                                   target.accel_m_s2, jerk, snap)
+            was_shaping = self.offboard.shaping
+            shaped = self.offboard.shape(self.t_s, ref, command, not target.uses_position,
+                                         self.shaping_limits)
+            if shaped.trajectory is not None:
+                self.sim.set_reference(shaped.trajectory)
+            if shaped.shaped and not was_shaping:
+                self._statustext(mavlink.MAV_SEVERITY_INFO,
+                                 f"Offboard: setpoint shaped ({shaped.duration_s:.1f} s)")
             if self.offboard.accept(t_sample, self.t_s, wall_s):
                 t_ns = min(max(round(t_sample * 1e9), self._events_ns), self.t_ns)
                 self._event("offboard_start", mode=Mode.GUIDED.name, t_ns=t_ns)

@@ -18,9 +18,11 @@ from sim.offboard import (
     OffboardStream,
     Setpoint,
     SetpointRequest,
+    ShapingLimits,
+    refusal,
     resolve_setpoint,
 )
-from sim.references import stream_feedforward
+from sim.references import stream_feedforward, stream_piece
 from sim.vehicle import Vehicle
 
 HOME = GeoPoint(32.2318344, -110.9543101, 753.0)
@@ -305,3 +307,143 @@ def test_a_goto_ends_the_stream_and_the_same_goto_again_keeps_its_transition():
     np.testing.assert_array_equal(np.asarray(v.sim.reference_at(later)), before)
     v.setpoint(_req(goal_ned + [0, 0, -1], mask=GOTO_MASK), wall.t_s)  # a new one is
     assert not np.allclose(np.asarray(v.sim.reference_at(later)), before)
+
+
+# -- shaping ------------------------------------------------------------------------------------
+
+LIMITS = ShapingLimits.from_params(QPSParams.compose())
+
+
+def _rest(p):
+    s = np.zeros((5, 3))
+    s[0] = p
+    return s
+
+
+def test_shaping_limits_come_from_px4_ardupilot_and_the_thrust():
+    assert (LIMITS.horizontal_speed_max_m_s, LIMITS.climb_rate_max_m_s,
+            LIMITS.descent_rate_max_m_s, LIMITS.tilt_max_deg) == (15.0, 3.0, 1.5, 35.0)
+    assert LIMITS.accel_max_m_s2 == 3.0 and LIMITS.jerk_max_m_s3 == 4.0
+    params = QPSParams.compose()
+    assert LIMITS.thrust_accel_max_m_s2 == pytest.approx(params.max_thrust_n / params.mass_kg)
+    assert np.allclose(LIMITS.clip_velocity([30.0, 40.0, 9.0]), [9.0, 12.0, 3.0])
+    assert np.allclose(LIMITS.clip_velocity([0.0, 0.0, -9.0]), [0.0, 0.0, -1.5])
+    assert np.allclose(LIMITS.clip_accel([0.0, 8.0, 0.0]), [0.0, 3.0, 0.0])
+
+
+def test_a_sample_that_continues_the_reference_passes_unchanged():
+    t = 10.0
+    command = stream_piece(t, t - 0.01, REF + [1, 2, 3], [20.0, 0, 1], [5.0, 0, 0], [1, 0, 0])
+    ref = command.evaluate(t)
+    shaped = OffboardStream().shape(t, ref, command, False, LIMITS)
+    assert shaped.trajectory is command and not shaped.shaped  # a planned 20 m/s leg
+    # a velocity command at the reference's velocity: flown as sent, from where it is
+    ref = _rest(REF + [0, 0, 5])
+    ref[1] = [0.0, 4.0, 0.0]
+    command = stream_piece(t, t, REF, [0.0, 4.0, 0.0], [0.0, 0.0, 0.0])
+    shaped = OffboardStream().shape(t, ref, command, True, LIMITS)
+    assert not shaped.shaped
+    assert np.allclose(shaped.trajectory.sample([t, t + 1.0])[:, :2],
+                       [ref[:2], [ref[0] + [0, 4, 0], ref[1]]])
+
+
+def test_a_velocity_step_is_caught_up_jerk_limited_within_the_limits():
+    stream = OffboardStream()
+    t = 10.0
+    ref = _rest(REF + [0, 0, 5])
+    command = stream_piece(t, t, [0, 0, 0], [0.0, 40.0, 9.0], [0.0, 0.0, 0.0])
+    shaped = stream.shape(t, ref, command, True, LIMITS)
+    assert shaped.shaped and stream.shaping
+    T = shaped.duration_s
+    assert T == pytest.approx(1.875 * 15.0 / 3.0, rel=0.1)  # the acceleration sets it
+    traj = shaped.trajectory
+    samples = traj.sample(np.linspace(t, t + T + 1.0, 2001))
+    assert np.allclose(samples[0, :4], ref[:4], atol=1e-9)  # continuous to the jerk
+    v, a = samples[:, 1], samples[:, 2]
+    jerk = np.diff(a, axis=0) / np.diff(np.linspace(t, t + T + 1.0, 2001))[:, None]
+    assert np.hypot(v[:, 0], v[:, 1]).max() <= 15.0 + 1e-6
+    assert v[:, 2].max() <= 3.0 + 1e-6
+    assert np.hypot(a[:, 0], a[:, 1]).max() <= 3.0 + 1e-6 and np.abs(a[:, 2]).max() <= 3.0
+    assert np.hypot(jerk[:, 0], jerk[:, 1]).max() <= 4.0 + 1e-3
+    assert np.abs(jerk[:, 2]).max() <= 4.0 + 1e-3
+    assert np.allclose(v[-1], [0.0, 15.0, 3.0]) and np.allclose(a[-1], 0.0)
+    # the same command again keeps catching up; a new one starts from where the reference is
+    assert stream.shape(t + 0.02, traj.evaluate(t + 0.02), stream_piece(
+        t + 0.02, t + 0.02, [9, 9, 9], [0.0, 40.0, 9.0], [0, 0, 0]), True, LIMITS
+    ).trajectory is None
+    now = traj.evaluate(t + 1.0)
+    again = stream.shape(t + 1.0, now, stream_piece(t + 1.0, t + 1.0, [0, 0, 0],
+                                                    [-5.0, 0.0, 0.0], [0, 0, 0]), True, LIMITS)
+    assert again.shaped and np.allclose(again.trajectory.evaluate(t + 1.0)[:4], now[:4])
+    assert np.allclose(again.trajectory.evaluate(t + 1.0 + again.duration_s)[1], [-5, 0, 0])
+    stream.end()
+    assert not stream.shaping
+
+
+def test_a_trajectory_sample_off_the_reference_is_caught_up_onto_it():
+    t = 3.0
+    ref = _rest(REF)
+    command = stream_piece(t, t, REF + [2.0, 0, 1.0], [1.0, 0, 0], [0, 0, 0])
+    shaped = OffboardStream().shape(t, ref, command, False, LIMITS)
+    assert shaped.shaped
+    end = t + shaped.duration_s
+    assert np.allclose(shaped.trajectory.evaluate(t)[:4], ref[:4])
+    later = end + 0.5
+    assert np.allclose(shaped.trajectory.evaluate(later)[:3], command.evaluate(later)[:3])
+
+
+def test_refusals_are_the_ceilings_and_non_finite_values_only():
+    here = FRAME.enu_to_local_ned(REF)
+    assert refusal(_req(here, vel=(60.0, 0, 0)), REF, FRAME) is None  # fast: shaped
+    assert refusal(_req(here, mask=NO_TARGET_MASK), REF, FRAME) == ""
+    assert refusal(_req(here, vel=(math.nan, 0, 0)), REF, FRAME) == (
+        "Setpoint refused: velocity not finite")
+    assert refusal(_req(here + [1001, 0, 0]), REF, FRAME).startswith("Setpoint refused: 1001 m")
+    assert refusal(_req(here, vel=(100.1, 0, 0)), REF, FRAME) == (
+        "Setpoint refused: speed > 100 m/s")
+    assert refusal(_req(here, acc=(0, 0, 100.1)), REF, FRAME) == (
+        "Setpoint refused: acceleration > 100 m/s^2")
+
+
+def _velocity_request(t_ns, v_ned):
+    return SetpointRequest(t_ns // 1_000_000, 0b110111000111, np.full(3, np.nan),
+                           np.array(v_ned, float), np.zeros(3))
+
+
+def test_vehicle_flies_a_15_m_s_step_from_hover_within_the_rotor_bound():
+    v, wall = _guided_vehicle(lockstep=False)
+    assert v.takeoff(5.0).accepted
+    while v.t_s < 8.0:
+        v.step(20, wall.tick(0.02))
+    v.setpoint(_velocity_request(v.t_ns, (math.nan, 0, 0)), wall.t_s)
+    v.setpoint(_velocity_request(v.t_ns, (math.inf, 0, 0)), wall.t_s)  # within the second
+    texts = [e.text for e in v.drain()[1] if e.name == "statustext"]
+    assert texts == ["Setpoint refused: velocity not finite"]
+    rotor = err = 0.0
+    t0 = v.t_s
+    while v.t_s < t0 + 14.0:
+        v.setpoint(_velocity_request(v.t_ns, (15.0, 0, 0)), wall.t_s)
+        block = v.step(20, wall.tick(0.02))
+        rotor = max(rotor, block.max_rotor_speed_rad_s)
+        err = max(err, block.max_tracking_error_m)
+    assert v.armed and v.mode == Mode.GUIDED
+    assert rotor <= v.params.rotor_speed_max_rad_s and err <= 0.35
+    assert np.allclose(v.sim.state.velocity_m_s, [0.0, 15.0, 0.0], atol=0.01)
+    texts = [e.text for e in v.drain()[1] if e.name == "statustext"]
+    assert len([t for t in texts if t.startswith("Offboard: setpoint shaped")]) == 1
+
+
+def test_a_planned_trajectory_streamed_by_setpoints_is_never_shaped():
+    """Every sample of a sampled plan continues the reference: each is flown as sent."""
+    v, wall = _guided_vehicle(lockstep=False)
+    h = v.home_m
+    traj = PiecewisePolynomial.from_waypoints(np.array([h, h + [0, 0, 4], h + [8, -3, 4]]),
+                                              [0.0, 3.0, 7.0])
+    t0 = v.t_s
+    while v.t_s < t0 + 7.5:
+        _send(v, traj, t0, v.t_s, wall.t_s)
+        assert not v.offboard.shaping
+        want = traj.evaluate(v.t_s - t0)
+        assert np.allclose(v.reference_state()[:3], want[:3], atol=1e-9)
+        v.step(20, wall.tick(0.02))
+    assert not [e for e in v.drain()[1] if e.name == "statustext" and "shaped" in e.text]
