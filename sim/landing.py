@@ -2,9 +2,14 @@
 
 Pure (no sockets, no clock of its own): sim time in seconds is passed in.
 
-* :class:`LandingSite` is home and the mission's terrain map: LAND touches down on the
-  highest DSM return under the vehicle's footprint (radius epsilon) below it -- a roof,
-  the street -- and at the home altitude at home and off the map.
+* :class:`LandingSite` is home and the mission's terrain map. With a map the ground under
+  the vehicle is the terrain wherever it is (:meth:`LandingSite.ground_m`, the plant's
+  ground contact, updated every chunk): the highest DSM return under the vehicle's
+  footprint (radius epsilon) that is not above it -- a roof, the street -- and at home a
+  pad of the footprint at the home altitude (the start may be above the terrain, on a
+  platform the LIDAR does not see); off the map the home altitude. LAND touches down on
+  the same surface. :meth:`LandingSite.collision_depth_m` says how deep the vehicle is
+  inside the DSM (a DSM box above it within the footprint, off the pad): a crash.
 * :func:`landing_reference` and :func:`rtl_plan` are the references LAND and RTL fly.
   RTL climbs over its reference to max(current altitude, home + 5 m) -- with a terrain
   grid also at least 1 m above the free-band floor of every column on the way
@@ -24,7 +29,14 @@ import numpy as np
 from qpsfly.dynamics.params import QPSParams
 from qpsfly.dynamics.trajectory import PiecewisePolynomial
 from qpsfly.protocol.enums import LandedState
-from sim.references import RouteReference, default_leg_duration_s, transition
+from sim.references import (
+    RouteReference,
+    brake_duration_s,
+    brake_target,
+    catch_up,
+    default_leg_duration_s,
+    transition,
+)
 
 __all__ = [
     "GroundTracker",
@@ -33,6 +45,7 @@ __all__ = [
     "Touchdown",
     "landed_state",
     "landing_reference",
+    "landing_spot",
     "rtl_plan",
 ]
 
@@ -45,6 +58,14 @@ RTL_TERRAIN_MARGIN_M = 1.0
 TOUCHDOWN_DEPTH_M = 0.02
 #: Sim seconds a landing must stay settled before it disarms.
 TOUCHDOWN_SETTLE_S = 0.25
+#: A DSM return at most this above the vehicle still counts as the ground it stands on (m):
+#: the contact pushes it up that far rather than letting it sink into a roof.
+CONTACT_TOLERANCE_M = 0.05
+#: A DSM box reaching more than this above the vehicle inside its footprint is a crash (m)
+#: (a flight the planner certified stays epsilon + delta clear of every box).
+COLLISION_DEPTH_M = 0.1
+#: The /safety/violations kind of a crash into the terrain (value: depth, m).
+COLLISION_KIND = "terrain_collision"
 
 
 @dataclass(frozen=True, eq=False)
@@ -68,16 +89,21 @@ class LandingSite:
     footprint_m: float = 0.65
     terrain_map: object = None
 
+    def on_pad(self, x_m: float, y_m: float) -> bool:
+        """Over the start pad: within the footprint plus one cell of home (map or not)."""
+        d = self.footprint_m + (self.terrain_map.resolution if self.terrain_map is not None
+                                else 0.0)
+        return math.hypot(x_m - self.home_m[0], y_m - self.home_m[1]) <= d
+
     def surface_m(self, x_m: float, y_m: float, below_z_m: float = math.inf) -> float:
         """World z a landing at (x, y) touches down on.
 
-        Home altitude at home (the start sits there by definition) and off the map; else
-        the highest DSM return under the footprint that is below ``below_z_m`` (a wall
-        beside a low vehicle is not under it).
+        Home altitude at home (the start sits there by definition: the pad) and off the
+        map; else the highest DSM return under the footprint that is below ``below_z_m``
+        (a wall beside a low vehicle is not under it).
         """
         emap = self.terrain_map
-        d_home = math.hypot(x_m - self.home_m[0], y_m - self.home_m[1])
-        if emap is None or d_home <= self.footprint_m + emap.resolution:
+        if emap is None or self.on_pad(x_m, y_m):
             return float(self.home_alt_m)
         n = math.ceil(self.footprint_m / emap.resolution)
         i, j = emap.index_of(x_m, y_m)
@@ -89,14 +115,67 @@ class LandingSite:
         under = heights[heights < below_z_m]
         return float(under.max()) if under.size else float(below_z_m)
 
+    def ground_m(self, x_m: float, y_m: float, z_m: float, hovering: bool = False) -> float:
+        """The ground contact under a vehicle at (x, y, z): :meth:`surface_m` of the
+        returns not more than :data:`CONTACT_TOLERANCE_M` above it (the home altitude
+        everywhere without a map).
+
+        ``hovering`` (armed, not landing): the pad is :data:`TOUCHDOWN_DEPTH_M` below home,
+        so the armed vehicle (hover thrust at once) starts in free hover -- the state the
+        planner's test(T) flies a first leg from -- rather than held level by the contact,
+        which fights a first leg that starts sideways; a landing puts it back.
+        """
+        surface = self.surface_m(x_m, y_m, below_z_m=float(z_m) + CONTACT_TOLERANCE_M)
+        if hovering and self.terrain_map is not None and self.on_pad(x_m, y_m):
+            return surface - TOUCHDOWN_DEPTH_M
+        return surface
+
+    def collision_depth_m(self, x_m: float, y_m: float, z_m: float) -> float:
+        """How far the DSM reaches above a vehicle at (x, y, z) inside its footprint (m).
+
+        The footprint is exact here: the disc of radius ``footprint_m`` meets a cell's box
+        (the planner's guarantee is about boxes too). 0 without a map, on the pad (the
+        start is where it is) and off the map.
+        """
+        emap = self.terrain_map
+        if emap is None or self.on_pad(x_m, y_m):
+            return 0.0
+        D = emap.resolution
+        n = math.ceil(self.footprint_m / D) + 1
+        i, j = emap.index_of(x_m, y_m)
+        ii, jj = np.meshgrid(np.arange(i - n, i + n + 1), np.arange(j - n, j + n + 1))
+        dx = np.maximum(np.abs(x_m - ii * D) - D / 2, 0.0)
+        dy = np.maximum(np.abs(y_m - jj * D) - D / 2, 0.0)
+        meets = np.hypot(dx, dy) < self.footprint_m
+        heights = np.asarray(emap.elevation_at(ii[meets] * D, jj[meets] * D), dtype=float)
+        heights = heights[np.isfinite(heights)]
+        return max(float(heights.max()) - float(z_m), 0.0) if heights.size else 0.0
+
+
+def landing_spot(ref: np.ndarray) -> tuple[float, float]:
+    """Where a landing from the reference state ``ref`` (5, 3) touches down: where it
+    stops horizontally (:func:`sim.references.brake_target`; straight below when at rest)."""
+    x, y, _ = brake_target(ref)
+    return float(x), float(y)
+
 
 def landing_reference(t_s: float, ref: np.ndarray, surface_z_m: float,
                       params: QPSParams) -> PiecewisePolynomial:
-    """Straight down from the reference state ``ref`` (5, 3) to ``surface_z_m`` at 0.75 m/s."""
-    target = np.array([ref[0, 0], ref[0, 1], surface_z_m - TOUCHDOWN_DEPTH_M])
+    """Down from the reference state ``ref`` (5, 3) to ``surface_z_m`` at 0.75 m/s.
+
+    Straight down from rest. A moving reference stops horizontally as LOITER's brake does
+    (at :func:`landing_spot`, in the brake's time) while it descends in the descent's
+    time: one polynomial for both would swing far out over a long descent.
+    """
+    x, y = landing_spot(ref)
+    target = np.array([x, y, surface_z_m - TOUCHDOWN_DEPTH_M])
     height = max(float(ref[0, 2] - target[2]), 0.0)
     duration = default_leg_duration_s(height, params, LANDING_SPEED_M_S)
-    return transition(t_s, ref, target, duration)
+    if float(np.linalg.norm(ref[1:4, :2])) < 1e-9:
+        return transition(t_s, ref, target, duration)
+    stop = brake_duration_s(ref)
+    hold = PiecewisePolynomial.hold(target, t_s)
+    return catch_up(t_s, ref, hold, (stop, stop, duration), free_position=False)
 
 
 @dataclass(frozen=True, eq=False)

@@ -37,6 +37,7 @@ from qpsfly.dynamics.trajectory import PiecewisePolynomial
 __all__ = [
     "RouteReference",
     "brake",
+    "brake_duration_s",
     "brake_target",
     "catch_up",
     "catch_up_correction",
@@ -122,10 +123,32 @@ def _sigma3_coeffs(p0: np.ndarray, p1: np.ndarray, duration_s: float) -> np.ndar
 
 def transition(t0_s: float, state: np.ndarray, target_m, duration_s: float) -> PiecewisePolynomial:
     """From reference ``state`` (5, 3) at ``t0_s`` to rest at ``target_m`` in ``duration_s``,
-    then hold there."""
+    then hold there.
+
+    From rest: the sigma_3 leg. From a moving state the motion (velocity, acceleration,
+    jerk) is brought to rest in :func:`brake`'s time (when shorter than ``duration_s``) on
+    top of the sigma_3 leg from the position: one degree-7 polynomial over a long
+    duration would carry the initial acceleration far out before it turns (a goto sent
+    while a climb is still settling swung metres down).
+    """
     target = np.asarray(target_m, dtype=float)
-    coeffs = np.stack([transition_coeffs(state, target, duration_s), _hold_coeffs(target)])
-    return PiecewisePolynomial(np.array([t0_s, t0_s + duration_s, np.inf]), coeffs)
+    s = np.asarray(state, dtype=float)
+    T = float(duration_s)
+    t_stop = _brake_duration_s(s, 2.0)
+    if float(np.linalg.norm(s[1:4])) < 1e-12 or t_stop >= T:
+        coeffs = np.stack([transition_coeffs(s, target, T), _hold_coeffs(target)])
+        return PiecewisePolynomial(np.array([t0_s, t0_s + T, np.inf]), coeffs)
+    line = _sigma3_coeffs(s[0], target, T)
+    motion = s[:4].copy()
+    motion[0] = 0.0
+    stop = transition_coeffs(motion, np.zeros(3), t_stop)
+    coeffs = np.stack([line + stop, shift_coeffs(line, t_stop), _hold_coeffs(target)])
+    return PiecewisePolynomial(np.array([t0_s, t0_s + t_stop, t0_s + T, np.inf]), coeffs)
+
+
+def brake_duration_s(state: np.ndarray, decel_m_s2: float = 2.0) -> float:
+    """How long :func:`brake` takes from the reference ``state``: max(1 s, 3 |v| / decel)."""
+    return _brake_duration_s(np.asarray(state, dtype=float), decel_m_s2)
 
 
 def _brake_duration_s(state: np.ndarray, decel_m_s2: float) -> float:

@@ -241,6 +241,12 @@ class Vehicle:
         self._wall_s = wall_s
         if self._gusts is not None:  # held over the block (the SITL's blocks are 20 ms)
             self.sim.set_wind(self._gusts.at(self.sim.t_ns))
+        if self.site.terrain_map is not None:
+            # the ground is the terrain under the vehicle, not a plane at home altitude
+            ground = self.site.ground_m(*self.position_m,
+                                        hovering=self.armed and not self.touchdown.landing)
+            if ground != self.ground_alt_m:
+                self._set_surface(ground)
         block = self.sim.advance(int(n_steps), record_stride=int(record_stride or n_steps))
         self._last_block = block
         for violation in block.violations:
@@ -249,6 +255,11 @@ class Vehicle:
         if status != "COMPLETED":
             self._on_fault(status)
             return block
+        if self.armed and self.site.terrain_map is not None:
+            depth = self.site.collision_depth_m(*self.position_m)
+            if depth > landing.COLLISION_DEPTH_M:
+                self._on_collision(depth)
+                return block
         event = self.ground.update(self.position_m[2], self.ground_alt_m, self.armed,
                                    bool(self.sim.on_ground), self._on_ground_now())
         if event is not None:
@@ -274,13 +285,30 @@ class Vehicle:
         text = f"Simulation fault {status}: disarmed"
         self._statustext(mavlink.MAV_SEVERITY_EMERGENCY, text)
         self._event("failsafe", text=text)
+        self._wreck("simulation fault")
+
+    def _on_collision(self, depth_m: float) -> None:
+        """The vehicle is inside the terrain (a building): a crash, disarmed."""
+        x, y, z = (float(c) for c in self.position_m)
+        text = f"Crash: {depth_m:.2f} m inside the terrain: disarmed"
+        self._statustext(mavlink.MAV_SEVERITY_EMERGENCY, text)
+        self.events.append(VehicleEvent(self.t_ns, "violation", text=landing.COLLISION_KIND,
+                                        data=(float(depth_m), landing.COLLISION_DEPTH_M)))
+        self._event("crash", text=f"{depth_m:.2f} m below the DSM at ({x:.2f}, {y:.2f}, "
+                                  f"{z:.2f}) m ENU")
+        self._set_surface(self.site.ground_m(x, y, z))  # it falls to what is under it
+        self._wreck("crash")
+
+    def _wreck(self, why: str) -> None:
+        """Disarmed where it is, resting on the ground under it (a fault or a crash)."""
         was_armed = self.armed
         pos = self.position_m if np.all(np.isfinite(self.position_m)) else self.home_m
         self._make_simulator(np.array([pos[0], pos[1], self.ground_alt_m]), self.t_ns)
-        self._end_stream("simulation fault")
+        self._end_stream(why)
         if was_armed:
-            self._event("disarmed")
-        self.mission.active = None
+            self._event("disarmed", text=why)
+        if self.mission.pause():
+            self._send_mission_current()
         self.touchdown.cancel()
         self.ground.airborne = False
 
@@ -335,7 +363,7 @@ class Vehicle:
             return outcome
         if new == Mode.LAND:
             ref = self.reference_state()
-            self._set_surface(self.site.surface_m(float(ref[0, 0]), float(ref[0, 1]),
+            self._set_surface(self.site.surface_m(*landing.landing_spot(ref),
                                                   below_z_m=float(self.position_m[2])))
             self.sim.set_reference(landing.landing_reference(self.t_s, ref, self.ground_alt_m,
                                                              self.params))

@@ -22,6 +22,7 @@ from sim.landing import (
     Touchdown,
     landed_state,
     landing_reference,
+    landing_spot,
     rtl_plan,
 )
 from sim.offboard import GOTO_MASK, SetpointRequest
@@ -167,3 +168,71 @@ def test_takeoff_then_land_on_the_roof_and_rtl_home():
     assert names.count("takeoff") == 2 and names.count("landed") == 2  # both flights
     assert names[-1] == "disarmed"
     assert v.ground_alt_m == HOME.alt_m and math.isfinite(v.t_s)
+
+
+# -- the ground under the vehicle, crashes ---------------------------------------------------
+
+def test_the_ground_is_the_terrain_under_the_vehicle_and_a_pad_at_home():
+    """Home is 3 m above the street: the start stands on a pad of the footprint (plus a
+    cell), not on a plane at home altitude that would stretch over the whole map."""
+    site = LandingSite(H, HOME.alt_m, 0.65, _walled_map())
+    assert site.ground_m(H[0], H[1], HOME.alt_m) == HOME.alt_m  # on the pad
+    assert site.on_pad(H[0] + 1.6, H[1]) and not site.on_pad(H[0] + 1.7, H[1])
+    assert site.ground_m(H[0] + 1.7, H[1], HOME.alt_m) == GROUND_M  # off it: the street
+    x_roof = round(H[0]) + 20.5
+    assert site.ground_m(x_roof, H[1], ROOF_M + 4.0) == ROOF_M
+    assert site.ground_m(x_roof, H[1], ROOF_M + 0.03) == ROOF_M  # touching the roof
+    assert site.ground_m(x_roof, H[1], ROOF_M - 0.5) == GROUND_M  # inside: not pushed up
+    plain = LandingSite(H, HOME.alt_m)
+    assert plain.ground_m(H[0] + 30, H[1], 700.0) == HOME.alt_m  # no map: the plane
+
+
+def test_the_vehicle_inside_the_dsm_is_a_collision_measured_exactly():
+    site = LandingSite(H, HOME.alt_m, 0.65, _walled_map())
+    x0 = round(H[0])  # cells are centred on whole metres; the roof's boxes span 19.5..21.5
+    assert site.collision_depth_m(x0 + 20.5, H[1], 760.0) == pytest.approx(15.0)
+    assert site.collision_depth_m(x0 + 20.5, H[1], 776.0) == 0.0  # above the roof
+    # the footprint (radius 0.65) meets the roof's box from 0.64 m off, not from 0.66 m
+    assert site.collision_depth_m(x0 + 19.5 - 0.64, H[1], 760.0) == pytest.approx(15.0)
+    assert site.collision_depth_m(x0 + 19.5 - 0.66, H[1], 760.0) == 0.0
+    assert site.collision_depth_m(H[0], H[1], 740.0) == 0.0  # the pad: the start is valid
+    assert site.collision_depth_m(x0 + 500, H[1], 700.0) == 0.0  # off the map: unknown
+    assert LandingSite(H, HOME.alt_m).collision_depth_m(H[0], H[1], 0.0) == 0.0
+
+
+def test_a_landing_from_a_moving_reference_stops_then_descends_without_swinging_out():
+    ref = _at_rest(H + [10, 0, 28])
+    ref[1], ref[2] = [0.1, 0.0, 0.0], [-0.17, 0.0, 0.0]  # still closing on a goto
+    traj = landing_reference(5.0, ref, GROUND_M, PARAMS)
+    x, y = landing_spot(ref)
+    samples = traj.sample(np.linspace(5.0, 200.0, 4000))
+    np.testing.assert_allclose(samples[0, :4], ref[:4], atol=1e-9)
+    assert np.abs(samples[:, 0, 0] - x).max() < 0.1  # one polynomial over 80 s: ~90 m out
+    np.testing.assert_allclose(samples[-1, 0], [x, y, GROUND_M - 0.02], atol=1e-9)
+
+
+def test_a_goto_from_a_settling_climb_stops_the_climb_instead_of_swinging_down():
+    """A long transition from a moving reference: the motion stops in the brake's time on
+    top of the sigma_3 leg (one degree-7 polynomial carries the residual acceleration of a
+    settling climb metres down over a 44 s goto: into the wall the RTL test flies by)."""
+    from sim.references import transition, transition_coeffs
+
+    state = _at_rest(H + [0, 0, 30])
+    state[1], state[2] = [0.0, 0.0, 0.02], [0.0, 0.0, -0.1]
+    target = H + [40, 0, 30]
+    traj = transition(10.0, state, target, 43.75)
+    samples = traj.sample(np.linspace(10.0, 60.0, 5001))
+    np.testing.assert_allclose(samples[0, :4], state[:4], atol=1e-12)
+    assert np.abs(samples[:, 0, 2] - target[2]).max() < 0.01
+    np.testing.assert_allclose(samples[-1, 0], target, atol=1e-9)
+    breaks = traj.breaks_s
+    for t in breaks[1:-1]:  # continuous to the jerk at the inner breaks
+        np.testing.assert_allclose(traj.evaluate(t - 1e-9)[:4], traj.evaluate(t + 1e-9)[:4],
+                                   atol=1e-6)
+    single = transition_coeffs(state, target, 43.75)  # what it was: one polynomial
+    z = np.polynomial.polynomial.polyval(np.linspace(0, 43.75, 2001), single[2])
+    assert z.min() < target[2] - 4.0
+    # from rest it is exactly the sigma_3 leg, one piece
+    rest = transition(10.0, _at_rest(H), target, 20.0)
+    assert rest.n_pieces == 2
+    np.testing.assert_allclose(rest.coeffs[0], transition_coeffs(_at_rest(H), target, 20.0))
