@@ -243,7 +243,8 @@ class ShapingLimits:
         g = float(params.gravity_m_s2)
         thrust_accel = float(params.max_thrust_n) / float(params.mass_kg)
         quarter_margin = 0.25 * (thrust_accel - g)
-        accel = min(cls.accel_max_m_s2, quarter_margin, g * math.tan(math.radians(35.0)))
+        accel = min(cls.accel_max_m_s2, quarter_margin,
+                    g * math.tan(math.radians(cls.tilt_max_deg)))
         return cls(accel_max_m_s2=max(accel, 0.2), thrust_accel_max_m_s2=thrust_accel,
                    gravity_m_s2=g)
 

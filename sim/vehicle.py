@@ -442,8 +442,10 @@ class Vehicle:
         """NAV_TAKEOFF to ``alt_m`` (AMSL when ``absolute``, else above the ground)."""
         if not self.armed:
             return Outcome(MavResult.FAILED, "not armed")
-        target_z = float(alt_m) if absolute else self.ground_alt_m + float(alt_m)
-        if not 0.5 <= target_z - self.ground_alt_m <= 500.0:
+        # above the surface under it (the pad's height, not its hover offset)
+        ground_z = self.site.ground_m(*self.position_m)
+        target_z = float(alt_m) if absolute else ground_z + float(alt_m)
+        if not 0.5 <= target_z - ground_z <= 500.0:
             return Outcome(MavResult.DENIED, "takeoff altitude out of range")
         ref = self.reference_state()
         target = np.array([ref[0, 0], ref[0, 1], target_z])

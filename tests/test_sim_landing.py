@@ -26,6 +26,7 @@ from sim.landing import (
     rtl_plan,
 )
 from sim.offboard import GOTO_MASK, SetpointRequest
+from sim.vehicle import Vehicle
 
 PARAMS = QPSParams.compose()
 H = LocalFrame(HOME).to_enu(HOME)
@@ -236,3 +237,18 @@ def test_a_goto_from_a_settling_climb_stops_the_climb_instead_of_swinging_down()
     rest = transition(10.0, _at_rest(H), target, 20.0)
     assert rest.n_pieces == 2
     np.testing.assert_allclose(rest.coeffs[0], transition_coeffs(_at_rest(H), target, 20.0))
+
+
+def test_a_takeoff_from_the_pad_climbs_above_the_pad_and_a_retry_keeps_climbing():
+    v = Vehicle(PARAMS, LocalFrame(HOME), HOME, terrain_map=_walled_map())
+    v.step(20, 0.0)
+    assert v.set_mode(Mode.GUIDED).accepted and v.arm().accepted
+    v.step(20, 0.0)
+    assert v.ground_alt_m == pytest.approx(HOME.alt_m - 0.02)  # armed: free hover
+    assert v.takeoff(4.0).accepted
+    target = v.sim.reference.evaluate(1e3)[0]
+    assert target[2] == pytest.approx(HOME.alt_m + 4.0, abs=1e-9)  # the pad, not its offset
+    reference = v.sim.reference
+    for _ in range(10):
+        v.step(20, 0.0)
+    assert v.takeoff(4.0).accepted and v.sim.reference is reference
