@@ -442,6 +442,10 @@ class Vehicle:
         """NAV_TAKEOFF to ``alt_m`` (AMSL when ``absolute``, else above the ground)."""
         if not self.armed:
             return Outcome(MavResult.FAILED, "not armed")
+        if self.mode == Mode.AUTO and self.mission.state == MissionState.ACTIVE:
+            # a takeoff retried or re-ordered after the mission started must not abort it
+            # (ArduCopter refuses a user takeoff in AUTO too)
+            return Outcome(MavResult.FAILED, "mission running")
         # above the surface under it (the pad's height, not its hover offset)
         ground_z = self.site.ground_m(*self.position_m)
         target_z = float(alt_m) if absolute else ground_z + float(alt_m)

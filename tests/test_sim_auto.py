@@ -248,3 +248,17 @@ def test_repeated_and_reordered_commands_never_restart_the_route():
     start = next(e.t_ns for e in wire.events if e.name == "mission_start")
     arrivals = [(e.t_ns - start) / 1e9 for e in wire.events if e.name == "waypoint_reached"]
     assert np.allclose(arrivals, [4, 8, 12], atol=0.03)
+
+
+def test_a_takeoff_retried_after_the_mission_started_is_refused_and_changes_nothing():
+    v = make_vehicle()
+    wire = Wire(v)
+    assert wire.upload(square_items(v, *SQUARE)) == mavlink.MAV_MISSION_ACCEPTED
+    assert v.arm().accepted and v.set_mode(Mode.AUTO).accepted
+    route = v.sim.reference
+    for _ in range(25):
+        v.step(20, v.t_s)
+    ack, _ = wire.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 4.0)
+    assert ack.result == mavlink.MAV_RESULT_FAILED
+    assert v.mode == Mode.AUTO and v.sim.reference is route
+    assert v.mission_state == MissionState.ACTIVE
