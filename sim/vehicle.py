@@ -35,7 +35,14 @@ from sim import auto, landing
 from sim.adapter import CAPABILITIES, MAV_COMP_ID_AUTOPILOT1, MavlinkAdapter
 from sim.commander import FORCE_DISARM_MAGIC, Commander, Failsafe, Outcome
 from sim.mission_server import MissionCleared, MissionServer, MissionUploaded, SetCurrentRequest
-from sim.offboard import OffboardStream, Setpoint, SetpointRequest, resolve_setpoint
+from sim.offboard import (
+    OffboardStream,
+    Setpoint,
+    SetpointRequest,
+    ShapingLimits,
+    refusal,
+    resolve_setpoint,
+)
 from sim.references import (
     brake,
     brake_target,
@@ -146,6 +153,8 @@ class Vehicle:
         self.adapter = MavlinkAdapter(self, signing_required)
         self.commander = Commander(gcs_timeout_s, failsafe_loiter_s)
         self.offboard = OffboardStream(offboard_timeout_s)
+        self.shaping_limits = ShapingLimits.from_params(params)
+        self._refusal_text_wall = -np.inf
         self.touchdown, self.ground = landing.Touchdown(), landing.GroundTracker()
         self.streams = StreamScheduler(stream_wall_cap_hz)
         self.mission = auto.AutoMission(home.alt_m)
@@ -232,6 +241,12 @@ class Vehicle:
         self._wall_s = wall_s
         if self._gusts is not None:  # held over the block (the SITL's blocks are 20 ms)
             self.sim.set_wind(self._gusts.at(self.sim.t_ns))
+        if self.site.terrain_map is not None:
+            # the ground is the terrain under the vehicle, not a plane at home altitude
+            ground = self.site.ground_m(*self.position_m,
+                                        hovering=self.armed and not self.touchdown.landing)
+            if ground != self.ground_alt_m:
+                self._set_surface(ground)
         block = self.sim.advance(int(n_steps), record_stride=int(record_stride or n_steps))
         self._last_block = block
         for violation in block.violations:
@@ -240,6 +255,11 @@ class Vehicle:
         if status != "COMPLETED":
             self._on_fault(status)
             return block
+        if self.armed and self.site.terrain_map is not None:
+            depth = self.site.collision_depth_m(*self.position_m)
+            if depth > landing.COLLISION_DEPTH_M:
+                self._on_collision(depth)
+                return block
         event = self.ground.update(self.position_m[2], self.ground_alt_m, self.armed,
                                    bool(self.sim.on_ground), self._on_ground_now())
         if event is not None:
@@ -265,13 +285,30 @@ class Vehicle:
         text = f"Simulation fault {status}: disarmed"
         self._statustext(mavlink.MAV_SEVERITY_EMERGENCY, text)
         self._event("failsafe", text=text)
+        self._wreck("simulation fault")
+
+    def _on_collision(self, depth_m: float) -> None:
+        """The vehicle is inside the terrain (a building): a crash, disarmed."""
+        x, y, z = (float(c) for c in self.position_m)
+        text = f"Crash: {depth_m:.2f} m inside the terrain: disarmed"
+        self._statustext(mavlink.MAV_SEVERITY_EMERGENCY, text)
+        self.events.append(VehicleEvent(self.t_ns, "violation", text=landing.COLLISION_KIND,
+                                        data=(float(depth_m), landing.COLLISION_DEPTH_M)))
+        self._event("crash", text=f"{depth_m:.2f} m below the DSM at ({x:.2f}, {y:.2f}, "
+                                  f"{z:.2f}) m ENU")
+        self._set_surface(self.site.ground_m(x, y, z))  # it falls to what is under it
+        self._wreck("crash")
+
+    def _wreck(self, why: str) -> None:
+        """Disarmed where it is, resting on the ground under it (a fault or a crash)."""
         was_armed = self.armed
         pos = self.position_m if np.all(np.isfinite(self.position_m)) else self.home_m
         self._make_simulator(np.array([pos[0], pos[1], self.ground_alt_m]), self.t_ns)
-        self._end_stream("simulation fault")
+        self._end_stream(why)
         if was_armed:
-            self._event("disarmed")
-        self.mission.active = None
+            self._event("disarmed", text=why)
+        if self.mission.pause():
+            self._send_mission_current()
         self.touchdown.cancel()
         self.ground.airborne = False
 
@@ -305,7 +342,7 @@ class Vehicle:
 
     # ================================================================== modes and arming
     def set_mode(self, number: int) -> Outcome:
-        """Change mode (a custom mode number)."""
+        """Change mode (a custom mode number); the current mode again changes nothing."""
         outcome, new = self.commander.mode_request(number, self.has_mission)
         if new is None:
             return outcome
@@ -326,7 +363,7 @@ class Vehicle:
             return outcome
         if new == Mode.LAND:
             ref = self.reference_state()
-            self._set_surface(self.site.surface_m(float(ref[0, 0]), float(ref[0, 1]),
+            self._set_surface(self.site.surface_m(*landing.landing_spot(ref),
                                                   below_z_m=float(self.position_m[2])))
             self.sim.set_reference(landing.landing_reference(self.t_s, ref, self.ground_alt_m,
                                                              self.params))
@@ -405,13 +442,26 @@ class Vehicle:
         """NAV_TAKEOFF to ``alt_m`` (AMSL when ``absolute``, else above the ground)."""
         if not self.armed:
             return Outcome(MavResult.FAILED, "not armed")
-        target_z = float(alt_m) if absolute else self.ground_alt_m + float(alt_m)
-        if not 0.5 <= target_z - self.ground_alt_m <= 500.0:
+        if self.mode == Mode.AUTO and self.mission.state == MissionState.ACTIVE:
+            # a takeoff retried or re-ordered after the mission started must not abort it
+            # (ArduCopter refuses a user takeoff in AUTO too)
+            return Outcome(MavResult.FAILED, "mission running")
+        # above the surface under it (the pad's height, not its hover offset)
+        ground_z = self.site.ground_m(*self.position_m)
+        target_z = float(alt_m) if absolute else ground_z + float(alt_m)
+        if not 0.5 <= target_z - ground_z <= 500.0:
             return Outcome(MavResult.DENIED, "takeoff altitude out of range")
-        if self.mode != Mode.GUIDED:
-            self.set_mode(Mode.GUIDED)
         ref = self.reference_state()
         target = np.array([ref[0, 0], ref[0, 1], target_z])
+        echo = self.setpoint_echo
+        if (self.mode == Mode.GUIDED and not self.offboard.active and echo.uses_position
+                and np.allclose(echo.position_ned, self.frame.enu_to_local_ned(target),
+                                atol=1e-3)):
+            return Outcome(MavResult.ACCEPTED)  # the same takeoff again: keep climbing
+        if self.mode != Mode.GUIDED:
+            self.set_mode(Mode.GUIDED)
+            ref = self.reference_state()
+            target = np.array([ref[0, 0], ref[0, 1], target_z])
         duration = default_leg_duration_s(abs(target_z - ref[0, 2]), self.params,
                                           self.default_speed_m_s)
         self.sim.set_reference(transition(self.t_s, ref, target, duration))
@@ -432,13 +482,24 @@ class Vehicle:
         ref = self.reference_state()
         target = resolve_setpoint(req, ref[0], self.frame)
         if target is None:
+            why = refusal(req, ref[0], self.frame)
+            if why and wall_s - self._refusal_text_wall >= 1.0:  # 1 Hz of wall time
+                self._refusal_text_wall = wall_s
+                self._statustext(mavlink.MAV_SEVERITY_WARNING, why)
             return
         if target.is_stream:
             t_sample, honoured = self.offboard.sample_time(req.time_boot_ms, self.t_s)
             jerk, snap = self.offboard.feedforward(t_sample, target.accel_m_s2, honoured)
-            self.sim.set_reference(stream_piece(self.t_s, t_sample, target.position_m,
-                                                target.velocity_m_s, target.accel_m_s2,
-                                                jerk, snap))
+            command = stream_piece(self.t_s, t_sample, target.position_m, target.velocity_m_s,
+                                   target.accel_m_s2, jerk, snap)
+            was_shaping = self.offboard.shaping
+            shaped = self.offboard.shape(self.t_s, ref, command, not target.uses_position,
+                                         self.shaping_limits)
+            if shaped.trajectory is not None:
+                self.sim.set_reference(shaped.trajectory)
+            if shaped.shaped and not was_shaping:
+                self._statustext(mavlink.MAV_SEVERITY_INFO,
+                                 f"Offboard: setpoint shaped ({shaped.duration_s:.1f} s)")
             if self.offboard.accept(t_sample, self.t_s, wall_s):
                 t_ns = min(max(round(t_sample * 1e9), self._events_ns), self.t_ns)
                 self._event("offboard_start", mode=Mode.GUIDED.name, t_ns=t_ns)
@@ -466,6 +527,12 @@ class Vehicle:
         self.outbox.extend(replies)
         for ev in self.missions.drain_events():
             mission = isinstance(ev, (MissionUploaded, MissionCleared)) and ev.mission_type == 0
+            if (mission and isinstance(ev, MissionUploaded) and self.mission.active is not None
+                    and self.mission.same_items(self.missions.mission)):
+                # the mission being flown, uploaded again (a retry): keep flying it
+                self._event("mission_uploaded", text=f"{ev.count} items (unchanged)")
+                self._send_mission_current()
+                continue
             if mission and self.mission.active is not None:
                 # the route being flown no longer exists: stop and hold, let the GCS decide
                 self._statustext(mavlink.MAV_SEVERITY_WARNING, "Mission changed in flight: LOITER")
@@ -488,9 +555,10 @@ class Vehicle:
         m = self.mission
         if not m.flyable:
             return Outcome(MavResult.FAILED, "no mission to fly")
-        running = self.mode == Mode.AUTO and m.state == MissionState.ACTIVE
-        if running and first in (0, m.seq):
-            return Outcome(MavResult.ACCEPTED)  # already flying it (DO_SET_MODE + START)
+        if self.mode == Mode.AUTO and m.state == MissionState.ACTIVE:
+            # already flying it: a repeated or re-ordered START (DO_SET_MODE + START, a
+            # retry) changes nothing, whatever its first item (ArduPilot ignores it too)
+            return Outcome(MavResult.ACCEPTED)
         if first > 0:
             if first >= len(self.missions.mission):
                 return Outcome(MavResult.DENIED, f"mission seq {first} out of range")
@@ -508,7 +576,14 @@ class Vehicle:
         if not 0 <= seq < count:
             self._statustext(mavlink.MAV_SEVERITY_WARNING, f"Mission seq {seq} out of range")
             return False
-        self.mission.seq = max(seq, 1) if count > 1 else seq
+        seq = max(seq, 1) if count > 1 else seq
+        active = self.mission.active
+        if (self.mode == Mode.AUTO and self.armed and active is not None
+                and auto.first_waypoint_seq(self.mission.route, seq) == active.current_seq):
+            # the item being flown to already: a retry must not restart its leg
+            self._send_mission_current()
+            return True
+        self.mission.seq = seq
         if self.mode == Mode.AUTO and self.armed:
             self._start_route(self.mission.seq)
         elif self.mission.state == MissionState.COMPLETE:
