@@ -144,6 +144,9 @@ class SitlConfig:
         Peak speed for legs without a DO_CHANGE_SPEED item (see :mod:`sim.references`).
     bind_host : str
         Local address of the vehicle's UDP socket.
+    foxglove_port : int or None
+        ``--foxglove [PORT]``: serve the flight live on a Foxglove WebSocket at
+        ``ws://127.0.0.1:PORT`` (0 = any free port; :mod:`qpsfly.telemetry.live`).
     command : str
         The command line, for the log metadata.
     """
@@ -168,6 +171,7 @@ class SitlConfig:
     stream_wall_cap_hz: float = 50.0
     default_speed_m_s: float = 2.0
     bind_host: str = "0.0.0.0"
+    foxglove_port: int | None = None
     command: str = ""
 
     def __post_init__(self) -> None:
@@ -196,6 +200,10 @@ class SitlConfig:
                 raise SitlError(f"{flag} {v!r}: must be in [0, {hi:g}]")
         if not (0.001 <= self.chunk_s <= 0.1):
             raise SitlError(f"chunk_s {self.chunk_s!r} outside [0.001, 0.1] s")
+        if self.foxglove_port is not None and (
+                isinstance(self.foxglove_port, bool) or not isinstance(self.foxglove_port, int)
+                or not 0 <= self.foxglove_port <= 65535):
+            raise SitlError(f"--foxglove {self.foxglove_port!r}: port must be 0..65535")
         if not (self.stream_wall_cap_hz > 0):
             raise SitlError("stream_wall_cap_hz must be > 0")
         if not (math.isfinite(self.default_speed_m_s) and self.default_speed_m_s > 0):

@@ -43,6 +43,7 @@ __all__ = ["SitlVehicle"]
 # time (what a SIGKILL can lose on top of the chunk being built).
 _FLUSH_BLOCKS = 500
 _FLUSH_WALL_S = 0.25
+_LIVE_FLUSH_WALL_S = 0.02  # with --foxglove: the live view's 50 Hz of wall time
 # what the log takes of each SimResult block, in FlightLog.samples() order
 _SAMPLE_FIELDS = operator.attrgetter(
     "t_s", "position_m", "velocity_m_s", "euler_rad", "omega_body_rad_s", "thrust_n",
@@ -108,6 +109,7 @@ class SitlVehicle:
         self._samples: list = []
         self._extrema: list[tuple[int, float, float, float]] = []
         self._flush_due_wall = 0.0
+        self._flush_wall_s = _FLUSH_WALL_S if config.foxglove_port is None else _LIVE_FLUSH_WALL_S
         self.wall_elapsed_s = 0.0
         self._complaints = 0
 
@@ -151,6 +153,24 @@ class SitlVehicle:
             log.text(0, "warning", f"terrain grid not logged: {self.terrain_error}")
         return log
 
+    def _open_sinks(self):
+        """The FlightLog (``--log``), teed to the Foxglove live view with ``--foxglove``."""
+        if self.config.foxglove_port is None:
+            return self._open_log() if self.config.log_path is not None else None
+        from qpsfly.telemetry.live import LiveView, TeeLog
+
+        # the view first: a port in use fails before a log file exists
+        live = LiveView(self.config.foxglove_port, frame=self.frame).start()
+        print(f"qpsfly sitl: Foxglove live view on {live.url}", file=sys.stderr, flush=True)
+        try:
+            log = self._open_log() if self.config.log_path is not None else None
+        except BaseException:
+            live.stop()
+            raise
+        if self.terrain_map is not None:
+            live.terrain_grid(0, self.terrain_map)
+        return TeeLog(log, live)
+
     def _build_terrain(self):
         """(map, None) for a mission with terrain, (None, why) when it fails, else (None, None).
 
@@ -174,7 +194,7 @@ class SitlVehicle:
         if self.log is None or len(block.t_s) == 0:
             return
         if not self._samples:
-            self._flush_due_wall = time.monotonic() + _FLUSH_WALL_S
+            self._flush_due_wall = time.monotonic() + self._flush_wall_s
         self._samples.append(_SAMPLE_FIELDS(block))
         # the block's extrema, stamped at its end; logged in bulk with the samples
         self._extrema.append((self.vehicle.t_ns, block.max_rotor_speed_rad_s,
@@ -264,8 +284,7 @@ class SitlVehicle:
             bind_host=cfg.bind_host,
         )
         try:
-            if cfg.log_path is not None:
-                self.log = self._open_log()
+            self.log = self._open_sinks()
             self.ready.set()
             self._loop(stop)
         finally:

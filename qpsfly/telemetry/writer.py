@@ -86,7 +86,8 @@ from qpsfly.telemetry.mcap_compat import BatchWriter, fast_zstd_compressor
 from qpsfly.telemetry.records import MissionEventRecord, MissionPlanRecord, SafetyViolationRecord
 from qpsfly.telemetry.schemas import SCHEMAS, TOPIC_SCHEMA, mavlink_schema, schema_bytes
 
-__all__ = ["DEFAULT_CHUNK_SIZE", "FlightLog", "LogError", "euler_to_quaternion"]
+__all__ = ["DEFAULT_CHUNK_SIZE", "FlightLog", "LogError", "euler_to_quaternion",
+           "terrain_grid_payload"]
 
 DEFAULT_CHUNK_SIZE = 256 * 1024
 PROFILE = "qpsfly"
@@ -526,34 +527,9 @@ class FlightLog:
         self._one(MissionPlanRecord.TOPIC, t_ns, payload)
 
     def terrain_grid(self, t_ns: Any, elevation_map: Any) -> None:
-        """The DSM M of an ElevationMap as foxglove.Grid (/terrain/grid), float32 LE.
-
-        Row r, column c is cell (i0 + c, j0 + r), the box centred at ((i0+c)D, (j0+r)D);
-        the grid's pose is the corner ((i0 - 1/2) D, (j0 - 1/2) D, 0) of cell (i0, j0).
-        """
-        try:
-            elevation = np.ascontiguousarray(elevation_map.elevation, dtype="<f4")
-            i0, j0 = int(elevation_map.i0), int(elevation_map.j0)
-            res = float(elevation_map.resolution)
-        except AttributeError as exc:
-            raise LogError(f"terrain_grid needs an ElevationMap ({exc})") from None
-        if elevation.ndim != 2 or not res > 0:
-            raise LogError(f"terrain_grid: bad map shape {elevation.shape} / resolution {res}")
-        nx = elevation.shape[1]
-        payload = {
-            "frame_id": "world",
-            "pose": {
-                "position": {"x": (i0 - 0.5) * res, "y": (j0 - 0.5) * res, "z": 0.0},
-                "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
-            },
-            "column_count": int(nx),
-            "cell_size": {"x": res, "y": res},
-            "row_stride": int(nx * 4),
-            "cell_stride": 4,
-            "fields": [{"name": "elevation", "offset": 0, "type": 7}],
-            "data": base64.b64encode(elevation.tobytes()).decode("ascii"),
-        }
-        self._one("/terrain/grid", t_ns, payload)
+        """The DSM M of an ElevationMap as foxglove.Grid (/terrain/grid), float32 LE
+        (:func:`terrain_grid_payload`)."""
+        self._one("/terrain/grid", t_ns, terrain_grid_payload(elevation_map))
 
     def text(self, t_ns: Any, level: str, message: str) -> None:
         """A log line (/log, foxglove.Log); level debug|info|warning|error|fatal."""
@@ -563,6 +539,37 @@ class FlightLog:
             {"level": _LOG_LEVELS.get(str(level).lower(), 0), "message": str(message),
              "name": "qpsfly", "file": "", "line": 0},
         )
+
+
+def terrain_grid_payload(elevation_map: Any) -> dict[str, Any]:
+    """The /terrain/grid message (foxglove.Grid, without ``timestamp``) of an ElevationMap.
+
+    The DSM M as float32 LE: row r, column c is cell (i0 + c, j0 + r), the box centred at
+    ((i0+c)D, (j0+r)D); the grid's pose is the corner ((i0 - 1/2) D, (j0 - 1/2) D, 0) of
+    cell (i0, j0).
+    """
+    try:
+        elevation = np.ascontiguousarray(elevation_map.elevation, dtype="<f4")
+        i0, j0 = int(elevation_map.i0), int(elevation_map.j0)
+        res = float(elevation_map.resolution)
+    except AttributeError as exc:
+        raise LogError(f"terrain_grid needs an ElevationMap ({exc})") from None
+    if elevation.ndim != 2 or not res > 0:
+        raise LogError(f"terrain_grid: bad map shape {elevation.shape} / resolution {res}")
+    nx = elevation.shape[1]
+    return {
+        "frame_id": "world",
+        "pose": {
+            "position": {"x": (i0 - 0.5) * res, "y": (j0 - 0.5) * res, "z": 0.0},
+            "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+        },
+        "column_count": int(nx),
+        "cell_size": {"x": res, "y": res},
+        "row_stride": int(nx * 4),
+        "cell_stride": 4,
+        "fields": [{"name": "elevation", "offset": 0, "type": 7}],
+        "data": base64.b64encode(elevation.tobytes()).decode("ascii"),
+    }
 
 
 def _time_ns(t_ns: Any) -> int:

@@ -45,6 +45,10 @@ def register(subparsers) -> None:
                    "(overrides [environment]; default 0.3 when --wind/--gust and no mission "
                    "drag)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S sim seconds")
+    p.add_argument("--foxglove", type=int, nargs="?", const=8765, metavar="PORT",
+                   help="serve the flight live to Foxglove on ws://127.0.0.1:PORT (default "
+                   "8765; 0 = any free port): the log's topics, each at most 50 Hz of wall "
+                   "time")
     p.set_defaults(func=_run)
 
 
@@ -75,6 +79,7 @@ def config_from_args(args: argparse.Namespace):
         drag_n_s_m=args.drag,
         disturbance_observer_rad_s=args.disturbance_observer,
         duration_s=args.duration,
+        foxglove_port=args.foxglove,
         command=shlex.join(["qpsfly", *sys.argv[1:]]) if sys.argv else "qpsfly sitl",
     )
 
