@@ -48,6 +48,8 @@ class WsClient:
     messages: list[tuple[float, int, int, bytes]] = field(default_factory=list)
     subprotocol: str | None = None
     server_info: dict | None = None
+    opened_at: float = 0.0  # wall (monotonic) s, before the first subscription
+    closed_at: float = 0.0  # wall s, after the last message
 
     def start(self) -> WsClient:
         self._subs: dict[int, int] = {}  # subscription id -> channel id
@@ -60,6 +62,7 @@ class WsClient:
     def _run(self) -> None:
         with connect(self.url, subprotocols=SUBPROTOCOLS, max_size=None) as ws:
             self._ws = ws
+            self.opened_at = time.monotonic()
             self.subprotocol = ws.subprotocol
             self._open.set()
             try:
@@ -105,6 +108,7 @@ class WsClient:
     def close(self) -> None:
         self._ws.close()
         self._thread.join(timeout=5)
+        self.closed_at = time.monotonic()
 
 
 def _write_tile(path: Path, frame: LocalFrame, ground_m: float) -> None:
@@ -177,7 +181,10 @@ def flight(tmp_path_factory) -> Flight:
         assert gcs.set_mode(mavlink.COPTER_MODE_AUTO).result == 0
         assert gcs.recv_sim("MISSION_CURRENT", 40.0, lambda m: m.mission_state == 5)
         t1 = time.monotonic()
-        time.sleep(0.5)  # the last messages on their way
+        # a GCS heartbeat after the subscription to /mavlink/in/HEARTBEAT (advertised at the
+        # first one) has gone through; then the last messages on their way
+        assert client.wait_for("/mavlink/in/HEARTBEAT", 20)
+        time.sleep(0.5)
     finally:
         gcs.close()
         proc.stderr = None  # read by the thread above; stop_process must not read it too
@@ -237,24 +244,28 @@ def test_the_live_messages_are_the_logged_ones(flight):
     assert grid_t == int(logged_grid.t_ns[0]) and grid["column_count"] > 0
 
 
+def _at_most_rate(walls: list[float], since: float, until: float) -> bool:
+    """True when ``walls`` (arrival times) fit MAX_RATE_HZ sends between since and until.
+
+    Sends are >= 1/MAX_RATE_HZ apart and arrive after they are sent: whatever the loopback
+    bunches, n sends in [since, until] need n <= MAX_RATE_HZ (until - since) + 1.
+    """
+    return len(walls) <= MAX_RATE_HZ * (until - since) + 1
+
+
 def test_each_topic_at_most_50_hz_of_wall_time(flight):
     from qpsfly.telemetry import open_log
 
     counts: dict[str, list[float]] = {}
     for wall, cid, _, _ in flight.client.messages:
         counts.setdefault(flight.client.topic_of(cid), []).append(wall)
-    t0, t1 = flight.flight_wall_s
+    opened, closed = flight.client.opened_at, flight.client.closed_at
     for topic, walls in counts.items():
-        if topic in EVENT_TOPICS:
-            continue
-        w = np.asarray(walls)
-        # sends are >= 20 ms apart; a 1 s window of arrivals holds at most 51 of them, plus
-        # what the loopback delivered in a bunch (two)
-        starts = w[w <= w[-1] - 1.0] if w[-1] - w[0] >= 1.0 else w[:1]
-        per_s = max(int(np.sum((w >= s) & (w < s + 1.0))) for s in starts)
-        assert per_s <= MAX_RATE_HZ + 3, (topic, per_s)
-    # --speedup max runs far faster than real time: the log has many more samples per
-    # wall second than the view was sent, and the view still saw the flight at > 10 Hz
+        if topic not in EVENT_TOPICS:
+            assert _at_most_rate(walls, opened, closed), (topic, len(walls), closed - opened)
+    # --speedup max runs far faster than real time: the log has many more samples than the
+    # view was sent, and the view still saw the flight at >= 10 Hz of wall time
+    t0, t1 = flight.flight_wall_s
     flown = [w for w in counts["/vehicle/state"] if t0 <= w <= t1]
     logged = open_log(flight.log).topic("/vehicle/state")
     assert len(logged.t_ns) > 4 * len(counts["/vehicle/state"])
@@ -398,6 +409,33 @@ def test_coalesces_extrema_and_keeps_the_newest_sample():
     (_, t_state, state), = client.on("/vehicle/state")
     assert t_state == int(t[-1]) and state["position_m"] == [99, 0, 0]
     assert [m["text"] for _, _, m in client.on("/mission/events")] == ["0", "1", "2", "3", "4"]
+
+
+def test_a_burst_is_cut_to_the_rate_and_ends_with_the_newest():
+    """In process: 2000 publishes in 1 s on one topic; at most 50 Hz reach the client."""
+    view = LiveView(0).start()
+    try:
+        client = WsClient(view.url).start()
+        assert _wait(lambda: len(client.channels) >= len(TOPIC_SCHEMA) - 1)
+        time.sleep(0.3)  # subscriptions registered
+        since = time.monotonic()
+        k = 0
+        while time.monotonic() - since < 1.0:
+            k += 1
+            view.publish("/control/tracking_error", k * 1_000_000,
+                         {"error_m": [0.0, 0.0, 0.0], "norm_m": float(k)})
+            time.sleep(0.0005)
+        assert _wait(lambda: any(m["norm_m"] == k
+                                 for _, _, m in client.on("/control/tracking_error")))
+        until = time.monotonic()
+    finally:
+        view.stop()
+        client.close()
+    got = client.on("/control/tracking_error")
+    assert k > 500  # the burst was far beyond 50 Hz
+    assert 10 <= len(got) and _at_most_rate([w for w, _, _ in got], since, until)
+    assert got[-1][1] == k * 1_000_000 and got[-1][2]["norm_m"] == k  # the newest won
+    assert view.sent["/control/tracking_error"] == len(got)
 
 
 def test_publish_refuses_an_unknown_topic_without_schema():
