@@ -387,8 +387,13 @@ def test_coalesces_extrema_and_keeps_the_newest_sample():
         t = np.arange(1, n + 1, dtype=np.int64) * 20_000_000
         smax = np.linspace(300.0, 320.0, n)
         smax[37] = 399.0  # one peak among the dropped blocks
-        view.block_extrema(t, max_rotor_speed_rad_s=smax, min_rotor_speed_rad_s=smax - 50,
-                           max_tracking_error_m=np.full(n, 0.01))
+        err = np.full(n, 0.01)
+        err[-1] = np.nan  # a block without extrema does not hide the others'
+        view.block_extrema(t[:50], max_rotor_speed_rad_s=smax[:50],
+                           min_rotor_speed_rad_s=smax[:50] - 50, max_tracking_error_m=err[:50])
+        for k in range(50, n):  # the SITL's way: one block at a time
+            view.block_extrema(int(t[k]), max_rotor_speed_rad_s=smax[k],
+                               min_rotor_speed_rad_s=smax[k] - 50, max_tracking_error_m=err[k])
         pos = np.zeros((n, 3))
         pos[:, 0] = np.arange(n)
         zeros3 = np.zeros((n, 3))
@@ -405,7 +410,7 @@ def test_coalesces_extrema_and_keeps_the_newest_sample():
         client.close()
     (_, t_ext, ext), = client.on("/safety/extrema")
     assert t_ext == int(t[-1]) and ext["max_rotor_speed_rad_s"] == 399.0
-    assert ext["min_rotor_speed_rad_s"] == 250.0
+    assert ext["min_rotor_speed_rad_s"] == 250.0 and ext["max_tracking_error_m"] == 0.01
     (_, t_state, state), = client.on("/vehicle/state")
     assert t_state == int(t[-1]) and state["position_m"] == [99, 0, 0]
     assert [m["text"] for _, _, m in client.on("/mission/events")] == ["0", "1", "2", "3", "4"]

@@ -223,9 +223,7 @@ class LiveView:
             if topic not in EVENT_TOPICS:
                 if topic == EXTREMA_TOPIC.topic and topic in self._pending:
                     # coalesce: the extrema over every block since the last send
-                    _, old = self._pending[topic]
-                    payload = np.array([max(old[0], payload[0]), min(old[1], payload[1]),
-                                        max(old[2], payload[2])])
+                    payload = _coalesce_extrema(self._pending[topic][1], payload)
                 self._pending[topic] = (t_ns, payload)
                 return
             if not channel.has_sinks() and topic not in LATCHED_TOPICS:
@@ -313,8 +311,8 @@ class LiveView:
         smax, smin, err = (np.broadcast_to(np.asarray(v, float).reshape(-1), t.shape)
                            for v in (max_rotor_speed_rad_s, min_rotor_speed_rad_s,
                                      max_tracking_error_m))
-        self._put(EXTREMA_TOPIC.topic, int(t[-1]), np.array([smax.max(), smin.min(),
-                                                             err.max()]))
+        self._put(EXTREMA_TOPIC.topic, int(t[-1]), np.array(
+            [np.fmax.reduce(smax), np.fmin.reduce(smin), np.fmax.reduce(err)]))
 
     def mavlink(self, t_ns: int, direction: str, msg: Any) -> None:
         """A pymavlink message on /mavlink/<in|out>/<NAME> (encoded only when sent)."""
@@ -354,6 +352,13 @@ class LiveView:
         from qpsfly.telemetry.writer import terrain_grid_payload
 
         self._put("/terrain/grid", int(t_ns), terrain_grid_payload(elevation_map))
+
+
+def _coalesce_extrema(old: np.ndarray, new: np.ndarray) -> np.ndarray:
+    """[max rotor speed, min rotor speed, max tracking error] over both rows; a row's NaN
+    (a block without extrema, e.g. disarmed) does not hide the other row's values."""
+    return np.array([np.fmax(old[0], new[0]), np.fmin(old[1], new[1]),
+                     np.fmax(old[2], new[2])])
 
 
 def _encode(t_ns: int, payload: Any, topic: str = "") -> bytes:
