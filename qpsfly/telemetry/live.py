@@ -17,8 +17,8 @@ coalesced instead: the maxima and minimum over the dropped blocks, so no peak is
 The event topics (:data:`EVENT_TOPICS`: ``/mission/events``, ``/log``,
 ``/safety/violations``, ``/mission/plan``, ``/terrain/grid``) are rare and are never
 dropped: each is sent at once. ``/mission/plan`` and ``/terrain/grid`` are sent again when
-a client subscribes to them, since a viewer that connects later would otherwise never see
-them. Nothing is encoded for a topic no client subscribes to.
+they get a subscriber (none before), since a viewer that connects later would otherwise
+never see them. Nothing is encoded for a topic no client subscribes to.
 
 Every fixed topic of the log is advertised at start (so a viewer can subscribe before the
 first event); ``/mavlink/<in|out>/<MSG>`` topics are advertised at their first message.
@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import queue
 import threading
 import time
 from collections.abc import Mapping
@@ -60,7 +59,7 @@ DEFAULT_PORT = 8765
 #: Sent whole, never rate-limited.
 EVENT_TOPICS = frozenset({MissionEventRecord.TOPIC, "/log", SafetyViolationRecord.TOPIC,
                           MissionPlanRecord.TOPIC, "/terrain/grid"})
-#: Re-sent when a client subscribes (the latest message of each).
+#: Re-sent (the latest message of each) when the topic goes from no subscriber to one.
 LATCHED_TOPICS = frozenset({MissionPlanRecord.TOPIC, "/terrain/grid"})
 _LOG_LEVELS = {"debug": 1, "info": 2, "warning": 3, "warn": 3, "error": 4, "fatal": 5}
 
@@ -106,7 +105,10 @@ class LiveView:
         # topic -> (log time ns, payload: bytes | dict | pymavlink message | extrema row)
         self._pending: dict[str, tuple[int, Any]] = {}
         self._latest: dict[str, tuple[int, bytes]] = {}  # LATCHED_TOPICS, as sent
-        self._resend: queue.SimpleQueue[str] = queue.SimpleQueue()
+        # LATCHED_TOPICS that had a subscriber at the last tick; no ServerListener: its
+        # callbacks come from the server's threads and would contend for the GIL with a
+        # thread inside Channel.log
+        self._subscribed: set[str] = set()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -124,22 +126,11 @@ class LiveView:
         except ImportError:
             raise LiveViewError("--foxglove needs foxglove-sdk (pip install foxglove-sdk)") \
                 from None
-        from foxglove.websocket import ServerListener
-
-        view = self
-
-        class _Listener(ServerListener):
-            def on_subscribe(self, client, channel) -> None:
-                # no lock here: the server calls this holding its own locks, which
-                # Channel.log (called under view._lock) takes too
-                if channel.topic in LATCHED_TOPICS:
-                    view._resend.put(channel.topic)
-
         self._context = foxglove.Context()
         try:
             self._server = foxglove.start_server(
                 name=self.name, host=self.host, port=self.requested_port,
-                context=self._context, server_listener=_Listener())
+                context=self._context)
         except RuntimeError as exc:
             text = str(exc)
             if "in use" in text.lower():
@@ -267,13 +258,12 @@ class LiveView:
             if self._server is None:
                 return
             pending, self._pending = self._pending, {}
-            resend = set()
-            while not self._resend.empty():
-                resend.add(self._resend.get_nowait())
-            for topic in resend:
-                if topic in self._latest:
-                    t_ns, data = self._latest[topic]
+            for topic in LATCHED_TOPICS:
+                listened = self._channels[topic].has_sinks()
+                if listened and topic not in self._subscribed and topic in self._latest:
+                    t_ns, data = self._latest[topic]  # a first subscriber gets the latest
                     self._log(topic, self._channels[topic], data, t_ns)
+                (self._subscribed.add if listened else self._subscribed.discard)(topic)
             for topic, (t_ns, payload) in pending.items():
                 channel = self._channels[topic]
                 if channel.has_sinks():
@@ -333,7 +323,7 @@ class LiveView:
         self._put(record.TOPIC, int(t_ns), dataclasses.asdict(record))
 
     def plan(self, t_ns: int, plan: MissionPlanRecord | Mapping[str, Any]) -> None:
-        """The /mission/plan message (never dropped; re-sent to each new subscriber)."""
+        """The /mission/plan message (never dropped; re-sent to a first subscriber)."""
         payload = plan.to_payload() if isinstance(plan, MissionPlanRecord) else dict(plan)
         payload.setdefault("mission_start_ns", int(t_ns))
         payload.setdefault("leg_durations_s", [])
@@ -347,7 +337,7 @@ class LiveView:
                                       "file": "", "line": 0})
 
     def terrain_grid(self, t_ns: int, elevation_map: Any) -> None:
-        """The DSM as /terrain/grid (foxglove.Grid), the log's message (re-sent to each new
+        """The DSM as /terrain/grid (foxglove.Grid), the log's message (re-sent to a first
         subscriber)."""
         from qpsfly.telemetry.writer import terrain_grid_payload
 
