@@ -22,6 +22,7 @@ broadcasts (STATUSTEXT, MISSION_CURRENT, telemetry) go to everyone.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
@@ -81,12 +82,41 @@ def _finite(*values) -> bool:
     return all(isinstance(v, (int, float)) and math.isfinite(v) for v in values)
 
 
+#: A retransmitted command -- COMMAND_LONG with ``confirmation`` > 0, or the same datagram
+#: again (same sender and packet sequence number) -- this many wall seconds after the
+#: original, with the same parameters, is answered with the original result and not run
+#: again: a retry whose ACK was lost must not restart what the first copy started (an AUTO
+#: switch arriving after the mission completed would otherwise fly it again).
+RETRANSMISSION_WINDOW_S = 10.0
+#: Commands remembered for that, at most (oldest forgotten first).
+_EXECUTED_MAX = 64
+
+
+@dataclass(frozen=True)
+class _Executed:
+    """A command this adapter ran: what it was and what it answered."""
+
+    params: tuple[float, ...]
+    packet_seq: int
+    result: int
+    wall_s: float
+
+    def repeated_by(self, params: list[float], packet_seq: int, confirmation: int,
+                    wall_s: float) -> bool:
+        same = all(a == b or (math.isnan(a) and math.isnan(b))
+                   for a, b in zip(self.params, map(float, params)))
+        return (same and wall_s - self.wall_s <= RETRANSMISSION_WINDOW_S
+                and (confirmation > 0 or packet_seq == self.packet_seq))
+
+
 class MavlinkAdapter:
     """Decodes messages for one :class:`sim.vehicle.Vehicle` and queues the replies."""
 
     def __init__(self, vehicle: Vehicle, signing_required: bool = False):
         self.vehicle = vehicle
         self.signing_required = bool(signing_required)
+        #: (address, sysid, compid, command) -> the last state-changing run of it.
+        self._executed: dict[tuple, _Executed] = {}
 
     # ================================================================== in
     def handle(self, msg, wall_s: float) -> None:
@@ -105,7 +135,7 @@ class MavlinkAdapter:
                 v.commander.gcs_heartbeat(wall_s)
             return
         if mtype in ("COMMAND_LONG", "COMMAND_INT"):
-            self._on_command(msg, signed_ok)
+            self._on_command(msg, signed_ok, wall_s)
             return
         for_us = getattr(msg, "target_system", 0) in (0, v.sysid)
         if mtype in MissionServer.MESSAGE_TYPES:
@@ -180,7 +210,7 @@ class MavlinkAdapter:
             command, int(result), progress, param2, msg.get_srcSystem(), msg.get_srcComponent()
         )
 
-    def _on_command(self, msg, signed_ok: bool) -> None:
+    def _on_command(self, msg, signed_ok: bool, wall_s: float = 0.0) -> None:
         v = self.vehicle
         if msg.target_system != v.sysid or msg.target_component not in (
             0, MAV_COMP_ID_AUTOPILOT1
@@ -202,7 +232,19 @@ class MavlinkAdapter:
         if handler is None:
             self._reply(msg, self._ack(cmd, MavResult.UNSUPPORTED, msg))
             return
+        key = (source_address(msg), msg.get_srcSystem(), msg.get_srcComponent(), cmd)
+        state_changing = cmd not in _READ_ONLY_COMMANDS
+        before = self._executed.get(key) if state_changing else None
+        if before is not None and before.repeated_by(
+                p, msg.get_seq(), int(getattr(msg, "confirmation", 0)), wall_s):
+            self._reply(msg, self._ack(cmd, before.result, msg))
+            return
         result, follow_up = handler(self, p, frame)
+        if state_changing:
+            self._executed.pop(key, None)
+            self._executed[key] = _Executed(tuple(p), msg.get_seq(), int(result), wall_s)
+            while len(self._executed) > _EXECUTED_MAX:
+                self._executed.pop(next(iter(self._executed)))
         self._reply(msg, self._ack(cmd, result, msg), *follow_up)
 
     def _cmd_arm(self, p, frame):

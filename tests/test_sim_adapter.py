@@ -353,3 +353,59 @@ def test_a_silent_upload_is_re_requested_then_cancelled_in_wall_time():
     assert len(repeats) == 5 and cancel_at == pytest.approx(11.5)  # within 2 s
     assert v.missions.mission == tuple(old)
     assert any(e.name == "statustext" and "timed out" in e.text for e in wire.events)
+
+
+def _retransmit(wire, cmd, *params, confirmation=1):
+    """The ground station's retry of its last command (new packet, ``confirmation`` > 0)."""
+    p = list(params) + [0.0] * (7 - len(params))
+    out = wire.send(mavlink.MAVLink_command_long_message(wire.vehicle.sysid, 1, cmd,
+                                                         confirmation, *p))
+    return next(m for m in out if m.get_type() == "COMMAND_ACK")
+
+
+def test_a_late_retry_of_auto_does_not_fly_the_finished_mission_again():
+    from test_sim_support import square_items
+
+    from sim.auto import MissionState
+
+    v = make_vehicle()
+    wire = Wire(v)
+    assert wire.upload(square_items(v, [[0, 0, 0], [3, 0, 2], [3, 3, 2]], [0, 3, 6])) == 0
+    assert v.arm().accepted
+    first_packet_seq = wire.gcs.seq
+    ack, _ = wire.command(mavlink.MAV_CMD_DO_SET_MODE, 1, mavlink.COPTER_MODE_AUTO)
+    assert ack.result == 0
+    while v.mode == Mode.AUTO and v.t_s < 30.0:
+        v.step(20, 1.0)
+        wire.events += v.drain()[1]
+    assert v.mission_state == MissionState.COMPLETE and v.mode == Mode.LOITER
+    # the retry of that DO_SET_MODE (its ACK was lost) arrives now: answered, not re-run
+    ack = _retransmit(wire, mavlink.MAV_CMD_DO_SET_MODE, 1, mavlink.COPTER_MODE_AUTO)
+    assert ack.result == 0 and v.mode == Mode.LOITER
+    assert v.mission_state == MissionState.COMPLETE
+    # the first datagram again (a duplicating, reordering link): also not re-run
+    wire.gcs.seq = first_packet_seq
+    ack, _ = wire.command(mavlink.MAV_CMD_DO_SET_MODE, 1, mavlink.COPTER_MODE_AUTO)
+    assert ack.result == 0 and v.mode == Mode.LOITER
+    assert sum(e.name == "mission_start" for e in wire.events) == 1
+    # a new command (first transmission, new packet) is flown, as ArduCopter does
+    ack, _ = wire.command(mavlink.MAV_CMD_DO_SET_MODE, 1, mavlink.COPTER_MODE_AUTO)
+    assert ack.result == 0 and v.mode == Mode.AUTO
+    wire.events += v.drain()[1]
+    assert sum(e.name == "mission_start" for e in wire.events) == 2
+
+
+def test_a_retry_with_other_parameters_or_too_late_is_a_new_command():
+    v = make_vehicle()
+    wire = Wire(v)
+    ack, _ = wire.command(mavlink.MAV_CMD_DO_SET_MODE, 1, mavlink.COPTER_MODE_LOITER)
+    assert ack.result == 0 and v.mode == Mode.LOITER
+    ack = _retransmit(wire, mavlink.MAV_CMD_DO_SET_MODE, 1, mavlink.COPTER_MODE_GUIDED)
+    assert ack.result == 0 and v.mode == Mode.GUIDED  # other parameters: run
+    wire.wall_s += 11.0  # beyond the retransmission window
+    ack, _ = wire.command(mavlink.MAV_CMD_DO_SET_MODE, 1, mavlink.COPTER_MODE_LOITER)
+    assert v.mode == Mode.LOITER
+    wire.wall_s += 11.0
+    v.set_mode(Mode.GUIDED)
+    ack = _retransmit(wire, mavlink.MAV_CMD_DO_SET_MODE, 1, mavlink.COPTER_MODE_LOITER)
+    assert ack.result == 0 and v.mode == Mode.LOITER  # a stale "retry" is a new command
