@@ -154,3 +154,30 @@ def test_vehicle_state_round_trip_and_validation():
     sim = Simulator(PARAMS, initial_state=state)
     with pytest.raises(DynamicsError):
         sim.advance(-1)
+
+
+def test_reference_at_equals_the_trajectory_in_any_query_order():
+    sim = Simulator(PARAMS, initial_state=VehicleState.at_rest(START, PARAMS))
+    route = PiecewisePolynomial.from_waypoints(
+        [START, START + [8.0, 4.0, 2.0], START + [3.0, 9.0, 1.0]], [1.0, 5.0, 8.0])
+    sim.set_reference(route)
+    times = np.concatenate([np.linspace(-1.0, 10.0, 221), [1.0, 5.0, 8.0, 4.999999]])
+    np.random.default_rng(3).shuffle(times)  # the piece cursor must search both ways
+    for t in times:
+        np.testing.assert_array_equal(sim.reference_at(t), route.evaluate(t))
+    with pytest.raises(DynamicsError):
+        sim.reference_at(float("nan"))
+
+
+def test_state_follows_every_advance_and_arming():
+    sim = Simulator(PARAMS, initial_state=VehicleState.at_rest(START, PARAMS, hovering=False),
+                    plant=PlantOptions(ground_altitude_m=START[2]))
+    sim.set_reference(PiecewisePolynomial.hold(START + [0.0, 0.0, 2.0], 0.0))
+    landed = sim.state
+    assert sim.state is landed  # unchanged state: the same object
+    sim.armed = True
+    assert sim.state.thrust_n == pytest.approx(PARAMS.weight_n)
+    assert landed.thrust_n == 0.0
+    sim.advance(2000)
+    assert sim.state.position_m[2] > START[2] + 1.0
+    np.testing.assert_array_equal(landed.position_m, START)

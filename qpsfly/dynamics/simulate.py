@@ -253,14 +253,19 @@ def _kernel_state(initial: VehicleState, params: QPSParams, armed: bool) -> np.n
 
 
 class _Trajectory:
-    """Flat arrays of a PiecewisePolynomial for the kernel (cached per object)."""
+    """Flat arrays of a PiecewisePolynomial for the kernel (cached per object).
 
-    __slots__ = ("breaks", "dcoeffs", "source")
+    ``cursor`` is the piece the last :meth:`Simulator.reference_at` used: the next query
+    (usually a little later) starts its search there.
+    """
+
+    __slots__ = ("breaks", "cursor", "dcoeffs", "source")
 
     def __init__(self, trajectory: PiecewisePolynomial):
         self.source = trajectory
         self.breaks = np.ascontiguousarray(trajectory.breaks_s, dtype=float)
         self.dcoeffs = trajectory.derivative_coeffs()
+        self.cursor = 0
 
 
 def _run_block(
@@ -489,6 +494,9 @@ class Simulator:
         if ground is not None and initial_state.position_m[2] <= ground:
             self._state[kn.ST_ON_GROUND] = 1.0
         self._traj = _Trajectory(PiecewisePolynomial.hold(initial_state.position_m, self.t_s))
+        # VehicleState of self._state, built on first use after each change: the SITL
+        # reads the state several times per 20 ms chunk
+        self._state_view: VehicleState | None = None
 
     # ------------------------------------------------------------------ clock and state
     @property
@@ -501,7 +509,10 @@ class Simulator:
 
     @property
     def state(self) -> VehicleState:
-        return VehicleState._from_kernel(self._state)
+        view = self._state_view
+        if view is None:
+            view = self._state_view = VehicleState._from_kernel(self._state)
+        return view
 
     @property
     def rotor_speed_rad_s(self) -> np.ndarray:
@@ -531,6 +542,7 @@ class Simulator:
         self._state[kn.ST_P] = thrust
         self._state[kn.ST_DP] = 0.0
         self._state[kn.ST_ARMED] = 1.0 if value else 0.0
+        self._state_view = None
 
     # ------------------------------------------------------------------ reference
     def set_reference(self, trajectory: PiecewisePolynomial) -> None:
@@ -544,8 +556,19 @@ class Simulator:
         return self._traj.source
 
     def reference_at(self, t_s: float) -> np.ndarray:
-        """The current reference (5, 3) at ``t_s``."""
-        return self._traj.source.evaluate(t_s)
+        """The current reference (5, 3) at ``t_s`` (seconds).
+
+        The kernel's own evaluation (the same Horner sums as
+        ``PiecewisePolynomial.evaluate``, without its vectorised set-up, which the SITL
+        would pay in every chunk).
+        """
+        t = float(t_s)
+        if not math.isfinite(t):
+            raise DynamicsError("trajectory sample times must be finite")
+        traj = self._traj
+        out = np.empty((5, 3))
+        traj.cursor = kn.eval_reference(t, traj.breaks, traj.dcoeffs, traj.cursor, out)
+        return out
 
     @property
     def disturbance_estimate_m_s2(self) -> np.ndarray:
@@ -607,5 +630,6 @@ class Simulator:
             False,
             self.limits,
         )
+        self._state_view = None
         self.t_ns += result.n_steps * self.dt_ns
         return result
