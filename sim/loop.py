@@ -9,10 +9,22 @@ time behind, the anchor is moved rather than bursting to catch up). With ``--spe
 chunks run back to back. Between chunks (and while waiting) the socket is polled, so
 protocol replies and the 1 Hz HEARTBEAT stay on wall time whatever the speed-up.
 
+At ``--speedup max`` the loop's own cost per chunk (vehicle logic, polling, streams,
+logging) would exceed the physics, so while the vehicle's per-chunk logic provably has
+nothing to do (:meth:`SitlVehicle._quiet_horizon_s`: disarmed on the ground; hovering or
+flying an AUTO leg airborne before the leg's arrival time; never in GUIDED, landing,
+a failsafe or gusts) up to ``_MAX_BATCH_CHUNKS`` chunks run in one ``Vehicle.step``,
+still sampled and bounded chunk by chunk (``Simulator.extrema_per_stride``), ending at
+the first chunk boundary at or after the next time the logic could act. The socket is
+polled between batches (a batch of 200 ms of sim time takes well under a millisecond of
+wall time), and the streams, timed in sim time but capped at 50 Hz of wall time, are
+wall-capped at that speed anyway; so the log, the telemetry and the replies are those
+of chunk-by-chunk stepping.
+
 Logging (``--log``)
 -------------------
 One sample per chunk (the log's ``sample_period_s`` = chunk_s), block extrema per chunk
-(maxima over every physics step), every MAVLink message in and out, vehicle events,
+(maxima over every physics step, stamped at the chunk's end), every MAVLink message in and out, vehicle events,
 violations, ``/mission/plan`` at each mission start and ``/terrain/grid`` once when the
 mission has terrain. Time stamps are sim time. Blocks are handed to the log in batches
 (``_FLUSH_BLOCKS`` / ``_FLUSH_WALL_S``): FlightLog's cost is mostly per call, and at
@@ -21,6 +33,7 @@ mission has terrain. Time stamps are sim time. Blocks are handed to the log in b
 
 from __future__ import annotations
 
+import math
 import operator
 import sys
 import threading
@@ -34,7 +47,7 @@ from qpsfly.frames import LocalFrame
 from sim.adapter import MAV_COMP_ID_AUTOPILOT1
 from sim.config import DEFAULT_HOME, SitlConfig, SitlError
 from sim.endpoint import MavlinkEndpoint
-from sim.vehicle import Vehicle
+from sim.vehicle import Mode, Vehicle
 
 __all__ = ["SitlVehicle"]
 
@@ -49,6 +62,9 @@ _SAMPLE_FIELDS = operator.attrgetter(
     "reference", "rotor_speed_rad_s", "rotor_command_rad_s")
 _MAX_LAG_S = 0.25
 _LOCKSTEP_POLL_S = 0.005
+# at --speedup max, most chunks stepped at once while the vehicle logic is quiet (200 ms
+# of sim time: a fraction of a millisecond of wall time between socket polls)
+_MAX_BATCH_CHUNKS = 10
 
 
 class SitlVehicle:
@@ -102,11 +118,13 @@ class SitlVehicle:
         )
         self.vehicle.offboard_lockstep = config.speedup > 1.0
         self.chunk_steps = max(1, round(config.chunk_s * self.rate_hz))
+        self._chunk_ns = self.chunk_steps * self.vehicle.sim.dt_ns
+        self._gusty = self.environment.gust_std_m_s > 0  # gusts are set once per step call
         self.endpoint: MavlinkEndpoint | None = None
         self.ready = threading.Event()
         self.log = None
         self._samples: list = []
-        self._extrema: list[tuple[int, float, float, float]] = []
+        self._extrema: list[tuple[np.ndarray, np.ndarray]] = []  # chunk-end ns, (k, 3)
         self._flush_due_wall = 0.0
         self.wall_elapsed_s = 0.0
         self._complaints = 0
@@ -170,15 +188,21 @@ class SitlVehicle:
             return None, str(exc)
 
     # -- logging ----------------------------------------------------------------------------
-    def _log_block(self, block) -> None:
+    def _log_block(self, block, t0_ns: int) -> None:
+        """Queue a block of one or more chunks that started at ``t0_ns``."""
         if self.log is None or len(block.t_s) == 0:
             return
         if not self._samples:
             self._flush_due_wall = time.monotonic() + _FLUSH_WALL_S
         self._samples.append(_SAMPLE_FIELDS(block))
-        # the block's extrema, stamped at its end; logged in bulk with the samples
-        self._extrema.append((self.vehicle.t_ns, block.max_rotor_speed_rad_s,
-                              block.min_rotor_speed_rad_s, block.max_tracking_error_m))
+        # each chunk's extrema, stamped at its end (the block's end for a cut-short one)
+        ext = block.stride_extrema
+        if ext is None:
+            ext = np.array([[block.max_rotor_speed_rad_s, block.min_rotor_speed_rad_s,
+                             block.max_tracking_error_m]])
+        ends = t0_ns + self._chunk_ns * np.arange(1, len(ext) + 1, dtype=np.int64)
+        np.minimum(ends, self.vehicle.t_ns, out=ends)
+        self._extrema.append((ends, ext))
         if len(self._samples) >= _FLUSH_BLOCKS or time.monotonic() >= self._flush_due_wall:
             self._flush_samples()
 
@@ -190,9 +214,9 @@ class SitlVehicle:
 
         t_s, pos, vel, eul, omg, thrust, ref, rot, cmd = (
             np.concatenate(column) for column in zip(*blocks))
-        ext = np.array([row[1:] for row in extrema], dtype=float)
+        ext = np.concatenate([e[1] for e in extrema])
         self.log.block_extrema(
-            np.array([row[0] for row in extrema], dtype=np.int64),
+            np.concatenate([e[0] for e in extrema]),
             max_rotor_speed_rad_s=ext[:, 0], min_rotor_speed_rad_s=ext[:, 1],
             max_tracking_error_m=ext[:, 2],
         )
@@ -224,6 +248,14 @@ class SitlVehicle:
         for msg in messages:
             self.endpoint.send(msg)
             if self.log is not None:
+                self.log.mavlink(t_ns, "out", msg)
+
+    def _send_telemetry(self, messages) -> None:
+        """Periodic messages: packed together into as few datagrams as fit."""
+        self.endpoint.send_many(messages)
+        if self.log is not None:
+            t_ns = self.vehicle.t_ns
+            for msg in messages:
                 self.log.mavlink(t_ns, "out", msg)
 
     def _flush_outbox(self) -> None:
@@ -277,6 +309,50 @@ class SitlVehicle:
                 self.endpoint.close()
         return 0
 
+    def _quiet_horizon_s(self) -> float:
+        """Sim time (s) before which the vehicle's per-chunk logic cannot act; -inf if it may.
+
+        ``Vehicle.step`` after each chunk looks for takeoff and landing, waypoints reached,
+        a touchdown to disarm on, failsafes and the offboard watchdog and lockstep. None of
+        them can fire while the vehicle is disarmed and resting on the ground, or armed,
+        airborne and neither landing, taking off, in a failsafe nor in GUIDED -- in AUTO
+        only until the next waypoint's arrival time (a waypoint counts as reached from
+        then on). Gusts are held over a step call, so a gusty vehicle is stepped chunk by
+        chunk too.
+        """
+        v = self.vehicle
+        if self._gusty:
+            return -math.inf
+        if not v.armed:
+            quiet = v.sim.on_ground and not v.ground.airborne
+            return math.inf if quiet else -math.inf
+        mode = v.mode
+        if (mode == Mode.GUIDED or not v.ground.airborne or v.touchdown.landing
+                or v.ground.takeoff_target_z is not None or v.commander.critical):
+            return -math.inf
+        if mode == Mode.AUTO:
+            active = v.active
+            if active is None or active.next_index >= len(active.seqs):
+                return -math.inf
+            return active.arrivals_s[active.next_index] - 1e-9
+        return math.inf
+
+    def _batch_chunks(self, end_s: float | None) -> int:
+        """How many chunks the next ``Vehicle.step`` may run at ``--speedup max``."""
+        v = self.vehicle
+        t_s = v.t_s
+        horizon = self._quiet_horizon_s()
+        if end_s is not None:
+            horizon = min(horizon, end_s - 1e-9)
+        if horizon <= t_s:
+            return 1
+        chunk_s = self._chunk_ns * 1e-9
+        # end at the first chunk boundary at or after the horizon, where chunk-by-chunk
+        # stepping would first look
+        n = math.ceil((horizon - t_s) / chunk_s) if math.isfinite(horizon) else (
+            _MAX_BATCH_CHUNKS)
+        return max(1, min(n, _MAX_BATCH_CHUNKS))
+
     def _loop(self, stop: threading.Event) -> None:
         cfg = self.config
         v = self.vehicle
@@ -293,18 +369,27 @@ class SitlVehicle:
             self._receive(wall)
             if end_s is not None and v.t_s >= end_s - 1e-9:
                 break
+            n_chunks = self._batch_chunks(end_s) if cfg.max_speed else 1
             due = cfg.max_speed or v.t_s + chunk_s <= sim0 + (wall - wall0) * cfg.speedup + 1e-9
-            held = due and not v.may_advance(chunk_s, wall)
+            held = due and not v.may_advance(n_chunks * chunk_s, wall)
+            if held and n_chunks > 1:
+                n_chunks = 1
+                held = not v.may_advance(chunk_s, wall)
             if due and not held:
                 if not cfg.max_speed and (sim0 + (wall - wall0) * cfg.speedup) - v.t_s > (
                     _MAX_LAG_S
                 ):
                     wall0, sim0 = wall, v.t_s  # host too slow: re-anchor, do not burst
-                block = v.step(self.chunk_steps, wall)
-                self._log_block(block)
+                t0_ns = v.t_ns
+                # sampled and bounded chunk by chunk however many chunks run (the
+                # simulator is rebuilt after a fault, so set on every step)
+                v.sim.extrema_per_stride = True
+                block = v.step(n_chunks * self.chunk_steps, wall,
+                               record_stride=self.chunk_steps)
+                self._log_block(block, t0_ns)
                 telemetry = v.telemetry(wall)
                 if telemetry:
-                    self._send(telemetry)
+                    self._send_telemetry(telemetry)
                 self._flush_outbox()
                 continue
             if held:
@@ -314,7 +399,7 @@ class SitlVehicle:
                 wall0, sim0 = wall, v.t_s
                 telemetry = v.telemetry(wall)  # keep reporting the (held) clock
                 if telemetry:
-                    self._send(telemetry)
+                    self._send_telemetry(telemetry)
             else:
                 next_event = wall0 + (v.t_s + chunk_s - sim0) / cfg.speedup
             timeout = min(next_heartbeat, next_event) - time.monotonic()

@@ -181,3 +181,38 @@ def test_state_follows_every_advance_and_arming():
     sim.advance(2000)
     assert sim.state.position_m[2] > START[2] + 1.0
     np.testing.assert_array_equal(landed.position_m, START)
+
+
+def test_extrema_per_stride_equal_stepping_stride_by_stride():
+    def make():
+        sim = Simulator(PARAMS, initial_state=VehicleState.at_rest(START, PARAMS),
+                        armed=True, limits=SafetyLimits(262.0, 0.35))  # below hover: violations
+        sim.set_reference(LEG)
+        return sim
+
+    one_by_one = make()
+    chunks = [one_by_one.advance(20, record_stride=20) for _ in range(13)]
+    tail = one_by_one.advance(7, record_stride=20)
+    strided = make()
+    strided.extrema_per_stride = True
+    block = strided.advance(13 * 20 + 7, record_stride=20)
+    assert block.n_steps == 267 and strided.t_ns == one_by_one.t_ns
+    np.testing.assert_array_equal(block.position_m,
+                                  np.concatenate([c.position_m for c in chunks + [tail]]))
+    np.testing.assert_array_equal(strided.state.as_array(), one_by_one.state.as_array())
+    expected = [(c.max_rotor_speed_rad_s, c.min_rotor_speed_rad_s, c.max_tracking_error_m)
+                for c in chunks + [tail]]
+    np.testing.assert_array_equal(block.stride_extrema, expected)
+    assert block.max_rotor_speed_rad_s == max(e[0] for e in expected)
+    assert block.violations == tuple(v for c in chunks + [tail] for v in c.violations)
+    assert len(block.violations) > 1
+    assert one_by_one.advance(20).stride_extrema is None
+
+
+def test_extrema_per_stride_are_nan_while_disarmed():
+    sim = Simulator(PARAMS, initial_state=VehicleState.at_rest(START, PARAMS, hovering=False),
+                    plant=PlantOptions(ground_altitude_m=START[2]))
+    sim.extrema_per_stride = True
+    block = sim.advance(60, record_stride=20)
+    assert block.stride_extrema.shape == (3, 3) and np.isnan(block.stride_extrema).all()
+    assert np.isnan(block.max_rotor_speed_rad_s) and len(block.t_s) == 3

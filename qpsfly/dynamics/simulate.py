@@ -161,6 +161,11 @@ class SimResult:
         State at the end of the run (after the last physics step).
     n_steps : int
         Physics steps taken.
+    stride_extrema : ndarray (m, 3) or None
+        From :meth:`Simulator.advance` with ``extrema_per_stride``: [max, min commanded
+        rotor speed (rad/s), max tracking error (m)] over every physics step of each
+        ``record_stride``-long stretch run (the last may be shorter), nan where no armed
+        step ran; None otherwise.
     """
 
     t_s: np.ndarray
@@ -180,6 +185,7 @@ class SimResult:
     max_tracking_error_m: float
     final_state: VehicleState
     n_steps: int = 0
+    stride_extrema: np.ndarray | None = None
 
     @property
     def ok(self) -> bool:
@@ -268,6 +274,47 @@ class _Trajectory:
         self.cursor = 0
 
 
+def _violations(viol: np.ndarray, limits: SafetyLimits) -> list[Violation]:
+    """The kernel's (3, 3) first-violation array as Violations."""
+    limit_values = (
+        limits.rotor_speed_max_rad_s,
+        limits.rotor_speed_min_rad_s,
+        limits.tracking_error_max_m if limits.tracking_error_max_m is not None else np.inf,
+    )
+    return [
+        Violation(kind, int(viol[i, 1]) * 1e-9, float(viol[i, 2]), float(limit_values[i]))
+        for i, kind in enumerate(VIOLATION_KINDS)
+        if viol[i, 0] > 0.0
+    ]
+
+
+def _result(rec: np.ndarray, n: int, code: int, violations: list, extrema: np.ndarray,
+            state: np.ndarray, steps_done: int,
+            stride_extrema: np.ndarray | None = None) -> SimResult:
+    ran = np.isfinite(extrema[0])
+    rec = rec[:n]
+    return SimResult(
+        t_s=rec[:, kn.REC_T_NS] * 1e-9,
+        position_m=rec[:, kn.REC_BODY : kn.REC_BODY + 3],
+        velocity_m_s=rec[:, kn.REC_BODY + 3 : kn.REC_BODY + 6],
+        euler_rad=rec[:, kn.REC_BODY + 6 : kn.REC_BODY + 9],
+        omega_body_rad_s=rec[:, kn.REC_OMEGA : kn.REC_OMEGA + 3],
+        thrust_n=rec[:, kn.REC_THRUST],
+        rotor_speed_rad_s=rec[:, kn.REC_ROTOR : kn.REC_ROTOR + 4],
+        rotor_command_rad_s=rec[:, kn.REC_CMD : kn.REC_CMD + 4],
+        reference=rec[:, kn.REC_REF : kn.REC_REF + 15].reshape(n, 5, 3),
+        tracking_error_m=rec[:, kn.REC_ERR],
+        status=_CODE_TO_STATUS[int(code)],
+        violations=tuple(sorted(violations, key=lambda v: v.time_s)),
+        max_rotor_speed_rad_s=float(extrema[0]) if ran else math.nan,
+        min_rotor_speed_rad_s=float(extrema[1]) if ran else math.nan,
+        max_tracking_error_m=float(extrema[2]) if ran else math.nan,
+        final_state=VehicleState._from_kernel(state),
+        n_steps=int(steps_done),
+        stride_extrema=stride_extrema,
+    )
+
+
 def _run_block(
     state: np.ndarray,
     prm: np.ndarray,
@@ -299,43 +346,54 @@ def _run_block(
         viol,
         extrema,
     )
-    limit_values = (
-        limits.rotor_speed_max_rad_s,
-        limits.rotor_speed_min_rad_s,
-        limits.tracking_error_max_m if limits.tracking_error_max_m is not None else np.inf,
-    )
-    violations = tuple(
-        sorted(
-            (
-                Violation(kind, int(viol[i, 1]) * 1e-9, float(viol[i, 2]), float(limit_values[i]))
-                for i, kind in enumerate(VIOLATION_KINDS)
-                if viol[i, 0] > 0.0
-            ),
-            key=lambda v: v.time_s,
-        )
-    )
-    ran = np.isfinite(extrema[0])
-    n = int(n_rec)
-    rec = rec[:n]
-    return SimResult(
-        t_s=rec[:, kn.REC_T_NS] * 1e-9,
-        position_m=rec[:, kn.REC_BODY : kn.REC_BODY + 3],
-        velocity_m_s=rec[:, kn.REC_BODY + 3 : kn.REC_BODY + 6],
-        euler_rad=rec[:, kn.REC_BODY + 6 : kn.REC_BODY + 9],
-        omega_body_rad_s=rec[:, kn.REC_OMEGA : kn.REC_OMEGA + 3],
-        thrust_n=rec[:, kn.REC_THRUST],
-        rotor_speed_rad_s=rec[:, kn.REC_ROTOR : kn.REC_ROTOR + 4],
-        rotor_command_rad_s=rec[:, kn.REC_CMD : kn.REC_CMD + 4],
-        reference=rec[:, kn.REC_REF : kn.REC_REF + 15].reshape(n, 5, 3),
-        tracking_error_m=rec[:, kn.REC_ERR],
-        status=_CODE_TO_STATUS[int(code)],
-        violations=violations,
-        max_rotor_speed_rad_s=float(extrema[0]) if ran else math.nan,
-        min_rotor_speed_rad_s=float(extrema[1]) if ran else math.nan,
-        max_tracking_error_m=float(extrema[2]) if ran else math.nan,
-        final_state=VehicleState._from_kernel(state),
-        n_steps=int(steps_done),
-    )
+    return _result(rec, int(n_rec), code, _violations(viol, limits), extrema, state,
+                   steps_done)
+
+
+def _run_strides(
+    state: np.ndarray,
+    prm: np.ndarray,
+    gains: np.ndarray,
+    traj: _Trajectory,
+    t0_ns: int,
+    dt_ns: int,
+    n_steps: int,
+    stride: int,
+    limits: SafetyLimits,
+) -> SimResult:
+    """One kernel call per stride: the block of ``_run_block`` plus each stride's extrema.
+
+    Bit-identical to one call (the kernel's state carries everything from step to step);
+    the violations are the first of each kind in every stride, as stepping stride by
+    stride reports them.
+    """
+    n_strides = -(-n_steps // stride)
+    # one row per stride, two for the stride that ends early (its stop is recorded too)
+    rec = np.empty((n_strides + 2, kn.REC_SIZE))
+    ext = np.empty((n_strides, 3))
+    ext[:] = (-np.inf, np.inf, -np.inf)
+    viol = np.zeros((3, 3))
+    violations: list[Violation] = []
+    n_rec = done = 0
+    code = kn.CODE_COMPLETED
+    j = 0
+    while j < n_strides:
+        n = min(stride, n_steps - done)
+        code, steps, k = kn.run(state, prm, gains, traj.breaks, traj.dcoeffs,
+                                t0_ns + done * dt_ns, dt_ns, n, n, False, rec[n_rec:], viol,
+                                ext[j])
+        n_rec += int(k)
+        done += int(steps)
+        j += 1
+        if viol[0, 0] or viol[1, 0] or viol[2, 0]:  # scalar reads: cheaper than any()
+            violations.extend(_violations(viol, limits))
+            viol[:] = 0.0
+        if code != kn.CODE_COMPLETED:
+            break
+    ext = ext[:j]
+    total = np.array([ext[:, 0].max(), ext[:, 1].min(), ext[:, 2].max()])
+    ext[~np.isfinite(ext[:, 0])] = math.nan  # strides without an armed step
+    return _result(rec, n_rec, code, violations, total, state, done, stride_extrema=ext)
 
 
 def _step_ns(rate_hz: float) -> int:
@@ -497,6 +555,9 @@ class Simulator:
         # VehicleState of self._state, built on first use after each change: the SITL
         # reads the state several times per 20 ms chunk
         self._state_view: VehicleState | None = None
+        #: advance() reports extrema (and first violations) per record stride; the SITL
+        #: steps several 20 ms chunks in one call and logs each chunk's extrema
+        self.extrema_per_stride = False
 
     # ------------------------------------------------------------------ clock and state
     @property
@@ -612,24 +673,31 @@ class Simulator:
         """Run ``n_steps`` physics steps; samples at the start of every stride-th step.
 
         Violations and maxima are those of this block. If the block ends early (status
-        not COMPLETED) the clock stops at the last completed step.
+        not COMPLETED) the clock stops at the last completed step. With
+        :attr:`extrema_per_stride` set, the block also carries the extrema of every
+        stride (``SimResult.stride_extrema``) and the first violation of each kind in
+        every stride, as if it had been run stride by stride.
         """
         n_steps = int(n_steps)
         record_stride = int(record_stride)
         if n_steps < 0 or record_stride < 1:
             raise DynamicsError("advance needs n_steps >= 0 and record_stride >= 1")
-        result = _run_block(
-            self._state,
-            self._prm,
-            self.gains.K,
-            self._traj,
-            self.t_ns,
-            self.dt_ns,
-            n_steps,
-            record_stride,
-            False,
-            self.limits,
-        )
+        if self.extrema_per_stride and n_steps > 0:
+            result = _run_strides(self._state, self._prm, self.gains.K, self._traj, self.t_ns,
+                                  self.dt_ns, n_steps, record_stride, self.limits)
+        else:
+            result = _run_block(
+                self._state,
+                self._prm,
+                self.gains.K,
+                self._traj,
+                self.t_ns,
+                self.dt_ns,
+                n_steps,
+                record_stride,
+                False,
+                self.limits,
+            )
         self._state_view = None
         self.t_ns += result.n_steps * self.dt_ns
         return result
