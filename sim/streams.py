@@ -99,6 +99,9 @@ class StreamScheduler:
         }
         self._next: dict[str, float] = {s.name: -math.inf for s in STREAMS}
         self._last_wall: dict[str, float] = {s.name: -math.inf for s in STREAMS}
+        # nothing is due while sim < _quiet_sim and wall < _quiet_wall, or wall <
+        # _quiet_gap (every stream within its wall cap): the loop asks after every chunk
+        self._quiet_sim = self._quiet_wall = self._quiet_gap = -math.inf
 
     @staticmethod
     def spec_for_id(msg_id: int) -> StreamSpec | None:
@@ -116,6 +119,7 @@ class StreamScheduler:
         else:
             self.interval_s[spec.name] = max(float(interval_us) * 1e-6, 1e-3)
         self._next[spec.name] = -math.inf
+        self._quiet_sim = self._quiet_wall = self._quiet_gap = -math.inf
         return True
 
     def interval_us(self, msg_id: int) -> int | None:
@@ -137,23 +141,35 @@ class StreamScheduler:
             else:
                 self.interval_s[name] = 1.0 / min(float(rate_hz), 1000.0)
             self._next[name] = -math.inf
+        self._quiet_sim = self._quiet_wall = self._quiet_gap = -math.inf
 
     def due(self, sim_s: float, wall_s: float) -> list[str]:
         """Names of the streams to send now; marks them sent."""
+        if wall_s < self._quiet_gap or (sim_s < self._quiet_sim and wall_s < self._quiet_wall):
+            return []
         out = []
+        quiet_sim = quiet_wall = quiet_gap = math.inf
         for spec in STREAMS:
-            iv = self.interval_s[spec.name]
+            name = spec.name
+            iv = self.interval_s[name]
             if iv is None:
                 continue
-            now = sim_s if spec.clock == "sim" else wall_s
-            if now < self._next[spec.name] or wall_s - self._last_wall[spec.name] < (
+            sim_clock = spec.clock == "sim"
+            now = sim_s if sim_clock else wall_s
+            if now >= self._next[name] and wall_s - self._last_wall[name] >= (
                 self.wall_min_gap_s
             ):
-                continue
-            nxt = self._next[spec.name] + iv
-            self._next[spec.name] = nxt if nxt > now else now + iv
-            self._last_wall[spec.name] = wall_s
-            out.append(spec.name)
+                nxt = self._next[name] + iv
+                self._next[name] = nxt if nxt > now else now + iv
+                self._last_wall[name] = wall_s
+                out.append(name)
+            # the earliest this stream can be due again
+            quiet_gap = min(quiet_gap, self._last_wall[name] + self.wall_min_gap_s)
+            if sim_clock:
+                quiet_sim = min(quiet_sim, self._next[name])
+            else:
+                quiet_wall = min(quiet_wall, self._next[name])
+        self._quiet_sim, self._quiet_wall, self._quiet_gap = quiet_sim, quiet_wall, quiet_gap
         return out
 
 
