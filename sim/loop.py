@@ -16,8 +16,8 @@ flying an AUTO leg airborne before the leg's arrival time; never in GUIDED, land
 a failsafe or gusts) up to ``_MAX_BATCH_CHUNKS`` chunks run in one ``Vehicle.step``,
 still sampled and bounded chunk by chunk (``Simulator.extrema_per_stride``), ending at
 the first chunk boundary at or after the next time the logic could act. The socket is
-polled between batches (a batch of 200 ms of sim time takes well under a millisecond of
-wall time), and the streams, timed in sim time but capped at 50 Hz of wall time, are
+polled between batches (a batch of 0.5 s of sim time takes about a millisecond of wall
+time), and the streams, timed in sim time but capped at 50 Hz of wall time, are
 wall-capped at that speed anyway; so the log, the telemetry and the replies are those
 of chunk-by-chunk stepping.
 
@@ -62,9 +62,9 @@ _SAMPLE_FIELDS = operator.attrgetter(
     "reference", "rotor_speed_rad_s", "rotor_command_rad_s")
 _MAX_LAG_S = 0.25
 _LOCKSTEP_POLL_S = 0.005
-# at --speedup max, most chunks stepped at once while the vehicle logic is quiet (200 ms
-# of sim time: a fraction of a millisecond of wall time between socket polls)
-_MAX_BATCH_CHUNKS = 10
+# at --speedup max, most chunks stepped at once while the vehicle logic is quiet (0.5 s of
+# sim time: about a millisecond of wall time between socket polls)
+_MAX_BATCH_CHUNKS = 25
 
 
 class SitlVehicle:

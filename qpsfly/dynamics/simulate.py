@@ -374,16 +374,16 @@ def _run_strides(
     ext[:] = (-np.inf, np.inf, -np.inf)
     viol = np.zeros((3, 3))
     violations: list[Violation] = []
+    run, breaks, dcoeffs = kn.run, traj.breaks, traj.dcoeffs
     n_rec = done = 0
     code = kn.CODE_COMPLETED
     j = 0
     while j < n_strides:
         n = min(stride, n_steps - done)
-        code, steps, k = kn.run(state, prm, gains, traj.breaks, traj.dcoeffs,
-                                t0_ns + done * dt_ns, dt_ns, n, n, False, rec[n_rec:], viol,
-                                ext[j])
-        n_rec += int(k)
-        done += int(steps)
+        code, steps, k = run(state, prm, gains, breaks, dcoeffs, t0_ns + done * dt_ns, dt_ns,
+                             n, n, False, rec[n_rec:], viol, ext[j])
+        n_rec += k
+        done += steps
         j += 1
         if viol[0, 0] or viol[1, 0] or viol[2, 0]:  # scalar reads: cheaper than any()
             violations.extend(_violations(viol, limits))
