@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Benchmark the SITL + ground link over UDP loopback (issue 5).
+"""Benchmark the SITL + ground link over UDP loopback.
 
 Prints
 
@@ -7,15 +7,22 @@ Prints
    (the paper's Table 3 waypoints and t_n, or a ``qpsfly plan`` plan.json), *including*
    telemetry and MCAP logging on both sides (vehicle ``--log``, ground ``fly`` log), as a
    ratio to real time (target >= 20x);
-2. the wall time of a 500-item mission upload (and download) on loopback (target < 1 s).
+2. in the same run, the real-time factor of ``simulate()`` in process (the same 1 kHz
+   kernel on the same route, sampled every 20 ms as the SITL logs it; median of runs just
+   before and just after the mission), the SITL's own factor over its whole run (sim time
+   / wall time from its exit line: start-up, waiting for the ground and the flight), and
+   their ratio (target: the SITL at least half as fast as simulate());
+3. the wall time of a 500-item mission upload (and download) on loopback (target < 1 s).
 
-Usage: ``python tools/bench_sitl.py [--plan plan.json] [--items 500] [--no-log]``.
-The figures depend on the host's load; nothing here gates a test.
+Usage: ``python tools/bench_sitl.py [--plan plan.json] [--items 500] [--no-log]
+[--repeat N]``. The figures depend on the host's load (printed); nothing here gates a test.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import re
 import signal
 import socket
 import subprocess
@@ -71,7 +78,9 @@ def free_port() -> int:
 
 
 def start_sitl(port: int, sysid: int, home: GeoPoint, log: Path | None) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "qpsfly", "sitl", "--out", f"udp:127.0.0.1:{port}",
+    # python -S (no site, PYTHONPATH given) measures another checkout with this venv
+    cmd = [sys.executable, *(["-S"] if sys.flags.no_site else []), "-m", "qpsfly", "sitl",
+           "--out", f"udp:127.0.0.1:{port}",
            "--sysid", str(sysid), "--speedup", "max",
            "--home", f"{home.lat_deg},{home.lon_deg},{home.alt_m}"]
     if log is not None:
@@ -90,7 +99,30 @@ def stop(proc: subprocess.Popen) -> str:
     return err
 
 
-def bench_mission(plan: Plan, with_log: bool, tmp: Path) -> None:
+_EXIT_LINE = re.compile(r"stopped at sim ([0-9.]+) s after ([0-9.]+) s wall")
+
+
+def simulate_factor(plan: Plan, repeats: int = 3) -> float:
+    """Median real-time factor of ``simulate()`` on the plan's route (1 kHz, 20 ms samples)."""
+    from qpsfly.dynamics import PiecewisePolynomial, QPSParams, simulate
+
+    params = QPSParams.compose()
+    traj = PiecewisePolynomial.from_waypoints(plan.positions_enu, plan.arrival_times_s)
+    t_end = float(plan.total_time_s)
+    simulate(params, traj, t_end_s=1.0, record_stride=20)  # compiled / loaded
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        simulate(params, traj, t_end_s=t_end, record_stride=20)
+        times.append(time.perf_counter() - t0)
+    return t_end / float(np.median(times))
+
+
+def load() -> str:
+    return "load average " + ", ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def bench_mission(plan: Plan, with_log: bool, tmp: Path) -> dict | None:
     home = plan.frame.to_geo(plan.positions_enu[0])
     port = free_port()
     vehicle_log = tmp / "vehicle.mcap" if with_log else None
@@ -116,7 +148,9 @@ def bench_mission(plan: Plan, with_log: bool, tmp: Path) -> None:
         err = stop(proc)
     if result.status is not FlyStatus.COMPLETED:
         print(f"mission FAILED: {result.message}\n{err[-2000:]}")
-        return
+        return None
+    match = _EXIT_LINE.search(err)
+    sitl = float(match.group(1)) / float(match.group(2)) if match else float("nan")
     sizes = ""
     if with_log:
         sizes = (f"; logs: vehicle {vehicle_log.stat().st_size / 1e6:.1f} MB, ground "
@@ -131,6 +165,8 @@ def bench_mission(plan: Plan, with_log: bool, tmp: Path) -> None:
     print(f"  goal distance {result.goal_distance_m:.3f} m, max path deviation "
           f"{result.max_path_deviation_m:.3f} m, waypoints reached "
           f"{len(result.reached_seqs)}/{result.n_waypoints}")
+    print(f"  SITL exit line: {match.group(0) if match else '(none)'} -> {sitl:.0f}x")
+    return {"sitl": sitl, "flight": result.vehicle_time_s / wall}
 
 
 def bench_upload(n_items: int) -> None:
@@ -167,10 +203,26 @@ def main() -> int:
     ap.add_argument("--plan", default=None, help="plan.json (default: paper Table 3)")
     ap.add_argument("--items", type=int, default=500)
     ap.add_argument("--no-log", action="store_true", help="fly without MCAP logs")
+    ap.add_argument("--repeat", type=int, default=3, help="missions flown (medians)")
     args = ap.parse_args()
     plan = read_plan(args.plan) if args.plan else table3_plan()
-    with tempfile.TemporaryDirectory() as tmp:
-        bench_mission(plan, not args.no_log, Path(tmp))
+    print(f"host: {os.cpu_count()} cores, {load()}")
+    sim_factors, runs = [simulate_factor(plan)], []
+    for _ in range(max(1, args.repeat)):
+        with tempfile.TemporaryDirectory() as tmp:
+            run = bench_mission(plan, not args.no_log, Path(tmp))
+        if run is not None:
+            runs.append(run)
+        sim_factors.append(simulate_factor(plan))
+    if runs:
+        sitl = float(np.median([r["sitl"] for r in runs]))
+        each = ", ".join(f"{r['sitl']:.0f}x" for r in runs)
+        sim = float(np.median(sim_factors))
+        print(f"real-time factors (medians of {len(runs)} missions, simulate() of "
+              f"{len(sim_factors)} runs between them; {load()}):")
+        print(f"  simulate() in process {sim:.0f}x; SITL at --speedup max over its whole "
+              f"run {sitl:.0f}x (runs: {each}); "
+              f"SITL / simulate() = {sitl / sim:.2f} (target >= 0.5)")
     bench_upload(args.items)
     return 0
 
