@@ -19,7 +19,8 @@ the first chunk boundary at or after the next time the logic could act. The sock
 polled between batches (a batch of 0.5 s of sim time takes about a millisecond of wall
 time), and the streams, timed in sim time but capped at 50 Hz of wall time, are
 wall-capped at that speed anyway; so the log, the telemetry and the replies are those
-of chunk-by-chunk stepping.
+of chunk-by-chunk stepping. For ``_LINK_BUSY_S`` of wall time after a message arrives the
+loop goes chunk by chunk again, so a mission transfer runs at the ground's pace.
 
 Logging (``--log``)
 -------------------
@@ -65,6 +66,9 @@ _LOCKSTEP_POLL_S = 0.005
 # at --speedup max, most chunks stepped at once while the vehicle logic is quiet (0.5 s of
 # sim time: about a millisecond of wall time between socket polls)
 _MAX_BATCH_CHUNKS = 25
+# chunk by chunk (the socket polled after each) for this long after a message arrives: a
+# mission transfer or command exchange goes at the ground's pace, not one reply per batch
+_LINK_BUSY_S = 0.005
 
 
 class SitlVehicle:
@@ -128,6 +132,7 @@ class SitlVehicle:
         self._flush_due_wall = 0.0
         self.wall_elapsed_s = 0.0
         self._complaints = 0
+        self._link_busy_until = -math.inf  # wall time
 
     # -- metadata ---------------------------------------------------------------------------
     def _metadata(self) -> dict:
@@ -273,7 +278,10 @@ class SitlVehicle:
                   flush=True)
 
     def _receive(self, wall_s: float) -> None:
-        for msg in self.endpoint.receive():
+        messages = self.endpoint.receive()
+        if messages:
+            self._link_busy_until = wall_s + _LINK_BUSY_S
+        for msg in messages:
             if self.log is not None and msg.get_type() != "BAD_DATA":
                 try:
                     self.log.mavlink(self.vehicle.t_ns, "in", msg)
@@ -369,7 +377,8 @@ class SitlVehicle:
             self._receive(wall)
             if end_s is not None and v.t_s >= end_s - 1e-9:
                 break
-            n_chunks = self._batch_chunks(end_s) if cfg.max_speed else 1
+            n_chunks = (self._batch_chunks(end_s)
+                        if cfg.max_speed and wall >= self._link_busy_until else 1)
             due = cfg.max_speed or v.t_s + chunk_s <= sim0 + (wall - wall0) * cfg.speedup + 1e-9
             held = due and not v.may_advance(n_chunks * chunk_s, wall)
             if held and n_chunks > 1:
