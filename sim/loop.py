@@ -25,11 +25,12 @@ loop goes chunk by chunk again, so a mission transfer runs at the ground's pace.
 Logging (``--log``)
 -------------------
 One sample per chunk (the log's ``sample_period_s`` = chunk_s), block extrema per chunk
-(maxima over every physics step, stamped at the chunk's end), every MAVLink message in and out, vehicle events,
-violations, ``/mission/plan`` at each mission start and ``/terrain/grid`` once when the
-mission has terrain. Time stamps are sim time. Blocks are handed to the log in batches
-(``_FLUSH_BLOCKS`` / ``_FLUSH_WALL_S``): FlightLog's cost is mostly per call, and at
-``--speedup max`` logging one block at a time would cost more than simulating it.
+(maxima over every physics step, stamped at the chunk's end), every MAVLink message in and
+out, vehicle events, violations, ``/mission/plan`` at each mission start and
+``/terrain/grid`` once when the mission has terrain. Time stamps are sim time. Blocks are
+handed to the log in batches (``_FLUSH_BLOCKS`` / ``_FLUSH_WALL_S``): FlightLog's cost is
+mostly per call, and at ``--speedup max`` logging one block at a time would cost more
+than simulating it.
 """
 
 from __future__ import annotations
