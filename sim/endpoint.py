@@ -29,9 +29,6 @@ __all__ = ["MavlinkEndpoint", "signing_timestamp"]
 
 _EPOCH_2015 = 1420070400.0
 _MAX_DATAGRAM = 65535
-# send_many() fills datagrams up to this size: under a 1500-byte Ethernet MTU (IPv4 + UDP
-# headers included), so a remote --out receives them unfragmented
-_BATCH_BYTES = 1400
 
 
 def signing_timestamp(unix_s: float | None = None) -> int:
@@ -162,38 +159,8 @@ class MavlinkEndpoint:
     # -- send -------------------------------------------------------------------------------
     def send(self, msg) -> bytes:
         """Pack ``msg`` (seq, signature) and send it to every output and peer."""
-        buf = self._pack(msg)
-        self._sendto_all(buf)
-        return buf
-
-    def send_many(self, msgs) -> int:
-        """Send ``msgs`` in order, several MAVLink packets per datagram (up to
-        ``_BATCH_BYTES``); returns the datagrams sent to each destination.
-
-        For telemetry: every MAVLink parser reads a datagram as a byte stream, and one
-        datagram per message would make each stream cost a syscall and a wake-up of the
-        receiver.
-        """
-        batch, size, datagrams = [], 0, 0
-        for msg in msgs:
-            buf = self._pack(msg)
-            if batch and size + len(buf) > _BATCH_BYTES:
-                self._sendto_all(b"".join(batch))
-                batch, size, datagrams = [], 0, datagrams + 1
-            batch.append(buf)
-            size += len(buf)
-        if batch:
-            self._sendto_all(b"".join(batch))
-            datagrams += 1
-        return datagrams
-
-    def _pack(self, msg) -> bytes:
         buf = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
-        self.packets_out += 1
-        return buf
-
-    def _sendto_all(self, buf: bytes) -> None:
         for addr in self._outputs + list(self._peers):
             try:
                 self.sock.sendto(buf, addr)
@@ -201,3 +168,5 @@ class MavlinkEndpoint:
                 pass  # loopback buffer full: UDP may drop, so may we
             except OSError:
                 pass  # nobody listening on that output yet
+        self.packets_out += 1
+        return buf

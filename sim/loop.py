@@ -256,14 +256,6 @@ class SitlVehicle:
             if self.log is not None:
                 self.log.mavlink(t_ns, "out", msg)
 
-    def _send_telemetry(self, messages) -> None:
-        """Periodic messages: packed together into as few datagrams as fit."""
-        self.endpoint.send_many(messages)
-        if self.log is not None:
-            t_ns = self.vehicle.t_ns
-            for msg in messages:
-                self.log.mavlink(t_ns, "out", msg)
-
     def _flush_outbox(self) -> None:
         out, events = self.vehicle.drain()
         if out:
@@ -399,7 +391,7 @@ class SitlVehicle:
                 self._log_block(block, t0_ns)
                 telemetry = v.telemetry(wall)
                 if telemetry:
-                    self._send_telemetry(telemetry)
+                    self._send(telemetry)
                 self._flush_outbox()
                 continue
             if held:
@@ -409,7 +401,7 @@ class SitlVehicle:
                 wall0, sim0 = wall, v.t_s
                 telemetry = v.telemetry(wall)  # keep reporting the (held) clock
                 if telemetry:
-                    self._send_telemetry(telemetry)
+                    self._send(telemetry)
             else:
                 next_event = wall0 + (v.t_s + chunk_s - sim0) / cfg.speedup
             timeout = min(next_heartbeat, next_event) - time.monotonic()

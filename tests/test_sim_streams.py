@@ -1,12 +1,10 @@
-"""Telemetry scheduling (sim/streams.py) and batched sending (sim/endpoint.py), real UDP."""
+"""Telemetry scheduling (sim/streams.py): which streams are due when."""
 
 import math
-import socket
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sim.endpoint import MavlinkEndpoint
 from sim.streams import STREAMS, StreamScheduler
 
 
@@ -52,36 +50,3 @@ def test_due_equals_the_plain_rule_at_any_speed_and_after_interval_changes():
         assert sched.due(sim_s, wall_s) == expected, i
         sent += len(expected)
     assert sent > 1000
-
-
-def _gcs() -> socket.socket:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    s.settimeout(2.0)
-    return s
-
-
-def test_send_many_packs_messages_in_order_into_datagrams_of_at_most_1400_bytes():
-    gcs = _gcs()
-    endpoint = MavlinkEndpoint(7, 1, [gcs.getsockname()], bind_host="127.0.0.1")
-    try:
-        # no zero fields (MAVLink 2 trims trailing zeros): 12 + 28 = 40 bytes each
-        msgs = [mavlink.MAVLink_attitude_message(i + 1, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
-                for i in range(120)]
-        datagrams = endpoint.send_many(msgs)
-        assert datagrams == math.ceil(len(msgs) / (1400 // 40)) == 4
-        parser = mavlink.MAVLink(None)
-        got, sizes = [], []
-        for _ in range(datagrams):
-            data = gcs.recv(65535)
-            sizes.append(len(data))
-            got.extend(parser.parse_buffer(data) or [])
-        assert max(sizes) <= 1400
-        assert sizes == [1400, 1400, 1400, 600]
-        assert [m.time_boot_ms for m in got] == list(range(1, 121))
-        assert [m.get_seq() for m in got] == [i % 256 for i in range(120)]
-        assert endpoint.packets_out == 120
-        assert endpoint.send_many([]) == 0
-    finally:
-        endpoint.close()
-        gcs.close()

@@ -91,7 +91,7 @@ def _instrument(clock: _PartClock) -> None:
     sim.vehicle.build_message = _timed_function(sim.vehicle.build_message, "streams/encoding",
                                                 clock)
     _wrap(mavlink.MAVLink_message, "pack", "streams/encoding", clock)
-    for name in ("send", "receive", "send_many"):
+    for name in ("send", "receive"):
         if hasattr(sim.endpoint.MavlinkEndpoint, name):
             _wrap(sim.endpoint.MavlinkEndpoint, name, "socket I/O", clock)
     for name in ("_log_block", "_flush_samples", "_log_events"):
