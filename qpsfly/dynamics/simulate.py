@@ -166,6 +166,11 @@ class SimResult:
         step, m/s (>= 0); nan if no armed step ran.
     max_tilt_deg : float
         Largest flown tilt of b3 from vertical over every armed step, degrees.
+    stride_extrema : ndarray (m, 3) or None
+        From :meth:`Simulator.advance` with ``extrema_per_stride``: [max, min commanded
+        rotor speed (rad/s), max tracking error (m)] over every physics step of each
+        ``record_stride``-long stretch run (the last may be shorter), nan where no armed
+        step ran; None otherwise.
     """
 
     t_s: np.ndarray
@@ -189,6 +194,7 @@ class SimResult:
     max_climb_rate_m_s: float = math.nan
     max_descent_rate_m_s: float = math.nan
     max_tilt_deg: float = math.nan
+    stride_extrema: np.ndarray | None = None
 
     @property
     def ok(self) -> bool:
@@ -274,14 +280,77 @@ def _kernel_state(initial: VehicleState, params: QPSParams, armed: bool) -> np.n
 
 
 class _Trajectory:
-    """Flat arrays of a PiecewisePolynomial for the kernel (cached per object)."""
+    """Flat arrays of a PiecewisePolynomial for the kernel (cached per object).
 
-    __slots__ = ("breaks", "dcoeffs", "source")
+    ``cursor`` is the piece the last :meth:`Simulator.reference_at` used: the next query
+    (usually a little later) starts its search there.
+    """
+
+    __slots__ = ("breaks", "cursor", "dcoeffs", "source")
 
     def __init__(self, trajectory: PiecewisePolynomial):
         self.source = trajectory
         self.breaks = np.ascontiguousarray(trajectory.breaks_s, dtype=float)
         self.dcoeffs = trajectory.derivative_coeffs()
+        self.cursor = 0
+
+
+#: Initial extrema of a kernel run: max / min rotor speed, max tracking error, max horizontal
+#: speed, max climb, max descent, min cos(tilt).
+_EXTREMA_START = (-np.inf, np.inf, -np.inf, 0.0, -np.inf, -np.inf, np.inf)
+
+
+def _violations(viol: np.ndarray, limits: SafetyLimits) -> list[Violation]:
+    """The kernel's first-violation array (one row per kind) as Violations."""
+    kin = limits.kinematic
+    limit_values = (
+        limits.rotor_speed_max_rad_s,
+        limits.rotor_speed_min_rad_s,
+        limits.tracking_error_max_m if limits.tracking_error_max_m is not None else np.inf,
+        _limit_or_inf(None if kin is None else kin.horizontal_speed_max_m_s),
+        _limit_or_inf(None if kin is None else kin.climb_rate_max_m_s),
+        _limit_or_inf(None if kin is None else kin.descent_rate_max_m_s),
+        _limit_or_inf(None if kin is None else kin.tilt_max_deg),
+    )
+    # the kernel records the tilt as cos(tilt); the Violation carries degrees
+    values = viol[:, 2].copy()
+    values[kn.VK_TILT] = _tilt_deg(values[kn.VK_TILT])
+    return [
+        Violation(kind, int(viol[i, 1]) * 1e-9, float(values[i]), float(limit_values[i]))
+        for i, kind in enumerate(VIOLATION_KINDS)
+        if viol[i, 0] > 0.0
+    ]
+
+
+def _result(rec: np.ndarray, n: int, code: int, violations: list, extrema: np.ndarray,
+            state: np.ndarray, steps_done: int,
+            stride_extrema: np.ndarray | None = None) -> SimResult:
+    ran = np.isfinite(extrema[0])
+    rec = rec[:n]
+    return SimResult(
+        t_s=rec[:, kn.REC_T_NS] * 1e-9,
+        position_m=rec[:, kn.REC_BODY : kn.REC_BODY + 3],
+        velocity_m_s=rec[:, kn.REC_BODY + 3 : kn.REC_BODY + 6],
+        euler_rad=rec[:, kn.REC_BODY + 6 : kn.REC_BODY + 9],
+        omega_body_rad_s=rec[:, kn.REC_OMEGA : kn.REC_OMEGA + 3],
+        thrust_n=rec[:, kn.REC_THRUST],
+        rotor_speed_rad_s=rec[:, kn.REC_ROTOR : kn.REC_ROTOR + 4],
+        rotor_command_rad_s=rec[:, kn.REC_CMD : kn.REC_CMD + 4],
+        reference=rec[:, kn.REC_REF : kn.REC_REF + 15].reshape(n, 5, 3),
+        tracking_error_m=rec[:, kn.REC_ERR],
+        status=_CODE_TO_STATUS[int(code)],
+        violations=tuple(sorted(violations, key=lambda v: v.time_s)),
+        max_rotor_speed_rad_s=float(extrema[0]) if ran else math.nan,
+        min_rotor_speed_rad_s=float(extrema[1]) if ran else math.nan,
+        max_tracking_error_m=float(extrema[2]) if ran else math.nan,
+        final_state=VehicleState._from_kernel(state),
+        n_steps=int(steps_done),
+        max_horizontal_speed_m_s=float(extrema[kn.EX_HSPEED]) if ran else math.nan,
+        max_climb_rate_m_s=max(0.0, float(extrema[kn.EX_CLIMB])) if ran else math.nan,
+        max_descent_rate_m_s=max(0.0, float(extrema[kn.EX_DESCENT])) if ran else math.nan,
+        max_tilt_deg=_tilt_deg(float(extrema[kn.EX_TILT_COS])) if ran else math.nan,
+        stride_extrema=stride_extrema,
+    )
 
 
 def _run_block(
@@ -299,7 +368,7 @@ def _run_block(
     n_cap = n_steps // stride + 2
     rec = np.empty((n_cap, kn.REC_SIZE))
     viol = np.zeros((kn.N_VIOLATION_KINDS, 3))
-    extrema = np.array([-np.inf, np.inf, -np.inf, 0.0, -np.inf, -np.inf, np.inf])
+    extrema = np.array(_EXTREMA_START)
     code, steps_done, n_rec = kn.run(
         state,
         prm,
@@ -315,55 +384,57 @@ def _run_block(
         viol,
         extrema,
     )
-    kin = limits.kinematic
-    limit_values = (
-        limits.rotor_speed_max_rad_s,
-        limits.rotor_speed_min_rad_s,
-        limits.tracking_error_max_m if limits.tracking_error_max_m is not None else np.inf,
-        _limit_or_inf(None if kin is None else kin.horizontal_speed_max_m_s),
-        _limit_or_inf(None if kin is None else kin.climb_rate_max_m_s),
-        _limit_or_inf(None if kin is None else kin.descent_rate_max_m_s),
-        _limit_or_inf(None if kin is None else kin.tilt_max_deg),
-    )
-    # the kernel records the tilt as cos(tilt); the Violation carries degrees
-    values = viol[:, 2].copy()
-    values[kn.VK_TILT] = _tilt_deg(values[kn.VK_TILT])
-    violations = tuple(
-        sorted(
-            (
-                Violation(kind, int(viol[i, 1]) * 1e-9, float(values[i]), float(limit_values[i]))
-                for i, kind in enumerate(VIOLATION_KINDS)
-                if viol[i, 0] > 0.0
-            ),
-            key=lambda v: v.time_s,
-        )
-    )
-    ran = np.isfinite(extrema[0])
-    n = int(n_rec)
-    rec = rec[:n]
-    return SimResult(
-        t_s=rec[:, kn.REC_T_NS] * 1e-9,
-        position_m=rec[:, kn.REC_BODY : kn.REC_BODY + 3],
-        velocity_m_s=rec[:, kn.REC_BODY + 3 : kn.REC_BODY + 6],
-        euler_rad=rec[:, kn.REC_BODY + 6 : kn.REC_BODY + 9],
-        omega_body_rad_s=rec[:, kn.REC_OMEGA : kn.REC_OMEGA + 3],
-        thrust_n=rec[:, kn.REC_THRUST],
-        rotor_speed_rad_s=rec[:, kn.REC_ROTOR : kn.REC_ROTOR + 4],
-        rotor_command_rad_s=rec[:, kn.REC_CMD : kn.REC_CMD + 4],
-        reference=rec[:, kn.REC_REF : kn.REC_REF + 15].reshape(n, 5, 3),
-        tracking_error_m=rec[:, kn.REC_ERR],
-        status=_CODE_TO_STATUS[int(code)],
-        violations=violations,
-        max_rotor_speed_rad_s=float(extrema[0]) if ran else math.nan,
-        min_rotor_speed_rad_s=float(extrema[1]) if ran else math.nan,
-        max_tracking_error_m=float(extrema[2]) if ran else math.nan,
-        final_state=VehicleState._from_kernel(state),
-        n_steps=int(steps_done),
-        max_horizontal_speed_m_s=float(extrema[kn.EX_HSPEED]) if ran else math.nan,
-        max_climb_rate_m_s=max(0.0, float(extrema[kn.EX_CLIMB])) if ran else math.nan,
-        max_descent_rate_m_s=max(0.0, float(extrema[kn.EX_DESCENT])) if ran else math.nan,
-        max_tilt_deg=_tilt_deg(float(extrema[kn.EX_TILT_COS])) if ran else math.nan,
-    )
+    return _result(rec, int(n_rec), code, _violations(viol, limits), extrema, state,
+                   steps_done)
+
+
+def _run_strides(
+    state: np.ndarray,
+    prm: np.ndarray,
+    gains: np.ndarray,
+    traj: _Trajectory,
+    t0_ns: int,
+    dt_ns: int,
+    n_steps: int,
+    stride: int,
+    limits: SafetyLimits,
+) -> SimResult:
+    """One kernel call per stride: the block of ``_run_block`` plus each stride's extrema.
+
+    Bit-identical to one call (the kernel's state carries everything from step to step);
+    the violations are the first of each kind in every stride, as stepping stride by
+    stride reports them.
+    """
+    n_strides = -(-n_steps // stride)
+    # one row per stride, two for the stride that ends early (its stop is recorded too)
+    rec = np.empty((n_strides + 2, kn.REC_SIZE))
+    ext = np.empty((n_strides, len(_EXTREMA_START)))
+    ext[:] = _EXTREMA_START
+    viol = np.zeros((kn.N_VIOLATION_KINDS, 3))
+    violations: list[Violation] = []
+    run, breaks, dcoeffs = kn.run, traj.breaks, traj.dcoeffs
+    n_rec = done = 0
+    code = kn.CODE_COMPLETED
+    j = 0
+    while j < n_strides:
+        n = min(stride, n_steps - done)
+        code, steps, k = run(state, prm, gains, breaks, dcoeffs, t0_ns + done * dt_ns, dt_ns,
+                             n, n, False, rec[n_rec:], viol, ext[j])
+        n_rec += k
+        done += steps
+        j += 1
+        if viol[:, 0].any():
+            violations.extend(_violations(viol, limits))
+            viol[:] = 0.0
+        if code != kn.CODE_COMPLETED:
+            break
+    ext = ext[:j]
+    total = np.concatenate([ext[:, [0, 2, 3, 4, 5]].max(axis=0), ext[:, [1, 6]].min(axis=0)])
+    total = total[[0, 5, 1, 2, 3, 4, 6]]  # back to the kernel's order
+    per_stride = ext[:, :3].copy()
+    per_stride[~np.isfinite(per_stride[:, 0])] = math.nan  # strides without an armed step
+    return _result(rec, n_rec, code, violations, total, state, done,
+                   stride_extrema=per_stride)
 
 
 def _tilt_deg(cos_tilt: float) -> float:
@@ -527,6 +598,12 @@ class Simulator:
         if ground is not None and initial_state.position_m[2] <= ground:
             self._state[kn.ST_ON_GROUND] = 1.0
         self._traj = _Trajectory(PiecewisePolynomial.hold(initial_state.position_m, self.t_s))
+        # VehicleState of self._state, built on first use after each change: the SITL
+        # reads the state several times per 20 ms chunk
+        self._state_view: VehicleState | None = None
+        #: advance() reports extrema (and first violations) per record stride; the SITL
+        #: steps several 20 ms chunks in one call and logs each chunk's extrema
+        self.extrema_per_stride = False
 
     # ------------------------------------------------------------------ clock and state
     @property
@@ -539,7 +616,10 @@ class Simulator:
 
     @property
     def state(self) -> VehicleState:
-        return VehicleState._from_kernel(self._state)
+        view = self._state_view
+        if view is None:
+            view = self._state_view = VehicleState._from_kernel(self._state)
+        return view
 
     @property
     def rotor_speed_rad_s(self) -> np.ndarray:
@@ -569,6 +649,7 @@ class Simulator:
         self._state[kn.ST_P] = thrust
         self._state[kn.ST_DP] = 0.0
         self._state[kn.ST_ARMED] = 1.0 if value else 0.0
+        self._state_view = None
 
     # ------------------------------------------------------------------ reference
     def set_reference(self, trajectory: PiecewisePolynomial) -> None:
@@ -582,8 +663,19 @@ class Simulator:
         return self._traj.source
 
     def reference_at(self, t_s: float) -> np.ndarray:
-        """The current reference (5, 3) at ``t_s``."""
-        return self._traj.source.evaluate(t_s)
+        """The current reference (5, 3) at ``t_s`` (seconds).
+
+        The kernel's own evaluation (the same Horner sums as
+        ``PiecewisePolynomial.evaluate``, without its vectorised set-up, which the SITL
+        would pay in every chunk).
+        """
+        t = float(t_s)
+        if not math.isfinite(t):
+            raise DynamicsError("trajectory sample times must be finite")
+        traj = self._traj
+        out = np.empty((5, 3))
+        traj.cursor = kn.eval_reference(t, traj.breaks, traj.dcoeffs, traj.cursor, out)
+        return out
 
     @property
     def disturbance_estimate_m_s2(self) -> np.ndarray:
@@ -627,23 +719,31 @@ class Simulator:
         """Run ``n_steps`` physics steps; samples at the start of every stride-th step.
 
         Violations and maxima are those of this block. If the block ends early (status
-        not COMPLETED) the clock stops at the last completed step.
+        not COMPLETED) the clock stops at the last completed step. With
+        :attr:`extrema_per_stride` set, the block also carries the extrema of every
+        stride (``SimResult.stride_extrema``) and the first violation of each kind in
+        every stride, as if it had been run stride by stride.
         """
         n_steps = int(n_steps)
         record_stride = int(record_stride)
         if n_steps < 0 or record_stride < 1:
             raise DynamicsError("advance needs n_steps >= 0 and record_stride >= 1")
-        result = _run_block(
-            self._state,
-            self._prm,
-            self.gains.K,
-            self._traj,
-            self.t_ns,
-            self.dt_ns,
-            n_steps,
-            record_stride,
-            False,
-            self.limits,
-        )
+        if self.extrema_per_stride and n_steps > 0:
+            result = _run_strides(self._state, self._prm, self.gains.K, self._traj, self.t_ns,
+                                  self.dt_ns, n_steps, record_stride, self.limits)
+        else:
+            result = _run_block(
+                self._state,
+                self._prm,
+                self.gains.K,
+                self._traj,
+                self.t_ns,
+                self.dt_ns,
+                n_steps,
+                record_stride,
+                False,
+                self.limits,
+            )
+        self._state_view = None
         self.t_ns += result.n_steps * self.dt_ns
         return result
