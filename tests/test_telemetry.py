@@ -362,7 +362,8 @@ def test_check_passes_a_good_flight(good_log, tmp_path, capsys):
     assert code == 0, out + err
     assert "FAIL" not in out.split("\n")[-1] and "PASS" in out
     assert out.rstrip().split("\n")[-1].endswith(
-        ": PASS (19 pass, 0 fail, 1 not measured, 2 not applicable)")  # limits in 1 place
+        ": PASS (19 pass, 0 fail, 1 not measured, 6 not applicable)")  # limits in 1 place;
+    # n/a: plan vs log, altitude AGL and the four kinematic limits (none configured)
     assert "s_max 400 rad/s (log metadata (limits))" in out
     code, out, _ = run_cli(capsys, "check", path, "--map", map_file, "--json")
     assert code == 0
@@ -378,12 +379,14 @@ def test_check_passes_a_good_flight(good_log, tmp_path, capsys):
     assert names["mission complete"]["status"] == "pass"
     assert names["clearance"]["status"] == "pass" and names["clearance"]["value"] > EPS
     assert names["altitude AGL"]["status"] == "n/a"  # no ceiling configured: not a pass
+    for name in ("horizontal speed", "climb rate", "descent rate", "tilt"):
+        assert names[name]["status"] == "n/a", names[name]  # no [limits] in this log
     assert [w["source"] for w in doc["waypoints"]] == ["mission start", "event", "event"]
     # without terrain the clearance was not measured: not a PASS, whatever else held
     code, out, _ = run_cli(capsys, "check", path)
     assert code == 3, out
     assert out.rstrip().split("\n")[-1].endswith(
-        ": INCONCLUSIVE (18 pass, 0 fail, 2 not measured, 2 not applicable); "
+        ": INCONCLUSIVE (18 pass, 0 fail, 2 not measured, 6 not applicable); "
         "not measured: clearance > epsilon")
     code, out, _ = run_cli(capsys, "check", path, "--json")
     doc = json.loads(out)
@@ -542,6 +545,72 @@ def test_altitude_agl_limit_is_checked_when_configured(good_log, tmp_path, capsy
     code, out, _ = run_cli(capsys, "check", path, "--plan", high, "--json")
     doc = json.loads(out)
     assert code == 3 and "altitude AGL <= max_altitude_agl" in doc["unmeasured"]
+
+
+def test_kinematic_limits_are_measured_from_the_logged_state(good_log, tmp_path, capsys):
+    """Horizontal speed, climb and descent rate from /vehicle/state velocity, tilt of body z
+    from the logged Euler angles (cos tilt = cos phi cos theta); from the plan when it
+    configures them, the command line over it, and the first sample over named."""
+    path, cat = good_log
+    v, e = cat["velocity_m_s"], cat["euler_rad"]
+    speed = np.hypot(v[:, 0], v[:, 1])
+    tilt = np.degrees(np.arccos(np.cos(e[:, 0]) * np.cos(e[:, 1])))
+    assert speed.max() > 1.0 and tilt.max() > 1.0  # the flight moves and tilts
+    plan = tmp_path / "limits.json"
+    write_plan(_plan_with_limits(horizontal_speed_max_m_s=15.0, climb_rate_max_m_s=3.0,
+                                 descent_rate_max_m_s=1.5, tilt_max_deg=35.0), plan)
+    map_file = _clear_map_file(tmp_path)
+    code, out, _ = run_cli(capsys, "check", path, "--map", map_file, "--plan", plan, "--json")
+    doc = json.loads(out)
+    by = {c["name"]: c for c in doc["checks"]}
+    assert code == 0 and doc["verdict"] == "pass", out
+    assert by["horizontal speed"]["status"] == "pass" and by["horizontal speed"]["limit"] == 15
+    assert by["horizontal speed"]["value"] == pytest.approx(speed.max(), abs=1e-6)
+    assert by["climb rate"]["value"] == pytest.approx(max(0.0, v[:, 2].max()), abs=1e-6)
+    assert by["descent rate"]["value"] == pytest.approx(max(0.0, -v[:, 2].min()), abs=1e-6)
+    assert by["tilt"]["value"] == pytest.approx(tilt.max(), abs=1e-4)
+    assert "from the logged Euler angles" in by["tilt"]["detail"]
+    assert doc["limit_sources"]["tilt_max_deg"] == "plan"
+    assert "tilt <= tilt_max" not in doc["unmeasured"]
+    # the command line wins, and a limit broken fails its row at the first sample over
+    limit = round(float(tilt.max()) / 2.0, 3)
+    code, out, _ = run_cli(capsys, "check", path, "--map", map_file, "--plan", plan,
+                           "--tilt-max", limit, "--speed-max", "1.0", "--json")
+    doc = json.loads(out)
+    by = {c["name"]: c for c in doc["checks"]}
+    assert code == 1 and doc["limit_sources"]["tilt_max_deg"] == "command line"
+    for name, values, lim in (("tilt", tilt, limit), ("horizontal speed", speed, 1.0)):
+        row = by[name]
+        first = int(np.argmax(values > lim))
+        assert row["status"] == "fail" and row["limit"] == lim, row
+        assert row["first_t_s"] == cat["t_ns"][first] / 1e9
+        assert row["first_value"] == pytest.approx(values[first], abs=1e-4)
+    assert by["climb rate"]["status"] == "pass"  # the plan's, not broken
+    # a limit that is not a limit is bad input, one line
+    for flag, value in (("--tilt-max", "90"), ("--speed-max", "0"), ("--climb-max", "nan")):
+        code, _, err = run_cli(capsys, "check", path, flag, value)
+        assert code == 2 and err.count("\n") == 1 and "qpsfly: error:" in err, err
+
+
+def test_a_configured_limit_that_cannot_be_measured_is_inconclusive(tmp_path):
+    """A log that records a tilt limit but holds no /vehicle/state: the row is not measured
+    (SKIP), its condition is required, so the report cannot pass."""
+    from qpsfly.telemetry.check import get_check
+
+    meta = _metadata()
+    meta["limits"] = dict(meta["limits"], tilt_max_deg="35.0")
+    path = tmp_path / "no_state.mcap"
+    with FlightLog(path, metadata=meta, frame=FRAME) as log:
+        log.event(0, "armed")
+    flight = open_log(path)
+    row = get_check("tilt")(flight)[0]
+    assert row.status is CheckStatus.SKIP and row.limit == 35.0
+    assert row.detail == "no /vehicle/state samples"
+    report = check_log(flight)
+    assert "tilt <= tilt_max" in [c.value for c in report.unmeasured]
+    assert "horizontal speed <= horizontal_speed_max" not in [c.value for c in report.conditions]
+    only = check_log(flight, checks=[get_check("tilt")])
+    assert only.verdict.value == "inconclusive"
 
 
 def test_a_map_with_another_origin_is_placed_through_wgs84(good_log, tmp_path, capsys):

@@ -69,6 +69,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from enum import Enum
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -90,6 +91,7 @@ from qpsfly.telemetry.records import (
 __all__ = [
     "CHECKS",
     "CHECK_REPORT_SCHEMA",
+    "KINEMATIC_LIMIT_NAMES",
     "PAPER_CONDITIONS",
     "Check",
     "CheckLimits",
@@ -106,6 +108,7 @@ __all__ = [
     "WaypointArrival",
     "check_log",
     "flight_window",
+    "flown_kinematics",
     "get_check",
     "log_origin",
     "plan_limits",
@@ -149,6 +152,10 @@ class SafetyCondition(str, Enum):
     TRACKING = "tracking error <= delta"
     CLEARANCE = "clearance > epsilon"
     ALTITUDE_AGL = "altitude AGL <= max_altitude_agl"
+    HORIZONTAL_SPEED = "horizontal speed <= horizontal_speed_max"
+    CLIMB_RATE = "climb rate <= climb_rate_max"
+    DESCENT_RATE = "descent rate <= descent_rate_max"
+    TILT = "tilt <= tilt_max"
 
 
 #: The paper's safety conditions: required of every flight.
@@ -216,9 +223,43 @@ def _unmeasured_pass_is_skip(row: CheckRow) -> CheckRow:
     return row
 
 
+#: The mission's kinematic limits (``[limits]``, :class:`qpsfly.dynamics.KinematicLimits`
+#: field names): None = not configured, the row is not applicable.
+KINEMATIC_LIMIT_NAMES = ("horizontal_speed_max_m_s", "climb_rate_max_m_s",
+                         "descent_rate_max_m_s", "tilt_max_deg")
+
+
+
+@dataclass(frozen=True)
+class _KinematicLimit:
+    """How one kinematic limit is named in each place it appears."""
+
+    row: str  # the check row and the registered check
+    label: str  # in the limits line and in disagreement details
+    unit: str
+    condition: SafetyCondition
+    mission_key: str  # the mission file's [limits] key (the log's mission record)
+    flag: str  # the qpsfly check option
+    violation: str  # the vehicle monitor's /safety/violations kind
+
+
+_KINEMATIC = {
+    "horizontal_speed_max_m_s": _KinematicLimit(
+        "horizontal speed", "horizontal_speed_max", "m/s", SafetyCondition.HORIZONTAL_SPEED,
+        "horizontal_speed_max", "--speed-max", "horizontal_speed"),
+    "climb_rate_max_m_s": _KinematicLimit(
+        "climb rate", "climb_rate_max", "m/s", SafetyCondition.CLIMB_RATE, "climb_rate_max",
+        "--climb-max", "climb_rate"),
+    "descent_rate_max_m_s": _KinematicLimit(
+        "descent rate", "descent_rate_max", "m/s", SafetyCondition.DESCENT_RATE,
+        "descent_rate_max", "--descent-max", "descent_rate"),
+    "tilt_max_deg": _KinematicLimit(
+        "tilt", "tilt_max", "deg", SafetyCondition.TILT, "tilt_max", "--tilt-max", "tilt"),
+}
+
 #: The CheckLimits fields a source (command line, plan, log) may set, with provenance.
 LIMIT_NAMES = ("rotor_speed_max_rad_s", "tracking_error_max_m", "epsilon_m",
-               "max_altitude_agl_m", "sample_period_s")
+               "max_altitude_agl_m", "sample_period_s", *KINEMATIC_LIMIT_NAMES)
 
 
 @dataclass(frozen=True)
@@ -236,7 +277,9 @@ class LimitProvenance:
 @dataclass(frozen=True)
 class CheckLimits:
     """The bounds checked; ``None`` = unknown (rows needing it are skipped) or, for
-    ``max_altitude_agl_m``, not configured (its row is not applicable).
+    ``max_altitude_agl_m`` and the kinematic limits (``horizontal_speed_max_m_s``,
+    ``climb_rate_max_m_s``, ``descent_rate_max_m_s`` in m/s, ``tilt_max_deg`` in degrees),
+    not configured (its row is not applicable).
 
     ``provenance`` says where each came from (:meth:`source`); :meth:`from_log` fills it.
     """
@@ -247,6 +290,10 @@ class CheckLimits:
     epsilon_m: float | None = None
     max_altitude_agl_m: float | None = None
     sample_period_s: float | None = None
+    horizontal_speed_max_m_s: float | None = None
+    climb_rate_max_m_s: float | None = None
+    descent_rate_max_m_s: float | None = None
+    tilt_max_deg: float | None = None
     time_tolerance_s: float = 0.05
     time_tolerance_rel: float = 0.01
     provenance: tuple[LimitProvenance, ...] = ()
@@ -262,6 +309,9 @@ class CheckLimits:
         for k, v in given.items():
             if not math.isfinite(v) or v < 0:
                 raise LogError(f"limit {k} must be a finite number >= 0, got {v}")
+            if k in KINEMATIC_LIMIT_NAMES and not (v > 0 and (k != "tilt_max_deg" or v < 90)):
+                raise LogError(f"limit {k} must be > 0" + (" and < 90 deg" if k ==
+                               "tilt_max_deg" else "") + f", got {v:g}")
         planned = plan_limits(plan)
         recorded = recorded_limits(log)
         values: dict[str, float | None] = {}
@@ -309,12 +359,18 @@ class CheckLimits:
         """One line: each limit, its value and where it came from."""
         short = {"rotor_speed_max_rad_s": ("s_max", "rad/s"),
                  "tracking_error_max_m": ("delta", "m"), "epsilon_m": ("epsilon", "m"),
-                 "max_altitude_agl_m": ("max_altitude_agl", "m")}
+                 "max_altitude_agl_m": ("max_altitude_agl", "m"),
+                 **{k: (_KINEMATIC[k].label, _KINEMATIC[k].unit) for k in KINEMATIC_LIMIT_NAMES}}
         parts = []
+        if all(getattr(self, k) is None for k in KINEMATIC_LIMIT_NAMES):
+            # one phrase for all four: a log of the paper's configuration has none
+            short = {k: v for k, v in short.items() if k not in KINEMATIC_LIMIT_NAMES}
         for name, (label, unit) in short.items():
             v = getattr(self, name)
             parts.append(f"{label} {v:g} {unit} ({self.source(name).describe()})"
                          if v is not None else f"{label} {self.source(name).describe()}")
+        if len(short) == 4:
+            parts.append("kinematic limits not configured")
         return "limits: " + ", ".join(parts)
 
 
@@ -341,14 +397,16 @@ def plan_limits(plan: Any | None) -> dict[str, float]:
 
     ``parameters.limits`` of the planner: ``rotor_speed_max_rad_s``, ``delta_m`` (the
     tracking bound; ``tracking_error_max_m`` there is what test(T) used, delta minus the
-    reserve), ``epsilon_m``; ``parameters.max_altitude_agl_m`` when configured.
+    reserve), ``epsilon_m`` and the configured kinematic limits (null there = not
+    configured); ``parameters.max_altitude_agl_m`` when configured.
     """
     params = getattr(plan, "parameters", None) or {}
     out = {}
     for name, path in (("rotor_speed_max_rad_s", ("limits", "rotor_speed_max_rad_s")),
                        ("tracking_error_max_m", ("limits", "delta_m")),
                        ("epsilon_m", ("limits", "epsilon_m")),
-                       ("max_altitude_agl_m", ("max_altitude_agl_m",))):
+                       ("max_altitude_agl_m", ("max_altitude_agl_m",)),
+                       *((k, ("limits", k)) for k in KINEMATIC_LIMIT_NAMES)):
         v = _number(_dig(params, *path))
         if v is not None:
             out[name] = v
@@ -360,8 +418,8 @@ def recorded_limits(log: FlightLogData) -> dict[str, dict[str, float]]:
 
     The metadata ``limits`` record (what the checker has always read); the SITL's second
     copy in the ``run`` record (``run.limits``); the vehicle parameters
-    (``parameters.rotor_speed_max_rad_s``); the mission's ``[safety]`` and ``[planner]``
-    keys in the ``mission`` record; and each /mission/plan (the vehicle's
+    (``parameters.rotor_speed_max_rad_s``); the mission's ``[safety]``, ``[planner]`` and
+    ``[limits]`` keys in the ``mission`` record; and each /mission/plan (the vehicle's
     ``parameters.params.rotor_speed_max_rad_s`` and ``parameters.delta_m``).
     """
     out: dict[str, dict[str, float]] = {name: {} for name in LIMIT_NAMES}
@@ -383,7 +441,8 @@ def recorded_limits(log: FlightLogData) -> dict[str, dict[str, float]]:
     for name, path in (("rotor_speed_max_rad_s", ("safety", "rotor_speed_max")),
                        ("tracking_error_max_m", ("safety", "delta")),
                        ("epsilon_m", ("safety", "epsilon")),
-                       ("max_altitude_agl_m", ("planner", "max_altitude_agl"))):
+                       ("max_altitude_agl_m", ("planner", "max_altitude_agl")),
+                       *((k, ("limits", _KINEMATIC[k].mission_key)) for k in KINEMATIC_LIMIT_NAMES)):
         put(name, "mission [" + "] ".join(path), _dig(mission, *path))
     plans = log.get("/mission/plan")
     for msg in (plans.messages if plans is not None else ()):
@@ -1010,7 +1069,8 @@ def check_sample_topics(log: FlightLogData, lim: CheckLimits, terrain: TerrainBo
 
 _LABEL = {"rotor_speed_max_rad_s": "s_max", "tracking_error_max_m": "delta",
           "epsilon_m": "epsilon", "max_altitude_agl_m": "max_altitude_agl",
-          "sample_period_s": "sample period"}
+          "sample_period_s": "sample period",
+          **{k: _KINEMATIC[k].label for k in KINEMATIC_LIMIT_NAMES}}
 _CLOSE = 1e-9  # relative: limits written as text by one writer and read back agree to this
 
 
@@ -1309,6 +1369,92 @@ def check_altitude_agl(log: FlightLogData, lim: CheckLimits, terrain: TerrainBox
                      "<=", "m", detail, cond, **first)]
 
 
+def flown_kinematics(log: FlightLogData) -> tuple[np.ndarray, dict[str, np.ndarray]] | None:
+    """The limited quantities at every /vehicle/state sample, or None without samples.
+
+    Returns ``(t_ns, {limit name: values})``: horizontal ground speed ``|v_E, v_N|`` and
+    climb ``v_U`` / descent ``-v_U`` rate (m/s) from the logged velocity, and the tilt of
+    the body z axis from world up (degrees) from the logged Euler angles: for the 3-2-1
+    (phi, theta, psi) convention ``b3 . e3 = cos(phi) cos(theta)``, the quantity the
+    vehicle's monitor checks at every physics step. A non-finite sample gives NaN.
+    """
+    state = log.get(VehicleStateRecord.TOPIC)
+    if state is None or not len(state):
+        return None
+    v = state.field(_STATE.velocity_m_s).reshape(len(state), 3)
+    e = state.field(_STATE.euler_rad).reshape(len(state), 3)
+    with np.errstate(invalid="ignore"):
+        cos_tilt = np.clip(np.cos(e[:, 0]) * np.cos(e[:, 1]), -1.0, 1.0)
+    return state.t_ns, {
+        "horizontal_speed_max_m_s": np.hypot(v[:, 0], v[:, 1]),
+        "climb_rate_max_m_s": v[:, 2],
+        "descent_rate_max_m_s": -v[:, 2],
+        "tilt_max_deg": np.degrees(np.arccos(cos_tilt)),
+    }
+
+
+def _kinematic_check(name: str) -> CheckFunction:
+    spec = _KINEMATIC[name]
+
+    def run(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes | None,
+            plan: Any) -> list[CheckRow]:
+        limit = getattr(lim, name)
+        row = partial(CheckRow, spec.row, limit=limit, op="<=", unit=spec.unit,
+                      condition=spec.condition)
+        if limit is None:
+            return [row(status=CheckStatus.NOT_APPLICABLE,
+                        detail=f"no {spec.label} configured (mission [limits], plan or "
+                        f"{spec.flag})")]
+        flown = flown_kinematics(log)
+        if flown is None:
+            return [row(status=CheckStatus.SKIP, detail="no /vehicle/state samples")]
+        t, values = flown[0], flown[1][name]
+        ok = np.isfinite(values)
+        if not ok.any():
+            return [row(status=CheckStatus.SKIP, detail="no finite /vehicle/state sample")]
+        # the monitor's reports of this kind: maxima between samples (every physics step)
+        viol = log.get(SafetyViolationRecord.TOPIC)
+        vt = np.zeros(0, np.int64)
+        vv = np.zeros(0)
+        if viol is not None and len(viol):
+            mine = [k for k, m in enumerate(viol.messages)
+                    if m.get(_VIOLATION.kind) == spec.violation
+                    and _number(m.get(_VIOLATION.value)) is not None]
+            vt = np.asarray(viol.t_ns, dtype=np.int64)[mine]
+            vv = np.array([_number(viol.messages[k].get(_VIOLATION.value)) for k in mine],
+                          dtype=float)
+        worst = max(0.0, float(values[ok].max()), float(vv.max()) if vv.size else 0.0)
+        with np.errstate(invalid="ignore"):
+            bad = np.nonzero(values > limit)[0]
+        bad_v = np.nonzero(vv > limit)[0]
+        detail = f"{int(ok.sum())} samples of /vehicle/state" + (
+            ", tilt of body z from the logged Euler angles" if name == "tilt_max_deg" else "")
+        if vt.size:
+            detail += f"; {vt.size} /safety/violations of {spec.violation}"
+        first: dict[str, float] = {}
+        candidates = ([(int(t[bad[0]]), float(values[bad[0]]))] if bad.size else []) + (
+            [(int(vt[bad_v[0]]), float(vv[bad_v[0]]))] if bad_v.size else [])
+        if candidates:
+            t0, v0 = min(candidates)
+            first = {"first_t_s": t0 / 1e9, "first_value": v0}
+            over = f"{bad.size} samples over" + (f", {bad_v.size} monitor reports over"
+                                                   if bad_v.size else "")
+            detail = f"{over}, first at {_fmt_t(t0)}; " + detail
+        return [row(status=CheckStatus.FAIL if candidates else CheckStatus.PASS, value=worst,
+                    detail=detail, **first)]
+
+    return run
+
+
+for _name in KINEMATIC_LIMIT_NAMES:
+    _register(_KINEMATIC[_name].row,
+              f"{_KINEMATIC[_name].row} <= {_KINEMATIC[_name].label} at every /vehicle/state "
+              "sample and in every monitor report (when configured)",
+              f"largest flown {_KINEMATIC[_name].row}, {_KINEMATIC[_name].unit}"
+              + (" (body z from world up, from the logged Euler angles)"
+                 if _name == "tilt_max_deg" else ""))(_kinematic_check(_name))
+
+
 def _arrivals(log: FlightLogData, lim: CheckLimits, plan: Any | None
               ) -> tuple[list[PlannedWaypoint], list[WaypointArrival], str]:
     wps, wp_start, wp_source = planned_waypoints(log, plan)
@@ -1461,7 +1607,8 @@ def check_log(
     """Run every registered check (:data:`CHECKS`, or ``checks``) on a log (module docs).
 
     ``limits`` default to :meth:`CheckLimits.from_log` with ``plan``. The report's
-    required conditions are the paper's three and, when configured, max_altitude_agl.
+    required conditions are the paper's three and, when configured, max_altitude_agl and
+    each kinematic limit (horizontal speed, climb rate, descent rate, tilt).
     """
     lim = limits if limits is not None else CheckLimits.from_log(log, plan)
     rows: list[CheckRow] = []
@@ -1469,6 +1616,7 @@ def check_log(
         rows.extend(c(log, lim, terrain, plan))
     _, arrivals, _ = _arrivals(log, lim, plan)
     conditions = PAPER_CONDITIONS + ((SafetyCondition.ALTITUDE_AGL,)
-                                     if lim.max_altitude_agl_m is not None else ())
+                                     if lim.max_altitude_agl_m is not None else ()) + tuple(
+        _KINEMATIC[k].condition for k in KINEMATIC_LIMIT_NAMES if getattr(lim, k) is not None)
     return CheckReport(str(log.path), tuple(rows), lim, log.recovery, tuple(arrivals),
                        conditions)

@@ -32,7 +32,9 @@ def register(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "check", help="assert the safety conditions on a flight log",
         description="Check a flight log: the paper's safety conditions (rotor speed <= "
-        "s_max, tracking error <= delta, clearance > epsilon) and the mission's limits, "
+        "s_max, tracking error <= delta, clearance > epsilon) and the mission's limits "
+        "(max_altitude_agl; horizontal speed, climb and descent rate from the logged "
+        "velocity, tilt from the logged Euler angles), "
         "waypoint arrivals, mission completion, NaN, gaps, log-time order, safety violations, "
         "and that the limits the log records agree. Limits: command line, else --plan, else "
         "the log. Exit 0 pass, 1 a row fails, 3 inconclusive (a safety condition not "
@@ -49,6 +51,13 @@ def register(subparsers: Any) -> None:
     p.add_argument("--max-altitude-agl", type=float, metavar="M",
                    help="ceiling above the DSM, m (default: plan, else the log's mission; "
                    "none: not applicable)")
+    for flag, dest, what in (
+            ("--speed-max", "speed_max", "horizontal ground speed limit, m/s"),
+            ("--climb-max", "climb_max", "climb rate limit, m/s"),
+            ("--descent-max", "descent_max", "descent rate limit, m/s"),
+            ("--tilt-max", "tilt_max", "tilt limit (body z from world up), deg")):
+        p.add_argument(flag, type=float, dest=dest, metavar="V",
+                       help=f"{what} (default: plan, else the log; none: not applicable)")
     p.add_argument("--sample-period", type=float, help="sample period, s (default: log)")
     p.add_argument("--time-tolerance", type=float, default=0.05,
                    help="absolute arrival-time tolerance, s (default 0.05; the tolerance "
@@ -112,7 +121,9 @@ def _cmd_check(args: argparse.Namespace) -> int:
         limits = CheckLimits.from_log(
             log, plan, rotor_speed_max_rad_s=args.s_max, tracking_error_max_m=args.delta,
             epsilon_m=args.epsilon, max_altitude_agl_m=args.max_altitude_agl,
-            sample_period_s=args.sample_period, time_tolerance_s=args.time_tolerance,
+            sample_period_s=args.sample_period, horizontal_speed_max_m_s=args.speed_max,
+            climb_rate_max_m_s=args.climb_max, descent_rate_max_m_s=args.descent_max,
+            tilt_max_deg=args.tilt_max, time_tolerance_s=args.time_tolerance,
             time_tolerance_rel=args.time_tolerance_rel,
         )
         report = check_log(log, plan=plan, terrain=terrain, limits=limits)
