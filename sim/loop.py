@@ -102,6 +102,7 @@ class SitlVehicle:
             environment=self.environment,
             rng=np.random.default_rng(config.seed),
             disturbance_observer_rad_s=dob,
+            kinematic_limits=m.limits.kinematic() if m is not None else None,
         )
         self.vehicle.offboard_lockstep = config.speedup > 1.0
         self.chunk_steps = max(1, round(config.chunk_s * self.rate_hz))
@@ -128,6 +129,8 @@ class SitlVehicle:
             "epsilon_m": self.mission.safety.epsilon_m if self.mission else 0.65,
             "sample_period_s": self.chunk_steps / self.rate_hz,
         }
+        kin = v.kinematic_limits  # only the configured ones: the others are not applicable
+        limits.update({k: x for k, x in vars(kin).items() if x is not None} if kin else {})
         return {
             "mission": mission,
             "parameters": v.params.to_dict(),

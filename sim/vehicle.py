@@ -110,6 +110,9 @@ class Vehicle:
         Source of the gusts; required when the environment has wind.
     disturbance_observer_rad_s : float
         The controller's disturbance observer bandwidth (0 = off, the paper's controller).
+    kinematic_limits : qpsfly.dynamics.KinematicLimits, optional
+        The mission's ``[limits]``: the safety monitor reports a flown state beyond one
+        (``/safety/violations``); the reference is not clamped.
     """
 
     def __init__(self, params: QPSParams, frame: LocalFrame, home: GeoPoint, *, sysid: int = 1,
@@ -119,7 +122,7 @@ class Vehicle:
                  signing_required: bool = False, stream_wall_cap_hz: float = 50.0,
                  terrain_map=None, footprint_m: float = 0.65, environment=None,
                  rng: np.random.Generator | None = None,
-                 disturbance_observer_rad_s: float = 0.0):
+                 disturbance_observer_rad_s: float = 0.0, kinematic_limits=None):
         self.params, self.frame, self.home = params, frame, home
         self.home_m = frame.to_enu(home)
         self.sysid, self.delta_m, self.law = int(sysid), float(delta_m), law
@@ -135,6 +138,7 @@ class Vehicle:
             self.terrain_grid = SearchGrid.from_map(terrain_map)
         self.environment = environment
         self.disturbance_observer_rad_s = float(disturbance_observer_rad_s)
+        self.kinematic_limits = kinematic_limits  # monitored, never clamped
         self._gusts = None
         wind = environment.wind_model() if environment is not None else None
         if wind is not None and not wind.is_calm:
@@ -170,9 +174,12 @@ class Vehicle:
             self.params, rate_hz=self.rate_hz, law=ControlLaw(self.law),
             plant=PlantOptions(
                 ground_altitude_m=self.ground_alt_m,
-                linear_drag_n_s_m=self.environment.drag_n_s_m if self.environment else 0.0),
+                linear_drag_n_s_m=self.environment.drag_n_s_m if self.environment else 0.0,
+                quadratic_drag_n_s2_m2=(self.environment.drag_quadratic_n_s2_m2
+                                        if self.environment else 0.0)),
             limits=SafetyLimits(rotor_speed_max_rad_s=self.params.rotor_speed_max_rad_s,
-                                tracking_error_max_m=self.delta_m),
+                                tracking_error_max_m=self.delta_m,
+                                kinematic=self.kinematic_limits),
             initial_state=VehicleState.at_rest(position, self.params, hovering=False),
             t_start_s=t_ns * 1e-9, armed=False,
             disturbance_observer_rad_s=self.disturbance_observer_rad_s)

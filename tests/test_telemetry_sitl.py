@@ -43,10 +43,10 @@ def _free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-def _plan(times) -> Plan:
-    p0 = FRAME.to_enu(HOME)
+def _plan(times, home: GeoPoint = HOME) -> Plan:
+    p0 = LocalFrame(home).to_enu(home)
     pos = np.array([p0, p0 + [0, 0, 8.0], p0 + [8.0, 0, 8.0], p0 + [8.0, 8.0, 10.0]])
-    return Plan(HOME, pos, np.asarray(times, dtype=float))
+    return Plan(home, pos, np.asarray(times, dtype=float))
 
 
 class Sitl:
@@ -461,3 +461,94 @@ def test_typescript_reader_agrees_on_a_sitl_log(flights, tmp_path_factory):
                           capture_output=True, text=True, timeout=120, check=False)
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["counts"] == open_log(log_path).message_counts
+
+
+#: The campus mission's start (open ground to the north-east).
+CAMPUS_START = GeoPoint(32.2318344, -110.9543101, 753.0)
+
+
+def _limits_mission(path: Path, **limits: float) -> Path:
+    """A mission starting at CAMPUS_START (the synthetic campus terrain) with the given
+    ``[limits]`` keys (the file's names)."""
+    s = CAMPUS_START
+    lines = ["[mission]", 'name = "limits"', f"origin = [{s.lat_deg}, {s.lon_deg}, 0.0]",
+             f"start = [{s.lat_deg}, {s.lon_deg}, {s.alt_m}]",
+             f"goal = [{s.lat_deg}, {s.lon_deg}, {s.alt_m + 10.0}]", "", "[terrain]",
+             'synthetic = "ua_campus"', "", "[limits]",
+             *(f"{k} = {v}" for k, v in limits.items())]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_a_configured_limit_broken_in_flight_fails_its_row_and_unconfigured_is_na(
+        tmp_path, capsys):
+    """The good plan's 8 m legs in 5 s peak at 2.1875 * 8 / 5 = 3.5 m/s, horizontally and
+    in the climb. A mission limiting the horizontal speed to 2 m/s: the vehicle flies the
+    plan unclamped, its monitor reports horizontal_speed in /safety/violations, both copies
+    of the log's limits record the configured limits (and only those), and the check's
+    "horizontal speed" row fails at the first sample over 2 m/s. The same flight with the
+    limit removed from the log's records says n/a."""
+    mission = _limits_mission(tmp_path / "limits.toml", horizontal_speed_max=2.0,
+                              climb_rate_max=5.0, tilt_max=35.0)
+    sitl = Sitl(tmp_path, 65, "limits.mcap", mission=mission)
+    try:
+        sitl.wait_ready()
+        # not clamped, not aborted: the mission completes
+        assert sitl.fly(_plan([0.0, 5.0, 10.0, 15.0], CAMPUS_START), timeout_s=120.0)
+        time.sleep(0.3)
+    finally:
+        assert sitl.stop() == 0
+    log = open_log(sitl.log_path)
+    kinds = {m["kind"]: m for m in log.topic("/safety/violations").messages}
+    assert set(kinds) == {"horizontal_speed"}, kinds
+    assert kinds["horizontal_speed"]["limit"] == 2.0
+    assert kinds["horizontal_speed"]["value"] > 2.0
+    recorded = log.metadata_json("run")["limits"]
+    assert recorded == log.metadata_json("limits")
+    assert (recorded["horizontal_speed_max_m_s"], recorded["climb_rate_max_m_s"],
+            recorded["tilt_max_deg"]) == (2.0, 5.0, 35.0)
+    assert "descent_rate_max_m_s" not in recorded  # not configured: not recorded
+    code, doc, by = _check_json(capsys, sitl.log_path)
+    assert code == 1 and doc["verdict"] == "fail"
+    row = by["horizontal speed"]
+    assert row["status"] == "fail" and row["limit"] == 2.0, row
+    assert row["condition"] == "horizontal speed <= horizontal_speed_max"
+    assert 3.3 < row["value"] < 3.8 and 2.0 < row["first_value"] < 2.2, row
+    state = log.topic("/vehicle/state")
+    speed = np.hypot(*state.field("velocity_m_s")[:, :2].T)
+    first = int(np.argmax(speed > 2.0))
+    # the first sample over, or the monitor's report between samples just before it
+    assert state.t_ns[first] / 1e9 - 0.02 <= row["first_t_s"] <= state.t_ns[first] / 1e9
+    assert by["climb rate"]["status"] == "pass" and 3.3 < by["climb rate"]["value"] < 5.0
+    assert by["tilt"]["status"] == "pass" and 0.5 < by["tilt"]["value"] < 35.0
+    assert by["descent rate"]["status"] == "n/a"
+    assert doc["limit_sources"]["horizontal_speed_max_m_s"] == "log metadata (limits)"
+    assert by["limits recorded consistently"]["status"] == "pass"
+    assert "horizontal_speed_max in 3 places" in by["limits recorded consistently"]["detail"]
+    # the command line wins over the log: a looser limit passes that row
+    code, doc, by = _check_json(capsys, sitl.log_path, "--speed-max", "4")
+    assert by["horizontal speed"]["status"] == "pass" and by["horizontal speed"]["limit"] == 4
+    assert doc["limit_sources"]["horizontal_speed_max_m_s"] == "command line"
+
+    # the same flight, its horizontal speed limit removed from every record of the log
+    def drop(md):
+        return {k: v for k, v in md.items() if k != "horizontal_speed_max_m_s"}
+
+    no_meta = tmp_path / "no_meta.mcap"
+    _edit_metadata(sitl.log_path, no_meta, "limits", drop)
+    no_run = tmp_path / "no_run.mcap"
+    _edit_metadata(no_meta, no_run, "run", lambda md: dict(
+        md, limits=json.dumps(drop(json.loads(md["limits"])))))
+    unlimited = tmp_path / "unlimited.mcap"
+    _edit_metadata(no_run, unlimited, "mission", lambda md: dict(  # its [limits] section
+        md, limits=json.dumps(dict(json.loads(md["limits"]), horizontal_speed_max=None))))
+    code, doc, by = _check_json(capsys, unlimited)
+    assert by["horizontal speed"]["status"] == "n/a", by["horizontal speed"]
+    assert doc["limit_sources"]["horizontal_speed_max_m_s"] == "not configured"
+    assert by["tilt"]["status"] == "pass"  # the others still apply
+    # and the monitor's own report still fails the flight: it saw the vehicle too fast
+    assert code == 1 and by["no /safety/violations"]["status"] == "fail"
+    assert [r["status"] for r in by.values() if r["condition"] in (
+        "horizontal speed <= horizontal_speed_max", "climb rate <= climb_rate_max",
+        "descent rate <= descent_rate_max", "tilt <= tilt_max")] == ["n/a", "pass", "n/a",
+                                                                      "pass"]
