@@ -525,6 +525,15 @@ def test_a_configured_limit_broken_in_flight_fails_its_row_and_unconfigured_is_n
     assert doc["limit_sources"]["horizontal_speed_max_m_s"] == "log metadata (limits)"
     assert by["limits recorded consistently"]["status"] == "pass"
     assert "horizontal_speed_max in 3 places" in by["limits recorded consistently"]["detail"]
+    # the user-facing assertion: the same row, the first sample over named
+    from qpsfly.testing.assertions import LogAssertionError, assert_log
+
+    with pytest.raises(LogAssertionError) as info:
+        assert_log(log).within_limits()
+    assert str(info.value).startswith(
+        "within the log's limits (horizontal speed <= 2 m/s, climb rate <= 5 m/s, tilt <= "
+        f"35 deg): horizontal speed: {row['first_value']:.6g} m/s at t = "
+        f"{row['first_t_s']:.3f} s, limit <= 2 m/s"), info.value
     # the command line wins over the log: a looser limit passes that row
     code, doc, by = _check_json(capsys, sitl.log_path, "--speed-max", "4")
     assert by["horizontal speed"]["status"] == "pass" and by["horizontal speed"]["limit"] == 4
@@ -548,6 +557,7 @@ def test_a_configured_limit_broken_in_flight_fails_its_row_and_unconfigured_is_n
     assert by["tilt"]["status"] == "pass"  # the others still apply
     # and the monitor's own report still fails the flight: it saw the vehicle too fast
     assert code == 1 and by["no /safety/violations"]["status"] == "fail"
+    assert_log(open_log(unlimited)).within_limits()  # climb and tilt held
     assert [r["status"] for r in by.values() if r["condition"] in (
         "horizontal speed <= horizontal_speed_max", "climb rate <= climb_rate_max",
         "descent rate <= descent_rate_max", "tilt <= tilt_max")] == ["n/a", "pass", "n/a",

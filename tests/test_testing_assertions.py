@@ -60,3 +60,10 @@ def test_series_selects_sim_time_window(log):
     assert part.t_s.min() >= 1.0 and part.t_s.max() <= 2.0 and len(part.t_s) == 51
     keep = (every.t_s >= 1.0) & (every.t_s <= 2.0)
     np.testing.assert_array_equal(part.values, every.values[keep])
+
+
+def test_within_limits_needs_a_configured_limit(log):
+    """The fixture's log configures no kinematic limit: nothing to assert is a failure."""
+    with pytest.raises(LogAssertionError, match=r"within the log's limits \(none configured\): "
+                       "nothing in the log to check"):
+        assert_log(log).within_limits()

@@ -110,6 +110,7 @@ __all__ = [
     "flight_window",
     "flown_kinematics",
     "get_check",
+    "kinematic_check_name",
     "log_origin",
     "plan_limits",
     "planned_entry_time_s",
@@ -1391,6 +1392,11 @@ def flown_kinematics(log: FlightLogData) -> tuple[np.ndarray, dict[str, np.ndarr
         "descent_rate_max_m_s": -v[:, 2],
         "tilt_max_deg": np.degrees(np.arccos(cos_tilt)),
     }
+
+
+def kinematic_check_name(limit: str) -> str:
+    """The registered check (and row) of a kinematic limit (a KINEMATIC_LIMIT_NAMES entry)."""
+    return _KINEMATIC[limit].row
 
 
 def _kinematic_check(name: str) -> CheckFunction:

@@ -9,6 +9,7 @@
         .tracking_error_below(0.35)
         .clearance_above(elevation_map, 0.65)
         .reached(plan, within_s=0.1)
+        .within_limits()
         .topic_rate("/vehicle/state", at_least_hz=50))
 
 Each assertion runs the same registered check that ``qpsfly check`` runs
@@ -26,7 +27,15 @@ from typing import Any
 import numpy as np
 
 from qpsfly.errors import LogError
-from qpsfly.telemetry.check import CheckLimits, CheckRow, CheckStatus, TerrainBoxes, get_check
+from qpsfly.telemetry.check import (
+    KINEMATIC_LIMIT_NAMES,
+    CheckLimits,
+    CheckRow,
+    CheckStatus,
+    TerrainBoxes,
+    get_check,
+    kinematic_check_name,
+)
 from qpsfly.telemetry.reader import FlightLogData
 
 __all__ = ["LogAssertionError", "LogAssertions", "assert_log"]
@@ -81,6 +90,27 @@ class LogAssertions:
                    else TerrainBoxes.from_map(elevation_map, "the given map"))
         rows = self._rows("clearance", CheckLimits(epsilon_m=float(epsilon_m)), terrain)
         self._require(rows, f"clearance above {epsilon_m:g} m")
+        return self
+
+    # -- the mission's kinematic limits -------------------------------------------------
+    def within_limits(self) -> LogAssertions:
+        """Every kinematic limit the log records (horizontal speed, climb and descent rate,
+        m/s; tilt, deg) held at every /vehicle/state sample and in every monitor report.
+
+        The rows of ``qpsfly check`` (one per limit; the limits recorded as the check reads
+        them, the strictest where the log's places disagree). A limit not configured is
+        not checked; a log that configures none, or a configured limit that could not be
+        measured, fails the assertion.
+        """
+        try:
+            lim = CheckLimits.from_log(self.log)
+        except LogError as exc:
+            raise LogAssertionError(str(exc)) from None
+        rows = [row for name in KINEMATIC_LIMIT_NAMES
+                for row in self._rows(kinematic_check_name(name), lim)
+                if row.status is not CheckStatus.NOT_APPLICABLE]
+        configured = ", ".join(f"{r.name} <= {r.limit:g} {r.unit}" for r in rows)
+        self._require(rows, f"within the log's limits ({configured or 'none configured'})")
         return self
 
     # -- mission ------------------------------------------------------------------------
