@@ -1,5 +1,5 @@
 """The paper's figures (3: path over terrain, 4: rotor speeds, 5: position vs time) plus
-tracking error, drawn from plain arrays.
+tracking error and the kinematic limits, drawn from plain arrays.
 
 One implementation for both sources: ``qpsfly plan --plot`` draws a re-simulated plan,
 ``qpsfly report`` draws a flight log. Each function writes one PNG (matplotlib, Agg) and
@@ -14,8 +14,8 @@ import numpy as np
 
 from qpsfly.errors import QpsflyError
 
-__all__ = ["FigureError", "path_over_terrain", "position_vs_time", "rotor_speeds",
-           "tracking_error"]
+__all__ = ["FigureError", "kinematics_vs_limits", "path_over_terrain", "position_vs_time",
+           "rotor_speeds", "tracking_error"]
 
 #: Terrain mesh cells per side at most (matplotlib's 3D surfaces get slow beyond this).
 MESH_CELLS = 150
@@ -149,4 +149,33 @@ def tracking_error(t_s, error_m, out, *, tracking_error_max_m=None) -> Path:
     ax.set_title("Tracking error")
     ax.legend(loc="best", fontsize="small")
     ax.grid(alpha=0.3)
+    return _save(fig, out)
+
+
+def kinematics_vs_limits(t_s, horizontal_speed_m_s, vertical_speed_m_s, tilt_deg, out, *,
+                         horizontal_speed_max_m_s=None, climb_rate_max_m_s=None,
+                         descent_rate_max_m_s=None, tilt_max_deg=None) -> Path:
+    """Horizontal ground speed (m/s), vertical speed v_U (m/s; climb up, descent down) and
+    tilt (deg) vs time (s), each against its configured limit (None: no line drawn)."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(3, 1, figsize=(9, 7.5), sharex=True)
+    panels = (
+        (horizontal_speed_m_s, "horizontal speed (m/s)",
+         ((horizontal_speed_max_m_s, "horizontal_speed_max"),)),
+        (vertical_speed_m_s, "vertical speed v_U (m/s)",
+         ((climb_rate_max_m_s, "climb_rate_max"),
+          (None if descent_rate_max_m_s is None else -descent_rate_max_m_s,
+           "-descent_rate_max"))),
+        (tilt_deg, "tilt (deg)", ((tilt_max_deg, "tilt_max"),)),
+    )
+    for ax, (values, label, lines) in zip(axes, panels):
+        ax.plot(t_s, values, lw=1, label="flown")
+        for value, name in lines:
+            if value is not None:
+                ax.axhline(value, color="r", ls="--", label=f"{name} = {abs(value):g}")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize="small")
+    axes[0].set_title("Kinematic limits")
+    axes[-1].set_xlabel("time (s)")
     return _save(fig, out)

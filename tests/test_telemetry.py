@@ -1039,11 +1039,14 @@ def test_terrain_grid_round_trip_and_clearance_matches_brute_force(tmp_path):
 # -- qpsfly report ----------------------------------------------------------------------
 def test_report_writes_figures_and_arrival_summary(tmp_path, capsys):
     path = tmp_path / "rep.mcap"
-    fly(path, terrain=_campus_block_map(False))
+    meta = _metadata()  # a speed and a tilt limit configured, the vertical rates not
+    meta["limits"] = dict(meta["limits"], horizontal_speed_max_m_s="15.0", tilt_max_deg="35.0")
+    cat = fly(path, terrain=_campus_block_map(False), metadata=meta)
     out_dir = tmp_path / "report"
     code, out, _ = run_cli(capsys, "report", path, "-o", out_dir)
     assert code == 0
-    for name in ("path3d.png", "rotor_speeds.png", "position.png", "tracking_error.png"):
+    for name in ("path3d.png", "rotor_speeds.png", "position.png", "tracking_error.png",
+                 "limits.png"):
         data = (out_dir / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000, name
     summary = json.loads((out_dir / "summary.json").read_text())
@@ -1051,6 +1054,14 @@ def test_report_writes_figures_and_arrival_summary(tmp_path, capsys):
     flown = [w["flown_t_s"] for w in summary["waypoints"]]
     assert planned == [0.0, 5.0, 10.0]
     np.testing.assert_allclose(flown, planned, atol=0.02)
+    kin = summary["kinematic_limits"]
+    v = cat["velocity_m_s"]
+    assert kin["horizontal_speed_max_m_s"] == {
+        "max": pytest.approx(float(np.hypot(v[:, 0], v[:, 1]).max())), "limit": 15.0}
+    assert kin["tilt_max_deg"]["limit"] == 35.0 and 0.5 < kin["tilt_max_deg"]["max"] < 35.0
+    assert kin["climb_rate_max_m_s"] == {"max": pytest.approx(float(v[:, 2].max())),
+                                         "limit": None}
+    assert kin["descent_rate_max_m_s"]["limit"] is None
     md = (out_dir / "summary.md").read_text()
     assert "| waypoint | seq | planned t (s) | flown t (s) |" in md
     assert md.count("| event |") == 2 and "| mission start |" in md

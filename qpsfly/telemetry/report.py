@@ -2,9 +2,12 @@
 
 PNG files (matplotlib, Agg backend): ``path3d.png`` (3D path over the DSM, from ``--map`` or
 /terrain/grid), ``rotor_speeds.png`` (with the s_max line), ``position.png`` (flown and
-reference x, y, z), ``tracking_error.png`` (with the delta line); ``summary.md`` and
+reference x, y, z), ``tracking_error.png`` (with the delta line), ``limits.png``
+(horizontal speed, vertical speed and tilt from /vehicle/state, the quantities of the
+check's limit rows, with each configured limit's line); ``summary.md`` and
 ``summary.json`` (per waypoint: planned and flown arrival after mission start, difference,
-distance, how the arrival was found).
+distance, how the arrival was found; per kinematic limit: the largest flown value and the
+limit, null when not configured).
 """
 
 from __future__ import annotations
@@ -21,9 +24,11 @@ from qpsfly import figures
 from qpsfly.errors import LogError
 from qpsfly.figures import FigureError
 from qpsfly.telemetry.check import (
+    KINEMATIC_LIMIT_NAMES,
     CheckLimits,
     TerrainBoxes,
     WaypointArrival,
+    flown_kinematics,
     planned_waypoints,
     waypoint_arrivals,
 )
@@ -89,7 +94,7 @@ def write_report(
     state = log.get(VehicleStateRecord.TOPIC)
     if state is None or not len(state):
         raise LogError(f"{log.path}: no /vehicle/state samples to report on")
-    limits = CheckLimits.from_log(log)
+    limits = CheckLimits.from_log(log, plan)  # as qpsfly check: the plan's, else the log's
     t = state.t_s
     pos = state.field(_STATE.position_m)
     files: list[Path] = []
@@ -119,8 +124,21 @@ def write_report(
             track.t_s if track is not None else [],
             track.field(_TRACK.norm_m) if track is not None and len(track) else [],
             out / "tracking_error.png", tracking_error_max_m=limits.tracking_error_max_m))
+        kin = flown_kinematics(log)
+        if kin is not None:
+            values = kin[1]
+            files.append(figures.kinematics_vs_limits(
+                kin[0] / 1e9, values["horizontal_speed_max_m_s"],
+                values["climb_rate_max_m_s"], values["tilt_max_deg"], out / "limits.png",
+                **{k: getattr(limits, k) for k in KINEMATIC_LIMIT_NAMES}))
     except FigureError as exc:
         raise LogError(str(exc)) from None
+    kinematics = {}
+    if kin is not None:
+        for k in KINEMATIC_LIMIT_NAMES:
+            finite = kin[1][k][np.isfinite(kin[1][k])]
+            kinematics[k] = {"max": max(0.0, float(finite.max())) if finite.size else None,
+                             "limit": getattr(limits, k)}
 
     md = _summary_markdown(log, arrivals)
     (out / "summary.md").write_text(md)
@@ -130,6 +148,7 @@ def write_report(
         "recovery": None if log.recovery is None else log.recovery.to_dict(),
         "duration_s": float(t[-1] - t[0]) if len(t) else 0.0,
         "waypoints": [a.to_dict() for a in arrivals],
+        "kinematic_limits": kinematics,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
     files.append(out / "summary.json")
