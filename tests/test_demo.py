@@ -49,10 +49,20 @@ delta_t = 0.05
 """
 
 
+#: The shipped campus mission's kinematic limits: the demo flies with them on.
+CAMPUS_LIMITS = """
+[limits]
+horizontal_speed_max = 15.0
+climb_rate_max = 3.0
+descent_rate_max = 1.5
+tilt_max = 35.0
+"""
+
+
 @pytest.fixture(scope="module")
 def short_mission(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("mission") / "short.toml"
-    path.write_text(SHORT_MISSION)
+    path.write_text(SHORT_MISSION + CAMPUS_LIMITS)
     return path
 
 
@@ -79,8 +89,29 @@ def test_short_campus_mission_end_to_end(demo_run):
     assert len(reached) == plan.n_waypoints - 1
     assert reached == sorted(reached)
     assert any(e.event == "mission_complete" for e in log.events)
-    for png in ("path3d.png", "rotor_speeds.png", "position.png", "tracking_error.png"):
+    for png in ("path3d.png", "rotor_speeds.png", "position.png", "tracking_error.png",
+                "limits.png"):
         assert (result.outputs["report"] / png).stat().st_size > 10_000
+    # the limits were on: the vehicle's monitor had them, the log records them
+    recorded = log.limits()
+    assert (recorded["horizontal_speed_max_m_s"], recorded["climb_rate_max_m_s"],
+            recorded["descent_rate_max_m_s"], recorded["tilt_max_deg"]) == (15, 3, 1.5, 35)
+    assert not log.has_topic("/safety/violations") or not len(
+        log.topic("/safety/violations"))
+
+
+def test_the_demo_compares_paper_full_stop_non_stop_and_the_bound(demo_run):
+    """Both kinds planned under the mission's limits, the file's (full_stop) flown; the
+    lower bound below both."""
+    c = demo_run.comparison
+    assert c is not None and c.flown.value == "full_stop" and c.notes == ()
+    assert c.full_stop_s == pytest.approx(demo_run.plan_total_s)
+    assert c.paper_s == 150.4
+    assert 0.0 < c.bound_s < c.non_stop_s < c.full_stop_s
+    text = c.format()
+    for word in ("paper", "full_stop", "non_stop", "bound T_lb", "150.4",
+                 f"{c.non_stop_s:.1f}", f"{c.bound_s:.1f}"):
+        assert word in text, text
 
 
 def test_check_command_agrees_on_the_demo_log(demo_run):
@@ -100,6 +131,10 @@ def test_check_command_agrees_on_the_demo_log(demo_run):
     assert by["limits recorded consistently"]["status"] == "pass"
     assert by["clearance"]["status"] == "pass"
     assert report["limit_sources"]["rotor_speed_max_rad_s"] == "plan"
+    # a row per configured limit, each measured from the log and held
+    for name in ("horizontal speed", "climb rate", "descent rate", "tilt"):
+        assert by[name]["status"] == "pass" and by[name]["limit"] is not None, by[name]
+    assert report["limit_sources"]["tilt_max_deg"] == "plan"
 
 
 def test_comparison_table_names_the_paper(demo_run):

@@ -1,9 +1,12 @@
 """``qpsfly demo``: the paper's campus mission end to end, as a new user runs it.
 
-Terrain (synthetic campus LAS, cached) -> elevation map -> plan (A* + bisection) -> SITL in a
-separate process -> MAVLink 2 over UDP loopback: upload, arm, AUTO (or an offboard setpoint
-stream) -> MCAP log -> ``qpsfly check`` -> report figures -> a table beside the paper's
-Table 3. Exit 0 only if the flight completed and every check passed.
+Terrain (synthetic campus LAS, cached) -> elevation map -> plan (A* + timing, of the kind
+the mission's ``[planner] trajectory`` names; the other kind is planned too, in process,
+for the comparison with the paper and the lower bound T_lb) -> SITL in a separate process,
+monitoring the mission's ``[limits]`` -> MAVLink 2 over UDP loopback: upload, arm, AUTO (or
+an offboard setpoint stream) -> MCAP log -> ``qpsfly check`` (a row per configured limit)
+-> report figures -> a table beside the paper's Table 3 and the paper / full_stop /
+non_stop / bound times. Exit 0 only if the flight completed and every check passed.
 
 The same function :func:`run_demo` serves the CLI and the end-to-end test (which passes a
 shortened mission).
@@ -24,9 +27,11 @@ from qpsfly.app.progress import Progress
 from qpsfly.app.resources import shipped_mission
 from qpsfly.errors import QpsflyError
 from qpsfly.formats.plan_json import write_plan
+from qpsfly.plan import TrajectoryKind
 from qpsfly.testing.net import free_udp_port
 
-__all__ = ["PAPER_TABLE3", "DemoResult", "run_demo"]
+__all__ = ["PAPER_TABLE3", "DemoResult", "TrajectoryComparison", "compare_trajectories",
+           "run_demo"]
 
 #: The paper's Table 3: lat, lon, AMSL, utm x, utm y, t_n.
 PAPER_TABLE3 = (
@@ -47,6 +52,84 @@ class DemoError(QpsflyError):
     """The demo could not run one of its steps."""
 
 
+@dataclass(frozen=True)
+class TrajectoryComparison:
+    """The mission's time four ways, seconds: the paper's Table 3, both trajectory kinds
+    planned over the same map under the mission's limits, and the lower bound T_lb.
+
+    Attributes
+    ----------
+    paper_s : float
+        The paper's total (Table 3: its own terrain, drag-free, no kinematic limits).
+    full_stop_s, non_stop_s : float or None
+        Planned totals of the sigma_3 full-stop legs and the certified minimum-snap curve
+        (None: that kind could not be planned, ``notes`` says why).
+    bound_s : float
+        T_lb of the simplified waypoint polyline under the mission's limits
+        (:func:`qpsfly.dynamics.lower_bound.lower_bound_time`, a_max from tilt and thrust).
+    flown : TrajectoryKind
+        The kind the mission file asks for: the one the SITL flies.
+    notes : tuple of str
+    """
+
+    paper_s: float
+    full_stop_s: float | None
+    non_stop_s: float | None
+    bound_s: float
+    flown: TrajectoryKind
+    notes: tuple[str, ...] = ()
+
+    def format(self) -> str:
+        """The four times side by side, with each one's ratio to the bound."""
+        cols = (("paper", self.paper_s), ("full_stop", self.full_stop_s),
+                ("non_stop", self.non_stop_s), ("bound T_lb", self.bound_s))
+
+        def cell(v: float | None, fmt: str) -> str:
+            return f"{'-':>12}" if v is None else f"{v:{fmt}}"
+
+        lines = [f"{'':22}" + "".join(f"{name:>12}" for name, _ in cols),
+                 f"{'mission time (s)':22}" + "".join(cell(v, '12.1f') for _, v in cols),
+                 f"{'ratio to T_lb':22}" + "".join(
+                     cell(None if v is None else v / self.bound_s, '12.2f') for _, v in cols)]
+        lines.append(f"flown: {self.flown.value} (the mission's [planner] trajectory); the "
+                     "paper's time is for its terrain without drag or kinematic limits, T_lb "
+                     "ignores drag and corners")
+        lines += [f"note: {n}" for n in self.notes]
+        return "\n".join(lines)
+
+
+def compare_trajectories(mission, emap, planning, progress=None) -> TrajectoryComparison:
+    """Plan the kind of trajectory ``planning`` is not, in process, and bound both.
+
+    ``planning`` is the :class:`~qpsfly.planning.planner.MissionPlanning` of the mission
+    file's own kind (the one flown); the other kind is planned over the same map with
+    only ``[planner] trajectory`` changed.
+    """
+    from dataclasses import replace
+
+    from qpsfly.dynamics.lower_bound import lower_bound_time
+    from qpsfly.planning.nonstop import allocation_limits
+    from qpsfly.planning.planner import plan_mission_detailed
+
+    flown = TrajectoryKind(planning.plan.trajectory)
+    other_kind = (TrajectoryKind.NON_STOP if flown is TrajectoryKind.FULL_STOP
+                  else TrajectoryKind.FULL_STOP)
+    times = {flown: planning.plan.total_time_s}
+    notes = []
+    try:
+        other = plan_mission_detailed(
+            replace(mission, planner=replace(mission.planner, trajectory=other_kind)), emap,
+            progress=progress)
+        times[other_kind] = other.plan.total_time_s
+    except QpsflyError as exc:
+        notes.append(f"{other_kind.value} not planned: {exc}")
+    _, a_max = allocation_limits(planning.settings)
+    bound = lower_bound_time(planning.spatial.waypoints_m, mission.limits.kinematic(), a_max)
+    return TrajectoryComparison(PAPER_TABLE3[-1][5], times.get(TrajectoryKind.FULL_STOP),
+                                times.get(TrajectoryKind.NON_STOP), bound.T_lb, flown,
+                                tuple(notes))
+
+
 @dataclass
 class DemoResult:
     """What one demo run produced and whether every check held."""
@@ -60,6 +143,7 @@ class DemoResult:
     n_legs: int = 0
     path_length_m: float = float("nan")
     wall_s: dict[str, float] = field(default_factory=dict)
+    comparison: TrajectoryComparison | None = None
 
     @property
     def ok(self) -> bool:
@@ -121,8 +205,12 @@ def run_demo(
     report: bool = True,
     quiet_progress: bool = False,
     timeout_s: float | None = None,
+    compare: bool = True,
 ) -> DemoResult:
     """Run the whole pipeline; see the module docstring. Raises QpsflyError on a failed step.
+
+    ``compare`` also plans the trajectory kind the mission does not fly and prints the
+    paper / full_stop / non_stop / T_lb times side by side (:func:`compare_trajectories`).
 
     ``mission_path`` defaults to the shipped campus mission
     (:func:`qpsfly.app.resources.shipped_mission`); ``quiet_progress`` silences the stage
@@ -178,6 +266,16 @@ def run_demo(
         f"{plan.path_length_m:.1f} m, {plan.expansions} A* expansions, control law "
         f"{plan.control_law.value} -> {plan_path}  ({result.wall_s['plan']:.1f} s)")
     say(format_table3(plan))
+    if compare:
+        t0 = time.perf_counter()
+        ui.prefix = "  compare: "
+        result.comparison = compare_trajectories(mission, emap, planning, progress=ui)
+        ui.close()
+        result.wall_s["compare"] = time.perf_counter() - t0
+        c = result.comparison
+        say(f"      compare: full_stop {_secs(c.full_stop_s)}, non_stop {_secs(c.non_stop_s)}, "
+            f"T_lb {c.bound_s:.1f} s under the mission's limits "
+            f"({result.wall_s['compare']:.1f} s; table below)")
 
     # 3. SITL in its own process, ground link over UDP loopback
     port = free_udp_port()
@@ -232,6 +330,9 @@ def run_demo(
 
     say("")
     say(format_comparison(plan))
+    if result.comparison is not None:
+        say("")
+        say(result.comparison.format())
     say("")
     say("outputs:")
     for name, path in result.outputs.items():
@@ -240,6 +341,10 @@ def run_demo(
     say(f"demo {verdict}: flight {result.fly_status}, check "
         f"{result.check_verdict.upper() or 'not run'}")
     return result
+
+
+def _secs(v: float | None) -> str:
+    return "not planned" if v is None else f"{v:.1f} s"
 
 
 def _fly(plan, port: int, mode: str, timeout_s: float | None, quiet: bool,
