@@ -40,6 +40,7 @@ def test_a_short_hop_from_the_campus_start_is_safe(make_sitl, flight_log, tmp_pa
         .tracking_error_below(mission.safety.delta_m)
         .clearance_above(None, mission.safety.epsilon_m)  # None: the log's own terrain grid
         .reached(plan, within_s=0.1)
+        .within_limits()  # the mission's [limits]: speed, climb, descent, tilt
         .topic_rate("/vehicle/state", at_least_hz=50))
     velocity = log.series("/vehicle/state", "velocity_m_s").values  # (n, 3) m/s, ENU
     assert np.linalg.norm(velocity, axis=1).max() < 5.0  # a gentle hop

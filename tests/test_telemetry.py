@@ -592,6 +592,39 @@ def test_kinematic_limits_are_measured_from_the_logged_state(good_log, tmp_path,
         assert code == 2 and err.count("\n") == 1 and "qpsfly: error:" in err, err
 
 
+def test_kinematic_limits_recorded_in_disagreeing_places_fail_and_the_strictest_applies(
+        tmp_path, capsys):
+    """Metadata ``limits`` says tilt_max 80 deg, the SITL's second copy and the mission's
+    [limits] 2 deg: a failing consistency row, and the strictest (2 deg) is applied; a plan
+    whose tilt limit differs from the log's fails "limits: plan vs log"."""
+    meta = _metadata()
+    meta["limits"] = dict(meta["limits"], tilt_max_deg="80.0")
+    meta["run"] = dict(meta["run"], limits={"tilt_max_deg": 2.0})
+    meta["mission"] = dict(meta["mission"], limits={"tilt_max": 2.0,
+                                                    "horizontal_speed_max": None})
+    path = tmp_path / "edited.mcap"
+    fly(path, metadata=meta)
+    code, out, _ = run_cli(capsys, "check", path, "--json")
+    doc = json.loads(out)
+    by = {c["name"]: c for c in doc["checks"]}
+    assert code == 1
+    row = by["limits recorded consistently"]
+    assert row["status"] == "fail" and row["detail"] == (
+        "disagree: tilt_max: limits 80, run.limits 2, mission [limits] tilt_max 2"), row
+    assert by["tilt"]["limit"] == 2.0 and by["tilt"]["status"] == "fail"
+    assert doc["limit_sources"]["tilt_max_deg"].startswith(
+        "log metadata (run.limits, the strictest of 3 disagreeing places)")
+    assert by["horizontal speed"]["status"] == "n/a"  # null in the mission: not configured
+    plan = tmp_path / "plan.json"
+    write_plan(_plan_with_limits(tilt_max_deg=30.0), plan)
+    code, out, _ = run_cli(capsys, "check", path, "--plan", plan, "--json")
+    by = {c["name"]: c for c in json.loads(out)["checks"]}
+    assert by["limits: plan vs log"]["status"] == "fail"
+    assert "tilt_max: plan 30, log limits 80, run.limits 2" in by["limits: plan vs log"][
+        "detail"]
+    assert by["tilt"]["limit"] == 30.0  # the plan's, over the log's
+
+
 def test_a_configured_limit_that_cannot_be_measured_is_inconclusive(tmp_path):
     """A log that records a tilt limit but holds no /vehicle/state: the row is not measured
     (SKIP), its condition is required, so the report cannot pass."""

@@ -28,8 +28,11 @@ Verdict
 -------
 The safety conditions (:class:`SafetyCondition`) are the paper's three -- rotor speed <=
 s_max, tracking error <= delta, clearance > epsilon -- plus every limit the mission
-configures (``[planner] max_altitude_agl``: height above the DSM cell under the vehicle); a
-limit that is not configured gives a row NOT_APPLICABLE ("n/a"), never PASS. Rows whose input
+configures (``[planner] max_altitude_agl``: height above the DSM cell under the vehicle;
+``[limits]``: horizontal ground speed, climb rate and descent rate from the /vehicle/state
+velocity, tilt of body z from world up from its Euler angles, at every sample and in every
+/safety/violations report of the same kind); a limit that is not configured gives a row
+NOT_APPLICABLE ("n/a"), never PASS. Rows whose input
 is absent are SKIP (not measured; a note says why), and a row that measured nothing (no
 value, or NaN) is never PASS. The verdict (:class:`CheckVerdict`) is FAIL if any row fails,
 otherwise INCONCLUSIVE if a required condition has a row not measured (or none), otherwise
@@ -40,7 +43,8 @@ Limits and where they come from
 The command line wins, then ``--plan`` (plan.json ``parameters.limits``), then the log.
 The log's metadata can be edited by anyone, so every place the log records a limit is
 compared (:func:`recorded_limits`: metadata ``limits``, the SITL's ``run.limits``, the
-vehicle ``parameters``, the mission's ``[safety]``/``[planner]`` keys, each /mission/plan):
+vehicle ``parameters``, the mission's ``[safety]``/``[planner]``/``[limits]`` keys, each
+/mission/plan):
 a disagreement fails "limits recorded consistently" and the strictest value is used; with
 ``--plan`` a plan limit that differs from the log's fails "limits: plan vs log". The output
 names each limit's source (:class:`LimitSource`). A log that records no limits is
