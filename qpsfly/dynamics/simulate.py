@@ -615,7 +615,8 @@ class Simulator:
     def set_wind(self, wind_m_s) -> None:
         """Set the air's velocity (ENU m/s, (3,)) for the following steps.
 
-        It acts through ``plant.linear_drag_n_s_m`` only.
+        It acts through the body drag only (``plant.linear_drag_n_s_m`` and
+        ``plant.quadratic_drag_n_s2_m2`` on the air-relative velocity).
         """
         w = np.asarray(wind_m_s, dtype=float).reshape(-1)
         if w.shape != (3,) or not np.all(np.isfinite(w)):
