@@ -7,7 +7,12 @@ Pure (no sockets, no clock of its own): sim time in seconds is passed in.
   waypoint, hold at NAV_WAYPOINT param1. A leg takes its recovered T_n when it starts where
   the mission says it does (the first leg: the reference within max(delta, 0.5 m) of the
   previous waypoint, or of home, and at rest), else the default timing of
-  :mod:`sim.references`.
+  :mod:`sim.references`. Spline legs (NAV_SPLINE_WAYPOINT) fly the certified
+  minimum-snap chain rebuilt from the items (:class:`sim.references.RouteReference`) when
+  the route starts at rest at the chain's first point; otherwise (AUTO started inside a
+  chain, a resume from a moving or displaced reference, a chain leg without its
+  whole-millisecond duration) the vehicle brakes to a stop and flies that chain as full
+  stops with the default timing, and :attr:`ActiveRoute.fallback` says why.
 * :func:`progress` advances it: a waypoint is reached when the reference has arrived and
   the vehicle is within its acceptance radius (default delta); it is missed a quarter of
   the next leg after the reference left it.
@@ -28,7 +33,13 @@ from qpsfly.frames import GeoPoint, LocalFrame
 from qpsfly.protocol.enums import MissionState, mavlink
 from qpsfly.protocol.mission_items import MissionCodecError, MissionRoute, decode_route
 from qpsfly.telemetry.records import MissionPlanRecord, mission_plan_record
-from sim.references import RouteReference, default_leg_duration_s
+from sim.references import (
+    RouteReference,
+    brake,
+    brake_duration_s,
+    brake_target,
+    default_leg_duration_s,
+)
 
 __all__ = [
     "ActiveRoute",
@@ -70,6 +81,10 @@ class ActiveRoute:
         The reference.
     next_index : int
         The first waypoint not reached (or missed) yet.
+    spline : tuple of bool
+        Per waypoint, whether its leg is flown as part of a certified minimum-snap chain.
+    fallback : str
+        Empty, or why spline legs are flown as full stops with the default timing.
     """
 
     seqs: tuple[int, ...]
@@ -81,6 +96,8 @@ class ActiveRoute:
     t0_s: float
     trajectory: PiecewisePolynomial
     next_index: int = 0
+    spline: tuple[bool, ...] = ()
+    fallback: str = ""
 
     @property
     def complete(self) -> bool:
@@ -141,30 +158,88 @@ def plan_route(route: MissionRoute, start_seq: int, *, frame: LocalFrame, ref: n
                   if np.all(np.isfinite(home_geo)) else None)
     if first > 0:
         prev_point = wps_all[first - 1]
+    n = route.n_waypoints
+    at_rest_at_start = (
+        prev_point is not None
+        and float(np.linalg.norm(ref[0] - prev_point)) <= max(delta_m, _START_MATCH_MIN_M)
+        and float(np.linalg.norm(ref[1])) < _AT_REST_M_S
+    )
+    spline, why = _flyable_chains(route, first, at_rest_at_start)
+    t_start, start = float(t_s), np.asarray(ref, dtype=float)
+    lead = None
+    moving = (float(np.linalg.norm(start[1])) >= _AT_REST_M_S
+              or float(np.linalg.norm(start[2])) >= _AT_REST_M_S)
+    if why and route.is_spline(first) and not spline[0] and moving:
+        # the certified curve cannot be joined from here: stop first, then full stops
+        lead = brake(t_start, start)
+        t_start += brake_duration_s(start)
+        start = np.zeros_like(start)
+        start[0] = brake_target(ref)
     durations = []
-    for k, i in enumerate(range(first, route.n_waypoints)):
-        start = ref[0] if k == 0 else wps_all[i - 1]
-        length = float(np.linalg.norm(wps_all[i] - start))
+    for k, i in enumerate(range(first, n)):
+        leg_start = start[0] if k == 0 else wps_all[i - 1]
+        length = float(np.linalg.norm(wps_all[i] - leg_start))
         recovered = route.leg_durations_s[i]
-        matches = k > 0 or (
-            prev_point is not None
-            and float(np.linalg.norm(ref[0] - prev_point)) <= max(delta_m, _START_MATCH_MIN_M)
-            and float(np.linalg.norm(ref[1])) < _AT_REST_M_S
-        )
-        if recovered is not None and recovered > 0 and matches:
+        matches = k > 0 or at_rest_at_start or spline[k]
+        if recovered is not None and recovered > 0 and matches and (
+                spline[k] or not route.is_spline(i)):
             durations.append(float(recovered))
         else:
             durations.append(default_leg_duration_s(length, params, speed_m_s))
     wps = wps_all[first:]
-    plan = RouteReference(t_s, ref, wps, durations, route.hold_s[first:])
+    plan = RouteReference(t_start, start, wps, durations, route.hold_s[first:], spline,
+                          prev_point if spline[0] else None)
+    trajectory = plan.trajectory if lead is None else lead.then(plan.trajectory)
     radii = [r if r > 0 else delta_m for r in route.acceptance_radius_m[first:]]
     return ActiveRoute(
         seqs=tuple(int(s) for s in seqs[first:]), positions_m=wps,
         arrivals_s=tuple(float(t) for t in plan.arrival_times_s),
         departures_s=tuple(float(t) for t in plan.departure_times_s),
         durations_s=tuple(durations), radii_m=tuple(float(r) for r in radii),
-        t0_s=float(t_s), trajectory=plan.trajectory,
+        t0_s=float(t_s), trajectory=trajectory, spline=tuple(spline), fallback=why,
     )
+
+
+def _flyable_chains(route: MissionRoute, first: int, at_rest_at_start: bool
+                    ) -> tuple[list[bool], str]:
+    """Which legs from ``first`` on fly as certified chains, and why any spline leg does not.
+
+    A chain is a maximal run of spline legs without a hold inside. It flies as certified
+    when all its legs have a recovered duration and, for the chain the route starts in,
+    the route starts at the chain's first leg with the reference at rest at its start.
+    """
+    n = route.n_waypoints
+    flags = [route.is_spline(i) for i in range(first, n)]
+    out = [False] * len(flags)
+    reasons: list[str] = []
+    k = 0
+    while k < len(flags):
+        if not flags[k]:
+            k += 1
+            continue
+        last = k
+        while last + 1 < len(flags) and flags[last + 1] and route.hold_s[first + last] == 0.0:
+            last += 1
+        ok = True
+        if k == 0:
+            chain_first = first
+            while (chain_first > 0 and route.is_spline(chain_first - 1)
+                   and route.hold_s[chain_first - 1] == 0.0):
+                chain_first -= 1
+            if chain_first != first:
+                ok = False
+                reasons.append(f"started at item {route.seqs[first]} inside a spline chain")
+            elif not at_rest_at_start:
+                ok = False
+                reasons.append("not at rest at the spline chain's start")
+        if ok and any(route.leg_durations_s[first + i] is None for i in range(k, last + 1)):
+            ok = False
+            reasons.append(f"spline leg to item {route.seqs[first + k]}.. without its "
+                           "planned duration")
+        if ok:
+            out[k:last + 1] = [True] * (last + 1 - k)
+        k = last + 1
+    return out, "; ".join(reasons)
 
 
 def first_waypoint_seq(route: MissionRoute | None, seq: int) -> int | None:

@@ -31,6 +31,7 @@ import math
 
 import numpy as np
 
+from qpsfly.dynamics.min_snap import min_snap_trajectory
 from qpsfly.dynamics.params import QPSParams
 from qpsfly.dynamics.trajectory import PiecewisePolynomial
 
@@ -174,7 +175,16 @@ def brake(t0_s: float, state: np.ndarray, decel_m_s2: float = 2.0) -> PiecewiseP
 
 
 class RouteReference:
-    """A timed route: one transition into the first waypoint, then sigma_3 full stops.
+    """A timed route: sigma_3 full stops and minimum-snap chains.
+
+    A full-stop leg into waypoint n is the sigma_3 leg from waypoint n - 1 (the first leg: a
+    transition from ``state``). A maximal run of spline legs (``spline``) without a hold
+    inside is one chain: :func:`qpsfly.dynamics.min_snap.min_snap_trajectory` through the
+    waypoint before the run and the run's waypoints with their durations, at rest at both
+    ends -- the construction the planner certified. A chain that starts the route starts at
+    ``chain_start_m`` (the mission's point before it): the reference ``state`` must be at rest
+    there up to a small offset, which a degree-7 correction, zero from the end of the first
+    segment on, removes (``state`` exactly at rest at ``chain_start_m``: none).
 
     Parameters
     ----------
@@ -188,38 +198,72 @@ class RouteReference:
         Leg duration into each waypoint.
     holds_s : sequence of float, length n
         Hold at each waypoint before the next leg.
+    spline : sequence of bool, length n, optional
+        Which legs are non-stop (default: none).
+    chain_start_m : array_like, shape (3,), optional
+        Where a chain starting at leg 0 starts (default: ``state``'s position).
 
     Attributes
     ----------
     trajectory : PiecewisePolynomial
     arrival_times_s : ndarray, shape (n,)
-        When the reference comes to rest at each waypoint (absolute sim seconds).
+        When the reference reaches each waypoint (absolute sim seconds; at rest there for
+        full stops and chain ends, passing through inside a chain).
     departure_times_s : ndarray, shape (n,)
         Arrival plus hold.
     """
 
-    def __init__(self, t0_s, state, waypoints_m, durations_s, holds_s):
+    def __init__(self, t0_s, state, waypoints_m, durations_s, holds_s, spline=None,
+                 chain_start_m=None):
         wps = np.asarray(waypoints_m, dtype=float).reshape(-1, 3)
+        n_wp = len(wps)
         durations = [float(d) for d in durations_s]
         holds = [max(float(h), 0.0) for h in holds_s]
+        flags = [False] * n_wp if spline is None else [bool(f) for f in spline]
         breaks = [float(t0_s)]
         coeffs = []
         arrivals, departures = [], []
         t = float(t0_s)
         start = np.asarray(state, dtype=float)
-        for n, wp in enumerate(wps):
-            if n == 0:
-                coeffs.append(transition_coeffs(start, wp, durations[0]))
+        n = 0
+        while n < n_wp:
+            if flags[n]:
+                last = n
+                while last + 1 < n_wp and flags[last + 1] and holds[last] == 0.0:
+                    last += 1
+                first_point = (np.asarray(chain_start_m, float) if n == 0 and
+                               chain_start_m is not None else start[0] if n == 0
+                               else wps[n - 1])
+                chain = min_snap_trajectory(np.vstack([first_point, wps[n:last + 1]]),
+                                            durations[n:last + 1], t)
+                pieces = np.array(chain.coeffs, dtype=float)
+                if n == 0:
+                    offset = start[:4].copy()
+                    offset[0] = offset[0] - first_point
+                    if np.any(offset != 0.0):
+                        pieces[0] += transition_coeffs(offset, np.zeros(3), durations[0])
+                coeffs.extend(pieces)
+                for k in range(n, last + 1):
+                    t = float(chain.breaks_s[k - n + 1])
+                    breaks.append(t)
+                    arrivals.append(t)
+                    departures.append(t)
+                n = last + 1
             else:
-                coeffs.append(_sigma3_coeffs(wps[n - 1], wp, durations[n]))
-            t += durations[n]
-            breaks.append(t)
-            arrivals.append(t)
-            if holds[n] > 0:
-                coeffs.append(_hold_coeffs(wp))
-                t += holds[n]
+                if n == 0:
+                    coeffs.append(transition_coeffs(start, wps[n], durations[0]))
+                else:
+                    coeffs.append(_sigma3_coeffs(wps[n - 1], wps[n], durations[n]))
+                t += durations[n]
                 breaks.append(t)
-            departures.append(t)
+                arrivals.append(t)
+                departures.append(t)
+                n += 1
+            if holds[n - 1] > 0:
+                coeffs.append(_hold_coeffs(wps[n - 1]))
+                t += holds[n - 1]
+                breaks.append(t)
+                departures[-1] = t
         coeffs.append(_hold_coeffs(wps[-1]))
         breaks.append(np.inf)
         self.trajectory = PiecewisePolynomial(np.array(breaks), np.stack(coeffs))
@@ -227,9 +271,11 @@ class RouteReference:
         self.departure_times_s = np.array(departures)
 
 
-def route_reference(t0_s, state, waypoints_m, durations_s, holds_s) -> RouteReference:
+def route_reference(t0_s, state, waypoints_m, durations_s, holds_s, spline=None,
+                    chain_start_m=None) -> RouteReference:
     """Functional alias of :class:`RouteReference`."""
-    return RouteReference(t0_s, state, waypoints_m, durations_s, holds_s)
+    return RouteReference(t0_s, state, waypoints_m, durations_s, holds_s, spline,
+                          chain_start_m)
 
 
 def stream_feedforward(samples: list[tuple[float, np.ndarray]]

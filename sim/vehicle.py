@@ -599,6 +599,11 @@ class Vehicle:
             return
         self.sim.set_reference(active.trajectory)
         self._event("mission_start", seq=self.mission.seq)
+        if active.fallback:
+            # the certified non-stop curve cannot be flown from here: say what is flown
+            text = f"Spline: full stops, {active.fallback}"
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, text)
+            self._event("spline_fallback", seq=self.mission.seq, text=active.fallback)
         self.events.append(VehicleEvent(self.t_ns, "plan", data=auto.plan_record(
             active, t_ns=self.t_ns, params=self.params, law=self.law, delta_m=self.delta_m)))
         self._send_mission_current()

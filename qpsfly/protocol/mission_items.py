@@ -23,6 +23,16 @@ loss is float32 rounding of the speed, relative 6e-8).
 A speed item applies to the next NAV item only: a NAV item not directly preceded (since the
 previous NAV item) by a speed item has no recovered duration (``None``) and gets the
 vehicle's default timing.
+
+Full stops and non-stop legs
+----------------------------
+``MAV_CMD_NAV_WAYPOINT`` is a full stop: the sigma_3 leg, at rest at the waypoint.
+``MAV_CMD_NAV_SPLINE_WAYPOINT`` (82) is a non-stop leg: a run of consecutive spline
+waypoints (the NAV point before the first of them included, home for the first leg) is one
+minimum-snap chain (:func:`qpsfly.dynamics.min_snap.min_snap_trajectory`, at rest at its
+first and last point) through the decoded waypoints with the recovered durations. A
+non-stop plan's durations are whole milliseconds, so a spline leg whose ``L / speed`` is not
+one (to ``_WHOLE_MS_TOLERANCE_S``) was edited after planning: it decodes with no duration.
 """
 
 from __future__ import annotations
@@ -36,7 +46,7 @@ import numpy as np
 
 from qpsfly.errors import LinkError, QpsflyError
 from qpsfly.frames import GeoPoint, LocalFrame, deg_to_e7
-from qpsfly.plan import Plan
+from qpsfly.plan import Plan, TrajectoryKind
 from qpsfly.protocol.enums import (
     MAV_CMD_DO_CHANGE_SPEED,
     MAV_CMD_NAV_LAND,
@@ -97,9 +107,12 @@ ROUTE_NAV_COMMANDS = frozenset(
 )
 
 #: Waypoint-type commands that carry hold time in param1 and acceptance radius in param2.
-_WAYPOINT_PARAM_COMMANDS = frozenset({MAV_CMD_NAV_WAYPOINT})
+_WAYPOINT_PARAM_COMMANDS = frozenset({MAV_CMD_NAV_WAYPOINT, MAV_CMD_NAV_SPLINE_WAYPOINT})
 
 _INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
+#: A recovered spline-leg duration within this of a whole millisecond is that millisecond
+#: (s); float32 speeds lose ~6e-8 relative, i.e. < 1e-5 s on legs shorter than 100 s.
+_WHOLE_MS_TOLERANCE_S = 2e-5
 
 
 class MissionCodecError(LinkError):
@@ -278,6 +291,9 @@ class MissionRoute:
         Acceptance radius of each waypoint, metres (0 = vehicle default).
     home_geo : ndarray, shape (3,)
         Home (item 0) as lat_deg, lon_deg, alt_m AMSL, or NaNs when item 0 is missing.
+    spline : tuple of bool
+        Per NAV waypoint, True when the leg arriving at it is a non-stop (spline) leg
+        (``MAV_CMD_NAV_SPLINE_WAYPOINT``); empty means none is.
     """
 
     seqs: tuple[int, ...]
@@ -286,10 +302,15 @@ class MissionRoute:
     hold_s: tuple[float, ...]
     acceptance_radius_m: tuple[float, ...]
     home_geo: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    spline: tuple[bool, ...] = ()
 
     @property
     def n_waypoints(self) -> int:
         return len(self.seqs)
+
+    def is_spline(self, index: int) -> bool:
+        """Whether the leg into waypoint ``index`` is a non-stop (spline) leg."""
+        return bool(self.spline[index]) if index < len(self.spline) else False
 
     def positions_enu(self, frame: LocalFrame) -> np.ndarray:
         """The waypoints in the local ENU frame ``frame``, shape (n, 3), metres."""
@@ -353,7 +374,11 @@ def plan_to_items(
     hold_s: float = 0.0,
     relative_alt: bool = False,
 ) -> list[MissionItem]:
-    """Encode a plan as mission items (home, then DO_CHANGE_SPEED + NAV_WAYPOINT per leg).
+    """Encode a plan as mission items (home, then DO_CHANGE_SPEED + a NAV item per leg).
+
+    A full-stop plan's NAV items are ``MAV_CMD_NAV_WAYPOINT``; a non-stop plan's are
+    ``MAV_CMD_NAV_SPLINE_WAYPOINT`` (param1 hold 0, param2 acceptance radius) with the
+    whole-millisecond durations, from which the vehicle rebuilds the certified curve.
 
     Parameters
     ----------
@@ -391,7 +416,11 @@ def plan_to_items(
         wire_z = alt_amsl
         amsl_seen = alt_amsl
     lengths = quantised_leg_lengths_m(np.stack([lat_e7, lon_e7, amsl_seen], axis=1))
-    durations = plan.durations_s
+    non_stop = plan.trajectory is TrajectoryKind.NON_STOP
+    durations = plan.durations_ms() / 1000.0 if non_stop else plan.durations_s
+    nav_command = MAV_CMD_NAV_SPLINE_WAYPOINT if non_stop else MAV_CMD_NAV_WAYPOINT
+    # a hold inside a chain would stop the curve: non-stop waypoints never hold
+    nav_hold = 0.0 if non_stop else hold_s
     nav_frame = MAV_FRAME_GLOBAL_RELATIVE_ALT_INT if relative_alt else MAV_FRAME_GLOBAL_INT
 
     # home is the one item flagged current, as MAVProxy and QGC write it (MAVSDK refuses a
@@ -412,8 +441,8 @@ def plan_to_items(
                         1.0, speed, -1.0, 0.0, 0, 0, 0.0)
         )
         items.append(
-            MissionItem(len(items), nav_frame, MAV_CMD_NAV_WAYPOINT, 0, 1,
-                        hold_s, acceptance_radius_m, 0.0, 0.0,
+            MissionItem(len(items), nav_frame, nav_command, 0, 1,
+                        nav_hold, acceptance_radius_m, 0.0, 0.0,
                         int(lat_e7[n + 1]), int(lon_e7[n + 1]), float(wire_z[n + 1]))
         )
     return items
@@ -474,6 +503,7 @@ def decode_route(
     speeds: list[float | None] = []
     holds: list[float] = []
     radii: list[float] = []
+    splines: list[bool] = []
     pending_speed: float | None = None
     for item in seq_sorted:
         if item.seq == 0 or item.mission_type != 0:
@@ -496,6 +526,7 @@ def decode_route(
             raise MissionCodecError(f"mission item {item.seq}: altitude is not finite")
         points.append((x, y, alt))
         seqs.append(item.seq)
+        splines.append(item.command == MAV_CMD_NAV_SPLINE_WAYPOINT)
         speeds.append(pending_speed)
         pending_speed = None
         is_wp = item.command in _WAYPOINT_PARAM_COMMANDS
@@ -514,13 +545,18 @@ def decode_route(
     if not has_home:  # the first waypoint has no previous point: no leg to time
         lengths = np.concatenate([[math.nan], lengths])
     durations: list[float | None] = []
-    for length, speed in zip(lengths, speeds):
-        if speed is None and default_speed_m_s is not None:
+    for length, speed, spline in zip(lengths, speeds, splines):
+        if speed is None and default_speed_m_s is not None and not spline:
             speed = default_speed_m_s
         if speed is None or not math.isfinite(length):
             durations.append(None)
+            continue
+        raw = float(length) / speed
+        ms = round(raw, 3)
+        if spline and not (ms > 0 and abs(raw - ms) <= _WHOLE_MS_TOLERANCE_S):
+            durations.append(None)  # not the certified timing: the item was edited
         else:
-            durations.append(round(float(length) / speed, 3))
+            durations.append(ms)
     route_pts = pts[1:] if has_home else pts
     geo = np.column_stack([route_pts[:, 0] / 1e7, route_pts[:, 1] / 1e7, route_pts[:, 2]])
     home_geo = (
@@ -529,4 +565,5 @@ def decode_route(
     )
     geo.setflags(write=False)
     home_geo.setflags(write=False)
-    return MissionRoute(tuple(seqs), geo, tuple(durations), tuple(holds), tuple(radii), home_geo)
+    return MissionRoute(tuple(seqs), geo, tuple(durations), tuple(holds), tuple(radii), home_geo,
+                        tuple(splines))
