@@ -3,8 +3,9 @@
 AUTO: upload the mission (:func:`~qpsfly.protocol.mission_items.plan_to_items`), arm,
 DO_SET_MODE AUTO, MISSION_START when the mission is not already active, then follow
 MISSION_ITEM_REACHED / MISSION_CURRENT until the last NAV item is reached or mission_state is
-COMPLETE. OFFBOARD: align frames, arm, DO_SET_MODE GUIDED, stream the plan's sigma_3
-trajectory answer-driven by the vehicle clock from the first clock report after the mode
+COMPLETE. OFFBOARD: align frames, arm, DO_SET_MODE GUIDED, stream the plan's certified
+reference (:meth:`qpsfly.plan.Plan.reference`: sigma_3 legs, or the non-stop minimum-snap
+curve) answer-driven by the vehicle clock from the first clock report after the mode
 change (:mod:`.offboard`), then LOITER.
 
 The outcome is a :class:`FlyResult`: COMPLETED (exit 0), FAILED or TIMEOUT (exit 1); a lost
@@ -665,7 +666,6 @@ def _fly_auto(link, source, route, timeout_s, bridge, tracking, progress, heartb
 
 def _fly_offboard(link, source, route, timeout_s, bridge, tracking, progress, rate_hz,
                   heartbeat_timeout_s):
-    from qpsfly.dynamics.trajectory import PiecewisePolynomial
     from qpsfly.mavlink.offboard import OffboardError, OffboardStreamer, ned_alignment
 
     plan = source.plan
@@ -679,7 +679,8 @@ def _fly_offboard(link, source, route, timeout_s, bridge, tracking, progress, ra
     if start_error > 2.0:
         raise FlyError(f"vehicle is {start_error:.1f} m from the plan's start; "
                        "offboard starts from the first waypoint")
-    trajectory = PiecewisePolynomial.from_waypoints(plan.positions_enu, plan.arrival_times_s)
+    # the certified reference itself: sigma_3 legs, or the non-stop minimum-snap curve
+    trajectory = plan.reference()
     # frequent clock reports keep the predicted vehicle time (the setpoints' stamps) close
     # to the vehicle's own: ask for position and attitude at the setpoint rate
     for msg_id in CLOCK_STREAM_IDS:

@@ -1,4 +1,5 @@
-"""Offboard (GUIDED) flight: stream a plan's sigma_3 trajectory as position targets.
+"""Offboard (GUIDED) flight: stream a plan's reference (sigma_3 legs or the non-stop
+minimum-snap curve, :meth:`qpsfly.plan.Plan.reference`) as position targets.
 
 Pacing: answer-driven, by the vehicle's clock
 ---------------------------------------------
