@@ -4,7 +4,6 @@ test(T) enforcing the limits on the flown state, and certified non-stop min-snap
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 from pathlib import Path
@@ -358,11 +357,9 @@ def test_ua_campus_nolimits_reproduces_the_old_campus_plan(campus_map):
 
 @pytest.mark.slow
 def test_shipped_campus_mission_certifies_non_stop_under_real_limits(campus_map):
-    shipped = load_mission(ROOT / "missions" / "ua_campus.toml")
-    # the shipped file flies full stops (the SITL does not fly non-stop missions yet);
-    # the same mission asked for a non-stop curve must certify one
-    mission = dataclasses.replace(shipped, planner=dataclasses.replace(
-        shipped.planner, trajectory=TrajectoryKind.NON_STOP))
+    mission = load_mission(ROOT / "missions" / "ua_campus.toml")
+    # the shipped file flies non-stop: it must certify one curve under real limits
+    assert mission.planner.trajectory is TrajectoryKind.NON_STOP
     assert mission.environment.has_drag
     assert mission.limits.kinematic() == KinematicLimits.defaults()
     result = plan_mission_detailed(mission, campus_map)
