@@ -15,6 +15,7 @@ Vehicles come from the project's own pytest plugin (``make_sitl``, ``flight_log`
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import subprocess
 import sys
@@ -28,9 +29,19 @@ from test_mavlink_support import free_udp_port, short_plan
 from qpsfly.formats.wpl import write_wpl
 from qpsfly.mavlink.link import MavlinkLink
 from qpsfly.mavlink.mission import MissionClient
+from qpsfly.plan import TrajectoryKind
 from qpsfly.protocol.mission_items import decode_route, plan_to_items
 
 pytestmark = pytest.mark.slow
+
+
+#: Both trajectory kinds: full stops travel as NAV_WAYPOINT, non-stop legs as
+#: NAV_SPLINE_WAYPOINT (the same timed waypoints; their durations are whole milliseconds).
+KINDS = pytest.mark.parametrize("kind", list(TrajectoryKind), ids=[k.value for k in TrajectoryKind])
+
+
+def _plan_of(kind: TrajectoryKind):
+    return dataclasses.replace(short_plan(), trajectory=kind)
 
 
 def _mavwp_upload(conn, loader, *, as_int: bool, timeout_s: float = 10.0):
@@ -92,8 +103,9 @@ def test_mavwp_loader_uploads_our_wpl(tmp_path, as_int, make_sitl):
             assert abs(got.x - want.x) <= 20 and abs(got.y - want.y) <= 40
 
 
-def test_mavproxy_flies_our_wpl_in_auto(tmp_path, make_sitl):
-    plan = short_plan()
+@KINDS
+def test_mavproxy_flies_our_wpl_in_auto(tmp_path, make_sitl, kind):
+    plan = _plan_of(kind)
     items = plan_to_items(plan)
     nav_seqs = decode_route(items).seqs
     path = tmp_path / "mission.waypoints"
@@ -104,6 +116,7 @@ def test_mavproxy_flies_our_wpl_in_auto(tmp_path, make_sitl):
     with MavlinkLink(f"udpin:127.0.0.1:{listen_port}", heartbeat_period_s=0) as listener:
         listener.wait_vehicle(20.0)
         reached = listener.subscribe("MISSION_ITEM_REACHED")
+        texts = listener.subscribe("STATUSTEXT")
         proc = subprocess.Popen(
             [sys.executable, "-m", "MAVProxy.mavproxy", f"--master=udpin:127.0.0.1:{port}",
              "--no-state", f"--target-system={sysid}",
@@ -146,18 +159,25 @@ def test_mavproxy_flies_our_wpl_in_auto(tmp_path, make_sitl):
                 proc.wait(5)
         seen = [m.seq for m in reached.drain()]
         assert seen[-len(nav_seqs):] == list(nav_seqs)
+        # the vehicle flew the mission as uploaded: no spline leg fell back to full stops
+        said = [m.text for m in texts.drain()]
+        assert any("Mission complete" in t for t in said), said
+        assert not any(t.startswith("Spline:") for t in said), said
         with MavlinkLink(f"udpin:127.0.0.1:{port}") as link:
             link.wait_vehicle(10.0)
             down = list(MissionClient(link).download().items)
-        # MAVProxy converted the file's degrees to int32 by truncation: within 1e-7 deg
+        # MAVProxy converts the file's degrees to int32 by truncation; the file's quarter
+        # unit away from zero makes that exact
         assert len(down) == len(items)
         for got, want in zip(down, items):
-            assert abs(got.x - want.x) <= 1 and abs(got.y - want.y) <= 1
+            assert (got.x, got.y) == (want.x, want.y)
             assert (got.command, got.param2, got.z) == (want.command, want.param2, want.z)
+        assert decode_route(down).spline == decode_route(items).spline
         assert sitl.running
 
 
-def test_mavsdk_uploads_and_flies_our_mission(make_sitl, flight_log):
+@KINDS
+def test_mavsdk_uploads_and_flies_our_mission(make_sitl, flight_log, kind):
     from mavsdk import ComponentType, Configuration, Mavsdk
     from mavsdk.plugins.action import Action
     from mavsdk.plugins.mission_raw import MissionItem as MavsdkItem
@@ -167,7 +187,7 @@ def test_mavsdk_uploads_and_flies_our_mission(make_sitl, flight_log):
     from qpsfly.frames import LocalFrame
     from qpsfly.telemetry.check import SafetyCondition, check_log
 
-    plan = short_plan()
+    plan = _plan_of(kind)
     items = plan_to_items(plan)
     fields = ("seq", "frame", "command", "current", "autocontinue", "param1", "param2",
               "param3", "param4", "x", "y", "z", "mission_type")
@@ -209,3 +229,4 @@ def test_mavsdk_uploads_and_flies_our_mission(make_sitl, flight_log):
     assert not report.failed and report.unmeasured == [SafetyCondition.CLEARANCE], report
     reached = [e.seq for e in log.events if e.event == "waypoint_reached"]
     assert reached == list(decode_route(items).seqs)
+    assert not any(e.event == "spline_fallback" for e in log.events)

@@ -25,18 +25,27 @@ def _num(v: float) -> str:
     return repr(float(v))
 
 
+def _degrees(e7: int) -> str:
+    """``e7`` (deg * 1e7) as degrees, a quarter unit away from zero (see :func:`write_wpl`)."""
+    nudged = e7 + (0.25 if e7 >= 0 else -0.25)
+    return f"{nudged / 1e7:.9f}"
+
+
 def write_wpl(plan_or_items: Plan | Sequence[MissionItem], path: str | Path, **kw) -> None:
     """Write a QGC WPL 110 text file (MAVProxy, Mission Planner, pymavlink mavwp).
 
     Columns: seq, current, frame, command, param1..4, x (lat deg), y (lon deg), z, autocontinue,
-    tab-separated. Latitude/longitude of global frames are written as degrees with enough
-    digits to round back to the same 1e-7 integers. ``kw`` goes to :func:`plan_to_items`.
+    tab-separated. Latitude/longitude of global frames are written as degrees a quarter of
+    1e-7 degree away from zero, so a reader that rounds and one that truncates (MAVProxy's
+    ``int(deg * 1e7)``) both get back the same 1e-7 integers: a non-stop mission's leg
+    lengths, hence its whole-millisecond durations, survive the file. ``kw`` goes to
+    :func:`plan_to_items`.
     """
     items = items_of(plan_or_items, kw)
     lines = ["QGC WPL 110"]
     for it in items:
         if it.is_global:
-            xs, ys = f"{it.x / 1e7:.8f}", f"{it.y / 1e7:.8f}"
+            xs, ys = _degrees(it.x), _degrees(it.y)
         else:
             xs, ys = str(it.x), str(it.y)
         lines.append(
