@@ -76,6 +76,7 @@ def test_the_vehicle_flies_the_certified_campus_curve_in_process(campus):
 @pytest.mark.slow
 def test_a_sitl_process_logs_the_certified_campus_curve(campus, tmp_path):
     from qpsfly.telemetry import open_log
+    from qpsfly.telemetry.check import CheckStatus, check_log
 
     _mission, plan = campus
     port = free_udp_port()
@@ -108,3 +109,10 @@ def test_a_sitl_process_logs_the_certified_campus_curve(campus, tmp_path):
     assert len(reached) == plan.n_waypoints - 1
     arrivals = np.array([(e.t_ns - start_ns) / 1e9 for e in reached])
     np.testing.assert_allclose(arrivals, plan.arrival_times_s[1:], atol=0.05)
+    # qpsfly check compares the arrivals with the plan's knot times
+    report = check_log(data, plan=plan)
+    rows = [r for r in report.rows if r.name.endswith("arrival time")]
+    assert len(rows) == plan.n_waypoints  # the start (t = 0) and every knot
+    assert all(r.status is CheckStatus.PASS for r in rows), [r.name for r in rows
+                                                              if r.status is not CheckStatus.PASS]
+    assert not report.failed
