@@ -35,7 +35,6 @@ def fly(plan, params, *, law, observer, wind_m_s, seed, rate_hz, delta_m):
     """(max tracking error m, max rotor speed rad/s, status) of the whole plan in the wind."""
     from qpsfly.dynamics import (
         ControlLaw,
-        PiecewisePolynomial,
         PlantOptions,
         SafetyLimits,
         Simulator,
@@ -43,7 +42,7 @@ def fly(plan, params, *, law, observer, wind_m_s, seed, rate_hz, delta_m):
     )
     from qpsfly.dynamics.wind import Gusts, WindModel
 
-    traj = PiecewisePolynomial.from_waypoints(plan.positions_enu, plan.arrival_times_s)
+    traj = plan.reference()  # sigma_3 legs, or the non-stop curve the planner certified
     sim = Simulator(
         params, rate_hz=rate_hz, law=ControlLaw(law),
         plant=PlantOptions(linear_drag_n_s_m=DRAG_N_S_M),

@@ -468,8 +468,9 @@ def decode_route(
         Home altitude AMSL used for relative-altitude frames. Default: item 0's altitude
         when item 0 is in an absolute frame, else 0.
     default_speed_m_s : float, optional
-        When given, legs without a speed item get ``T = L / default_speed_m_s`` instead of
-        ``None``.
+        When given, full-stop legs without a speed item get ``T = L / default_speed_m_s``
+        instead of ``None`` (a spline leg never does: its duration is the planned one or
+        none).
 
     Raises
     ------
