@@ -221,7 +221,9 @@ def test_the_vehicle_flies_the_uploaded_curve_and_reports_each_knot():
     assert not any(e.name == "spline_fallback" for e in wire.events)
 
 
-def test_a_resume_after_loiter_says_it_flies_full_stops():
+@pytest.mark.parametrize("pause_mode", [mavlink.COPTER_MODE_LOITER, mavlink.COPTER_MODE_GUIDED],
+                         ids=["loiter", "guided"])
+def test_a_resume_after_loiter_or_guided_says_it_flies_full_stops(pause_mode):
     v = make_vehicle()
     wire = Wire(v)
     plan = non_stop_plan()
@@ -229,11 +231,13 @@ def test_a_resume_after_loiter_says_it_flies_full_stops():
     assert v.arm().accepted
     wire.command(mavlink.MAV_CMD_DO_SET_MODE, 1, mavlink.COPTER_MODE_AUTO)
     _fly(v, wire, v.active.arrivals_s[0] + 0.5)
-    wire.command(mavlink.MAV_CMD_DO_SET_MODE, 1, mavlink.COPTER_MODE_LOITER)
-    for _ in range(150):  # 3 s: the brake ends
+    ack, _ = wire.command(mavlink.MAV_CMD_DO_SET_MODE, 1, pause_mode)
+    assert ack.result == 0 and v.mission_state == MissionState.PAUSED
+    for _ in range(50):  # 1 s: braking, not yet at rest
         v.step(20, v.t_s)
     wire.events += v.drain()[1]
-    wire.command(mavlink.MAV_CMD_DO_SET_MODE, 1, mavlink.COPTER_MODE_AUTO)
+    ack, _ = wire.command(mavlink.MAV_CMD_DO_SET_MODE, 1, mavlink.COPTER_MODE_AUTO)
+    assert ack.result == 0 and v.mode == Mode.AUTO
     fallbacks = [e for e in wire.events if e.name == "spline_fallback"]
     assert len(fallbacks) == 1 and "inside a spline chain" in fallbacks[0].text
     texts = [e.text for e in wire.events if e.name == "statustext"]
