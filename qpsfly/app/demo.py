@@ -185,10 +185,14 @@ def format_comparison(plan) -> str:
     lines.append(f"{'total mission time (s)':24}{plan.total_time_s:12.1f}{PAPER_TABLE3[-1][5]:12.1f}")
     lines.append(f"{'legs':24}{plan.n_waypoints - 1:12d}{len(PAPER_TABLE3) - 1:12d}")
     lines.append(f"{'path length (m)':24}{plan.path_length_m:12.1f}{paper_path_length_m():12.1f}")
+    timed = (f"legs timed by Algorithm 2 for the {plan.control_law.value} law"
+             if plan.trajectory is TrajectoryKind.FULL_STOP else
+             "one minimum-snap curve, its durations allocated under the limits and certified "
+             f"by simulation for the {plan.control_law.value} law")
     lines.append(
         "(the terrain here is the synthetic campus, not the USGS tiles the paper used, so the "
-        f"route differs; legs timed by Algorithm 2 for the {plan.control_law.value} law; "
-        "tools/bench_baseline.py runs the paper's own configuration on this map)"
+        f"route differs; {timed}; tools/bench_baseline.py runs the paper's own configuration "
+        "on this map)"
     )
     return "\n".join(lines)
 
