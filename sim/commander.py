@@ -10,6 +10,10 @@ heartbeat, the wall time (seconds) it should use. What a decision *does* to the 
   flyable mission FAILED. The current mode again is ACCEPTED and changes nothing (as in
   ArduPilot): a ground station retrying a DO_SET_MODE whose ACK it lost must not restart
   the route, the landing or the brake the mode is flying.
+* AUTO from the ground needs a takeoff (ArduCopter's ModeAuto): entering AUTO armed on the
+  ground, arming in AUTO or MISSION_START armed on the ground, with a mission whose first
+  NAV item from the current seq is not a NAV_TAKEOFF, is FAILED with "Auto: Missing Takeoff
+  Cmd" (:func:`starts_with_takeoff`).
 * Arming is refused (FAILED, with a "PreArm: ..." reason) in RTL/LAND, in AUTO without a
   mission and when not on the ground. Disarming in the air is refused (FAILED) unless
   forced (COMPONENT_ARM_DISARM param2 = 21196).
@@ -20,14 +24,40 @@ heartbeat, the wall time (seconds) it should use. What a decision *does* to the 
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
+from qpsfly.protocol.enums import MAV_CMD_NAV_TAKEOFF, MavResult, mavlink
 from qpsfly.protocol.enums import CopterMode as Mode
-from qpsfly.protocol.enums import MavResult
 
-__all__ = ["FORCE_DISARM_MAGIC", "Commander", "Failsafe", "Outcome"]
+__all__ = ["FORCE_DISARM_MAGIC", "MISSING_TAKEOFF", "Commander", "Failsafe", "Outcome",
+           "starts_with_takeoff"]
 
 FORCE_DISARM_MAGIC = 21196
+
+#: ArduCopter's words (ModeAuto::init) for AUTO from the ground without a takeoff.
+MISSING_TAKEOFF = "Auto: Missing Takeoff Cmd"
+
+#: ArduPilot's NAV commands are the ids up to MAV_CMD_NAV_LAST (AP_Mission::is_nav_cmd).
+_NAV_LAST = 95
+_TAKEOFF_COMMANDS = frozenset({MAV_CMD_NAV_TAKEOFF, mavlink.MAV_CMD_NAV_VTOL_TAKEOFF})
+
+
+def starts_with_takeoff(items: Iterable, seq: int) -> bool:
+    """Whether the first NAV item at or after ``seq`` (at least 1: 0 is home) is a takeoff.
+
+    Parameters
+    ----------
+    items : iterable of MissionItem
+        The mission (item 0 is home).
+    seq : int
+        The seq AUTO would start at.
+    """
+    start = max(int(seq), 1)
+    for item in sorted(items, key=lambda it: it.seq):
+        if item.seq >= start and item.mission_type == 0 and item.command <= _NAV_LAST:
+            return item.command in _TAKEOFF_COMMANDS
+    return False
 
 
 @dataclass(frozen=True)

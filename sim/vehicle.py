@@ -33,7 +33,14 @@ from qpsfly.protocol.enums import CopterMode as Mode
 from qpsfly.protocol.enums import LandedState, MavResult, MissionState, mavlink
 from sim import auto, landing
 from sim.adapter import CAPABILITIES, MAV_COMP_ID_AUTOPILOT1, MavlinkAdapter
-from sim.commander import FORCE_DISARM_MAGIC, Commander, Failsafe, Outcome
+from sim.commander import (
+    FORCE_DISARM_MAGIC,
+    MISSING_TAKEOFF,
+    Commander,
+    Failsafe,
+    Outcome,
+    starts_with_takeoff,
+)
 from sim.mission_server import MissionCleared, MissionServer, MissionUploaded, SetCurrentRequest
 from sim.offboard import (
     OffboardStream,
@@ -347,6 +354,8 @@ class Vehicle:
         if new is None:
             return outcome
         if new == Mode.AUTO:
+            if self.armed and self._missing_takeoff(self.mission_seq):
+                return self._refuse_missing_takeoff()
             self._end_stream("mode AUTO", new)
             self._enter_mode(new)
             if self.armed:
@@ -378,6 +387,14 @@ class Vehicle:
                 self.offboard.await_stream(self.t_s, self._wall_s)
         return outcome
 
+    def _missing_takeoff(self, seq: int) -> bool:
+        """AUTO from the ground at ``seq`` without a takeoff first (ArduCopter refuses it)."""
+        return self._on_ground_now() and not starts_with_takeoff(self.missions.mission, seq)
+
+    def _refuse_missing_takeoff(self) -> Outcome:
+        self._statustext(mavlink.MAV_SEVERITY_CRITICAL, MISSING_TAKEOFF)
+        return Outcome(MavResult.FAILED, MISSING_TAKEOFF)
+
     def _start_rtl(self) -> None:
         self._set_surface(self.home.alt_m)  # it lands at home
         plan = landing.rtl_plan(self.t_s, self.reference_state(), self.home_m, self.params,
@@ -404,6 +421,9 @@ class Vehicle:
         if self.armed:
             return Outcome(MavResult.ACCEPTED)
         outcome = self.commander.arm_request(self.armed, self.has_mission, self._on_ground_now())
+        if (outcome.accepted and self.mode == Mode.AUTO and self.has_mission
+                and self._missing_takeoff(self.mission_seq)):
+            outcome = Outcome(MavResult.FAILED, MISSING_TAKEOFF)
         if not outcome.accepted:
             self._statustext(mavlink.MAV_SEVERITY_CRITICAL, f"PreArm: {outcome.text}")
             return outcome
@@ -566,6 +586,8 @@ class Vehicle:
         elif m.state == MissionState.COMPLETE:
             m.seq = 1
         if self.mode == Mode.AUTO and self.armed:
+            if self._missing_takeoff(m.seq):
+                return self._refuse_missing_takeoff()
             self._start_route(m.seq)
             return Outcome(MavResult.ACCEPTED)
         return self.set_mode(Mode.AUTO)

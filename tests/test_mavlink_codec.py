@@ -16,6 +16,7 @@ from qpsfly.frames import GeoPoint, LocalFrame
 from qpsfly.plan import Plan
 from qpsfly.protocol.enums import (
     MAV_CMD_DO_CHANGE_SPEED,
+    MAV_CMD_NAV_TAKEOFF,
     MAV_CMD_NAV_WAYPOINT,
     MAV_FRAME_GLOBAL_INT,
     MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
@@ -58,13 +59,17 @@ def plan() -> Plan:
 
 def test_items_layout(plan):
     items = plan_to_items(plan)
-    assert len(items) == 1 + 2 * (plan.n_waypoints - 1)
+    assert len(items) == 2 + 2 * (plan.n_waypoints - 1)
     assert [it.seq for it in items] == list(range(len(items)))
     home = items[0]
     assert home.command == MAV_CMD_NAV_WAYPOINT and home.frame == MAV_FRAME_GLOBAL_INT
     assert (home.x, home.y, home.z) == (322318344, -1109543101, 753.0)
+    # ArduCopter flies AUTO from the ground only after a takeoff: to the first leg's start
+    takeoff = items[1]
+    assert takeoff.command == MAV_CMD_NAV_TAKEOFF and takeoff.frame == MAV_FRAME_GLOBAL_INT
+    assert (takeoff.x, takeoff.y, takeoff.z) == (home.x, home.y, 753.0)
     for n in range(plan.n_waypoints - 1):
-        speed, nav = items[1 + 2 * n], items[2 + 2 * n]
+        speed, nav = items[2 + 2 * n], items[3 + 2 * n]
         assert speed.command == MAV_CMD_DO_CHANGE_SPEED
         assert (speed.param1, speed.param3) == (1.0, -1.0)
         assert speed.param2 == pytest.approx(plan.lengths_m[n] / plan.durations_s[n], rel=1e-6)
@@ -81,7 +86,8 @@ def test_wpl_round_trip_recovers_table3_times(plan, tmp_path, relative_alt):
     assert back == items
     route = decode_route(back)
     t = np.array([row[3] for row in TABLE3])
-    assert route.seqs == tuple(range(2, len(items), 2))
+    assert route.seqs == tuple(range(3, len(items), 2))
+    assert route.takeoff_seq == 1  # done at once: the first leg starts at home, on time
     assert len(route.leg_durations_s) == len(t) - 1
     np.testing.assert_allclose(route.leg_durations_s, np.diff(t), atol=1e-3)
     # positions come back to the 1e-7 degree grid and float32 altitude
@@ -91,8 +97,9 @@ def test_wpl_round_trip_recovers_table3_times(plan, tmp_path, relative_alt):
     enu = route.positions_enu(LocalFrame(ORIGIN))
     np.testing.assert_allclose(enu, plan.positions_enu[1:], atol=0.02)
     if relative_alt:
-        assert {it.frame for it in items[2::2]} == {MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
-        assert items[2].z == pytest.approx(3.0)
+        assert {it.frame for it in items[3::2]} == {MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
+        assert items[1].frame == MAV_FRAME_GLOBAL_RELATIVE_ALT_INT and items[1].z == 0.0
+        assert items[3].z == pytest.approx(3.0)
 
 
 def test_write_wpl_from_plan_directly(plan, tmp_path):
@@ -118,12 +125,14 @@ def test_qgc_plan_round_trip(plan, tmp_path, relative_alt):
     assert m["items"][0]["type"] == "SimpleItem" and len(m["items"][0]["params"]) == 7
     assert [e["doJumpId"] for e in m["items"]] == list(range(1, len(items)))
     # what QGC writes: frames 0 / 3 with their AltitudeMode, never 5 / 6
-    nav = m["items"][1]
+    nav = m["items"][2]  # [0] the takeoff, [1] the first speed item
     assert nav["frame"] == (3 if relative_alt else 0)
     assert nav["AltitudeMode"] == (1 if relative_alt else 2)
     assert nav["Altitude"] == nav["params"][6] and nav["AMSLAltAboveTerrain"] is None
     assert m["globalPlanAltitudeMode"] == nav["AltitudeMode"]
-    assert "AltitudeMode" not in m["items"][0]  # DO_CHANGE_SPEED has no coordinate
+    assert "AltitudeMode" not in m["items"][1]  # DO_CHANGE_SPEED has no coordinate
+    assert m["items"][0]["command"] == MAV_CMD_NAV_TAKEOFF
+    assert m["items"][0]["AltitudeMode"] == nav["AltitudeMode"]
     assert (m["cruiseSpeed"], m["hoverSpeed"]) == (10.0, 10.0)  # ArduCopter's WPNAV_SPEED
     back = read_qgc_plan(path)
     assert back == [dataclasses.replace(it, frame=QGC_FRAME.get(it.frame, it.frame))
@@ -160,7 +169,7 @@ def test_message_round_trip_int_and_float(plan):
 
 def test_speed_applies_to_next_nav_only_and_default_speed(plan):
     items = plan_to_items(plan)
-    without_second_speed = [it for it in items if it.seq != 3]
+    without_second_speed = [it for it in items if it.seq != 4]
     route = decode_route(without_second_speed)
     assert route.leg_durations_s[1] is None
     assert route.leg_durations_s[0] == pytest.approx(9.6, abs=1e-3)

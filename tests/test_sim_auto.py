@@ -49,7 +49,7 @@ def _plan(route, start_seq=1, ref=None, t_s=10.0):
 
 def test_a_route_from_home_keeps_the_planned_leg_durations():
     active = _plan(_route())
-    assert active.seqs == (2, 4, 6)  # DO_CHANGE_SPEED items sit between the waypoints
+    assert active.seqs == (3, 5, 7)  # after the takeoff (1), speed items between waypoints
     np.testing.assert_allclose(active.durations_s, [4, 4, 4], atol=1e-3)
     np.testing.assert_allclose(np.array(active.arrivals_s) - 10.0, [4, 8, 12], atol=1e-3)
     np.testing.assert_allclose(active.positions_m, H + np.array(SQUARE[0][1:], float),
@@ -59,7 +59,7 @@ def test_a_route_from_home_keeps_the_planned_leg_durations():
     assert plan_route(no_radius, 1, frame=FRAME, ref=_at_rest(H), t_s=0.0, params=PARAMS,
                       delta_m=0.25, speed_m_s=2.0).radii_m == (0.25, 0.25, 0.25)  # delta
     assert active.t0_s == 10.0 and active.next_index == 0 and not active.complete
-    assert active.current_seq == 2
+    assert active.current_seq == 3
     np.testing.assert_allclose(active.trajectory.evaluate(14.0)[0], active.positions_m[0],
                                atol=1e-9)
 
@@ -77,12 +77,12 @@ def test_a_first_leg_that_does_not_start_where_the_mission_says_gets_default_tim
 
 def test_start_seq_picks_the_first_waypoint_at_or_after_it():
     route = _route()
-    wp4 = _plan(route).positions_m[1]
-    active = _plan(route, start_seq=3, ref=_at_rest(_plan(route).positions_m[0]))
-    assert active.seqs == (4, 6)
-    np.testing.assert_allclose(active.positions_m[0], wp4)
-    np.testing.assert_allclose(active.durations_s, [4, 4], atol=1e-3)  # starts at seq 2
-    assert _plan(route, start_seq=99).seqs == (2, 4, 6)  # beyond the end: from the start
+    wp5 = _plan(route).positions_m[1]
+    active = _plan(route, start_seq=4, ref=_at_rest(_plan(route).positions_m[0]))
+    assert active.seqs == (5, 7)
+    np.testing.assert_allclose(active.positions_m[0], wp5)
+    np.testing.assert_allclose(active.durations_s, [4, 4], atol=1e-3)  # starts at seq 3
+    assert _plan(route, start_seq=99).seqs == (3, 5, 7)  # beyond the end: from the start
     assert plan_route(None, 1, frame=FRAME, ref=_at_rest(H), t_s=0.0, params=PARAMS,
                       delta_m=0.35, speed_m_s=2.0) is None
 
@@ -92,15 +92,15 @@ def test_progress_reaches_misses_and_completes():
     a, events = progress(active, 13.9, active.positions_m[0])
     assert events == [] and a.next_index == 0  # the reference has not arrived
     a, events = progress(active, 14.0, active.positions_m[0] + [0.3, 0, 0])
-    assert events == [WaypointReached(2, 4)] and a.next_index == 1
+    assert events == [WaypointReached(3, 5)] and a.next_index == 1
     # far off at the arrival: waits until a quarter of the next leg after the departure
     far = active.positions_m[1] + [1.0, 0, 0]
     a2, events = progress(a, 18.9, far)
     assert events == [] and a2.next_index == 1
     a2, events = progress(a, 19.01, far)
-    assert events == [WaypointMissed(4, pytest.approx(1.0), 6)]
+    assert events == [WaypointMissed(5, pytest.approx(1.0), 7)]
     a3, events = progress(a2, 22.0, active.positions_m[2])
-    assert events == [WaypointReached(6, None), RouteComplete(6)] and a3.complete
+    assert events == [WaypointReached(7, None), RouteComplete(7)] and a3.complete
     assert progress(a3, 30.0, active.positions_m[2])[1] == []  # complete stays quiet
 
 
@@ -110,7 +110,7 @@ def test_plan_record_keys_and_times():
                           delta_m=0.35).to_payload()
     assert set(payload) == {"waypoints", "leg_durations_s", "parameters", "mission_start_ns"}
     assert [set(w) for w in payload["waypoints"]] == [{"seq", "x", "y", "z", "t"}] * 3
-    assert [w["seq"] for w in payload["waypoints"]] == [2, 4, 6]
+    assert [w["seq"] for w in payload["waypoints"]] == [3, 5, 7]
     assert np.allclose([w["t"] for w in payload["waypoints"]], [4, 8, 12], atol=1e-3)
     assert payload["parameters"] == {"params": PARAMS.to_dict(), "law": "snap_feedforward",
                                      "delta_m": 0.35}
@@ -138,7 +138,7 @@ def test_auto_flight_arrives_on_time_and_loiters_at_the_goal():
         out += o
         wire.events += events
     assert v.mission_state == MissionState.COMPLETE and v.mode == Mode.LOITER
-    assert [m.seq for m in out if m.get_type() == "MISSION_ITEM_REACHED"] == [2, 4, 6]
+    assert [m.seq for m in out if m.get_type() == "MISSION_ITEM_REACHED"] == [3, 5, 7]
     assert np.linalg.norm(v.position_m - (v.home_m + SQUARE[0][-1])) < 0.05
     events = wire.events
     plans = [e for e in events if e.name == "plan"]
@@ -152,7 +152,46 @@ def test_auto_flight_arrives_on_time_and_loiters_at_the_goal():
                    "waypoint_reached", "mission_complete"):
         assert needed in names, needed
     current = [m for m in out if m.get_type() == "MISSION_CURRENT"]
-    assert (current[-1].seq, current[-1].mission_state) == (6, mavlink.MISSION_STATE_COMPLETE)
+    assert (current[-1].seq, current[-1].mission_state) == (7, mavlink.MISSION_STATE_COMPLETE)
+
+
+def _without_takeoff(items):
+    """The same mission without its NAV_TAKEOFF (item 1), renumbered."""
+    assert items[1].command == mavlink.MAV_CMD_NAV_TAKEOFF
+    return [it.with_seq(k) for k, it in enumerate([items[0], *items[2:]])]
+
+
+def test_auto_from_the_ground_without_a_takeoff_is_refused_as_arducopter_does():
+    v = make_vehicle()
+    wire = Wire(v)
+    assert wire.upload(_without_takeoff(square_items(v, *SQUARE))) == 0
+    assert v.arm().accepted  # in STABILIZE: arming itself is fine
+    ack, _ = wire.command(mavlink.MAV_CMD_DO_SET_MODE, 1, mavlink.COPTER_MODE_AUTO)
+    assert ack.result == mavlink.MAV_RESULT_FAILED and v.mode == Mode.STABILIZE
+    texts = [e.text for e in wire.events if e.name == "statustext"]
+    assert "Auto: Missing Takeoff Cmd" in texts
+    ack, _ = wire.command(mavlink.MAV_CMD_MISSION_START, 0, 0)
+    assert ack.result == mavlink.MAV_RESULT_FAILED and v.mode == Mode.STABILIZE
+    assert v.disarm().accepted
+    # disarmed, AUTO may be selected, but arming in it would start the mission: refused
+    assert v.set_mode(Mode.AUTO).accepted
+    outcome = v.arm()
+    assert not outcome.accepted and outcome.text == "Auto: Missing Takeoff Cmd"
+    assert not v.armed and v.mission_state == MissionState.NOT_STARTED
+    # the same mission with its takeoff flies
+    assert wire.upload(square_items(v, *SQUARE)) == 0
+    assert v.arm().accepted and v.mission_state == MissionState.ACTIVE
+
+
+def test_auto_without_a_takeoff_is_accepted_in_the_air():
+    v = make_vehicle()
+    wire = Wire(v)
+    assert wire.upload(_without_takeoff(square_items(v, *SQUARE))) == 0
+    assert v.set_mode(Mode.GUIDED).accepted and v.arm().accepted
+    assert v.takeoff(4.0).accepted
+    while v.t_s < 8.0:
+        v.step(20, v.t_s)
+    assert v.set_mode(Mode.AUTO).accepted and v.mission_state == MissionState.ACTIVE
 
 
 def test_a_mission_changed_in_flight_stops_it():
@@ -160,7 +199,7 @@ def test_a_mission_changed_in_flight_stops_it():
     wire = Wire(v)
     assert wire.upload(square_items(v, [[0, 0, 0], [0, 0, 3], [20, 0, 3]], [0, 3, 20])) == 0
     assert v.arm().accepted and v.set_mode(Mode.AUTO).accepted
-    while v.mission_seq < 4:
+    while v.mission_seq < 5:
         v.step(20, v.t_s)
     v.drain()
     new = square_items(v, [[0, 0, 0], [-5, 0, 3]], [0, 5])
@@ -168,7 +207,7 @@ def test_a_mission_changed_in_flight_stops_it():
     assert any(e.name == "statustext" and "Mission changed" in e.text for e in wire.events)
     assert v.mode == Mode.LOITER and v.active is None
     snap = v.snapshot()
-    assert (snap.mission_seq, snap.mission_total, snap.mission_state) == (1, 2, 2)
+    assert (snap.mission_seq, snap.mission_total, snap.mission_state) == (1, 3, 2)
     assert v.missions.mission == tuple(new)
 
 
@@ -185,19 +224,19 @@ def test_auto_mission_state_follows_load_start_advance_and_pause():
     assert (m.seq, m.state, m.flyable) == (1, MissionState.NOT_STARTED, True)
     active = m.start(1, frame=FRAME, ref=_at_rest(H), t_s=10.0, params=PARAMS, delta_m=0.35,
                      speed_m_s=2.0)
-    assert m.active is active and (m.seq, m.state) == (2, MissionState.ACTIVE)
+    assert m.active is active and (m.seq, m.state) == (3, MissionState.ACTIVE)
     seqs = []
     for ev in m.advance(14.0, active.positions_m[0]):
         seqs.append(m.seq)  # the seq has followed the event when it is taken
-        assert ev == WaypointReached(2, 4)
-    assert seqs == [4]
+        assert ev == WaypointReached(3, 5)
+    assert seqs == [5]
     assert m.pause() and m.state == MissionState.PAUSED and m.active is None
     assert not m.pause()
-    m.start(4, frame=FRAME, ref=_at_rest(active.positions_m[0]), t_s=20.0, params=PARAMS,
+    m.start(5, frame=FRAME, ref=_at_rest(active.positions_m[0]), t_s=20.0, params=PARAMS,
             delta_m=0.35, speed_m_s=2.0)
     events = list(m.advance(30.0, m.active.positions_m[-1]))
-    assert events[-1] == RouteComplete(6) and m.state == MissionState.COMPLETE
-    assert m.active is None and m.seq == 6
+    assert events[-1] == RouteComplete(7) and m.state == MissionState.COMPLETE
+    assert m.active is None and m.seq == 7
     m.clear()
     assert (m.seq, m.state, m.flyable, m.route) == (0, MissionState.NO_MISSION, False, None)
 

@@ -279,7 +279,7 @@ def test_auto_flight_reaches_goal_with_item_reached(rig):
     # Everything the GCS received, including what arrived while it waited for a command's
     # ACK (a fast vehicle may reach the first waypoint by then).
     reached = [m.seq for m in r.gcs.received if m.get_type() == "MISSION_ITEM_REACHED"]
-    assert reached == [2, 4, 6]
+    assert reached == [3, 5, 7]  # the takeoff (1) is done at once at home
     assert r.mode() == mavlink.COPTER_MODE_LOITER
     v = r.sitl.vehicle
     goal = plan.positions_enu[-1]

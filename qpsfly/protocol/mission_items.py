@@ -8,7 +8,13 @@ with :func:`decode_route`.
 Timed waypoints on the wire (DESIGN.md, MAVLink contract)
 ---------------------------------------------------------
 Item 0 is home (the plan's first waypoint, ArduPilot convention, always in the absolute
-frame MAV_FRAME_GLOBAL_INT). Each leg n (waypoint n -> n+1) becomes two items:
+frame MAV_FRAME_GLOBAL_INT). Item 1 is ``MAV_CMD_NAV_TAKEOFF`` at home's latitude/longitude
+and the altitude of the plan's first waypoint (in the NAV items' frame): ArduCopter refuses
+AUTO from the ground without one ("Missing Takeoff Cmd"). The plan's first waypoint is where
+its first leg starts, so the takeoff climbs vertically to it (no climb when the vehicle
+stands there, as the SITL's start pad puts it in hover at home) and the certified timing of
+the legs starts where the takeoff ends: the takeoff item carries no speed item, it is timed
+by the vehicle. Each leg n (waypoint n -> n+1) then becomes two items:
 
 1. ``MAV_CMD_DO_CHANGE_SPEED`` (frame MAV_FRAME_MISSION): param1 = 1 (ground speed),
    param2 = L_n / T_n, param3 = -1 (throttle unchanged);
@@ -100,6 +106,9 @@ ROUTE_NAV_COMMANDS = frozenset(
 _WAYPOINT_PARAM_COMMANDS = frozenset({MAV_CMD_NAV_WAYPOINT})
 
 _INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
+
+#: A takeoff target this close to home's altitude (m, float32 wire rounding) climbs nothing.
+_SAME_ALT_M = 1e-3
 
 
 class MissionCodecError(LinkError):
@@ -278,6 +287,12 @@ class MissionRoute:
         Acceptance radius of each waypoint, metres (0 = vehicle default).
     home_geo : ndarray, shape (3,)
         Home (item 0) as lat_deg, lon_deg, alt_m AMSL, or NaNs when item 0 is missing.
+    takeoff_seq : int or None
+        Seq of a NAV_TAKEOFF that is the mission's first NAV item and ends where it starts
+        (home's latitude/longitude and altitude, as :func:`plan_to_items` writes it): the
+        vehicle already hovers there, so it is done at once and is not a waypoint; the
+        route's first leg starts at home with its certified timing. A takeoff that climbs
+        is a waypoint like any other NAV item (its leg gets the vehicle's default timing).
     """
 
     seqs: tuple[int, ...]
@@ -286,6 +301,7 @@ class MissionRoute:
     hold_s: tuple[float, ...]
     acceptance_radius_m: tuple[float, ...]
     home_geo: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    takeoff_seq: int | None = None
 
     @property
     def n_waypoints(self) -> int:
@@ -369,7 +385,9 @@ def plan_to_items(
 
     Returns
     -------
-    list of MissionItem, length 1 + 2 (N - 1)
+    list of MissionItem, length 2 + 2 (N - 1)
+        Home, NAV_TAKEOFF to the first waypoint's altitude above home, then a speed item and
+        a NAV_WAYPOINT per leg.
     """
     if not isinstance(plan, Plan):
         raise MissionCodecError(f"expected a Plan, got {type(plan).__name__}")
@@ -398,7 +416,11 @@ def plan_to_items(
     # mission without exactly one current item)
     items = [
         MissionItem(0, MAV_FRAME_GLOBAL_INT, MAV_CMD_NAV_WAYPOINT, 1, 1,
-                    0.0, 0.0, 0.0, 0.0, int(lat_e7[0]), int(lon_e7[0]), float(home_alt))
+                    0.0, 0.0, 0.0, 0.0, int(lat_e7[0]), int(lon_e7[0]), float(home_alt)),
+        # the takeoff ends where the first leg starts (the plan's waypoint 0, above home)
+        MissionItem(1, nav_frame, MAV_CMD_NAV_TAKEOFF, 0, 1, 0.0, 0.0, 0.0, 0.0,
+                    int(lat_e7[0]), int(lon_e7[0]), float(wire_z[0] if not relative_alt
+                                                          else 0.0)),
     ]
     for n, (length, duration) in enumerate(zip(lengths, durations)):
         if not length > 1e-3:
@@ -475,6 +497,7 @@ def decode_route(
     holds: list[float] = []
     radii: list[float] = []
     pending_speed: float | None = None
+    takeoff_seq: int | None = None
     for item in seq_sorted:
         if item.seq == 0 or item.mission_type != 0:
             continue
@@ -494,6 +517,11 @@ def decode_route(
         alt = amsl(item)
         if not math.isfinite(alt):
             raise MissionCodecError(f"mission item {item.seq}: altitude is not finite")
+        if (item.command == MAV_CMD_NAV_TAKEOFF and not seqs and len(points) == 1
+                and (x, y) == points[0][:2] and abs(alt - points[0][2]) < _SAME_ALT_M):
+            # a takeoff to where the vehicle hovers at home: done at once, not a leg
+            takeoff_seq = item.seq
+            continue
         points.append((x, y, alt))
         seqs.append(item.seq)
         speeds.append(pending_speed)
@@ -529,4 +557,5 @@ def decode_route(
     )
     geo.setflags(write=False)
     home_geo.setflags(write=False)
-    return MissionRoute(tuple(seqs), geo, tuple(durations), tuple(holds), tuple(radii), home_geo)
+    return MissionRoute(tuple(seqs), geo, tuple(durations), tuple(holds), tuple(radii), home_geo,
+                        takeoff_seq)
