@@ -950,6 +950,9 @@ def test_terrain_grid_round_trip_and_clearance_matches_brute_force(tmp_path):
     msg = open_log(path).topic("/terrain/grid").messages[0]
     boxes = TerrainBoxes.from_grid_message(msg)
     assert (boxes.i0, boxes.j0, boxes.resolution_m) == (3, -4, 2.0)
+    # the plane Foxglove draws sits at the DSM's lowest return (z AMSL, as the vehicle)
+    assert msg["pose"]["position"]["z"] == pytest.approx(float(emap.elevation.min()))
+    assert msg["frame_id"] == "world"
     np.testing.assert_array_equal(boxes.elevation, emap.elevation)
     # exact point-to-box distances vs brute force over every cell
     pts = np.column_stack([rng.uniform(6, 34, 300), rng.uniform(-8, 14, 300),

@@ -582,7 +582,12 @@ class FlightLog:
         """The DSM M of an ElevationMap as foxglove.Grid (/terrain/grid), float32 LE.
 
         Row r, column c is cell (i0 + c, j0 + r), the box centred at ((i0+c)D, (j0+r)D);
-        the grid's pose is the corner ((i0 - 1/2) D, (j0 - 1/2) D, 0) of cell (i0, j0).
+        the grid's pose is the corner ((i0 - 1/2) D, (j0 - 1/2) D, z_min) of cell (i0, j0),
+        in "world" (local ENU, z AMSL) like the vehicle: Foxglove draws a Grid as a flat
+        plane at its pose, coloured by the cell values, so the plane lies at the DSM's lowest
+        return (the street, m AMSL) under the vehicle instead of at 0 m, hundreds of metres
+        below it. The cell values stay the DSM heights, m AMSL (the colour, and what
+        ``qpsfly check`` reads back).
         """
         try:
             elevation = np.ascontiguousarray(elevation_map.elevation, dtype="<f4")
@@ -596,7 +601,8 @@ class FlightLog:
         payload = {
             "frame_id": "world",
             "pose": {
-                "position": {"x": (i0 - 0.5) * res, "y": (j0 - 0.5) * res, "z": 0.0},
+                "position": {"x": (i0 - 0.5) * res, "y": (j0 - 0.5) * res,
+                             "z": float(np.min(elevation))},
                 "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
             },
             "column_count": int(nx),
