@@ -104,6 +104,11 @@ class SitlVehicle:
             disturbance_observer_rad_s=dob,
         )
         self.vehicle.offboard_lockstep = config.speedup > 1.0
+        if m is not None and not m.fence.fence().is_empty:
+            # the mission's [fence] is enforced from the start (its ceiling is the vehicle's
+            # FENCE_ALT_MAX: it stays when a fence upload replaces the zones)
+            fence = m.fence.fence()
+            self.vehicle.set_fence(fence, ceiling_m=fence.ceiling_m)
         self.chunk_steps = max(1, round(config.chunk_s * self.rate_hz))
         self.endpoint: MavlinkEndpoint | None = None
         self.ready = threading.Event()
@@ -216,6 +221,8 @@ class SitlVehicle:
         for ev in events:
             if ev.name == "plan":
                 self.log.plan(ev.t_ns, ev.data)
+            elif ev.name == "fence":
+                self.log.fence(ev.t_ns, ev.data)
             elif ev.name == "violation":
                 value, limit = ev.data
                 self.log.violation(ev.t_ns, ev.text, value, limit)

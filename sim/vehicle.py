@@ -31,6 +31,15 @@ from qpsfly.dynamics.params import QPSParams
 from qpsfly.frames import GeoPoint, LocalFrame
 from qpsfly.protocol.enums import CopterMode as Mode
 from qpsfly.protocol.enums import LandedState, MavResult, MissionState, mavlink
+from qpsfly.protocol.fence import (
+    MAV_MISSION_TYPE_FENCE,
+    MAV_MISSION_TYPE_RALLY,
+    Fence,
+    FenceError,
+    items_to_fence,
+    items_to_rally,
+)
+from qpsfly.protocol.local_fence import LocalFence
 from sim import auto, landing
 from sim.adapter import CAPABILITIES, MAV_COMP_ID_AUTOPILOT1, MavlinkAdapter
 from sim.commander import (
@@ -41,6 +50,7 @@ from sim.commander import (
     Outcome,
     starts_with_takeoff,
 )
+from sim.fence import return_point
 from sim.mission_server import MissionCleared, MissionServer, MissionUploaded, SetCurrentRequest
 from sim.offboard import (
     OffboardStream,
@@ -77,8 +87,9 @@ class VehicleEvent:
 
     ``name`` is one of armed, disarmed, mode, mission_uploaded, mission_start,
     waypoint_reached, mission_complete, offboard_start, offboard_end, takeoff, landed,
-    failsafe, violation, plan, statustext. ``data`` carries the plan payload for "plan",
-    (value, limit) for "violation" and the severity for "statustext".
+    failsafe, violation, plan, statustext, fence, fence_breach. ``data`` carries the plan
+    payload for "plan", (value, limit) for "violation", the severity for "statustext" and
+    the ``/mission/fence`` payload (None: no fence) for "fence".
     """
 
     t_ns: int
@@ -170,6 +181,11 @@ class Vehicle:
         self.outbox: list = []
         self.events: list[VehicleEvent] = []
         self.setpoint_echo = Setpoint()
+        # the fence enforced (the uploaded zones, the configured ceiling) and the rally points
+        self.fence_ceiling_m: float | None = None
+        self.fence: LocalFence | None = None
+        self.rally: tuple = ()
+        self._rtl_target: tuple[np.ndarray, str] | None = None
         self._wall_s = 0.0  # the wall time of the message or chunk being handled
         self._events_ns = 0  # newest event stamp (offboard_start is clamped to it)
         self._violation_text_wall: dict[str, float] = {}
@@ -273,6 +289,7 @@ class Vehicle:
             self._event(event)
         if self.mode == Mode.AUTO and self.active is not None:
             self._progress_route()
+        self._check_fence()
         self._watchdogs(wall_s)
         if self.touchdown.update(self.t_s, self.armed, float(np.linalg.norm(
                 self.reference_state()[1])), self._on_ground_now()):
@@ -395,9 +412,50 @@ class Vehicle:
         self._statustext(mavlink.MAV_SEVERITY_CRITICAL, MISSING_TAKEOFF)
         return Outcome(MavResult.FAILED, MISSING_TAKEOFF)
 
+    # ================================================================== the fence
+    def set_fence(self, fence: Fence | None = None, *, ceiling_m: float | None = None) -> None:
+        """Enforce ``fence`` (its zones; None: none) under ``ceiling_m`` (m AMSL, the
+        configured ceiling, as ArduCopter's FENCE_ALT_MAX parameter: a fence upload carries
+        no ceiling). Logged as ``/mission/fence``."""
+        if ceiling_m is not None:
+            self.fence_ceiling_m = float(ceiling_m)
+        zones = fence if fence is not None else Fence()
+        ceiling = zones.ceiling_m if zones.ceiling_m is not None else self.fence_ceiling_m
+        local = LocalFence.from_fence(zones, self.frame)
+        local = LocalFence(local.circles, local.polygons, ceiling)
+        self.fence = None if local.is_empty else local
+        self.events.append(VehicleEvent(self.t_ns, "fence", data=(
+            local.to_payload() if self.fence is not None else None)))
+
+    def _check_fence(self) -> None:
+        """A breach while flying (not already returning or landing): RTL to the nearest
+        rally point or home, a STATUSTEXT and a ``fence_breach`` event (AC_Fence's RTL
+        action)."""
+        if (self.fence is None or not self.armed or not self.ground.airborne
+                or self.mode in (Mode.RTL, Mode.LAND)):
+            return
+        why = self.fence.breach(self.position_m)
+        if why is None:
+            return
+        target, name = return_point(self.position_m, self.home_m, self.rally, self.frame,
+                                    self.home.alt_m)
+        self._statustext(mavlink.MAV_SEVERITY_CRITICAL, f"Fence breach: {why}")
+        self._event("fence_breach", mode=Mode.RTL.name, text=f"{why}; RTL to {name}")
+        self._rtl_target = (target, name)
+        self.set_mode(Mode.RTL)
+        self._rtl_target = None
+
     def _start_rtl(self) -> None:
-        self._set_surface(self.home.alt_m)  # it lands at home
-        plan = landing.rtl_plan(self.t_s, self.reference_state(), self.home_m, self.params,
+        if self._rtl_target is not None and self._rtl_target[1] != "home":
+            # a rally point: it lands on what is under it
+            target = np.asarray(self._rtl_target[0], float)
+            z = self.site.surface_m(float(target[0]), float(target[1]),
+                                    below_z_m=float(target[2]))
+            dest = np.array([target[0], target[1], z])
+        else:
+            z, dest = self.home.alt_m, self.home_m  # it lands at home
+        self._set_surface(z)
+        plan = landing.rtl_plan(self.t_s, self.reference_state(), dest, self.params,
                                 self.default_speed_m_s, self.terrain_grid)
         if plan.terrain_limited:
             self._statustext(mavlink.MAV_SEVERITY_INFO,
@@ -566,9 +624,21 @@ class Vehicle:
                 self._send_mission_current()
             elif isinstance(ev, SetCurrentRequest):
                 self.set_current(ev.seq)
+            elif isinstance(ev, (MissionUploaded, MissionCleared)):
+                self._fence_or_rally_changed(ev.mission_type)
         for severity, text in self.missions.status_texts:
             self._statustext(severity, text)
         self.missions.status_texts.clear()
+
+    def _fence_or_rally_changed(self, mission_type: int) -> None:
+        items = self.missions.missions.get(mission_type, ())
+        try:
+            if mission_type == MAV_MISSION_TYPE_FENCE:
+                self.set_fence(items_to_fence(items, home_alt_m=self.home.alt_m))
+            elif mission_type == MAV_MISSION_TYPE_RALLY:
+                self.rally = items_to_rally(items, home_alt_m=self.home.alt_m)
+        except FenceError as exc:  # stored and returned as sent, but not enforced
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, f"Fence not enforced: {exc}")
 
     def mission_start(self, first: int) -> Outcome:
         """MISSION_START from ``first`` (0 = the current seq, or 1 after completion)."""

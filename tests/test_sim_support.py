@@ -70,9 +70,11 @@ class Wire:
         return (acks[0] if acks else None), out
 
     def upload(self, items) -> int:
-        """The mission protocol in process; the final MISSION_ACK type."""
+        """The mission protocol in process (the items' mission type); the final
+        MISSION_ACK type."""
         v = self.vehicle
-        out = self.send(mavlink.MAVLink_mission_count_message(v.sysid, 1, len(items), 0))
+        kind = items[0].mission_type if items else 0
+        out = self.send(mavlink.MAVLink_mission_count_message(v.sysid, 1, len(items), kind))
         for _ in range(4 * len(items) + 4):
             reply = next(m for m in out if m.get_type() in (
                 "MISSION_REQUEST_INT", "MISSION_ACK"))

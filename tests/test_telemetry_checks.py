@@ -31,7 +31,7 @@ def v1_log():
 
 def test_registry_names_conditions_and_measurements():
     names = [c.name for c in CHECKS]
-    assert len(names) == len(set(names)) == 14
+    assert len(names) == len(set(names)) == 15
     assert names[0] == "sample topics present" and names[-1] == "no /safety/violations"
     for c in CHECKS:
         assert isinstance(c, Check) and c.asserts and c.measures, c.name

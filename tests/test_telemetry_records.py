@@ -28,11 +28,15 @@ def test_generated_schemas_are_the_v1_schemas_byte_for_byte():
     """Logs keep their schemas: every schema (Foxglove's and the generated custom ones)
     equals, to the byte, what the hand-written schemas of format version 1 stored."""
     golden = json.loads((DATA / "telemetry_schemas_v1.json").read_text())
-    assert set(SCHEMAS) == set(golden["SCHEMAS"])
+    # topics added since version 1 (new schemas; the v1 ones are unchanged)
+    added = {"qpsfly.MissionFence": "/mission/fence"}
+    assert set(SCHEMAS) == set(golden["SCHEMAS"]) | set(added)
     for name, schema in SCHEMAS.items():
+        if name in added:
+            continue
         assert json.loads(json.dumps(schema)) == golden["SCHEMAS"][name], name
         assert schema_bytes(schema).decode() == golden["bytes"][name], name
-    assert golden["TOPIC_SCHEMA"] == TOPIC_SCHEMA
+    assert {**golden["TOPIC_SCHEMA"], **{t: n for n, t in added.items()}} == TOPIC_SCHEMA
 
 
 def test_templates_and_columns_follow_the_declarations():
@@ -82,7 +86,9 @@ def test_a_log_written_before_the_records_refactor_reads_and_checks_as_then():
     """``flight_log_v1.mcap`` was written by the writer of format version 1 before the
     record declarations existed (tests/telemetry_v1_flight.py); its check report was saved
     with it, and saved again when the check gained its verdict, the limit rows and each
-    row's condition and first violating sample (every field saved before kept its value)."""
+    row's condition and first violating sample (every field saved before kept its value);
+    the file was written again when /terrain/grid gained its altitude (the pose's z) and
+    the report when the fence row came (n/a: the fixture has no fence)."""
     path = DATA / "flight_log_v1.mcap"
     expected = json.loads((DATA / "flight_log_v1.check.json").read_text())
     assert check_report_json(path) == expected

@@ -228,7 +228,7 @@ def test_sitl_flight_log_passes_check(flights, capsys):
     # mission start), the others map to the NAV items' reached events in order
     code, doc, by = _check_json(capsys, log_path, "--plan", plan_file, "--map", map_file)
     assert code == 0, [c for c in doc["checks"] if c["status"] == "fail"]
-    assert [w["seq"] for w in doc["waypoints"]] == [None, 2, 4, 6]
+    assert [w["seq"] for w in doc["waypoints"]] == [None, 3, 5, 7]
     assert [w["source"] for w in doc["waypoints"]] == ["mission start", "event", "event",
                                                        "event"]
     assert by["waypoint 3 (seq 6) arrival time"]["status"] == "pass"

@@ -79,6 +79,7 @@ from qpsfly.telemetry.reader import FlightLogData, RecoveryInfo
 from qpsfly.telemetry.records import (
     NAN_CHECKED_FIELDS,
     SAMPLE_RECORDS,
+    MissionFenceRecord,
     RotorSpeedsRecord,
     SafetyExtremaRecord,
     SafetyViolationRecord,
@@ -1429,6 +1430,52 @@ def check_monotonic(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes 
         "log_time monotonic per topic", CheckStatus.FAIL if bad_topics else CheckStatus.PASS,
         float(sum(bad_topics.values())), 0.0, "==", "decreases",
         ", ".join(f"{k} ({v})" for k, v in sorted(bad_topics.items())))]
+
+
+@_register("fence",
+           "every /vehicle/state sample keeps the fence the log recorded in force at its time "
+           "(/mission/fence: inside every inclusion zone, outside every exclusion zone, not "
+           "above the ceiling)",
+           "samples outside the fence")
+def check_fence(log: FlightLogData, lim: CheckLimits, terrain: TerrainBoxes | None,
+                plan: Any) -> list[CheckRow]:
+    from qpsfly.protocol.local_fence import LocalFence
+
+    name = "fence"
+    fences = log.get(MissionFenceRecord.TOPIC)
+    if fences is None or not len(fences):
+        return [CheckRow(name, CheckStatus.NOT_APPLICABLE, None, 0.0, "==", "samples",
+                         "no fence recorded (no /mission/fence)")]
+    try:
+        zones = [LocalFence.from_payload(m) for m in fences.messages]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise LogError(f"/mission/fence: malformed fence ({type(exc).__name__}: {exc})") \
+            from None
+    if all(z.is_empty for z in zones):
+        return [CheckRow(name, CheckStatus.NOT_APPLICABLE, None, 0.0, "==", "samples",
+                         "the recorded fence has no zone and no ceiling")]
+    state = log.get(VehicleStateRecord.TOPIC)
+    if state is None or not len(state):
+        return [CheckRow(name, CheckStatus.SKIP, None, 0.0, "==", "samples", "no samples")]
+    t = state.t_ns
+    pts = state.field(_STATE.position_m)
+    # each sample against the fence in force at its time (the last one logged before it)
+    which = np.searchsorted(np.asarray(fences.t_ns), t, side="right") - 1
+    bad = np.zeros(t.shape, bool)
+    for k, zone in enumerate(zones):
+        sel = which == k
+        if sel.any() and not zone.is_empty:
+            bad[sel] = ~zone.inside(pts[sel])
+    n = int((which >= 0).sum())
+    detail = f"{n} samples under {len(zones)} recorded fence(s)"
+    first = {}
+    if bad.any():
+        k = int(np.argmax(bad))
+        why = zones[int(which[k])].breach(pts[k]) or "not finite"
+        detail += f"; {int(bad.sum())} outside, first at {_fmt_t(int(t[k]))}: {why}"
+        first = {"first_t_s": int(t[k]) / 1e9, "first_value": 1.0}  # 1 = outside
+    return [CheckRow(name, CheckStatus.FAIL if bad.any() else CheckStatus.PASS,
+                     float(bad.sum()), 0.0, "==", "samples", detail, **first)]
 
 
 @_register("no /safety/violations", "the vehicle's monitor logged no /safety/violations",

@@ -36,8 +36,11 @@ __all__ = [
     "CUSTOM_RECORDS",
     "NAN_CHECKED_FIELDS",
     "SAMPLE_RECORDS",
+    "FenceCircleEnu",
+    "FencePolygonEnu",
     "FieldKind",
     "MissionEventRecord",
+    "MissionFenceRecord",
     "MissionPlanRecord",
     "PlanWaypoint",
     "RotorSpeedsRecord",
@@ -244,6 +247,38 @@ class MissionPlanRecord:
         }
 
 
+@dataclass(frozen=True)
+class FenceCircleEnu:
+    """One fence circle of /mission/fence: zone, centre (ENU m), radius (m)."""
+
+    zone: str = _field(FieldKind.STRING, description="inclusion or exclusion")
+    x: float = _field(FieldKind.STRICT_NUMBER)
+    y: float = _field(FieldKind.STRICT_NUMBER)
+    radius_m: float = _field(FieldKind.STRICT_NUMBER)
+
+
+@dataclass(frozen=True)
+class FencePolygonEnu:
+    """One fence polygon of /mission/fence: zone, vertices x0, y0, x1, y1, ... (ENU m)."""
+
+    zone: str = _field(FieldKind.STRING, description="inclusion or exclusion")
+    vertices: tuple[float, ...] = _field(FieldKind.NUMBER_LIST,
+                                         description="x0, y0, x1, y1, ... ENU m")
+
+
+@dataclass(frozen=True)
+class MissionFenceRecord:
+    """/mission/fence: the fence the vehicle enforces from this message on (local ENU m,
+    z AMSL); no circle, polygon or ceiling: no fence."""
+
+    TOPIC: ClassVar[str] = "/mission/fence"
+    SCHEMA: ClassVar[str] = "qpsfly.MissionFence"
+    DESCRIPTION: ClassVar[str] = ""
+    circles: tuple[FenceCircleEnu, ...] = _field(FieldKind.RECORD_LIST, item=FenceCircleEnu)
+    polygons: tuple[FencePolygonEnu, ...] = _field(FieldKind.RECORD_LIST, item=FencePolygonEnu)
+    ceiling_m: float | None = number("m AMSL, null: no ceiling")
+
+
 def mission_plan_record(
     seqs: Sequence[int | None],
     positions_m: Any,
@@ -312,7 +347,8 @@ def mission_plan_record(
 SAMPLE_RECORDS: tuple[type, ...] = (VehicleStateRecord, SetpointStateRecord,
                                     TrackingErrorRecord, RotorSpeedsRecord)
 CUSTOM_RECORDS: tuple[type, ...] = (*SAMPLE_RECORDS, SafetyExtremaRecord, MissionEventRecord,
-                                    SafetyViolationRecord, MissionPlanRecord)
+                                    SafetyViolationRecord, MissionPlanRecord,
+                                    MissionFenceRecord)
 
 
 def record_fields(record: type) -> list[tuple[str, FieldSpec]]:

@@ -26,6 +26,7 @@ from qpsfly.telemetry.records import (
     CUSTOM_RECORDS,
     TIME_SCHEMA,
     MissionEventRecord,
+    MissionFenceRecord,
     MissionPlanRecord,
     RotorSpeedsRecord,
     SafetyExtremaRecord,
@@ -169,6 +170,7 @@ SAFETY_EXTREMA = json_schema(SafetyExtremaRecord)
 MISSION_EVENT = json_schema(MissionEventRecord)
 SAFETY_VIOLATION = json_schema(SafetyViolationRecord)
 MISSION_PLAN = json_schema(MissionPlanRecord)
+MISSION_FENCE = json_schema(MissionFenceRecord)
 
 #: schema name -> schema (dict).
 SCHEMAS: dict[str, dict[str, Any]] = {
@@ -187,6 +189,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         MISSION_EVENT,
         SAFETY_VIOLATION,
         MISSION_PLAN,
+        MISSION_FENCE,
     )
 }
 

@@ -90,7 +90,12 @@ from qpsfly.telemetry.encoding import (
 )
 from qpsfly.telemetry.fastjson import SampleRecordEncoder, warm_up
 from qpsfly.telemetry.mcap_compat import BatchWriter, fast_zstd_compressor
-from qpsfly.telemetry.records import MissionEventRecord, MissionPlanRecord, SafetyViolationRecord
+from qpsfly.telemetry.records import (
+    MissionEventRecord,
+    MissionFenceRecord,
+    MissionPlanRecord,
+    SafetyViolationRecord,
+)
 from qpsfly.telemetry.schemas import SCHEMAS, TOPIC_SCHEMA, mavlink_schema, schema_bytes
 
 __all__ = ["DEFAULT_CHUNK_SIZE", "FlightLog", "LogError", "euler_to_quaternion"]
@@ -547,6 +552,17 @@ class FlightLog:
         record = MissionEventRecord(event, None if seq is None else int(seq), str(mode),
                                     str(text))
         self._one(record.TOPIC, t_ns, dataclasses.asdict(record))
+
+    def fence(self, t_ns: Any, payload: Mapping[str, Any] | None) -> None:
+        """The fence enforced from ``t_ns`` on (/mission/fence): ``circles``, ``polygons``
+        and ``ceiling_m`` in local ENU (m, z AMSL), as
+        :meth:`qpsfly.protocol.local_fence.LocalFence.to_payload` writes them; None: no
+        fence (from now on)."""
+        p = dict(payload or {})
+        doc = {"circles": [dict(c) for c in p.get("circles", ())],
+               "polygons": [dict(q) for q in p.get("polygons", ())],
+               "ceiling_m": p.get("ceiling_m")}
+        self._one(MissionFenceRecord.TOPIC, t_ns, doc)
 
     def violation(self, t_ns: Any, kind: str, value: float, limit: float) -> None:
         """A safety-bound violation seen by the monitor (/safety/violations)."""
