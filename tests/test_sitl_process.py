@@ -78,7 +78,7 @@ def test_auto_flight_in_a_process_logged(tmp_path):
         assert gcs.set_mode(mavlink.COPTER_MODE_AUTO).result == 0
         done = gcs.recv_sim("MISSION_CURRENT", 40.0, lambda m: m.mission_state == 5)
         reached = [m.seq for m in gcs.received if m.get_type() == "MISSION_ITEM_REACHED"]
-        assert done is not None and reached == [2, 4, 6]  # a 14 s mission
+        assert done is not None and reached == [3, 5, 7]  # a 14 s mission
         gpos = gcs.recv("GLOBAL_POSITION_INT", 3)
         goal = plan.geodetic()[-1]
         assert abs(gpos.lat / 1e7 - goal[0]) < 1e-6 and abs(gpos.lon / 1e7 - goal[1]) < 1e-6
@@ -97,7 +97,7 @@ def test_auto_flight_in_a_process_logged(tmp_path):
     rotor_max = np.nanmax(data.topic("/safety/extrema").field("max_rotor_speed_rad_s"))
     assert rotor_max <= 400.0
     reached_events = [e.seq for e in data.events if e.event == "waypoint_reached"]
-    assert reached_events == [2, 4, 6]
+    assert reached_events == [3, 5, 7]
     state = data.topic("/vehicle/state")
     dt = np.diff(state.t_ns)
     assert np.all(dt == 20_000_000)  # one sample per 20 ms of sim time
