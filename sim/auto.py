@@ -226,8 +226,9 @@ class AutoMission:
         Home altitude AMSL (m), for items with relative altitudes.
     """
 
-    def __init__(self, home_alt_m: float):
+    def __init__(self, home_alt_m: float, terrain_alt_m=None):
         self.home_alt_m = float(home_alt_m)
+        self.terrain_alt_m = terrain_alt_m  # (lat, lon) -> m AMSL, for terrain frames
         self.route: MissionRoute | None = None
         self.items: tuple = ()  # the uploaded items the route was decoded from
         self.seq = 0
@@ -242,14 +243,15 @@ class AutoMission:
     def validate(self, items) -> tuple[int, str] | None:
         """None, or (MAV_MISSION_RESULT, text) for an upload this vehicle cannot fly."""
         try:
-            decode_route(items, home_alt_m=self.home_alt_m)
+            decode_route(items, home_alt_m=self.home_alt_m, terrain_alt_m=self.terrain_alt_m)
         except MissionCodecError as exc:
             return mavlink.MAV_MISSION_ERROR, f"Mission rejected: {exc}"
         return None
 
     def load(self, items) -> None:
         """A new mission (item 0 is home): not started, AUTO starts at seq 1."""
-        self.route = decode_route(items, home_alt_m=self.home_alt_m)
+        self.route = decode_route(items, home_alt_m=self.home_alt_m,
+                                  terrain_alt_m=self.terrain_alt_m)
         self.items = tuple(items)
         self.seq = 1 if len(items) > 1 else 0
         self.state = MissionState.NOT_STARTED if self.route.n_waypoints else (

@@ -144,6 +144,8 @@ class MissionServer:
         self.max_retries = int(max_retries)
         self.max_items = int(max_items)
         self.validate = validate
+        #: terrain-relative frames (10, 11) are accepted: the vehicle has terrain to fly them
+        self.terrain_frames = False
         self.missions: dict[int, tuple[MissionItem, ...]] = {t: () for t in MISSION_TYPES}
         self._upload: _Upload | None = None
         self._downloads: dict[Peer, float] = {}  # partner -> wall s of its last request
@@ -276,7 +278,7 @@ class MissionServer:
         except MissionCodecError:
             result = mavlink.MAV_MISSION_INVALID_PARAM5_X
         else:
-            result = _check_item(item)
+            result = _check_item(item, self.terrain_frames)
         if result != mavlink.MAV_MISSION_ACCEPTED:
             self._upload = None
             self.status_texts.append(
@@ -395,8 +397,9 @@ class MissionServer:
     MESSAGE_TYPES = frozenset(_HANDLERS)
 
 
-def _check_item(item: MissionItem) -> int:
-    """MAV_MISSION_RESULT for one item on its own (whole-mission checks come later)."""
+def _check_item(item: MissionItem, terrain_frames: bool = False) -> int:
+    """MAV_MISSION_RESULT for one item on its own (whole-mission checks come later);
+    terrain-relative frames only when ``terrain_frames`` (the vehicle has terrain)."""
     if item.command <= _NAV_CMD_MAX and item.frame in _GLOBAL_FRAMES:
         if not -90e7 <= item.x <= 90e7:
             return mavlink.MAV_MISSION_INVALID_PARAM5_X
@@ -418,7 +421,7 @@ def _check_item(item: MissionItem) -> int:
         return mavlink.MAV_MISSION_INVALID_PARAM1
     if item.command == mavlink.MAV_CMD_NAV_WAYPOINT and item.frame not in _GLOBAL_FRAMES:
         return mavlink.MAV_MISSION_UNSUPPORTED_FRAME
-    if item.command <= _NAV_CMD_MAX and item.frame in (
+    if not terrain_frames and item.command <= _NAV_CMD_MAX and item.frame in (
         mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT, mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT
     ):
         return mavlink.MAV_MISSION_UNSUPPORTED_FRAME

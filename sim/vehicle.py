@@ -175,9 +175,12 @@ class Vehicle:
         self._refusal_text_wall = -np.inf
         self.touchdown, self.ground = landing.Touchdown(), landing.GroundTracker()
         self.streams = StreamScheduler(stream_wall_cap_hz)
-        self.mission = auto.AutoMission(home.alt_m)
+        self.mission = auto.AutoMission(home.alt_m, terrain_alt_m=(
+            self._dsm_under if terrain_map is not None else None))
         self.missions = MissionServer(self.sysid, MAV_COMP_ID_AUTOPILOT1,
                                       validate=self.mission.validate)
+        # frame 10 (terrain-relative altitude) flies where the vehicle has terrain
+        self.missions.terrain_frames = terrain_map is not None
         self.outbox: list = []
         self.events: list[VehicleEvent] = []
         self.setpoint_echo = Setpoint()
@@ -403,6 +406,11 @@ class Vehicle:
                     self.frame.enu_to_local_ned(brake_target(self.reference_state())))
                 self.offboard.await_stream(self.t_s, self._wall_s)
         return outcome
+
+    def _dsm_under(self, lat_deg: float, lon_deg: float) -> float:
+        """The DSM under (lat, lon), m AMSL (NaN off the map): terrain-frame altitudes."""
+        x, y, _ = self.frame.geodetic_to_enu(lat_deg, lon_deg, 0.0)
+        return float(self.site.terrain_map.elevation_at(float(x), float(y)))
 
     def _missing_takeoff(self, seq: int) -> bool:
         """AUTO from the ground at ``seq`` without a takeoff first (ArduCopter refuses it)."""

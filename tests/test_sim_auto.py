@@ -301,3 +301,47 @@ def test_a_takeoff_retried_after_the_mission_started_is_refused_and_changes_noth
     assert ack.result == mavlink.MAV_RESULT_FAILED
     assert v.mode == Mode.AUTO and v.sim.reference is route
     assert v.mission_state == MissionState.ACTIVE
+
+
+def _terrain_items(v, alt_above_terrain_m: float):
+    """A takeoff then one waypoint 8 m east in MAV_FRAME_GLOBAL_TERRAIN_ALT_INT (frame 11;
+    10 is its float twin)."""
+    items = square_items(v, [[0, 0, 0], [8, 0, 4]], [0, 6])
+    nav = items[-1]
+    return [*items[:-1], replace(nav, frame=mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
+                                 z=alt_above_terrain_m)]
+
+
+def test_terrain_frame_is_refused_at_upload_without_terrain():
+    v = make_vehicle()
+    wire = Wire(v)
+    assert wire.upload(_terrain_items(v, 6.0)) == mavlink.MAV_MISSION_UNSUPPORTED_FRAME
+    float_twin = [replace(it, frame=mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT)
+                  if it.frame == mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT else it
+                  for it in _terrain_items(v, 6.0)]
+    assert wire.upload(float_twin) == mavlink.MAV_MISSION_UNSUPPORTED_FRAME
+    assert v.missions.mission == ()
+
+
+def test_terrain_frame_flies_at_the_dsm_under_the_waypoint_plus_z():
+    from qpsfly.terrain import ElevationMap
+
+    # ground 745 m around home (the start stands on a pad at 753 m), 748 m east of x = 4 m
+    heights = np.full((30, 40), 745.0)
+    heights[:, 4 + 15:] = 748.0
+    emap = ElevationMap.from_elevation(heights, round(H[0]) - 15, round(H[1]) - 15, 1.0, 1.0)
+    v = make_vehicle(terrain_map=emap)
+    wire = Wire(v)
+    assert wire.upload(_terrain_items(v, 10.0)) == mavlink.MAV_MISSION_ACCEPTED
+    route = v.mission.route
+    assert route.positions_geo[-1, 2] == pytest.approx(748.0 + 10.0, abs=1e-3)
+    assert v.arm().accepted and v.set_mode(Mode.AUTO).accepted
+    while v.mode == Mode.AUTO and v.t_s < 30.0:
+        v.step(20, v.t_s)
+        wire.events += v.drain()[1]
+    assert v.mission_state == MissionState.COMPLETE
+    np.testing.assert_allclose(v.position_m, v.home_m + [8, 0, 758.0 - HOME.alt_m], atol=0.05)
+    # off the map there is no terrain: refused as the vehicle cannot fly it
+    off = _terrain_items(v, 10.0)
+    far = replace(off[-1], x=off[-1].x + 100_000)  # ~1 km north
+    assert wire.upload([*off[:-1], far]) == mavlink.MAV_MISSION_ERROR

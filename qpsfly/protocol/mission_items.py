@@ -34,7 +34,7 @@ vehicle's default timing.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -88,6 +88,7 @@ GLOBAL_FRAMES = frozenset(
 )
 ABSOLUTE_ALT_FRAMES = frozenset({MAV_FRAME_GLOBAL, MAV_FRAME_GLOBAL_INT})
 RELATIVE_ALT_FRAMES = frozenset({MAV_FRAME_GLOBAL_RELATIVE_ALT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT})
+_TERRAIN_ALT_FRAMES = frozenset({MAV_FRAME_GLOBAL_TERRAIN_ALT, MAV_FRAME_GLOBAL_TERRAIN_ALT_INT})
 
 #: NAV commands the route follows as positions (lat/lon/alt in x/y/z).
 ROUTE_NAV_COMMANDS = frozenset(
@@ -449,6 +450,7 @@ def decode_route(
     *,
     home_alt_m: float | None = None,
     default_speed_m_s: float | None = None,
+    terrain_alt_m: Callable[[float, float], float] | None = None,
 ) -> MissionRoute:
     """Decode mission items into the timed route flown in AUTO.
 
@@ -463,6 +465,10 @@ def decode_route(
     default_speed_m_s : float, optional
         When given, legs without a speed item get ``T = L / default_speed_m_s`` instead of
         ``None``.
+    terrain_alt_m : callable, optional
+        ``terrain_alt_m(lat_deg, lon_deg)``: the terrain altitude (m AMSL; NaN where there is
+        none) under a point, for terrain-relative frames (MAV_FRAME_GLOBAL_TERRAIN_ALT(_INT),
+        altitude = terrain + z). Without it those frames are refused.
 
     Raises
     ------
@@ -484,6 +490,12 @@ def decode_route(
             return item.z
         if item.frame in RELATIVE_ALT_FRAMES:
             return item.z + float(home_alt_m)
+        if item.frame in _TERRAIN_ALT_FRAMES and terrain_alt_m is not None:
+            ground = float(terrain_alt_m(item.lat_deg, item.lon_deg))
+            if not math.isfinite(ground):
+                raise MissionCodecError(f"mission item {item.seq}: no terrain under "
+                                        f"({item.lat_deg}, {item.lon_deg})")
+            return item.z + ground
         raise MissionCodecError(
             f"mission item {item.seq}: frame {item.frame} unsupported "
             "(need GLOBAL or GLOBAL_RELATIVE_ALT, int or float)"
