@@ -53,6 +53,10 @@ _SAMPLE_FIELDS = operator.attrgetter(
 _MAX_LAG_S = 0.25
 _LOCKSTEP_POLL_S = 0.005
 
+#: Line colours of the planned route (blue) and the flown path (orange), RGBA 0..1.
+PLANNED_RGBA = (0.2, 0.5, 1.0, 1.0)
+FLOWN_RGBA = (1.0, 0.55, 0.1, 1.0)
+
 
 class SitlVehicle:
     """One SITL vehicle: :class:`sim.vehicle.Vehicle` behind a UDP endpoint.
@@ -114,6 +118,7 @@ class SitlVehicle:
         self.ready = threading.Event()
         self.log = None
         self._samples: list = []
+        self._path: list[np.ndarray] = []  # the flown path so far, one point per 0.2 s
         self._extrema: list[tuple[int, float, float, float]] = []
         self._flush_due_wall = 0.0
         self.wall_elapsed_s = 0.0
@@ -211,6 +216,11 @@ class SitlVehicle:
             euler_rad=eul, omega_rad_s=omg, thrust_n=thrust, reference=ref,
             rotor_speed_rad_s=rot, rotor_command_rad_s=cmd,
         )
+        # the flown path as a line (Foxglove's 3D panel): every 10th sample, 0.2 s apart
+        self._path.append(pos[::10])
+        path = np.concatenate(self._path)
+        self.log.scene_line(int(np.rint(t_s[-1] * 1e9)), "/scene/flown_path", "flown_path",
+                            path, FLOWN_RGBA)
         if (why := self.log.take_failure()) is not None:  # a write refused: warn once, fly on
             print(f"qpsfly sitl: warning: {why}", file=sys.stderr, flush=True)
             self.vehicle._statustext(4, f"Log stopped: {self.log.failure_reason}")  # WARNING
@@ -221,6 +231,10 @@ class SitlVehicle:
         for ev in events:
             if ev.name == "plan":
                 self.log.plan(ev.t_ns, ev.data)
+                wps = ev.data.to_payload()["waypoints"]
+                route = [self.vehicle.position_m] + [[w["x"], w["y"], w["z"]] for w in wps]
+                self.log.scene_line(ev.t_ns, "/scene/planned_route", "planned_route", route,
+                                    PLANNED_RGBA)
             elif ev.name == "fence":
                 self.log.fence(ev.t_ns, ev.data)
             elif ev.name == "violation":

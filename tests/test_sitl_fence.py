@@ -68,6 +68,17 @@ def test_a_waypoints_mission_out_of_the_inclusion_circle_returns_and_fails_check
     h = frame.to_enu(home)
     assert float(np.max(state[:, 0] - h[0])) < 20.0
     assert np.linalg.norm(state[-1, :2] - h[:2]) < 0.5
+    # the Foxglove scene: the grid, the planned route and the flown path in one frame, z AMSL
+    grid = data.topic("/terrain/grid").messages[-1]
+    assert grid["frame_id"] == "world" and grid["pose"]["position"]["z"] == pytest.approx(745.0)
+    planned = data.topic("/scene/planned_route").messages[-1]["entities"][0]
+    assert planned["frame_id"] == "world" and planned["id"] == "planned_route"
+    route = np.array([[p["x"], p["y"], p["z"]] for p in planned["lines"][0]["points"]])
+    np.testing.assert_allclose(route[-1], h + [25, 0, 4], atol=0.05)  # the waypoint beyond
+    flown = data.topic("/scene/flown_path").messages[-1]["entities"][0]["lines"][0]["points"]
+    path = np.array([[p["x"], p["y"], p["z"]] for p in flown])
+    assert len(path) > 50 and 756.0 < path[:, 2].max() < 760.0  # flown at ~757 m AMSL
+    assert np.linalg.norm(path[-1, :2] - h[:2]) < 0.5
     rows = {r.name: r for r in check_log(data).rows}
     assert rows["fence"].status.value == "fail" and rows["fence"].value > 0
     assert "outside inclusion circle 0" in rows["fence"].detail

@@ -29,14 +29,16 @@ def test_generated_schemas_are_the_v1_schemas_byte_for_byte():
     equals, to the byte, what the hand-written schemas of format version 1 stored."""
     golden = json.loads((DATA / "telemetry_schemas_v1.json").read_text())
     # topics added since version 1 (new schemas; the v1 ones are unchanged)
-    added = {"qpsfly.MissionFence": "/mission/fence"}
+    added = {"qpsfly.MissionFence": ("/mission/fence",),
+             "foxglove.SceneUpdate": ("/scene/planned_route", "/scene/flown_path")}
     assert set(SCHEMAS) == set(golden["SCHEMAS"]) | set(added)
     for name, schema in SCHEMAS.items():
         if name in added:
             continue
         assert json.loads(json.dumps(schema)) == golden["SCHEMAS"][name], name
         assert schema_bytes(schema).decode() == golden["bytes"][name], name
-    assert {**golden["TOPIC_SCHEMA"], **{t: n for n, t in added.items()}} == TOPIC_SCHEMA
+    assert {**golden["TOPIC_SCHEMA"],
+            **{t: n for n, topics in added.items() for t in topics}} == TOPIC_SCHEMA
 
 
 def test_templates_and_columns_follow_the_declarations():

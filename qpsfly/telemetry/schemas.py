@@ -148,6 +148,57 @@ FOXGLOVE_GRID = _obj(
     title="foxglove.Grid",
     description="A 2D grid of data (here: the DSM, float32 metres AMSL)",
 )
+_COLOR = {
+    "type": "object",
+    "title": "foxglove.Color",
+    "properties": {c: {"type": "number"} for c in "rgba"},
+    "required": list("rgba"),
+}
+_DURATION = {
+    "type": "object",
+    "title": "duration",
+    "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer", "minimum": 0,
+                                                       "maximum": 999999999}},
+    "required": ["sec", "nsec"],
+}
+#: foxglove.SceneUpdate, the part this writer fills: entities of LINE_STRIP lines
+#: (Foxglove's schema has more primitive lists, all optional in JSON)
+FOXGLOVE_SCENE_UPDATE = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "foxglove.SceneUpdate",
+    "description": "An update to the entities displayed in a 3D scene",
+    "type": "object",
+    "properties": {
+        "deletions": {"type": "array", "items": {
+            "type": "object", "title": "foxglove.SceneEntityDeletion",
+            "properties": {"timestamp": _TIME, "type": {"type": "integer", "enum": [0, 1]},
+                           "id": STRING},
+            "required": ["timestamp", "type", "id"]}},
+        "entities": {"type": "array", "items": {
+            "type": "object", "title": "foxglove.SceneEntity",
+            "properties": {
+                "timestamp": _TIME, "frame_id": STRING, "id": STRING,
+                "lifetime": _DURATION, "frame_locked": {"type": "boolean"},
+                "lines": {"type": "array", "items": {
+                    "type": "object", "title": "foxglove.LinePrimitive",
+                    "properties": {
+                        "type": {"type": "integer", "enum": [0, 1, 2]},
+                        "pose": _POSE, "thickness": {"type": "number"},
+                        "scale_invariant": {"type": "boolean"},
+                        "points": {"type": "array", "items": {
+                            "type": "object", "title": "foxglove.Point3",
+                            "properties": {a: {"type": "number"} for a in "xyz"},
+                            "required": list("xyz")}},
+                        "color": _COLOR,
+                    },
+                    "required": ["type", "pose", "thickness", "scale_invariant", "points",
+                                 "color"]}},
+            },
+            "required": ["timestamp", "frame_id", "id", "lifetime", "frame_locked", "lines"]}},
+    },
+    "required": ["deletions", "entities"],
+}
+
 FOXGLOVE_LOG = _obj(
     {
         "timestamp": _TIME,
@@ -181,6 +232,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         FOXGLOVE_LOCATION_FIX,
         FOXGLOVE_GRID,
         FOXGLOVE_LOG,
+        FOXGLOVE_SCENE_UPDATE,
         VEHICLE_STATE,
         SETPOINT_STATE,
         TRACKING_ERROR,
@@ -200,6 +252,8 @@ TOPIC_SCHEMA: dict[str, str] = {
     "/tf": "foxglove.FrameTransform",
     "/vehicle/gps": "foxglove.LocationFix",
     "/terrain/grid": "foxglove.Grid",
+    "/scene/planned_route": "foxglove.SceneUpdate",
+    "/scene/flown_path": "foxglove.SceneUpdate",
     "/log": "foxglove.Log",
 }
 

@@ -630,6 +630,35 @@ class FlightLog:
         }
         self._one("/terrain/grid", t_ns, payload)
 
+    def scene_line(self, t_ns: Any, topic: str, entity_id: str, points_m: Any,
+                   rgba: tuple[float, float, float, float], thickness_px: float = 3.0) -> None:
+        """A polyline as foxglove.SceneUpdate (``/scene/planned_route``,
+        ``/scene/flown_path``): one entity ``entity_id`` in "world" (local ENU, z AMSL, the
+        vehicle's and the grid's frame) holding one LINE_STRIP through ``points_m`` (n, 3),
+        replacing the entity's previous line; non-finite points are left out."""
+        pts = np.asarray(points_m, dtype=float).reshape(-1, 3)
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        t = _time_ns(t_ns)
+        stamp_t = stamp(t)
+        doc = {"deletions": [], "entities": [{
+            "timestamp": stamp_t, "frame_id": "world", "id": str(entity_id),
+            "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False,
+            "lines": [{
+                "type": 0,  # LINE_STRIP
+                "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
+                         "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
+                "thickness": float(thickness_px), "scale_invariant": True,
+                "points": [{"x": float(x), "y": float(y), "z": float(z)} for x, y, z in pts],
+                "color": dict(zip("rgba", (float(c) for c in rgba))),
+            }],
+        }]}
+        with self._lock, self._stop_on_write_failure():
+            if self._closed:
+                self.dropped_after_close += 1
+                return
+            # SceneUpdate has no top-level timestamp: the entity carries it
+            self._add(self._channel(topic), t, dumps(doc))
+
     def text(self, t_ns: Any, level: str, message: str) -> None:
         """A log line (/log, foxglove.Log); level debug|info|warning|error|fatal."""
         self._one(
