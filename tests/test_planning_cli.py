@@ -98,7 +98,7 @@ def test_campus_plan_end_to_end(tmp_path):
 
     # Exports: WPL read back by pymavlink, QGC .plan JSON, three PNGs.
     loader = mavwp.MAVWPLoader()
-    assert loader.load(str(wpl)) == 1 + 2 * (plan.n_waypoints - 1)
+    assert loader.load(str(wpl)) == 2 + 2 * (plan.n_waypoints - 1)  # home, takeoff, 2 per leg
     qgc_doc = json.loads(qgc.read_text())
     assert qgc_doc["fileType"] == "Plan"
     for name in ("path_3d.png", "position.png", "rotor_speeds.png"):
