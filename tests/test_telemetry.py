@@ -362,7 +362,8 @@ def test_check_passes_a_good_flight(good_log, tmp_path, capsys):
     assert code == 0, out + err
     assert "FAIL" not in out.split("\n")[-1] and "PASS" in out
     assert out.rstrip().split("\n")[-1].endswith(
-        ": PASS (19 pass, 0 fail, 1 not measured, 2 not applicable)")  # limits in 1 place
+        ": PASS (19 pass, 0 fail, 1 not measured, 3 not applicable)")  # limits in 1 place;
+    assert "fence" in out and "no fence recorded" in out  # the third n/a: no fence
     assert "s_max 400 rad/s (log metadata (limits))" in out
     code, out, _ = run_cli(capsys, "check", path, "--map", map_file, "--json")
     assert code == 0
@@ -383,7 +384,7 @@ def test_check_passes_a_good_flight(good_log, tmp_path, capsys):
     code, out, _ = run_cli(capsys, "check", path)
     assert code == 3, out
     assert out.rstrip().split("\n")[-1].endswith(
-        ": INCONCLUSIVE (18 pass, 0 fail, 2 not measured, 2 not applicable); "
+        ": INCONCLUSIVE (18 pass, 0 fail, 2 not measured, 3 not applicable); "
         "not measured: clearance > epsilon")
     code, out, _ = run_cli(capsys, "check", path, "--json")
     doc = json.loads(out)

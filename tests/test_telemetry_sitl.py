@@ -231,7 +231,7 @@ def test_sitl_flight_log_passes_check(flights, capsys):
     assert [w["seq"] for w in doc["waypoints"]] == [None, 3, 5, 7]
     assert [w["source"] for w in doc["waypoints"]] == ["mission start", "event", "event",
                                                        "event"]
-    assert by["waypoint 3 (seq 6) arrival time"]["status"] == "pass"
+    assert by["waypoint 3 (seq 7) arrival time"]["status"] == "pass"
 
 
 def _shifted_map(path: Path) -> Path:
