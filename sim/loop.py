@@ -74,6 +74,10 @@ _MAX_BATCH_CHUNKS = 25
 # mission transfer or command exchange goes at the ground's pace, not one reply per batch
 _LINK_BUSY_S = 0.005
 
+#: Line colours of the planned route (blue) and the flown path (orange), RGBA 0..1.
+PLANNED_RGBA = (0.2, 0.5, 1.0, 1.0)
+FLOWN_RGBA = (1.0, 0.55, 0.1, 1.0)
+
 
 class SitlVehicle:
     """One SITL vehicle: :class:`sim.vehicle.Vehicle` behind a UDP endpoint.
@@ -126,6 +130,11 @@ class SitlVehicle:
             kinematic_limits=m.limits.kinematic() if m is not None else None,
         )
         self.vehicle.offboard_lockstep = config.speedup > 1.0
+        if m is not None and not m.fence.fence().is_empty:
+            # the mission's [fence] is enforced from the start (its ceiling is the vehicle's
+            # FENCE_ALT_MAX: it stays when a fence upload replaces the zones)
+            fence = m.fence.fence()
+            self.vehicle.set_fence(fence, ceiling_m=fence.ceiling_m)
         self.chunk_steps = max(1, round(config.chunk_s * self.rate_hz))
         self._chunk_ns = self.chunk_steps * self.vehicle.sim.dt_ns
         self._gusty = self.environment.gust_std_m_s > 0  # gusts are set once per step call
@@ -134,6 +143,7 @@ class SitlVehicle:
         self.log = None
         self._samples: list = []
         self._extrema: list[tuple[np.ndarray, np.ndarray]] = []  # chunk-end ns, (k, 3)
+        self._path: list[np.ndarray] = []  # the flown path so far, one point per 0.2 s
         self._flush_due_wall = 0.0
         self._flush_wall_s = _FLUSH_WALL_S if config.foxglove_port is None else _LIVE_FLUSH_WALL_S
         self.wall_elapsed_s = 0.0
@@ -258,6 +268,11 @@ class SitlVehicle:
             euler_rad=eul, omega_rad_s=omg, thrust_n=thrust, reference=ref,
             rotor_speed_rad_s=rot, rotor_command_rad_s=cmd,
         )
+        # the flown path as a line (Foxglove's 3D panel): every 10th sample, 0.2 s apart
+        self._path.append(pos[::10])
+        path = np.concatenate(self._path)
+        self.log.scene_line(int(np.rint(t_s[-1] * 1e9)), "/scene/flown_path", "flown_path",
+                            path, FLOWN_RGBA)
         if (why := self.log.take_failure()) is not None:  # a write refused: warn once, fly on
             print(f"qpsfly sitl: warning: {why}", file=sys.stderr, flush=True)
             self.vehicle._statustext(4, f"Log stopped: {self.log.failure_reason}")  # WARNING
@@ -268,6 +283,12 @@ class SitlVehicle:
         for ev in events:
             if ev.name == "plan":
                 self.log.plan(ev.t_ns, ev.data)
+                wps = ev.data.to_payload()["waypoints"]
+                route = [self.vehicle.position_m] + [[w["x"], w["y"], w["z"]] for w in wps]
+                self.log.scene_line(ev.t_ns, "/scene/planned_route", "planned_route", route,
+                                    PLANNED_RGBA)
+            elif ev.name == "fence":
+                self.log.fence(ev.t_ns, ev.data)
             elif ev.name == "violation":
                 value, limit = ev.data
                 self.log.violation(ev.t_ns, ev.text, value, limit)

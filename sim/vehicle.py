@@ -31,9 +31,26 @@ from qpsfly.dynamics.params import QPSParams
 from qpsfly.frames import GeoPoint, LocalFrame
 from qpsfly.protocol.enums import CopterMode as Mode
 from qpsfly.protocol.enums import LandedState, MavResult, MissionState, mavlink
+from qpsfly.protocol.fence import (
+    MAV_MISSION_TYPE_FENCE,
+    MAV_MISSION_TYPE_RALLY,
+    Fence,
+    FenceError,
+    items_to_fence,
+    items_to_rally,
+)
+from qpsfly.protocol.local_fence import LocalFence
 from sim import auto, landing
 from sim.adapter import CAPABILITIES, MAV_COMP_ID_AUTOPILOT1, MavlinkAdapter
-from sim.commander import FORCE_DISARM_MAGIC, Commander, Failsafe, Outcome
+from sim.commander import (
+    FORCE_DISARM_MAGIC,
+    MISSING_TAKEOFF,
+    Commander,
+    Failsafe,
+    Outcome,
+    starts_with_takeoff,
+)
+from sim.fence import return_point
 from sim.mission_server import MissionCleared, MissionServer, MissionUploaded, SetCurrentRequest
 from sim.offboard import (
     OffboardStream,
@@ -70,8 +87,9 @@ class VehicleEvent:
 
     ``name`` is one of armed, disarmed, mode, mission_uploaded, mission_start,
     waypoint_reached, mission_complete, offboard_start, offboard_end, takeoff, landed,
-    failsafe, violation, plan, statustext. ``data`` carries the plan payload for "plan",
-    (value, limit) for "violation" and the severity for "statustext".
+    failsafe, violation, plan, statustext, fence, fence_breach. ``data`` carries the plan
+    payload for "plan", (value, limit) for "violation", the severity for "statustext" and
+    the ``/mission/fence`` payload (None: no fence) for "fence".
     """
 
     t_ns: int
@@ -161,12 +179,20 @@ class Vehicle:
         self._refusal_text_wall = -np.inf
         self.touchdown, self.ground = landing.Touchdown(), landing.GroundTracker()
         self.streams = StreamScheduler(stream_wall_cap_hz)
-        self.mission = auto.AutoMission(home.alt_m)
+        self.mission = auto.AutoMission(home.alt_m, terrain_alt_m=(
+            self._dsm_under if terrain_map is not None else None))
         self.missions = MissionServer(self.sysid, MAV_COMP_ID_AUTOPILOT1,
                                       validate=self.mission.validate)
+        # frame 10 (terrain-relative altitude) flies where the vehicle has terrain
+        self.missions.terrain_frames = terrain_map is not None
         self.outbox: list = []
         self.events: list[VehicleEvent] = []
         self.setpoint_echo = Setpoint()
+        # the fence enforced (the uploaded zones, the configured ceiling) and the rally points
+        self.fence_ceiling_m: float | None = None
+        self.fence: LocalFence | None = None
+        self.rally: tuple = ()
+        self._rtl_target: tuple[np.ndarray, str] | None = None
         self._wall_s = 0.0  # the wall time of the message or chunk being handled
         self._events_ns = 0  # newest event stamp (offboard_start is clamped to it)
         self._violation_text_wall: dict[str, float] = {}
@@ -273,6 +299,7 @@ class Vehicle:
             self._event(event)
         if self.mode == Mode.AUTO and self.active is not None:
             self._progress_route()
+        self._check_fence()
         self._watchdogs(wall_s)
         if self.touchdown.update(self.t_s, self.armed, float(np.linalg.norm(
                 self.reference_state()[1])), self._on_ground_now()):
@@ -354,6 +381,8 @@ class Vehicle:
         if new is None:
             return outcome
         if new == Mode.AUTO:
+            if self.armed and self._missing_takeoff(self.mission_seq):
+                return self._refuse_missing_takeoff()
             self._end_stream("mode AUTO", new)
             self._enter_mode(new)
             if self.armed:
@@ -385,9 +414,63 @@ class Vehicle:
                 self.offboard.await_stream(self.t_s, self._wall_s)
         return outcome
 
+    def _dsm_under(self, lat_deg: float, lon_deg: float) -> float:
+        """The DSM under (lat, lon), m AMSL (NaN off the map): terrain-frame altitudes."""
+        x, y, _ = self.frame.geodetic_to_enu(lat_deg, lon_deg, 0.0)
+        return float(self.site.terrain_map.elevation_at(float(x), float(y)))
+
+    def _missing_takeoff(self, seq: int) -> bool:
+        """AUTO from the ground at ``seq`` without a takeoff first (ArduCopter refuses it)."""
+        return self._on_ground_now() and not starts_with_takeoff(self.missions.mission, seq)
+
+    def _refuse_missing_takeoff(self) -> Outcome:
+        self._statustext(mavlink.MAV_SEVERITY_CRITICAL, MISSING_TAKEOFF)
+        return Outcome(MavResult.FAILED, MISSING_TAKEOFF)
+
+    # ================================================================== the fence
+    def set_fence(self, fence: Fence | None = None, *, ceiling_m: float | None = None) -> None:
+        """Enforce ``fence`` (its zones; None: none) under ``ceiling_m`` (m AMSL, the
+        configured ceiling, as ArduCopter's FENCE_ALT_MAX parameter: a fence upload carries
+        no ceiling). Logged as ``/mission/fence``."""
+        if ceiling_m is not None:
+            self.fence_ceiling_m = float(ceiling_m)
+        zones = fence if fence is not None else Fence()
+        ceiling = zones.ceiling_m if zones.ceiling_m is not None else self.fence_ceiling_m
+        local = LocalFence.from_fence(zones, self.frame)
+        local = LocalFence(local.circles, local.polygons, ceiling)
+        self.fence = None if local.is_empty else local
+        self.events.append(VehicleEvent(self.t_ns, "fence", data=(
+            local.to_payload() if self.fence is not None else None)))
+
+    def _check_fence(self) -> None:
+        """A breach while flying (not already returning or landing): RTL to the nearest
+        rally point or home, a STATUSTEXT and a ``fence_breach`` event (AC_Fence's RTL
+        action)."""
+        if (self.fence is None or not self.armed or not self.ground.airborne
+                or self.mode in (Mode.RTL, Mode.LAND)):
+            return
+        why = self.fence.breach(self.position_m)
+        if why is None:
+            return
+        target, name = return_point(self.position_m, self.home_m, self.rally, self.frame,
+                                    self.home.alt_m)
+        self._statustext(mavlink.MAV_SEVERITY_CRITICAL, f"Fence breach: {why}")
+        self._event("fence_breach", mode=Mode.RTL.name, text=f"{why}; RTL to {name}")
+        self._rtl_target = (target, name)
+        self.set_mode(Mode.RTL)
+        self._rtl_target = None
+
     def _start_rtl(self) -> None:
-        self._set_surface(self.home.alt_m)  # it lands at home
-        plan = landing.rtl_plan(self.t_s, self.reference_state(), self.home_m, self.params,
+        if self._rtl_target is not None and self._rtl_target[1] != "home":
+            # a rally point: it lands on what is under it
+            target = np.asarray(self._rtl_target[0], float)
+            z = self.site.surface_m(float(target[0]), float(target[1]),
+                                    below_z_m=float(target[2]))
+            dest = np.array([target[0], target[1], z])
+        else:
+            z, dest = self.home.alt_m, self.home_m  # it lands at home
+        self._set_surface(z)
+        plan = landing.rtl_plan(self.t_s, self.reference_state(), dest, self.params,
                                 self.default_speed_m_s, self.terrain_grid)
         if plan.terrain_limited:
             self._statustext(mavlink.MAV_SEVERITY_INFO,
@@ -411,6 +494,9 @@ class Vehicle:
         if self.armed:
             return Outcome(MavResult.ACCEPTED)
         outcome = self.commander.arm_request(self.armed, self.has_mission, self._on_ground_now())
+        if (outcome.accepted and self.mode == Mode.AUTO and self.has_mission
+                and self._missing_takeoff(self.mission_seq)):
+            outcome = Outcome(MavResult.FAILED, MISSING_TAKEOFF)
         if not outcome.accepted:
             self._statustext(mavlink.MAV_SEVERITY_CRITICAL, f"PreArm: {outcome.text}")
             return outcome
@@ -553,9 +639,21 @@ class Vehicle:
                 self._send_mission_current()
             elif isinstance(ev, SetCurrentRequest):
                 self.set_current(ev.seq)
+            elif isinstance(ev, (MissionUploaded, MissionCleared)):
+                self._fence_or_rally_changed(ev.mission_type)
         for severity, text in self.missions.status_texts:
             self._statustext(severity, text)
         self.missions.status_texts.clear()
+
+    def _fence_or_rally_changed(self, mission_type: int) -> None:
+        items = self.missions.missions.get(mission_type, ())
+        try:
+            if mission_type == MAV_MISSION_TYPE_FENCE:
+                self.set_fence(items_to_fence(items, home_alt_m=self.home.alt_m))
+            elif mission_type == MAV_MISSION_TYPE_RALLY:
+                self.rally = items_to_rally(items, home_alt_m=self.home.alt_m)
+        except FenceError as exc:  # stored and returned as sent, but not enforced
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, f"Fence not enforced: {exc}")
 
     def mission_start(self, first: int) -> Outcome:
         """MISSION_START from ``first`` (0 = the current seq, or 1 after completion)."""
@@ -573,6 +671,8 @@ class Vehicle:
         elif m.state == MissionState.COMPLETE:
             m.seq = 1
         if self.mode == Mode.AUTO and self.armed:
+            if self._missing_takeoff(m.seq):
+                return self._refuse_missing_takeoff()
             self._start_route(m.seq)
             return Outcome(MavResult.ACCEPTED)
         return self.set_mode(Mode.AUTO)

@@ -362,8 +362,9 @@ def test_check_passes_a_good_flight(good_log, tmp_path, capsys):
     assert code == 0, out + err
     assert "FAIL" not in out.split("\n")[-1] and "PASS" in out
     assert out.rstrip().split("\n")[-1].endswith(
-        ": PASS (19 pass, 0 fail, 1 not measured, 6 not applicable)")  # limits in 1 place;
-    # n/a: plan vs log, altitude AGL and the four kinematic limits (none configured)
+        ": PASS (19 pass, 0 fail, 1 not measured, 7 not applicable)")  # limits in 1 place;
+    # n/a: plan vs log, altitude AGL, the four kinematic limits (none configured), the fence
+    assert "fence" in out and "no fence recorded" in out
     assert "s_max 400 rad/s (log metadata (limits))" in out
     code, out, _ = run_cli(capsys, "check", path, "--map", map_file, "--json")
     assert code == 0
@@ -386,7 +387,7 @@ def test_check_passes_a_good_flight(good_log, tmp_path, capsys):
     code, out, _ = run_cli(capsys, "check", path)
     assert code == 3, out
     assert out.rstrip().split("\n")[-1].endswith(
-        ": INCONCLUSIVE (18 pass, 0 fail, 2 not measured, 6 not applicable); "
+        ": INCONCLUSIVE (18 pass, 0 fail, 2 not measured, 7 not applicable); "
         "not measured: clearance > epsilon")
     code, out, _ = run_cli(capsys, "check", path, "--json")
     doc = json.loads(out)
@@ -1052,6 +1053,9 @@ def test_terrain_grid_round_trip_and_clearance_matches_brute_force(tmp_path):
     msg = open_log(path).topic("/terrain/grid").messages[0]
     boxes = TerrainBoxes.from_grid_message(msg)
     assert (boxes.i0, boxes.j0, boxes.resolution_m) == (3, -4, 2.0)
+    # the plane Foxglove draws sits at the DSM's lowest return (z AMSL, as the vehicle)
+    assert msg["pose"]["position"]["z"] == pytest.approx(float(emap.elevation.min()))
+    assert msg["frame_id"] == "world"
     np.testing.assert_array_equal(boxes.elevation, emap.elevation)
     # exact point-to-box distances vs brute force over every cell
     pts = np.column_stack([rng.uniform(6, 34, 300), rng.uniform(-8, 14, 300),

@@ -8,7 +8,13 @@ with :func:`decode_route`.
 Timed waypoints on the wire (DESIGN.md, MAVLink contract)
 ---------------------------------------------------------
 Item 0 is home (the plan's first waypoint, ArduPilot convention, always in the absolute
-frame MAV_FRAME_GLOBAL_INT). Each leg n (waypoint n -> n+1) becomes two items:
+frame MAV_FRAME_GLOBAL_INT). Item 1 is ``MAV_CMD_NAV_TAKEOFF`` at home's latitude/longitude
+and the altitude of the plan's first waypoint (in the NAV items' frame): ArduCopter refuses
+AUTO from the ground without one ("Missing Takeoff Cmd"). The plan's first waypoint is where
+its first leg starts, so the takeoff climbs vertically to it (no climb when the vehicle
+stands there, as the SITL's start pad puts it in hover at home) and the certified timing of
+the legs starts where the takeoff ends: the takeoff item carries no speed item, it is timed
+by the vehicle. Each leg n (waypoint n -> n+1) then becomes two items:
 
 1. ``MAV_CMD_DO_CHANGE_SPEED`` (frame MAV_FRAME_MISSION): param1 = 1 (ground speed),
    param2 = L_n / T_n, param3 = -1 (throttle unchanged);
@@ -38,7 +44,7 @@ one (to ``_WHOLE_MS_TOLERANCE_S``) was edited after planning: it decodes with no
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -92,6 +98,7 @@ GLOBAL_FRAMES = frozenset(
 )
 ABSOLUTE_ALT_FRAMES = frozenset({MAV_FRAME_GLOBAL, MAV_FRAME_GLOBAL_INT})
 RELATIVE_ALT_FRAMES = frozenset({MAV_FRAME_GLOBAL_RELATIVE_ALT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT})
+_TERRAIN_ALT_FRAMES = frozenset({MAV_FRAME_GLOBAL_TERRAIN_ALT, MAV_FRAME_GLOBAL_TERRAIN_ALT_INT})
 
 #: NAV commands the route follows as positions (lat/lon/alt in x/y/z).
 ROUTE_NAV_COMMANDS = frozenset(
@@ -113,6 +120,9 @@ _INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
 #: A recovered spline-leg duration within this of a whole millisecond is that millisecond
 #: (s); float32 speeds lose ~6e-8 relative, i.e. < 1e-5 s on legs shorter than 100 s.
 _WHOLE_MS_TOLERANCE_S = 2e-5
+
+#: A takeoff target this close to home's altitude (m, float32 wire rounding) climbs nothing.
+_SAME_ALT_M = 1e-3
 
 
 class MissionCodecError(LinkError):
@@ -294,6 +304,12 @@ class MissionRoute:
     spline : tuple of bool
         Per NAV waypoint, True when the leg arriving at it is a non-stop (spline) leg
         (``MAV_CMD_NAV_SPLINE_WAYPOINT``); empty means none is.
+    takeoff_seq : int or None
+        Seq of a NAV_TAKEOFF that is the mission's first NAV item and ends where it starts
+        (home's latitude/longitude and altitude, as :func:`plan_to_items` writes it): the
+        vehicle already hovers there, so it is done at once and is not a waypoint; the
+        route's first leg starts at home with its certified timing. A takeoff that climbs
+        is a waypoint like any other NAV item (its leg gets the vehicle's default timing).
     """
 
     seqs: tuple[int, ...]
@@ -303,6 +319,7 @@ class MissionRoute:
     acceptance_radius_m: tuple[float, ...]
     home_geo: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
     spline: tuple[bool, ...] = ()
+    takeoff_seq: int | None = None
 
     @property
     def n_waypoints(self) -> int:
@@ -394,7 +411,9 @@ def plan_to_items(
 
     Returns
     -------
-    list of MissionItem, length 1 + 2 (N - 1)
+    list of MissionItem, length 2 + 2 (N - 1)
+        Home, NAV_TAKEOFF to the first waypoint's altitude above home, then a speed item and
+        a NAV_WAYPOINT per leg.
     """
     if not isinstance(plan, Plan):
         raise MissionCodecError(f"expected a Plan, got {type(plan).__name__}")
@@ -427,7 +446,11 @@ def plan_to_items(
     # mission without exactly one current item)
     items = [
         MissionItem(0, MAV_FRAME_GLOBAL_INT, MAV_CMD_NAV_WAYPOINT, 1, 1,
-                    0.0, 0.0, 0.0, 0.0, int(lat_e7[0]), int(lon_e7[0]), float(home_alt))
+                    0.0, 0.0, 0.0, 0.0, int(lat_e7[0]), int(lon_e7[0]), float(home_alt)),
+        # the takeoff ends where the first leg starts (the plan's waypoint 0, above home)
+        MissionItem(1, nav_frame, MAV_CMD_NAV_TAKEOFF, 0, 1, 0.0, 0.0, 0.0, 0.0,
+                    int(lat_e7[0]), int(lon_e7[0]), float(wire_z[0] if not relative_alt
+                                                          else 0.0)),
     ]
     for n, (length, duration) in enumerate(zip(lengths, durations)):
         if not length > 1e-3:
@@ -456,6 +479,7 @@ def decode_route(
     *,
     home_alt_m: float | None = None,
     default_speed_m_s: float | None = None,
+    terrain_alt_m: Callable[[float, float], float] | None = None,
 ) -> MissionRoute:
     """Decode mission items into the timed route flown in AUTO.
 
@@ -471,6 +495,10 @@ def decode_route(
         When given, full-stop legs without a speed item get ``T = L / default_speed_m_s``
         instead of ``None`` (a spline leg never does: its duration is the planned one or
         none).
+    terrain_alt_m : callable, optional
+        ``terrain_alt_m(lat_deg, lon_deg)``: the terrain altitude (m AMSL; NaN where there is
+        none) under a point, for terrain-relative frames (MAV_FRAME_GLOBAL_TERRAIN_ALT(_INT),
+        altitude = terrain + z). Without it those frames are refused.
 
     Raises
     ------
@@ -492,6 +520,12 @@ def decode_route(
             return item.z
         if item.frame in RELATIVE_ALT_FRAMES:
             return item.z + float(home_alt_m)
+        if item.frame in _TERRAIN_ALT_FRAMES and terrain_alt_m is not None:
+            ground = float(terrain_alt_m(item.lat_deg, item.lon_deg))
+            if not math.isfinite(ground):
+                raise MissionCodecError(f"mission item {item.seq}: no terrain under "
+                                        f"({item.lat_deg}, {item.lon_deg})")
+            return item.z + ground
         raise MissionCodecError(
             f"mission item {item.seq}: frame {item.frame} unsupported "
             "(need GLOBAL or GLOBAL_RELATIVE_ALT, int or float)"
@@ -506,6 +540,7 @@ def decode_route(
     radii: list[float] = []
     splines: list[bool] = []
     pending_speed: float | None = None
+    takeoff_seq: int | None = None
     for item in seq_sorted:
         if item.seq == 0 or item.mission_type != 0:
             continue
@@ -525,6 +560,11 @@ def decode_route(
         alt = amsl(item)
         if not math.isfinite(alt):
             raise MissionCodecError(f"mission item {item.seq}: altitude is not finite")
+        if (item.command == MAV_CMD_NAV_TAKEOFF and not seqs and len(points) == 1
+                and (x, y) == points[0][:2] and abs(alt - points[0][2]) < _SAME_ALT_M):
+            # a takeoff to where the vehicle hovers at home: done at once, not a leg
+            takeoff_seq = item.seq
+            continue
         points.append((x, y, alt))
         seqs.append(item.seq)
         splines.append(item.command == MAV_CMD_NAV_SPLINE_WAYPOINT)
@@ -567,4 +607,4 @@ def decode_route(
     geo.setflags(write=False)
     home_geo.setflags(write=False)
     return MissionRoute(tuple(seqs), geo, tuple(durations), tuple(holds), tuple(radii), home_geo,
-                        tuple(splines))
+                        tuple(splines), takeoff_seq)

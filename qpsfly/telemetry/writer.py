@@ -90,7 +90,12 @@ from qpsfly.telemetry.encoding import (
 )
 from qpsfly.telemetry.fastjson import SampleRecordEncoder, warm_up
 from qpsfly.telemetry.mcap_compat import BatchWriter, fast_zstd_compressor
-from qpsfly.telemetry.records import MissionEventRecord, MissionPlanRecord, SafetyViolationRecord
+from qpsfly.telemetry.records import (
+    MissionEventRecord,
+    MissionFenceRecord,
+    MissionPlanRecord,
+    SafetyViolationRecord,
+)
 from qpsfly.telemetry.schemas import SCHEMAS, TOPIC_SCHEMA, mavlink_schema, schema_bytes
 
 __all__ = ["DEFAULT_CHUNK_SIZE", "FlightLog", "LogError", "euler_to_quaternion",
@@ -549,6 +554,17 @@ class FlightLog:
                                     str(text))
         self._one(record.TOPIC, t_ns, dataclasses.asdict(record))
 
+    def fence(self, t_ns: Any, payload: Mapping[str, Any] | None) -> None:
+        """The fence enforced from ``t_ns`` on (/mission/fence): ``circles``, ``polygons``
+        and ``ceiling_m`` in local ENU (m, z AMSL), as
+        :meth:`qpsfly.protocol.local_fence.LocalFence.to_payload` writes them; None: no
+        fence (from now on)."""
+        p = dict(payload or {})
+        doc = {"circles": [dict(c) for c in p.get("circles", ())],
+               "polygons": [dict(q) for q in p.get("polygons", ())],
+               "ceiling_m": p.get("ceiling_m")}
+        self._one(MissionFenceRecord.TOPIC, t_ns, doc)
+
     def violation(self, t_ns: Any, kind: str, value: float, limit: float) -> None:
         """A safety-bound violation seen by the monitor (/safety/violations)."""
         record = SafetyViolationRecord(str(kind), float(value), float(limit))
@@ -584,6 +600,35 @@ class FlightLog:
         (:func:`terrain_grid_payload`)."""
         self._one("/terrain/grid", t_ns, terrain_grid_payload(elevation_map))
 
+    def scene_line(self, t_ns: Any, topic: str, entity_id: str, points_m: Any,
+                   rgba: tuple[float, float, float, float], thickness_px: float = 3.0) -> None:
+        """A polyline as foxglove.SceneUpdate (``/scene/planned_route``,
+        ``/scene/flown_path``): one entity ``entity_id`` in "world" (local ENU, z AMSL, the
+        vehicle's and the grid's frame) holding one LINE_STRIP through ``points_m`` (n, 3),
+        replacing the entity's previous line; non-finite points are left out."""
+        pts = np.asarray(points_m, dtype=float).reshape(-1, 3)
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        t = _time_ns(t_ns)
+        stamp_t = stamp(t)
+        doc = {"deletions": [], "entities": [{
+            "timestamp": stamp_t, "frame_id": "world", "id": str(entity_id),
+            "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False,
+            "lines": [{
+                "type": 0,  # LINE_STRIP
+                "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
+                         "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
+                "thickness": float(thickness_px), "scale_invariant": True,
+                "points": [{"x": float(x), "y": float(y), "z": float(z)} for x, y, z in pts],
+                "color": dict(zip("rgba", (float(c) for c in rgba))),
+            }],
+        }]}
+        with self._lock, self._stop_on_write_failure():
+            if self._closed:
+                self.dropped_after_close += 1
+                return
+            # SceneUpdate has no top-level timestamp: the entity carries it
+            self._add(self._channel(topic), t, dumps(doc))
+
     def text(self, t_ns: Any, level: str, message: str) -> None:
         """A log line (/log, foxglove.Log); level debug|info|warning|error|fatal."""
         self._one(
@@ -598,8 +643,12 @@ def terrain_grid_payload(elevation_map: Any) -> dict[str, Any]:
     """The /terrain/grid message (foxglove.Grid, without ``timestamp``) of an ElevationMap.
 
     The DSM M as float32 LE: row r, column c is cell (i0 + c, j0 + r), the box centred at
-    ((i0+c)D, (j0+r)D); the grid's pose is the corner ((i0 - 1/2) D, (j0 - 1/2) D, 0) of
-    cell (i0, j0).
+    ((i0+c)D, (j0+r)D); the grid's pose is the corner ((i0 - 1/2) D, (j0 - 1/2) D, z_min) of
+    cell (i0, j0), in "world" (local ENU, z AMSL) like the vehicle: Foxglove draws a Grid as
+    a flat plane at its pose, coloured by the cell values, so the plane lies at the DSM's
+    lowest return (m AMSL) under the vehicle instead of at 0 m, hundreds of metres below it.
+    The cell values stay the DSM heights, m AMSL (the colour, and what ``qpsfly check`` reads
+    back).
     """
     try:
         elevation = np.ascontiguousarray(elevation_map.elevation, dtype="<f4")
@@ -613,7 +662,8 @@ def terrain_grid_payload(elevation_map: Any) -> dict[str, Any]:
     return {
         "frame_id": "world",
         "pose": {
-            "position": {"x": (i0 - 0.5) * res, "y": (j0 - 0.5) * res, "z": 0.0},
+            "position": {"x": (i0 - 0.5) * res, "y": (j0 - 0.5) * res,
+                         "z": float(np.min(elevation))},
             "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
         },
         "column_count": int(nx),
