@@ -70,7 +70,7 @@ def test_the_vehicle_flies_the_certified_campus_curve_in_process(campus):
         wire.events += events
     assert v.mission_state == MissionState.COMPLETE
     reached = [m.seq for m in out if m.get_type() == "MISSION_ITEM_REACHED"]
-    assert reached == list(range(2, len(items), 2))
+    assert reached == list(range(3, len(items), 2))  # item 1 is the takeoff
 
 
 @pytest.mark.slow

@@ -18,7 +18,8 @@ from qpsfly.protocol.mission_items import MissionItem, decode_route, plan_to_ite
 
 def _same_route(got, want):
     a, b = decode_route(got), decode_route(want)
-    assert a.spline == b.spline == (True,) * (len(want) // 2)
+    # items: home, takeoff, then a speed item and a spline waypoint per leg
+    assert a.spline == b.spline == (True,) * ((len(want) - 2) // 2)
     assert a.leg_durations_s == b.leg_durations_s
     assert None not in a.leg_durations_s
     np.testing.assert_array_equal(a.positions_geo, b.positions_geo)
@@ -32,7 +33,7 @@ def test_wpl_round_trip_keeps_the_spline_items_exactly(tmp_path):
     write_wpl(plan, path)
     back = read_wpl(path)
     assert back == items
-    assert [int(line.split("\t")[3]) for line in path.read_text().splitlines()[3::2]] == [
+    assert [int(line.split("\t")[3]) for line in path.read_text().splitlines()[4::2]] == [
         MAV_CMD_NAV_SPLINE_WAYPOINT] * 4
     _same_route(back, items)
 

@@ -68,29 +68,29 @@ def _max_distance(a, b, t0_a, t0_b, span_s, dt_s=0.002) -> float:
 def test_a_non_stop_plan_travels_as_spline_items_with_whole_ms_leg_times():
     plan = non_stop_plan()
     items = plan_to_items(plan)
-    nav = [it for it in items[1:] if it.command != MAV_CMD_DO_CHANGE_SPEED]
+    nav = [it for it in items[2:] if it.command != MAV_CMD_DO_CHANGE_SPEED]
     assert [it.command for it in nav] == [MAV_CMD_NAV_SPLINE_WAYPOINT] * 4
     assert all(it.param1 == 0.0 for it in nav)  # no hold inside a curve
-    assert [it.command for it in items[1::2]] == [MAV_CMD_DO_CHANGE_SPEED] * 4
+    assert [it.command for it in items[2::2]] == [MAV_CMD_DO_CHANGE_SPEED] * 4
     route = decode_route(items)
     assert route.spline == (True, True, True, True)
     assert route.leg_durations_s == pytest.approx([d / 1000 for d in DURATIONS_MS], abs=1e-12)
     np.testing.assert_allclose(route.positions_enu(FRAME), plan.positions_enu[1:], atol=1e-9)
     # a full-stop plan is unchanged: NAV_WAYPOINT, no spline legs
     full = replace(plan, trajectory=TrajectoryKind.FULL_STOP)
-    assert {it.command for it in plan_to_items(full)[2::2]} == {MAV_CMD_NAV_WAYPOINT}
+    assert {it.command for it in plan_to_items(full)[3::2]} == {MAV_CMD_NAV_WAYPOINT}
     assert decode_route(plan_to_items(full)).spline == (False,) * 4
 
 
 def test_an_edited_or_untimed_spline_leg_decodes_without_a_duration():
     items = plan_to_items(non_stop_plan())
     moved = list(items)
-    moved[4] = replace(items[4], x=items[4].x + 37)  # waypoint 2 moved ~4 m north
+    moved[5] = replace(items[5], x=items[5].x + 37)  # waypoint 2 moved ~4 m north
     route = decode_route(moved)
     assert route.leg_durations_s[0] is not None
     # both legs touching the moved point no longer recover a whole millisecond
     assert route.leg_durations_s[1] is None and route.leg_durations_s[2] is None
-    untimed = [it for it in items if it.seq != 3]  # the speed item of leg 1
+    untimed = [it for it in items if it.seq != 4]  # the speed item of leg 1
     untimed = [it.with_seq(k) for k, it in enumerate(untimed)]
     route = decode_route(untimed, default_speed_m_s=2.0)
     assert route.spline == (True,) * 4 and route.leg_durations_s[1] is None
@@ -130,8 +130,8 @@ def test_spline_runs_split_at_full_stops_and_holds_into_separate_chains():
     plan = non_stop_plan()
     items = plan_to_items(plan)
     # waypoint 2 becomes a full stop; waypoint 3 holds 2 s (ends its chain)
-    items[4] = replace(items[4], command=MAV_CMD_NAV_WAYPOINT)
-    items[6] = replace(items[6], param1=2.0)
+    items[5] = replace(items[5], command=MAV_CMD_NAV_WAYPOINT)
+    items[7] = replace(items[7], param1=2.0)
     route = decode_route(items)
     assert route.spline == (True, False, True, True)
     active = _plan(route, t_s=0.0)
@@ -155,8 +155,8 @@ def test_starting_inside_a_chain_flies_the_rest_as_default_timed_full_stops():
     plan = non_stop_plan()
     route = decode_route(plan_to_items(plan))
     wps = route.positions_enu(FRAME)
-    active = _plan(route, start_seq=5, ref=_at_rest(wps[1]), t_s=0.0)
-    assert active.seqs == (6, 8)
+    active = _plan(route, start_seq=6, ref=_at_rest(wps[1]), t_s=0.0)
+    assert active.seqs == (7, 9)
     assert "inside a spline chain" in active.fallback and active.spline == (False, False)
     want = [default_leg_duration_s(np.linalg.norm(wps[2] - wps[1]), PARAMS, 2.0),
             default_leg_duration_s(np.linalg.norm(wps[3] - wps[2]), PARAMS, 2.0)]
@@ -184,7 +184,7 @@ def test_a_moving_reference_brakes_to_a_stop_before_the_full_stops():
 
 def test_a_chain_without_its_durations_flies_full_stops():
     items = plan_to_items(non_stop_plan())
-    items[4] = replace(items[4], x=items[4].x + 37)
+    items[5] = replace(items[5], x=items[5].x + 37)
     active = _plan(decode_route(items), t_s=0.0)
     assert "without its planned duration" in active.fallback
     assert not any(active.spline)
@@ -214,7 +214,7 @@ def test_the_vehicle_flies_the_uploaded_curve_and_reports_each_knot():
     assert _max_distance(v.sim.reference, plan.reference(), t0, 0.0, plan.total_time_s) < 1e-6
     out = _fly(v, wire, t0 + plan.total_time_s + 5.0)
     assert v.mission_state == MissionState.COMPLETE
-    assert [m.seq for m in out if m.get_type() == "MISSION_ITEM_REACHED"] == [2, 4, 6, 8]
+    assert [m.seq for m in out if m.get_type() == "MISSION_ITEM_REACHED"] == [3, 5, 7, 9]
     start = next(e.t_ns for e in wire.events if e.name == "mission_start")
     arrivals = [(e.t_ns - start) / 1e9 for e in wire.events if e.name == "waypoint_reached"]
     np.testing.assert_allclose(arrivals, plan.arrival_times_s[1:], atol=0.03)
@@ -244,4 +244,4 @@ def test_a_resume_after_loiter_or_guided_says_it_flies_full_stops(pause_mode):
     assert any(t.startswith("Spline: full stops") for t in texts)
     out = _fly(v, wire, v.t_s + 60.0)
     assert v.mission_state == MissionState.COMPLETE
-    assert [m.seq for m in out if m.get_type() == "MISSION_ITEM_REACHED"] == [4, 6, 8]
+    assert [m.seq for m in out if m.get_type() == "MISSION_ITEM_REACHED"] == [5, 7, 9]
