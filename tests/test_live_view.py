@@ -283,14 +283,14 @@ def test_events_are_never_dropped(flight):
     assert live == [e for e in logged if e[0] >= first]
     names = [e[1] for e in live]
     assert "mission_start" in names and "mission_complete" in names
-    assert [s for _, n, s in live if n == "waypoint_reached"] == [2, 4, 6]
+    assert [s for _, n, s in live if n == "waypoint_reached"] == [3, 5, 7]  # 1: takeoff
     texts = [m["message"] for _, _, m in flight.client.on("/log")]
     assert "Arming motors" in texts and "Mode AUTO" in texts
     plans = flight.client.on("/mission/plan")
     logged_plan = data.topic("/mission/plan")
     assert [(t, m) for _, t, m in plans] == list(zip(logged_plan.t_ns.tolist(),
                                                       logged_plan.messages))
-    assert [w["seq"] for w in plans[-1][2]["waypoints"]] == [2, 4, 6]
+    assert [w["seq"] for w in plans[-1][2]["waypoints"]] == [3, 5, 7]
 
 
 def _layout_topics(node) -> set[str]:

@@ -40,6 +40,7 @@ from qpsfly.errors import QpsflyError
 from qpsfly.telemetry.encoding import EXTREMA_TOPIC, dumps, rows, sample_values, stamp
 from qpsfly.telemetry.records import (
     MissionEventRecord,
+    MissionFenceRecord,
     MissionPlanRecord,
     SafetyViolationRecord,
 )
@@ -58,7 +59,7 @@ __all__ = [
 DEFAULT_PORT = 8765
 #: Sent whole, never rate-limited.
 EVENT_TOPICS = frozenset({MissionEventRecord.TOPIC, "/log", SafetyViolationRecord.TOPIC,
-                          MissionPlanRecord.TOPIC, "/terrain/grid"})
+                          MissionPlanRecord.TOPIC, "/terrain/grid", MissionFenceRecord.TOPIC})
 #: Re-sent (the latest message of each) when the topic goes from no subscriber to one.
 LATCHED_TOPICS = frozenset({MissionPlanRecord.TOPIC, "/terrain/grid"})
 _LOG_LEVELS = {"debug": 1, "info": 2, "warning": 3, "warn": 3, "error": 4, "fatal": 5}
@@ -336,6 +337,20 @@ class LiveView:
                                       "message": str(message), "name": "qpsfly",
                                       "file": "", "line": 0})
 
+    def scene_line(self, t_ns: int, topic: str, entity_id: str, points_m: Any,
+                   rgba: tuple[float, float, float, float], thickness_px: float = 3.0) -> None:
+        """A /scene/... line (foxglove.SceneUpdate), the log's document (rate-limited)."""
+        from qpsfly.telemetry.writer import scene_line_document
+
+        doc = scene_line_document(int(t_ns), entity_id, points_m, rgba, thickness_px)
+        self._put(topic, int(t_ns), dumps(doc))
+
+    def fence(self, t_ns: int, payload: Mapping[str, Any] | None) -> None:
+        """The /mission/fence message (never dropped)."""
+        from qpsfly.telemetry.writer import fence_payload
+
+        self._put(MissionFenceRecord.TOPIC, int(t_ns), fence_payload(payload))
+
     def terrain_grid(self, t_ns: int, elevation_map: Any) -> None:
         """The DSM as /terrain/grid (foxglove.Grid), the log's message (re-sent to a first
         subscriber)."""
@@ -409,6 +424,20 @@ class TeeLog:
 
     def terrain_grid(self, *args: Any, **kwargs: Any) -> None:
         self._tee("terrain_grid", *args, **kwargs)
+
+    def scene_line(self, *args: Any, **kwargs: Any) -> None:
+        self._tee("scene_line", *args, **kwargs)
+
+    def fence(self, *args: Any, **kwargs: Any) -> None:
+        self._tee("fence", *args, **kwargs)
+
+    def take_failure(self) -> str | None:
+        """The log's write failure, once (None without a log or a failure)."""
+        return None if self.log is None else self.log.take_failure()
+
+    @property
+    def failure_reason(self) -> str | None:
+        return None if self.log is None else self.log.failure_reason
 
     def close(self) -> None:
         try:

@@ -99,7 +99,7 @@ from qpsfly.telemetry.records import (
 from qpsfly.telemetry.schemas import SCHEMAS, TOPIC_SCHEMA, mavlink_schema, schema_bytes
 
 __all__ = ["DEFAULT_CHUNK_SIZE", "FlightLog", "LogError", "euler_to_quaternion",
-           "terrain_grid_payload"]
+           "fence_payload", "scene_line_document", "terrain_grid_payload"]
 
 DEFAULT_CHUNK_SIZE = 256 * 1024
 PROFILE = "qpsfly"
@@ -555,15 +555,8 @@ class FlightLog:
         self._one(record.TOPIC, t_ns, dataclasses.asdict(record))
 
     def fence(self, t_ns: Any, payload: Mapping[str, Any] | None) -> None:
-        """The fence enforced from ``t_ns`` on (/mission/fence): ``circles``, ``polygons``
-        and ``ceiling_m`` in local ENU (m, z AMSL), as
-        :meth:`qpsfly.protocol.local_fence.LocalFence.to_payload` writes them; None: no
-        fence (from now on)."""
-        p = dict(payload or {})
-        doc = {"circles": [dict(c) for c in p.get("circles", ())],
-               "polygons": [dict(q) for q in p.get("polygons", ())],
-               "ceiling_m": p.get("ceiling_m")}
-        self._one(MissionFenceRecord.TOPIC, t_ns, doc)
+        """The fence enforced from ``t_ns`` on (/mission/fence; :func:`fence_payload`)."""
+        self._one(MissionFenceRecord.TOPIC, t_ns, fence_payload(payload))
 
     def violation(self, t_ns: Any, kind: str, value: float, limit: float) -> None:
         """A safety-bound violation seen by the monitor (/safety/violations)."""
@@ -603,25 +596,9 @@ class FlightLog:
     def scene_line(self, t_ns: Any, topic: str, entity_id: str, points_m: Any,
                    rgba: tuple[float, float, float, float], thickness_px: float = 3.0) -> None:
         """A polyline as foxglove.SceneUpdate (``/scene/planned_route``,
-        ``/scene/flown_path``): one entity ``entity_id`` in "world" (local ENU, z AMSL, the
-        vehicle's and the grid's frame) holding one LINE_STRIP through ``points_m`` (n, 3),
-        replacing the entity's previous line; non-finite points are left out."""
-        pts = np.asarray(points_m, dtype=float).reshape(-1, 3)
-        pts = pts[np.isfinite(pts).all(axis=1)]
+        ``/scene/flown_path``; :func:`scene_line_document`)."""
         t = _time_ns(t_ns)
-        stamp_t = stamp(t)
-        doc = {"deletions": [], "entities": [{
-            "timestamp": stamp_t, "frame_id": "world", "id": str(entity_id),
-            "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False,
-            "lines": [{
-                "type": 0,  # LINE_STRIP
-                "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
-                         "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
-                "thickness": float(thickness_px), "scale_invariant": True,
-                "points": [{"x": float(x), "y": float(y), "z": float(z)} for x, y, z in pts],
-                "color": dict(zip("rgba", (float(c) for c in rgba))),
-            }],
-        }]}
+        doc = scene_line_document(t, entity_id, points_m, rgba, thickness_px)
         with self._lock, self._stop_on_write_failure():
             if self._closed:
                 self.dropped_after_close += 1
@@ -637,6 +614,38 @@ class FlightLog:
             {"level": _LOG_LEVELS.get(str(level).lower(), 0), "message": str(message),
              "name": "qpsfly", "file": "", "line": 0},
         )
+
+
+def scene_line_document(t_ns: int, entity_id: str, points_m: Any,
+                        rgba: tuple[float, float, float, float],
+                        thickness_px: float = 3.0) -> dict[str, Any]:
+    """A foxglove.SceneUpdate document: one entity ``entity_id`` in "world" (local ENU, z
+    AMSL, the vehicle's and the grid's frame) holding one LINE_STRIP through ``points_m``
+    (n, 3), replacing the entity's previous line; non-finite points are left out."""
+    pts = np.asarray(points_m, dtype=float).reshape(-1, 3)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    return {"deletions": [], "entities": [{
+        "timestamp": stamp(int(t_ns)), "frame_id": "world", "id": str(entity_id),
+        "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False,
+        "lines": [{
+            "type": 0,  # LINE_STRIP
+            "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
+                     "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
+            "thickness": float(thickness_px), "scale_invariant": True,
+            "points": [{"x": float(x), "y": float(y), "z": float(z)} for x, y, z in pts],
+            "color": dict(zip("rgba", (float(c) for c in rgba))),
+        }],
+    }]}
+
+
+def fence_payload(payload: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The /mission/fence message body: ``circles``, ``polygons`` and ``ceiling_m`` in local
+    ENU (m, z AMSL), as :meth:`qpsfly.protocol.local_fence.LocalFence.to_payload` writes
+    them; None: no fence (from now on)."""
+    p = dict(payload or {})
+    return {"circles": [dict(c) for c in p.get("circles", ())],
+            "polygons": [dict(q) for q in p.get("polygons", ())],
+            "ceiling_m": p.get("ceiling_m")}
 
 
 def terrain_grid_payload(elevation_map: Any) -> dict[str, Any]:
