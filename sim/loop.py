@@ -368,8 +368,9 @@ class SitlVehicle:
         them can fire while the vehicle is disarmed and resting on the ground, or armed,
         airborne and neither landing, taking off, in a failsafe nor in GUIDED -- in AUTO
         only until the next waypoint's arrival time (a waypoint counts as reached from
-        then on). Gusts are held over a step call, so a gusty vehicle is stepped chunk by
-        chunk too.
+        then on) -- and flying without terrain or a fence (the DSM and the fence are checked
+        after every chunk). Gusts are held over a step call, so a gusty vehicle is stepped
+        chunk by chunk too.
         """
         v = self.vehicle
         if self._gusty:
@@ -380,6 +381,10 @@ class SitlVehicle:
         mode = v.mode
         if (mode == Mode.GUIDED or not v.ground.airborne or v.touchdown.landing
                 or v.ground.takeoff_target_z is not None or v.commander.critical):
+            return -math.inf
+        if v.terrain_grid is not None or v.fence is not None:
+            # the ground under the vehicle, a crash into the DSM and a fence breach are
+            # looked for after every chunk: a batch would find them up to 0.5 s late
             return -math.inf
         if mode == Mode.AUTO:
             active = v.active

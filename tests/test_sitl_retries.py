@@ -41,7 +41,9 @@ def test_retried_and_reordered_commands_do_not_change_an_auto_flight(tmp_path):
     port = free_udp_port()
     log = tmp_path / "retries.mcap"
     gcs = RawGcs(port, target_system=SYSID)
-    proc = start_sitl_process(port, "--sysid", str(SYSID), "--speedup", "max", "--home",
+    # paced: a retry "at 6 s" must reach the vehicle while it still flies that leg (at
+    # --speedup max the whole 12 s mission takes a few ms of wall time)
+    proc = start_sitl_process(port, "--sysid", str(SYSID), "--speedup", "5", "--home",
                               HOME_ARG, "--log", str(log))
     h = LocalFrame(HOME).to_enu(HOME)
     pos = h + np.array([[0, 0, 0], [0, 0, 4], [8, 0, 4], [8, 8, 4]], float)
