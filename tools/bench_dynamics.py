@@ -1,4 +1,4 @@
-"""Benchmark of the dynamics core (issue 3).
+"""Benchmark of the dynamics core.
 
 Prints
   * the real-time factor of the full loop (reference + FL controller + RK4 plant + monitor)

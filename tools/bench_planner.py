@@ -1,4 +1,4 @@
-"""Benchmark of the planner on the campus mission (issue 4).
+"""Benchmark of the planner on the campus mission.
 
 Prints: A* wall time and expansions/s (numba), the same search by the straightforward
 pure-Python heapq + dict Algorithm 1 on the same map in the same process and the ratio, the

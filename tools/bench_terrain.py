@@ -1,4 +1,4 @@
-"""Benchmark: the whole synthetic campus LAS -> ElevationMap (issue 2 target: < 10 s).
+"""Benchmark: the whole synthetic campus LAS -> ElevationMap (target: < 10 s).
 
 Generates the campus once (not timed), then times ``build_map`` on the whole file (read,
 CRS transform, cell maxima, hole filling, Minkowski expansion, discretisation) and the
