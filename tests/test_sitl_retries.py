@@ -54,6 +54,7 @@ def test_retried_and_reordered_commands_do_not_change_an_auto_flight(tmp_path):
         assert gcs.upload(items) == 0
         assert gcs.arm().result == 0
         assert gcs.set_mode(mavlink.COPTER_MODE_AUTO).result == 0
+        gcs.wait_vehicle_time(0)  # a first time_boot_ms (paced: it may not have come yet)
         start_ms = gcs.vehicle_ms
         for at_s in (0.5, 6.0):  # during the climb, and on the second leg
             gcs.wait_vehicle_time(start_ms + int(at_s * 1000))

@@ -339,7 +339,9 @@ def test_sitl_killed_mid_flight_is_recovered(tmp_path, capsys):
         assert sitl.command(400, 1.0) == 0
         assert sitl.command(176, 1.0, 3.0) == 0
         assert sitl.recv("MISSION_ITEM_REACHED", 30.0) is not None
-        time.sleep(0.5)
+        # samples and chunks reach the file by wall time (batches of 0.25 s, chunks of
+        # 256 kB): run long enough for some to be written, then kill without warning
+        time.sleep(1.5)
     finally:
         code = sitl.stop(signal.SIGKILL)
     assert code == -signal.SIGKILL
