@@ -31,7 +31,12 @@ from qpsfly.dynamics.params import QPSParams
 from qpsfly.dynamics.trajectory import PiecewisePolynomial
 from qpsfly.frames import GeoPoint, LocalFrame
 from qpsfly.protocol.enums import MissionState, mavlink
-from qpsfly.protocol.mission_items import MissionCodecError, MissionRoute, decode_route
+from qpsfly.protocol.mission_items import (
+    MissionCodecError,
+    MissionRoute,
+    RouteEnd,
+    decode_route,
+)
 from qpsfly.telemetry.records import MissionPlanRecord, mission_plan_record
 from sim.references import (
     RouteReference,
@@ -312,8 +317,9 @@ class AutoMission:
 
     @property
     def flyable(self) -> bool:
-        """There are waypoints to fly."""
-        return self.route is not None and self.route.n_waypoints > 0
+        """There are waypoints, or a LAND/RTL item, to fly."""
+        return self.route is not None and (self.route.n_waypoints > 0
+                                           or self.route.end is not None)
 
     def validate(self, items) -> tuple[int, str] | None:
         """None, or (MAV_MISSION_RESULT, text) for an upload this vehicle cannot fly."""
@@ -353,7 +359,12 @@ class AutoMission:
         return False
 
     def start(self, start_seq: int, **plan) -> ActiveRoute | None:
-        """Fly from ``start_seq`` (:func:`plan_route` keywords); None: nothing to fly."""
+        """Fly from ``start_seq`` (:func:`plan_route` keywords); None: no waypoint to fly
+        (:attr:`ending` then says whether the LAND/RTL item after them is flown now)."""
+        end, seqs = self.route.end, self.route.seqs
+        if end is not None and (not seqs or start_seq > seqs[-1]):
+            self.active, self.seq, self.state = None, end.seq, MissionState.ACTIVE
+            return None
         active = plan_route(self.route, start_seq, **plan)
         if active is not None:
             self.active, self.seq, self.state = active, active.seqs[0], MissionState.ACTIVE
@@ -366,7 +377,30 @@ class AutoMission:
         self.active, events = progress(self.active, t_s, position_m)
         for ev in events:
             if isinstance(ev, RouteComplete):
-                self.active, self.state = None, MissionState.COMPLETE
+                self.active = None
+                end = self.route.end
+                if end is None:
+                    self.state = MissionState.COMPLETE
+                else:  # the LAND/RTL item is flown now: still active until touchdown
+                    self.seq = end.seq
             elif ev.next_seq is not None:
                 self.seq = ev.next_seq
             yield ev
+
+    @property
+    def ending(self) -> RouteEnd | None:
+        """The LAND/RTL item being flown after the route's last waypoint (None: not)."""
+        end = None if self.route is None else self.route.end
+        if (end is not None and self.active is None and self.state == MissionState.ACTIVE
+                and self.seq == end.seq):
+            return end
+        return None
+
+    def landed(self) -> int | None:
+        """Touchdown at the end of a LAND/RTL item: the mission is COMPLETE; its seq (for
+        MISSION_ITEM_REACHED), None when no such item was being flown."""
+        end = self.ending
+        if end is None:
+            return None
+        self.state = MissionState.COMPLETE
+        return end.seq

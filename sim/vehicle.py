@@ -40,6 +40,7 @@ from qpsfly.protocol.fence import (
     items_to_rally,
 )
 from qpsfly.protocol.local_fence import LocalFence
+from qpsfly.protocol.mission_items import RouteEndAction
 from sim import auto, landing
 from sim.adapter import CAPABILITIES, MAV_COMP_ID_AUTOPILOT1, MavlinkAdapter
 from sim.commander import (
@@ -193,6 +194,7 @@ class Vehicle:
         self.fence: LocalFence | None = None
         self.rally: tuple = ()
         self._rtl_target: tuple[np.ndarray, str] | None = None
+        self._roi: tuple[float, float, float] | None = None  # DO_SET_ROI in AUTO
         self._wall_s = 0.0  # the wall time of the message or chunk being handled
         self._events_ns = 0  # newest event stamp (offboard_start is clamped to it)
         self._violation_text_wall: dict[str, float] = {}
@@ -306,6 +308,7 @@ class Vehicle:
             if self.ground.airborne:
                 self.ground.airborne = False
                 self._event("landed")
+            self._route_end_landed()
             self.disarm("landed")
         if (self.offboard.engaged(self._guided_armed())
                 and not self.may_advance(n_steps / self.rate_hz, wall_s)
@@ -398,12 +401,7 @@ class Vehicle:
         if not self.armed:
             return outcome
         if new == Mode.LAND:
-            ref = self.reference_state()
-            self._set_surface(self.site.surface_m(*landing.landing_spot(ref),
-                                                  below_z_m=float(self.position_m[2])))
-            self.sim.set_reference(landing.landing_reference(self.t_s, ref, self.ground_alt_m,
-                                                             self.params))
-            self.touchdown.start()
+            self._land_here()
         elif new == Mode.RTL:
             self._start_rtl()
         else:
@@ -413,6 +411,15 @@ class Vehicle:
                     self.frame.enu_to_local_ned(brake_target(self.reference_state())))
                 self.offboard.await_stream(self.t_s, self._wall_s)
         return outcome
+
+    def _land_here(self) -> None:
+        """Descend and land below the reference (LAND mode, a LAND item)."""
+        ref = self.reference_state()
+        self._set_surface(self.site.surface_m(*landing.landing_spot(ref),
+                                              below_z_m=float(self.position_m[2])))
+        self.sim.set_reference(landing.landing_reference(self.t_s, ref, self.ground_alt_m,
+                                                         self.params))
+        self.touchdown.start()
 
     def _dsm_under(self, lat_deg: float, lon_deg: float) -> float:
         """The DSM under (lat, lon), m AMSL (NaN off the map): terrain-frame altitudes."""
@@ -481,6 +488,8 @@ class Vehicle:
         self.touchdown.start()
 
     def _enter_mode(self, new: Mode) -> None:
+        if new != Mode.AUTO:
+            self._aim(None)  # the ROI belongs to the mission
         if self.commander.enter(new):
             self._event("mode", mode=new.name)
             self._statustext(mavlink.MAV_SEVERITY_INFO, f"Mode {new.name}")
@@ -703,9 +712,13 @@ class Vehicle:
                                     t_s=self.t_s, params=self.params, delta_m=self.delta_m,
                                     speed_m_s=self.default_speed_m_s)
         if active is None:
+            if self.mission.ending is not None:
+                self._fly_route_end()
+                self._send_mission_current()
             return
         self.sim.set_reference(active.trajectory)
         self._event("mission_start", seq=self.mission.seq)
+        self._aim(self.mission.route.roi_in_effect(self._route_index(active.seqs[0])))
         if active.fallback:
             # the certified non-stop curve cannot be flown from here: say what is flown
             text = f"Spline: full stops, {active.fallback}"
@@ -718,17 +731,72 @@ class Vehicle:
     def _progress_route(self) -> None:
         for ev in self.mission.advance(self.t_s, self.position_m):
             if isinstance(ev, auto.RouteComplete):
-                self._event("mission_complete", seq=self.mission.seq)
-                self._statustext(mavlink.MAV_SEVERITY_INFO, "Mission complete: holding (LOITER)")
-                self._enter_mode(Mode.LOITER)
+                if self.mission.ending is not None:
+                    self._fly_route_end()
+                else:
+                    self._event("mission_complete", seq=self.mission.seq)
+                    self._statustext(mavlink.MAV_SEVERITY_INFO,
+                                     "Mission complete: holding (LOITER)")
+                    self._enter_mode(Mode.LOITER)
             elif isinstance(ev, auto.WaypointReached):
+                end = self.mission.route.end
+                if end is not None and ev.seq == end.seq:
+                    continue  # a LAND item's place: it is reached on touchdown
                 self.outbox.append(mavlink.MAVLink_mission_item_reached_message(ev.seq))
                 self._event("waypoint_reached", seq=ev.seq)
             else:
                 self._statustext(mavlink.MAV_SEVERITY_WARNING,
                                  f"Missed waypoint {ev.seq} by {ev.distance_m:.2f} m")
+            if isinstance(ev, auto.RouteComplete):
+                self._aim(None)
+            elif ev.next_seq is not None:
+                route = self.mission.route
+                if route.roi_geo:  # a DO_SET_ROI before the next NAV item: from now on
+                    change = route.roi_geo[self._route_index(ev.next_seq)]
+                    if change is not None:
+                        self._aim(None if np.isnan(change[0]) else change)
             if isinstance(ev, auto.RouteComplete) or ev.next_seq is not None:
                 self._send_mission_current()
+
+    def _route_index(self, seq: int) -> int:
+        return self.mission.route.seqs.index(seq)
+
+    def _aim(self, roi: tuple[float, float, float] | None) -> None:
+        """Yaw toward ``roi`` (lat, lon, alt), or without one keep the heading flown now
+        (ArduCopter's AUTO_YAW_ROI and its hold; turns at ATC_SLEW_YAW)."""
+        if roi == self._roi:
+            return
+        self._roi = roi
+        if roi is None:
+            self.sim.set_yaw(heading_rad=float(self.sim.state.euler_rad[2]))
+            self._event("roi", text="none")
+            return
+        x, y, _ = self.frame.geodetic_to_enu(roi[0], roi[1], self.home.alt_m)
+        self.sim.set_yaw(roi_m=(float(x), float(y)))
+        self._event("roi", text=f"{roi[0]:.7f},{roi[1]:.7f}")
+
+    def _fly_route_end(self) -> None:
+        """The LAND or RTL item after the last waypoint, flown in AUTO as ArduCopter's
+        ModeAuto does (land below, or RTL to home); complete on touchdown."""
+        end = self.mission.ending
+        self._event("route_end", seq=end.seq, text=end.action.value)
+        if end.action is RouteEndAction.LAND:
+            self._statustext(mavlink.MAV_SEVERITY_INFO, "Mission: landing")
+            self._land_here()
+        else:
+            self._statustext(mavlink.MAV_SEVERITY_INFO, "Mission: RTL")
+            self._start_rtl()
+
+    def _route_end_landed(self) -> None:
+        """Touchdown after a LAND/RTL item: that item is reached and the mission complete."""
+        seq = self.mission.landed() if self.mode == Mode.AUTO else None
+        if seq is None:
+            return
+        self.outbox.append(mavlink.MAVLink_mission_item_reached_message(seq))
+        self._event("waypoint_reached", seq=seq)
+        self._event("mission_complete", seq=seq)
+        self._statustext(mavlink.MAV_SEVERITY_INFO, "Mission complete: landed")
+        self._send_mission_current()
 
     # ================================================================== messages
     def handle(self, msg, wall_s: float) -> None:

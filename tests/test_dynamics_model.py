@@ -223,7 +223,7 @@ def test_kernel_controller_matches_numpy_reference():
             ref[0] = x[0:3] + rng.uniform(-0.5, 0.5, 3)
             state = np.zeros(kn.STATE_SIZE)
             state[:14] = x
-            u, sq, work = np.zeros(4), np.zeros(4), np.zeros(18)
+            u, sq, work = np.zeros(4), np.zeros(4), np.zeros(21)  # psi_d = 0
             kn.controller(state, ref, prm, gains.K, u, sq, work)
             expected = control_output(x, ref, PARAMS, gains, law)
             np.testing.assert_allclose(u, expected.u, rtol=1e-9, atol=1e-9)

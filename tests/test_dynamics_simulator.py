@@ -216,3 +216,44 @@ def test_extrema_per_stride_are_nan_while_disarmed():
     block = sim.advance(60, record_stride=20)
     assert block.stride_extrema.shape == (3, 3) and np.isnan(block.stride_extrema).all()
     assert np.isnan(block.max_rotor_speed_rad_s) and len(block.t_s) == 3
+
+
+def _wrap_deg(a):
+    return (np.asarray(a) + 180.0) % 360.0 - 180.0
+
+
+def test_a_new_heading_is_turned_to_at_the_slew_rate_the_short_way_round():
+    from qpsfly.dynamics.simulate import YAW_SLEW_RATE_RAD_S
+
+    sim = Simulator(PARAMS, initial_state=VehicleState.at_rest(START, PARAMS), armed=True,
+                    limits=SafetyLimits(400.0, 0.35))
+    sim.advance(500)
+    sim.set_yaw(heading_rad=np.radians(-150.0))
+    block = sim.advance(6000, record_stride=10)
+    assert block.ok, block.violations
+    yaw = np.degrees(block.euler_rad[:, 2])
+    assert _wrap_deg(yaw[-1] + 150.0) == pytest.approx(0.0, abs=0.5)
+    assert np.all(yaw <= 0.5)  # turned right (clockwise), the shorter way
+    rate = np.degrees(np.abs(np.diff(block.euler_rad[:, 2]) / np.diff(block.t_s)))
+    assert rate.max() <= np.degrees(YAW_SLEW_RATE_RAD_S) * 1.1  # ArduCopter's 60 deg/s
+    assert rate.max() >= np.degrees(YAW_SLEW_RATE_RAD_S) * 0.8  # ...and not much slower
+    assert block.max_tracking_error_m < 0.01  # yaw does not disturb the position
+    with pytest.raises(DynamicsError, match="slew rate"):
+        sim.set_yaw(heading_rad=0.0, slew_rate_rad_s=0.0)
+
+
+def test_a_region_of_interest_is_kept_in_view_along_a_leg():
+    roi = START[:2] + np.array([15.0, 15.0])  # passed 15 m abeam
+    sim = Simulator(PARAMS, initial_state=VehicleState.at_rest(START, PARAMS), armed=True,
+                    limits=SafetyLimits(400.0, 0.35))
+    sim.set_yaw(roi_m=roi)
+    sim.advance(3000)  # turned toward it while hovering
+    sim.set_reference(PiecewisePolynomial.from_waypoints(
+        [START, START + [30.0, 0.0, 0.0]], [sim.t_s, sim.t_s + 8.0]))
+    block = sim.advance(9000, record_stride=50)
+    assert block.ok, block.violations
+    bearing = np.degrees(np.arctan2(roi[1] - block.position_m[:, 1],
+                                    roi[0] - block.position_m[:, 0]))
+    error = _wrap_deg(np.degrees(block.euler_rad[:, 2]) - bearing)
+    assert np.abs(error).max() < 2.0
+    assert np.ptp(bearing) > 85.0  # from 45 to 135 deg over the leg

@@ -157,8 +157,11 @@ def test_route_without_terrain_item_decodes_identically_after_round_trip(tmp_pat
     a, b = decode_route(doc.items), decode_route(read_qgc_plan(out))
     assert a.seqs == b.seqs and a.leg_durations_s == b.leg_durations_s
     assert (a.positions_geo == b.positions_geo).all()
-    # relative altitudes are home + Altitude; the calc.-above-terrain one is AMSL
-    assert list(a.positions_geo[:, 2]) == [763.0, 765.0, 768.0, 768.0, 768.5, 753.0]
+    # relative altitudes are home + Altitude; the calc.-above-terrain one is AMSL; the LAND
+    # item's place is flown to at the altitude it is reached from, then the vehicle lands
+    assert list(a.positions_geo[:, 2]) == [763.0, 765.0, 768.0, 768.0, 768.5, 768.5]
+    assert a.hold_s[2] == 5.0  # LOITER_TIME's 5 s
+    assert a.end is not None and (a.end.action.value, a.end.seq) == ("land", 8)
 
 
 def test_frames_5_and_6_of_older_files_read_and_written_as_0_and_3(tmp_path):

@@ -10,10 +10,10 @@ import pytest
 from test_sim_support import HOME, Wire, make_vehicle, square_items
 
 from qpsfly.dynamics.params import QPSParams
-from qpsfly.frames import LocalFrame
+from qpsfly.frames import GeoPoint, LocalFrame
 from qpsfly.protocol.enums import CopterMode as Mode
 from qpsfly.protocol.enums import MissionState, mavlink
-from qpsfly.protocol.mission_items import decode_route
+from qpsfly.protocol.mission_items import MissionItem, decode_route
 from sim.auto import (
     AutoMission,
     RouteComplete,
@@ -345,3 +345,125 @@ def test_terrain_frame_flies_at_the_dsm_under_the_waypoint_plus_z():
     off = _terrain_items(v, 10.0)
     far = replace(off[-1], x=off[-1].x + 100_000)  # ~1 km north
     assert wire.upload([*off[:-1], far]) == mavlink.MAV_MISSION_ERROR
+
+
+def _with_items(items, *extra):
+    """``items`` with ``extra`` (MissionItem-like tuples: command, frame, params, x, y, z)
+    appended after the last one."""
+    out = list(items)
+    for command, frame, params, x, y, z in extra:
+        out.append(MissionItem(len(out), frame, command, 0, 1, *params, x, y, z))
+    return out
+
+
+def _fly_auto(v, wire, until_s=60.0):
+    out = []
+    assert v.arm().accepted
+    ack, _ = wire.command(mavlink.MAV_CMD_DO_SET_MODE, 1, mavlink.COPTER_MODE_AUTO)
+    assert ack.result == 0
+    while v.armed and v.t_s < until_s:
+        v.step(20, v.t_s)
+        o, events = v.drain()
+        out += o
+        wire.events += events
+    return out
+
+
+def _event_times(wire, name):
+    return [(e.t_ns / 1e9, e.seq) for e in wire.events if e.name == name]
+
+
+def test_loiter_time_holds_its_seconds_and_a_land_item_lands_there_then_disarms():
+    v = make_vehicle()
+    wire = Wire(v)
+    base = square_items(v, [[0, 0, 0], [0, 0, 4], [8, 0, 4]], [0, 4, 8])
+    last = base[-1]
+    land_lat, land_lon = last.x + 300, last.y  # ~3.3 m north of the last waypoint
+    items = _with_items(
+        base,
+        (mavlink.MAV_CMD_NAV_LOITER_TIME, last.frame, (3.0, 0, 0, 0), last.x, last.y, last.z),
+        # ArduCopter flies to a LAND item's place at the current altitude: its 0 m is unused
+        (mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, (0, 0, 0, 0),
+         land_lat, land_lon, 0.0),
+        (mavlink.MAV_CMD_NAV_WAYPOINT, last.frame, (0, 0, 0, 0), last.x, last.y, last.z),
+    )
+    assert wire.upload(items) == mavlink.MAV_MISSION_ACCEPTED
+    route = v.mission.route
+    loiter_seq, land_seq = len(base), len(base) + 1
+    assert route.seqs[-2:] == (loiter_seq, land_seq) and route.hold_s[-2] == 3.0
+    assert route.end is not None and route.end.seq == land_seq
+    assert route.positions_geo[-1, 2] == pytest.approx(route.positions_geo[-2, 2])
+    out = _fly_auto(v, wire)
+    assert not v.armed and v.mode == Mode.AUTO  # ArduCopter disarms in AUTO after landing
+    assert v.mission_state == MissionState.COMPLETE
+    reached = [m.seq for m in out if m.get_type() == "MISSION_ITEM_REACHED"]
+    assert reached == [3, 5, loiter_seq, land_seq]  # the waypoint after LAND is not flown
+    times = {seq: t for t, seq in _event_times(wire, "waypoint_reached")}
+    # the loiter's 3 s, then the 3.3 m leg to the LAND item's place, then the descent
+    assert times[land_seq] - times[loiter_seq] > 3.0 + 2.0
+    land_at = v.frame.to_enu(GeoPoint(land_lat / 1e7, land_lon / 1e7, HOME.alt_m))
+    np.testing.assert_allclose(v.position_m[:2], land_at[:2], atol=0.1)
+    assert v.sim.on_ground and v.landed_state() == mavlink.MAV_LANDED_STATE_ON_GROUND
+    names = [e.name for e in wire.events]
+    assert names.index("route_end") < names.index("landed") < names.index("disarmed")
+    current = [m for m in out if m.get_type() == "MISSION_CURRENT"]
+    assert (current[-1].seq, current[-1].mission_state) == (
+        land_seq, mavlink.MISSION_STATE_COMPLETE)
+
+
+def test_an_rtl_item_returns_home_and_lands_completing_the_mission():
+    v = make_vehicle()
+    wire = Wire(v)
+    base = square_items(v, [[0, 0, 0], [0, 0, 4], [8, 0, 4]], [0, 4, 8])
+    items = _with_items(base, (mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, mavlink.MAV_FRAME_MISSION,
+                               (0, 0, 0, 0), 0, 0, 0.0))
+    assert wire.upload(items) == mavlink.MAV_MISSION_ACCEPTED
+    rtl_seq = len(base)
+    assert v.mission.route.mission_seqs == (3, 5, rtl_seq)
+    out = _fly_auto(v, wire)
+    assert not v.armed and v.mission_state == MissionState.COMPLETE
+    assert [m.seq for m in out if m.get_type() == "MISSION_ITEM_REACHED"] == [3, 5, rtl_seq]
+    np.testing.assert_allclose(v.position_m[:2], v.home_m[:2], atol=0.1)
+    texts = [e.text for e in wire.events if e.name == "statustext"]
+    assert "Mission: RTL" in texts and "Mission complete: landed" in texts
+    # AUTO again from the RTL item (a GCS setting it current) flies straight to it
+    v2 = make_vehicle()
+    wire2 = Wire(v2)
+    assert wire2.upload(items) == mavlink.MAV_MISSION_ACCEPTED
+    assert v2.set_current(rtl_seq)
+    assert v2.mission.start(rtl_seq) is None and v2.mission.ending.seq == rtl_seq
+
+
+def test_a_do_set_roi_item_turns_the_vehicle_toward_it_from_its_leg_on():
+    v = make_vehicle()
+    wire = Wire(v)
+    base = square_items(v, [[0, 0, 0], [0, 0, 4], [8, 0, 4], [8, 8, 4]], [0, 4, 8, 12])
+    roi_geo = v.frame.to_geo(v.home_m + [8.0, -40.0, 0.0])
+    roi = MissionItem(0, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mavlink.MAV_CMD_DO_SET_ROI,
+                      0, 1, 0, 0, 0, 0, round(roi_geo.lat_deg * 1e7),
+                      round(roi_geo.lon_deg * 1e7), 0.0)
+    # after the first waypoint (seq 3): the legs to 6 and 8 look at the ROI, south of 6
+    items = [*base[:4], roi, *base[4:]]
+    items = [it.with_seq(k) for k, it in enumerate(items)]
+    assert wire.upload(items) == mavlink.MAV_MISSION_ACCEPTED
+    route = v.mission.route
+    assert route.roi_geo[0] is None and route.roi_geo[1][:2] == pytest.approx(
+        (roi_geo.lat_deg, roi_geo.lon_deg), abs=1e-7)
+    assert route.roi_in_effect(0) is None and route.roi_in_effect(2) == route.roi_geo[1]
+    assert v.arm().accepted and v.set_mode(Mode.AUTO).accepted
+    yaws = []
+    while v.mode == Mode.AUTO and v.t_s < 30.0:
+        v.step(20, v.t_s)
+        wire.events += v.drain()[1]
+        yaws.append((v.t_s, v.sim.state.euler_rad[2]))
+    assert v.mission_state == MissionState.COMPLETE
+    reached = {e.seq: e.t_ns / 1e9 for e in wire.events if e.name == "waypoint_reached"}
+    first = [y for t, y in yaws if t <= reached[3]]
+    assert np.abs(first).max() < 1e-3  # no ROI yet: the default heading, east
+    # at the last waypoint (8, 8) the ROI (8, -40) is due south: -90 deg ENU
+    assert np.degrees(v.sim.state.euler_rad[2]) == pytest.approx(-90.0, abs=1.0)
+    rois = [e.text for e in wire.events if e.name == "roi"]
+    assert rois[0].startswith(f"{roi_geo.lat_deg:.5f}") and rois[-1] == "none"
+    # the mission is over: the vehicle keeps the heading it had
+    v.step(1000, v.t_s)
+    assert np.degrees(v.sim.state.euler_rad[2]) == pytest.approx(-90.0, abs=1.0)

@@ -574,7 +574,7 @@ def _fly_auto(link, source, route, timeout_s, bridge, tracking, progress, heartb
     upload_fence_and_rally(missions, extra)
     if bridge is not None:
         bridge.event("mission_uploaded", text=f"{report.n_items} items")
-    nav_seqs = list(route.seqs)
+    nav_seqs = list(route.mission_seqs)
     last_seq = nav_seqs[-1]
     frame = LocalFrame(source.plan.origin) if source.plan is not None else None
     goal_enu = None

@@ -81,8 +81,19 @@ Y_ROTOR = 12
     PRM_LIM_CLIMB,
     PRM_LIM_DESCENT,
     PRM_LIM_TILT_COS,
-) = range(29)
-PRM_SIZE = 29
+    PRM_YAW_ROI,
+    PRM_YAW_TARGET,
+    PRM_ROI_X,
+    PRM_ROI_Y,
+    PRM_YAW_T0,
+    PRM_YAW_OFFSET0,
+    PRM_YAW_SLEW_S,
+) = range(36)
+PRM_SIZE = 36
+
+#: Within this horizontal distance of the region of interest (m) the bearing's rate and
+#: acceleration are those at this distance: a pass over the ROI turns, it does not spin.
+ROI_NEAR_M = 10.0
 
 # --- record columns
 REC_T_NS = 0
@@ -150,6 +161,49 @@ def eval_reference(t, breaks, dcoeffs, seg, out):
             for i in range(3):
                 out[d, i] = 0.0
     return seg
+
+
+@njit(cache=True, inline="always")
+def yaw_reference(t, ref, prm, out):
+    """Fill out[0:3] with the yaw reference psi_d, psi_d', psi_d'' (rad, ENU yaw from east).
+
+    The target is a fixed heading (PRM_YAW_TARGET) or, with PRM_YAW_ROI, the bearing from
+    the position reference to the region of interest (ROI_X, ROI_Y), derivatives from the
+    reference's velocity and acceleration. A change of target starts at PRM_YAW_T0 from
+    the heading then: the difference PRM_YAW_OFFSET0 fades out along a quintic over
+    PRM_YAW_SLEW_S seconds (the autopilot's yaw slew). All zero: psi_d = 0.
+    """
+    psi = prm[PRM_YAW_TARGET]
+    rate = 0.0
+    acc = 0.0
+    if prm[PRM_YAW_ROI] > 0.5:
+        dx = prm[PRM_ROI_X] - ref[0, 0]
+        dy = prm[PRM_ROI_Y] - ref[0, 1]
+        vx, vy = -ref[1, 0], -ref[1, 1]  # d' = -p'
+        ax, ay = -ref[2, 0], -ref[2, 1]
+        q = dx * dx + dy * dy
+        near = ROI_NEAR_M * ROI_NEAR_M
+        if q > 1e-12:
+            psi = math.atan2(dy, dx)
+        n = dx * vy - dy * vx
+        if q > near:
+            rate = n / q
+            acc = ((dx * ay - dy * ax) * q - n * 2.0 * (dx * vx + dy * vy)) / (q * q)
+        else:
+            rate = n / near
+            acc = (dx * ay - dy * ax) / near
+    slew = prm[PRM_YAW_SLEW_S]
+    if slew > 0.0:
+        s = (t - prm[PRM_YAW_T0]) / slew
+        if s < 1.0:
+            s = max(s, 0.0)
+            off = prm[PRM_YAW_OFFSET0]
+            psi += off * (1.0 - s * s * s * (10.0 - 15.0 * s + 6.0 * s * s))
+            rate -= off * 30.0 * s * s * (1.0 - s) * (1.0 - s) / slew
+            acc -= off * 60.0 * s * (1.0 - s) * (1.0 - 2.0 * s) / (slew * slew)
+    out[0] = psi
+    out[1] = rate
+    out[2] = acc
 
 
 @njit(cache=True, inline="always")
@@ -222,7 +276,8 @@ def derivative(y, target, prm, dy):
 def controller(state, ref, prm, gains, u, sq, work):
     """FL controller: fills u (4) = (p'', phi'', theta'', psi'') and sq (4) = s_i^2.
 
-    work is a scratch array of >= 18 floats (no allocation per step).
+    work is a scratch array of >= 21 floats (no allocation per step); work[18:21] holds the
+    yaw reference (psi_d, psi_d', psi_d''), see :func:`yaw_reference`.
     """
     m = prm[PRM_MASS]
     g = prm[PRM_GRAVITY]
@@ -270,8 +325,9 @@ def controller(state, ref, prm, gains, u, sq, work):
     e[9] = ref[3, 0] - (dp * b3[0] + p * wb0) / m
     e[10] = ref[3, 1] - (dp * b3[1] + p * wb1) / m
     e[11] = ref[3, 2] - (dp * b3[2] + p * wb2) / m
-    e[12] = -psi
-    e[13] = -dpsi
+    # the heading error the short way round
+    e[12] = (work[18] - psi + math.pi) % (2.0 * math.pi) - math.pi
+    e[13] = work[19] - dpsi
     v = work[14:18]
     for r in range(4):
         acc = 0.0
@@ -281,6 +337,7 @@ def controller(state, ref, prm, gains, u, sq, work):
     if prm[PRM_LAW_FEEDFORWARD] > 0.5:
         for i in range(3):
             v[i] += ref[4, i]
+        v[3] += work[20]
     u4 = v[3]
     # rhs = v - N - (p/m) (e3 x b3) u4, e3 x b3 = (-b3y, b3x, 0)
     r0 = v[0] - (2.0 * dp * wb0 + p * nb0 + p * wwb0) / m + p / m * b3[1] * u4
@@ -363,7 +420,7 @@ def run(
     u = np.zeros(4)
     sq = np.zeros(4)
     cmd = np.zeros(4)
-    work = np.zeros(18)
+    work = np.zeros(21)
     a_start = np.zeros(3)  # disturbance observer: model acceleration at the step's start
     a_end = np.zeros(3)
     have_a_start = False
@@ -384,6 +441,7 @@ def run(
         t_ns = t0_ns + k * dt_ns
         t = t_ns * 1e-9
         seg = eval_reference(t, breaks, dcoeffs, seg, ref)
+        yaw_reference(t, ref, prm, work[18:21])
         armed = state[ST_ARMED] > 0.5
         cf = math.cos(state[ST_EUL])
         ct = math.cos(state[ST_EUL + 1])

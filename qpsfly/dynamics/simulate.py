@@ -34,6 +34,9 @@ __all__ = [
 SINGULAR_THRUST_FRACTION = 1e-3
 #: The run ends SINGULAR_ATTITUDE when |cos theta| (or, armed, |cos phi|) < this (0.06 deg).
 SINGULAR_COS = 1e-3
+#: Fastest yaw turn toward a new heading or region of interest, rad/s: ArduCopter's
+#: ATC_SLEW_YAW default, 6000 cdeg/s ("the yaw target slew rate in RTL and Auto modes").
+YAW_SLEW_RATE_RAD_S = math.radians(60.0)
 #: On arming, the controller's thrust state starts at least at this fraction of the weight.
 #: The feedback linearisation is singular at p = 0, and starting at the hover thrust puts
 #: the controller in the very state the planner's test(T) assumes for every leg (at rest,
@@ -714,6 +717,41 @@ class Simulator:
         if w.shape != (3,) or not np.all(np.isfinite(w)):
             raise DynamicsError(f"wind must be 3 finite numbers (m/s), got {wind_m_s!r}")
         self._prm[kn.PRM_WIND_X : kn.PRM_WIND_Z + 1] = w
+
+    def set_yaw(self, *, heading_rad: float = 0.0, roi_m=None,
+                slew_rate_rad_s: float = YAW_SLEW_RATE_RAD_S) -> None:
+        """Point the vehicle: a fixed ENU yaw ``heading_rad`` (from east, counter-clockwise),
+        or with ``roi_m`` ((x, y) ENU m, a region of interest) the bearing from the position
+        reference to it, kept as the vehicle flies (DO_SET_ROI).
+
+        The heading turns from where it is now to the new target at ``slew_rate_rad_s`` at
+        most (a quintic blend whose peak rate is that), the shorter way round.
+        """
+        rate = float(slew_rate_rad_s)
+        if not (math.isfinite(rate) and rate > 0.0):
+            raise DynamicsError(f"yaw slew rate must be > 0 rad/s, got {slew_rate_rad_s!r}")
+        heading = float(heading_rad)
+        if not math.isfinite(heading):
+            raise DynamicsError(f"heading must be finite, got {heading_rad!r}")
+        prm = self._prm
+        now = float(self._state[kn.ST_EUL + 2])
+        if roi_m is None:
+            prm[kn.PRM_YAW_ROI] = 0.0
+            target = heading
+        else:
+            roi = np.asarray(roi_m, dtype=float).reshape(-1)[:2]
+            if roi.shape != (2,) or not np.all(np.isfinite(roi)):
+                raise DynamicsError(f"region of interest must be finite (x, y) m, got {roi_m!r}")
+            prm[kn.PRM_YAW_ROI] = 1.0
+            prm[kn.PRM_ROI_X], prm[kn.PRM_ROI_Y] = roi
+            here = self.reference_at(self.t_s)[0]
+            target = math.atan2(roi[1] - here[1], roi[0] - here[0])
+        prm[kn.PRM_YAW_TARGET] = heading
+        offset = (now - target + math.pi) % (2.0 * math.pi) - math.pi
+        prm[kn.PRM_YAW_T0] = self.t_s
+        prm[kn.PRM_YAW_OFFSET0] = offset
+        # a quintic's peak rate is 15/8 of its mean
+        prm[kn.PRM_YAW_SLEW_S] = 1.875 * abs(offset) / rate
 
     # ------------------------------------------------------------------ stepping
     def advance(self, n_steps: int, record_stride: int = 1) -> SimResult:

@@ -30,6 +30,15 @@ A speed item applies to the next NAV item only: a NAV item not directly preceded
 previous NAV item) by a speed item has no recovered duration (``None``) and gets the
 vehicle's default timing.
 
+Other items (ArduCopter's ModeAuto)
+-----------------------------------
+``MAV_CMD_NAV_LOITER_TIME`` holds param1 seconds at its place. ``MAV_CMD_NAV_LAND`` and
+``MAV_CMD_NAV_RETURN_TO_LAUNCH`` end the route (:class:`RouteEnd`): a LAND item's place is
+flown to at the previous NAV item's altitude (ArduCopter does not use its altitude), then
+the vehicle lands; later items are checked, not flown. ``MAV_CMD_DO_SET_ROI`` /
+``_DO_SET_ROI_LOCATION`` / ``_DO_SET_ROI_NONE`` set or cancel the region of interest for
+the legs from the next NAV item on (:attr:`MissionRoute.roi_geo`).
+
 Full stops and non-stop legs
 ----------------------------
 ``MAV_CMD_NAV_WAYPOINT`` is a full stop: the sigma_3 leg, at rest at the waypoint.
@@ -46,6 +55,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
+from enum import Enum
 from typing import Any
 
 import numpy as np
@@ -55,10 +65,14 @@ from qpsfly.frames import GeoPoint, LocalFrame, deg_to_e7
 from qpsfly.plan import Plan, TrajectoryKind
 from qpsfly.protocol.enums import (
     MAV_CMD_DO_CHANGE_SPEED,
+    MAV_CMD_DO_SET_ROI,
+    MAV_CMD_DO_SET_ROI_LOCATION,
+    MAV_CMD_DO_SET_ROI_NONE,
     MAV_CMD_NAV_LAND,
     MAV_CMD_NAV_LOITER_TIME,
     MAV_CMD_NAV_LOITER_TURNS,
     MAV_CMD_NAV_LOITER_UNLIM,
+    MAV_CMD_NAV_RETURN_TO_LAUNCH,
     MAV_CMD_NAV_SPLINE_WAYPOINT,
     MAV_CMD_NAV_TAKEOFF,
     MAV_CMD_NAV_WAYPOINT,
@@ -79,6 +93,8 @@ __all__ = [
     "MissionCodecError",
     "MissionItem",
     "MissionRoute",
+    "RouteEnd",
+    "RouteEndAction",
     "decode_route",
     "plan_to_items",
     "quantised_leg_lengths_m",
@@ -112,6 +128,11 @@ ROUTE_NAV_COMMANDS = frozenset(
         MAV_CMD_NAV_TAKEOFF,
     }
 )
+
+#: DO commands that set or cancel the region of interest (yaw toward a place).
+_ROI_COMMANDS = frozenset({MAV_CMD_DO_SET_ROI, MAV_CMD_DO_SET_ROI_LOCATION,
+                           MAV_CMD_DO_SET_ROI_NONE})
+_NO_ROI = (math.nan, math.nan, math.nan)
 
 #: Waypoint-type commands that carry hold time in param1 and acceptance radius in param2.
 _WAYPOINT_PARAM_COMMANDS = frozenset({MAV_CMD_NAV_WAYPOINT, MAV_CMD_NAV_SPLINE_WAYPOINT})
@@ -281,6 +302,32 @@ class MissionItem:
         )
 
 
+class RouteEndAction(str, Enum):
+    """What ends a route that does not end in the air (ArduCopter's ``ModeAuto``)."""
+
+    #: ``MAV_CMD_NAV_LAND``: descend and land where the route ends, then disarm.
+    LAND = "land"
+    #: ``MAV_CMD_NAV_RETURN_TO_LAUNCH``: RTL (climb, return home, land), then disarm.
+    RTL = "rtl"
+
+
+@dataclass(frozen=True)
+class RouteEnd:
+    """The LAND or RTL item that ends a route: the vehicle does it after the last waypoint,
+    and the mission is complete once it has landed.
+
+    Attributes
+    ----------
+    action : RouteEndAction
+    seq : int
+        The item's mission seq (MISSION_CURRENT while it is done, MISSION_ITEM_REACHED on
+        touchdown).
+    """
+
+    action: RouteEndAction
+    seq: int
+
+
 @dataclass(frozen=True)
 class MissionRoute:
     """The route a vehicle flies in AUTO, decoded from mission items.
@@ -310,6 +357,14 @@ class MissionRoute:
         vehicle already hovers there, so it is done at once and is not a waypoint; the
         route's first leg starts at home with its certified timing. A takeoff that climbs
         is a waypoint like any other NAV item (its leg gets the vehicle's default timing).
+    end : RouteEnd or None
+        The LAND or RTL item the route ends with (None: it ends holding in the air, at its
+        last waypoint). Items after it are checked but not flown: the vehicle has landed.
+    roi_geo : tuple of (tuple of 3 float or None)
+        Per NAV waypoint, the region of interest a DO_SET_ROI / DO_SET_ROI_LOCATION item
+        between the previous NAV item and it sets for its leg (lat_deg, lon_deg, alt_m
+        AMSL, alt NaN when unknown); NaNs: cancelled (DO_SET_ROI_NONE, or a DO_SET_ROI at
+        0, 0); None: unchanged. Empty means no ROI item.
     """
 
     seqs: tuple[int, ...]
@@ -320,10 +375,29 @@ class MissionRoute:
     home_geo: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
     spline: tuple[bool, ...] = ()
     takeoff_seq: int | None = None
+    end: RouteEnd | None = None
+    roi_geo: tuple = ()
 
     @property
     def n_waypoints(self) -> int:
         return len(self.seqs)
+
+    @property
+    def mission_seqs(self) -> tuple[int, ...]:
+        """The seqs the vehicle reports reached, in order: the waypoints, then the RTL
+        item that ends the route (a LAND item that names a place is its last waypoint)."""
+        if self.end is not None and (not self.seqs or self.seqs[-1] != self.end.seq):
+            return (*self.seqs, self.end.seq)
+        return self.seqs
+
+    def roi_in_effect(self, index: int) -> tuple[float, float, float] | None:
+        """The region of interest while flying the leg into waypoint ``index``: the last
+        ROI item at or before it (None: none, or cancelled)."""
+        for i in range(min(index, len(self.roi_geo) - 1), -1, -1):
+            roi = self.roi_geo[i]
+            if roi is not None:
+                return None if math.isnan(roi[0]) else roi
+        return None
 
     def is_spline(self, index: int) -> bool:
         """Whether the leg into waypoint ``index`` is a non-stop (spline) leg."""
@@ -540,13 +614,35 @@ def decode_route(
     radii: list[float] = []
     splines: list[bool] = []
     pending_speed: float | None = None
+    pending_roi: tuple[float, float, float] | None = None
+    rois: list[tuple[float, float, float] | None] = []
     takeoff_seq: int | None = None
+    end: RouteEnd | None = None
     for item in seq_sorted:
         if item.seq == 0 or item.mission_type != 0:
+            continue
+        if end is not None:
+            # after the LAND/RTL that ends the flight: refused as at upload, never flown
+            if item.command in ROUTE_NAV_COMMANDS and item.is_global:
+                amsl(item)
             continue
         if item.command == MAV_CMD_DO_CHANGE_SPEED:
             if math.isfinite(item.param2) and item.param2 > 0.0:
                 pending_speed = item.param2
+            continue
+        if item.command == MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            end = RouteEnd(RouteEndAction.RTL, item.seq)
+            continue
+        if item.command in _ROI_COMMANDS:
+            if item.command == MAV_CMD_DO_SET_ROI_NONE or (item.x == 0 and item.y == 0):
+                pending_roi = _NO_ROI
+            elif not item.is_global:
+                raise MissionCodecError(f"mission item {item.seq}: ROI in frame "
+                                        f"{item.frame} has no latitude/longitude")
+            else:
+                pending_roi = (item.lat_deg, item.lon_deg,
+                               amsl(item) if item.frame not in _TERRAIN_ALT_FRAMES
+                               or terrain_alt_m is not None else math.nan)
             continue
         if item.command not in ROUTE_NAV_COMMANDS:
             continue
@@ -560,6 +656,13 @@ def decode_route(
         alt = amsl(item)
         if not math.isfinite(alt):
             raise MissionCodecError(f"mission item {item.seq}: altitude is not finite")
+        if item.command == MAV_CMD_NAV_LAND and points:
+            # ArduCopter's do_land: fly to the place at the current altitude (the item's
+            # altitude is not used), then descend; "here" flies nowhere first
+            end = RouteEnd(RouteEndAction.LAND, item.seq)
+            if (x, y) == points[-1][:2]:
+                continue
+            alt = points[-1][2]
         if (item.command == MAV_CMD_NAV_TAKEOFF and not seqs and len(points) == 1
                 and (x, y) == points[0][:2] and abs(alt - points[0][2]) < _SAME_ALT_M):
             # a takeoff to where the vehicle hovers at home: done at once, not a leg
@@ -570,8 +673,13 @@ def decode_route(
         splines.append(item.command == MAV_CMD_NAV_SPLINE_WAYPOINT)
         speeds.append(pending_speed)
         pending_speed = None
+        rois.append(pending_roi)
+        pending_roi = None
         is_wp = item.command in _WAYPOINT_PARAM_COMMANDS
-        holds.append(max(item.param1, 0.0) if is_wp and math.isfinite(item.param1) else 0.0)
+        # LOITER_TIME holds param1 seconds where it is, from when it is reached (ArduCopter)
+        has_hold = is_wp or item.command == MAV_CMD_NAV_LOITER_TIME
+        holds.append(max(item.param1, 0.0) if has_hold and math.isfinite(item.param1)
+                     else 0.0)
         radii.append(max(item.param2, 0.0) if is_wp and math.isfinite(item.param2) else 0.0)
 
     pts = np.array(points, dtype=float).reshape(-1, 3)
@@ -607,4 +715,5 @@ def decode_route(
     geo.setflags(write=False)
     home_geo.setflags(write=False)
     return MissionRoute(tuple(seqs), geo, tuple(durations), tuple(holds), tuple(radii), home_geo,
-                        tuple(splines), takeoff_seq)
+                        tuple(splines), takeoff_seq, end,
+                        tuple(rois) if any(r is not None for r in rois) else ())
