@@ -31,6 +31,7 @@ from qpsfly.dynamics.trajectory import PiecewisePolynomial
 from qpsfly.protocol.enums import LandedState
 from sim.references import (
     RouteReference,
+    brake,
     brake_duration_s,
     brake_target,
     catch_up,
@@ -51,6 +52,10 @@ __all__ = [
 
 LANDING_SPEED_M_S = 0.75
 RTL_MIN_CLIMB_M = 5.0
+#: An RTL entered at speed (a fence breach mid-leg) stops ahead with this brake
+#: (:func:`sim.references.brake`'s decel, m/s^2: T = 3 |v| / decel), firmer than LOITER's
+#: 2 so that it stays near the fence (0.19 v^2 m past the breach, 4.1 m at 4.7 m/s).
+RTL_BRAKE_DECEL_M_S2 = 8.0
 #: Above the terrain floor of the return corridor: RTL legs are timed by the default
 #: speed profile, not verified by simulation like a planned leg.
 RTL_TERRAIN_MARGIN_M = 1.0
@@ -207,23 +212,36 @@ def rtl_plan(t_s: float, ref: np.ndarray, home_m: np.ndarray, params: QPSParams,
         The mission's free band: the return altitude clears it.
     """
     cruise_z = max(float(ref[0, 2]), float(home_m[2]) + RTL_MIN_CLIMB_M)
+    # a moving reference climbs over where it stops (LOITER's brake), not back over the
+    # point it has passed, and takes at least the brake's time to get there
+    stop = brake_target(ref, RTL_BRAKE_DECEL_M_S2)
     limited = leaves = False
     if terrain_grid is not None:
         from qpsfly.planning.rtl import rtl_cruise_altitude
 
-        alt = rtl_cruise_altitude(terrain_grid, ref[0], home_m, min_z_m=cruise_z,
-                                  margin_m=RTL_TERRAIN_MARGIN_M)
-        cruise_z, limited, leaves = alt.cruise_z_m, alt.terrain_limited, alt.leaves_map
-    above_here = np.array([ref[0, 0], ref[0, 1], cruise_z])
+        for a, b in ((ref[0], stop), (stop, home_m)):  # the braking stretch, then home
+            alt = rtl_cruise_altitude(terrain_grid, a, b, min_z_m=cruise_z,
+                                      margin_m=RTL_TERRAIN_MARGIN_M)
+            cruise_z = alt.cruise_z_m
+            limited |= alt.terrain_limited
+            leaves |= alt.leaves_map
+    start, t_start, lead = np.asarray(ref, dtype=float), float(t_s), None
+    if float(np.linalg.norm(start[1])) >= 1e-3 or float(np.linalg.norm(start[2])) >= 1e-3:
+        lead = brake(t_start, start, RTL_BRAKE_DECEL_M_S2)
+        t_start += brake_duration_s(start, RTL_BRAKE_DECEL_M_S2)
+        start = np.zeros_like(start)
+        start[0] = stop
+    above_here = np.array([stop[0], stop[1], cruise_z])
     above_home = np.array([home_m[0], home_m[1], cruise_z])
     down = np.array([home_m[0], home_m[1], home_m[2] - TOUCHDOWN_DEPTH_M])
     wps = np.stack([above_here, above_home, down])
-    prev = np.vstack([ref[0], wps[:-1]])
+    prev = np.vstack([start[0], wps[:-1]])
     lengths = np.linalg.norm(wps - prev, axis=1)
     speeds = (speed_m_s, speed_m_s, LANDING_SPEED_M_S)
     durations = [default_leg_duration_s(L, params, v) for L, v in zip(lengths, speeds)]
-    route = RouteReference(t_s, ref, wps, durations, [0.0, 0.0, 0.0])
-    return RtlPlan(route.trajectory, float(cruise_z), bool(limited), bool(leaves))
+    route = RouteReference(t_start, start, wps, durations, [0.0, 0.0, 0.0])
+    trajectory = route.trajectory if lead is None else lead.then(route.trajectory)
+    return RtlPlan(trajectory, float(cruise_z), bool(limited), bool(leaves))
 
 
 class Touchdown:

@@ -68,7 +68,7 @@ def _fly_out_of_a_circle(rally=()):
     assert wire.upload(square_items(v, [[0, 0, 0], [0, 0, 4], [20, 0, 4]], [0, 4, 12])) == 0
     assert v.arm().accepted and v.set_mode(Mode.AUTO).accepted
     events = []
-    while v.t_s < 60.0 and v.armed:
+    while v.t_s < 120.0 and v.armed:
         v.step(20, v.t_s)
         events += v.drain()[1]
     return v, events
@@ -131,3 +131,22 @@ def test_check_fence_row_is_na_without_a_fence(tmp_path):
     assert row.status.value == "n/a"
     row, = get_check("fence")(_log(tmp_path / "b.mcap", None, [0.0, 50.0]))
     assert row.status.value == "n/a"
+
+
+def test_a_breach_at_speed_brakes_ahead_and_returns_within_the_rotor_bounds():
+    v = make_vehicle()
+    wire = Wire(v)
+    circle = Fence(circles=(FenceCircle(_geo(0, 0), 15.0, INC),))
+    assert wire.upload(fence_to_items(circle)) == 0
+    # a fast 60 m leg east: about 9 m/s at the fence
+    assert wire.upload(square_items(v, [[0, 0, 0], [0, 0, 4], [60, 0, 4]], [0, 4, 14])) == 0
+    assert v.arm().accepted and v.set_mode(Mode.AUTO).accepted
+    events, xs = [], []
+    while v.t_s < 80.0 and v.armed:
+        v.step(20, v.t_s)
+        events += v.drain()[1]
+        xs.append(v.position_m[0] - v.home_m[0])
+    assert [e.name for e in events].count("fence_breach") == 1
+    assert not [e for e in events if e.name == "violation"], "rotor or tracking bound"
+    assert not v.armed
+    np.testing.assert_allclose(v.position_m[:2], v.home_m[:2], atol=0.3)
