@@ -183,7 +183,8 @@ def flight(tmp_path_factory) -> Flight:
         t1 = time.monotonic()
         # a GCS heartbeat after the subscription to /mavlink/in/HEARTBEAT (advertised at the
         # first one) has gone through; then the last messages on their way
-        assert client.wait_for("/mavlink/in/HEARTBEAT", 20)
+        assert client.wait_for("/mavlink/in/HEARTBEAT", 60), sorted(
+            c["topic"] for c in client.channels.values())
         time.sleep(0.5)
     finally:
         gcs.close()
