@@ -22,7 +22,7 @@ Pure (no sockets, no clock of its own): sim time in seconds is passed in.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -93,6 +93,7 @@ class LandingSite:
     home_alt_m: float
     footprint_m: float = 0.65
     terrain_map: object = None
+    _highest_cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     def on_pad(self, x_m: float, y_m: float) -> bool:
         """Over the start pad: within the footprint plus one cell of home (map or not)."""
@@ -119,6 +120,40 @@ class LandingSite:
             return float(self.home_alt_m)
         under = heights[heights < below_z_m]
         return float(under.max()) if under.size else float(below_z_m)
+
+    def clear_above(self, points_m: np.ndarray, margin_m: float) -> np.ndarray:
+        """Per point (n, 3) (local ENU, m): whether a vehicle within ``margin_m`` of it is
+        clear of the DSM under its footprint and of the ground contact, the start pad
+        excluded -- the point at least ``margin_m`` above the highest return within
+        ``footprint_m + margin_m`` of it (off the map: above home's altitude, the ground
+        there). Conservative (a square window of whole cells). Shape (n,) bool."""
+        pts = np.asarray(points_m, dtype=float).reshape(-1, 3)
+        pad = self.footprint_m + (self.terrain_map.resolution if self.terrain_map is not None
+                                  else 0.0)
+        off_pad = np.hypot(pts[:, 0] - self.home_m[0], pts[:, 1] - self.home_m[1]) > pad
+        highest = np.full(len(pts), float(self.home_alt_m))
+        emap = self.terrain_map
+        if emap is not None:
+            top = self._highest_within(margin_m)
+            i, j = emap.index_of(pts[:, 0], pts[:, 1])
+            inside = np.asarray(emap.contains_index(i, j))
+            highest[inside] = top[j[inside] - emap.j0, i[inside] - emap.i0]
+        return off_pad & (pts[:, 2] >= highest + margin_m)
+
+    def _highest_within(self, margin_m: float) -> np.ndarray:
+        """The DSM's highest return within footprint + margin of each cell (cached)."""
+        key = round(float(margin_m), 6)
+        cached = self._highest_cache.get(key)
+        if cached is None:
+            from scipy.ndimage import maximum_filter
+
+            emap = self.terrain_map
+            n = math.ceil((self.footprint_m + margin_m) / emap.resolution) + 1
+            cached = maximum_filter(np.asarray(emap.elevation, dtype=np.float32),
+                                    size=2 * n + 1, mode="constant",
+                                    cval=np.float32(self.home_alt_m))
+            self._highest_cache[key] = cached
+        return cached
 
     def ground_m(self, x_m: float, y_m: float, z_m: float, hovering: bool = False) -> float:
         """The ground contact under a vehicle at (x, y, z): :meth:`surface_m` of the

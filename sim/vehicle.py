@@ -22,6 +22,7 @@ to LOITER.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -80,6 +81,16 @@ __all__ = [
     "Vehicle",
     "VehicleEvent",
 ]
+
+
+#: At ``--speedup max`` over terrain, chunks are stepped in one batch only while the
+#: reference keeps this clearance (m) above the highest DSM return within the footprint
+#: plus this of it (sampled every chunk: 0.5 m of it covers a reference at 25 m/s between
+#: samples) ...
+BATCH_CLEARANCE_M = 1.0
+#: ... and the vehicle stays within this of its reference over every step of the batch
+#: (else the batch is stepped again chunk by chunk): no crash can happen inside it.
+BATCH_TRACKING_M = 0.5
 
 
 @dataclass(frozen=True)
@@ -282,7 +293,16 @@ class Vehicle:
                                         hovering=self.armed and not self.touchdown.landing)
             if ground != self.ground_alt_m:
                 self._set_surface(ground)
-        block = self.sim.advance(int(n_steps), record_stride=int(record_stride or n_steps))
+        stride = int(record_stride or n_steps)
+        # a batch over terrain was allowed by terrain_clear_until_s for a vehicle that
+        # tracks its reference to within BATCH_TRACKING_M: verified over every step after,
+        # else stepped again chunk by chunk, so no crash goes unseen for a moment
+        verify = (self.site.terrain_map is not None and self.armed and n_steps > stride)
+        snapshot = self.sim.snapshot() if verify else None
+        block = self.sim.advance(int(n_steps), record_stride=stride)
+        if snapshot is not None and not block.max_tracking_error_m <= BATCH_TRACKING_M:
+            self.sim.restore(snapshot)
+            block = self.sim.advance(stride, record_stride=stride)
         self._last_block = block
         for violation in block.violations:
             self._on_violation(violation, wall_s)
@@ -317,6 +337,20 @@ class Vehicle:
             # (unless the ground turned LOCAL_POSITION_NED off)
             self.outbox.append(build_message("LOCAL_POSITION_NED", self.snapshot()))
         return block
+
+    def terrain_clear_until_s(self, end_s: float, chunk_s: float) -> float:
+        """Sim time until which the reference keeps BATCH_CLEARANCE_M above the terrain
+        around it (:meth:`sim.landing.LandingSite.clear_above`), sampled every ``chunk_s``
+        up to ``end_s``: a batch may end there. -inf: not clear now."""
+        t = self.t_s
+        n = max(1, math.ceil((end_s - t) / chunk_s))
+        times = t + chunk_s * np.arange(n + 1)
+        clear = self.site.clear_above(self.sim.reference.sample(times)[:, 0],
+                                      BATCH_CLEARANCE_M)
+        if clear.all():
+            return float(times[-1])
+        first = int(np.argmin(clear))
+        return float(times[first - 1]) - 1e-9 if first >= 2 else -math.inf
 
     def _on_fault(self, status: str) -> None:
         text = f"Simulation fault {status}: disarmed"

@@ -252,3 +252,63 @@ def test_a_takeoff_from_the_pad_climbs_above_the_pad_and_a_retry_keeps_climbing(
     for _ in range(10):
         v.step(20, 0.0)
     assert v.takeoff(4.0).accepted and v.sim.reference is reference
+
+
+def test_clear_above_looks_at_the_highest_return_around_the_footprint():
+    site = LandingSite(H, HOME.alt_m, 0.65, _walled_map())
+    x0 = round(H[0])
+    pts = np.array([
+        [x0 + 20.5, H[1], ROOF_M + 1.5],   # over the roof, 1.5 m up: clear by 1 m
+        [x0 + 20.5, H[1], ROOF_M + 0.5],   # 0.5 m up: not
+        [x0 + 17.0, H[1], GROUND_M + 3.0],  # beside the roof, within footprint + margin
+        [x0 + 10.0, H[1], GROUND_M + 3.0],  # over the street, far from it
+        [H[0], H[1], HOME.alt_m + 10.0],    # over the pad: never batched
+        [x0 + 500.0, H[1], HOME.alt_m + 2.0],  # off the map: above home's altitude
+    ])
+    np.testing.assert_array_equal(site.clear_above(pts, 1.0),
+                                  [True, False, False, True, False, True])
+
+
+def _over_the_street():
+    """Hovering 8 m over the street, 8 m east of home (off the pad; the roof 11 m on)."""
+    from qpsfly.dynamics.trajectory import PiecewisePolynomial
+
+    v = make_vehicle(terrain_map=_walled_map())
+    assert v.set_mode(Mode.GUIDED).accepted and v.arm().accepted
+    assert v.takeoff(8.0).accepted
+    while v.t_s < 10.0:
+        v.step(20, v.t_s)
+    here = v.reference_state()[0]
+    v.sim.set_reference(PiecewisePolynomial.from_waypoints(
+        [here, here + [8.0, 0.0, 0.0]], [v.t_s, v.t_s + 6.0]))
+    while v.t_s < 20.0:
+        v.step(20, v.t_s)
+    return v
+
+
+def test_a_batch_over_terrain_is_verified_and_stepped_again_when_the_vehicle_strays():
+    from sim.vehicle import BATCH_TRACKING_M
+
+    v = _over_the_street()
+    t = v.t_s
+    # clear for the whole window
+    assert v.terrain_clear_until_s(t + 0.5, 0.02) == pytest.approx(t + 0.5)
+    block = v.step(25 * 20, t, record_stride=20)
+    assert block.n_steps == 500 and block.max_tracking_error_m <= BATCH_TRACKING_M
+    # a reference that jumps 3 m: the batch finds the vehicle too far from it, and what is
+    # stepped instead is one chunk, the same chunk as stepping chunk by chunk gives
+    twin = _over_the_street()
+    twin.step(25 * 20, t, record_stride=20)
+    for vehicle in (v, twin):
+        ref = vehicle.reference_state()
+        vehicle.sim.set_reference(vehicle.sim.reference.hold(ref[0] + [3.0, 0, 0],
+                                                             vehicle.t_s))
+    block = v.step(25 * 20, v.t_s, record_stride=20)
+    single = twin.step(20, twin.t_s, record_stride=20)
+    assert block.n_steps == 20
+    np.testing.assert_array_equal(block.position_m, single.position_m)
+    assert v.t_ns == twin.t_ns
+    # low over the roof the window closes at once
+    low = np.array([round(H[0]) + 20.5, H[1], ROOF_M + 0.5])
+    v.sim.set_reference(v.sim.reference.hold(low, v.t_s))
+    assert v.terrain_clear_until_s(v.t_s + 0.5, 0.02) == -math.inf

@@ -668,3 +668,43 @@ def _unpack(y, state):
         state[i] = y[i]
     for i in range(4):
         state[ST_ROTOR + i] = y[12 + i]
+
+
+@njit(cache=True)
+def run_strides(
+    state,
+    prm,
+    gains,
+    breaks,
+    dcoeffs,
+    t0_ns,
+    dt_ns,
+    n_steps,
+    stride,
+    rec,
+    viol,
+    ext,
+):
+    """:func:`run` stride by stride in one call: each stride's extrema in ``ext[j]`` and
+    its first violations in ``viol[j]`` (shape (n_strides, N_VIOLATION_KINDS, 3)); one
+    sample at the start of every stride (two for a stride that ends early).
+
+    Returns
+    -------
+    (code, steps_done, n_recorded, strides_run)
+    """
+    n_strides = ext.shape[0]
+    n_rec = 0
+    done = 0
+    code = CODE_COMPLETED
+    j = 0
+    while j < n_strides:
+        n = min(stride, n_steps - done)
+        code, steps, k = run(state, prm, gains, breaks, dcoeffs, t0_ns + done * dt_ns, dt_ns,
+                             n, n, False, rec[n_rec:], viol[j], ext[j])
+        n_rec += k
+        done += steps
+        j += 1
+        if code != CODE_COMPLETED:
+            break
+    return code, done, n_rec, j

@@ -402,7 +402,8 @@ def _run_strides(
     stride: int,
     limits: SafetyLimits,
 ) -> SimResult:
-    """One kernel call per stride: the block of ``_run_block`` plus each stride's extrema.
+    """The block of ``_run_block`` plus each stride's extrema, stride by stride in one
+    compiled call (:func:`qpsfly.dynamics.kernel.run_strides`).
 
     Bit-identical to one call (the kernel's state carries everything from step to step);
     the violations are the first of each kind in every stride, as stepping stride by
@@ -413,24 +414,12 @@ def _run_strides(
     rec = np.empty((n_strides + 2, kn.REC_SIZE))
     ext = np.empty((n_strides, len(_EXTREMA_START)))
     ext[:] = _EXTREMA_START
-    viol = np.zeros((kn.N_VIOLATION_KINDS, 3))
+    viol = np.zeros((n_strides, kn.N_VIOLATION_KINDS, 3))
+    code, done, n_rec, j = kn.run_strides(state, prm, gains, traj.breaks, traj.dcoeffs, t0_ns,
+                                          dt_ns, n_steps, stride, rec, viol, ext)
     violations: list[Violation] = []
-    run, breaks, dcoeffs = kn.run, traj.breaks, traj.dcoeffs
-    n_rec = done = 0
-    code = kn.CODE_COMPLETED
-    j = 0
-    while j < n_strides:
-        n = min(stride, n_steps - done)
-        code, steps, k = run(state, prm, gains, breaks, dcoeffs, t0_ns + done * dt_ns, dt_ns,
-                             n, n, False, rec[n_rec:], viol, ext[j])
-        n_rec += k
-        done += steps
-        j += 1
-        if viol[:, 0].any():
-            violations.extend(_violations(viol, limits))
-            viol[:] = 0.0
-        if code != kn.CODE_COMPLETED:
-            break
+    for flagged in np.flatnonzero(viol[:j, :, 0].any(axis=1)):
+        violations.extend(_violations(viol[flagged], limits))
     ext = ext[:j]
     total = np.concatenate([ext[:, [0, 2, 3, 4, 5]].max(axis=0), ext[:, [1, 6]].min(axis=0)])
     total = total[[0, 5, 1, 2, 3, 4, 6]]  # back to the kernel's order
@@ -717,6 +706,18 @@ class Simulator:
         if w.shape != (3,) or not np.all(np.isfinite(w)):
             raise DynamicsError(f"wind must be 3 finite numbers (m/s), got {wind_m_s!r}")
         self._prm[kn.PRM_WIND_X : kn.PRM_WIND_Z + 1] = w
+
+    def snapshot(self) -> tuple:
+        """The stepping state (kernel state, clock, parameters, reference) as it is now,
+        for :meth:`restore`: stepping again from it repeats the same steps exactly."""
+        return self._state.copy(), self.t_ns, self._prm.copy(), self._traj
+
+    def restore(self, snapshot: tuple) -> None:
+        """Go back to a :meth:`snapshot` of this simulator."""
+        state, t_ns, prm, traj = snapshot
+        self._state[:] = state
+        self._prm[:] = prm
+        self.t_ns, self._traj, self._state_view = int(t_ns), traj, None
 
     def set_yaw(self, *, heading_rad: float = 0.0, roi_m=None,
                 slew_rate_rad_s: float = YAW_SLEW_RATE_RAD_S) -> None:
