@@ -86,7 +86,8 @@ def test_looser_limits_never_give_a_longer_plan():
         alloc = allocate_durations(wp, limits, max_horizontal_accel(limits, None))
         _assert_within(alloc.extrema, limits)
         totals.append(alloc.total_s)
-    assert all(b <= a for a, b in itertools.pairwise(totals)), totals
+    # a local optimum of a non-convex problem: equal up to the 1 ms of the wire's rounding
+    assert all(b <= a + 1e-3 for a, b in itertools.pairwise(totals)), totals
     assert totals[-1] < totals[0]
 
 

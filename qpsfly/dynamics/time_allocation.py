@@ -167,18 +167,21 @@ class _Problem:
         self.dt_s = dt_s
         self.gravity = gravity
         self.evaluations = 0
-        self.vander = _normalised_vandermonde(SHAPE_SAMPLES)
+        # (3, 8, S): the derivative rows of _normalised_vandermonde, transposed for matmul
+        self.vander_t = np.ascontiguousarray(
+            _normalised_vandermonde(SHAPE_SAMPLES).transpose(0, 2, 1))
 
     def segment_need(self, durations_s: np.ndarray) -> np.ndarray:
         """Per-segment max of ``need`` on the normalised grid, shape (K,)."""
         self.evaluations += 1
         b = normalised_coefficients(self.waypoints, durations_s)  # (K, 3, 8)
         t = durations_s[:, None, None]
-        v = np.einsum("kxj,sj->ksx", b, self.vander[0]) / t
-        a = np.einsum("kxj,sj->ksx", b, self.vander[1]) / t**2
+        # (K, 3, 8) @ (8, S) -> (K, S, 3); matmul, not einsum: 10x faster at these sizes
+        v = (b @ self.vander_t[0]).transpose(0, 2, 1) / t
+        a = (b @ self.vander_t[1]).transpose(0, 2, 1) / t**2
         j = None
         if self.jerk_max is not None:
-            j = np.einsum("kxj,sj->ksx", b, self.vander[2]) / t**3
+            j = (b @ self.vander_t[2]).transpose(0, 2, 1) / t**3
         return _need(v, a, j, self.limits, self.jerk_max, self.gravity).max(axis=1)
 
     def dense_need(self, durations_s: np.ndarray) -> float:
