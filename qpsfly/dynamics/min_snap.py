@@ -118,6 +118,8 @@ _H, _M = _normalised_matrices()
 _ORDER = np.arange(2 * _N_END) % _N_END
 #: Entries of ``e`` that are unknowns when the knot is interior (velocity, accel., jerk).
 _FREE = np.array([1, 2, 3, 5, 6, 7])
+#: The upper triangle (l1 <= l2) of a piece's 6 x 6 block of free end states.
+_TRI_L1, _TRI_L2 = np.triu_indices(6)
 
 
 def _check_inputs(waypoints_m, durations_s, t0_s) -> tuple[np.ndarray, np.ndarray, float]:
@@ -281,12 +283,12 @@ def _solve_interior(waypoints: np.ndarray, durations: np.ndarray) -> np.ndarray:
     # Banded upper storage over padded indices (global + 3) so that piece k's block starts
     # at 3k; the 3 padding unknowns at each end (the rest states) are cropped off below.
     u = _HALF_BANDWIDTH
-    ab = np.zeros((u + 1, n + 6))
     cols = 3 * np.arange(k_seg)
-    for l1 in range(6):
-        for l2 in range(l1, 6):
-            # distinct columns for distinct k: plain fancy-index accumulation is exact
-            ab[u + l1 - l2, cols + l2] += wf[:, l1, l2]
+    # every piece's upper triangle at once: neighbouring pieces overlap in the band, so
+    # their entries are summed (bincount over flat band indices)
+    flat = ((u + _TRI_L1 - _TRI_L2)[None, :] * (n + 6) + cols[:, None] + _TRI_L2[None, :])
+    ab = np.bincount(flat.ravel(), weights=wf[:, _TRI_L1, _TRI_L2].ravel(),
+                     minlength=(u + 1) * (n + 6)).reshape(u + 1, n + 6)
     rhs = np.zeros((n + 6, 3))
     p0, p1 = waypoints[:-1], waypoints[1:]
     for l_idx, m in enumerate(_FREE):
