@@ -51,6 +51,7 @@ from qpsfly.frames import LocalFrame
 from sim.adapter import MAV_COMP_ID_AUTOPILOT1
 from sim.config import DEFAULT_HOME, SitlConfig, SitlError
 from sim.endpoint import MavlinkEndpoint
+from sim.streams import STREAMS
 from sim.vehicle import Mode, Vehicle
 
 __all__ = ["SitlVehicle"]
@@ -77,6 +78,23 @@ _LINK_BUSY_S = 0.005
 #: Line colours of the planned route (blue) and the flown path (orange), RGBA 0..1.
 PLANNED_RGBA = (0.2, 0.5, 1.0, 1.0)
 FLOWN_RGBA = (1.0, 0.55, 0.1, 1.0)
+#: The MAVLink messages a ground station sends this vehicle and the vehicle sends, whose
+#: /mavlink/... channels the live view creates before a viewer connects.
+MAVLINK_IN_TYPES = (
+    "HEARTBEAT", "COMMAND_LONG", "COMMAND_INT", "SET_MODE", "SET_POSITION_TARGET_LOCAL_NED",
+    "SET_POSITION_TARGET_GLOBAL_INT", "MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM",
+    "MISSION_REQUEST_LIST", "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK",
+    "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ",
+    "REQUEST_DATA_STREAM", "SYSTEM_TIME",
+)
+MAVLINK_OUT_TYPES = tuple(s.name for s in STREAMS) + (
+    "HEARTBEAT", "COMMAND_ACK", "STATUSTEXT", "MISSION_ACK", "MISSION_COUNT",
+    "MISSION_ITEM_INT", "MISSION_REQUEST_INT", "MISSION_ITEM_REACHED", "PARAM_VALUE",
+    "AUTOPILOT_VERSION",
+)
+#: Sim seconds between two points of the flown path, and points per line entity.
+FLOWN_PATH_STEP_S = 0.2
+FLOWN_PATH_ENTITY_POINTS = 50
 
 
 class SitlVehicle:
@@ -143,7 +161,11 @@ class SitlVehicle:
         self.log = None
         self._samples: list = []
         self._extrema: list[tuple[np.ndarray, np.ndarray]] = []  # chunk-end ns, (k, 3)
-        self._path: list[np.ndarray] = []  # the flown path so far, one point per 0.2 s
+        # the flown path as Foxglove lines: the points of the entity being drawn, its
+        # number, and the FLOWN_PATH_STEP_S tick of the last point taken
+        self._path_points: list[np.ndarray] = []
+        self._path_entity = 0
+        self._path_tick = -math.inf
         self._flush_due_wall = 0.0
         self._flush_wall_s = _FLUSH_WALL_S if config.foxglove_port is None else _LIVE_FLUSH_WALL_S
         self.wall_elapsed_s = 0.0
@@ -202,6 +224,8 @@ class SitlVehicle:
 
         # the view first: a port in use fails before a log file exists
         live = LiveView(self.config.foxglove_port, frame=self.frame).start()
+        live.advertise_mavlink("in", MAVLINK_IN_TYPES)
+        live.advertise_mavlink("out", MAVLINK_OUT_TYPES)
         print(f"qpsfly sitl: Foxglove live view on {live.url}", file=sys.stderr, flush=True)
         try:
             log = self._open_log() if self.config.log_path is not None else None
@@ -268,14 +292,31 @@ class SitlVehicle:
             euler_rad=eul, omega_rad_s=omg, thrust_n=thrust, reference=ref,
             rotor_speed_rad_s=rot, rotor_command_rad_s=cmd,
         )
-        # the flown path as a line (Foxglove's 3D panel): every 10th sample, 0.2 s apart
-        self._path.append(pos[::10])
-        path = np.concatenate(self._path)
-        self.log.scene_line(int(np.rint(t_s[-1] * 1e9)), "/scene/flown_path", "flown_path",
-                            path, FLOWN_RGBA)
+        self._log_flown_path(t_s, pos)
         if (why := self.log.take_failure()) is not None:  # a write refused: warn once, fly on
             print(f"qpsfly sitl: warning: {why}", file=sys.stderr, flush=True)
             self.vehicle._statustext(4, f"Log stopped: {self.log.failure_reason}")  # WARNING
+
+    def _log_flown_path(self, t_s: np.ndarray, pos: np.ndarray) -> None:
+        """The flown path for Foxglove's 3D panel: a point every FLOWN_PATH_STEP_S of sim
+        time, drawn as LINE_STRIP entities ``flown_path/<k>`` of FLOWN_PATH_ENTITY_POINTS
+        points (each starting where the one before ends). A flush sends only the entities
+        it added points to, so the log grows with the path, not with its square."""
+        tick = np.floor(t_s / FLOWN_PATH_STEP_S)
+        new = pos[np.diff(tick, prepend=self._path_tick) > 0]
+        if not len(new):
+            return
+        self._path_tick = float(tick[-1])
+        t_ns = int(np.rint(t_s[-1] * 1e9))
+        while len(new):
+            room = FLOWN_PATH_ENTITY_POINTS - len(self._path_points)
+            self._path_points.extend(new[:room])
+            new = new[room:]
+            self.log.scene_line(t_ns, "/scene/flown_path", f"flown_path/{self._path_entity}",
+                                np.array(self._path_points), FLOWN_RGBA)
+            if len(self._path_points) >= FLOWN_PATH_ENTITY_POINTS:
+                self._path_entity += 1
+                self._path_points = [self._path_points[-1]]
 
     def _log_events(self, events) -> None:
         if self.log is None:

@@ -50,6 +50,7 @@ class WsClient:
     server_info: dict | None = None
     opened_at: float = 0.0  # wall (monotonic) s, before the first subscription
     closed_at: float = 0.0  # wall s, after the last message
+    error: str = ""  # what ended the receiving thread, if not the close
 
     def start(self) -> WsClient:
         self._subs: dict[int, int] = {}  # subscription id -> channel id
@@ -74,7 +75,8 @@ class WsClient:
                         sub, log_time = struct.unpack_from("<IQ", frame, 1)
                         self.messages.append((wall, self._subs[sub], log_time,
                                               bytes(frame[13:])))
-            except Exception:  # noqa: BLE001 - the connection closing ends the thread
+            except Exception as exc:  # noqa: BLE001 - the connection closing ends the thread
+                self.error = repr(exc)
                 return
 
     def _control(self, msg: dict) -> None:
@@ -183,8 +185,9 @@ def flight(tmp_path_factory) -> Flight:
         t1 = time.monotonic()
         # a GCS heartbeat after the subscription to /mavlink/in/HEARTBEAT (advertised at the
         # first one) has gone through; then the last messages on their way
-        assert client.wait_for("/mavlink/in/HEARTBEAT", 60), sorted(
-            c["topic"] for c in client.channels.values())
+        assert client.wait_for("/mavlink/in/HEARTBEAT", 60), (
+            client.error, {t: len(client.on(t)) for t in sorted(
+                c["topic"] for c in client.channels.values())}, "".join(lines)[-1500:])
         time.sleep(0.5)
     finally:
         gcs.close()

@@ -4,6 +4,8 @@ fence row. Real UDP, a real MCAP log read back."""
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -75,8 +77,17 @@ def test_a_waypoints_mission_out_of_the_inclusion_circle_returns_and_fails_check
     assert planned["frame_id"] == "world" and planned["id"] == "planned_route"
     route = np.array([[p["x"], p["y"], p["z"]] for p in planned["lines"][0]["points"]])
     np.testing.assert_allclose(route[-1], h + [25, 0, 4], atol=0.05)  # the waypoint beyond
-    flown = data.topic("/scene/flown_path").messages[-1]["entities"][0]["lines"][0]["points"]
-    path = np.array([[p["x"], p["y"], p["z"]] for p in flown])
+    # the flown path: each entity's last version, in order, each starting where the one
+    # before ends
+    latest = {}
+    for message in data.topic("/scene/flown_path").messages:
+        for entity in message["entities"]:
+            latest[entity["id"]] = [[p["x"], p["y"], p["z"]] for p in entity["lines"][0]["points"]]
+    ids = [f"flown_path/{k}" for k in range(len(latest))]
+    assert sorted(latest) == sorted(ids) and len(ids) >= 2
+    for a, b in itertools.pairwise(ids):
+        assert len(latest[a]) == 50 and latest[a][-1] == latest[b][0]
+    path = np.concatenate([np.array(latest[k]) for k in ids])
     assert len(path) > 50 and 756.0 < path[:, 2].max() < 760.0  # flown at ~757 m AMSL
     assert np.linalg.norm(path[-1, :2] - h[:2]) < 0.5
     rows = {r.name: r for r in check_log(data).rows}

@@ -59,7 +59,9 @@ __all__ = [
 DEFAULT_PORT = 8765
 #: Sent whole, never rate-limited.
 EVENT_TOPICS = frozenset({MissionEventRecord.TOPIC, "/log", SafetyViolationRecord.TOPIC,
-                          MissionPlanRecord.TOPIC, "/terrain/grid", MissionFenceRecord.TOPIC})
+                          MissionPlanRecord.TOPIC, "/terrain/grid", MissionFenceRecord.TOPIC,
+                          # each message adds to the path (an entity of its own)
+                          "/scene/flown_path"})
 #: Re-sent (the latest message of each) when the topic goes from no subscriber to one.
 LATCHED_TOPICS = frozenset({MissionPlanRecord.TOPIC, "/terrain/grid"})
 _LOG_LEVELS = {"debug": 1, "info": 2, "warning": 3, "warn": 3, "error": 4, "fatal": 5}
@@ -148,6 +150,27 @@ class LiveView:
                                         daemon=True)
         self._thread.start()
         return self
+
+    def advertise_mavlink(self, direction: str, names) -> None:
+        """Create the ``/mavlink/<direction>/<NAME>`` channels of these MAVLink messages
+        now, before a client connects, as the log's own topics are at :meth:`start`.
+
+        foxglove-sdk 0.30 can refuse a client's subscription to a channel created while
+        that client is connected, a moment after advertising it to it ("attempted to
+        subscribe to unknown channel"), and clients do not ask again: a message type first
+        seen mid-session may then never reach that client. Other types still get their
+        channel at their first message.
+        """
+        from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+        with self._lock:
+            if self._server is None:
+                return
+            for name in names:
+                topic = f"/mavlink/{direction}/{name}"
+                if topic not in self._channels:
+                    cls = getattr(mavlink, f"MAVLink_{name.lower()}_message")
+                    self._channel(topic, mavlink_schema(_MessageType(cls)))
 
     def stop(self) -> None:
         """Send what is pending (on the thread's schedule), stop the thread and the server.
@@ -376,6 +399,18 @@ def _encode(t_ns: int, payload: Any, topic: str = "") -> bytes:
         return rows(EXTREMA_TOPIC.template, np.array([t_ns], dtype=np.int64),
                     np.asarray(payload, float).reshape(1, -1), nullable=True)[0]
     return dumps(payload.to_dict())  # a pymavlink message, as FlightLog.mavlink
+
+
+class _MessageType:
+    """A pymavlink message class seen as a message (what :func:`mavlink_schema` reads)."""
+
+    def __init__(self, cls: Any) -> None:
+        self._cls = cls
+        for name in ("fieldnames", "fieldtypes", "ordered_fieldnames", "array_lengths"):
+            setattr(self, name, getattr(cls, name))
+
+    def get_type(self) -> str:
+        return str(self._cls.msgname)
 
 
 class TeeLog:
