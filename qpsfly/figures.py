@@ -14,8 +14,8 @@ import numpy as np
 
 from qpsfly.errors import QpsflyError
 
-__all__ = ["FigureError", "kinematics_vs_limits", "path_over_terrain", "position_vs_time",
-           "rotor_speeds", "tracking_error"]
+__all__ = ["FigureError", "failure_rates", "kinematics_vs_limits", "path_over_terrain",
+           "position_vs_time", "rotor_speeds", "tracking_error"]
 
 #: Terrain mesh cells per side at most (matplotlib's 3D surfaces get slow beyond this).
 MESH_CELLS = 150
@@ -178,4 +178,46 @@ def kinematics_vs_limits(t_s, horizontal_speed_m_s, vertical_speed_m_s, tilt_deg
         ax.legend(loc="best", fontsize="small")
     axes[0].set_title("Kinematic limits")
     axes[-1].set_xlabel("time (s)")
+    return _save(fig, out)
+
+
+def failure_rates(names, fractions, lows, highs, worst_violation, out, *,
+                  title: str = "Monte Carlo failure rates") -> Path:
+    """Failure fraction per condition with its interval, and the runs' worst violations.
+
+    Parameters
+    ----------
+    names : sequence of str, (k,)
+        The measured conditions.
+    fractions, lows, highs : sequence of float, (k,)
+        Failure fraction and its interval bounds, in [0, 1].
+    worst_violation : sequence of float, (n,)
+        Each run's largest normalised violation (> 0: a condition broken), dimensionless.
+    """
+    plt = _pyplot()
+    fig, (ax, hist) = plt.subplots(1, 2, figsize=(12, 4.5))
+    f = np.asarray(fractions, dtype=float)
+    lo = np.asarray(lows, dtype=float)
+    hi = np.asarray(highs, dtype=float)
+    y = np.arange(len(f))
+    ax.barh(y, f, color="tab:red", alpha=0.6)
+    ax.errorbar(f, y, xerr=np.clip(np.vstack([f - lo, hi - f]), 0.0, None), fmt="none",
+                ecolor="k", capsize=4, label="95 % Wilson interval")
+    ax.set_yticks(y, list(names))
+    ax.invert_yaxis()
+    ax.set_xlim(0.0, 1.0)
+    ax.set_xlabel("fraction of runs that broke it")
+    ax.set_title(title)
+    ax.legend(loc="lower right", fontsize="small")
+    ax.grid(alpha=0.3, axis="x")
+    w = np.asarray(worst_violation, dtype=float)
+    w = w[np.isfinite(w)]
+    if w.size:
+        hist.hist(w, bins=max(5, min(40, w.size // 2)), color="tab:blue", alpha=0.7)
+    hist.axvline(0.0, color="r", ls="--", label="limit (0)")
+    hist.set_xlabel("worst normalised violation per run (> 0: broken)")
+    hist.set_ylabel("runs")
+    hist.set_title(f"{int(np.asarray(worst_violation).size)} runs")
+    hist.legend(loc="best", fontsize="small")
+    hist.grid(alpha=0.3)
     return _save(fig, out)

@@ -27,6 +27,7 @@ AREA_MODULES = (
     ("qpsfly.app.cli.link", "upload, download, fly"),
     ("qpsfly.app.cli.logs", "check, report"),
     ("qpsfly.app.cli.demo", "demo"),
+    ("qpsfly.app.cli.scale", "montecarlo, batch"),
 )
 
 

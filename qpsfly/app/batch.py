@@ -1,0 +1,291 @@
+"""Plan many origin/destination pairs over one map (``qpsfly batch``), on the Dask runner.
+
+Every pair is the mission with its ``start`` and ``goal`` replaced (WGS84 degrees, metres
+AMSL, the mission file's convention), planned by the pipeline over the one map
+(:func:`qpsfly.app.pipeline.run_planning`). A pair that cannot be planned (endpoint in
+a building or off the map, goal unreachable, too far from the origin) is a row with its
+one-line error, never the end of the batch. Rows: :data:`COLUMNS`.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import hashlib
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from qpsfly import __version__
+from qpsfly.errors import QpsflyError
+from qpsfly.frames import GeoPoint
+
+__all__ = ["COLUMNS", "BatchError", "BatchResult", "BatchSetup", "Pair", "build_setup",
+           "load_inputs", "plan_pairs", "read_pairs", "run_batch"]
+
+#: The origin may be at most this far from an endpoint, m (the mission file's rule).
+MAX_ORIGIN_DISTANCE_M = 50_000.0
+
+
+class BatchError(QpsflyError):
+    """A pairs file or a batch request that cannot be used."""
+
+
+@dataclass(frozen=True)
+class Pair:
+    """One origin/destination pair.
+
+    Attributes
+    ----------
+    index : int
+        Row of the pairs file (0-based, data rows only).
+    name : str
+    start, goal : GeoPoint
+        WGS84 degrees, altitude m AMSL.
+    """
+
+    index: int
+    name: str
+    start: GeoPoint
+    goal: GeoPoint
+
+
+#: Parquet columns of a batch row (name, type).
+COLUMNS: tuple[tuple[str, str], ...] = (
+    ("pair_index", "int64"), ("name", "string"),
+    ("start_lat", "float64"), ("start_lon", "float64"), ("start_alt_m", "float64"),
+    ("goal_lat", "float64"), ("goal_lon", "float64"), ("goal_alt_m", "float64"),
+    ("ok", "bool"), ("error", "string"), ("plan_wall_s", "float64"),
+    ("path_length_m", "float64"), ("duration_s", "float64"), ("n_waypoints", "int64"),
+    ("expansions", "int64"), ("trajectory", "string"), ("mission_hash", "string"),
+    ("qpsfly_version", "string"), ("task_wall_s", "float64"),
+)
+
+_CSV_COLUMNS = ("start_lat", "start_lon", "start_alt", "goal_lat", "goal_lon", "goal_alt")
+
+
+def _point(values: Sequence[Any], where: str) -> GeoPoint:
+    try:
+        lat, lon, alt = (float(v) for v in values)
+    except (TypeError, ValueError):
+        raise BatchError(f"{where}: expected three numbers lat, lon, alt (m AMSL), got "
+                         f"{list(values) if isinstance(values, (list, tuple)) else values!r}"
+                         ) from None
+    if not all(math.isfinite(v) for v in (lat, lon, alt)):
+        raise BatchError(f"{where}: coordinates must be finite")
+    try:
+        return GeoPoint(lat, lon, alt)
+    except QpsflyError as exc:
+        raise BatchError(f"{where}: {exc}") from None
+
+
+def read_pairs(path: str | Path) -> list[Pair]:
+    """The pairs of a CSV (header ``start_lat,start_lon,start_alt,goal_lat,goal_lon,
+    goal_alt[,name]``) or TOML (``[[pair]]`` with ``start``, ``goal`` = [lat, lon, alt] and
+    an optional ``name``) file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise BatchError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    pairs: list[Pair] = []
+    if path.suffix.lower() == ".toml":
+        if sys.version_info >= (3, 11):
+            import tomllib
+        else:  # pragma: no cover
+            import tomli as tomllib
+        try:
+            doc = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise BatchError(f"{path}: not TOML ({exc})") from None
+        tables = doc.get("pair")
+        if not isinstance(tables, list) or not tables:
+            raise BatchError(f"{path}: expected [[pair]] tables with start and goal")
+        for k, t in enumerate(tables):
+            where = f"{path}: pair {k + 1}"
+            if not isinstance(t, dict) or "start" not in t or "goal" not in t:
+                raise BatchError(f"{where}: needs start = [lat, lon, alt] and goal = [...]")
+            pairs.append(Pair(k, str(t.get("name", f"pair{k}")),
+                              _point(t["start"], f"{where} start"),
+                              _point(t["goal"], f"{where} goal")))
+        return pairs
+    if path.suffix.lower() != ".csv":
+        raise BatchError(f"{path}: expected a .csv or .toml pairs file")
+    rows = csv.DictReader(text.splitlines())
+    missing = [c for c in _CSV_COLUMNS if c not in (rows.fieldnames or [])]
+    if missing:
+        raise BatchError(f"{path}: missing columns {', '.join(missing)} (header "
+                         f"{','.join(_CSV_COLUMNS)}[,name])")
+    for k, row in enumerate(rows):
+        where = f"{path}:{k + 2}"
+        name = (row.get("name") or "").strip() or f"pair{k}"
+        pairs.append(Pair(k, name, _point([row[c] for c in _CSV_COLUMNS[:3]], where),
+                          _point([row[c] for c in _CSV_COLUMNS[3:]], where)))
+    if not pairs:
+        raise BatchError(f"{path}: no pairs")
+    return pairs
+
+
+@dataclass(frozen=True)
+class BatchSetup:
+    """What a worker needs: the mission settings, the map, the pairs (shipped once).
+
+    Attributes
+    ----------
+    mission : qpsfly.mission.Mission
+    elevation_map : qpsfly.terrain.ElevationMap
+    pairs : tuple of Pair
+    mission_hash : str
+        Digest of the mission settings, the map and the pairs (16 hex digits).
+    """
+
+    mission: Any
+    elevation_map: Any
+    pairs: tuple[Pair, ...]
+    mission_hash: str
+
+    @property
+    def key(self) -> str:
+        return f"{self.mission_hash}-v{__version__}"
+
+
+def load_inputs(first: Path, settings: Path | None, map_path: Path | None, progress=None):
+    """(mission, map) of ``qpsfly batch MAP_OR_MISSION``: a mission TOML (its map built
+    once unless ``map_path``) or a map.npz (with ``settings``, a mission, or the defaults
+    of every section around the map's origin)."""
+    from qpsfly.mission import Mission, load_mission
+    from qpsfly.terrain import ElevationMap
+
+    if Path(first).suffix.lower() == ".npz":
+        if map_path is not None:
+            raise BatchError("give the map once: as MAP_OR_MISSION or as --map")
+        elevation_map = ElevationMap.load(first)
+        if settings is not None:
+            return load_mission(settings), elevation_map
+        origin = (elevation_map.meta or {}).get("origin")
+        try:
+            geo = GeoPoint(*(float(v) for v in origin))
+        except (TypeError, ValueError, QpsflyError):
+            raise BatchError(f"{first}: the map's meta has no origin [lat, lon, alt]") \
+                from None
+        return Mission(name=Path(first).stem, origin=geo, start=geo, goal=geo), elevation_map
+    if settings is not None:
+        raise BatchError("--mission goes with a map.npz; MAP_OR_MISSION is a mission already")
+    mission = load_mission(first)
+    if map_path is not None:
+        return mission, ElevationMap.load(map_path)
+    from qpsfly.terrain import build_mission_map
+
+    return mission, build_mission_map(mission, progress=progress)
+
+
+def build_setup(mission, elevation_map, pairs: Sequence[Pair]) -> BatchSetup:
+    """The batch's setup and its hash (mission settings, map layers, pairs)."""
+    import json
+
+    import numpy as np
+
+    doc = mission.to_dict()
+    for k in ("source", "start", "goal", "name"):
+        doc.pop(k, None)
+    h = hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode())
+    for layer in ("elevation", "expanded"):
+        h.update(np.ascontiguousarray(getattr(elevation_map, layer), dtype="<f4").tobytes())
+    h.update(f"{elevation_map.i0},{elevation_map.j0},{elevation_map.resolution!r},"
+             f"{elevation_map.clearance!r}".encode())
+    h.update(json.dumps([[p.name, p.start.as_tuple(), p.goal.as_tuple()] for p in pairs])
+             .encode())
+    return BatchSetup(mission, elevation_map, tuple(pairs), h.hexdigest()[:16])
+
+
+def _plan_one(setup: BatchSetup, pair: Pair) -> dict:
+    row: dict[str, Any] = {
+        "pair_index": pair.index, "name": pair.name,
+        "start_lat": pair.start.lat_deg, "start_lon": pair.start.lon_deg,
+        "start_alt_m": pair.start.alt_m, "goal_lat": pair.goal.lat_deg,
+        "goal_lon": pair.goal.lon_deg, "goal_alt_m": pair.goal.alt_m,
+        "ok": False, "error": None, "plan_wall_s": math.nan, "path_length_m": math.nan,
+        "duration_s": math.nan, "n_waypoints": None, "expansions": None, "trajectory": None,
+        "mission_hash": setup.mission_hash, "qpsfly_version": __version__,
+    }
+    from qpsfly.app.pipeline import run_planning
+
+    mission = dataclasses.replace(setup.mission, start=pair.start, goal=pair.goal,
+                                  name=f"{setup.mission.name}/{pair.name}")
+    t0 = time.perf_counter()
+    try:
+        for what, point in (("start", pair.start), ("goal", pair.goal)):
+            east, north, _ = mission.frame.to_enu(point)
+            if not math.hypot(east, north) <= MAX_ORIGIN_DISTANCE_M:
+                raise BatchError(f"{what} is {math.hypot(east, north) / 1000:.1f} km from the "
+                                 f"mission origin (at most {MAX_ORIGIN_DISTANCE_M / 1000:g} "
+                                 "km)")
+        plan = run_planning(mission, elevation_map=setup.elevation_map, workers=1).plan
+    except QpsflyError as exc:
+        row["error"] = (str(exc).splitlines() or [type(exc).__name__])[0]
+        row["plan_wall_s"] = time.perf_counter() - t0
+        return row
+    row.update(ok=True, plan_wall_s=time.perf_counter() - t0,
+               path_length_m=plan.path_length_m, duration_s=plan.total_time_s,
+               n_waypoints=plan.n_waypoints, expansions=int(plan.expansions),
+               trajectory=plan.trajectory.value)
+    return row
+
+
+def plan_pairs(setup: BatchSetup, indices: Sequence[int]) -> list[dict]:
+    """Plan the pairs ``indices`` one after the other (one Dask task); their rows."""
+    t0 = time.perf_counter()
+    rows = [_plan_one(setup, setup.pairs[int(i)]) for i in indices]
+    wall = time.perf_counter() - t0
+    for r in rows:
+        r["task_wall_s"] = wall
+    return rows
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """Rows of every pair (by index), how many were planned now and before, the table."""
+
+    rows: list
+    planned: int
+    skipped: int
+    table: Path
+
+
+def run_batch(setup: BatchSetup, out_dir: Path, *, workers: int | None = None,
+              scheduler: str | None = None, chunk: int | None = None,
+              connect_timeout_s: float = 5.0,
+              progress: Callable[[str, float], None] | None = None) -> BatchResult:
+    """Plan the pairs ``out_dir`` does not hold yet on Dask; write ``out_dir/batch.parquet``."""
+    from qpsfly.app.distributed import ChunkStore, chunk_size_for, dask_client, run_chunks
+    from qpsfly.app.distributed import write_table as write
+
+    out_dir = Path(out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BatchError(f"{out_dir}: cannot create ({exc.strerror or exc})") from None
+    store = ChunkStore(out_dir / "runs", setup.key, COLUMNS, index_column="pair_index")
+    n = len(setup.pairs)
+    done = store.finished() & set(range(n))
+    todo = [i for i in range(n) if i not in done]
+    report = progress or (lambda stage, fraction: None)
+    if todo:
+        count = [len(done)]
+        report(f"batch {count[0]}/{n} pairs", count[0] / n)
+
+        def on_rows(rows: list) -> None:
+            store.write(rows)
+            count[0] += len(rows)
+            report(f"batch {count[0]}/{n} pairs", count[0] / n)
+
+        with dask_client(workers, scheduler, connect_timeout_s=connect_timeout_s) as client:
+            size = chunk_size_for(len(todo), max(1, len(client.nthreads())), chunk)
+            run_chunks(client, plan_pairs, setup, todo, size, on_rows)
+    rows = store.read(range(n))
+    table = write(out_dir / "batch.parquet", rows, store.schema)
+    return BatchResult(rows, len(todo), len(done), table)
