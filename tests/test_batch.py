@@ -1,0 +1,99 @@
+"""`qpsfly batch`: many start/goal pairs over one map on a local Dask cluster; an impossible
+pair is a row with its error, the others keep theirs; a rerun skips finished pairs."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+
+import pyarrow.parquet as pq
+import pytest
+from test_planning_cli import las_mission
+
+from qpsfly.app import batch as bt
+from qpsfly.app.cli import main
+from qpsfly.errors import QpsflyError
+from qpsfly.mission import load_mission
+
+
+def run(argv) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main([str(a) for a in argv])
+    return code, out.getvalue(), err.getvalue()
+
+
+def _pairs_csv(path, mission):
+    s, g = mission.start, mission.goal
+    row = "{},{:.9f},{:.9f},{:.3f},{:.9f},{:.9f},{:.3f}\n"
+    path.write_text(
+        "name,start_lat,start_lon,start_alt,goal_lat,goal_lon,goal_alt\n"
+        + row.format("there", s.lat_deg, s.lon_deg, s.alt_m, g.lat_deg, g.lon_deg, g.alt_m)
+        # 1.1 km north of the goal: off the map
+        + row.format("off-map", s.lat_deg, s.lon_deg, s.alt_m, g.lat_deg + 0.01, g.lon_deg,
+                     g.alt_m)
+        + row.format("back", g.lat_deg, g.lon_deg, g.alt_m, s.lat_deg, s.lon_deg, s.alt_m))
+    return path
+
+
+def test_batch_keeps_every_pair_and_the_impossible_one_is_a_row(tmp_path):
+    mission_path = las_mission(tmp_path, name="hop")
+    mission = load_mission(mission_path)
+    pairs = _pairs_csv(tmp_path / "pairs.csv", mission)
+    out = tmp_path / "out"
+    code, stdout, err = run(["batch", mission_path, pairs, "--workers", 2, "--chunk", 1,
+                             "--out", out, "-q"])
+    assert code == 0, err
+    rows = pq.read_table(out / "batch.parquet").to_pylist()
+    assert [r["name"] for r in rows] == ["there", "off-map", "back"]
+    assert [r["ok"] for r in rows] == [True, False, True]
+    bad = rows[1]
+    assert "outside the map" in bad["error"] and "\n" not in bad["error"]
+    assert math.isnan(bad["path_length_m"]) and bad["n_waypoints"] is None
+    for r in (rows[0], rows[2]):
+        assert r["error"] is None and r["path_length_m"] > 40 and r["duration_s"] > 1
+        assert r["plan_wall_s"] > 0 and r["trajectory"] == "full_stop"
+    assert rows[0]["start_lat"] == pytest.approx(mission.start.lat_deg)
+    assert "2/3 pairs planned (3 now, 0 before)" in stdout
+
+    # a rerun finds them all finished
+    code, stdout, err = run(["batch", mission_path, pairs, "--workers", 2, "--out", out, "-q"])
+    assert code == 0, err
+    assert "2/3 pairs planned (0 now, 3 before)" in stdout
+
+    # the same pairs as TOML read the same
+    toml = tmp_path / "pairs.toml"
+    toml.write_text("".join(
+        f'[[pair]]\nname = "{p.name}"\nstart = [{p.start.lat_deg!r}, {p.start.lon_deg!r}, '
+        f'{p.start.alt_m!r}]\ngoal = [{p.goal.lat_deg!r}, {p.goal.lon_deg!r}, {p.goal.alt_m!r}]\n'
+        for p in bt.read_pairs(pairs)))
+    assert bt.read_pairs(toml) == bt.read_pairs(pairs)
+
+
+def test_a_malformed_pairs_file_is_one_line_exit_2(tmp_path):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("start_lat,start_lon,start_alt,goal_lat,goal_lon\n1,2,3,4,5\n")
+    with pytest.raises(QpsflyError, match="missing columns goal_alt"):
+        bt.read_pairs(bad)
+    bad.write_text("start_lat,start_lon,start_alt,goal_lat,goal_lon,goal_alt\n1,2,x,4,5,6\n")
+    mission_path = las_mission(tmp_path, name="hop")
+    code, _, err = run(["batch", mission_path, bad, "--out", tmp_path / "o", "-q"])
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert code == 2 and len(lines) == 1 and "bad.csv:2" in lines[0], err
+
+
+def test_a_run_that_stops_part_way_keeps_the_finished_tasks(tmp_path):
+    from qpsfly.app.distributed import ChunkStore, dask_client, run_chunks
+
+    store = ChunkStore(tmp_path / "runs", "key", bt.COLUMNS[:2], index_column="pair_index")
+
+    def task(shared, chunk):  # the last chunk fails, as a lost or broken task would
+        if 5 in chunk:
+            raise RuntimeError("task failed")
+        return [{"pair_index": i, "name": f"{shared}{i}"} for i in chunk]
+
+    with dask_client(1) as client, pytest.raises(RuntimeError, match="task failed"):
+        run_chunks(client, task, "p", list(range(6)), 2, store.write)
+    assert store.finished() == {0, 1, 2, 3}
+    assert [r["name"] for r in store.read()] == ["p0", "p1", "p2", "p3"]
