@@ -191,6 +191,22 @@ def test_run_seeds_are_spawned_children_by_index():
                                       children[i].generate_state(4))
 
 
+def test_a_steady_wind_run_in_one_call_is_the_run_stepped_block_by_block(hop):
+    mission_path, plan_path, map_path = hop
+    mission = load_mission(mission_path)
+    spread = mc.MonteCarloSpread.for_mission(mission, **{**SPREAD_KW, "payload_mass_std_kg": 0.15})
+    setup = mc.build_setup(mission, read_plan(plan_path), ElevationMap.load(map_path), spread, 0)
+    statuses = set()
+    for i in (0, 1):  # run 0 tips over (a heavy payload), run 1 flies to the end
+        a, b = mc.fly_run(setup, i), mc.fly_run(setup, i, step_each_block=True)
+        statuses.add(a.status)
+        for name in ("t_ns", "position_m", "reference", "rotor_command_rad_s", "block_end_ns",
+                     "block_extrema"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+        assert a.violations == b.violations and a.maxima == b.maxima
+    assert statuses == {mc.ExitStatus.COMPLETED, mc.ExitStatus.SINGULAR_ATTITUDE}
+
+
 def test_clearance_without_terrain_is_not_measured(hop):
     mission_path, plan_path, _ = hop
     mission = load_mission(mission_path)

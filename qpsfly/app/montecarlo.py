@@ -545,9 +545,10 @@ class Flight:
     rotor_speed_rad_s, rotor_command_rad_s : ndarray (n, 4)
     wind_m_s : ndarray (n, 3)
         The air's velocity held over each block.
-    block_end_ns : ndarray (n,) int64
-        End of each block, ns.
-    block_extrema : ndarray (n, 3)
+    block_end_ns : ndarray (m,) int64
+        End of each block, ns (m = n blocks; a run that stops early has one sample more,
+        at its stop).
+    block_extrema : ndarray (m, 3)
         Max / min commanded rotor speed (rad/s), max tracking error (m) of each block.
     violations : tuple of (t_ns, kind, value, limit)
         The first violation of each kind in each block.
@@ -580,8 +581,13 @@ class Flight:
     wall_s: float
 
 
-def fly_run(setup: MonteCarloSetup, index: int) -> Flight:
-    """Fly run ``index``: the plan's reference from hover at its start, then the settle."""
+def fly_run(setup: MonteCarloSetup, index: int, *, step_each_block: bool = False) -> Flight:
+    """Fly run ``index``: the plan's reference from hover at its start, then the settle.
+
+    A gusty run is stepped block by block (the wind changes between blocks); a steady one
+    in one kernel call that keeps every block's extrema and first violations, which gives
+    the same flight (``step_each_block`` steps it block by block anyway).
+    """
     t_wall = time.perf_counter()
     rng_inputs, rng_gusts = _generators(setup.seed, index)
     inputs = draw_inputs(setup, index, rng_inputs)
@@ -610,28 +616,26 @@ def fly_run(setup: MonteCarloSetup, index: int) -> Flight:
     hi = {"hs": 0.0, "cl": 0.0, "de": 0.0, "tilt": 0.0, "rmax": -math.inf, "rmin": math.inf,
           "err": -math.inf}
     status = ExitStatus.COMPLETED
-    for _ in range(n_blocks):
-        wind = np.asarray(inputs.wind_m_s, dtype=float)
-        if gusts is not None:
-            wind = gusts.at(sim.t_ns)
-            sim.set_wind(wind)
-        block = sim.advance(steps, record_stride=steps)
+
+    def take(block, wind: np.ndarray, t0_ns: int) -> None:
         n = len(block.t_s)
-        if n:
-            cols["t"].append(np.rint(block.t_s * 1e9).astype(np.int64))
-            cols["pos"].append(block.position_m)
-            cols["vel"].append(block.velocity_m_s)
-            cols["eul"].append(block.euler_rad)
-            cols["omg"].append(block.omega_body_rad_s)
-            cols["thr"].append(block.thrust_n)
-            cols["ref"].append(block.reference)
-            cols["rot"].append(block.rotor_speed_rad_s)
-            cols["cmd"].append(block.rotor_command_rad_s)
-            cols["wind"].append(np.repeat(wind[None, :], n, axis=0))
-            cols["end"].append(np.full(n, sim.t_ns, dtype=np.int64))
-            cols["ext"].append(np.repeat([[block.max_rotor_speed_rad_s,
-                                           block.min_rotor_speed_rad_s,
-                                           block.max_tracking_error_m]], n, axis=0))
+        cols["t"].append(np.rint(block.t_s * 1e9).astype(np.int64))
+        cols["pos"].append(block.position_m)
+        cols["vel"].append(block.velocity_m_s)
+        cols["eul"].append(block.euler_rad)
+        cols["omg"].append(block.omega_body_rad_s)
+        cols["thr"].append(block.thrust_n)
+        cols["ref"].append(block.reference)
+        cols["rot"].append(block.rotor_speed_rad_s)
+        cols["cmd"].append(block.rotor_command_rad_s)
+        cols["wind"].append(np.repeat(wind[None, :], n, axis=0))
+        ext = block.stride_extrema
+        if ext is None:
+            ext = np.array([[block.max_rotor_speed_rad_s, block.min_rotor_speed_rad_s,
+                             block.max_tracking_error_m]])
+        ends = t0_ns + steps * sim.dt_ns * np.arange(1, len(ext) + 1, dtype=np.int64)
+        cols["end"].append(np.minimum(ends, sim.t_ns))
+        cols["ext"].append(ext)
         for v in block.violations:
             violations.append((round(v.time_s * 1e9), ViolationKind(v.kind).value,
                                float(v.value), float(v.limit)))
@@ -643,9 +647,26 @@ def fly_run(setup: MonteCarloSetup, index: int) -> Flight:
             hi["cl"] = max(hi["cl"], block.max_climb_rate_m_s)
             hi["de"] = max(hi["de"], block.max_descent_rate_m_s)
             hi["tilt"] = max(hi["tilt"], block.max_tilt_deg)
-        if block.status is not ExitStatus.COMPLETED:
-            status = block.status
-            break
+
+    if gusts is None and not step_each_block:
+        # a steady wind: one kernel call per block, each block's extrema and first
+        # violations kept (Simulator.extrema_per_stride), as if stepped block by block
+        sim.extrema_per_stride = True
+        block = sim.advance(n_blocks * steps, record_stride=steps)
+        take(block, np.asarray(inputs.wind_m_s, dtype=float), 0)
+        status = block.status
+    else:
+        for _ in range(n_blocks):
+            t0_ns = sim.t_ns
+            wind = np.asarray(inputs.wind_m_s, dtype=float)
+            if gusts is not None:
+                wind = gusts.at(t0_ns)
+                sim.set_wind(wind)
+            block = sim.advance(steps, record_stride=steps)
+            take(block, wind, t0_ns)
+            if block.status is not ExitStatus.COMPLETED:
+                status = block.status
+                break
 
     def cat(name: str, shape: tuple[int, ...]) -> np.ndarray:
         return np.concatenate(cols[name]) if cols[name] else np.zeros((0, *shape))
