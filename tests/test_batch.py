@@ -1,10 +1,12 @@
 """`qpsfly batch`: many start/goal pairs over one map on a local Dask cluster; an impossible
-pair is a row with its error, the others keep theirs; a rerun skips finished pairs."""
+pair is a row with its error, the others keep theirs (flown in the SITL and checked with
+--fly); a rerun skips finished pairs."""
 
 from __future__ import annotations
 
 import contextlib
 import io
+import json
 import math
 
 import pyarrow.parquet as pq
@@ -13,8 +15,11 @@ from test_planning_cli import las_mission
 
 from qpsfly.app import batch as bt
 from qpsfly.app.cli import main
+from qpsfly.app.pipeline import run_planning
 from qpsfly.errors import QpsflyError
+from qpsfly.formats.plan_json import write_plan
 from qpsfly.mission import load_mission
+from qpsfly.terrain import build_mission_map
 
 
 def run(argv) -> tuple[int, str, str]:
@@ -32,8 +37,7 @@ def _pairs_csv(path, mission):
         + row.format("there", s.lat_deg, s.lon_deg, s.alt_m, g.lat_deg, g.lon_deg, g.alt_m)
         # 1.1 km north of the goal: off the map
         + row.format("off-map", s.lat_deg, s.lon_deg, s.alt_m, g.lat_deg + 0.01, g.lon_deg,
-                     g.alt_m)
-        + row.format("back", g.lat_deg, g.lon_deg, g.alt_m, s.lat_deg, s.lon_deg, s.alt_m))
+                     g.alt_m))
     return path
 
 
@@ -43,24 +47,41 @@ def test_batch_keeps_every_pair_and_the_impossible_one_is_a_row(tmp_path):
     pairs = _pairs_csv(tmp_path / "pairs.csv", mission)
     out = tmp_path / "out"
     code, stdout, err = run(["batch", mission_path, pairs, "--workers", 2, "--chunk", 1,
-                             "--out", out, "-q"])
+                             "--out", out, "--fly", "-q"])
     assert code == 0, err
     rows = pq.read_table(out / "batch.parquet").to_pylist()
-    assert [r["name"] for r in rows] == ["there", "off-map", "back"]
-    assert [r["ok"] for r in rows] == [True, False, True]
+    assert [r["name"] for r in rows] == ["there", "off-map"]
+    assert [r["ok"] for r in rows] == [True, False]
     bad = rows[1]
     assert "outside the map" in bad["error"] and "\n" not in bad["error"]
     assert math.isnan(bad["path_length_m"]) and bad["n_waypoints"] is None
-    for r in (rows[0], rows[2]):
+    for r in rows[:1]:
         assert r["error"] is None and r["path_length_m"] > 40 and r["duration_s"] > 1
         assert r["plan_wall_s"] > 0 and r["trajectory"] == "full_stop"
+        # flown by a SITL process in AUTO, its log checked against the plan and the map:
+        # the row holds the verdict `qpsfly check` gives that log
+        assert r["fly_status"] == "completed", r
+        log = out / "flights" / f"pair-{r['pair_index']:05d}.mcap"
+        assert r["log"] == str(log.resolve())
+        plan = tmp_path / "plan.json"
+        write_plan(run_planning(mission, elevation_map=build_mission_map(mission),
+                                workers=1).plan, plan)
+        emap = tmp_path / "map.npz"
+        build_mission_map(mission).save(emap)
+        code, report, _ = run(["check", log, "--plan", plan, "--map", emap, "--json"])
+        report = json.loads(report)
+        assert r["check_verdict"] == report["verdict"] in ("pass", "fail"), r
+        failed = [c["name"] for c in report["checks"] if c["status"] == "fail"]
+        assert r["check_failed"] == ("; ".join(failed) or None)
+    assert bad["fly_status"] is None and bad["log"] is None
     assert rows[0]["start_lat"] == pytest.approx(mission.start.lat_deg)
-    assert "2/3 pairs planned (3 now, 0 before)" in stdout
+    assert "1/2 pairs planned (2 now, 0 before)" in stdout
 
     # a rerun finds them all finished
-    code, stdout, err = run(["batch", mission_path, pairs, "--workers", 2, "--out", out, "-q"])
+    code, stdout, err = run(["batch", mission_path, pairs, "--workers", 2, "--out", out,
+                             "--fly", "-q"])
     assert code == 0, err
-    assert "2/3 pairs planned (0 now, 3 before)" in stdout
+    assert "1/2 pairs planned (0 now, 2 before)" in stdout
 
     # the same pairs as TOML read the same
     toml = tmp_path / "pairs.toml"

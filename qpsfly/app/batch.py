@@ -5,6 +5,13 @@ AMSL, the mission file's convention), planned by the pipeline over the one map
 (:func:`qpsfly.app.pipeline.run_planning`). A pair that cannot be planned (endpoint in
 a building or off the map, goal unreachable, too far from the origin) is a row with its
 one-line error, never the end of the batch. Rows: :data:`COLUMNS`.
+
+With ``fly``, each planned pair is also flown: a SITL process (:class:`qpsfly.testing.sitl.
+SitlProcess`, ``--speedup max``, the mission file, home at the pair's start) flies the plan
+in AUTO over UDP loopback (:func:`qpsfly.app.fly.fly`), and its log is judged by the
+check registry (:func:`qpsfly.telemetry.check.check_log`) against the plan and the batch's
+map. The worker starts that process and writes the log, so it must see the mission file,
+its terrain files and the output folder (a LocalCluster, or a shared filesystem).
 """
 
 from __future__ import annotations
@@ -61,8 +68,10 @@ COLUMNS: tuple[tuple[str, str], ...] = (
     ("goal_lat", "float64"), ("goal_lon", "float64"), ("goal_alt_m", "float64"),
     ("ok", "bool"), ("error", "string"), ("plan_wall_s", "float64"),
     ("path_length_m", "float64"), ("duration_s", "float64"), ("n_waypoints", "int64"),
-    ("expansions", "int64"), ("trajectory", "string"), ("mission_hash", "string"),
-    ("qpsfly_version", "string"), ("task_wall_s", "float64"),
+    ("expansions", "int64"), ("trajectory", "string"),
+    ("fly_status", "string"), ("check_verdict", "string"), ("check_failed", "string"),
+    ("fly_wall_s", "float64"), ("log", "string"),
+    ("mission_hash", "string"), ("qpsfly_version", "string"), ("task_wall_s", "float64"),
 )
 
 _CSV_COLUMNS = ("start_lat", "start_lon", "start_alt", "goal_lat", "goal_lon", "goal_alt")
@@ -141,22 +150,31 @@ class BatchSetup:
     pairs : tuple of Pair
     mission_hash : str
         Digest of the mission settings, the map and the pairs (16 hex digits).
+    fly : bool
+        Also fly each planned pair in the SITL and check its log.
+    mission_path : Path or None
+        The mission file the SITL flies with (absolute; needed with ``fly``).
+    flights_dir : Path or None
+        Where the flights' logs go (absolute; needed with ``fly``).
     """
 
     mission: Any
     elevation_map: Any
     pairs: tuple[Pair, ...]
     mission_hash: str
+    fly: bool = False
+    mission_path: Path | None = None
+    flights_dir: Path | None = None
 
     @property
     def key(self) -> str:
-        return f"{self.mission_hash}-v{__version__}"
+        return f"{self.mission_hash}-v{__version__}" + ("-fly" if self.fly else "")
 
 
 def load_inputs(first: Path, settings: Path | None, map_path: Path | None, progress=None):
-    """(mission, map) of ``qpsfly batch MAP_OR_MISSION``: a mission TOML (its map built
-    once unless ``map_path``) or a map.npz (with ``settings``, a mission, or the defaults
-    of every section around the map's origin)."""
+    """(mission, map, mission file or None) of ``qpsfly batch MAP_OR_MISSION``: a mission
+    TOML (its map built once unless ``map_path``) or a map.npz (with ``settings``, a
+    mission, or the defaults of every section around the map's origin)."""
     from qpsfly.mission import Mission, load_mission
     from qpsfly.terrain import ElevationMap
 
@@ -165,26 +183,34 @@ def load_inputs(first: Path, settings: Path | None, map_path: Path | None, progr
             raise BatchError("give the map once: as MAP_OR_MISSION or as --map")
         elevation_map = ElevationMap.load(first)
         if settings is not None:
-            return load_mission(settings), elevation_map
+            return load_mission(settings), elevation_map, Path(settings)
         origin = (elevation_map.meta or {}).get("origin")
         try:
             geo = GeoPoint(*(float(v) for v in origin))
         except (TypeError, ValueError, QpsflyError):
             raise BatchError(f"{first}: the map's meta has no origin [lat, lon, alt]") \
                 from None
-        return Mission(name=Path(first).stem, origin=geo, start=geo, goal=geo), elevation_map
+        return (Mission(name=Path(first).stem, origin=geo, start=geo, goal=geo), elevation_map,
+                None)
     if settings is not None:
         raise BatchError("--mission goes with a map.npz; MAP_OR_MISSION is a mission already")
     mission = load_mission(first)
     if map_path is not None:
-        return mission, ElevationMap.load(map_path)
+        return mission, ElevationMap.load(map_path), Path(first)
     from qpsfly.terrain import build_mission_map
 
-    return mission, build_mission_map(mission, progress=progress)
+    return mission, build_mission_map(mission, progress=progress), Path(first)
 
 
-def build_setup(mission, elevation_map, pairs: Sequence[Pair]) -> BatchSetup:
-    """The batch's setup and its hash (mission settings, map layers, pairs)."""
+def build_setup(mission, elevation_map, pairs: Sequence[Pair], *, fly: bool = False,
+                mission_path: Path | None = None, out_dir: Path | None = None) -> BatchSetup:
+    """The batch's setup and its hash (mission settings, map layers, pairs).
+
+    ``fly`` needs ``mission_path`` (the SITL's ``--mission``) and ``out_dir`` (the logs go
+    to ``out_dir/flights``).
+    """
+    if fly and (mission_path is None or out_dir is None):
+        raise BatchError("--fly needs the mission file (MAP_OR_MISSION or --mission)")
     import json
 
     import numpy as np
@@ -199,7 +225,9 @@ def build_setup(mission, elevation_map, pairs: Sequence[Pair]) -> BatchSetup:
              f"{elevation_map.clearance!r}".encode())
     h.update(json.dumps([[p.name, p.start.as_tuple(), p.goal.as_tuple()] for p in pairs])
              .encode())
-    return BatchSetup(mission, elevation_map, tuple(pairs), h.hexdigest()[:16])
+    return BatchSetup(mission, elevation_map, tuple(pairs), h.hexdigest()[:16], fly=bool(fly),
+                      mission_path=Path(mission_path).resolve() if fly else None,
+                      flights_dir=(Path(out_dir) / "flights").resolve() if fly else None)
 
 
 def _plan_one(setup: BatchSetup, pair: Pair) -> dict:
@@ -210,6 +238,8 @@ def _plan_one(setup: BatchSetup, pair: Pair) -> dict:
         "goal_lon": pair.goal.lon_deg, "goal_alt_m": pair.goal.alt_m,
         "ok": False, "error": None, "plan_wall_s": math.nan, "path_length_m": math.nan,
         "duration_s": math.nan, "n_waypoints": None, "expansions": None, "trajectory": None,
+        "fly_status": None, "check_verdict": None, "check_failed": None,
+        "fly_wall_s": math.nan, "log": None,
         "mission_hash": setup.mission_hash, "qpsfly_version": __version__,
     }
     from qpsfly.app.pipeline import run_planning
@@ -233,7 +263,50 @@ def _plan_one(setup: BatchSetup, pair: Pair) -> dict:
                path_length_m=plan.path_length_m, duration_s=plan.total_time_s,
                n_waypoints=plan.n_waypoints, expansions=int(plan.expansions),
                trajectory=plan.trajectory.value)
+    if setup.fly:
+        row.update(_fly_and_check(setup, pair, plan))
     return row
+
+
+def _fly_and_check(setup: BatchSetup, pair: Pair, plan) -> dict:
+    """Fly ``plan`` in a SITL process at --speedup max, in AUTO, and check its log."""
+    from qpsfly.app.fly import FlyMode, fly
+    from qpsfly.mavlink.link import MavlinkLink
+    from qpsfly.telemetry import open_log
+    from qpsfly.telemetry.check import TerrainBoxes, check_log
+    from qpsfly.testing.sitl import SitlProcess
+
+    t0 = time.perf_counter()
+    log_path = setup.flights_dir / f"pair-{pair.index:05d}.mcap"
+    out: dict[str, Any] = {"log": str(log_path)}
+    try:
+        setup.flights_dir.mkdir(parents=True, exist_ok=True)
+        vehicle = SitlProcess(mission=setup.mission_path, home=pair.start, log_path=log_path,
+                              speedup="max")
+        try:
+            vehicle.launch()
+            link = MavlinkLink(vehicle.url)
+            try:
+                link.open()
+                link.wait_vehicle(10.0)
+                result = fly(link, plan, mode=FlyMode.AUTO, progress=False)
+            finally:
+                link.close()
+        finally:
+            vehicle.stop()
+        out["fly_status"] = result.status.value
+        report = check_log(open_log(log_path), plan=plan,
+                           terrain=TerrainBoxes.from_map(setup.elevation_map, "batch map"))
+        out["check_verdict"] = report.verdict.value
+        out["check_failed"] = "; ".join(r.name for r in report.failed_rows) or None
+    except QpsflyError as exc:
+        out["fly_status"] = out.get("fly_status") or "error"
+        out["check_failed"] = (str(exc).splitlines() or [type(exc).__name__])[0]
+    except OSError as exc:
+        out["fly_status"] = "error"
+        out["check_failed"] = f"{log_path}: {exc.strerror or exc}"
+    out["fly_wall_s"] = time.perf_counter() - t0
+    return out
 
 
 def plan_pairs(setup: BatchSetup, indices: Sequence[int]) -> list[dict]:

@@ -108,6 +108,10 @@ def register(subparsers) -> None:
                    help="with a mission: fly over this saved map instead of building one")
     b.add_argument("--out", type=Path, default=Path("batch"), metavar="DIR",
                    help="output folder (default ./batch)")
+    b.add_argument("--fly", action="store_true",
+                   help="also fly each planned pair in a SITL process at --speedup max (AUTO) "
+                   "and check its log against the plan and the map (logs in DIR/flights; "
+                   "workers must see the mission file and DIR)")
     _add_cluster(b)
     b.set_defaults(func=_batch)
 
@@ -230,10 +234,11 @@ def _batch(args: argparse.Namespace) -> int:
 
     progress = Progress(quiet=args.quiet)
     try:
-        mission, elevation_map = bt.load_inputs(args.mission, args.settings, args.map,
-                                                progress)
+        mission, elevation_map, mission_path = bt.load_inputs(args.mission, args.settings,
+                                                              args.map, progress)
         pairs = bt.read_pairs(args.pairs)
-        setup = bt.build_setup(mission, elevation_map, pairs)
+        setup = bt.build_setup(mission, elevation_map, pairs, fly=args.fly,
+                               mission_path=mission_path, out_dir=args.out)
         progress.say(f"batch: {len(pairs)} pairs over the map of {mission.name}, key "
                      f"{setup.key}")
         result = bt.run_batch(setup, args.out, workers=args.workers, scheduler=args.scheduler,
@@ -244,8 +249,13 @@ def _batch(args: argparse.Namespace) -> int:
     ok = sum(1 for r in result.rows if r["ok"])
     for r in result.rows:
         if r["ok"]:
+            flown = ""
+            if r["fly_status"] is not None:
+                flown = (f"; flown: {r['fly_status']}, check {r['check_verdict'] or '-'}"
+                         + (f" ({r['check_failed']})" if r["check_failed"] else ""))
             progress.say(f"  {r['pair_index']:4d} {r['name']}: {r['path_length_m']:.1f} m, "
-                         f"{r['duration_s']:.2f} s flight, planned in {r['plan_wall_s']:.2f} s")
+                         f"{r['duration_s']:.2f} s flight, planned in {r['plan_wall_s']:.2f} s"
+                         + flown)
         else:
             progress.say(f"  {r['pair_index']:4d} {r['name']}: error: {r['error']}")
     progress.say(f"{ok}/{len(result.rows)} pairs planned ({result.planned} now, "
