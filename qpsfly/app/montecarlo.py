@@ -65,7 +65,7 @@ from qpsfly.dynamics import (
     ViolationKind,
 )
 from qpsfly.dynamics.limits import KinematicLimits
-from qpsfly.dynamics.params import PayloadParams
+from qpsfly.dynamics.params import PayloadParams, QuadcopterParams
 from qpsfly.dynamics.plant import ESTIMATED_LINEAR_DRAG_N_S_M, ESTIMATED_QUADRATIC_DRAG_N_S2_M2
 from qpsfly.dynamics.wind import Gusts, WindModel
 from qpsfly.errors import QpsflyError
@@ -365,7 +365,7 @@ class MonteCarloSetup:
     """
 
     plan: Plan
-    vehicle: Any
+    vehicle: QuadcopterParams
     payload: PayloadParams
     inertia_override: tuple[float, float, float] | None
     rotor_speed_max_rad_s: float
@@ -407,7 +407,9 @@ class MonteCarloSetup:
         payload = dataclasses.replace(self.payload, mass_kg=float(payload_mass_kg))
         return QPSParams.compose(self.vehicle, payload, inertia_override=self.inertia_override)
 
-    def limits_for(self, params: QPSParams) -> SafetyLimits:
+    @property
+    def limits(self) -> SafetyLimits:
+        """What the kernel's monitor checks at every step: s_max, delta, the ``[limits]``."""
         return SafetyLimits(self.rotor_speed_max_rad_s, self.delta_m, kinematic=self.kinematic)
 
 
@@ -597,7 +599,7 @@ def fly_run(setup: MonteCarloSetup, index: int, *, step_each_block: bool = False
                          wind_m_s=inputs.wind_m_s)
     plan = setup.plan
     sim = Simulator(params, rate_hz=setup.rate_hz, law=ControlLaw(setup.control_law),
-                    plant=plant, limits=setup.limits_for(params),
+                    plant=plant, limits=setup.limits,
                     initial_state=VehicleState.at_rest(plan.positions_enu[0], params),
                     t_start_s=0.0, armed=True,
                     disturbance_observer_rad_s=setup.disturbance_observer_rad_s)

@@ -37,7 +37,7 @@ def register(subparsers) -> None:
         description="Plan MISSION (or take --plan), then fly N runs in process (the "
         "simulator test(T) uses, in 20 ms blocks like the SITL), each with its own steady "
         "wind, gusts, payload mass and drag drawn from SeedSequence(seed).spawn(N)[i]. "
-        "Prints each safety condition's failure fraction with its Wilson 95 %% interval, "
+        "Prints each safety condition's failure fraction with its Wilson 95 % interval, "
         "writes DIR/montecarlo.parquet (one row per run), DIR/montecarlo.png, "
         "DIR/summary.json and the worst runs as MCAP logs (DIR/worst/) that qpsfly check "
         "reads. A rerun with the same DIR skips the runs it finished.",
@@ -137,6 +137,10 @@ def _montecarlo(args: argparse.Namespace) -> int:
     from qpsfly.fileio import write_text_atomic
     from qpsfly.mission import load_mission
 
+    if args.runs < 1:
+        raise mc.MonteCarloError(f"--runs must be >= 1, got {args.runs}")
+    if args.workers is not None and args.workers < 1:
+        raise mc.MonteCarloError(f"--workers must be >= 1, got {args.workers}")
     mission = load_mission(args.mission)
     if args.save_worst < 0:
         raise mc.MonteCarloError(f"--save-worst must be >= 0, got {args.save_worst}")
