@@ -59,13 +59,20 @@ def mc_args(hop, out, runs, *extra):
 
 @pytest.fixture(scope="module")
 def runs(hop, tmp_path_factory):
-    """20 runs on 2 workers (12, then 8 more resumed in the same folder) and on 1 worker."""
+    """20 runs on 2 workers; and 12 runs flown in this process and stored as a finished
+    task would be, then resumed to 20 on 1 worker."""
+    from qpsfly.app.distributed import ChunkStore
+
     base = tmp_path_factory.mktemp("runs")
     two, one = base / "two", base / "one"
-    first = run(mc_args(hop, two, 12, "--workers", 2, "--save-worst", 0))
-    resumed = run(mc_args(hop, two, 20, "--workers", 2, "--save-worst", 0))
-    single = run(mc_args(hop, one, 20, "--workers", 1, "--save-worst", 2))
-    return {"two": two, "one": one, "first": first, "resumed": resumed, "single": single}
+    both = run(mc_args(hop, two, 20, "--workers", 2, "--save-worst", 0))
+    mission_path, plan_path, map_path = hop
+    mission = load_mission(mission_path)
+    setup = mc.build_setup(mission, read_plan(plan_path), ElevationMap.load(map_path),
+                           mc.MonteCarloSpread.for_mission(mission, **SPREAD_KW), 0)
+    ChunkStore(one / "runs", setup.key, mc.COLUMNS).write(mc.fly_chunk(setup, range(12)))
+    resumed = run(mc_args(hop, one, 20, "--workers", 1, "--save-worst", 2))
+    return {"two": two, "one": one, "both": both, "resumed": resumed}
 
 
 def rows_of(folder):
@@ -73,10 +80,10 @@ def rows_of(folder):
 
 
 def test_twenty_runs_on_a_local_cluster(runs):
-    for name in ("first", "resumed", "single"):
+    for name in ("both", "resumed"):
         code, _, err = runs[name]
         assert code == 0, err
-    code, out, _ = runs["single"]
+    code, out, _ = runs["resumed"]
     rows = rows_of(runs["one"])
     assert [r["seed_index"] for r in rows] == list(range(20))
     # both outcomes occur: the spread matters
@@ -102,16 +109,23 @@ def test_twenty_runs_on_a_local_cluster(runs):
     assert all(r["task_wall_s"] >= r["run_wall_s"] > 0 for r in rows)
 
 
-def test_same_seeds_same_rows_on_one_or_two_workers(hop, runs):
-    two, one = rows_of(runs["two"]), rows_of(runs["one"])
-    assert len(two) == len(one) == 20
-    for a, b in zip(two, one):
+def assert_same_rows(rows_a, rows_b):
+    """Every column equal (NaN equal to NaN) but the wall times."""
+    assert len(rows_a) == len(rows_b)
+    for a, b in zip(rows_a, rows_b):
+        assert a.keys() == b.keys()
         for k in a:
             if k in mc.WALL_COLUMNS:
                 continue
             same = (a[k] == b[k]) or (isinstance(a[k], float) and math.isnan(a[k])
                                       and math.isnan(b[k]))
             assert same, (a["seed_index"], k, a[k], b[k])
+
+
+def test_same_seeds_same_rows_on_one_or_two_workers(hop, runs):
+    two, one = rows_of(runs["two"]), rows_of(runs["one"])
+    assert len(two) == len(one) == 20
+    assert_same_rows(two, one)
     # a run's draws depend on (seed, index) only; another seed draws others
     mission = load_mission(hop[0])
     spread = mc.MonteCarloSpread.for_mission(mission, **SPREAD_KW)
@@ -122,8 +136,8 @@ def test_same_seeds_same_rows_on_one_or_two_workers(hop, runs):
 
 
 def test_rerun_skips_finished_runs(hop, runs, tmp_path):
-    _, out, _ = runs["first"]
-    assert "12 runs flown" in out and "0 finished before" in out
+    _, out, _ = runs["both"]
+    assert "20 runs flown" in out and "0 finished before" in out
     _, out, _ = runs["resumed"]
     assert "8 runs flown" in out and "12 finished before" in out
     t0 = time.perf_counter()
@@ -232,3 +246,24 @@ def test_a_scheduler_that_does_not_answer_is_one_line_exit_2(hop, tmp_path):
     lines = [line for line in err.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("qpsfly: error: scheduler tcp://"), err
     assert "Traceback" not in err
+
+
+def test_a_running_cluster_by_its_scheduler_address(hop, runs, tmp_path):
+    import logging
+
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=0, processes=True, dashboard_address=None,
+                      silence_logs=logging.ERROR) as cluster:
+        address = cluster.scheduler_address
+        code, _, err = run(mc_args(hop, tmp_path / "none", 2, "--scheduler", address,
+                                   "--connect-timeout-s", 1))
+        lines = [line for line in err.splitlines() if line.strip()]
+        assert code == 2 and len(lines) == 1 and "no worker joined within 1 s" in lines[0], err
+        cluster.scale(1)
+        code, out, err = run(mc_args(hop, tmp_path / "o", 3, "--scheduler", address,
+                                     "--save-worst", 0))
+        assert code == 0, err
+        assert "3 runs flown" in out
+    here = rows_of(tmp_path / "o")
+    assert_same_rows(here, rows_of(runs["one"])[:3])  # the same runs as on the local cluster

@@ -91,7 +91,8 @@ def dask_client(workers: int | None = None, scheduler: str | None = None, *,
     Raises
     ------
     ClusterError
-        The scheduler does not answer in time, or its address is malformed.
+        The scheduler does not answer in time, its address is malformed, no worker joins
+        it within the timeout, or a worker runs another qpsfly version.
     """
     cluster = None
     if scheduler is not None:
@@ -112,11 +113,41 @@ def dask_client(workers: int | None = None, scheduler: str | None = None, *,
                                dashboard_address=None, silence_logs=logging.ERROR)
         client = Client(cluster, set_as_default=False)
     try:
+        if cluster is None:
+            _check_workers(client, scheduler, connect_timeout_s)
         yield client
     finally:
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def _qpsfly_version() -> str:
+    from qpsfly import __version__
+
+    return __version__
+
+
+def _check_workers(client: Client, scheduler: str, timeout_s: float) -> None:
+    """A running cluster must have a worker, and every worker this qpsfly version."""
+    from qpsfly import __version__
+
+    try:
+        client.wait_for_workers(1, timeout=timeout_s)
+    except (OSError, TimeoutError):
+        raise ClusterError(f"scheduler {scheduler}: no worker joined within "
+                           f"{timeout_s:g} s") from None
+    try:
+        versions = client.run(_qpsfly_version)
+    except Exception as exc:  # noqa: BLE001 - a worker without qpsfly cannot unpickle it
+        why = str(exc).splitlines()[0] if str(exc) else ""
+        raise ClusterError(f"scheduler {scheduler}: a worker cannot run qpsfly "
+                           f"({type(exc).__name__}: {why})") from None
+    other = {w: v for w, v in versions.items() if v != __version__}
+    if other:
+        worker, version = next(iter(other.items()))
+        raise ClusterError(f"scheduler {scheduler}: worker {worker} has qpsfly {version}, "
+                           f"this is {__version__} (install the same version on every worker)")
 
 
 def chunk_size_for(n_items: int, n_workers: int, chunk: int | None = None) -> int:
