@@ -118,3 +118,7 @@ def test_a_run_that_stops_part_way_keeps_the_finished_tasks(tmp_path):
         run_chunks(client, task, "p", list(range(6)), 2, store.write)
     assert store.finished() == {0, 1, 2, 3}
     assert [r["name"] for r in store.read()] == ["p0", "p1", "p2", "p3"]
+    # a stored file that does not read back is named, not a traceback
+    (store.dir / "chunk-0000009-0000009-x.parquet").write_bytes(b"not parquet")
+    with pytest.raises(QpsflyError, match="chunk-0000009-0000009-x.parquet: unreadable"):
+        store.finished()

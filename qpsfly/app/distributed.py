@@ -223,12 +223,23 @@ class ChunkStore:
     def _files(self) -> list[Path]:
         return sorted(self.dir.glob("chunk-*.parquet")) if self.dir.is_dir() else []
 
+    def _read(self, path: Path, columns: list[str] | None = None) -> pa.Table:
+        try:
+            stored = pq.read_schema(path).names
+            missing = [n for n in (columns or self.schema.names) if n not in stored]
+            if missing:
+                raise ValueError(f"no column {missing[0]}: stored by another qpsfly")
+            return pq.read_table(path, columns=columns, schema=self.schema)
+        except (pa.ArrowException, OSError, ValueError) as exc:
+            why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise QpsflyError(f"{path}: unreadable stored rows ({why}); remove the file to "
+                              "run them again") from None
+
     def finished(self) -> set[int]:
         """Indices with a stored row."""
         out: set[int] = set()
         for f in self._files():
-            out.update(pq.read_table(f, columns=[self.index_column])
-                       .column(0).to_pylist())
+            out.update(self._read(f, [self.index_column]).column(0).to_pylist())
         return out
 
     def write(self, rows: Sequence[dict]) -> Path | None:
@@ -248,7 +259,7 @@ class ChunkStore:
         files = self._files()
         if not files:
             return []
-        table = pa.concat_tables([pq.read_table(f, schema=self.schema) for f in files])
+        table = pa.concat_tables([self._read(f) for f in files])
         seen: dict[int, dict] = {}
         for row in table.to_pylist():
             seen.setdefault(int(row[self.index_column]), row)
