@@ -1,5 +1,6 @@
 """`qpsfly montecarlo`: seeded runs on a local Dask cluster, Parquet rows, resume, the worst
-runs' logs judged by `qpsfly check`, the Wilson interval, an unreachable scheduler."""
+runs' logs judged by `qpsfly check`, the Wilson interval, a running cluster by its scheduler
+address, and one that does not answer."""
 
 from __future__ import annotations
 
