@@ -16,12 +16,29 @@ estimated flight time instead of greedily extending each segment: every leg is a
 so a route with fewer, longer legs is faster even when it is a little longer. It is a
 shortest path over the chain's points with an edge i -> j wherever ``connectable`` holds,
 weighted by the leg's thrust-limited duration bound (the same bound that seeds
-Algorithm 2), exact over all O(N^2) pairs.
+Algorithm 2).
+
+Over all O(N^2) pairs (:func:`min_time_simplify_exact`, kept as the reference) that costs
+time quadratic in the path length, times the length of each checked segment. The default
+pass (:func:`min_time_simplify`) bounds the predecessors of each point j:
+
+* every chain point within ``window_m`` of arc length before j (so the pass is exact on
+  chains shorter than that), and
+* the last ``anchors`` waypoints of the best route to j - 1 that lie farther back: the legs
+  that may keep growing. Each is tried at every j up to ``dense_m`` of arc length from it,
+  and beyond that at ``checkpoints`` points per doubling of the index distance, so a long
+  leg costs O(checkpoints log(length)) checks instead of one check per point.
+
+For each j the candidates are tried best first (by their cost to j if the segment were
+connectable), and the first one that ``connectable`` accepts is j's best predecessor: the
+result is the exact shortest path over the candidate edges, every kept segment passes the
+exact test, and the work per point is bounded, so the pass is linear in the path length.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from enum import Enum
 
 import numba
@@ -31,16 +48,33 @@ from qpsfly.planning.grid import SearchGrid
 from qpsfly.planning.temporal import SIGMA3_MAX_ACCEL
 
 __all__ = [
+    "MIN_TIME_ANCHORS",
+    "MIN_TIME_CHECKPOINTS",
+    "MIN_TIME_DENSE_M",
+    "MIN_TIME_WINDOW_M",
+    "MinTimeSimplification",
     "Simplification",
     "connectable",
     "connectable_index",
     "min_time_indices",
+    "min_time_simplify",
+    "min_time_simplify_exact",
     "segment_cells",
     "simplify_indices",
     "simplify_path",
 ]
 
 _EPS = 1e-12  # slack for entry/exit parameters of a cell only touched at one point
+
+#: Arc length (m) before a chain point within which every point is a candidate predecessor.
+MIN_TIME_WINDOW_M = 200.0
+#: Waypoints of the best route so far that stay candidates beyond the window.
+MIN_TIME_ANCHORS = 2
+#: Arc length (m) from an anchor up to which it is tried at every point.
+MIN_TIME_DENSE_M = 500.0
+#: Beyond MIN_TIME_DENSE_M, points per doubling of the index distance at which an anchor is
+#: tried.
+MIN_TIME_CHECKPOINTS = 32
 
 
 class Simplification(str, Enum):
@@ -179,8 +213,11 @@ def _leg_time_bound(a, b, D, accel_thrust, g, accel_factor):
 
 
 @numba.njit(cache=True)
-def _min_time(discrete, ceiling, i0, j0, pts, D, accel_thrust, g, accel_factor):
-    """Shortest path over the chain's points, edges = connectable pairs, cost = leg bound."""
+def _min_time(discrete, ceiling, i0, j0, pts, D, accel_thrust, g, accel_factor, stats):
+    """Shortest path over the chain's points, edges = connectable pairs, cost = leg bound.
+
+    All O(N^2) pairs (the reference). stats[0] += connectable calls, stats[1] += cells.
+    """
     n = pts.shape[0]
     cost = np.full(n, np.inf)
     prev = np.full(n, -1, dtype=np.int64)
@@ -194,10 +231,18 @@ def _min_time(discrete, ceiling, i0, j0, pts, D, accel_thrust, g, accel_factor):
             c = cost[i] + t
             if c >= cost[j]:
                 continue
-            ok, _ = _segment_ok(discrete, ceiling, i0, j0, pts[i], pts[j], dummy, False)
+            ok, cells = _segment_ok(discrete, ceiling, i0, j0, pts[i], pts[j], dummy, False)
+            stats[0] += 1
+            stats[1] += cells
             if ok:
                 cost[j] = c
                 prev[j] = i
+    return _backtrack(prev, n), cost[n - 1]
+
+
+@numba.njit(cache=True)
+def _backtrack(prev, n):
+    """Indices from 0 to n - 1 along prev (a leading index != 0 if n - 1 is unreached)."""
     m = 0
     k = n - 1
     out = np.empty(n, dtype=np.int64)
@@ -205,12 +250,227 @@ def _min_time(discrete, ceiling, i0, j0, pts, D, accel_thrust, g, accel_factor):
         out[m] = k
         m += 1
         k = prev[k]
-    return out[:m][::-1].copy(), cost[n - 1]
+    return out[:m][::-1].copy()
+
+
+@numba.njit(cache=True, inline="always")
+def _first(keys, idx, a, b):
+    """Heap entry a comes out before entry b: smaller key, then the later chain point."""
+    return keys[a] < keys[b] or (keys[a] == keys[b] and idx[a] > idx[b])
+
+
+@numba.njit(cache=True)
+def _push(keys, idx, size, key, i):
+    """Binary min-heap of (key, chain index) in two arrays; returns the new size."""
+    keys[size] = key
+    idx[size] = i
+    pos = size
+    while pos > 0:
+        parent = (pos - 1) >> 1
+        if not _first(keys, idx, pos, parent):
+            break
+        keys[pos], keys[parent] = keys[parent], keys[pos]
+        idx[pos], idx[parent] = idx[parent], idx[pos]
+        pos = parent
+    return size + 1
+
+
+@numba.njit(cache=True)
+def _pop(keys, idx, size):
+    """Remove the root (read it first); returns the new size."""
+    size -= 1
+    keys[0] = keys[size]
+    idx[0] = idx[size]
+    pos = 0
+    while True:
+        c = 2 * pos + 1
+        if c >= size:
+            break
+        if c + 1 < size and _first(keys, idx, c + 1, c):
+            c += 1
+        if not _first(keys, idx, c, pos):
+            break
+        keys[pos], keys[c] = keys[c], keys[pos]
+        idx[pos], idx[c] = idx[c], idx[pos]
+        pos = c
+    return size
+
+
+@numba.njit(cache=True)
+def _min_time_window(discrete, ceiling, i0, j0, pts, D, accel_thrust, g, accel_factor,
+                     window_m, anchors, dense_m, checkpoints, stats):
+    """:func:`_min_time` over the bounded candidate edges of :func:`min_time_simplify`."""
+    n = pts.shape[0]
+    arc = np.zeros(n)
+    for k in range(1, n):
+        d0 = pts[k, 0] - pts[k - 1, 0]
+        d1 = pts[k, 1] - pts[k - 1, 1]
+        d2 = pts[k, 2] - pts[k - 1, 2]
+        arc[k] = arc[k - 1] + D * math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    cost = np.full(n, np.inf)
+    prev = np.full(n, -1, dtype=np.int64)
+    cost[0] = 0.0
+    dummy = np.empty((0, 4))
+    keys = np.empty(n + anchors + 1)
+    idx = np.empty(n + anchors + 1, dtype=np.int64)
+    lo = 0
+    for j in range(1, n):
+        while lo < j - 1 and arc[j] - arc[lo] > window_m:
+            lo += 1
+        size = 0
+        for i in range(lo, j):
+            if np.isfinite(cost[i]):
+                t = _leg_time_bound(pts[i], pts[j], D, accel_thrust, g, accel_factor)
+                if np.isfinite(t):
+                    size = _push(keys, idx, size, cost[i] + t, i)
+        a = prev[j - 1]
+        found = 0
+        while a >= 0 and found < anchors:
+            if a < lo:
+                found += 1
+                d = j - a
+                step = 1
+                if arc[j] - arc[a] > dense_m:
+                    p = 1
+                    while 2 * p <= d:
+                        p *= 2
+                    step = max(1, p // checkpoints)
+                if d % step == 0:
+                    t = _leg_time_bound(pts[a], pts[j], D, accel_thrust, g, accel_factor)
+                    if np.isfinite(t):
+                        size = _push(keys, idx, size, cost[a] + t, a)
+            a = prev[a]
+        while size > 0:
+            key = keys[0]
+            i = idx[0]
+            size = _pop(keys, idx, size)
+            ok, cells = _segment_ok(discrete, ceiling, i0, j0, pts[i], pts[j], dummy, False)
+            stats[0] += 1
+            stats[1] += cells
+            if ok:
+                cost[j] = key
+                prev[j] = i
+                break
+    return _backtrack(prev, n), cost[n - 1]
+
+
+@numba.njit(cache=True)
+def _bound_sum(pts, keep, D, accel_thrust, g, accel_factor):
+    total = 0.0
+    for m in range(keep.shape[0] - 1):
+        total += _leg_time_bound(pts[keep[m]], pts[keep[m + 1]], D, accel_thrust, g,
+                                 accel_factor)
+    return total
+
+
+@dataclass(frozen=True)
+class MinTimeSimplification:
+    """A min-time simplification and what it cost.
+
+    Attributes
+    ----------
+    indices : ndarray of int64, shape (M,)
+        Kept chain points, increasing, first 0 and last N - 1.
+    bound_s : float
+        Sum of the kept legs' thrust-limited sigma_3 duration bounds, seconds.
+    connectable_calls : int
+        Segments checked with the exact ``connectable`` test.
+    cells_checked : int
+        Grid cells those checks visited (the work of the pass).
+    exact : bool
+        Whether the pass considered every pair of chain points.
+    """
+
+    indices: np.ndarray
+    bound_s: float
+    connectable_calls: int
+    cells_checked: int
+    exact: bool
+
+
+def _chain_units(points_units) -> np.ndarray:
+    units = np.ascontiguousarray(points_units, dtype=np.float64)
+    if units.ndim != 2 or units.shape[1] != 3 or units.shape[0] < 2:
+        raise ValueError(f"need at least 2 points of 3 coordinates, got {units.shape}")
+    return units
+
+
+def _finish(grid, units, keep, total, stats, accel, exact) -> MinTimeSimplification:
+    consts = (float(grid.resolution_m), float(accel[0]), float(accel[1]),
+              float(SIGMA3_MAX_ACCEL))
+    if keep[0] != 0 or not np.isfinite(total):
+        # A raw edge of the chain is not connectable: fall back to the greedy pass, whose
+        # caller reports the offending segment.
+        keep = simplify_indices(grid, units)
+        total = float(_bound_sum(units, keep, *consts))
+    return MinTimeSimplification(keep, float(total), int(stats[0]), int(stats[1]), exact)
+
+
+def min_time_simplify(grid: SearchGrid, points_units, *, accel_thrust_m_s2: float,
+                      gravity_m_s2: float, window_m: float = MIN_TIME_WINDOW_M,
+                      anchors: int = MIN_TIME_ANCHORS, dense_m: float = MIN_TIME_DENSE_M,
+                      checkpoints: int = MIN_TIME_CHECKPOINTS) -> MinTimeSimplification:
+    """Minimum-estimated-time simplification, linear in the length of the chain.
+
+    The shortest path (sum of the legs' thrust-limited duration bounds) over the chain's
+    points with the bounded candidate edges of the module docstring, each checked with the
+    exact ``connectable`` test before it is used.
+
+    Parameters
+    ----------
+    grid : SearchGrid
+    points_units : array_like, shape (N, 3)
+        The chain (true start, A* nodes, true goal) in index units (x / D); consecutive
+        points must be connectable.
+    accel_thrust_m_s2 : float
+        4 b s_max^2 / m, the largest specific thrust.
+    gravity_m_s2 : float
+    window_m : float
+        Arc length, metres, before each point within which every chain point is a candidate
+        predecessor; ``inf`` makes the pass exact (and quadratic).
+    anchors : int
+        Waypoints of the best route so far kept as candidates beyond the window.
+    dense_m : float
+        Arc length, metres, from an anchor up to which it is tried at every point.
+    checkpoints : int
+        Beyond ``dense_m``, points per doubling of the index distance at which an anchor is
+        tried.
+
+    Returns
+    -------
+    MinTimeSimplification
+    """
+    units = _chain_units(points_units)
+    if not (window_m > 0 and dense_m >= 0 and anchors >= 0 and checkpoints >= 1):
+        raise ValueError("need window_m > 0, dense_m >= 0, anchors >= 0, checkpoints >= 1")
+    stats = np.zeros(2, dtype=np.int64)
+    accel = (float(accel_thrust_m_s2), float(gravity_m_s2))
+    keep, total = _min_time_window(
+        grid.discrete, grid.ceiling_k, grid.i0, grid.j0, units, float(grid.resolution_m),
+        accel[0], accel[1], float(SIGMA3_MAX_ACCEL), float(min(window_m, 1e300)),
+        int(anchors), float(min(dense_m, 1e300)), int(checkpoints), stats)
+    return _finish(grid, units, keep, total, stats, accel, exact=math.isinf(window_m))
+
+
+def min_time_simplify_exact(grid: SearchGrid, points_units, *, accel_thrust_m_s2: float,
+                            gravity_m_s2: float) -> MinTimeSimplification:
+    """The reference: the same shortest path over all O(N^2) pairs of the chain.
+
+    Parameters as :func:`min_time_simplify`. Its time grows with the square of the chain's
+    length (times the checked segments' lengths); for tests and benchmarks.
+    """
+    units = _chain_units(points_units)
+    stats = np.zeros(2, dtype=np.int64)
+    accel = (float(accel_thrust_m_s2), float(gravity_m_s2))
+    keep, total = _min_time(grid.discrete, grid.ceiling_k, grid.i0, grid.j0, units,
+                            float(grid.resolution_m), accel[0], accel[1],
+                            float(SIGMA3_MAX_ACCEL), stats)
+    return _finish(grid, units, keep, total, stats, accel, exact=True)
 
 
 def min_time_indices(grid: SearchGrid, points_units, *, accel_thrust_m_s2: float,
                      gravity_m_s2: float) -> np.ndarray:
-    """Minimum-estimated-time simplification of a chain of connectable points.
+    """Indices of :func:`min_time_simplify` with its default bounds.
 
     Parameters
     ----------
@@ -226,20 +486,11 @@ def min_time_indices(grid: SearchGrid, points_units, *, accel_thrust_m_s2: float
     -------
     ndarray of int64, shape (M,)
         Indices of the kept points, increasing, first 0 and last N - 1. Every kept segment
-        is connectable, and the sum of the legs' thrust-limited duration bounds is minimal
-        over all such subsets of the chain.
+        is connectable; on chains shorter than MIN_TIME_WINDOW_M the sum of the legs'
+        thrust-limited duration bounds is minimal over all such subsets of the chain.
     """
-    units = np.ascontiguousarray(points_units, dtype=np.float64)
-    if units.ndim != 2 or units.shape[1] != 3 or units.shape[0] < 2:
-        raise ValueError(f"need at least 2 points of 3 coordinates, got {units.shape}")
-    keep, total = _min_time(grid.discrete, grid.ceiling_k, grid.i0, grid.j0, units,
-                            float(grid.resolution_m), float(accel_thrust_m_s2),
-                            float(gravity_m_s2), float(SIGMA3_MAX_ACCEL))
-    if keep[0] != 0 or not np.isfinite(total):
-        # A raw edge of the chain is not connectable: fall back to the greedy pass, whose
-        # caller reports the offending segment.
-        return simplify_indices(grid, units)
-    return keep
+    return min_time_simplify(grid, points_units, accel_thrust_m_s2=accel_thrust_m_s2,
+                             gravity_m_s2=gravity_m_s2).indices
 
 
 def _to_units(grid: SearchGrid, p) -> np.ndarray:
