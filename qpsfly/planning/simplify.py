@@ -74,7 +74,7 @@ MIN_TIME_ANCHORS = 2
 MIN_TIME_DENSE_M = 500.0
 #: Beyond MIN_TIME_DENSE_M, points per doubling of the index distance at which an anchor is
 #: tried.
-MIN_TIME_CHECKPOINTS = 32
+MIN_TIME_CHECKPOINTS = 128
 
 
 class Simplification(str, Enum):
