@@ -22,7 +22,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from qpsfly.errors import PlanningError
 from qpsfly.frames import GeoPoint, LocalFrame
-from qpsfly.planning.astar import Weighting, astar, neighbour_offsets
+from qpsfly.planning.astar import BudgetExhausted, Weighting, astar, neighbour_offsets
 from qpsfly.planning.astar_reference import astar_reference
 from qpsfly.planning.grid import SearchGrid
 from qpsfly.planning.planner import plan_spatial, search_grid_for
@@ -333,6 +333,55 @@ def test_endpoint_errors_and_budget(scenes):
         plan_spatial(grid, start, goal, node_budget=500)
     with pytest.raises(PlanningError, match="same point"):
         plan_spatial(grid, start, start)
+
+
+def budget_error(grid, si, gi, budget, weight):
+    with pytest.raises(BudgetExhausted) as info:
+        astar(grid, si, gi, weight=weight, node_budget=budget)
+    return info.value
+
+
+@pytest.mark.parametrize("weight", [1.0, 2.0])
+def test_budget_exhausted_is_one_line_with_the_search_figures(scenes, weight):
+    emap, _frame, start, goal, _h = scenes[0]
+    grid = search_grid_for(emap)
+    si, gi = grid.index_of(start), grid.index_of(goal)
+    grid = grid.with_top(max(si[2], gi[2]))
+    full = astar(grid, si, gi, weight=weight)
+    straight = emap.resolution * math.dist(si, gi)
+    closest = []
+    for budget in (40, full.nodes // 4, full.nodes // 2, full.nodes - 1):
+        err = budget_error(grid, si, gi, budget, weight)
+        assert isinstance(err, PlanningError)
+        msg = str(err)
+        assert "\n" not in msg
+        assert msg.startswith(f"A* node budget of {budget} nodes exhausted after "
+                              f"{err.expansions} expansions: ")
+        assert f"the closest node expanded is {err.closest_m:.1f} m from the goal" in msg
+        assert f"{straight:.1f} m in a straight line from the start" in msg
+        assert err.node_budget == budget and err.nodes == budget
+        assert err.straight_m == pytest.approx(straight, rel=1e-12)
+        assert 0 < err.expansions <= budget < full.nodes
+        # In metres, not in weighted heuristic units: never farther than the start.
+        assert 0.0 < err.closest_m <= straight + 1e-9
+        closest.append(err.closest_m)
+    # More budget, a longer prefix of the same search: it gets at least as close.
+    assert all(b <= a for a, b in itertools.pairwise(closest))
+    assert closest[-1] < closest[0]
+
+
+def test_budget_exhausted_through_the_cli_is_one_line(tmp_path, capsys):
+    from test_planning_cli import las_mission
+
+    from qpsfly.app.cli import main
+
+    mission = las_mission(tmp_path, extra="[planner]\nnode_budget = 300", name="tiny")
+    code = main(["plan", str(mission), "-o", str(tmp_path / "plan.json")])
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.startswith("qpsfly: error:")]
+    assert code == 2 and len(lines) == 1 and "Traceback" not in err, err
+    assert "A* node budget of 300 nodes exhausted after" in lines[0]
+    assert "% of the way" in lines[0]
 
 
 def test_no_corner_cutting_through_a_diagonal_gap():

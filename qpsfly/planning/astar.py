@@ -21,7 +21,10 @@ their allowed band too (no corner cutting), which makes every edge of the search
 ``connectable`` in the exact sense of :mod:`qpsfly.planning.simplify`.
 
 The search runs in chunks of expansions so the caller can show progress; the node budget
-(nodes stored, i.e. memory) turns an unreachable goal into :class:`PlanningError`.
+(nodes stored, i.e. memory) turns an unreachable goal into :class:`PlanningError`. A search
+that reaches the budget raises :class:`BudgetExhausted`, one line with its figures: nodes and
+expansions used, the budget, and how far it got (the closest expanded node's straight
+distance to the goal, against the start's).
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ import numpy as np
 from qpsfly.errors import PlanningError
 from qpsfly.planning.grid import SearchGrid
 
-__all__ = ["AStarResult", "Weighting", "astar", "neighbour_offsets"]
+__all__ = ["AStarResult", "BudgetExhausted", "Weighting", "astar", "neighbour_offsets"]
 
 
 class Weighting(str, Enum):
@@ -75,6 +78,38 @@ class AStarResult:
     @property
     def expansions_per_s(self) -> float:
         return self.expansions / self.wall_s if self.wall_s > 0 else float("inf")
+
+
+class BudgetExhausted(PlanningError):
+    """The search stored ``node_budget`` nodes without reaching the goal.
+
+    Attributes
+    ----------
+    node_budget : int
+    nodes : int
+        Nodes stored when the search stopped.
+    expansions : int
+        Nodes closed.
+    closest_m : float
+        Straight distance from the expanded node nearest the goal to the goal, metres.
+    straight_m : float
+        Straight distance from the start node to the goal node, metres.
+    """
+
+    def __init__(self, *, node_budget: int, nodes: int, expansions: int, closest_m: float,
+                 straight_m: float) -> None:
+        self.node_budget = node_budget
+        self.nodes = nodes
+        self.expansions = expansions
+        self.closest_m = closest_m
+        self.straight_m = straight_m
+        done = 1.0 - closest_m / straight_m if straight_m > 0 else 1.0
+        super().__init__(
+            f"A* node budget of {node_budget} nodes exhausted after {expansions} expansions: "
+            f"the closest node expanded is {closest_m:.1f} m from the goal, which is "
+            f"{straight_m:.1f} m in a straight line from the start ({100 * done:.0f}% of the "
+            f"way); raise [planner] node_budget or weight, or the goal is unreachable"
+        )
 
 
 def neighbour_offsets() -> np.ndarray:
@@ -380,9 +415,10 @@ def astar(
 
     Raises
     ------
+    BudgetExhausted
+        ``node_budget`` nodes stored without reaching the goal (a :class:`PlanningError`).
     PlanningError
-        Endpoint outside the map / in obstacle space / above the ceiling, goal unreachable,
-        budget exhausted.
+        Endpoint outside the map / in obstacle space / above the ceiling, goal unreachable.
     """
     weighting = Weighting(weighting)
     if not (math.isfinite(weight) and weight >= 1.0):
@@ -476,16 +512,17 @@ def astar(
         break
     wall = time.perf_counter() - t0
     expansions, n_nodes = int(counters[_EXPANSIONS]), int(counters[_N_NODES])
+    # hmin is in heuristic units, weight * D * (index distance): back to metres.
+    closest_m, straight_m = float(hmin[0]) / weight, eh / weight
     if status == _BUDGET:
-        raise PlanningError(
-            f"A* node budget of {node_budget} nodes exhausted after {expansions} expansions "
-            f"without reaching the goal (raise [planner] node_budget, or the goal is "
-            f"unreachable)"
-        )
+        raise BudgetExhausted(node_budget=int(node_budget), nodes=n_nodes,
+                              expansions=expansions, closest_m=closest_m,
+                              straight_m=straight_m)
     if status == _EXHAUSTED:
         ceiling = " under the max_altitude_agl ceiling" if grid.has_ceiling else ""
         raise PlanningError(
             f"goal {goal} unreachable{ceiling}: search exhausted after {expansions} expansions"
+            f" (the closest node expanded is {closest_m:.1f} m from the goal)"
         )
     # Walk parents back from the goal.
     chain = []
