@@ -20,7 +20,8 @@ gated. ``--reference-max-km`` also runs the exact O(N^2) pass on the missions up
 length and compares.
 
     python tools/bench_scale_plan.py [--lengths-km 1 2 4 8 16] [--timing-km 10]
-                                     [--reference-max-km 4] [--workers 2] [--seed N]
+                                     [--reference-max-km 4] [--weight W] [--node-budget N]
+                                     [--workers 2] [--seed N]
 """
 
 from __future__ import annotations
@@ -143,6 +144,10 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=DEFAULT_SEED)
     ap.add_argument("--repeat", type=int, default=3,
                     help="timed runs of the min-time pass per length (best is reported)")
+    ap.add_argument("--weight", type=float, default=None,
+                    help="A* weight w (default: the mission's 1.1; 1 is plain A*)")
+    ap.add_argument("--node-budget", type=int, default=None,
+                    help="A* node budget (default: the mission's)")
     ap.add_argument("--reference-max-km", type=float, default=0.0,
                     help="also run the exact O(N^2) pass on missions up to this length")
     args = ap.parse_args(argv)
@@ -164,8 +169,10 @@ def main(argv=None) -> int:
     mission = load_mission(REPO / "missions" / "ua_campus_nolimits.toml")
     qps = mission.qps
     settings = TimingSettings.from_mission(mission)
-    kw = {"weight": mission.planner.weight, "weighting": mission.planner.weighting,
-          "node_budget": mission.planner.node_budget}
+    kw = {"weight": mission.planner.weight if args.weight is None else args.weight,
+          "weighting": mission.planner.weighting,
+          "node_budget": mission.planner.node_budget if args.node_budget is None
+          else args.node_budget}
     pass_kw = {"accel_thrust_m_s2": qps.max_thrust_n / qps.mass_kg,
                "gravity_m_s2": qps.gravity_m_s2}
 
