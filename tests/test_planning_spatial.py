@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import pickle
 
 import laspy
 import numpy as np
@@ -365,6 +366,9 @@ def test_budget_exhausted_is_one_line_with_the_search_figures(scenes, weight):
         # In metres, not in weighted heuristic units: never farther than the start.
         assert 0.0 < err.closest_m <= straight + 1e-9
         closest.append(err.closest_m)
+    again = pickle.loads(pickle.dumps(err))  # e.g. out of a process pool
+    assert type(again) is BudgetExhausted and str(again) == str(err)
+    assert again.closest_m == err.closest_m
     # More budget, a longer prefix of the same search: it gets at least as close.
     assert all(b <= a for a, b in itertools.pairwise(closest))
     assert closest[-1] < closest[0]

@@ -96,7 +96,7 @@ class BudgetExhausted(PlanningError):
         Straight distance from the start node to the goal node, metres.
     """
 
-    def __init__(self, *, node_budget: int, nodes: int, expansions: int, closest_m: float,
+    def __init__(self, node_budget: int, nodes: int, expansions: int, closest_m: float,
                  straight_m: float) -> None:
         self.node_budget = node_budget
         self.nodes = nodes
@@ -110,6 +110,11 @@ class BudgetExhausted(PlanningError):
             f"{straight_m:.1f} m in a straight line from the start ({100 * done:.0f}% of the "
             f"way); raise [planner] node_budget or weight, or the goal is unreachable"
         )
+
+    def __reduce__(self):
+        # Rebuilt from its figures (a process pool pickles it), not from the message.
+        return (type(self), (self.node_budget, self.nodes, self.expansions, self.closest_m,
+                             self.straight_m))
 
 
 def neighbour_offsets() -> np.ndarray:
