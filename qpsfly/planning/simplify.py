@@ -32,7 +32,8 @@ pass (:func:`min_time_simplify`) bounds the predecessors of each point j:
 For each j the candidates are tried best first (by their cost to j if the segment were
 connectable), and the first one that ``connectable`` accepts is j's best predecessor: the
 result is the exact shortest path over the candidate edges, every kept segment passes the
-exact test, and the work per point is bounded, so the pass is linear in the path length.
+exact test, and the work per point is bounded by the window and, for long legs, by the
+logarithm of their length: the pass is near-linear in the path length.
 """
 
 from __future__ import annotations
