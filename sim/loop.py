@@ -384,6 +384,9 @@ class SitlVehicle:
         """Run until ``stop_event`` is set or ``duration_s`` of sim time has passed."""
         stop = stop_event or threading.Event()
         cfg = self.config
+        # the first step after a fresh install compiles the physics for seconds: done before
+        # the endpoint exists, so the first heartbeat means the vehicle can answer
+        self.vehicle.warm_up()
         self.endpoint = MavlinkEndpoint(
             cfg.sysid, MAV_COMP_ID_AUTOPILOT1, cfg.outputs, signing_key=cfg.signing_key,
             bind_host=cfg.bind_host,

@@ -338,6 +338,16 @@ class Vehicle:
             self.outbox.append(build_message("LOCAL_POSITION_NED", self.snapshot()))
         return block
 
+    def warm_up(self) -> None:
+        """Compile (or load from numba's cache) the physics the loop steps, and leave the
+        simulation exactly as it was."""
+        snapshot = self.sim.snapshot()
+        per_stride = self.sim.extrema_per_stride
+        self.sim.extrema_per_stride = True
+        self.sim.advance(1)
+        self.sim.extrema_per_stride = per_stride
+        self.sim.restore(snapshot)
+
     def terrain_clear_until_s(self, end_s: float, chunk_s: float) -> float:
         """Sim time until which the reference keeps BATCH_CLEARANCE_M above the terrain
         around it (:meth:`sim.landing.LandingSite.clear_above`), sampled every ``chunk_s``

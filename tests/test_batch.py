@@ -60,7 +60,7 @@ def test_batch_keeps_every_pair_and_the_impossible_one_is_a_row(tmp_path):
         assert r["plan_wall_s"] > 0 and r["trajectory"] == "full_stop"
         # flown by a SITL process in AUTO, its log checked against the plan and the map:
         # the row holds the verdict `qpsfly check` gives that log
-        assert r["fly_status"] == "completed", r
+        assert r["fly_status"] == "completed", (r["fly_status"], r["check_failed"])
         log = out / "flights" / f"pair-{r['pair_index']:05d}.mcap"
         assert r["log"] == str(log.resolve())
         plan = tmp_path / "plan.json"
