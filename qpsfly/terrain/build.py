@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +16,15 @@ from qpsfly.terrain.las import LasTile, parse_crs_override
 from qpsfly.terrain.raster import CellMaxGrid, GridGeometry, fill_holes
 from qpsfly.terrain.synthetic import GENERATOR_VERSION, SYNTHETIC_SEED, synthesize
 
-__all__ = ["MAX_CELLS", "build_map", "build_mission_map", "default_cache_dir"]
+__all__ = [
+    "MAX_CELLS",
+    "Dsm",
+    "build_dsm",
+    "build_map",
+    "build_mission_dsm",
+    "build_mission_map",
+    "default_cache_dir",
+]
 
 #: Refuse maps beyond this many cells (about 2.4 GB of working memory).
 MAX_CELLS = 100_000_000
@@ -35,18 +44,96 @@ def _fmt_bounds(b) -> str:
     return f"x {b[0]:.1f}..{b[2]:.1f}, y {b[1]:.1f}..{b[3]:.1f} m ENU"
 
 
-def build_map(
+@dataclass(frozen=True)
+class Dsm:
+    """The DSM M of a set of tiles, before any expansion.
+
+    Attributes
+    ----------
+    elevation : numpy.ndarray, float64, shape (ny, nx)
+        M, metres AMSL, indexed ``[j - j0, i - i0]``, holes filled (every cell finite).
+    geometry : GridGeometry
+        Which Eq. F cells it covers (i0, j0, nx, ny, D).
+    frame : LocalFrame
+        The local ENU frame the cells are in.
+    meta : dict
+        JSON-able provenance (origin, UTM EPSG, sources, point counts, ...).
+    """
+
+    elevation: np.ndarray
+    geometry: GridGeometry
+    frame: LocalFrame
+    meta: dict
+
+
+def _same_crs(a, b) -> bool:
+    if a.crs.equals(b.crs, ignore_axis_order=True):
+        return True
+    ea, eb = a.epsg, b.epsg
+    return ea is not None and ea == eb
+
+
+def _convex_overlap_m(p: np.ndarray, q: np.ndarray) -> float:
+    """Smallest penetration depth (metres) of two convex polygons (k, 2) over the separating
+    axes of their edges: <= 0 when they are disjoint or only touch."""
+    depth = np.inf
+    for poly in (p, q):
+        edges = np.roll(poly, -1, axis=0) - poly
+        normals = np.column_stack([-edges[:, 1], edges[:, 0]])
+        lengths = np.hypot(normals[:, 0], normals[:, 1])
+        normals = normals[lengths > 0] / lengths[lengths > 0, None]
+        for n in normals:
+            pa, qa = p @ n, q @ n
+            depth = min(depth, min(pa.max(), qa.max()) - max(pa.min(), qa.min()))
+    return float(depth)
+
+
+def check_tiles(tiles, resolution: float) -> None:
+    """Refuse a tile with no points, and tiles in different CRSs whose footprints overlap.
+
+    Two deliveries of the same ground in two CRSs are almost always a labelling mistake
+    (one of them is off by a datum or a unit), and their mosaic would keep the higher of two
+    disagreeing surfaces. Footprints are the header rectangles mapped to ENU; they overlap
+    when they share more than one cell width ``resolution`` (metres) of ground, so tiles
+    that only touch along a zone boundary are accepted.
+
+    Raises
+    ------
+    TerrainError
+    """
+    for tile in tiles:
+        if tile.point_count == 0:
+            raise TerrainError(f"{tile.path}: tile has no points")
+    for n, a in enumerate(tiles):
+        for b in tiles[n + 1:]:
+            if _same_crs(a, b):
+                continue
+            if not _overlaps(a.bounds_enu, b.bounds_enu):
+                continue
+            depth = _convex_overlap_m(a.footprint_enu, b.footprint_enu)
+            if depth > resolution:
+                raise TerrainError(
+                    f"{a.path} ({a.crs.name}) and {b.path} ({b.crs.name}) overlap by "
+                    f"{depth:.1f} m but are in different CRSs; reproject one of them or "
+                    "pass --crs if one is mislabelled"
+                )
+
+
+def build_dsm(
     files: Sequence,
     frame: LocalFrame,
     *,
     resolution: float = 1.0,
-    clearance: float = 1.0,
     crs=None,
     bounds_enu=None,
     progress: Progress | None = None,
     chunk_size: int = 2_000_000,
-) -> ElevationMap:
-    """Mosaic LAS/LAZ tiles into an elevation map on the grid of Eq. F.
+) -> Dsm:
+    """Mosaic LAS/LAZ tiles into the DSM M on the grid of Eq. F (no expansion).
+
+    Points are streamed ``chunk_size`` at a time (laspy's chunk iterator), so memory does not
+    grow with the number of points; it grows with the area: about 34 bytes per cell during
+    the hole fill.
 
     Parameters
     ----------
@@ -56,8 +143,6 @@ def build_map(
         The local ENU frame of the map.
     resolution : float
         D, metres.
-    clearance : float
-        r = epsilon + delta, metres, for the expansion M_E.
     crs : str or pyproj.CRS, optional
         Override the files' CRS (required for files without one).
     bounds_enu : (xmin, ymin, xmax, ymax), optional
@@ -69,23 +154,23 @@ def build_map(
 
     Returns
     -------
-    ElevationMap
+    Dsm
 
     Raises
     ------
     TerrainError
-        Missing, truncated or non-LAS file; no CRS; a tile not overlapping the area; no
-        points left after dropping noise and withheld returns.
+        Missing, truncated or non-LAS file; no CRS; a tile with no points; tiles in different
+        CRSs that overlap; a tile not overlapping the area; no points left after dropping
+        noise and withheld returns.
     """
     progress = progress or _no_progress
     if not files:
         raise TerrainError("no LAS/LAZ files given")
     if not (np.isfinite(resolution) and resolution > 0):
         raise TerrainError(f"resolution must be > 0 metres, got {resolution!r}")
-    if not (np.isfinite(clearance) and clearance >= 0):
-        raise TerrainError(f"clearance must be >= 0 metres, got {clearance!r}")
     crs = parse_crs_override(crs)
     tiles = [LasTile(path, frame, crs) for path in files]
+    check_tiles(tiles, resolution)
     tile_bounds = [tile.bounds_enu for tile in tiles]
     if bounds_enu is None:
         area = (
@@ -145,8 +230,8 @@ def build_map(
     maxima = grid.maxima
     data_cells = int(np.isfinite(maxima).sum())
     elevation, n_filled = fill_holes(maxima)
+    del grid, maxima
     progress("fill", 1.0)
-    progress("expand", 0.0)
     meta = {
         "origin": list(frame.origin.as_tuple()),
         "utm_epsg": frame.utm_epsg,
@@ -160,8 +245,47 @@ def build_map(
         "fill": "highest neighbour, ring by ring",
         "vertical_datum": "file heights taken as AMSL (no geoid shift)",
     }
+    return Dsm(elevation, geometry, frame, meta)
+
+
+def build_map(
+    files: Sequence,
+    frame: LocalFrame,
+    *,
+    resolution: float = 1.0,
+    clearance: float = 1.0,
+    crs=None,
+    bounds_enu=None,
+    progress: Progress | None = None,
+    chunk_size: int = 2_000_000,
+) -> ElevationMap:
+    """Mosaic LAS/LAZ tiles into an in-memory elevation map (M, M_E, M_E').
+
+    Parameters
+    ----------
+    files, frame, resolution, crs, bounds_enu, progress, chunk_size
+        As :func:`build_dsm`.
+    clearance : float
+        r = epsilon + delta, metres, for the expansion M_E.
+
+    Returns
+    -------
+    ElevationMap
+
+    Raises
+    ------
+    TerrainError
+        As :func:`build_dsm`.
+    """
+    if not (np.isfinite(clearance) and clearance >= 0):
+        raise TerrainError(f"clearance must be >= 0 metres, got {clearance!r}")
+    dsm = build_dsm(files, frame, resolution=resolution, crs=crs, bounds_enu=bounds_enu,
+                    progress=progress, chunk_size=chunk_size)
+    progress = progress or _no_progress
+    progress("expand", 0.0)
+    g = dsm.geometry
     emap = ElevationMap.from_elevation(
-        elevation, geometry.i0, geometry.j0, resolution, clearance, meta=meta
+        dsm.elevation, g.i0, g.j0, resolution, clearance, meta=dsm.meta
     )
     progress("expand", 1.0)
     return emap
@@ -187,6 +311,78 @@ def synthetic_tile(name: str, cache_dir=None, progress: Progress | None = None) 
         synthesize(name, path, seed=SYNTHETIC_SEED)
         progress("synthesize", 1.0)
     return path
+
+
+def _mission_area(mission, files, crs, cache_dir, progress):
+    """(files, crop box, mission box) of a mission: the start-goal box grown by the margin,
+    intersected with the data."""
+    frame = mission.frame
+    spec = mission.terrain
+    if files is None:
+        files = (
+            [synthetic_tile(spec.synthetic.value, cache_dir, progress)] if spec.synthetic
+            else spec.files
+        )
+    ends = np.vstack([mission.start_enu, mission.goal_enu])
+    margin = spec.margin_m
+    box = (
+        ends[:, 0].min() - margin,
+        ends[:, 1].min() - margin,
+        ends[:, 0].max() + margin,
+        ends[:, 1].max() + margin,
+    )
+    tiles = [LasTile(path, frame, crs) for path in files]
+    data = [t.bounds_enu for t in tiles]
+    data_union = (
+        min(b[0] for b in data),
+        min(b[1] for b in data),
+        max(b[2] for b in data),
+        max(b[3] for b in data),
+    )
+    crop = (
+        max(box[0], data_union[0]),
+        max(box[1], data_union[1]),
+        min(box[2], data_union[2]),
+        min(box[3], data_union[3]),
+    )
+    if not (crop[0] <= crop[2] and crop[1] <= crop[3]):
+        raise TerrainError(
+            f"mission area ({_fmt_bounds(box)}) does not overlap the terrain data "
+            f"({_fmt_bounds(data_union)})"
+        )
+    return files, crop, box
+
+
+def build_mission_dsm(
+    mission,
+    *,
+    cache_dir=None,
+    progress: Progress | None = None,
+    files: Sequence | None = None,
+    crs=None,
+    resolution: float | None = None,
+) -> Dsm:
+    """The DSM M a mission flies over (the crop of :func:`build_mission_map`, no expansion).
+
+    Parameters
+    ----------
+    mission : qpsfly.mission.Mission
+    cache_dir, progress, files, crs, resolution
+        As :func:`build_mission_map`.
+
+    Raises
+    ------
+    TerrainError
+        As :func:`build_dsm`; also when the mission area misses the data.
+    """
+    crs = parse_crs_override(crs if crs is not None else mission.terrain.crs)
+    resolution = float(resolution if resolution is not None else mission.terrain.resolution_m)
+    files, crop, box = _mission_area(mission, files, crs, cache_dir, progress)
+    dsm = build_dsm(files, mission.frame, resolution=resolution, crs=crs, bounds_enu=crop,
+                    progress=progress)
+    dsm.meta["mission"] = mission.name
+    dsm.meta["mission_box_enu"] = [float(v) for v in box]
+    return dsm
 
 
 def build_mission_map(
@@ -220,61 +416,29 @@ def build_mission_map(
         As :func:`build_map`; also when the mission area misses the data, or start or goal
         lies outside the map or not above M_E.
     """
-    frame = mission.frame
-    spec = mission.terrain
-    if files is None:
-        files = (
-            [synthetic_tile(spec.synthetic.value, cache_dir, progress)] if spec.synthetic
-            else spec.files
-        )
-    crs = crs if crs is not None else spec.crs
-    resolution = float(resolution if resolution is not None else spec.resolution_m)
     clearance = float(clearance if clearance is not None else mission.safety.clearance_m)
-    ends = np.vstack([mission.start_enu, mission.goal_enu])
-    margin = spec.margin_m
-    box = (
-        ends[:, 0].min() - margin,
-        ends[:, 1].min() - margin,
-        ends[:, 0].max() + margin,
-        ends[:, 1].max() + margin,
+    if not (np.isfinite(clearance) and clearance >= 0):
+        raise TerrainError(f"clearance must be >= 0 metres, got {clearance!r}")
+    dsm = build_mission_dsm(mission, cache_dir=cache_dir, progress=progress, files=files,
+                            crs=crs, resolution=resolution)
+    (progress or _no_progress)("expand", 0.0)
+    g = dsm.geometry
+    emap = ElevationMap.from_elevation(
+        dsm.elevation, g.i0, g.j0, g.resolution_m, clearance, meta=dsm.meta
     )
-    override = parse_crs_override(crs)
-    tiles = [LasTile(path, frame, override) for path in files]
-    data = [t.bounds_enu for t in tiles]
-    data_union = (
-        min(b[0] for b in data),
-        min(b[1] for b in data),
-        max(b[2] for b in data),
-        max(b[3] for b in data),
-    )
-    crop = (
-        max(box[0], data_union[0]),
-        max(box[1], data_union[1]),
-        min(box[2], data_union[2]),
-        min(box[3], data_union[3]),
-    )
-    if not (crop[0] <= crop[2] and crop[1] <= crop[3]):
-        raise TerrainError(
-            f"mission area ({_fmt_bounds(box)}) does not overlap the terrain data "
-            f"({_fmt_bounds(data_union)})"
-        )
-    emap = build_map(
-        files,
-        frame,
-        resolution=resolution,
-        clearance=clearance,
-        crs=override,
-        bounds_enu=crop,
-        progress=progress,
-    )
-    emap.meta["mission"] = mission.name
-    emap.meta["mission_box_enu"] = [float(v) for v in box]
-    for label, point, enu in (("start", mission.start, ends[0]), ("goal", mission.goal, ends[1])):
-        check_endpoint(emap, label, point, enu)
+    (progress or _no_progress)("expand", 1.0)
+    check_mission_endpoints(emap, mission)
     return emap
 
 
-def check_endpoint(emap: ElevationMap, label: str, point, enu) -> None:
+def check_mission_endpoints(emap, mission) -> None:
+    """:func:`check_endpoint` for the mission's start and goal."""
+    ends = (mission.start_enu, mission.goal_enu)
+    for label, point, enu in (("start", mission.start, ends[0]), ("goal", mission.goal, ends[1])):
+        check_endpoint(emap, label, point, enu)
+
+
+def check_endpoint(emap, label: str, point, enu) -> None:
     """TerrainError unless ``enu`` (3,) is inside the map and strictly above M_E there."""
     x, y, z = (float(v) for v in enu)
     where = f"{label} ({point.lat_deg:.7f}, {point.lon_deg:.7f}, {point.alt_m:g} m AMSL)"

@@ -214,6 +214,22 @@ class LasTile:
         oe, on = self.frame.origin_utm
         return (e0 - oe, n0 - on, e1 - oe, n1 - on)
 
+    @property
+    def footprint_enu(self) -> np.ndarray:
+        """The header rectangle's corners in ENU metres, shape (4, 2), counter-clockwise."""
+        mins, maxs = self.header.mins, self.header.maxs
+        x = np.array([mins[0], maxs[0], maxs[0], mins[0]], dtype=np.float64)
+        y = np.array([mins[1], mins[1], maxs[1], maxs[1]], dtype=np.float64)
+        e, n = self._to_enu_xy(x, y)
+        return np.column_stack([e, n])
+
+    @property
+    def epsg(self) -> int | None:
+        """The EPSG code of the tile's CRS, if pyproj finds one (computed once)."""
+        if not hasattr(self, "_epsg"):
+            self._epsg = self.crs.to_epsg()
+        return self._epsg
+
     def describe(self) -> dict:
         """JSON-able summary for map meta."""
         return {
@@ -224,7 +240,7 @@ class LasTile:
             "point_count": self.point_count,
             "crs": self.crs.name,
             "crs_source": self.crs_source,
-            "crs_epsg": self.crs.to_epsg(),
+            "crs_epsg": self.epsg,
             "horizontal_crs": self.units.horizontal.name,
             "vertical_to_m": self.units.vertical_to_m,
             "vertical_unit_source": self.units.vertical_source,

@@ -23,9 +23,11 @@ def register(subparsers) -> None:
 
     build = sub.add_parser(
         "build",
-        help="LAS/LAZ tiles -> map.npz",
-        description="Mosaic LAS/LAZ tiles into map.npz (M, M_E, M_E'). With --mission and no "
-        "FILE, the mission's own terrain (files or the synthetic site) is used.",
+        help="LAS/LAZ tiles -> map.npz or map.tif",
+        description="Mosaic LAS/LAZ tiles into map.npz (M, M_E, M_E', in memory) or, when the "
+        "output ends in .tif, into map.tif: M alone as a tiled Cloud-Optimized GeoTIFF, "
+        "M_E and M_E' computed per tile when first used (any clearance). With --mission and "
+        "no FILE, the mission's own terrain (files or the synthetic site) is used.",
     )
     build.add_argument("files", nargs="*", metavar="FILE", help="LAS/LAZ tiles")
     where = build.add_mutually_exclusive_group(required=True)
@@ -34,7 +36,11 @@ def register(subparsers) -> None:
     build.add_argument("--crs", help="CRS of the files (overrides theirs), e.g. EPSG:2868")
     build.add_argument("--resolution", type=float, metavar="D", help="cell size, metres")
     build.add_argument("--clearance", type=float, metavar="R", help="r = eps + delta, metres")
-    build.add_argument("-o", "--output", required=True, metavar="map.npz")
+    build.add_argument("-o", "--output", required=True, metavar="map.npz|map.tif",
+                       help="output map; .tif/.tiff writes a Cloud-Optimized GeoTIFF")
+    build.add_argument("--tile-cells", type=int, default=None, metavar="N",
+                       help="map.tif internal tile edge, cells (a multiple of 16, >= 128; "
+                       "default 512)")
     build.add_argument(
         "--progress",
         action="store_true",
@@ -42,8 +48,8 @@ def register(subparsers) -> None:
     )
     build.set_defaults(func=_cmd_build)
 
-    info = sub.add_parser("info", help="describe a map.npz")
-    info.add_argument("map", metavar="map.npz")
+    info = sub.add_parser("info", help="describe a map.npz or map.tif")
+    info.add_argument("map", metavar="map.npz|map.tif")
     info.add_argument("--json", action="store_true", help="print as JSON")
     info.set_defaults(func=_cmd_info)
 
@@ -93,11 +99,15 @@ def _check_output_dir(output: str) -> None:
 
 def _cmd_build(args: argparse.Namespace) -> int:
     from qpsfly.app.progress import Progress
-    from qpsfly.terrain.build import build_map, build_mission_map
+    from qpsfly.terrain.tiled import is_tiled_path
 
     _check_output_dir(args.output)
     resolution = _positive("resolution", args.resolution)
     clearance = _positive("clearance", args.clearance, allow_zero=True)
+    if is_tiled_path(args.output):
+        return _build_tiled(args, resolution, clearance)
+    from qpsfly.terrain.build import build_map, build_mission_map
+
     progress = Progress("terrain: ", quiet=not (args.progress or sys.stderr.isatty()))
     try:
         if args.mission:
@@ -138,6 +148,49 @@ def _cmd_build(args: argparse.Namespace) -> int:
     return 0
 
 
+def _build_tiled(args: argparse.Namespace, resolution, clearance) -> int:
+    """``terrain build -o map.tif``: the DSM M as a COG; with --mission, the endpoints are
+    checked against M_E of the mission's clearance (or --clearance), computed per tile."""
+    from qpsfly.app.progress import Progress
+    from qpsfly.terrain.build import build_dsm, build_mission_dsm, check_mission_endpoints
+    from qpsfly.terrain.tiled import BLOCK, TiledMap, write_dsm
+
+    block = BLOCK if args.tile_cells is None else args.tile_cells
+    if block < 128 or block % 16:
+        raise TerrainError(f"--tile-cells must be a multiple of 16 and >= 128, got {block}")
+    progress = Progress("terrain: ", quiet=not (args.progress or sys.stderr.isatty()))
+    mission = None
+    try:
+        if args.mission:
+            from qpsfly.mission import load_mission
+
+            mission = load_mission(args.mission)
+            dsm = build_mission_dsm(mission, progress=progress, files=args.files or None,
+                                    crs=args.crs, resolution=resolution)
+        else:
+            from qpsfly.frames import LocalFrame
+
+            if not args.files:
+                raise TerrainError("terrain build: give FILE... (or --mission M.toml)")
+            frame = LocalFrame(_parse_origin(args.origin))
+            dsm = build_dsm(args.files, frame, resolution=resolution or 1.0, crs=args.crs,
+                            progress=progress)
+        write_dsm(args.output, dsm, progress=progress, block=block)
+    finally:
+        progress.close()
+    g = dsm.geometry
+    if mission is not None:
+        r = mission.safety.clearance_m if clearance is None else clearance
+        with TiledMap.open(args.output) as tiled:
+            check_mission_endpoints(tiled.layers(r), mission)
+    print(
+        f"wrote {args.output}: {g.nx} x {g.ny} cells at {g.resolution_m:g} m (Cloud-Optimized "
+        f"GeoTIFF, M only), {dsm.meta.get('points_kept', 0)} returns kept of "
+        f"{dsm.meta.get('points_total', 0)}"
+    )
+    return 0
+
+
 def map_summary(emap) -> dict:
     """JSON-able description of a map (what ``terrain info`` prints)."""
     import numpy as np
@@ -161,7 +214,44 @@ def map_summary(emap) -> dict:
     }
 
 
+def tiled_summary(tiled) -> dict:
+    """JSON-able description of a map.tif (what ``terrain info`` prints)."""
+    return {
+        "format": "map.tif (Cloud-Optimized GeoTIFF, M only)",
+        "shape": [tiled.ny, tiled.nx],
+        "i0": tiled.i0,
+        "j0": tiled.j0,
+        "resolution_m": tiled.resolution,
+        "bounds_enu_m": list(tiled.bounds_enu),
+        "tile_cells": tiled.block,
+        "tiles": list(tiled.n_tiles),
+        "meta": tiled.meta,
+    }
+
+
 def _cmd_info(args: argparse.Namespace) -> int:
+    from qpsfly.terrain.tiled import TiledMap, is_tiled_path
+
+    if is_tiled_path(args.map):
+        with TiledMap.open(args.map) as tiled:
+            summary = tiled_summary(tiled)
+        if args.json:
+            print(json.dumps(summary, indent=2, sort_keys=True))
+            return 0
+        b = summary["bounds_enu_m"]
+        print("\n".join([
+            f"map:        {args.map} ({summary['format']})",
+            (f"shape:      {tiled.ny} rows x {tiled.nx} columns (i0 = {tiled.i0}, "
+             f"j0 = {tiled.j0})"),
+            f"resolution: {tiled.resolution:g} m",
+            (f"tiles:      {summary['tiles'][0]} x {summary['tiles'][1]} of {tiled.block} x "
+             f"{tiled.block} cells; M_E, M_E' computed per tile on first use"),
+            (f"bounds:     x {b[0]:.1f} .. {b[2]:.1f} m, y {b[1]:.1f} .. {b[3]:.1f} m "
+             "(local ENU)"),
+            "meta:       " + json.dumps(tiled.meta, indent=2, sort_keys=True).replace(
+                "\n", "\n  "),
+        ]))
+        return 0
     from qpsfly.terrain.elevation_map import ElevationMap
 
     emap = ElevationMap.load(args.map)

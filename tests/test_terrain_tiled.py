@@ -1,0 +1,247 @@
+"""map.tif: four real LAZ tiles -> a Cloud-Optimized GeoTIFF, the lazy per-tile M_E / M_E'
+(equal to the in-memory map across tile borders), and bad input."""
+
+import json
+from pathlib import Path
+
+import laspy
+import numpy as np
+import pytest
+import rasterio
+from pyproj import CRS, Transformer
+
+from qpsfly.app.cli import main
+from qpsfly.errors import TerrainError
+from qpsfly.frames import GeoPoint, LocalFrame
+from qpsfly.terrain.build import build_dsm
+from qpsfly.terrain.elevation_map import ElevationMap
+from qpsfly.terrain.tiled import NODATA, TiledMap, write_cog, write_dsm
+
+ORIGIN = GeoPoint(32.2333, -110.9504, 0.0)
+FRAME = LocalFrame(ORIGIN)
+HALF = 60.0  # each LAS tile is 60 m x 60 m; the four meet at ENU (0, 0)
+
+
+def _to_crs(x, y, crs):
+    e0, n0 = FRAME.origin_utm
+    target = CRS.from_user_input(crs)
+    return Transformer.from_crs(FRAME.crs, target, always_xy=True).transform(x + e0, y + n0)
+
+
+def write_laz(path, x, y, z, *, crs="EPSG:32612", cls=None):
+    """ENU points (metres) as a real LAZ file in ``crs``."""
+    east, north = _to_crs(np.asarray(x, float), np.asarray(y, float), crs)
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.scales = np.array([0.001, 0.001, 0.001])
+    east, north = np.atleast_1d(east), np.atleast_1d(north)
+    low = (np.floor(east.min()), np.floor(north.min())) if east.size else (0.0, 0.0)
+    header.offsets = np.array([low[0], low[1], 0.0])
+    header.add_crs(CRS.from_user_input(crs))
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = east, north, np.asarray(z, float)
+    las.classification = np.full(len(las.x), 2, np.uint8) if cls is None else cls
+    las.write(str(path))
+    return Path(path)
+
+
+def city_points(seed=0):
+    """Ground at ~700 m with holes, a 25 m block over the corner where the four tiles meet,
+    a 40 m wall across the middle of the east half, a small tower in the south-west."""
+    rng = np.random.default_rng(seed)
+    ii, jj = np.meshgrid(np.arange(-HALF + 0.5, HALF), np.arange(-HALF + 0.5, HALF))
+    keep = rng.random(ii.shape) < 0.7  # about 30 % of the cells get no return: filled
+    x = ii[keep] + rng.uniform(-0.3, 0.3, keep.sum())
+    y = jj[keep] + rng.uniform(-0.3, 0.3, keep.sum())
+    z = 700.0 + 0.03 * x - 0.02 * y + rng.uniform(0, 0.3, x.size)
+    z[(np.abs(x) < 9) & (np.abs(y) < 7)] += 25.0
+    z[(x > 20) & (x < 23) & (y > -45) & (y < 40)] += 40.0
+    z[(np.abs(x + 35) < 3) & (np.abs(y + 30) < 3)] += 15.0
+    return x, y, z
+
+
+def write_four_tiles(folder: Path, seed=0):
+    x, y, z = city_points(seed)
+    paths = []
+    for name, sx, sy in (("sw", -1, -1), ("se", 1, -1), ("nw", -1, 1), ("ne", 1, 1)):
+        sel = (np.sign(x) == sx) & (np.sign(y) == sy)
+        paths.append(write_laz(folder / f"{name}.laz", x[sel], y[sel], z[sel]))
+    return paths
+
+
+@pytest.fixture(scope="module")
+def four(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("four")
+    paths = write_four_tiles(folder)
+    dsm = build_dsm(paths, FRAME, resolution=1.0)
+    return folder, paths, dsm
+
+
+def geo(x, y, z):
+    lat, lon, alt = FRAME.enu_to_geodetic(x, y, z)
+    return f"[{float(lat):.9f}, {float(lon):.9f}, {float(alt)}]"
+
+
+def write_mission(path, files, start, goal, extra=""):
+    path.write_text(f"""
+[mission]
+name = "four_tiles"
+origin = [{ORIGIN.lat_deg}, {ORIGIN.lon_deg}, 0.0]
+start = {geo(*start)}
+goal = {geo(*goal)}
+
+[terrain]
+files = {json.dumps([str(f) for f in files])}
+resolution = 1.0
+margin = 200.0
+
+[planner]
+trajectory = "full_stop"
+{extra}
+[safety]
+epsilon = 0.65
+delta = 0.35
+""")
+    return path
+
+
+def run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def one_line_error(err: str) -> str:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("qpsfly: error: ")
+    return lines[0]
+
+
+def test_build_writes_a_cog_gdal_reads(four, tmp_path, capsys):
+    _, paths, dsm = four
+    out = tmp_path / "map.tif"
+    code, stdout, err = run(capsys, "terrain", "build", *paths, "--origin",
+                            f"{ORIGIN.lat_deg},{ORIGIN.lon_deg}", "--tile-cells", "128",
+                            "-o", out)
+    assert code == 0, err
+    assert "Cloud-Optimized GeoTIFF" in stdout
+    with rasterio.open(out) as ds:
+        assert ds.crs.to_epsg() == FRAME.utm_epsg
+        assert ds.dtypes[0] == "float32" and ds.nodata == NODATA
+        assert ds.block_shapes[0] == (128, 128)
+        assert ds.tags(ns="IMAGE_STRUCTURE")["LAYOUT"] == "COG"
+        band = ds.read(1)
+        # The cell of the ENU point (0.3, 0.2) is where the transform says it is.
+        e0, n0 = FRAME.origin_utm
+        row, col = ds.index(e0 + 0.3, n0 + 0.2)
+    g = dsm.geometry
+    south_up = band[::-1]
+    assert south_up.shape == g.shape
+    # Same M as map.npz, to the float32 the npz stores.
+    emap = ElevationMap.from_elevation(dsm.elevation, g.i0, g.j0, 1.0, 1.0)
+    assert np.array_equal(south_up, emap.elevation)
+    assert band[row, col] == emap.elevation_at(0.3, 0.2)
+    assert not (band == NODATA).any()  # holes were filled across the tile borders
+    code, stdout, err = run(capsys, "terrain", "info", out)
+    assert code == 0 and "1 x 1 of 128 x 128 cells" in stdout, stdout
+
+
+@pytest.mark.parametrize("clearance", [0.0, 1.0, 2.7, 9.5])
+def test_tiled_layers_equal_the_in_memory_map(four, tmp_path, clearance):
+    """M_E and M_E' per 32-cell tile, halo from the neighbours, equal the whole-map ones."""
+    _, _, dsm = four
+    g = dsm.geometry
+    path = write_dsm(tmp_path / "map.tif", dsm, block=32, overviews=False)
+    reference = ElevationMap.from_elevation(dsm.elevation, g.i0, g.j0, 1.0, clearance)
+    with TiledMap.open(path) as tiled:
+        assert tiled.n_tiles == (-(-g.nx // 32), -(-g.ny // 32))
+        layers = tiled.layers(clearance)
+        whole = layers.to_elevation_map()
+        for name in ("elevation", "expanded", "discrete"):
+            assert np.array_equal(getattr(whole, name), getattr(reference, name)), name
+        # The reader's window need not be tile-aligned; point lookups agree too.
+        part = layers.to_elevation_map(g.i0 + 7, g.i0 + 101, g.j0 + 33, g.j0 + 90)
+        assert np.array_equal(part.expanded, reference.expanded[33:90, 7:101])
+        rng = np.random.default_rng(3)
+        x, y = rng.uniform(-70, 70, 500), rng.uniform(-70, 70, 500)
+        assert np.array_equal(layers.expanded_at(x, y), reference.expanded_at(x, y),
+                              equal_nan=True)
+    cache = tmp_path / "map.tif.cache" / f"clear_{float(clearance)!r}_1.0"
+    assert sorted(p.name for p in cache.glob("expanded_*.npy"))[:1] == ["expanded_0_0.npy"]
+    # A second process reads the cached tiles; they are the same numbers.
+    with TiledMap.open(path) as again:
+        assert np.array_equal(again.layers(clearance).to_elevation_map().discrete,
+                              reference.discrete)
+
+
+def test_cache_of_a_rewritten_map_is_dropped(four, tmp_path):
+    _, _, dsm = four
+    path = write_dsm(tmp_path / "m.tif", dsm, block=32, overviews=False)
+    with TiledMap.open(path) as tiled:
+        before = tiled.layers(1.0).expanded_at(0.0, 0.0)
+    raised = type(dsm)(dsm.elevation + 10.0, dsm.geometry, dsm.frame, dsm.meta)
+    write_dsm(path, raised, block=32, overviews=False)
+    with TiledMap.open(path) as tiled:
+        assert tiled.layers(1.0).expanded_at(0.0, 0.0) == pytest.approx(before + 10.0)
+
+
+def test_nodata_cells_are_never_free(tmp_path):
+    m = np.full((40, 50), 100.0)
+    m[10:14, 20:25] = np.nan
+    write_cog(tmp_path / "hole.tif", m, i0=0, j0=0, nx=50, ny=40, resolution_m=1.0,
+              frame=FRAME, block=16, overviews=False)
+    with TiledMap.open(tmp_path / "hole.tif") as tiled:
+        layers = tiled.layers(1.0)
+        disc = layers.window("discrete", 0, 50, 0, 40)
+        assert (disc[9:15, 19:26] == np.iinfo(np.int32).max).all()
+        assert (disc[:5] == 101).all()
+        assert np.isnan(layers.elevation_at(21.0, 11.0))
+        with pytest.raises(TerrainError, match="nodata"):
+            layers.to_elevation_map()
+
+
+def test_overlapping_tiles_in_different_crss_are_refused(tmp_path, capsys):
+    x, y, z = city_points()
+    west = x < 10
+    east = x > -10  # a 20 m strip in both
+    a = write_laz(tmp_path / "utm.laz", x[west], y[west], z[west])
+    b = write_laz(tmp_path / "spcs.laz", x[east], y[east], z[east], crs="EPSG:6341")
+    for out in ("map.tif", "map.npz"):
+        code, _, err = run(capsys, "terrain", "build", a, b, "--origin",
+                           f"{ORIGIN.lat_deg},{ORIGIN.lon_deg}", "-o", tmp_path / out)
+        assert code == 2
+        line = one_line_error(err)
+        assert "utm.laz" in line and "spcs.laz" in line and "different CRSs" in line
+    # The same split in one CRS is a mosaic; and tiles in two CRSs that only touch are too.
+    c = write_laz(tmp_path / "utm_east.laz", x[east], y[east], z[east])
+    code, _, err = run(capsys, "terrain", "build", a, c, "--origin",
+                       f"{ORIGIN.lat_deg},{ORIGIN.lon_deg}", "-o", tmp_path / "ok.tif")
+    assert code == 0, err
+    d = write_laz(tmp_path / "spcs_east.laz", x[x > 10.5], y[x > 10.5], z[x > 10.5],
+                  crs="EPSG:6341")
+    e = write_laz(tmp_path / "utm_west.laz", x[x < 9.5], y[x < 9.5], z[x < 9.5])
+    code, _, err = run(capsys, "terrain", "build", e, d, "--origin",
+                       f"{ORIGIN.lat_deg},{ORIGIN.lon_deg}", "-o", tmp_path / "ok2.tif")
+    assert code == 0, err
+
+
+def test_a_tile_with_no_points_is_refused(tmp_path, capsys):
+    x, y, z = city_points()
+    good = write_laz(tmp_path / "good.laz", x, y, z)
+    empty = write_laz(tmp_path / "empty.laz", [], [], [])
+    code, _, err = run(capsys, "terrain", "build", good, empty, "--origin",
+                       f"{ORIGIN.lat_deg},{ORIGIN.lon_deg}", "-o", tmp_path / "map.tif")
+    assert code == 2
+    assert one_line_error(err) == f"qpsfly: error: {empty}: tile has no points"
+
+
+def test_not_a_qpsfly_tif(tmp_path, capsys):
+    with rasterio.open(tmp_path / "plain.tif", "w", driver="GTiff", width=8, height=8, count=1,
+                       dtype="float32", crs="EPSG:32612",
+                       transform=rasterio.Affine(1, 0, 0, 0, -1, 8)) as ds:
+        ds.write(np.zeros((1, 8, 8), np.float32))
+    code, _, err = run(capsys, "terrain", "info", tmp_path / "plain.tif")
+    assert code == 2 and "no QPSFLY_MAP tag" in one_line_error(err)
+    (tmp_path / "junk.tif").write_bytes(b"not a tiff")
+    code, _, err = run(capsys, "terrain", "info", tmp_path / "junk.tif")
+    assert code == 2 and "not a readable GeoTIFF" in one_line_error(err)
