@@ -1,5 +1,5 @@
 """map.tif: four real LAZ tiles -> a Cloud-Optimized GeoTIFF, the lazy per-tile M_E / M_E'
-(equal to the in-memory map across tile borders), and bad input."""
+(equal to the in-memory map across tile borders), planning from it, and bad input."""
 
 import json
 from pathlib import Path
@@ -13,6 +13,9 @@ from pyproj import CRS, Transformer
 from qpsfly.app.cli import main
 from qpsfly.errors import TerrainError
 from qpsfly.frames import GeoPoint, LocalFrame
+from qpsfly.mission import load_mission
+from qpsfly.planning.corridor import corridor_grid, plan_in_corridor
+from qpsfly.planning.planner import plan_spatial, search_grid_for
 from qpsfly.terrain.build import build_dsm
 from qpsfly.terrain.elevation_map import ElevationMap
 from qpsfly.terrain.tiled import NODATA, TiledMap, write_cog, write_dsm
@@ -198,6 +201,85 @@ def test_nodata_cells_are_never_free(tmp_path):
         assert np.isnan(layers.elevation_at(21.0, 11.0))
         with pytest.raises(TerrainError, match="nodata"):
             layers.to_elevation_map()
+
+
+def _mission_ends():
+    # From the south-west tile to the north-east one, through the block on the corner
+    # where all four tiles meet, and over or around the wall.
+    return (-50.0, -48.0, 712.0), (50.0, 45.0, 716.0)
+
+
+def test_plan_from_the_tiled_map_equals_the_npz_plan(four, tmp_path):
+    _, paths, dsm = four
+    start, goal = _mission_ends()
+    mission = load_mission(write_mission(tmp_path / "m.toml", paths, start, goal))
+    r = mission.safety.clearance_m
+    g = dsm.geometry
+    emap = ElevationMap.from_elevation(dsm.elevation, g.i0, g.j0, 1.0, r)
+    path = write_dsm(tmp_path / "map.tif", dsm, block=32, overviews=False)
+    reference = plan_spatial(search_grid_for(emap), mission.start_enu, mission.goal_enu,
+                             weight=1.1, frame=mission.frame)
+    with TiledMap.open(path) as tiled:
+        layers = tiled.layers(r)
+        spatial, _, corridor = plan_in_corridor(
+            layers, mission.start_enu, mission.goal_enu,
+            lambda grid: plan_spatial(grid, mission.start_enu, mission.goal_enu, weight=1.1,
+                                      frame=mission.frame))
+    assert corridor.covers_map  # a 1 km corridor holds this small map
+    assert np.array_equal(spatial.grid_path, reference.grid_path)
+    np.testing.assert_array_equal(spatial.waypoints_m, reference.waypoints_m)
+    # the path crosses the tile borders: it visits tiles on both sides of each
+    i, j = spatial.grid_path[:, 0], spatial.grid_path[:, 1]
+    assert (i < 0).any() and (i > 0).any() and (j < 0).any() and (j > 0).any()
+
+
+def test_a_narrow_corridor_is_widened_until_it_does_not_shape_the_path(four, tmp_path):
+    """A 6 m corridor is walled off by the block over the tile corner (with a ceiling):
+    the planner widens it and ends with the same path as over the whole map."""
+    _, _, dsm = four
+    g = dsm.geometry
+    r = 1.0
+    emap = ElevationMap.from_elevation(dsm.elevation, g.i0, g.j0, 1.0, r)
+    path = write_dsm(tmp_path / "map.tif", dsm, block=32, overviews=False)
+    start, goal = (-30.0, 0.0, 712.0), (30.0, 0.0, 712.0)
+    agl = 15.0  # cannot climb over the 25 m block at the corner
+    full = plan_spatial(search_grid_for(emap, agl), start, goal, weight=1.0)
+    widths = []
+
+    def search(grid):
+        widths.append(grid.shape)
+        return plan_spatial(grid, start, goal, weight=1.0)
+
+    with TiledMap.open(path) as tiled:
+        layers = tiled.layers(r)
+        narrow = corridor_grid(layers, start, goal, 3.0, max_altitude_agl_m=agl)
+        assert narrow.tiles_read < tiled.n_tiles[0] * tiled.n_tiles[1]
+        assert narrow.grid.blocked.any() and not narrow.covers_map
+        spatial, _, corridor = plan_in_corridor(layers, start, goal, search,
+                                                   half_width_m=3.0, max_altitude_agl_m=agl)
+    assert len(widths) >= 2 and corridor.half_width_m > 3.0
+    assert abs(spatial.grid_path[:, 1]).max() > 3  # around the block, out of the first one
+    assert spatial.search.length_m == pytest.approx(full.search.length_m)
+
+
+def test_plan_cli_from_map_tif_and_map_npz(four, tmp_path, capsys):
+    _, paths, _ = four
+    start, goal = _mission_ends()
+    mission = write_mission(tmp_path / "m.toml", paths, start, goal)
+    plans = {}
+    for suffix in ("npz", "tif"):
+        out_map = tmp_path / f"map.{suffix}"
+        code, _, err = run(capsys, "terrain", "build", "--mission", mission, "-o", out_map)
+        assert code == 0, err
+        code, _, err = run(capsys, "plan", mission, "--map", out_map, "-o",
+                           tmp_path / f"plan_{suffix}.json", "-q")
+        assert code == 0, err
+        plans[suffix] = json.loads((tmp_path / f"plan_{suffix}.json").read_text())
+    a, b = plans["npz"], plans["tif"]
+    assert [w["x"] for w in a["waypoints"]] == [w["x"] for w in b["waypoints"]]
+    assert [w["t"] for w in a["waypoints"]] == [w["t"] for w in b["waypoints"]]
+    assert b["parameters"]["spatial"]["corridor"]["covers_map"] is True
+    assert (tmp_path / "map.tif.cache" / "clear_1.0_1.0").is_dir()
 
 
 def test_overlapping_tiles_in_different_crss_are_refused(tmp_path, capsys):

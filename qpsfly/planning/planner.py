@@ -248,16 +248,19 @@ class MissionPlanning:
 
 
 def _check_map_fits(elevation_map, mission) -> None:
-    """A given map must have the mission's D and r (else its M_E' means something else)."""
+    """A given map must have the mission's D and r (else its M_E' means something else).
+
+    A tiled map (map.tif) holds M only and takes the mission's r; it must have its D."""
     where = "elevation map"
     if abs(elevation_map.resolution - mission.terrain.resolution_m) > 1e-9:
         raise PlanningError(
             f"{where}: resolution {elevation_map.resolution:g} m differs from the mission's "
             f"{mission.terrain.resolution_m:g} m"
         )
-    if abs(elevation_map.clearance - mission.safety.clearance_m) > 1e-9:
+    clearance = getattr(elevation_map, "clearance", None)
+    if clearance is not None and abs(clearance - mission.safety.clearance_m) > 1e-9:
         raise PlanningError(
-            f"{where}: clearance {elevation_map.clearance:g} m differs from the mission's "
+            f"{where}: clearance {clearance:g} m differs from the mission's "
             f"epsilon + delta = {mission.safety.clearance_m:g} m"
         )
 
@@ -291,9 +294,12 @@ def plan_mission_detailed(
     Parameters
     ----------
     mission : qpsfly.mission.Mission
-    elevation_map : qpsfly.terrain.ElevationMap
+    elevation_map : qpsfly.terrain.ElevationMap or qpsfly.terrain.tiled.TiledMap
         The mission's map (same resolution and clearance as the mission); building it from
-        the mission's LIDAR is :func:`qpsfly.app.pipeline.plan_mission`'s job.
+        the mission's LIDAR is :func:`qpsfly.app.pipeline.plan_mission`'s job. A tiled map
+        (map.tif, or its :class:`~qpsfly.terrain.tiled.TiledLayers`) is read only in a
+        corridor around the start-goal line, widened as needed
+        (:mod:`qpsfly.planning.corridor`).
     progress : callable(stage: str, fraction: float), optional
         A* chunks, and one call per timed leg.
     workers : int
@@ -311,22 +317,39 @@ def plan_mission_detailed(
     _check_map_fits(elevation_map, mission)
 
     t1 = time.perf_counter()
-    grid = search_grid_for(elevation_map, mission.planner.max_altitude_agl_m)
     fence = mission.fence.fence()
-    grid = apply_fence(grid, fence, mission.frame, mission.safety.clearance_m)
-    _check_endpoints_in_fence(grid, fence, mission)
-    spatial = plan_spatial(
-        grid,
-        mission.start_enu,
-        mission.goal_enu,
-        weight=mission.planner.weight,
-        weighting=mission.planner.weighting,
-        node_budget=mission.planner.node_budget,
-        progress=progress,
-        frame=mission.frame,
-        simplification=mission.planner.simplification,
-        vehicle=mission.qps,
-    )
+
+    def search(grid: SearchGrid) -> SpatialPlan:
+        _check_endpoints_in_fence(grid, fence, mission)
+        return plan_spatial(
+            grid,
+            mission.start_enu,
+            mission.goal_enu,
+            weight=mission.planner.weight,
+            weighting=mission.planner.weighting,
+            node_budget=mission.planner.node_budget,
+            progress=progress,
+            frame=mission.frame,
+            simplification=mission.planner.simplification,
+            vehicle=mission.qps,
+        )
+
+    layers = _tiled_layers(elevation_map, mission)
+    corridor = None
+    if layers is None:
+        grid = search_grid_for(elevation_map, mission.planner.max_altitude_agl_m)
+        grid = apply_fence(grid, fence, mission.frame, mission.safety.clearance_m)
+        spatial = search(grid)
+    else:
+        from qpsfly.planning.corridor import plan_in_corridor
+
+        spatial, grid, corridor = plan_in_corridor(
+            layers, mission.start_enu, mission.goal_enu, search,
+            max_altitude_agl_m=mission.planner.max_altitude_agl_m,
+            restrict=lambda g: apply_fence(g, fence, mission.frame,
+                                           mission.safety.clearance_m),
+            progress=progress,
+        )
     timings["spatial_s"] = time.perf_counter() - t1
 
     t2 = time.perf_counter()
@@ -342,7 +365,7 @@ def plan_mission_detailed(
 
     if mission.planner.trajectory is TrajectoryKind.NON_STOP:
         return _plan_non_stop(mission, elevation_map, grid, spatial, settings, timings, t2,
-                              progress)
+                              progress, corridor)
     legs = time_legs(settings, spatial.waypoints_m, workers=workers, progress=on_leg)
     timings["temporal_s"] = time.perf_counter() - t2
 
@@ -358,7 +381,7 @@ def plan_mission_detailed(
         )
         for leg in legs
     )
-    parameters = _common_parameters(mission, grid, spatial, settings)
+    parameters = _common_parameters(mission, grid, spatial, settings, corridor)
     parameters.update({
         "temporal": {
             "algorithm": "bisection (Algorithm 2), test(T) = simulate one sigma_3 leg from rest",
@@ -403,9 +426,18 @@ def _kinematic_dict(settings: TimingSettings) -> dict:
     return {n: None if kin is None else getattr(kin, n) for n in names}
 
 
+def _tiled_layers(elevation_map, mission):
+    """The TiledLayers of a tiled map at the mission's clearance (None for an in-memory map)."""
+    if hasattr(elevation_map, "layers"):  # a TiledMap: M only, any clearance
+        return elevation_map.layers(mission.safety.clearance_m)
+    if hasattr(elevation_map, "window"):  # TiledLayers, clearance checked by _check_map_fits
+        return elevation_map
+    return None
+
+
 def _common_parameters(mission, grid: SearchGrid, spatial: SpatialPlan,
-                       settings: TimingSettings) -> dict:
-    return {
+                       settings: TimingSettings, corridor=None) -> dict:
+    out = {
         "mission": mission.to_dict(),
         "qps": mission.qps.to_dict(),
         "limits": {
@@ -433,11 +465,16 @@ def _common_parameters(mission, grid: SearchGrid, spatial: SpatialPlan,
             "map_origin_index": [grid.i0, grid.j0],
         },
     }
+    if corridor is not None:
+        out["spatial"]["corridor"] = {"width_m": 2 * corridor.half_width_m,
+                                      "tiles_read": corridor.tiles_read,
+                                      "covers_map": corridor.covers_map}
+    return out
 
 
 def _plan_non_stop(mission, elevation_map, grid: SearchGrid, spatial: SpatialPlan,
                    settings: TimingSettings, timings: dict, t2: float,
-                   progress: Progress | None) -> MissionPlanning:
+                   progress: Progress | None, corridor=None) -> MissionPlanning:
     """The non-stop branch of :func:`plan_mission_detailed` (:mod:`.nonstop`)."""
     from qpsfly.planning.nonstop import CLEARANCE_DT_S, time_non_stop
 
@@ -457,7 +494,7 @@ def _plan_non_stop(mission, elevation_map, grid: SearchGrid, spatial: SpatialPla
     arrival = np.concatenate([[0], np.cumsum(ns.durations_ms)]) / 1000.0
     acc = ns.accepted
     lb = ns.allocation.lower_bound
-    parameters = _common_parameters(mission, grid, spatial, settings)
+    parameters = _common_parameters(mission, grid, spatial, settings, corridor)
     parameters["temporal"] = {
         "algorithm": "non-stop minimum-snap curve through the wire-quantised waypoints, "
                      "whole-ms durations by allocate_durations, certified by simulating the "

@@ -46,9 +46,9 @@ def _plan(args: argparse.Namespace) -> int:
         raise PlanningError(f"{out}: folder {out.parent} does not exist")
     elevation_map = None
     if args.map:
-        from qpsfly.terrain import ElevationMap
+        from qpsfly.terrain.tiled import load_map
 
-        elevation_map = ElevationMap.load(args.map)  # checked against the mission below
+        elevation_map = load_map(args.map)  # checked against the mission below
     progress = Progress(quiet=args.quiet)
     try:
         result = run_planning(
@@ -78,7 +78,11 @@ def _plan(args: argparse.Namespace) -> int:
         from qpsfly.planning.export import plot_plan
 
         try:
-            plot_plan(plan, args.plot, params=mission.qps, elevation_map=result.elevation_map,
+            terrain = result.elevation_map
+            if hasattr(terrain, "layers"):  # a map.tif: the ground under the route only
+                terrain = terrain.layers(mission.safety.clearance_m).crop_around(
+                    plan.positions_enu, margin_m=100.0)
+            plot_plan(plan, args.plot, params=mission.qps, elevation_map=terrain,
                       rate_hz=mission.timing.rate_hz,
                       tracking_error_max_m=mission.safety.delta_m)
         except QpsflyError:

@@ -1,0 +1,238 @@
+"""Search grids over a tiled map: a corridor around the start-goal line, widened on demand.
+
+A city map does not fit in memory as M_E' (4 bytes a cell, 3.6 GB for 30 km x 30 km at
+1 m), and a mission needs only the ground near its line. :func:`corridor_grid` builds the
+:class:`~qpsfly.planning.grid.SearchGrid` of the cells whose centres lie within
+``half_width_m`` of the start-goal segment (horizontally): it reads (and expands, through
+:class:`~qpsfly.terrain.tiled.TiledLayers`) only the map tiles that meet the corridor, and
+marks every other cell of the corridor's bounding box as a blocked column (no free k), as a
+geofence would. :func:`plan_in_corridor` searches that grid and doubles the width while the
+search cannot succeed inside the corridor (no path, node budget) or the path it found runs
+along the corridor's edge (some node next to a cell the corridor left out): the corridor
+then shaped the path, not the terrain. It stops when the corridor holds the whole map.
+
+Memory is that of the corridor's bounding box (about 9 bytes a cell: M_E', the ceiling, the
+blocked mask), not of the map.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from qpsfly.errors import PlanningError
+from qpsfly.planning.grid import SearchGrid, index_of_point
+
+__all__ = ["CORRIDOR_HALF_WIDTH_M", "CorridorGrid", "corridor_grid", "plan_in_corridor"]
+
+#: Default half width of the first corridor, metres (a 1 km wide corridor).
+CORRIDOR_HALF_WIDTH_M = 500.0
+
+#: Rows per band when measuring cell distances to the segment (bounds temporaries).
+_BAND_ROWS = 1024
+
+
+@dataclass(frozen=True)
+class CorridorGrid:
+    """A search grid restricted to a corridor.
+
+    Attributes
+    ----------
+    grid : SearchGrid
+        Over the corridor's bounding box (clipped to the map); cells outside the corridor
+        and cells without data are blocked columns.
+    half_width_m : float
+        The corridor's half width, metres.
+    covers_map : bool
+        Whether every map cell lies in the corridor (widening cannot help).
+    tiles_read : int
+        Map tiles read (and expanded) for it.
+    """
+
+    grid: SearchGrid
+    half_width_m: float
+    covers_map: bool
+    tiles_read: int
+
+
+def _segment_distance(x, y, a, b) -> np.ndarray:
+    """Horizontal distance (metres) of points (x, y) to the segment a-b (each (2,))."""
+    ab = b - a
+    den = float(ab @ ab)
+    if den == 0.0:
+        return np.hypot(x - a[0], y - a[1])
+    t = np.clip(((x - a[0]) * ab[0] + (y - a[1]) * ab[1]) / den, 0.0, 1.0)
+    return np.hypot(x - (a[0] + t * ab[0]), y - (a[1] + t * ab[1]))
+
+
+def corridor_grid(
+    layers,
+    start_m,
+    goal_m,
+    half_width_m: float,
+    *,
+    max_altitude_agl_m: float | None = None,
+) -> CorridorGrid:
+    """The SearchGrid of the cells within ``half_width_m`` of the start-goal segment.
+
+    Parameters
+    ----------
+    layers : qpsfly.terrain.tiled.TiledLayers
+        The tiled map with the mission's clearance.
+    start_m, goal_m : array_like, shape (3,)
+        True start and goal, metres ENU.
+    half_width_m : float
+        Corridor half width, metres (> 0).
+    max_altitude_agl_m : float, optional
+        The ceiling above M, as :meth:`SearchGrid.build`.
+
+    Returns
+    -------
+    CorridorGrid
+    """
+    tiled = layers.tiled
+    d = layers.resolution
+    start = np.asarray(start_m, dtype=float).reshape(3)
+    goal = np.asarray(goal_m, dtype=float).reshape(3)
+    a, b = start[:2], goal[:2]
+    hw = float(half_width_m)
+    if not (math.isfinite(hw) and hw > 0):
+        raise PlanningError(f"corridor half width must be > 0 metres, got {half_width_m!r}")
+    xmin, ymin = min(a[0], b[0]) - hw, min(a[1], b[1]) - hw
+    xmax, ymax = max(a[0], b[0]) + hw, max(a[1], b[1]) + hw
+    i_lo = max(tiled.i0, math.floor(xmin / d + 0.5))
+    j_lo = max(tiled.j0, math.floor(ymin / d + 0.5))
+    i_hi = min(tiled.i0 + tiled.nx, math.floor(xmax / d + 0.5) + 1)
+    j_hi = min(tiled.j0 + tiled.ny, math.floor(ymax / d + 0.5) + 1)
+    if i_lo >= i_hi or j_lo >= j_hi:
+        si, gi = index_of_point(start, d), index_of_point(goal, d)
+        raise PlanningError(f"start {si[:2]} and goal {gi[:2]} are outside the map")
+    half_diag = tiled.block * d / math.sqrt(2.0)
+    read = set()
+
+    def want(tx: int, ty: int) -> bool:
+        ti_lo, ti_hi, tj_lo, tj_hi = tiled.tile_cells(tx, ty)
+        cx, cy = 0.5 * (ti_lo + ti_hi - 1) * d, 0.5 * (tj_lo + tj_hi - 1) * d
+        near = float(_segment_distance(np.array(cx), np.array(cy), a, b)) <= hw + half_diag
+        if near:
+            read.add((tx, ty))
+        return near
+
+    discrete = layers.window("discrete", i_lo, i_hi, j_lo, j_hi, want=want)
+    no_data = np.iinfo(np.int32).max
+    blocked = np.empty(discrete.shape, dtype=bool)
+    xs = np.arange(i_lo, i_hi, dtype=np.float64) * d
+    for r0 in range(0, discrete.shape[0], _BAND_ROWS):
+        r1 = min(discrete.shape[0], r0 + _BAND_ROWS)
+        ys = np.arange(j_lo + r0, j_lo + r1, dtype=np.float64)[:, None] * d
+        blocked[r0:r1] = (_segment_distance(xs[None, :], ys, a, b) > hw) | \
+            (discrete[r0:r1] == no_data)
+    free_cols = ~blocked
+    if not free_cols.any():
+        raise PlanningError("the corridor holds no map cell with data")
+    floor_max = int(discrete[free_cols].max())
+    discrete[blocked] = floor_max
+    if max_altitude_agl_m is not None:
+        elevation = layers.window("elevation", i_lo, i_hi, j_lo, j_hi, want=want)
+        ceiling = np.floor((elevation.astype(np.float64) + float(max_altitude_agl_m)) / d)
+        del elevation
+        big = np.iinfo(np.int32).max // 4
+        ceiling = np.clip(np.where(np.isfinite(ceiling), ceiling, -big), -big, big)
+        ceiling = ceiling.astype(np.int32)
+        has_ceiling = True
+    else:
+        # The top layer of SearchGrid.build, raised to the endpoints as the planner would.
+        top = max(floor_max + 1, index_of_point(start, d)[2], index_of_point(goal, d)[2])
+        ceiling = np.full(discrete.shape, top, dtype=np.int32)
+        has_ceiling = False
+    ceiling[blocked] = discrete[blocked] - 1
+    for arr in (discrete, ceiling, blocked):
+        arr.setflags(write=False)
+    grid = SearchGrid(discrete, ceiling, int(i_lo), int(j_lo), float(d), has_ceiling,
+                      blocked, None)
+    corners = np.array([[tiled.i0, tiled.j0], [tiled.i0 + tiled.nx - 1, tiled.j0],
+                        [tiled.i0, tiled.j0 + tiled.ny - 1],
+                        [tiled.i0 + tiled.nx - 1, tiled.j0 + tiled.ny - 1]], dtype=float) * d
+    covers = bool(np.all(_segment_distance(corners[:, 0], corners[:, 1], a, b) <= hw))
+    return CorridorGrid(grid, hw, covers, len(read))
+
+
+def path_meets_edge(grid: SearchGrid, path, start_m, goal_m, half_width_m: float,
+                    map_contains: Callable) -> bool:
+    """Whether a grid path (N, 3) passes next to a map cell the corridor left out."""
+    p = np.asarray(path, dtype=np.int64)
+    d = grid.resolution_m
+    start = np.asarray(start_m, dtype=float)[:2]
+    goal = np.asarray(goal_m, dtype=float)[:2]
+    offsets = np.array([(di, dj) for di in (-1, 0, 1) for dj in (-1, 0, 1)], dtype=np.int64)
+    ni = (p[:, 0][:, None] + offsets[None, :, 0]).ravel()
+    nj = (p[:, 1][:, None] + offsets[None, :, 1]).ravel()
+    in_map = np.asarray(map_contains(ni, nj))
+    outside = _segment_distance(ni * d, nj * d, start, goal) > half_width_m
+    return bool(np.any(in_map & outside))
+
+
+def plan_in_corridor(
+    layers,
+    start_m,
+    goal_m,
+    search: Callable[[SearchGrid], object],
+    *,
+    half_width_m: float = CORRIDOR_HALF_WIDTH_M,
+    max_altitude_agl_m: float | None = None,
+    restrict: Callable[[SearchGrid], SearchGrid] | None = None,
+    progress: Callable[[str, float], None] | None = None,
+):
+    """Plan in a corridor, doubling its width until the corridor no longer shapes the path.
+
+    Parameters
+    ----------
+    layers : qpsfly.terrain.tiled.TiledLayers
+    start_m, goal_m : array_like, shape (3,)
+        True start and goal, metres ENU.
+    search : callable(SearchGrid) -> SpatialPlan
+        The spatial planner (raises PlanningError when it finds no path).
+    half_width_m : float
+        Half width of the first corridor, metres.
+    max_altitude_agl_m : float, optional
+    restrict : callable(SearchGrid) -> SearchGrid, optional
+        Applied to each corridor grid before the search (the geofence).
+    progress : callable(stage, fraction), optional
+
+    Returns
+    -------
+    (SpatialPlan, SearchGrid, CorridorGrid)
+        The plan, the grid it was made on and the corridor that grid came from.
+    """
+    hw = float(half_width_m)
+    while True:
+        corridor = corridor_grid(layers, start_m, goal_m, hw,
+                                 max_altitude_agl_m=max_altitude_agl_m)
+        grid = corridor.grid if restrict is None else restrict(corridor.grid)
+        if progress is not None:
+            ny, nx = grid.shape
+            progress(f"corridor {2 * hw:g} m wide: {corridor.tiles_read} tiles, "
+                     f"{nx} x {ny} cells", 0.0)
+        try:
+            spatial = search(grid)
+        except PlanningError:
+            if corridor.covers_map or not _endpoints_free(grid, start_m, goal_m):
+                raise
+            hw *= 2.0
+            continue
+        if corridor.covers_map or not path_meets_edge(
+                grid, spatial.grid_path, start_m, goal_m, hw, layers.contains_index):
+            return spatial, grid, corridor
+        hw *= 2.0
+
+
+def _endpoints_free(grid: SearchGrid, start_m, goal_m) -> bool:
+    """Both endpoints are free nodes (else no corridor width can help)."""
+    si = grid.index_of(start_m)
+    gi = grid.index_of(goal_m)
+    if not grid.has_ceiling:
+        grid = grid.with_top(max(si[2], gi[2]))
+    return grid.is_free(*si) and grid.is_free(*gi)
