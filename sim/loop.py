@@ -114,7 +114,7 @@ class SitlVehicle:
         self.frame = frame
         self.rate_hz = float(rate)
         self.environment = environment_for(config, m)
-        self.terrain_map, self.terrain_error = self._build_terrain()
+        self.terrain_map, self.terrain_error, ground_map = self._build_terrain()
         self.vehicle = Vehicle(
             params, frame, home, sysid=config.sysid, delta_m=delta, law=law, rate_hz=rate,
             gcs_timeout_s=config.gcs_timeout_s, failsafe_loiter_s=config.failsafe_loiter_s,
@@ -122,7 +122,8 @@ class SitlVehicle:
             default_speed_m_s=config.default_speed_m_s,
             signing_required=config.signing_key is not None,
             stream_wall_cap_hz=config.stream_wall_cap_hz,
-            terrain_map=self.terrain_map,
+            terrain_map=ground_map if ground_map is not None else self.terrain_map,
+            rtl_map=self.terrain_map,
             footprint_m=m.safety.epsilon_m if m is not None else 0.65,
             environment=self.environment,
             rng=np.random.default_rng(config.seed),
@@ -213,22 +214,34 @@ class SitlVehicle:
         return TeeLog(log, live)
 
     def _build_terrain(self):
-        """(map, None) for a mission with terrain, (None, why) when it fails, else (None, None).
+        """(map, None, ground) for a mission with terrain, (None, why, None) when it fails,
+        else (None, None, None).
 
         The map feeds the log's /terrain/grid and the vehicle's terrain-aware RTL; a SITL
-        whose terrain does not build still flies (plain RTL) and says why.
+        whose terrain does not build still flies (plain RTL) and says why. A mission whose
+        ``[terrain] files`` is one map.tif reads it through the lazy tiled reader: ``ground``
+        is then the whole tiled map (the ground under the vehicle anywhere on it, tile by
+        tile) and ``map`` its window over the mission box (start and goal grown by the
+        terrain margin), as an in-memory map of the same M, M_E and M_E'.
         """
         m = self.mission
         if m is None or not (m.terrain.files or m.terrain.synthetic):
-            return None, None
+            return None, None, None
         from qpsfly.errors import QpsflyError
         from qpsfly.terrain import build_mission_map
+        from qpsfly.terrain.tiled import TiledMap, is_tiled_path
 
         try:
-            return build_mission_map(m), None
+            files = m.terrain.files
+            if len(files) == 1 and is_tiled_path(files[0]):
+                ground = TiledMap.open(files[0]).layers(m.safety.clearance_m)
+                window = ground.crop_around(np.vstack([m.start_enu, m.goal_enu]),
+                                            margin_m=m.terrain.margin_m)
+                return window, None, ground
+            return build_mission_map(m), None, None
         except QpsflyError as exc:
             print(f"qpsfly sitl: warning: no terrain (plain RTL): {exc}", file=sys.stderr)
-            return None, str(exc)
+            return None, str(exc), None
 
     # -- logging ----------------------------------------------------------------------------
     def _log_block(self, block, t0_ns: int) -> None:

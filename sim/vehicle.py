@@ -125,8 +125,12 @@ class Vehicle:
         Refuse unsigned state-changing messages.
     stream_wall_cap_hz : float
         Wall-clock cap per telemetry stream.
-    terrain_map : qpsfly.terrain.ElevationMap, optional
-        The mission's map: RTL returns above the terrain, LAND touches down on the DSM.
+    terrain_map : qpsfly.terrain.ElevationMap or qpsfly.terrain.tiled.TiledLayers, optional
+        The mission's map: RTL returns above the terrain, LAND touches down on the DSM. A
+        tiled map is read lazily, tile by tile, wherever the vehicle is.
+    rtl_map : qpsfly.terrain.ElevationMap, optional
+        The in-memory map whose M_E' RTL's terrain floor reads (default ``terrain_map``;
+        required with a tiled ``terrain_map``: the window the mission flies in).
     footprint_m : float
         Radius of the vehicle for the landing surface (the mission's epsilon), m.
     environment : qpsfly.mission.EnvironmentSpec, optional
@@ -145,7 +149,8 @@ class Vehicle:
                  gcs_timeout_s: float = 5.0, failsafe_loiter_s: float = 5.0,
                  offboard_timeout_s: float = 0.5, default_speed_m_s: float = 2.0,
                  signing_required: bool = False, stream_wall_cap_hz: float = 50.0,
-                 terrain_map=None, footprint_m: float = 0.65, environment=None,
+                 terrain_map=None, rtl_map=None, footprint_m: float = 0.65,
+                 environment=None,
                  rng: np.random.Generator | None = None,
                  disturbance_observer_rad_s: float = 0.0, kinematic_limits=None):
         self.params, self.frame, self.home = params, frame, home
@@ -160,7 +165,8 @@ class Vehicle:
         if terrain_map is not None:
             from qpsfly.planning.grid import SearchGrid
 
-            self.terrain_grid = SearchGrid.from_map(terrain_map)
+            self.terrain_grid = SearchGrid.from_map(rtl_map if rtl_map is not None
+                                                    else terrain_map)
         self.environment = environment
         self.disturbance_observer_rad_s = float(disturbance_observer_rad_s)
         self.kinematic_limits = kinematic_limits  # monitored, never clamped

@@ -136,3 +136,56 @@ def test_a_mission_through_a_wall_crashes_disarms_and_fails_the_check(tmp_path):
     state = data.topic("/vehicle/state")
     x_crash = state.field("position_m")[state.t_ns <= t_crash][-1, 0]
     assert 18.8 < x_crash < 20.0  # at the wall's face (19.5 m) within the footprint
+
+
+
+def test_a_map_tif_mission_reads_the_ground_lazily_and_logs_its_window(tmp_path):
+    """A mission over a map.tif: the vehicle's ground, landing surface and collision depth
+    read the tiled map (anywhere on it), and its /terrain/grid and RTL grid are the mission
+    box's window of it: the box ``terrain build --mission`` crops, with the whole map's M_E
+    (which sees the kiosk just outside the box; the cropped map continues its edge)."""
+    from qpsfly.app.cli import main
+    from qpsfly.terrain import ElevationMap, build_map
+    from qpsfly.terrain.tiled import TiledLayers
+    from sim.config import SitlConfig
+    from sim.landing import LandingSite
+    from sim.loop import SitlVehicle
+
+    nx, ny, i0, j0 = 70, 24, -12, -12
+    heights = np.full((ny, nx), HOME.alt_m - 3.0)
+    heights[:, 20 - i0:22 - i0] = HOME.alt_m + 22.0  # a wall at x = 20..21 m
+    heights[3:6, 50 - i0:53 - i0] = HOME.alt_m + 9.0  # a kiosk beyond the mission box
+    las_mission = _mission(tmp_path, "wall", heights, i0, j0, [40.0, 0.0, HOME.alt_m])
+    origin = f"{HOME.lat_deg},{HOME.lon_deg},0"
+    # the whole scene, wider than the mission box; and the box alone, in memory
+    assert main(["terrain", "build", str(tmp_path / "wall.las"), "--origin", origin,
+                 "-o", str(tmp_path / "wall.tif")]) == 0
+    assert main(["terrain", "build", "--mission", str(las_mission),
+                 "-o", str(tmp_path / "box.npz")]) == 0
+    mission = tmp_path / "tif.toml"
+    mission.write_text(las_mission.read_text().replace('"wall.las"', '"wall.tif"'))
+
+    sitl = SitlVehicle(SitlConfig(mission_path=mission))
+    box = ElevationMap.load(tmp_path / "box.npz")
+    whole = build_map([tmp_path / "wall.las"], FRAME, clearance=1.0)
+    window = sitl.terrain_map
+    assert (window.i0, window.j0, window.shape) == (box.i0, box.j0, box.shape)
+    assert window.shape != whole.shape
+    rows = slice(box.j0 - whole.j0, box.j0 - whole.j0 + box.shape[0])
+    cols = slice(box.i0 - whole.i0, box.i0 - whole.i0 + box.shape[1])
+    for name in ("elevation", "expanded", "discrete"):
+        assert np.array_equal(getattr(window, name), getattr(whole, name)[rows, cols]), name
+    assert np.array_equal(window.elevation, box.elevation)
+    assert (window.expanded[:, -2:] > box.expanded[:, -2:]).any()  # the kiosk, seen
+    assert np.array_equal(sitl.vehicle.terrain_grid.discrete, window.discrete)
+    ground = sitl.vehicle.site.terrain_map
+    assert isinstance(ground, TiledLayers)
+    reference = LandingSite(sitl.vehicle.home_m, HOME.alt_m, 0.65, whole)
+    rng = np.random.default_rng(5)
+    for x, y, z in zip(rng.uniform(-10, 56, 200), rng.uniform(-10, 10, 200),
+                       rng.uniform(HOME.alt_m - 4, HOME.alt_m + 25, 200)):
+        assert sitl.vehicle.site.ground_m(x, y, z) == reference.ground_m(x, y, z)
+        assert sitl.vehicle.site.collision_depth_m(x, y, z) == \
+            reference.collision_depth_m(x, y, z)
+    # the kiosk is off the window but on the map: the vehicle still stands on it
+    assert sitl.vehicle.site.surface_m(51.0, -7.0) == HOME.alt_m + 9.0

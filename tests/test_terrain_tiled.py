@@ -275,9 +275,17 @@ def test_plan_cli_from_map_tif_and_map_npz(four, tmp_path, capsys):
                            tmp_path / f"plan_{suffix}.json", "-q")
         assert code == 0, err
         plans[suffix] = json.loads((tmp_path / f"plan_{suffix}.json").read_text())
-    a, b = plans["npz"], plans["tif"]
+    # a mission whose terrain is the map.tif plans from it without --map
+    tif_mission = tmp_path / "tif.toml"
+    tif_mission.write_text(mission.read_text().replace(
+        json.dumps([str(f) for f in paths]), json.dumps([str(tmp_path / "map.tif")])))
+    code, _, err = run(capsys, "plan", tif_mission, "-o", tmp_path / "plan_own.json", "-q")
+    assert code == 0, err
+    plans["own"] = json.loads((tmp_path / "plan_own.json").read_text())
+    a, b, c = plans["npz"], plans["tif"], plans["own"]
     assert [w["x"] for w in a["waypoints"]] == [w["x"] for w in b["waypoints"]]
     assert [w["t"] for w in a["waypoints"]] == [w["t"] for w in b["waypoints"]]
+    assert [w["y"] for w in c["waypoints"]] == [w["y"] for w in b["waypoints"]]
     assert b["parameters"]["spatial"]["corridor"]["covers_map"] is True
     assert (tmp_path / "map.tif.cache" / "clear_1.0_1.0").is_dir()
 
@@ -327,3 +335,17 @@ def test_not_a_qpsfly_tif(tmp_path, capsys):
     (tmp_path / "junk.tif").write_bytes(b"not a tiff")
     code, _, err = run(capsys, "terrain", "info", tmp_path / "junk.tif")
     assert code == 2 and "not a readable GeoTIFF" in one_line_error(err)
+
+
+def test_check_reads_a_map_tif_as_it_reads_map_npz(four, tmp_path):
+    from qpsfly.app.cli.logs import load_terrain
+
+    _, _, dsm = four
+    g = dsm.geometry
+    ElevationMap.from_elevation(dsm.elevation, g.i0, g.j0, 1.0, 1.0,
+                                meta=dsm.meta).save(tmp_path / "map.npz")
+    write_dsm(tmp_path / "map.tif", dsm, overviews=False)
+    a, b = load_terrain(tmp_path / "map.npz"), load_terrain(tmp_path / "map.tif")
+    assert np.array_equal(a.elevation, b.elevation)
+    assert (a.i0, a.j0, a.resolution_m, a.origin) == (b.i0, b.j0, b.resolution_m, b.origin)
+    assert not (tmp_path / "map.tif.cache").exists()  # M only: nothing expanded

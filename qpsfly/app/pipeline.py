@@ -13,6 +13,7 @@ from collections.abc import Callable
 from qpsfly.plan import Plan
 from qpsfly.planning.planner import MissionPlanning, plan_mission_detailed
 from qpsfly.terrain.build import build_mission_map
+from qpsfly.terrain.tiled import TiledMap, is_tiled_path
 
 __all__ = ["plan_mission", "run_planning"]
 
@@ -33,8 +34,10 @@ def run_planning(
     Parameters
     ----------
     mission : qpsfly.mission.Mission
-    elevation_map : qpsfly.terrain.ElevationMap, optional
-        A map built before (``plan.timings["terrain_s"]`` is then 0).
+    elevation_map : qpsfly.terrain.ElevationMap or qpsfly.terrain.tiled.TiledMap, optional
+        A map built before (``plan.timings["terrain_s"]`` is then 0). Without one, a
+        mission whose ``[terrain] files`` is one map.tif plans from it (read in a corridor,
+        never whole); other terrain is built into memory from its LIDAR.
     progress : callable(stage: str, fraction: float), optional
         Terrain stages, A* chunks and one call per timed leg.
     workers : int
@@ -47,6 +50,9 @@ def run_planning(
     MissionPlanning
     """
     terrain_s = 0.0
+    files = mission.terrain.files
+    if elevation_map is None and len(files) == 1 and is_tiled_path(files[0]):
+        elevation_map = TiledMap.open(files[0])
     if elevation_map is None:
         t0 = time.perf_counter()
         elevation_map = build_mission_map(mission, progress=progress)

@@ -97,9 +97,29 @@ def load_terrain(path: Path | None) -> Any:
 
     try:
         from qpsfly.terrain import ElevationMap
+        from qpsfly.terrain.tiled import TiledMap, is_tiled_path
     except ImportError as exc:  # pragma: no cover - terrain ships with qpsfly
         raise LogError(f"--map needs qpsfly.terrain ({exc})") from None
+    if is_tiled_path(path):
+        with TiledMap.open(path) as tiled:
+            if tiled.nx * tiled.ny > MAX_CHECK_CELLS:
+                raise LogError(
+                    f"{path}: {tiled.nx} x {tiled.ny} cells is too large to check against "
+                    "whole; leave out --map to check against the log's /terrain/grid (the "
+                    "window a SITL flying from this map.tif logs)")
+            from types import SimpleNamespace
+
+            t = tiled
+            m = SimpleNamespace(  # M only: the check reads no expansion
+                elevation=t.layers(0.0).window("elevation", t.i0, t.i0 + t.nx, t.j0,
+                                               t.j0 + t.ny),
+                i0=t.i0, j0=t.j0, resolution=t.resolution, meta=t.meta)
+            return TerrainBoxes.from_map(m, source=str(path))
     return TerrainBoxes.from_map(ElevationMap.load(path), source=str(path))
+
+
+#: Largest map.tif ``--map`` reads whole (about 12 bytes a cell in memory).
+MAX_CHECK_CELLS = 50_000_000
 
 
 def load_plan_file(path: Path | None) -> Any:
