@@ -349,3 +349,16 @@ def test_check_reads_a_map_tif_as_it_reads_map_npz(four, tmp_path):
     assert np.array_equal(a.elevation, b.elevation)
     assert (a.i0, a.j0, a.resolution_m, a.origin) == (b.i0, b.j0, b.resolution_m, b.origin)
     assert not (tmp_path / "map.tif.cache").exists()  # M only: nothing expanded
+
+
+def test_a_map_tif_of_another_origin_is_refused(four, tmp_path, capsys):
+    _, paths, dsm = four
+    write_dsm(tmp_path / "map.tif", dsm, overviews=False)
+    start, goal = _mission_ends()
+    text = write_mission(tmp_path / "m.toml", paths, start, goal).read_text()
+    moved = tmp_path / "moved.toml"
+    moved.write_text(text.replace(f"origin = [{ORIGIN.lat_deg}, {ORIGIN.lon_deg}, 0.0]",
+                                  f"origin = [{ORIGIN.lat_deg + 1e-4}, {ORIGIN.lon_deg}, 0.0]"))
+    code, _, err = run(capsys, "plan", moved, "--map", tmp_path / "map.tif", "-o",
+                       tmp_path / "plan.json", "-q")
+    assert code == 2 and "differs from the mission's" in one_line_error(err)

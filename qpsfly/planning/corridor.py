@@ -130,11 +130,11 @@ def corridor_grid(
         ys = np.arange(j_lo + r0, j_lo + r1, dtype=np.float64)[:, None] * d
         blocked[r0:r1] = (_segment_distance(xs[None, :], ys, a, b) > hw) | \
             (discrete[r0:r1] == no_data)
-    free_cols = ~blocked
-    if not free_cols.any():
+    if blocked.all():
         raise PlanningError("the corridor holds no map cell with data")
-    floor_max = int(discrete[free_cols].max())
-    discrete[blocked] = floor_max
+    # (in place and without boolean-indexed copies: the box can be 10^8 cells)
+    floor_max = int(np.max(discrete, where=~blocked, initial=np.iinfo(np.int32).min))
+    np.putmask(discrete, blocked, np.int32(floor_max))
     if max_altitude_agl_m is not None:
         elevation = layers.window("elevation", i_lo, i_hi, j_lo, j_hi, want=want)
         ceiling = np.floor((elevation.astype(np.float64) + float(max_altitude_agl_m)) / d)
@@ -148,7 +148,7 @@ def corridor_grid(
         top = max(floor_max + 1, index_of_point(start, d)[2], index_of_point(goal, d)[2])
         ceiling = np.full(discrete.shape, top, dtype=np.int32)
         has_ceiling = False
-    ceiling[blocked] = discrete[blocked] - 1
+    np.putmask(ceiling, blocked, np.int32(floor_max - 1))
     for arr in (discrete, ceiling, blocked):
         arr.setflags(write=False)
     grid = SearchGrid(discrete, ceiling, int(i_lo), int(j_lo), float(d), has_ceiling,

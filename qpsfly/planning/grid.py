@@ -144,8 +144,11 @@ class SearchGrid:
     @property
     def _top(self) -> int:
         """The uniform top layer of a grid without ceiling, before any restriction."""
-        free = self.ceiling_k if self.blocked is None else self.ceiling_k[~self.blocked]
-        return int(free.max()) if free.size else int(self.ceiling_k.max())
+        if self.blocked is None or self.blocked.all():
+            return int(self.ceiling_k.max())
+        # max over the open columns without a boolean-indexed copy of the grid
+        return int(np.max(self.ceiling_k, where=~self.blocked,
+                          initial=np.iinfo(np.int32).min))
 
     def restricted(self, blocked: np.ndarray | None, cap_k: int | None) -> SearchGrid:
         """This grid with ``blocked`` columns emptied and ``ceiling_k`` capped at ``cap_k``

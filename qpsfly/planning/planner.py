@@ -11,6 +11,7 @@ so the greedy pass always succeeds; the result is re-checked segment by segment 
 from __future__ import annotations
 
 import itertools
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -257,6 +258,15 @@ def _check_map_fits(elevation_map, mission) -> None:
             f"{where}: resolution {elevation_map.resolution:g} m differs from the mission's "
             f"{mission.terrain.resolution_m:g} m"
         )
+    if hasattr(elevation_map, "layers") or hasattr(elevation_map, "window"):
+        # a map.tif's cells are Eq. F cells of its own frame: the mission must share it
+        origin = (elevation_map.meta or {}).get("origin") or [math.nan, math.nan]
+        here = (mission.origin.lat_deg, mission.origin.lon_deg)
+        if not all(abs(float(a) - b) <= 1e-9 for a, b in zip(origin[:2], here)):
+            raise PlanningError(
+                f"{where}: origin ({float(origin[0]):.7f}, {float(origin[1]):.7f}) differs "
+                f"from the mission's ({here[0]:.7f}, {here[1]:.7f}); build the map.tif with "
+                "the mission's origin")
     clearance = getattr(elevation_map, "clearance", None)
     if clearance is not None and abs(clearance - mission.safety.clearance_m) > 1e-9:
         raise PlanningError(

@@ -63,8 +63,9 @@ __all__ = [
 BLOCK = 512
 #: Nodata value of band 1.
 NODATA = -9999.0
-#: Most M_E / M_E' tiles kept in memory per layer (about 1 MB each).
-MEMORY_TILES = 96
+#: Most M_E / M_E' tiles kept in memory per layer (about 1 MB each): enough for a 3 x 3
+#: neighbourhood of lookups; windows copy what they read.
+MEMORY_TILES = 16
 #: GDAL's block cache while reading, MB (GDAL's default is 5 % of the machine's memory).
 GDAL_CACHE_MB = 64
 
