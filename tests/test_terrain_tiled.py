@@ -223,8 +223,9 @@ def test_plan_from_the_tiled_map_equals_the_npz_plan(four, tmp_path):
         layers = tiled.layers(r)
         spatial, _, corridor = plan_in_corridor(
             layers, mission.start_enu, mission.goal_enu,
-            lambda grid: plan_spatial(grid, mission.start_enu, mission.goal_enu, weight=1.1,
-                                      frame=mission.frame))
+            lambda grid, check: plan_spatial(grid, mission.start_enu, mission.goal_enu,
+                                             weight=1.1, frame=mission.frame,
+                                             check_search=check))
     assert corridor.covers_map  # a 1 km corridor holds this small map
     assert np.array_equal(spatial.grid_path, reference.grid_path)
     np.testing.assert_array_equal(spatial.waypoints_m, reference.waypoints_m)
@@ -233,33 +234,58 @@ def test_plan_from_the_tiled_map_equals_the_npz_plan(four, tmp_path):
     assert (i < 0).any() and (i > 0).any() and (j < 0).any() and (j > 0).any()
 
 
-def test_a_narrow_corridor_is_widened_until_it_does_not_shape_the_path(four, tmp_path):
-    """A 6 m corridor is walled off by the block over the tile corner (with a ceiling):
-    the planner widens it and ends with the same path as over the whole map."""
+@pytest.mark.parametrize(("goal_x", "half_width", "bound", "outcomes"), [
+    # a 6 m corridor walled off by the block over the tile corner: no path, twice
+    (14.0, 3.0, 1.0, ["no path", "no path", "path"]),
+    # 22 m: a path round the block, but along the corridor's edge: rejected, widened
+    (14.0, 11.0, 1.0, ["along the edge", "path"]),
+    # the same path kept by a search whose own bound (w = 1.5) it meets
+    (14.0, 11.0, 1.5, ["path"]),
+    # to the far side of the wall: round its end, 44 m off the line
+    (30.0, 6.0, 1.0, ["no path", "no path", "no path", "path"]),
+])
+def test_a_corridor_is_widened_until_it_does_not_shape_the_path(four, tmp_path, goal_x,
+                                                                half_width, bound, outcomes):
+    """Under a 15 m AGL ceiling (no climbing over the 25 m block or the 40 m wall) the
+    corridor is doubled while A* finds no path in it or its path hugs the edge beyond the
+    search's bound, and the path it ends with is as short as the one over the whole map."""
+    from qpsfly.planning.corridor import _AlongEdge
+    from qpsfly.planning.planner import SearchFailed
+
     _, _, dsm = four
     g = dsm.geometry
-    r = 1.0
-    emap = ElevationMap.from_elevation(dsm.elevation, g.i0, g.j0, 1.0, r)
+    emap = ElevationMap.from_elevation(dsm.elevation, g.i0, g.j0, 1.0, 1.0)
     path = write_dsm(tmp_path / "map.tif", dsm, block=32, overviews=False)
-    start, goal = (-30.0, 0.0, 712.0), (30.0, 0.0, 712.0)
-    agl = 15.0  # cannot climb over the 25 m block at the corner
+    start, goal = (-30.0, 0.0, 712.0), (goal_x, 0.0, 712.0)
+    agl = 15.0
     full = plan_spatial(search_grid_for(emap, agl), start, goal, weight=1.0)
-    widths = []
+    seen = []
 
-    def search(grid):
-        widths.append(grid.shape)
-        return plan_spatial(grid, start, goal, weight=1.0)
+    def search(grid, check):
+        try:
+            result = plan_spatial(grid, start, goal, weight=1.0, check_search=check)
+        except SearchFailed:
+            seen.append("no path")
+            raise
+        except _AlongEdge:
+            seen.append("along the edge")
+            raise
+        seen.append("path")
+        return result
 
     with TiledMap.open(path) as tiled:
-        layers = tiled.layers(r)
-        narrow = corridor_grid(layers, start, goal, 3.0, max_altitude_agl_m=agl)
-        assert narrow.tiles_read < tiled.n_tiles[0] * tiled.n_tiles[1]
-        assert narrow.grid.blocked.any() and not narrow.covers_map
+        layers = tiled.layers(1.0)
+        first = corridor_grid(layers, start, goal, half_width, max_altitude_agl_m=agl)
+        assert first.tiles_read < tiled.n_tiles[0] * tiled.n_tiles[1]
+        assert first.grid.blocked.any() and not first.covers_map
         spatial, _, corridor = plan_in_corridor(layers, start, goal, search,
-                                                   half_width_m=3.0, max_altitude_agl_m=agl)
-    assert len(widths) >= 2 and corridor.half_width_m > 3.0
-    assert abs(spatial.grid_path[:, 1]).max() > 3  # around the block, out of the first one
+                                                half_width_m=half_width,
+                                                max_altitude_agl_m=agl, suboptimality=bound)
+    assert seen == outcomes
+    assert corridor.half_width_m == half_width * 2 ** (len(outcomes) - 1)
     assert spatial.search.length_m == pytest.approx(full.search.length_m)
+    if outcomes[0] == "no path":  # the path lies outside the first corridor
+        assert abs(spatial.grid_path[:, 1]).max() > half_width
 
 
 def test_plan_cli_from_map_tif_and_map_npz(four, tmp_path, capsys):

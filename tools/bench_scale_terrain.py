@@ -6,8 +6,9 @@ blocks of 8-30 m buildings, parks, a few 60-150 m towers) straight to map.tif at
 (a LAZ city at 3DEP density would be tens of GB), then plans a ~10 km diagonal mission from
 it with ``qpsfly.app.pipeline.run_planning`` (the mission's ``[terrain] files`` is the
 map.tif, read in a corridor), once with an empty tile cache and once with the cache the first
-run left. Part 2 writes single LAZ tiles of growing area and point density and builds each
-into a map.tif (``build_dsm`` + ``write_dsm``, as ``qpsfly terrain build -o map.tif``).
+run left. Part 2 writes LAZ tiles (1 m cells of the same city, 3DEP-like densities) of growing
+area and point density, one tile or a 2 x 2 mosaic, and builds each set into a map.tif
+(``build_dsm`` + ``write_dsm``, as ``qpsfly terrain build -o map.tif``).
 
 Each measured step runs in its own process and reports that process's peak RSS
 (``resource.getrusage(RUSAGE_SELF).ru_maxrss``) and wall times. Nothing here gates CI.
@@ -137,7 +138,8 @@ def phase_plan(mission_path: str) -> dict:
             "corridor": spatial.get("corridor"), "peak_rss_mb": _peak_rss_mb()}
 
 
-def phase_write_laz(out: str, side_m: float, density: float, seed: int) -> dict:
+def phase_write_laz(out: str, side_m: float, density: float, seed: int,
+                    centre_m: tuple = (0.0, 0.0)) -> dict:
     import laspy
     from pyproj import CRS
 
@@ -154,9 +156,10 @@ def phase_write_laz(out: str, side_m: float, density: float, seed: int) -> dict:
     with laspy.open(out, mode="w", header=header) as writer:
         for c, start in enumerate(range(0, n_points, chunk)):
             m = min(chunk, n_points - start)
-            rng = np.random.default_rng(np.random.SeedSequence([seed, int(side_m), c]))
-            x = rng.uniform(-side_m / 2, side_m / 2, m)
-            y = rng.uniform(-side_m / 2, side_m / 2, m)
+            rng = np.random.default_rng(np.random.SeedSequence(
+                [seed, int(side_m), int(centre_m[0]) % 2**31, int(centre_m[1]) % 2**31, c]))
+            x = centre_m[0] + rng.uniform(-side_m / 2, side_m / 2, m)
+            y = centre_m[1] + rng.uniform(-side_m / 2, side_m / 2, m)
             z = city_height(np.floor(x + 0.5), np.floor(y + 0.5), seed) + rng.uniform(0, 0.2, m)
             rec = laspy.ScaleAwarePointRecord.zeros(m, header=header)
             rec.x, rec.y, rec.z = x + e0, y + n0, z
@@ -165,14 +168,14 @@ def phase_write_laz(out: str, side_m: float, density: float, seed: int) -> dict:
     return {"points": n_points, "file_mb": Path(out).stat().st_size / 2**20}
 
 
-def phase_build(laz: str, out: str) -> dict:
+def phase_build(laz: list, out: str) -> dict:
     from qpsfly.frames import GeoPoint, LocalFrame
     from qpsfly.terrain.build import build_dsm
     from qpsfly.terrain.tiled import write_dsm
 
     frame = LocalFrame(GeoPoint(*ORIGIN))
     t0 = time.perf_counter()
-    dsm = build_dsm([laz], frame, resolution=1.0)
+    dsm = build_dsm(laz, frame, resolution=1.0)
     t1 = time.perf_counter()
     write_dsm(out, dsm)
     t2 = time.perf_counter()
@@ -200,11 +203,14 @@ def _write_mission(path: Path, tif: Path, mission_km: float, seed: int,
     from qpsfly.frames import GeoPoint, LocalFrame
 
     frame = LocalFrame(GeoPoint(*ORIGIN))
-    half = mission_km * 1000.0 / 2.0 / math.sqrt(2.0)
-    # both ends in a street (x, y = 10 m into a block pitch), agl_m above the ground there
+    half = mission_km * 1000.0 / 2.0
+    # both ends in a street (x, y = 10 m into a block pitch), agl_m above the ground there,
+    # on a line at 34 degrees to the east (not along the blocks' diagonals: an exact 45
+    # degree line runs through the corners of every block)
     ends = []
     for sx in (-1.0, 1.0):
-        x = y = sx * round(half / BLOCK_M) * BLOCK_M + 10.0
+        x = sx * round(half * math.cos(math.radians(34.0)) / BLOCK_M) * BLOCK_M + 10.0
+        y = sx * round(half * math.sin(math.radians(34.0)) / BLOCK_M) * BLOCK_M + 10.0
         z = float(city_grid(np.array([x]), np.array([y]), seed)[0, 0]) + agl_m
         lat, lon, alt = frame.enu_to_geodetic(x, y, z)
         ends.append(f"[{float(lat):.9f}, {float(lon):.9f}, {float(alt):.3f}]")
@@ -239,7 +245,7 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-city", action="store_true")
     ap.add_argument("--skip-laz", action="store_true")
     ap.add_argument("--laz", choices=("quick", "full"), default="full",
-                    help="LAZ sizes: quick (<= 2 M points) or full (up to 18 M)")
+                    help="LAZ sizes: quick (<= 8 M points) or full (up to 4 tiles of 18 M)")
     ap.add_argument("--simplification", choices=("greedy", "min_time"), default="greedy",
                     help="the mission's simplification (min_time is quadratic in the A* "
                          "chain: minutes for a 10 km chain)")
@@ -283,20 +289,30 @@ def main(argv=None) -> int:
             print(f"  an in-memory map (map.npz layers, 12 B a cell) would hold "
                   f"{full:.0f} MB before the planner's own arrays")
         if not args.skip_laz:
-            sizes = [(250, 8.0), (500, 8.0), (500, 32.0)]
+            # (tiles per side, tile side m, points per m^2)
+            sizes = [(1, 250, 8.0), (1, 500, 8.0), (1, 500, 32.0)]
             if args.laz == "full":
-                sizes += [(1000, 8.0), (1500, 8.0)]
-            print("LAZ tile -> map.tif (one tile, 1 m cells):")
-            print(f"  {'side':>6} {'pts/m2':>6} {'points':>9} {'LAZ MB':>7} {'cells':>9} "
-                  f"{'read+fill s':>11} {'write s':>8} {'peak RSS MB':>11}")
-            for side, density in sizes:
-                laz = work / f"tile_{side}_{int(density)}.laz"
-                g = _child("write_laz", str(laz), float(side), density, args.seed)
-                b = _child("build", str(laz), str(work / f"tile_{side}_{int(density)}.tif"))
-                print(f"  {side:>5}m {density:>6g} {g['points']:>9} {g['file_mb']:>7.1f} "
+                sizes += [(1, 1000, 8.0), (1, 1500, 8.0), (2, 1500, 8.0)]
+            print("LAZ tiles -> map.tif (1 m cells):")
+            print(f"  {'tiles':>5} {'side':>6} {'pts/m2':>6} {'points':>9} {'LAZ MB':>7} "
+                  f"{'cells':>9} {'read+fill s':>11} {'write s':>8} {'peak RSS MB':>11}")
+            for n_side, side, density in sizes:
+                lazs, points, mb = [], 0, 0.0
+                for tx in range(n_side):
+                    for ty in range(n_side):
+                        centre = ((tx - (n_side - 1) / 2) * side, (ty - (n_side - 1) / 2) * side)
+                        laz = work / f"tile_{side}_{int(density)}_{tx}_{ty}.laz"
+                        g = _child("write_laz", str(laz), float(side), density, args.seed,
+                                   centre)
+                        lazs.append(str(laz))
+                        points += g["points"]
+                        mb += g["file_mb"]
+                b = _child("build", lazs, str(work / f"tiles_{n_side}_{side}.tif"))
+                print(f"  {n_side * n_side:>5} {side:>5}m {density:>6g} {points:>9} {mb:>7.1f} "
                       f"{b['cells']:>9} {b['read_fill_s']:>11.2f} {b['write_s']:>8.2f} "
                       f"{b['peak_rss_mb']:>11.1f}")
-                laz.unlink()
+                for laz in lazs:
+                    Path(laz).unlink()
     return 0
 
 

@@ -7,9 +7,12 @@ A city map does not fit in memory as M_E' (4 bytes a cell, 3.6 GB for 30 km x 30
 :class:`~qpsfly.terrain.tiled.TiledLayers`) only the map tiles that meet the corridor, and
 marks every other cell of the corridor's bounding box as a blocked column (no free k), as a
 geofence would. :func:`plan_in_corridor` searches that grid and doubles the width while the
-search cannot succeed inside the corridor (no path, node budget) or the path it found runs
-along the corridor's edge (some node next to a cell the corridor left out): the corridor
-then shaped the path, not the terrain. It stops when the corridor holds the whole map.
+search cannot succeed inside the corridor (no path, node budget) or the path A* found runs
+along the corridor's edge (some node next to a cell the corridor left out) and is longer
+than the search's own bound allows (w times the straight start-goal distance, which bounds
+the optimum over the whole map from below): the corridor may then have shaped the path, not
+the terrain. It stops when the corridor holds the whole map.
+Only A* is repeated: the simplification and the timing run once, on the final grid.
 
 Memory is that of the corridor's bounding box (about 9 bytes a cell: M_E', the ceiling, the
 blocked mask), not of the map.
@@ -175,16 +178,21 @@ def path_meets_edge(grid: SearchGrid, path, start_m, goal_m, half_width_m: float
     return bool(np.any(in_map & outside))
 
 
+class _AlongEdge(Exception):
+    """The path found runs along the corridor's edge (raised through the planner)."""
+
+
 def plan_in_corridor(
     layers,
     start_m,
     goal_m,
-    search: Callable[[SearchGrid], object],
+    search: Callable,
     *,
     half_width_m: float = CORRIDOR_HALF_WIDTH_M,
     max_altitude_agl_m: float | None = None,
     restrict: Callable[[SearchGrid], SearchGrid] | None = None,
     progress: Callable[[str, float], None] | None = None,
+    suboptimality: float = 1.0,
 ):
     """Plan in a corridor, doubling its width until the corridor no longer shapes the path.
 
@@ -193,20 +201,30 @@ def plan_in_corridor(
     layers : qpsfly.terrain.tiled.TiledLayers
     start_m, goal_m : array_like, shape (3,)
         True start and goal, metres ENU.
-    search : callable(SearchGrid) -> SpatialPlan
-        The spatial planner (raises PlanningError when it finds no path).
+    search : callable(SearchGrid, check_search) -> SpatialPlan
+        The spatial planner (:func:`~qpsfly.planning.planner.plan_spatial`), which must call
+        ``check_search(AStarResult)`` after its A* (before any further work) and raise
+        :class:`~qpsfly.planning.planner.SearchFailed` when A* finds no path. Its other
+        errors are not the corridor's doing and pass through unchanged.
     half_width_m : float
         Half width of the first corridor, metres.
     max_altitude_agl_m : float, optional
     restrict : callable(SearchGrid) -> SearchGrid, optional
         Applied to each corridor grid before the search (the geofence).
     progress : callable(stage, fraction), optional
+    suboptimality : float
+        The search's own bound w on its path cost over the optimum (weighted A*: w; plain
+        A*: 1). A path along the corridor's edge is still kept when its length is at most
+        w times the straight start-goal distance: no path over the whole map is shorter
+        than that distance, so the search of the whole map could not promise more.
 
     Returns
     -------
     (SpatialPlan, SearchGrid, CorridorGrid)
         The plan, the grid it was made on and the corridor that grid came from.
     """
+    from qpsfly.planning.planner import SearchFailed
+
     hw = float(half_width_m)
     while True:
         corridor = corridor_grid(layers, start_m, goal_m, hw,
@@ -216,17 +234,28 @@ def plan_in_corridor(
             ny, nx = grid.shape
             progress(f"corridor {2 * hw:g} m wide: {corridor.tiles_read} tiles, "
                      f"{nx} x {ny} cells", 0.0)
+
+        def check(result, grid=grid, corridor=corridor) -> None:
+            if corridor.covers_map or not path_meets_edge(
+                    grid, result.path, start_m, goal_m, corridor.half_width_m,
+                    layers.contains_index):
+                return
+            ends = np.asarray(result.path, dtype=float)[[0, -1]]
+            straight_m = float(np.linalg.norm(ends[1] - ends[0])) * grid.resolution_m
+            if result.length_m > suboptimality * straight_m * (1.0 + 1e-12):
+                raise _AlongEdge
+
         try:
-            spatial = search(grid)
-        except PlanningError:
+            spatial = search(grid, check)
+        except _AlongEdge:
+            hw *= 2.0
+            continue
+        except SearchFailed:
             if corridor.covers_map or not _endpoints_free(grid, start_m, goal_m):
                 raise
             hw *= 2.0
             continue
-        if corridor.covers_map or not path_meets_edge(
-                grid, spatial.grid_path, start_m, goal_m, hw, layers.contains_index):
-            return spatial, grid, corridor
-        hw *= 2.0
+        return spatial, grid, corridor
 
 
 def _endpoints_free(grid: SearchGrid, start_m, goal_m) -> bool:

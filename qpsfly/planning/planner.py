@@ -35,6 +35,7 @@ from qpsfly.planning.temporal import LegTiming, TimingSettings, time_legs
 
 __all__ = [
     "MissionPlanning",
+    "SearchFailed",
     "SpatialPlan",
     "plan_mission_detailed",
     "plan_spatial",
@@ -43,6 +44,11 @@ __all__ = [
 
 #: progress(stage, fraction): the terrain package's convention.
 Progress = Callable[[str, float], None]
+
+
+class SearchFailed(PlanningError):
+    """A* found no path on the grid it was given (goal unreachable, node budget spent):
+    unlike the other planning errors, a larger grid may help."""
 
 
 @dataclass(frozen=True)
@@ -132,6 +138,7 @@ def plan_spatial(
     frame=None,
     simplification: Simplification | str = Simplification.GREEDY,
     vehicle: QPSParams | None = None,
+    check_search: Callable[[AStarResult], None] | None = None,
 ) -> SpatialPlan:
     """Weighted A* between the true endpoints and the greedy simplification.
 
@@ -152,11 +159,14 @@ def plan_spatial(
         float32 altitude) before the final free-space check, so that the timing is computed
         for, and the vehicle flies, the same geometry.
     progress : callable(stage, fraction), optional
+    check_search : callable(AStarResult), optional
+        Called with the A* result before the simplification (it may raise to stop there).
 
     Raises
     ------
     PlanningError
-        Endpoint outside the map or in expanded obstacle space, goal unreachable, budget.
+        Endpoint outside the map or in expanded obstacle space; :class:`SearchFailed` when
+        the goal is unreachable or the node budget is spent.
     """
     try:
         simplification = Simplification(simplification)
@@ -185,15 +195,24 @@ def plan_spatial(
         if progress is not None:
             progress(f"A* {expansions} expansions, {nodes} nodes", fraction)
 
-    search = astar(
-        grid,
-        si,
-        gi,
-        weight=weight,
-        weighting=weighting,
-        node_budget=node_budget,
-        progress=on_chunk,
-    )
+    if not (grid.is_free(*si) and grid.is_free(*gi)):
+        # an endpoint outside the free space: astar's own error says which and why (no
+        # grid can help, so it is not a SearchFailed)
+        astar(grid, si, gi, weight=weight, weighting=weighting, node_budget=node_budget)
+    try:
+        search = astar(
+            grid,
+            si,
+            gi,
+            weight=weight,
+            weighting=weighting,
+            node_budget=node_budget,
+            progress=on_chunk,
+        )
+    except PlanningError as exc:
+        raise SearchFailed(str(exc)) from None
+    if check_search is not None:
+        check_search(search)
     t0 = time.perf_counter()
     D = grid.resolution_m
     chain_units = np.vstack([start / D, search.path.astype(float), goal / D])
@@ -329,7 +348,7 @@ def plan_mission_detailed(
     t1 = time.perf_counter()
     fence = mission.fence.fence()
 
-    def search(grid: SearchGrid) -> SpatialPlan:
+    def search(grid: SearchGrid, check_search=None) -> SpatialPlan:
         _check_endpoints_in_fence(grid, fence, mission)
         return plan_spatial(
             grid,
@@ -342,6 +361,7 @@ def plan_mission_detailed(
             frame=mission.frame,
             simplification=mission.planner.simplification,
             vehicle=mission.qps,
+            check_search=check_search,
         )
 
     layers = _tiled_layers(elevation_map, mission)
@@ -359,6 +379,8 @@ def plan_mission_detailed(
             restrict=lambda g: apply_fence(g, fence, mission.frame,
                                            mission.safety.clearance_m),
             progress=progress,
+            suboptimality=(mission.planner.weight
+                           if mission.planner.weighting is Weighting.CONVENTIONAL else 1.0),
         )
     timings["spatial_s"] = time.perf_counter() - t1
 
