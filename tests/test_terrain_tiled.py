@@ -388,3 +388,46 @@ def test_a_map_tif_of_another_origin_is_refused(four, tmp_path, capsys):
     code, _, err = run(capsys, "plan", moved, "--map", tmp_path / "map.tif", "-o",
                        tmp_path / "plan.json", "-q")
     assert code == 2 and "differs from the mission's" in one_line_error(err)
+
+
+def test_a_banded_build_equals_the_whole_map_build(four, tmp_path):
+    """map.tif built band by band (32-row bands, a tile read once per band it meets) holds
+    the whole-map M: with the default fill reach the M of map.npz; with a 3-cell reach
+    the whole-map fill bounded alike, a 20 m gap's middle left nodata."""
+    from qpsfly.terrain.build import build_cog
+    from qpsfly.terrain.expand import float32_ceil
+    from qpsfly.terrain.las import LasTile
+    from qpsfly.terrain.raster import CellMaxGrid, fill_holes
+
+    _, paths, dsm = four
+    g = dsm.geometry
+    meta = build_cog(tmp_path / "banded.tif", paths, FRAME, band_cells=32 * g.nx, block=32,
+                     overviews=False)
+    assert meta["bands"]["count"] == -(-g.ny // 32) and meta["cells_nodata"] == 0
+    assert meta["points_kept"] == dsm.meta["points_kept"]
+    with TiledMap.open(tmp_path / "banded.tif") as tiled:
+        m = tiled.layers(1.0).window("elevation", g.i0, g.i0 + g.nx, g.j0, g.j0 + g.ny)
+    reference = ElevationMap.from_elevation(dsm.elevation, g.i0, g.j0, 1.0, 1.0)
+    assert np.array_equal(m, reference.elevation)
+
+    x, y, z = city_points()
+    gap = (np.abs(x - 30) < 10) & (np.abs(y - 30) < 10)
+    sparse = write_laz(tmp_path / "gap.laz", x[~gap], y[~gap], z[~gap])
+    build_cog(tmp_path / "gap.tif", [sparse], FRAME, band_cells=32 * g.nx, block=32,
+              fill_reach_cells=3, overviews=False)
+    tile = LasTile(sparse, FRAME)
+    geometry = type(g).covering(tile.bounds_enu, 1.0)
+    grid = CellMaxGrid(geometry)
+    for chunk in tile.chunks():
+        flat, inside = geometry.flat_index(chunk.x, chunk.y)
+        grid.add(flat[chunk.keep[inside]], chunk.z[inside][chunk.keep[inside]])
+    bounded, _ = fill_holes(grid.maxima, max_rings=3)
+    with TiledMap.open(tmp_path / "gap.tif") as tiled:
+        assert (tiled.i0, tiled.j0, tiled.shape) == (geometry.i0, geometry.j0, geometry.shape)
+        m = tiled.layers(1.0).window("elevation", tiled.i0, tiled.i0 + tiled.nx, tiled.j0,
+                                     tiled.j0 + tiled.ny)
+        centre = tiled.layers(1.0).discrete_at(30, 30)
+    expected = float32_ceil(np.where(np.isfinite(bounded), bounded, 0.0))  # as stored
+    expected[~np.isfinite(bounded)] = np.nan
+    np.testing.assert_array_equal(m, expected)
+    assert np.isnan(m).sum() > 0 and centre == np.iinfo(np.int32).max

@@ -8,7 +8,7 @@ it with ``qpsfly.app.pipeline.run_planning`` (the mission's ``[terrain] files`` 
 map.tif, read in a corridor), once with an empty tile cache and once with the cache the first
 run left. Part 2 writes LAZ tiles (1 m cells of the same city, 3DEP-like densities) of growing
 area and point density, one tile or a 2 x 2 mosaic, and builds each set into a map.tif
-(``build_dsm`` + ``write_dsm``, as ``qpsfly terrain build -o map.tif``).
+(``build_cog``, as ``qpsfly terrain build -o map.tif``).
 
 Each measured step runs in its own process and reports that process's peak RSS
 (``resource.getrusage(RUSAGE_SELF).ru_maxrss``) and wall times. Nothing here gates CI.
@@ -170,17 +170,14 @@ def phase_write_laz(out: str, side_m: float, density: float, seed: int,
 
 def phase_build(laz: list, out: str) -> dict:
     from qpsfly.frames import GeoPoint, LocalFrame
-    from qpsfly.terrain.build import build_dsm
-    from qpsfly.terrain.tiled import write_dsm
+    from qpsfly.terrain.build import build_cog
 
     frame = LocalFrame(GeoPoint(*ORIGIN))
     t0 = time.perf_counter()
-    dsm = build_dsm(laz, frame, resolution=1.0)
-    t1 = time.perf_counter()
-    write_dsm(out, dsm)
-    t2 = time.perf_counter()
-    return {"read_fill_s": t1 - t0, "write_s": t2 - t1, "cells": dsm.geometry.n_cells,
-            "peak_rss_mb": _peak_rss_mb()}
+    meta = build_cog(out, laz, frame, resolution=1.0)
+    cells = meta["cells_with_returns"] + meta["cells_filled"] + meta["cells_nodata"]
+    return {"build_s": time.perf_counter() - t0, "cells": cells,
+            "bands": meta["bands"]["count"], "peak_rss_mb": _peak_rss_mb()}
 
 
 PHASES = {"write_city": phase_write_city, "plan": phase_plan, "write_laz": phase_write_laz,
@@ -245,7 +242,7 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-city", action="store_true")
     ap.add_argument("--skip-laz", action="store_true")
     ap.add_argument("--laz", choices=("quick", "full"), default="full",
-                    help="LAZ sizes: quick (<= 8 M points) or full (up to 4 tiles of 18 M)")
+                    help="LAZ sizes: quick (<= 8 M points) or full (up to 9 tiles, 81 M)")
     ap.add_argument("--simplification", choices=("greedy", "min_time"), default="greedy",
                     help="the mission's simplification (min_time is quadratic in the A* "
                          "chain: minutes for a 10 km chain)")
@@ -292,10 +289,10 @@ def main(argv=None) -> int:
             # (tiles per side, tile side m, points per m^2)
             sizes = [(1, 250, 8.0), (1, 500, 8.0), (1, 500, 32.0)]
             if args.laz == "full":
-                sizes += [(1, 1000, 8.0), (1, 1500, 8.0), (2, 1500, 8.0)]
-            print("LAZ tiles -> map.tif (1 m cells):")
+                sizes += [(1, 1000, 8.0), (1, 1500, 8.0), (2, 1500, 8.0), (3, 1500, 4.0)]
+            print("LAZ tiles -> map.tif (1 m cells, bands of <= 16 M cells):")
             print(f"  {'tiles':>5} {'side':>6} {'pts/m2':>6} {'points':>9} {'LAZ MB':>7} "
-                  f"{'cells':>9} {'read+fill s':>11} {'write s':>8} {'peak RSS MB':>11}")
+                  f"{'cells':>9} {'bands':>5} {'build s':>8} {'peak RSS MB':>11}")
             for n_side, side, density in sizes:
                 lazs, points, mb = [], 0, 0.0
                 for tx in range(n_side):
@@ -309,7 +306,7 @@ def main(argv=None) -> int:
                         mb += g["file_mb"]
                 b = _child("build", lazs, str(work / f"tiles_{n_side}_{side}.tif"))
                 print(f"  {n_side * n_side:>5} {side:>5}m {density:>6g} {points:>9} {mb:>7.1f} "
-                      f"{b['cells']:>9} {b['read_fill_s']:>11.2f} {b['write_s']:>8.2f} "
+                      f"{b['cells']:>9} {b['bands']:>5} {b['build_s']:>8.2f} "
                       f"{b['peak_rss_mb']:>11.1f}")
                 for laz in lazs:
                     Path(laz).unlink()

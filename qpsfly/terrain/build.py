@@ -19,8 +19,10 @@ from qpsfly.terrain.synthetic import GENERATOR_VERSION, SYNTHETIC_SEED, synthesi
 __all__ = [
     "MAX_CELLS",
     "Dsm",
+    "build_cog",
     "build_dsm",
     "build_map",
+    "build_mission_cog",
     "build_mission_dsm",
     "build_mission_map",
     "default_cache_dir",
@@ -172,6 +174,19 @@ def build_dsm(
     tiles = [LasTile(path, frame, crs) for path in files]
     check_tiles(tiles, resolution)
     tile_bounds = [tile.bounds_enu for tile in tiles]
+    area = _area(tiles, tile_bounds, bounds_enu)
+    geometry = GridGeometry.covering(area, resolution)
+    if geometry.n_cells > MAX_CELLS:
+        raise TerrainError(
+            f"map of {geometry.nx} x {geometry.ny} cells at {resolution:g} m is too large "
+            f"(> {MAX_CELLS} cells) for memory: crop the area, coarsen the resolution or "
+            "write a map.tif"
+        )
+    return _read_dsm(tiles, frame, area, geometry, bounds_enu, progress, chunk_size)
+
+
+def _area(tiles, tile_bounds, bounds_enu):
+    """The area a build covers: ``bounds_enu``, else the union of the tiles' extents."""
     if bounds_enu is None:
         area = (
             min(b[0] for b in tile_bounds),
@@ -189,13 +204,10 @@ def build_dsm(
                     f"{tile.path}: tile ({_fmt_bounds(b)}) does not overlap the requested "
                     f"area ({_fmt_bounds(area)})"
                 )
-    geometry = GridGeometry.covering(area, resolution)
-    if geometry.n_cells > MAX_CELLS:
-        raise TerrainError(
-            f"map of {geometry.nx} x {geometry.ny} cells at {resolution:g} m is too large "
-            f"(> {MAX_CELLS} cells): crop the area or coarsen the resolution"
-        )
+    return area
 
+
+def _read_dsm(tiles, frame, area, geometry, bounds_enu, progress, chunk_size) -> Dsm:
     grid = CellMaxGrid(geometry)
     total_points = sum(tile.point_count for tile in tiles) or 1
     done = 0
@@ -289,6 +301,201 @@ def build_map(
     )
     progress("expand", 1.0)
     return emap
+
+
+#: map.tif builds fill holes up to this many cells from a return; farther cells are nodata.
+FILL_REACH_CELLS = 64
+#: map.tif builds read the tiles band by band, at most this many cells a band (about 34
+#: bytes each while the band is filled).
+BAND_CELLS = 16_000_000
+
+
+def build_cog(
+    path,
+    files: Sequence,
+    frame: LocalFrame,
+    *,
+    resolution: float = 1.0,
+    crs=None,
+    bounds_enu=None,
+    progress: Progress | None = None,
+    chunk_size: int = 2_000_000,
+    fill_reach_cells: int = FILL_REACH_CELLS,
+    band_cells: int = BAND_CELLS,
+    block: int | None = None,
+    overviews: bool = True,
+    extra_meta: dict | None = None,
+) -> dict:
+    """Mosaic LAS/LAZ tiles straight into map.tif, band of rows by band, in bounded memory.
+
+    The map is made of bands of whole map.tif tile rows, each at most ``band_cells`` cells
+    (at least one tile row). A band reads the points of every tile that meets it, plus
+    ``fill_reach_cells`` rows of halo each side, keeps the highest return per cell and
+    fills its holes ring by ring (:func:`~qpsfly.terrain.raster.fill_holes`) up to
+    ``fill_reach_cells`` from a return: with that halo the fill is exactly the fill of the
+    whole map bounded the same way. Cells farther than that from every return are written
+    as nodata (map.npz, built whole, fills every cell instead). A tile spanning several
+    bands is read once per band. Memory: about 34 bytes a cell of one band, plus one point
+    chunk, whatever the number of points or the area.
+
+    Parameters
+    ----------
+    path : str or Path
+        The map.tif to write.
+    files, frame, resolution, crs, bounds_enu, progress, chunk_size
+        As :func:`build_dsm`.
+    fill_reach_cells : int
+        Hole-fill reach, cells.
+    band_cells : int
+        Cells a band holds at most.
+    block : int, optional
+        map.tif tile edge, cells (default :data:`qpsfly.terrain.tiled.BLOCK`).
+    overviews : bool
+        Write overviews.
+    extra_meta : dict, optional
+        Added to the map's meta.
+
+    Returns
+    -------
+    dict
+        The meta written into the file (point counts, cells with returns, filled, nodata).
+
+    Raises
+    ------
+    TerrainError
+        As :func:`build_dsm` (no map size limit).
+    """
+    from qpsfly.terrain.tiled import BLOCK, write_cog
+
+    progress = progress or _no_progress
+    block = BLOCK if block is None else int(block)
+    if not files:
+        raise TerrainError("no LAS/LAZ files given")
+    if not (np.isfinite(resolution) and resolution > 0):
+        raise TerrainError(f"resolution must be > 0 metres, got {resolution!r}")
+    if fill_reach_cells < 0:
+        raise TerrainError(f"fill reach must be >= 0 cells, got {fill_reach_cells}")
+    crs = parse_crs_override(crs)
+    tiles = [LasTile(p, frame, crs) for p in files]
+    check_tiles(tiles, resolution)
+    tile_bounds = [tile.bounds_enu for tile in tiles]
+    area = _area(tiles, tile_bounds, bounds_enu)
+    geometry = GridGeometry.covering(area, resolution)
+    nx, ny = geometry.nx, geometry.ny
+    band_rows = max(block, (int(band_cells) // nx) // block * block)
+    n_bands = -(-ny // band_rows)
+    counts = [dict.fromkeys(("in_area", "kept", "noise_dropped", "withheld_dropped"), 0)
+              for _ in tiles]
+    totals = {"data": 0, "filled": 0, "nodata": 0, "bands": 0}
+    state: dict = {"lo": None, "hi": None, "rows": None}
+
+    def read_band(b_lo: int, b_hi: int) -> np.ndarray:
+        """M of rows b_lo <= j < b_hi, -inf where no return is within the fill reach."""
+        h_lo = max(geometry.j0, b_lo - fill_reach_cells)
+        h_hi = min(geometry.j0 + ny, b_hi + fill_reach_cells)
+        sub = GridGeometry(geometry.i0, h_lo, nx, h_hi - h_lo, resolution)
+        core_lo, core_hi = b_lo - h_lo, b_hi - h_lo
+        grid = CellMaxGrid(sub)
+        for n, (tile, bounds) in enumerate(zip(tiles, tile_bounds)):
+            if not _overlaps(bounds, sub.bounds_enu):
+                continue
+            c = counts[n]
+            for chunk in tile.chunks(chunk_size):
+                flat, inside = sub.flat_index(chunk.x, chunk.y)
+                keep_inside = chunk.keep[inside]
+                grid.add(flat[keep_inside], chunk.z[inside][keep_inside])
+                row = flat // nx
+                core = (row >= core_lo) & (row < core_hi)
+                noise = chunk.noise[inside]
+                c["in_area"] += int(core.sum())
+                c["kept"] += int((core & keep_inside).sum())
+                c["noise_dropped"] += int((core & noise).sum())
+                c["withheld_dropped"] += int((core & chunk.withheld[inside] & ~noise).sum())
+        maxima = grid.maxima
+        raw = maxima[core_lo:core_hi]
+        data = np.isfinite(raw)
+        if np.isfinite(maxima).any():
+            filled, _ = fill_holes(maxima, max_rings=fill_reach_cells)
+            rows = filled[core_lo:core_hi]
+        else:
+            rows = np.full(raw.shape, -np.inf)
+        totals["data"] += int(data.sum())
+        good = np.isfinite(rows)
+        totals["filled"] += int((good & ~data).sum())
+        totals["nodata"] += int((~good).sum())
+        totals["bands"] += 1
+        progress("read", min(1.0, totals["bands"] / n_bands))
+        return rows
+
+    def source(i_lo, i_hi, j_lo, j_hi):
+        # write_cog asks for whole tile rows from the north edge down: serve them from a
+        # band of rows ending at the first one asked for
+        if state["lo"] is None or j_lo < state["lo"] or j_hi > state["hi"]:
+            b_lo = max(geometry.j0, j_hi - band_rows)
+            state.update(lo=b_lo, hi=j_hi, rows=None)
+            state["rows"] = read_band(b_lo, j_hi)
+        return state["rows"][j_lo - state["lo"]:j_hi - state["lo"]]
+
+    written: dict = {}
+
+    def meta() -> dict:
+        kept = sum(c["kept"] for c in counts)
+        if kept == 0:
+            raise TerrainError(
+                f"no points left in {_fmt_bounds(area)} after dropping noise (class 7, 18) "
+                f"and withheld returns ({', '.join(str(t.path) for t in tiles)})"
+            )
+        for tile, c in zip(tiles, counts):
+            if c["in_area"] == 0 and bounds_enu is not None:
+                raise TerrainError(
+                    f"{tile.path}: no returns inside the requested area "
+                    f"({_fmt_bounds(area)}); the tile does not overlap it"
+                )
+        written.update({
+            "origin": list(frame.origin.as_tuple()),
+            "utm_epsg": frame.utm_epsg,
+            "origin_utm": list(frame.origin_utm),
+            "area_enu": list(area),
+            "sources": [{**t.describe(), **c} for t, c in zip(tiles, counts)],
+            "points_total": sum(t.point_count for t in tiles),
+            "points_kept": kept,
+            "cells_with_returns": totals["data"],
+            "cells_filled": totals["filled"],
+            "cells_nodata": totals["nodata"],
+            "fill": f"highest neighbour, ring by ring, up to {fill_reach_cells} cells from a "
+                    "return (farther: nodata)",
+            "vertical_datum": "file heights taken as AMSL (no geoid shift)",
+            "bands": {"rows": band_rows, "count": totals["bands"]},
+            **(extra_meta or {}),
+        })
+        return written
+
+    progress("read", 0.0)
+    write_cog(path, source, i0=geometry.i0, j0=geometry.j0, nx=nx, ny=ny,
+              resolution_m=resolution, frame=frame, meta=meta, overviews=overviews,
+              block=block, progress=progress)
+    return written
+
+
+def build_mission_cog(
+    path,
+    mission,
+    *,
+    cache_dir=None,
+    progress: Progress | None = None,
+    files: Sequence | None = None,
+    crs=None,
+    resolution: float | None = None,
+    block: int | None = None,
+) -> dict:
+    """:func:`build_cog` of a mission's crop (as :func:`build_mission_map` crops)."""
+    crs = parse_crs_override(crs if crs is not None else mission.terrain.crs)
+    resolution = float(resolution if resolution is not None else mission.terrain.resolution_m)
+    files, crop, box = _mission_area(mission, files, crs, cache_dir, progress)
+    return build_cog(path, files, mission.frame, resolution=resolution, crs=crs,
+                     bounds_enu=crop, progress=progress, block=block,
+                     extra_meta={"mission": mission.name,
+                                 "mission_box_enu": [float(v) for v in box]})
 
 
 def default_cache_dir() -> Path:

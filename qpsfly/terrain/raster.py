@@ -128,7 +128,7 @@ class CellMaxGrid:
 
 
 @numba.njit(cache=True)
-def _fill_rings(grid):
+def _fill_rings(grid, max_rings):
     ny, nx = grid.shape
     filled = np.isfinite(grid)
     queued = filled.copy()
@@ -141,7 +141,9 @@ def _fill_rings(grid):
                 n_front += 1
     ring = np.empty(ny * nx, dtype=np.int64)
     n_ring_cells = 0
-    while n_front > 0:
+    rings = 0
+    while n_front > 0 and (max_rings < 0 or rings < max_rings):
+        rings += 1
         n_ring = 0
         for q in range(n_front):
             r = frontier[q] // nx
@@ -171,24 +173,29 @@ def _fill_rings(grid):
     return n_ring_cells
 
 
-def fill_holes(maxima: np.ndarray) -> tuple[np.ndarray, int]:
+def fill_holes(maxima: np.ndarray, max_rings: int | None = None) -> tuple[np.ndarray, int]:
     """Fill empty cells (``-inf`` / NaN) with the highest neighbour, ring by ring.
 
     Parameters
     ----------
     maxima : numpy.ndarray, float, shape (ny, nx)
         Highest return per cell; non-finite = no return. At least one finite cell.
+    max_rings : int, optional
+        Fill only cells within this Chebyshev distance (cells) of a return; the others stay
+        ``-inf``. Default: every cell. A cell's fill depends only on the returns within
+        that distance, so a bounded fill of a window with a halo of ``max_rings`` cells is
+        exact in the window's core.
 
     Returns
     -------
     filled : numpy.ndarray, float64, shape (ny, nx)
-        Every cell finite; data cells unchanged.
+        Every cell finite (within ``max_rings`` of a return); data cells unchanged.
     n_filled : int
-        How many cells were empty.
+        How many cells were filled.
     """
     grid = np.array(maxima, dtype=np.float64, copy=True)
     grid[np.isnan(grid)] = -np.inf
     if not np.isfinite(grid).any():
         raise ValueError("fill_holes needs at least one cell with data")
-    n_filled = int(_fill_rings(grid))
+    n_filled = int(_fill_rings(grid, -1 if max_rings is None else int(max_rings)))
     return grid, n_filled

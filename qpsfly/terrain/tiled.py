@@ -122,8 +122,9 @@ def write_cog(
         D, metres.
     frame : qpsfly.frames.LocalFrame
         The local frame (its origin's UTM zone is the file's CRS).
-    meta : dict, optional
-        JSON-able provenance, stored in the QPSFLY_META tag.
+    meta : dict or callable() -> dict, optional
+        JSON-able provenance, stored in the QPSFLY_META tag (a callable is asked once the
+        blocks are written, so a streaming ``source`` can count what it read).
     overviews : bool
         Write overviews (for viewers; the reader uses full resolution only).
     block : int
@@ -165,10 +166,16 @@ def write_cog(
         "origin_utm": [e0, n0],
         "nodata": NODATA,
     }
-    try:
-        meta_json = json.dumps(meta or {}, allow_nan=False, sort_keys=True)
-    except (TypeError, ValueError) as exc:
-        raise TerrainError(f"{path}: map meta is not JSON-able ({exc})") from None
+
+    def meta_json() -> str:
+        try:
+            return json.dumps((meta() if callable(meta) else meta) or {}, allow_nan=False,
+                              sort_keys=True)
+        except (TypeError, ValueError) as exc:
+            raise TerrainError(f"{path}: map meta is not JSON-able ({exc})") from None
+
+    if not callable(meta):
+        meta_json()
     transform = Affine(d, 0.0, e0 + (i0 - 0.5) * d, 0.0, -d, n0 + (j0 + ny - 0.5) * d)
     profile = {
         "driver": "GTiff",
@@ -193,8 +200,6 @@ def write_cog(
         try:
             with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB), \
                     rasterio.open(staging, "w", **profile) as dst:
-                dst.update_tags(QPSFLY_MAP=json.dumps(header, sort_keys=True),
-                                QPSFLY_META=meta_json)
                 dst.set_band_description(1, "M: DSM, metres AMSL")
                 progress("write", 0.0)
                 for r0 in range(0, ny, block):
@@ -210,6 +215,8 @@ def write_cog(
                     out[~finite] = NODATA
                     dst.write(out[::-1], 1, window=Window(0, r0, nx, r1 - r0))
                     progress("write", r1 / ny * (0.5 if overviews else 0.9))
+                dst.update_tags(QPSFLY_MAP=json.dumps(header, sort_keys=True),
+                                QPSFLY_META=meta_json())
             progress("write", 0.5 if overviews else 0.9)
             with rasterio.Env(GDAL_CACHEMAX=GDAL_CACHE_MB):
                 rio_copy(staging, tmp, driver="COG", BLOCKSIZE=int(block), COMPRESS="DEFLATE",

@@ -149,11 +149,12 @@ def _cmd_build(args: argparse.Namespace) -> int:
 
 
 def _build_tiled(args: argparse.Namespace, resolution, clearance) -> int:
-    """``terrain build -o map.tif``: the DSM M as a COG; with --mission, the endpoints are
-    checked against M_E of the mission's clearance (or --clearance), computed per tile."""
+    """``terrain build -o map.tif``: the DSM M as a COG, band by band in bounded memory;
+    with --mission, the endpoints are checked against M_E of the mission's clearance (or
+    --clearance), computed for their tiles only."""
     from qpsfly.app.progress import Progress
-    from qpsfly.terrain.build import build_dsm, build_mission_dsm, check_mission_endpoints
-    from qpsfly.terrain.tiled import BLOCK, TiledMap, write_dsm
+    from qpsfly.terrain.build import build_cog, build_mission_cog, check_mission_endpoints
+    from qpsfly.terrain.tiled import BLOCK, TiledMap
 
     block = BLOCK if args.tile_cells is None else args.tile_cells
     if block < 128 or block % 16:
@@ -165,28 +166,29 @@ def _build_tiled(args: argparse.Namespace, resolution, clearance) -> int:
             from qpsfly.mission import load_mission
 
             mission = load_mission(args.mission)
-            dsm = build_mission_dsm(mission, progress=progress, files=args.files or None,
-                                    crs=args.crs, resolution=resolution)
+            meta = build_mission_cog(args.output, mission, progress=progress,
+                                     files=args.files or None, crs=args.crs,
+                                     resolution=resolution, block=block)
         else:
             from qpsfly.frames import LocalFrame
 
             if not args.files:
                 raise TerrainError("terrain build: give FILE... (or --mission M.toml)")
             frame = LocalFrame(_parse_origin(args.origin))
-            dsm = build_dsm(args.files, frame, resolution=resolution or 1.0, crs=args.crs,
-                            progress=progress)
-        write_dsm(args.output, dsm, progress=progress, block=block)
+            meta = build_cog(args.output, args.files, frame, resolution=resolution or 1.0,
+                             crs=args.crs, progress=progress, block=block)
     finally:
         progress.close()
-    g = dsm.geometry
-    if mission is not None:
-        r = mission.safety.clearance_m if clearance is None else clearance
-        with TiledMap.open(args.output) as tiled:
+    with TiledMap.open(args.output) as tiled:
+        if mission is not None:
+            r = mission.safety.clearance_m if clearance is None else clearance
             check_mission_endpoints(tiled.layers(r), mission)
+        nx, ny, d = tiled.nx, tiled.ny, tiled.resolution
+    nodata = meta.get("cells_nodata", 0)
     print(
-        f"wrote {args.output}: {g.nx} x {g.ny} cells at {g.resolution_m:g} m (Cloud-Optimized "
-        f"GeoTIFF, M only), {dsm.meta.get('points_kept', 0)} returns kept of "
-        f"{dsm.meta.get('points_total', 0)}"
+        f"wrote {args.output}: {nx} x {ny} cells at {d:g} m (Cloud-Optimized GeoTIFF, M "
+        f"only), {meta.get('points_kept', 0)} returns kept of {meta.get('points_total', 0)}"
+        + (f", {nodata} cells beyond the hole fill's reach left nodata" if nodata else "")
     )
     return 0
 
