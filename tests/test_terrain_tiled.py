@@ -431,3 +431,50 @@ def test_a_banded_build_equals_the_whole_map_build(four, tmp_path):
     expected[~np.isfinite(bounded)] = np.nan
     np.testing.assert_array_equal(m, expected)
     assert np.isnan(m).sum() > 0 and centre == np.iinfo(np.int32).max
+
+
+def test_corridor_cells_are_the_centres_within_the_half_width():
+    """Row by row, the corridor's interval of cells is exactly the cells whose centres lie
+    within the half width of the segment (random segments, widths, a degenerate one)."""
+    from qpsfly.planning.corridor import _corridor_rows, _segment_distance
+
+    rng = np.random.default_rng(0)
+    xs = ys = np.arange(-120, 121, dtype=float)
+    for n in range(200):
+        a = rng.uniform(-50, 50, 2)
+        b = a if n % 10 == 0 else a + rng.uniform(-60, 60, 2)
+        hw = rng.uniform(0.5, 20)
+        inside = _segment_distance(xs[None, :], ys[:, None], a, b) <= hw
+        lo, hi = _corridor_rows(a, b, hw, ys)
+        assert np.array_equal((xs[None, :] >= lo[:, None]) & (xs[None, :] <= hi[:, None]),
+                              inside)
+
+
+def test_widening_stops_at_the_node_budget_and_at_the_size_cap(four, tmp_path, monkeypatch):
+    import qpsfly.planning.corridor as corridor_module
+    from qpsfly.errors import PlanningError
+    from qpsfly.planning.planner import SearchFailed
+
+    _, _, dsm = four
+    path = write_dsm(tmp_path / "map.tif", dsm, block=32, overviews=False)
+    start, goal = (-30.0, 0.0, 712.0), (14.0, 0.0, 712.0)
+    calls = []
+
+    def search(budget):
+        def run(grid, check):
+            calls.append(grid.shape)
+            return plan_spatial(grid, start, goal, weight=1.0, node_budget=budget,
+                                check_search=check)
+        return run
+
+    with TiledMap.open(path) as tiled:
+        layers = tiled.layers(1.0)
+        with pytest.raises(SearchFailed, match="node budget") as caught:
+            plan_in_corridor(layers, start, goal, search(50), half_width_m=3.0,
+                             max_altitude_agl_m=15.0)
+        assert caught.value.budget_spent and len(calls) == 1  # no wider corridor tried
+        monkeypatch.setattr(corridor_module, "MAX_CORRIDOR_CELLS", 40 * 40)
+        with pytest.raises(PlanningError, match=r"unreachable .* in a 12 m corridor, and a "
+                                                r"24 m one would need"):
+            plan_in_corridor(layers, start, goal, search(100_000), half_width_m=6.0,
+                             max_altitude_agl_m=15.0)

@@ -6,13 +6,15 @@ A city map does not fit in memory as M_E' (4 bytes a cell, 3.6 GB for 30 km x 30
 ``half_width_m`` of the start-goal segment (horizontally): it reads (and expands, through
 :class:`~qpsfly.terrain.tiled.TiledLayers`) only the map tiles that meet the corridor, and
 marks every other cell of the corridor's bounding box as a blocked column (no free k), as a
-geofence would. :func:`plan_in_corridor` searches that grid and doubles the width while the
-search cannot succeed inside the corridor (no path, node budget) or the path A* found runs
+geofence would. :func:`plan_in_corridor` searches that grid and doubles the width while A*
+finds the goal unreachable inside the corridor or the path it found runs
 along the corridor's edge (some node next to a cell the corridor left out) and is longer
 than the search's own bound allows (w times the straight start-goal distance, which bounds
 the optimum over the whole map from below): the corridor may then have shaped the path, not
-the terrain. It stops when the corridor holds the whole map.
-Only A* is repeated: the simplification and the timing run once, on the final grid.
+the terrain. It stops when the corridor holds the whole map, when A* ran out of its node
+budget (a wider corridor needs more nodes, not fewer), and before a corridor whose box
+would exceed :data:`MAX_CORRIDOR_CELLS` cells. Only A* is repeated: the simplification and
+the timing run once, on the final grid.
 
 Memory is that of the corridor's bounding box (about 9 bytes a cell: M_E', the ceiling, the
 blocked mask), not of the map.
@@ -34,8 +36,10 @@ __all__ = ["CORRIDOR_HALF_WIDTH_M", "CorridorGrid", "corridor_grid", "plan_in_co
 #: Default half width of the first corridor, metres (a 1 km wide corridor).
 CORRIDOR_HALF_WIDTH_M = 500.0
 
-#: Rows per band when measuring cell distances to the segment (bounds temporaries).
-_BAND_ROWS = 1024
+#: Widening stops before a corridor whose bounding box exceeds this many cells (about 9
+#: bytes a cell: 1.8 GB).
+MAX_CORRIDOR_CELLS = 200_000_000
+
 
 
 @dataclass(frozen=True)
@@ -69,6 +73,39 @@ def _segment_distance(x, y, a, b) -> np.ndarray:
         return np.hypot(x - a[0], y - a[1])
     t = np.clip(((x - a[0]) * ab[0] + (y - a[1]) * ab[1]) / den, 0.0, 1.0)
     return np.hypot(x - (a[0] + t * ab[0]), y - (a[1] + t * ab[1]))
+
+
+def _corridor_rows(a, b, hw: float, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where each horizontal line y of ``ys`` (m,) crosses the capsule of points within
+    ``hw`` of the segment a-b: (x_lo, x_hi), each (m,), +inf / -inf where it misses.
+
+    The capsule is convex, so each line meets it in one interval: the union of the
+    intervals it cuts from the two end discs and from the rectangle between them."""
+    lo = np.full(ys.shape, np.inf)
+    hi = np.full(ys.shape, -np.inf)
+    for c in (a, b):
+        dy = ys - c[1]
+        reach = np.sqrt(np.maximum(hw * hw - dy * dy, 0.0))
+        on = np.abs(dy) <= hw
+        lo = np.where(on, np.minimum(lo, c[0] - reach), lo)
+        hi = np.where(on, np.maximum(hi, c[0] + reach), hi)
+    ab = b - a
+    length = float(np.hypot(*ab))
+    if length > 0.0:
+        n = np.array([-ab[1], ab[0]]) / length * hw
+        corners = [a + n, b + n, b - n, a - n]
+        for p, q in zip(corners, corners[1:] + corners[:1]):
+            if p[1] == q[1]:
+                on = ys == p[1]
+                lo = np.where(on, np.minimum(lo, min(p[0], q[0])), lo)
+                hi = np.where(on, np.maximum(hi, max(p[0], q[0])), hi)
+                continue
+            t = (ys - p[1]) / (q[1] - p[1])
+            on = (t >= 0.0) & (t <= 1.0)
+            x = p[0] + t * (q[0] - p[0])
+            lo = np.where(on, np.minimum(lo, x), lo)
+            hi = np.where(on, np.maximum(hi, x), hi)
+    return lo, hi
 
 
 def corridor_grid(
@@ -126,13 +163,14 @@ def corridor_grid(
 
     discrete = layers.window("discrete", i_lo, i_hi, j_lo, j_hi, want=want)
     no_data = np.iinfo(np.int32).max
-    blocked = np.empty(discrete.shape, dtype=bool)
-    xs = np.arange(i_lo, i_hi, dtype=np.float64) * d
-    for r0 in range(0, discrete.shape[0], _BAND_ROWS):
-        r1 = min(discrete.shape[0], r0 + _BAND_ROWS)
-        ys = np.arange(j_lo + r0, j_lo + r1, dtype=np.float64)[:, None] * d
-        blocked[r0:r1] = (_segment_distance(xs[None, :], ys, a, b) > hw) | \
-            (discrete[r0:r1] == no_data)
+    # a cell is in the corridor iff its centre (i D, j D) is: one interval of i per row
+    blocked = np.ones(discrete.shape, dtype=bool)
+    x_lo, x_hi = _corridor_rows(a, b, hw, np.arange(j_lo, j_hi, dtype=np.float64) * d)
+    first = np.clip(np.ceil(x_lo / d), i_lo, i_hi).astype(np.int64) - i_lo
+    last = np.clip(np.floor(x_hi / d) + 1, i_lo, i_hi).astype(np.int64) - i_lo
+    for r in np.flatnonzero(last > first):
+        blocked[r, first[r]:last[r]] = False
+    blocked |= discrete == no_data
     if blocked.all():
         raise PlanningError("the corridor holds no map cell with data")
     # (in place and without boolean-indexed copies: the box can be 10^8 cells)
@@ -248,14 +286,31 @@ def plan_in_corridor(
         try:
             spatial = search(grid, check)
         except _AlongEdge:
-            hw *= 2.0
+            hw = _wider(layers, start_m, goal_m, hw, "the path A* found runs along the "
+                        "corridor's edge")
             continue
-        except SearchFailed:
-            if corridor.covers_map or not _endpoints_free(grid, start_m, goal_m):
+        except SearchFailed as exc:
+            if corridor.covers_map or exc.budget_spent or \
+                    not _endpoints_free(grid, start_m, goal_m):
                 raise
-            hw *= 2.0
+            hw = _wider(layers, start_m, goal_m, hw, str(exc))
             continue
         return spatial, grid, corridor
+
+
+def _wider(layers, start_m, goal_m, hw: float, why: str) -> float:
+    """The doubled half width, unless its corridor's box would exceed MAX_CORRIDOR_CELLS."""
+    t, d = layers.tiled, layers.resolution
+    a = np.asarray(start_m, dtype=float)[:2]
+    b = np.asarray(goal_m, dtype=float)[:2]
+    wide = 2.0 * hw
+    nx = min(t.nx, (abs(b[0] - a[0]) + 2 * wide) / d + 1)
+    ny = min(t.ny, (abs(b[1] - a[1]) + 2 * wide) / d + 1)
+    if nx * ny > MAX_CORRIDOR_CELLS:
+        raise PlanningError(
+            f"{why} in a {2 * hw:g} m corridor, and a {2 * wide:g} m one would need "
+            f"{nx * ny / 1e6:.0f} M cells (> {MAX_CORRIDOR_CELLS / 1e6:.0f} M)")
+    return wide
 
 
 def _endpoints_free(grid: SearchGrid, start_m, goal_m) -> bool:

@@ -47,8 +47,13 @@ Progress = Callable[[str, float], None]
 
 
 class SearchFailed(PlanningError):
-    """A* found no path on the grid it was given (goal unreachable, node budget spent):
-    unlike the other planning errors, a larger grid may help."""
+    """A* found no path on the grid it was given: the goal is unreachable in it
+    (``budget_spent`` False: a larger grid may help) or the node budget ran out first
+    (``budget_spent`` True: a larger grid would only need more nodes)."""
+
+    def __init__(self, message: str, budget_spent: bool = False):
+        super().__init__(message)
+        self.budget_spent = budget_spent
 
 
 @dataclass(frozen=True)
@@ -210,7 +215,9 @@ def plan_spatial(
             progress=on_chunk,
         )
     except PlanningError as exc:
-        raise SearchFailed(str(exc)) from None
+        # astar's two outcomes without a path: "goal ... unreachable: search exhausted"
+        # and "A* node budget of ... exhausted"
+        raise SearchFailed(str(exc), budget_spent="node budget" in str(exc)) from None
     if check_search is not None:
         check_search(search)
     t0 = time.perf_counter()
