@@ -22,7 +22,7 @@ Pure (no sockets, no clock of its own): sim time in seconds is passed in.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -31,6 +31,7 @@ from qpsfly.dynamics.trajectory import PiecewisePolynomial
 from qpsfly.protocol.enums import LandedState
 from sim.references import (
     RouteReference,
+    brake,
     brake_duration_s,
     brake_target,
     catch_up,
@@ -51,6 +52,10 @@ __all__ = [
 
 LANDING_SPEED_M_S = 0.75
 RTL_MIN_CLIMB_M = 5.0
+#: An RTL entered at speed (a fence breach mid-leg) stops ahead with this brake
+#: (:func:`sim.references.brake`'s decel, m/s^2: T = 3 |v| / decel), firmer than LOITER's
+#: 2 so that it stays near the fence (0.19 v^2 m past the breach, 4.1 m at 4.7 m/s).
+RTL_BRAKE_DECEL_M_S2 = 8.0
 #: Above the terrain floor of the return corridor: RTL legs are timed by the default
 #: speed profile, not verified by simulation like a planned leg.
 RTL_TERRAIN_MARGIN_M = 1.0
@@ -88,6 +93,7 @@ class LandingSite:
     home_alt_m: float
     footprint_m: float = 0.65
     terrain_map: object = None
+    _highest_cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     def on_pad(self, x_m: float, y_m: float) -> bool:
         """Over the start pad: within the footprint plus one cell of home (map or not)."""
@@ -114,6 +120,58 @@ class LandingSite:
             return float(self.home_alt_m)
         under = heights[heights < below_z_m]
         return float(under.max()) if under.size else float(below_z_m)
+
+    def clear_above(self, points_m: np.ndarray, margin_m: float) -> np.ndarray:
+        """Per point (n, 3) (local ENU, m): whether a vehicle within ``margin_m`` of it is
+        clear of the DSM under its footprint and of the ground contact, the start pad
+        excluded -- the point at least ``margin_m`` above the highest return within
+        ``footprint_m + margin_m`` of it (off the map: above home's altitude, the ground
+        there). Conservative (a square window of whole cells). Shape (n,) bool."""
+        pts = np.asarray(points_m, dtype=float).reshape(-1, 3)
+        pad = self.footprint_m + (self.terrain_map.resolution if self.terrain_map is not None
+                                  else 0.0)
+        off_pad = np.hypot(pts[:, 0] - self.home_m[0], pts[:, 1] - self.home_m[1]) > pad
+        highest = np.full(len(pts), float(self.home_alt_m))
+        emap = self.terrain_map
+        if emap is not None and not hasattr(emap, "elevation"):  # a tiled map, read lazily
+            highest = self._highest_around(pts, margin_m)
+        elif emap is not None:
+            top = self._highest_within(margin_m)
+            i, j = emap.index_of(pts[:, 0], pts[:, 1])
+            inside = np.asarray(emap.contains_index(i, j))
+            highest[inside] = top[j[inside] - emap.j0, i[inside] - emap.i0]
+        return off_pad & (pts[:, 2] >= highest + margin_m)
+
+    def _highest_around(self, pts: np.ndarray, margin_m: float) -> np.ndarray:
+        """:meth:`_highest_within` at the cells of points (n, 3) of a tiled map, from
+        lookups (off the map: home's altitude; a cell without data: +inf, never clear)."""
+        emap = self.terrain_map
+        n = math.ceil((self.footprint_m + margin_m) / emap.resolution) + 1
+        i, j = emap.index_of(pts[:, 0], pts[:, 1])
+        offsets = np.arange(-n, n + 1)
+        ii = (np.asarray(i)[:, None, None] + offsets[None, None, :]).repeat(2 * n + 1, 1)
+        jj = (np.asarray(j)[:, None, None] + offsets[None, :, None]).repeat(2 * n + 1, 2)
+        d = emap.resolution
+        heights = np.asarray(emap.elevation_at(ii.ravel() * d, jj.ravel() * d), dtype=float)
+        inside = np.asarray(emap.contains_index(ii.ravel(), jj.ravel()))
+        heights = np.where(inside, np.where(np.isnan(heights), np.inf, heights),
+                           float(self.home_alt_m))
+        return heights.reshape(len(pts), -1).max(axis=1)
+
+    def _highest_within(self, margin_m: float) -> np.ndarray:
+        """The DSM's highest return within footprint + margin of each cell (cached)."""
+        key = round(float(margin_m), 6)
+        cached = self._highest_cache.get(key)
+        if cached is None:
+            from scipy.ndimage import maximum_filter
+
+            emap = self.terrain_map
+            n = math.ceil((self.footprint_m + margin_m) / emap.resolution) + 1
+            cached = maximum_filter(np.asarray(emap.elevation, dtype=np.float32),
+                                    size=2 * n + 1, mode="constant",
+                                    cval=np.float32(self.home_alt_m))
+            self._highest_cache[key] = cached
+        return cached
 
     def ground_m(self, x_m: float, y_m: float, z_m: float, hovering: bool = False) -> float:
         """The ground contact under a vehicle at (x, y, z): :meth:`surface_m` of the
@@ -207,23 +265,36 @@ def rtl_plan(t_s: float, ref: np.ndarray, home_m: np.ndarray, params: QPSParams,
         The mission's free band: the return altitude clears it.
     """
     cruise_z = max(float(ref[0, 2]), float(home_m[2]) + RTL_MIN_CLIMB_M)
+    # a moving reference climbs over where it stops (LOITER's brake), not back over the
+    # point it has passed, and takes at least the brake's time to get there
+    stop = brake_target(ref, RTL_BRAKE_DECEL_M_S2)
     limited = leaves = False
     if terrain_grid is not None:
         from qpsfly.planning.rtl import rtl_cruise_altitude
 
-        alt = rtl_cruise_altitude(terrain_grid, ref[0], home_m, min_z_m=cruise_z,
-                                  margin_m=RTL_TERRAIN_MARGIN_M)
-        cruise_z, limited, leaves = alt.cruise_z_m, alt.terrain_limited, alt.leaves_map
-    above_here = np.array([ref[0, 0], ref[0, 1], cruise_z])
+        for a, b in ((ref[0], stop), (stop, home_m)):  # the braking stretch, then home
+            alt = rtl_cruise_altitude(terrain_grid, a, b, min_z_m=cruise_z,
+                                      margin_m=RTL_TERRAIN_MARGIN_M)
+            cruise_z = alt.cruise_z_m
+            limited |= alt.terrain_limited
+            leaves |= alt.leaves_map
+    start, t_start, lead = np.asarray(ref, dtype=float), float(t_s), None
+    if float(np.linalg.norm(start[1])) >= 1e-3 or float(np.linalg.norm(start[2])) >= 1e-3:
+        lead = brake(t_start, start, RTL_BRAKE_DECEL_M_S2)
+        t_start += brake_duration_s(start, RTL_BRAKE_DECEL_M_S2)
+        start = np.zeros_like(start)
+        start[0] = stop
+    above_here = np.array([stop[0], stop[1], cruise_z])
     above_home = np.array([home_m[0], home_m[1], cruise_z])
     down = np.array([home_m[0], home_m[1], home_m[2] - TOUCHDOWN_DEPTH_M])
     wps = np.stack([above_here, above_home, down])
-    prev = np.vstack([ref[0], wps[:-1]])
+    prev = np.vstack([start[0], wps[:-1]])
     lengths = np.linalg.norm(wps - prev, axis=1)
     speeds = (speed_m_s, speed_m_s, LANDING_SPEED_M_S)
     durations = [default_leg_duration_s(L, params, v) for L, v in zip(lengths, speeds)]
-    route = RouteReference(t_s, ref, wps, durations, [0.0, 0.0, 0.0])
-    return RtlPlan(route.trajectory, float(cruise_z), bool(limited), bool(leaves))
+    route = RouteReference(t_start, start, wps, durations, [0.0, 0.0, 0.0])
+    trajectory = route.trajectory if lead is None else lead.then(route.trajectory)
+    return RtlPlan(trajectory, float(cruise_z), bool(limited), bool(leaves))
 
 
 class Touchdown:

@@ -187,5 +187,13 @@ def test_a_map_tif_mission_reads_the_ground_lazily_and_logs_its_window(tmp_path)
         assert sitl.vehicle.site.ground_m(x, y, z) == reference.ground_m(x, y, z)
         assert sitl.vehicle.site.collision_depth_m(x, y, z) == \
             reference.collision_depth_m(x, y, z)
+    pts = np.column_stack([rng.uniform(-20, 65, 300), rng.uniform(-20, 20, 300),
+                           rng.uniform(HOME.alt_m - 4, HOME.alt_m + 25, 300)])
+    on_map = np.asarray(whole.contains_index(*whole.index_of(pts[:, 0], pts[:, 1])))
+    for margin in (0.5, 1.0, 3.0):  # --speedup max batching: the same verdicts on the map
+        lazy, full = (site.clear_above(pts, margin) for site in (sitl.vehicle.site, reference))
+        np.testing.assert_array_equal(lazy[on_map], full[on_map])
+        # just off the map the tiled lookup still sees the returns within reach
+        assert not (lazy & ~full).any()
     # the kiosk is off the window but on the map: the vehicle still stands on it
     assert sitl.vehicle.site.surface_m(51.0, -7.0) == HOME.alt_m + 9.0

@@ -453,7 +453,7 @@ def test_corridor_cells_are_the_centres_within_the_half_width():
 def test_widening_stops_at_the_node_budget_and_at_the_size_cap(four, tmp_path, monkeypatch):
     import qpsfly.planning.corridor as corridor_module
     from qpsfly.errors import PlanningError
-    from qpsfly.planning.planner import SearchFailed
+    from qpsfly.planning.astar import BudgetExhausted
 
     _, _, dsm = four
     path = write_dsm(tmp_path / "map.tif", dsm, block=32, overviews=False)
@@ -469,10 +469,10 @@ def test_widening_stops_at_the_node_budget_and_at_the_size_cap(four, tmp_path, m
 
     with TiledMap.open(path) as tiled:
         layers = tiled.layers(1.0)
-        with pytest.raises(SearchFailed, match="node budget") as caught:
+        with pytest.raises(BudgetExhausted):
             plan_in_corridor(layers, start, goal, search(50), half_width_m=3.0,
                              max_altitude_agl_m=15.0)
-        assert caught.value.budget_spent and len(calls) == 1  # no wider corridor tried
+        assert len(calls) == 1  # no wider corridor tried
         monkeypatch.setattr(corridor_module, "MAX_CORRIDOR_CELLS", 40 * 40)
         with pytest.raises(PlanningError, match=r"unreachable .* in a 12 m corridor, and a "
                                                 r"24 m one would need"):

@@ -34,6 +34,9 @@ __all__ = [
 SINGULAR_THRUST_FRACTION = 1e-3
 #: The run ends SINGULAR_ATTITUDE when |cos theta| (or, armed, |cos phi|) < this (0.06 deg).
 SINGULAR_COS = 1e-3
+#: Fastest yaw turn toward a new heading or region of interest, rad/s: ArduCopter's
+#: ATC_SLEW_YAW default, 6000 cdeg/s ("the yaw target slew rate in RTL and Auto modes").
+YAW_SLEW_RATE_RAD_S = math.radians(60.0)
 #: On arming, the controller's thrust state starts at least at this fraction of the weight.
 #: The feedback linearisation is singular at p = 0, and starting at the hover thrust puts
 #: the controller in the very state the planner's test(T) assumes for every leg (at rest,
@@ -399,7 +402,8 @@ def _run_strides(
     stride: int,
     limits: SafetyLimits,
 ) -> SimResult:
-    """One kernel call per stride: the block of ``_run_block`` plus each stride's extrema.
+    """The block of ``_run_block`` plus each stride's extrema, stride by stride in one
+    compiled call (:func:`qpsfly.dynamics.kernel.run_strides`).
 
     Bit-identical to one call (the kernel's state carries everything from step to step);
     the violations are the first of each kind in every stride, as stepping stride by
@@ -410,24 +414,12 @@ def _run_strides(
     rec = np.empty((n_strides + 2, kn.REC_SIZE))
     ext = np.empty((n_strides, len(_EXTREMA_START)))
     ext[:] = _EXTREMA_START
-    viol = np.zeros((kn.N_VIOLATION_KINDS, 3))
+    viol = np.zeros((n_strides, kn.N_VIOLATION_KINDS, 3))
+    code, done, n_rec, j = kn.run_strides(state, prm, gains, traj.breaks, traj.dcoeffs, t0_ns,
+                                          dt_ns, n_steps, stride, rec, viol, ext)
     violations: list[Violation] = []
-    run, breaks, dcoeffs = kn.run, traj.breaks, traj.dcoeffs
-    n_rec = done = 0
-    code = kn.CODE_COMPLETED
-    j = 0
-    while j < n_strides:
-        n = min(stride, n_steps - done)
-        code, steps, k = run(state, prm, gains, breaks, dcoeffs, t0_ns + done * dt_ns, dt_ns,
-                             n, n, False, rec[n_rec:], viol, ext[j])
-        n_rec += k
-        done += steps
-        j += 1
-        if viol[:, 0].any():
-            violations.extend(_violations(viol, limits))
-            viol[:] = 0.0
-        if code != kn.CODE_COMPLETED:
-            break
+    for flagged in np.flatnonzero(viol[:j, :, 0].any(axis=1)):
+        violations.extend(_violations(viol[flagged], limits))
     ext = ext[:j]
     total = np.concatenate([ext[:, [0, 2, 3, 4, 5]].max(axis=0), ext[:, [1, 6]].min(axis=0)])
     total = total[[0, 5, 1, 2, 3, 4, 6]]  # back to the kernel's order
@@ -714,6 +706,53 @@ class Simulator:
         if w.shape != (3,) or not np.all(np.isfinite(w)):
             raise DynamicsError(f"wind must be 3 finite numbers (m/s), got {wind_m_s!r}")
         self._prm[kn.PRM_WIND_X : kn.PRM_WIND_Z + 1] = w
+
+    def snapshot(self) -> tuple:
+        """The stepping state (kernel state, clock, parameters, reference) as it is now,
+        for :meth:`restore`: stepping again from it repeats the same steps exactly."""
+        return self._state.copy(), self.t_ns, self._prm.copy(), self._traj
+
+    def restore(self, snapshot: tuple) -> None:
+        """Go back to a :meth:`snapshot` of this simulator."""
+        state, t_ns, prm, traj = snapshot
+        self._state[:] = state
+        self._prm[:] = prm
+        self.t_ns, self._traj, self._state_view = int(t_ns), traj, None
+
+    def set_yaw(self, *, heading_rad: float = 0.0, roi_m=None,
+                slew_rate_rad_s: float = YAW_SLEW_RATE_RAD_S) -> None:
+        """Point the vehicle: a fixed ENU yaw ``heading_rad`` (from east, counter-clockwise),
+        or with ``roi_m`` ((x, y) ENU m, a region of interest) the bearing from the position
+        reference to it, kept as the vehicle flies (DO_SET_ROI).
+
+        The heading turns from where it is now to the new target at ``slew_rate_rad_s`` at
+        most (a quintic blend whose peak rate is that), the shorter way round.
+        """
+        rate = float(slew_rate_rad_s)
+        if not (math.isfinite(rate) and rate > 0.0):
+            raise DynamicsError(f"yaw slew rate must be > 0 rad/s, got {slew_rate_rad_s!r}")
+        heading = float(heading_rad)
+        if not math.isfinite(heading):
+            raise DynamicsError(f"heading must be finite, got {heading_rad!r}")
+        prm = self._prm
+        now = float(self._state[kn.ST_EUL + 2])
+        if roi_m is None:
+            prm[kn.PRM_YAW_ROI] = 0.0
+            target = heading
+        else:
+            roi = np.asarray(roi_m, dtype=float).reshape(-1)[:2]
+            if roi.shape != (2,) or not np.all(np.isfinite(roi)):
+                raise DynamicsError(f"region of interest must be finite (x, y) m, got {roi_m!r}")
+            prm[kn.PRM_YAW_ROI] = 1.0
+            prm[kn.PRM_ROI_X], prm[kn.PRM_ROI_Y] = roi
+            here = self.reference_at(self.t_s)[0]
+            target = math.atan2(roi[1] - here[1], roi[0] - here[0])
+        prm[kn.PRM_YAW_TARGET] = heading
+        offset = (now - target + math.pi) % (2.0 * math.pi) - math.pi
+        prm[kn.PRM_YAW_T0] = self.t_s
+        prm[kn.PRM_YAW_OFFSET0] = offset
+        # a quintic's peak rate is 15/8 of its mean
+        prm[kn.PRM_YAW_SLEW_S] = 1.875 * abs(offset) / rate
 
     # ------------------------------------------------------------------ stepping
     def advance(self, n_steps: int, record_stride: int = 1) -> SimResult:

@@ -242,8 +242,9 @@ def plan_in_corridor(
     search : callable(SearchGrid, check_search) -> SpatialPlan
         The spatial planner (:func:`~qpsfly.planning.planner.plan_spatial`), which must call
         ``check_search(AStarResult)`` after its A* (before any further work) and raise
-        :class:`~qpsfly.planning.planner.SearchFailed` when A* finds no path. Its other
-        errors are not the corridor's doing and pass through unchanged.
+        :class:`~qpsfly.planning.planner.SearchFailed` when A* exhausts the grid. Its other
+        errors (the node budget spent among them) are not the corridor's doing and pass
+        through unchanged.
     half_width_m : float
         Half width of the first corridor, metres.
     max_altitude_agl_m : float, optional
@@ -290,8 +291,7 @@ def plan_in_corridor(
                         "corridor's edge")
             continue
         except SearchFailed as exc:
-            if corridor.covers_map or exc.budget_spent or \
-                    not _endpoints_free(grid, start_m, goal_m):
+            if corridor.covers_map or not _endpoints_free(grid, start_m, goal_m):
                 raise
             hw = _wider(layers, start_m, goal_m, hw, str(exc))
             continue

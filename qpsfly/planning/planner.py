@@ -22,7 +22,7 @@ from qpsfly.dynamics.params import QPSParams
 from qpsfly.errors import PlanningError
 from qpsfly.frames import quantise_enu_for_wire
 from qpsfly.plan import Leg, Plan, TrajectoryKind
-from qpsfly.planning.astar import AStarResult, Weighting, astar
+from qpsfly.planning.astar import AStarResult, BudgetExhausted, Weighting, astar
 from qpsfly.planning.geofence import apply_fence
 from qpsfly.planning.grid import SearchGrid
 from qpsfly.planning.simplify import (
@@ -47,13 +47,9 @@ Progress = Callable[[str, float], None]
 
 
 class SearchFailed(PlanningError):
-    """A* found no path on the grid it was given: the goal is unreachable in it
-    (``budget_spent`` False: a larger grid may help) or the node budget ran out first
-    (``budget_spent`` True: a larger grid would only need more nodes)."""
-
-    def __init__(self, message: str, budget_spent: bool = False):
-        super().__init__(message)
-        self.budget_spent = budget_spent
+    """A* exhausted the grid it was given without reaching the goal: unlike the other
+    planning errors (its node budget spent, :class:`~qpsfly.planning.astar.BudgetExhausted`,
+    included), a larger grid may help."""
 
 
 @dataclass(frozen=True)
@@ -171,7 +167,7 @@ def plan_spatial(
     ------
     PlanningError
         Endpoint outside the map or in expanded obstacle space; :class:`SearchFailed` when
-        the goal is unreachable or the node budget is spent.
+        the goal is unreachable; ``BudgetExhausted`` when the node budget is spent.
     """
     try:
         simplification = Simplification(simplification)
@@ -214,10 +210,10 @@ def plan_spatial(
             node_budget=node_budget,
             progress=on_chunk,
         )
-    except PlanningError as exc:
-        # astar's two outcomes without a path: "goal ... unreachable: search exhausted"
-        # and "A* node budget of ... exhausted"
-        raise SearchFailed(str(exc), budget_spent="node budget" in str(exc)) from None
+    except BudgetExhausted:
+        raise
+    except PlanningError as exc:  # the goal unreachable: the search exhausted the grid
+        raise SearchFailed(str(exc)) from None
     if check_search is not None:
         check_search(search)
     t0 = time.perf_counter()
