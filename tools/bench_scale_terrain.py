@@ -16,7 +16,7 @@ Each measured step runs in its own process and reports that process's peak RSS
     python tools/bench_scale_terrain.py [--size-km 30] [--mission-km 10] [--seed 7] [--agl 50]
                                         [--city FILE.tif]
                                         [--skip-city] [--skip-laz] [--laz quick|full]
-                                        [--simplification greedy|min_time] [--work DIR]
+                                        [--simplification min_time|greedy] [--work DIR]
 """
 
 from __future__ import annotations
@@ -243,9 +243,8 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-laz", action="store_true")
     ap.add_argument("--laz", choices=("quick", "full"), default="full",
                     help="LAZ sizes: quick (<= 8 M points) or full (up to 9 tiles, 81 M)")
-    ap.add_argument("--simplification", choices=("greedy", "min_time"), default="greedy",
-                    help="the mission's simplification (min_time is quadratic in the A* "
-                         "chain: minutes for a 10 km chain)")
+    ap.add_argument("--simplification", choices=("greedy", "min_time"), default="min_time",
+                    help="the mission's simplification (default: the planner's default)")
     ap.add_argument("--agl", type=float, default=50.0,
                     help="start and goal height above the ground, metres")
     ap.add_argument("--city", help="the city map.tif: written there if missing, else reused "
