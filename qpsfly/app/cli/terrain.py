@@ -219,7 +219,7 @@ def map_summary(emap) -> dict:
 def tiled_summary(tiled) -> dict:
     """JSON-able description of a map.tif (what ``terrain info`` prints)."""
     return {
-        "format": "map.tif (Cloud-Optimized GeoTIFF, M only)",
+        "format": "map.tif: Cloud-Optimized GeoTIFF of M (no M_E, M_E' stored)",
         "shape": [tiled.ny, tiled.nx],
         "i0": tiled.i0,
         "j0": tiled.j0,
@@ -242,7 +242,8 @@ def _cmd_info(args: argparse.Namespace) -> int:
             return 0
         b = summary["bounds_enu_m"]
         print("\n".join([
-            f"map:        {args.map} ({summary['format']})",
+            f"map:        {args.map}",
+            f"format:     {summary['format']}",
             (f"shape:      {tiled.ny} rows x {tiled.nx} columns (i0 = {tiled.i0}, "
              f"j0 = {tiled.j0})"),
             f"resolution: {tiled.resolution:g} m",
