@@ -133,12 +133,30 @@ class LandingSite:
         off_pad = np.hypot(pts[:, 0] - self.home_m[0], pts[:, 1] - self.home_m[1]) > pad
         highest = np.full(len(pts), float(self.home_alt_m))
         emap = self.terrain_map
-        if emap is not None:
+        if emap is not None and not hasattr(emap, "elevation"):  # a tiled map, read lazily
+            highest = self._highest_around(pts, margin_m)
+        elif emap is not None:
             top = self._highest_within(margin_m)
             i, j = emap.index_of(pts[:, 0], pts[:, 1])
             inside = np.asarray(emap.contains_index(i, j))
             highest[inside] = top[j[inside] - emap.j0, i[inside] - emap.i0]
         return off_pad & (pts[:, 2] >= highest + margin_m)
+
+    def _highest_around(self, pts: np.ndarray, margin_m: float) -> np.ndarray:
+        """:meth:`_highest_within` at the cells of points (n, 3) of a tiled map, from
+        lookups (off the map: home's altitude; a cell without data: +inf, never clear)."""
+        emap = self.terrain_map
+        n = math.ceil((self.footprint_m + margin_m) / emap.resolution) + 1
+        i, j = emap.index_of(pts[:, 0], pts[:, 1])
+        offsets = np.arange(-n, n + 1)
+        ii = (np.asarray(i)[:, None, None] + offsets[None, None, :]).repeat(2 * n + 1, 1)
+        jj = (np.asarray(j)[:, None, None] + offsets[None, :, None]).repeat(2 * n + 1, 2)
+        d = emap.resolution
+        heights = np.asarray(emap.elevation_at(ii.ravel() * d, jj.ravel() * d), dtype=float)
+        inside = np.asarray(emap.contains_index(ii.ravel(), jj.ravel()))
+        heights = np.where(inside, np.where(np.isnan(heights), np.inf, heights),
+                           float(self.home_alt_m))
+        return heights.reshape(len(pts), -1).max(axis=1)
 
     def _highest_within(self, margin_m: float) -> np.ndarray:
         """The DSM's highest return within footprint + margin of each cell (cached)."""

@@ -11,6 +11,7 @@ so the greedy pass always succeeds; the result is re-checked segment by segment 
 from __future__ import annotations
 
 import itertools
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -21,7 +22,7 @@ from qpsfly.dynamics.params import QPSParams
 from qpsfly.errors import PlanningError
 from qpsfly.frames import quantise_enu_for_wire
 from qpsfly.plan import Leg, Plan, TrajectoryKind
-from qpsfly.planning.astar import AStarResult, Weighting, astar
+from qpsfly.planning.astar import AStarResult, BudgetExhausted, Weighting, astar
 from qpsfly.planning.geofence import apply_fence
 from qpsfly.planning.grid import SearchGrid
 from qpsfly.planning.simplify import (
@@ -34,6 +35,7 @@ from qpsfly.planning.temporal import LegTiming, TimingSettings, time_legs
 
 __all__ = [
     "MissionPlanning",
+    "SearchFailed",
     "SpatialPlan",
     "plan_mission_detailed",
     "plan_spatial",
@@ -42,6 +44,12 @@ __all__ = [
 
 #: progress(stage, fraction): the terrain package's convention.
 Progress = Callable[[str, float], None]
+
+
+class SearchFailed(PlanningError):
+    """A* exhausted the grid it was given without reaching the goal: unlike the other
+    planning errors (its node budget spent, :class:`~qpsfly.planning.astar.BudgetExhausted`,
+    included), a larger grid may help."""
 
 
 @dataclass(frozen=True)
@@ -131,6 +139,7 @@ def plan_spatial(
     frame=None,
     simplification: Simplification | str = Simplification.GREEDY,
     vehicle: QPSParams | None = None,
+    check_search: Callable[[AStarResult], None] | None = None,
 ) -> SpatialPlan:
     """Weighted A* between the true endpoints and the greedy simplification.
 
@@ -151,11 +160,14 @@ def plan_spatial(
         float32 altitude) before the final free-space check, so that the timing is computed
         for, and the vehicle flies, the same geometry.
     progress : callable(stage, fraction), optional
+    check_search : callable(AStarResult), optional
+        Called with the A* result before the simplification (it may raise to stop there).
 
     Raises
     ------
     PlanningError
-        Endpoint outside the map or in expanded obstacle space, goal unreachable, budget.
+        Endpoint outside the map or in expanded obstacle space; :class:`SearchFailed` when
+        the goal is unreachable; ``BudgetExhausted`` when the node budget is spent.
     """
     try:
         simplification = Simplification(simplification)
@@ -184,15 +196,26 @@ def plan_spatial(
         if progress is not None:
             progress(f"A* {expansions} expansions, {nodes} nodes", fraction)
 
-    search = astar(
-        grid,
-        si,
-        gi,
-        weight=weight,
-        weighting=weighting,
-        node_budget=node_budget,
-        progress=on_chunk,
-    )
+    if not (grid.is_free(*si) and grid.is_free(*gi)):
+        # an endpoint outside the free space: astar's own error says which and why (no
+        # grid can help, so it is not a SearchFailed)
+        astar(grid, si, gi, weight=weight, weighting=weighting, node_budget=node_budget)
+    try:
+        search = astar(
+            grid,
+            si,
+            gi,
+            weight=weight,
+            weighting=weighting,
+            node_budget=node_budget,
+            progress=on_chunk,
+        )
+    except BudgetExhausted:
+        raise
+    except PlanningError as exc:  # the goal unreachable: the search exhausted the grid
+        raise SearchFailed(str(exc)) from None
+    if check_search is not None:
+        check_search(search)
     t0 = time.perf_counter()
     D = grid.resolution_m
     chain_units = np.vstack([start / D, search.path.astype(float), goal / D])
@@ -248,16 +271,28 @@ class MissionPlanning:
 
 
 def _check_map_fits(elevation_map, mission) -> None:
-    """A given map must have the mission's D and r (else its M_E' means something else)."""
+    """A given map must have the mission's D and r (else its M_E' means something else).
+
+    A tiled map (map.tif) holds M only and takes the mission's r; it must have its D."""
     where = "elevation map"
     if abs(elevation_map.resolution - mission.terrain.resolution_m) > 1e-9:
         raise PlanningError(
             f"{where}: resolution {elevation_map.resolution:g} m differs from the mission's "
             f"{mission.terrain.resolution_m:g} m"
         )
-    if abs(elevation_map.clearance - mission.safety.clearance_m) > 1e-9:
+    if hasattr(elevation_map, "layers") or hasattr(elevation_map, "window"):
+        # a map.tif's cells are Eq. F cells of its own frame: the mission must share it
+        origin = (elevation_map.meta or {}).get("origin") or [math.nan, math.nan]
+        here = (mission.origin.lat_deg, mission.origin.lon_deg)
+        if not all(abs(float(a) - b) <= 1e-9 for a, b in zip(origin[:2], here)):
+            raise PlanningError(
+                f"{where}: origin ({float(origin[0]):.7f}, {float(origin[1]):.7f}) differs "
+                f"from the mission's ({here[0]:.7f}, {here[1]:.7f}); build the map.tif with "
+                "the mission's origin")
+    clearance = getattr(elevation_map, "clearance", None)
+    if clearance is not None and abs(clearance - mission.safety.clearance_m) > 1e-9:
         raise PlanningError(
-            f"{where}: clearance {elevation_map.clearance:g} m differs from the mission's "
+            f"{where}: clearance {clearance:g} m differs from the mission's "
             f"epsilon + delta = {mission.safety.clearance_m:g} m"
         )
 
@@ -291,9 +326,12 @@ def plan_mission_detailed(
     Parameters
     ----------
     mission : qpsfly.mission.Mission
-    elevation_map : qpsfly.terrain.ElevationMap
+    elevation_map : qpsfly.terrain.ElevationMap or qpsfly.terrain.tiled.TiledMap
         The mission's map (same resolution and clearance as the mission); building it from
-        the mission's LIDAR is :func:`qpsfly.app.pipeline.plan_mission`'s job.
+        the mission's LIDAR is :func:`qpsfly.app.pipeline.plan_mission`'s job. A tiled map
+        (map.tif, or its :class:`~qpsfly.terrain.tiled.TiledLayers`) is read only in a
+        corridor around the start-goal line, widened as needed
+        (:mod:`qpsfly.planning.corridor`).
     progress : callable(stage: str, fraction: float), optional
         A* chunks, and one call per timed leg.
     workers : int
@@ -311,22 +349,42 @@ def plan_mission_detailed(
     _check_map_fits(elevation_map, mission)
 
     t1 = time.perf_counter()
-    grid = search_grid_for(elevation_map, mission.planner.max_altitude_agl_m)
     fence = mission.fence.fence()
-    grid = apply_fence(grid, fence, mission.frame, mission.safety.clearance_m)
-    _check_endpoints_in_fence(grid, fence, mission)
-    spatial = plan_spatial(
-        grid,
-        mission.start_enu,
-        mission.goal_enu,
-        weight=mission.planner.weight,
-        weighting=mission.planner.weighting,
-        node_budget=mission.planner.node_budget,
-        progress=progress,
-        frame=mission.frame,
-        simplification=mission.planner.simplification,
-        vehicle=mission.qps,
-    )
+
+    def search(grid: SearchGrid, check_search=None) -> SpatialPlan:
+        _check_endpoints_in_fence(grid, fence, mission)
+        return plan_spatial(
+            grid,
+            mission.start_enu,
+            mission.goal_enu,
+            weight=mission.planner.weight,
+            weighting=mission.planner.weighting,
+            node_budget=mission.planner.node_budget,
+            progress=progress,
+            frame=mission.frame,
+            simplification=mission.planner.simplification,
+            vehicle=mission.qps,
+            check_search=check_search,
+        )
+
+    layers = _tiled_layers(elevation_map, mission)
+    corridor = None
+    if layers is None:
+        grid = search_grid_for(elevation_map, mission.planner.max_altitude_agl_m)
+        grid = apply_fence(grid, fence, mission.frame, mission.safety.clearance_m)
+        spatial = search(grid)
+    else:
+        from qpsfly.planning.corridor import plan_in_corridor
+
+        spatial, grid, corridor = plan_in_corridor(
+            layers, mission.start_enu, mission.goal_enu, search,
+            max_altitude_agl_m=mission.planner.max_altitude_agl_m,
+            restrict=lambda g: apply_fence(g, fence, mission.frame,
+                                           mission.safety.clearance_m),
+            progress=progress,
+            suboptimality=(mission.planner.weight
+                           if mission.planner.weighting is Weighting.CONVENTIONAL else 1.0),
+        )
     timings["spatial_s"] = time.perf_counter() - t1
 
     t2 = time.perf_counter()
@@ -342,7 +400,7 @@ def plan_mission_detailed(
 
     if mission.planner.trajectory is TrajectoryKind.NON_STOP:
         return _plan_non_stop(mission, elevation_map, grid, spatial, settings, timings, t2,
-                              progress)
+                              progress, corridor)
     legs = time_legs(settings, spatial.waypoints_m, workers=workers, progress=on_leg)
     timings["temporal_s"] = time.perf_counter() - t2
 
@@ -358,7 +416,7 @@ def plan_mission_detailed(
         )
         for leg in legs
     )
-    parameters = _common_parameters(mission, grid, spatial, settings)
+    parameters = _common_parameters(mission, grid, spatial, settings, corridor)
     parameters.update({
         "temporal": {
             "algorithm": "bisection (Algorithm 2), test(T) = simulate one sigma_3 leg from rest",
@@ -403,9 +461,18 @@ def _kinematic_dict(settings: TimingSettings) -> dict:
     return {n: None if kin is None else getattr(kin, n) for n in names}
 
 
+def _tiled_layers(elevation_map, mission):
+    """The TiledLayers of a tiled map at the mission's clearance (None for an in-memory map)."""
+    if hasattr(elevation_map, "layers"):  # a TiledMap: M only, any clearance
+        return elevation_map.layers(mission.safety.clearance_m)
+    if hasattr(elevation_map, "window"):  # TiledLayers, clearance checked by _check_map_fits
+        return elevation_map
+    return None
+
+
 def _common_parameters(mission, grid: SearchGrid, spatial: SpatialPlan,
-                       settings: TimingSettings) -> dict:
-    return {
+                       settings: TimingSettings, corridor=None) -> dict:
+    out = {
         "mission": mission.to_dict(),
         "qps": mission.qps.to_dict(),
         "limits": {
@@ -433,11 +500,16 @@ def _common_parameters(mission, grid: SearchGrid, spatial: SpatialPlan,
             "map_origin_index": [grid.i0, grid.j0],
         },
     }
+    if corridor is not None:
+        out["spatial"]["corridor"] = {"width_m": 2 * corridor.half_width_m,
+                                      "tiles_read": corridor.tiles_read,
+                                      "covers_map": corridor.covers_map}
+    return out
 
 
 def _plan_non_stop(mission, elevation_map, grid: SearchGrid, spatial: SpatialPlan,
                    settings: TimingSettings, timings: dict, t2: float,
-                   progress: Progress | None) -> MissionPlanning:
+                   progress: Progress | None, corridor=None) -> MissionPlanning:
     """The non-stop branch of :func:`plan_mission_detailed` (:mod:`.nonstop`)."""
     from qpsfly.planning.nonstop import CLEARANCE_DT_S, time_non_stop
 
@@ -457,7 +529,7 @@ def _plan_non_stop(mission, elevation_map, grid: SearchGrid, spatial: SpatialPla
     arrival = np.concatenate([[0], np.cumsum(ns.durations_ms)]) / 1000.0
     acc = ns.accepted
     lb = ns.allocation.lower_bound
-    parameters = _common_parameters(mission, grid, spatial, settings)
+    parameters = _common_parameters(mission, grid, spatial, settings, corridor)
     parameters["temporal"] = {
         "algorithm": "non-stop minimum-snap curve through the wire-quantised waypoints, "
                      "whole-ms durations by allocate_durations, certified by simulating the "
