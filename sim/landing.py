@@ -136,10 +136,13 @@ class LandingSite:
         if emap is not None and not hasattr(emap, "elevation"):  # a tiled map, read lazily
             highest = self._highest_around(pts, margin_m)
         elif emap is not None:
-            top = self._highest_within(margin_m)
+            top, n = self._highest_within(margin_m)
             i, j = emap.index_of(pts[:, 0], pts[:, 1])
-            inside = np.asarray(emap.contains_index(i, j))
-            highest[inside] = top[j[inside] - emap.j0, i[inside] - emap.i0]
+            # the filtered raster reaches n cells beyond the map: a point just off it still
+            # sees the buildings on it
+            col, row = np.asarray(i) - emap.i0 + n, np.asarray(j) - emap.j0 + n
+            near = (col >= 0) & (row >= 0) & (col < top.shape[1]) & (row < top.shape[0])
+            highest[near] = top[row[near], col[near]]
         return off_pad & (pts[:, 2] >= highest + margin_m)
 
     def _highest_around(self, pts: np.ndarray, margin_m: float) -> np.ndarray:
@@ -158,8 +161,9 @@ class LandingSite:
                            float(self.home_alt_m))
         return heights.reshape(len(pts), -1).max(axis=1)
 
-    def _highest_within(self, margin_m: float) -> np.ndarray:
-        """The DSM's highest return within footprint + margin of each cell (cached)."""
+    def _highest_within(self, margin_m: float) -> tuple[np.ndarray, int]:
+        """The DSM's highest return within footprint + margin of each cell, on the map
+        padded by that reach n (cells; off the map: home's altitude), and n (cached)."""
         key = round(float(margin_m), 6)
         cached = self._highest_cache.get(key)
         if cached is None:
@@ -167,9 +171,9 @@ class LandingSite:
 
             emap = self.terrain_map
             n = math.ceil((self.footprint_m + margin_m) / emap.resolution) + 1
-            cached = maximum_filter(np.asarray(emap.elevation, dtype=np.float32),
-                                    size=2 * n + 1, mode="constant",
-                                    cval=np.float32(self.home_alt_m))
+            padded = np.pad(np.asarray(emap.elevation, dtype=np.float32), n,
+                            constant_values=np.float32(self.home_alt_m))
+            cached = (maximum_filter(padded, size=2 * n + 1, mode="nearest"), n)
             self._highest_cache[key] = cached
         return cached
 

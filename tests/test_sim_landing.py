@@ -264,9 +264,10 @@ def test_clear_above_looks_at_the_highest_return_around_the_footprint():
         [x0 + 10.0, H[1], GROUND_M + 3.0],  # over the street, far from it
         [H[0], H[1], HOME.alt_m + 10.0],    # over the pad: never batched
         [x0 + 500.0, H[1], HOME.alt_m + 2.0],  # off the map: above home's altitude
+        [x0 + 20.5, round(H[1]) + 12.5, ROOF_M - 1.0],  # just off the map, by the roof
     ])
     np.testing.assert_array_equal(site.clear_above(pts, 1.0),
-                                  [True, False, False, True, False, True])
+                                  [True, False, False, True, False, True, False])
 
 
 def _over_the_street():
