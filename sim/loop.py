@@ -425,10 +425,9 @@ class SitlVehicle:
         them can fire while the vehicle is disarmed and resting on the ground, or armed,
         airborne and neither landing, taking off, in a failsafe nor in GUIDED -- in AUTO
         only until the next waypoint's arrival time (a waypoint counts as reached from
-        then on) -- and flying without a fence (checked after every chunk) and, over
-        terrain, with the reference well clear of it (``Vehicle.terrain_clear_until_s``; the
-        batch is verified after). Gusts are held over a step call, so a gusty vehicle is
-        stepped chunk by chunk too.
+        then on) -- and, over terrain or in a fence, with the reference well clear of
+        them (``Vehicle.clear_until_s``; the batch is verified after). Gusts are held over
+        a step call, so a gusty vehicle is stepped chunk by chunk too.
         """
         v = self.vehicle
         if self._gusty:
@@ -440,21 +439,19 @@ class SitlVehicle:
         if (mode == Mode.GUIDED or not v.ground.airborne or v.touchdown.landing
                 or v.ground.takeoff_target_z is not None or v.commander.critical):
             return -math.inf
-        if v.fence is not None:
-            # a fence breach is looked for after every chunk: a batch would find it late
-            return -math.inf
         horizon = math.inf
         if mode == Mode.AUTO:
             active = v.active
             if active is None or active.next_index >= len(active.seqs):
                 return -math.inf
             horizon = active.arrivals_s[active.next_index] - 1e-9
-        if v.site.terrain_map is not None:
-            # a crash into the DSM is looked for after every chunk: batched only where the
-            # reference is well clear of it (and the batch verified after, Vehicle.step)
+        if v.site.terrain_map is not None or v.fence is not None:
+            # a crash into the DSM and a fence breach are looked for after every chunk:
+            # batched only where the reference is well clear of both (and the batch
+            # verified after, Vehicle.step)
             chunk_s = self._chunk_ns * 1e-9
             end = min(horizon, v.t_s + _MAX_BATCH_CHUNKS * chunk_s)
-            horizon = min(horizon, v.terrain_clear_until_s(end, chunk_s))
+            horizon = min(horizon, v.clear_until_s(end, chunk_s))
         return horizon
 
     def _batch_chunks(self, end_s: float | None) -> int:

@@ -83,13 +83,13 @@ __all__ = [
 ]
 
 
-#: At ``--speedup max`` over terrain, chunks are stepped in one batch only while the
-#: reference keeps this clearance (m) above the highest DSM return within the footprint
-#: plus this of it (sampled every chunk: 0.5 m of it covers a reference at 25 m/s between
-#: samples) ...
+#: At ``--speedup max`` over terrain or in a fence, chunks are stepped in one batch only
+#: while the reference keeps this clearance (m) above the highest DSM return within the
+#: footprint plus this of it, and from the fence's boundaries (sampled every chunk: 0.5 m
+#: of it covers a reference at 25 m/s between samples) ...
 BATCH_CLEARANCE_M = 1.0
 #: ... and the vehicle stays within this of its reference over every step of the batch
-#: (else the batch is stepped again chunk by chunk): no crash can happen inside it.
+#: (else the batch is stepped again chunk by chunk): no crash or breach can happen in it.
 BATCH_TRACKING_M = 0.5
 
 
@@ -300,10 +300,11 @@ class Vehicle:
             if ground != self.ground_alt_m:
                 self._set_surface(ground)
         stride = int(record_stride or n_steps)
-        # a batch over terrain was allowed by terrain_clear_until_s for a vehicle that
+        # a batch over terrain or in a fence was allowed by clear_until_s for a vehicle that
         # tracks its reference to within BATCH_TRACKING_M: verified over every step after,
-        # else stepped again chunk by chunk, so no crash goes unseen for a moment
-        verify = (self.site.terrain_map is not None and self.armed and n_steps > stride)
+        # else stepped again chunk by chunk, so no crash or breach goes unseen for a moment
+        verify = ((self.site.terrain_map is not None or self.fence is not None)
+                  and self.armed and n_steps > stride)
         snapshot = self.sim.snapshot() if verify else None
         block = self.sim.advance(int(n_steps), record_stride=stride)
         if snapshot is not None and not block.max_tracking_error_m <= BATCH_TRACKING_M:
@@ -354,15 +355,20 @@ class Vehicle:
         self.sim.extrema_per_stride = per_stride
         self.sim.restore(snapshot)
 
-    def terrain_clear_until_s(self, end_s: float, chunk_s: float) -> float:
+    def clear_until_s(self, end_s: float, chunk_s: float) -> float:
         """Sim time until which the reference keeps BATCH_CLEARANCE_M above the terrain
-        around it (:meth:`sim.landing.LandingSite.clear_above`), sampled every ``chunk_s``
-        up to ``end_s``: a batch may end there. -inf: not clear now."""
+        around it (:meth:`sim.landing.LandingSite.clear_above`) and from the fence's
+        boundaries (:meth:`qpsfly.protocol.local_fence.LocalFence.margin_m`), sampled every
+        ``chunk_s`` up to ``end_s``: a batch may end there. -inf: not clear now."""
         t = self.t_s
         n = max(1, math.ceil((end_s - t) / chunk_s))
         times = t + chunk_s * np.arange(n + 1)
-        clear = self.site.clear_above(self.sim.reference.sample(times)[:, 0],
-                                      BATCH_CLEARANCE_M)
+        points = self.sim.reference.sample(times)[:, 0]
+        clear = np.ones(len(points), dtype=bool)
+        if self.site.terrain_map is not None:
+            clear &= self.site.clear_above(points, BATCH_CLEARANCE_M)
+        if self.fence is not None:
+            clear &= self.fence.margin_m(points) >= BATCH_CLEARANCE_M
         if clear.all():
             return float(times[-1])
         first = int(np.argmin(clear))

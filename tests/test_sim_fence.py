@@ -150,3 +150,19 @@ def test_a_breach_at_speed_brakes_ahead_and_returns_within_the_rotor_bounds():
     assert not [e for e in events if e.name == "violation"], "rotor or tracking bound"
     assert not v.armed
     np.testing.assert_allclose(v.position_m[:2], v.home_m[:2], atol=0.3)
+
+
+def test_fence_margin_is_the_distance_to_the_nearest_boundary_on_the_allowed_side():
+    square = FencePolygon((_geo(-10, -10), _geo(10, -10), _geo(10, 10), _geo(-10, 10)), INC)
+    hole = FenceCircle(_geo(5, 0), 2.0, EXC)
+    fence = LocalFence.from_fence(Fence((square,), (hole,), ceiling_m=HOME.alt_m + 20), FRAME)
+    h = FRAME.to_enu(HOME)
+    pts = h + np.array([[0, 0, 5], [-9, 0, 5], [5, 0, 5], [0, 0, 19.5], [12, 0, 5],
+                        [0, 0, 25], [-5, 0, 5]])
+    expected = [3.0, 1.0, -2.0, 0.5, -2.0, -5.0, 5.0]  # hole 3 m off, wall 1 m, ...
+    np.testing.assert_allclose(fence.margin_m(pts), expected, atol=0.02)
+    # the sign agrees with inside() everywhere
+    rng = np.random.default_rng(3)
+    cloud = h + rng.uniform([-15, -15, 0], [15, 15, 25], (400, 3))
+    np.testing.assert_array_equal(fence.margin_m(cloud) >= 0, fence.inside(cloud))
+    assert np.all(LocalFence().margin_m(cloud) == np.inf)

@@ -293,7 +293,7 @@ def test_a_batch_over_terrain_is_verified_and_stepped_again_when_the_vehicle_str
     v = _over_the_street()
     t = v.t_s
     # clear for the whole window
-    assert v.terrain_clear_until_s(t + 0.5, 0.02) == pytest.approx(t + 0.5)
+    assert v.clear_until_s(t + 0.5, 0.02) == pytest.approx(t + 0.5)
     block = v.step(25 * 20, t, record_stride=20)
     assert block.n_steps == 500 and block.max_tracking_error_m <= BATCH_TRACKING_M
     # a reference that jumps 3 m: the batch finds the vehicle too far from it, and what is
@@ -312,4 +312,4 @@ def test_a_batch_over_terrain_is_verified_and_stepped_again_when_the_vehicle_str
     # low over the roof the window closes at once
     low = np.array([round(H[0]) + 20.5, H[1], ROOF_M + 0.5])
     v.sim.set_reference(v.sim.reference.hold(low, v.t_s))
-    assert v.terrain_clear_until_s(v.t_s + 0.5, 0.02) == -math.inf
+    assert v.clear_until_s(v.t_s + 0.5, 0.02) == -math.inf

@@ -42,6 +42,20 @@ def point_in_polygon(x: np.ndarray, y: np.ndarray, vertices: np.ndarray) -> np.n
     return inside
 
 
+def _distance_to_boundary(x: np.ndarray, y: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+    """Distance of each point (x, y) to the polygon's edges, m, vectorised, shape (n,)."""
+    a = vertices
+    b = np.roll(vertices, 1, axis=0)
+    ab = b - a  # (k, 2)
+    length2 = np.maximum(np.sum(ab * ab, axis=1), 1e-18)
+    px = x[:, None] - a[None, :, 0]
+    py = y[:, None] - a[None, :, 1]
+    t = np.clip((px * ab[None, :, 0] + py * ab[None, :, 1]) / length2[None, :], 0.0, 1.0)
+    dx = px - t * ab[None, :, 0]
+    dy = py - t * ab[None, :, 1]
+    return np.sqrt(np.min(dx * dx + dy * dy, axis=1))
+
+
 @dataclass(frozen=True, eq=False)
 class LocalFence:
     """A fence in local ENU (m, z AMSL).
@@ -92,6 +106,24 @@ class LocalFence:
         if self.ceiling_m is not None:
             ok &= p[:, 2] <= self.ceiling_m
         return ok
+
+    def margin_m(self, points_m: np.ndarray) -> np.ndarray:
+        """How far each ENU point (n, 3) keeps from breaching (m): the least, over the zones
+        and the ceiling, of its distance to the boundary on the allowed side; negative
+        outside the fence; +inf with no zone and no ceiling. Shape (n,)."""
+        p = np.atleast_2d(np.asarray(points_m, float))
+        margin = np.full(len(p), np.inf)
+        for zone, cx, cy, r in self.circles:
+            d = np.hypot(p[:, 0] - cx, p[:, 1] - cy) - r  # > 0 outside the circle
+            margin = np.minimum(margin, -d if zone is FenceZone.INCLUSION else d)
+        for zone, verts in self.polygons:
+            d = _distance_to_boundary(p[:, 0], p[:, 1], verts)
+            within = point_in_polygon(p[:, 0], p[:, 1], verts)
+            keeps = within if zone is FenceZone.INCLUSION else ~within
+            margin = np.minimum(margin, np.where(keeps, d, -d))
+        if self.ceiling_m is not None:
+            margin = np.minimum(margin, self.ceiling_m - p[:, 2])
+        return np.where(np.all(np.isfinite(p), axis=1), margin, -np.inf)
 
     def breach(self, position_m: np.ndarray) -> str | None:
         """Why ``position_m`` (ENU, m) breaches the fence, None when it keeps it."""
