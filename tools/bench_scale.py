@@ -44,7 +44,7 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true",
                     help="a 12 km city, the quick LAZ set, 2-8 km missions, 80 runs")
     ap.add_argument("--city", help="the city map.tif for part 1 (written if missing)")
-    ap.add_argument("--runs", type=int, default=None, help="Monte Carlo runs (default 160)")
+    ap.add_argument("--runs", type=int, default=None, help="Monte Carlo runs (default 640)")
     args = ap.parse_args()
     print(f"load average before: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
     terrain = ["--laz", "quick", "--size-km", "12"] if args.quick else []

@@ -75,7 +75,7 @@ def measure(setup, runs: int, workers: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--runs", type=int, default=160)
+    ap.add_argument("--runs", type=int, default=640)
     ap.add_argument("--mission", type=Path, default=REPO / "missions" / "hairpin.toml")
     args = ap.parse_args()
 

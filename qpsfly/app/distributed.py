@@ -58,8 +58,10 @@ __all__ = [
 
 #: Most items in one task (a Monte Carlo run of a short mission takes ~0.05-0.5 s).
 MAX_CHUNK = 50
-#: Tasks per worker aimed at: enough to balance, few enough to keep overhead small.
-TASKS_PER_WORKER = 4
+#: Tasks per worker aimed at. The workers idle at the end for about half a task each, a
+#: share of about 1 / (2 x this) of the wall time (12.5 % at 4, measured 11.6 %); a task's
+#: own scheduling costs a few ms, so 12 keeps both small.
+TASKS_PER_WORKER = 12
 
 _ARROW_TYPES = {"int64": pa.int64(), "float64": pa.float64(), "bool": pa.bool_(),
                 "string": pa.string()}
