@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import rasterio
 from pyproj import CRS, Transformer
+from test_terrain_cli import one_line_error, run
 
-from qpsfly.app.cli import main
 from qpsfly.errors import TerrainError
 from qpsfly.frames import GeoPoint, LocalFrame
 from qpsfly.mission import load_mission
@@ -106,18 +106,6 @@ delta = 0.35
 """)
     return path
 
-
-def run(capsys, *argv):
-    code = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def one_line_error(err: str) -> str:
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert lines[0].startswith("qpsfly: error: ")
-    return lines[0]
 
 
 def test_build_writes_a_cog_gdal_reads(four, tmp_path, capsys):

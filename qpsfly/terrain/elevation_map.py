@@ -27,13 +27,22 @@ from qpsfly.fileio import atomic_output
 from qpsfly.frames import GeoPoint, utm_epsg_for
 from qpsfly.terrain.expand import cap_structure, discretise, float32_ceil, minkowski_expand
 
-__all__ = ["OUTSIDE_DISCRETE", "ElevationMap"]
+__all__ = ["OUTSIDE_DISCRETE", "ElevationMap", "cell_index"]
 
 #: discrete_at() outside the map: no k is above it, so nothing outside is free.
 OUTSIDE_DISCRETE = int(np.iinfo(np.int32).max)
 
 _ARRAY_KEYS = ("elevation", "expanded", "discrete")
 _SCALAR_KEYS = ("i0", "j0", "resolution", "clearance", "meta")
+
+
+def cell_index(x, y, resolution: float):
+    """Eq. F horizontally: ``(floor(x/D + 1/2), floor(y/D + 1/2))``, int64 (or ints)."""
+    i = np.floor(np.asarray(x, dtype=np.float64) / resolution + 0.5).astype(np.int64)
+    j = np.floor(np.asarray(y, dtype=np.float64) / resolution + 0.5).astype(np.int64)
+    if i.ndim == 0 and j.ndim == 0:
+        return int(i), int(j)
+    return i, j
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
@@ -167,11 +176,7 @@ class ElevationMap:
 
     def index_of(self, x, y):
         """Eq. F horizontally: ``(floor(x/D + 1/2), floor(y/D + 1/2))``, int64 (or ints)."""
-        i = np.floor(np.asarray(x, dtype=np.float64) / self.resolution + 0.5).astype(np.int64)
-        j = np.floor(np.asarray(y, dtype=np.float64) / self.resolution + 0.5).astype(np.int64)
-        if i.ndim == 0 and j.ndim == 0:
-            return int(i), int(j)
-        return i, j
+        return cell_index(x, y, self.resolution)
 
     def k_of(self, z):
         """Eq. F vertically: ``floor(z/D + 1/2)``, int64 (or int)."""

@@ -46,6 +46,7 @@ from scipy import ndimage
 
 from qpsfly.errors import TerrainError
 from qpsfly.fileio import atomic_output
+from qpsfly.terrain.elevation_map import cell_index
 from qpsfly.terrain.expand import cap_structure, discretise, float32_ceil
 
 __all__ = [
@@ -385,11 +386,7 @@ class TiledMap:
 
     def index_of(self, x, y):
         """Eq. F horizontally: ``(floor(x/D + 1/2), floor(y/D + 1/2))``, int64 (or ints)."""
-        i = np.floor(np.asarray(x, dtype=np.float64) / self.resolution + 0.5).astype(np.int64)
-        j = np.floor(np.asarray(y, dtype=np.float64) / self.resolution + 0.5).astype(np.int64)
-        if i.ndim == 0 and j.ndim == 0:
-            return int(i), int(j)
-        return i, j
+        return cell_index(x, y, self.resolution)
 
     def contains_index(self, i, j):
         """Whether grid index (i, j) is a cell of the map (bool or bool array)."""
