@@ -369,6 +369,12 @@ class Vehicle:
             clear &= self.site.clear_above(points, BATCH_CLEARANCE_M)
         if self.fence is not None:
             clear &= self.fence.margin_m(points) >= BATCH_CLEARANCE_M
+        ground = self.sim.ground_altitude_m
+        if ground is not None:
+            # the ground contact is set once per step (from where the vehicle is when it
+            # starts): a batch must not take the vehicle down to a plane set over a roof it
+            # has flown away from
+            clear &= points[:, 2] >= ground + BATCH_CLEARANCE_M
         if clear.all():
             return float(times[-1])
         first = int(np.argmin(clear))

@@ -309,6 +309,14 @@ def test_a_batch_over_terrain_is_verified_and_stepped_again_when_the_vehicle_str
     assert block.n_steps == 20
     np.testing.assert_array_equal(block.position_m, single.position_m)
     assert v.t_ns == twin.t_ns
+    # the ground contact is set where a step starts: a window never reaches down to within
+    # 1 m of it (a plane left over a roof the vehicle flies away from)
+    here = v.reference_state()[0]
+    v.sim.set_reference(v.sim.reference.hold(here, v.t_s))
+    v._set_surface(here[2] - 0.8)
+    assert v.clear_until_s(v.t_s + 0.5, 0.02) == -math.inf
+    v._set_surface(here[2] - 1.2)
+    assert v.clear_until_s(v.t_s + 0.5, 0.02) == pytest.approx(v.t_s + 0.5)
     # low over the roof the window closes at once
     low = np.array([round(H[0]) + 20.5, H[1], ROOF_M + 0.5])
     v.sim.set_reference(v.sim.reference.hold(low, v.t_s))
