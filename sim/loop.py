@@ -16,8 +16,7 @@ flying an AUTO leg airborne before the leg's arrival time; never in GUIDED, land
 a failsafe or gusts) up to ``_MAX_BATCH_CHUNKS`` chunks run in one ``Vehicle.step``,
 still sampled and bounded chunk by chunk (``Simulator.extrema_per_stride``), ending at
 the first chunk boundary at or after the next time the logic could act. The socket is
-polled between batches (a batch of 0.5 s of sim time takes about a millisecond of wall
-time), and the streams, timed in sim time but capped at 50 Hz of wall time, are
+polled between batches (a batch of 2 s of sim time takes 2-4 ms of wall time), and the streams, timed in sim time but capped at 50 Hz of wall time, are
 wall-capped at that speed anyway; so the log, the telemetry and the replies are those
 of chunk-by-chunk stepping. For ``_LINK_BUSY_S`` of wall time after a message arrives the
 loop goes chunk by chunk again, so a mission transfer runs at the ground's pace.
@@ -28,7 +27,7 @@ One sample per chunk (the log's ``sample_period_s`` = chunk_s), block extrema pe
 (maxima over every physics step, stamped at the chunk's end), every MAVLink message in and
 out, vehicle events, violations, ``/mission/plan`` at each mission start and
 ``/terrain/grid`` once when the mission has terrain. Time stamps are sim time. Blocks are
-handed to the log in batches (``_FLUSH_BLOCKS`` / ``_FLUSH_WALL_S``): FlightLog's cost is
+handed to the log in batches (``_FLUSH_CHUNKS`` / ``_FLUSH_WALL_S``): FlightLog's cost is
 mostly per call, and at ``--speedup max`` logging one block at a time would cost more
 than simulating it. A write the OS refuses (disk full) stops the log by itself
 (:class:`~qpsfly.telemetry.FlightLog`); the loop says so once, on stderr and as a
@@ -57,9 +56,10 @@ from sim.vehicle import Mode, Vehicle
 __all__ = ["SitlVehicle"]
 
 # Blocks go to FlightLog.samples() in batches (its cost is mostly per call): at most
-# _FLUSH_BLOCKS (10 s of sim time), and no block waits longer than _FLUSH_WALL_S of wall
-# time (what a SIGKILL can lose on top of the chunk being built).
-_FLUSH_BLOCKS = 500
+# _FLUSH_CHUNKS chunks (10 s of sim time, however many step calls made them), and no block
+# waits longer than _FLUSH_WALL_S of wall time (what a SIGKILL can lose on top of the chunk
+# being built).
+_FLUSH_CHUNKS = 500
 _FLUSH_WALL_S = 0.25
 _LIVE_FLUSH_WALL_S = 0.02  # with --foxglove: the live view's 50 Hz of wall time
 # what the log takes of each SimResult block, in FlightLog.samples() order
@@ -68,9 +68,10 @@ _SAMPLE_FIELDS = operator.attrgetter(
     "reference", "rotor_speed_rad_s", "rotor_command_rad_s")
 _MAX_LAG_S = 0.25
 _LOCKSTEP_POLL_S = 0.005
-# at --speedup max, most chunks stepped at once while the vehicle logic is quiet (0.5 s of
-# sim time: about a millisecond of wall time between socket polls)
-_MAX_BATCH_CHUNKS = 25
+# at --speedup max, most chunks stepped at once while the vehicle logic is quiet (2 s of
+# sim time: 2-4 ms of wall time between socket polls; each step call costs ~50 us of
+# Python around the kernel, 4x less per sim second than at 0.5 s)
+_MAX_BATCH_CHUNKS = 100
 # chunk by chunk (the socket polled after each) for this long after a message arrives: a
 # mission transfer or command exchange goes at the ground's pace, not one reply per batch
 _LINK_BUSY_S = 0.005
@@ -162,6 +163,7 @@ class SitlVehicle:
         self.log = None
         self._samples: list = []
         self._extrema: list[tuple[np.ndarray, np.ndarray]] = []  # chunk-end ns, (k, 3)
+        self._queued_chunks = 0  # chunks in the blocks queued
         # the flown path as Foxglove lines: the points of the entity being drawn, its
         # number, and the FLOWN_PATH_STEP_S tick of the last point taken
         self._path_points: list[np.ndarray] = []
@@ -283,7 +285,8 @@ class SitlVehicle:
         ends = t0_ns + self._chunk_ns * np.arange(1, len(ext) + 1, dtype=np.int64)
         np.minimum(ends, self.vehicle.t_ns, out=ends)
         self._extrema.append((ends, ext))
-        if len(self._samples) >= _FLUSH_BLOCKS or time.monotonic() >= self._flush_due_wall:
+        self._queued_chunks += len(ext)
+        if self._queued_chunks >= _FLUSH_CHUNKS or time.monotonic() >= self._flush_due_wall:
             self._flush_samples()
 
     def _flush_samples(self) -> None:
@@ -291,6 +294,7 @@ class SitlVehicle:
             return
         blocks, self._samples = self._samples, []
         extrema, self._extrema = self._extrema, []
+        self._queued_chunks = 0
 
         t_s, pos, vel, eul, omg, thrust, ref, rot, cmd = (
             np.concatenate(column) for column in zip(*blocks))

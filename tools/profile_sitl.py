@@ -30,6 +30,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -40,20 +41,28 @@ PARTS = ("physics", "vehicle logic", "streams/encoding", "socket I/O", "logging"
 
 # -- the SITL side (child process) ----------------------------------------------------------
 class _PartClock:
-    """Exclusive wall time per part: a stack of the parts being run."""
+    """Exclusive wall time per part on the loop's thread: a stack of the parts being run.
+
+    Calls on other threads (a live view's, say) are not charged here.
+    """
 
     def __init__(self) -> None:
         self.total = dict.fromkeys(PARTS, 0.0)
         self.stack = ["loop"]
         self.mark = time.perf_counter()
+        self.thread = threading.get_ident()
 
     def enter(self, part: str) -> None:
+        if threading.get_ident() != self.thread:
+            return
         now = time.perf_counter()
         self.total[self.stack[-1]] += now - self.mark
         self.stack.append(part)
         self.mark = now
 
     def leave(self) -> None:
+        if threading.get_ident() != self.thread:
+            return
         now = time.perf_counter()
         self.total[self.stack.pop()] += now - self.mark
         self.mark = now
@@ -135,6 +144,7 @@ def child(argv: list[str], out_json: Path, cprofile_out: Path | None) -> int:
     def timed_loop(self, stop):
         clock.total = dict.fromkeys(PARTS, 0.0)
         clock.mark = t0 = time.perf_counter()
+        clock.thread = threading.get_ident()
         s0 = self.vehicle.t_s
         try:
             return real_loop(self, stop)
@@ -144,6 +154,39 @@ def child(argv: list[str], out_json: Path, cprofile_out: Path | None) -> int:
             sims.append((self.vehicle.t_s - s0, time.perf_counter() - t0))
 
     sim.loop.SitlVehicle._loop = timed_loop
+    # the compiled kernel's share of Simulator.advance
+    from qpsfly.dynamics import kernel
+
+    kernel_s = [0.0]
+    real_run_strides = kernel.run_strides
+
+    def timed_run_strides(*args):
+        t0 = time.perf_counter()
+        try:
+            return real_run_strides(*args)
+        finally:
+            kernel_s[0] += time.perf_counter() - t0
+
+    kernel.run_strides = timed_run_strides
+
+    # how much sim time each Vehicle.step covers (a batch of chunks or one chunk)
+    batches: dict[int, list[float]] = {}
+    from qpsfly.dynamics.simulate import Simulator
+
+    real_advance = Simulator.advance
+
+    def counted_advance(self, n_steps, record_stride=1):
+        t0 = time.perf_counter()
+        try:
+            return real_advance(self, n_steps, record_stride)
+        finally:
+            entry = batches.setdefault(int(n_steps) // max(1, int(record_stride)), [0, 0.0, 0.0])
+            took = time.perf_counter() - t0
+            entry[0] += 1
+            entry[1] += took
+            entry[2] = max(entry[2], took)
+
+    Simulator.advance = counted_advance
     from qpsfly.app.cli import main
 
     if cprofile_out is not None:
@@ -155,7 +198,8 @@ def child(argv: list[str], out_json: Path, cprofile_out: Path | None) -> int:
     else:
         rc = main(argv)
     sim_s, wall_s = sims[-1]
-    out_json.write_text(json.dumps({"sim_s": sim_s, "wall_s": wall_s, "parts": clock.total}))
+    out_json.write_text(json.dumps({"sim_s": sim_s, "wall_s": wall_s, "parts": clock.total,
+                                    "batches": batches, "kernel_s": kernel_s[0]}))
     return rc
 
 
@@ -241,6 +285,15 @@ def main() -> int:
         print(f"  {part:18s} {np.median(secs):8.3f} {100 * np.median(share):6.1f}%  "
               f"{np.median(per_sim):12.0f}")
     print(f"  exit line of the last run: {runs[-1]['exit_line']}")
+    print(f"  of physics, the compiled kernel (run_strides): {runs[-1]['kernel_s']:.3f} s, "
+          f"{runs[-1]['kernel_s'] / runs[-1]['sim_s'] * 1e6:.0f} us per sim s")
+    batches = runs[-1]["batches"]
+    print("  Simulator.advance calls of the last run by chunks per call "
+          "(calls, wall s, us per chunk, the slowest call in ms):")
+    for n_chunks in sorted(batches, key=int):
+        calls, secs, slowest = batches[n_chunks]
+        print(f"    {int(n_chunks):4d} chunks: {calls:6d} calls, {secs:7.3f} s, "
+              f"{secs / (calls * max(1, int(n_chunks))) * 1e6:7.1f}, {slowest * 1e3:6.2f}")
     if args.cprofile:
         import pstats
 

@@ -5,6 +5,13 @@ a block of steps (SITL) without returning to Python. The maths is the scalar for
 :mod:`qpsfly.dynamics.kinematics`, :mod:`~qpsfly.dynamics.controller`,
 :mod:`~qpsfly.dynamics.mixer` and :mod:`~qpsfly.dynamics.plant`; the tests cross-check them.
 
+Compilation: ``error_model="numpy"`` (a float division by zero gives inf or nan, which the
+monitor's finiteness checks turn into a fault, instead of a ZeroDivisionError raised out
+of the kernel) leaves out the per-division zero tests: the campus flight steps ~20 %
+faster (``tools/bench_dynamics.py``) with bit-identical results. The two entry points
+release the GIL (``nogil=True``): a SITL run in a thread beside its ground station (the
+pytest fixtures) lets the ground's thread run while the physics does.
+
 Layouts (indices are the module constants below)
 -------------------------------------------------
 state (STATE_SIZE,): r (3), r' (3), euler (3), euler rates (3), p, p' (controller),
@@ -130,7 +137,7 @@ EX_TILT_COS = 6  # the smallest cos(tilt) = b3 . e3 seen
 N_EXTREMA = 7
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def eval_reference(t, breaks, dcoeffs, seg, out):
     """Fill out (5, 3) with the reference at t; returns the piece index used (a cursor)."""
     n_pieces = dcoeffs.shape[0]
@@ -163,7 +170,7 @@ def eval_reference(t, breaks, dcoeffs, seg, out):
     return seg
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def yaw_reference(t, ref, prm, out):
     """Fill out[0:3] with the yaw reference psi_d, psi_d', psi_d'' (rad, ENU yaw from east).
 
@@ -206,7 +213,7 @@ def yaw_reference(t, ref, prm, out):
     out[2] = acc
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def derivative(y, target, prm, dy):
     """dy/dt of the body (12) and the rotor speeds (4) for rotor targets (4)."""
     m = prm[PRM_MASS]
@@ -272,7 +279,7 @@ def derivative(y, target, prm, dy):
             dy[Y_ROTOR + i] = 0.0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def controller(state, ref, prm, gains, u, sq, work):
     """FL controller: fills u (4) = (p'', phi'', theta'', psi'') and sq (4) = s_i^2.
 
@@ -371,7 +378,7 @@ def controller(state, ref, prm, gains, u, sq, work):
     sq[3] = base + tau_phi / (2.0 * bl) + yaw
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _model_acceleration(state, m, g, out):
     """a_model = (p/m) b3 - g e3 (3,) of a kernel state: what the FL model predicts."""
     pm = state[ST_P] / m
@@ -384,7 +391,7 @@ def _model_acceleration(state, m, g, out):
     out[2] = pm * cf * ct - g
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def run(
     state,
     prm,
@@ -643,7 +650,7 @@ def run(
     return code, steps_done, n_rec
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _flag(viol, kind, t_ns, value):
     """Record the first violation of ``kind``; always True (a violation happened)."""
     if viol[kind, 0] == 0.0:
@@ -653,7 +660,7 @@ def _flag(viol, kind, t_ns, value):
     return True
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _pack(state, y):
     """state -> the 16-vector [body (12), rotors (4)] that derivative() works on."""
     for i in range(12):
@@ -662,7 +669,7 @@ def _pack(state, y):
         y[12 + i] = state[ST_ROTOR + i]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _unpack(y, state):
     for i in range(12):
         state[i] = y[i]
@@ -670,7 +677,7 @@ def _unpack(y, state):
         state[ST_ROTOR + i] = y[12 + i]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def run_strides(
     state,
     prm,
