@@ -15,7 +15,7 @@ rate and its descent over the descent rate; plus one v / a_max to accelerate), b
 times, the ratios, the speed-up of non-stop over full-stop, and the warm planning wall
 time with the map given. Benchmarks measure; nothing here gates CI.
 
-    python tools/bench_trajectory.py [--only campus|ridge|hairpin]
+    python tools/bench_trajectory.py [--only campus|ridge|hairpin] [--piece-m 10,13,20]
     python tools/bench_trajectory.py --write-scene   # regenerate missions/bench_scene.laz
 """
 
@@ -142,6 +142,9 @@ def run(name: str, path: Path) -> list[Row]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", choices=sorted(MISSIONS))
+    ap.add_argument("--piece-m", default=None, metavar="L1,L2,...",
+                    help="non-stop piece lengths to compare, metres (default: the planner's "
+                         "PIECE_M); each gets its own table")
     ap.add_argument("--write-scene", action="store_true",
                     help=f"write {SCENE.relative_to(REPO)} and exit")
     args = ap.parse_args(argv)
@@ -159,9 +162,30 @@ def main(argv=None) -> int:
             f"{'T_lb':>7} "
             f"{'T_seg':>7} {'full':>7} {'non':>7} {'full/lb':>7} {'non/lb':>7} {'non/seg':>7} "
             f"{'speedup':>7} {'ins':>4} {'wall s':>6}")
+    from qpsfly.planning import nonstop
+
+    try:
+        pieces = ([float(x) for x in args.piece_m.split(",")] if args.piece_m
+                  else [nonstop.PIECE_M])
+    except ValueError:
+        ap.error(f"--piece-m {args.piece_m!r}: expected metres, comma-separated")
+    names = [args.only] if args.only else list(MISSIONS)
+    for piece_m in pieces:
+        # the planner's default piece length, for this table (time_non_stop's keyword)
+        nonstop.time_non_stop.__kwdefaults__["piece_m"] = piece_m
+        print(f"non-stop pieces of at most {piece_m:g} m")
+        _table(head, names)
+    print("T_lb: the non-stop plan's own polyline, mission limits, no drag, corners ignored; "
+          "T_seg: per-segment chord / rate bound of the spatial waypoints; wall: warm "
+          "non-stop planning (A* + timing) with the map given; ins: midpoints inserted "
+          "for clearance; turn: largest heading change at one waypoint, net: from the first leg "
+          "to the last (deg).")
+    return 0
+
+
+def _table(head: str, names: list[str]) -> None:
     print(head)
     print("-" * len(head))
-    names = [args.only] if args.only else list(MISSIONS)
     for name in names:
         for r in run(name, MISSIONS[name]):
             print(f"{r.mission:8} {'on' if r.drag else 'off':4} {r.climb_m:6.1f} "
@@ -170,12 +194,6 @@ def main(argv=None) -> int:
                   f"{r.full_stop:7.2f} {r.non_stop:7.2f} {r.full_stop / r.T_lb:7.3f} "
                   f"{r.non_stop / r.T_lb:7.3f} {r.non_stop / r.T_seg:7.3f} "
                   f"{r.full_stop / r.non_stop:7.2f} {r.inserted:4d} {r.wall_s:6.2f}")
-    print("T_lb: the non-stop plan's own polyline, mission limits, no drag, corners ignored; "
-          "T_seg: per-segment chord / rate bound of the spatial waypoints; wall: warm "
-          "non-stop planning (A* + timing) with the map given; ins: midpoints inserted "
-          "for clearance; turn: largest heading change at one waypoint, net: from the first leg "
-          "to the last (deg).")
-    return 0
 
 
 if __name__ == "__main__":

@@ -8,7 +8,11 @@ identical polynomial with :func:`qpsfly.dynamics.min_snap.min_snap_trajectory`.
    most that length (collinear points: the polyline, its length and T_lb do not change).
    One polynomial piece per segment can only give a bell-shaped speed profile (peak ~1.9x
    its mean on a rest-to-rest segment); more pieces let the curve hold the speed limit
-   along a long segment, which brought the campus curve from 1.60x to ~1.26x T_lb.
+   along a long segment, which brought the campus curve from 1.60x to ~1.26x T_lb (20 m
+   pieces). ``PIECE_M`` = 13 m comes from a scan of 10-30 m over the three benchmark
+   missions (``tools/bench_trajectory.py --piece-m``): the campus 1.24x T_lb without drag,
+   1.82x faster than full stop with it; the optimiser's local optimum is not monotone in
+   the piece length, so the scan, not a formula, sets it.
 2. **Durations** from :func:`qpsfly.dynamics.time_allocation.allocate_durations` under the
    mission's limits (tilt also capped by the thrust margin), whose final bisection honours
    ``certify``: the *same* simulation as the full-stop ``test(T)``, run over the whole curve
@@ -69,8 +73,9 @@ __all__ = [
 
 #: Largest time between clearance samples of the curve, seconds.
 CLEARANCE_DT_S = 0.02
-#: Longest straight piece of the curve's waypoint chain, metres (see step 1).
-PIECE_M = 20.0
+#: Longest straight piece of the curve's waypoint chain, metres (see step 1 for the scan
+#: that chose it).
+PIECE_M = 13.0
 #: Midpoints inserted at most before the planner gives up on a curve that cuts into M_E.
 MAX_INSERTIONS = 40
 
