@@ -15,9 +15,11 @@ call's time goes to the inner part) to one of:
 * ``idle wait``: ``select`` with a timeout (waiting for a packet or the next chunk);
 * ``loop``: everything else in ``SitlVehicle._loop``.
 
-It prints the share of each part, the SITL's sim time / wall time of the whole loop, and
-(with ``--cprofile N``) the N functions with the most own time under cProfile, which
-inflates Python-heavy parts relative to the compiled kernel.
+It prints the share of each part, the SITL's sim time / wall time of the whole loop, the
+compiled kernel's part of physics, the ``Simulator.advance`` calls by chunks per call
+(how well the quiet stretches are batched), and (with ``--cprofile N``) the N functions
+with the most own time under cProfile, which inflates Python-heavy parts relative to the
+compiled kernel.
 
 Usage: ``python tools/profile_sitl.py [--repeat 3] [--cprofile 25] [--plan plan.json]``.
 """
