@@ -266,3 +266,48 @@ def test_no_vehicle_is_a_one_line_link_error():
             pytest.raises(LinkConnectionError, match="no heartbeat") as info:
         link.wait_vehicle(0.5)
     assert "\n" not in str(info.value)
+
+
+def test_an_unanswered_command_is_sent_ten_times_with_rising_confirmation():
+    """A vehicle that hears every COMMAND_LONG and answers none: the client sends it 10
+    times (confirmation 0..9, about 5 s at the default 0.5 s), then says TIMEOUT."""
+    import socket
+    import threading
+    import time
+
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    port = free_udp_port()
+    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    vehicle.bind(("127.0.0.1", 0))
+    vehicle.settimeout(0.01)
+    mav = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
+    heartbeat = mav.heartbeat_encode(2, 3, 0, 0, 3).pack(mav)
+    try:
+        with MavlinkLink(f"udpin:127.0.0.1:{port}") as link:
+            vehicle.sendto(heartbeat, ("127.0.0.1", port))
+            link.wait_vehicle(5.0)
+            client = ActionClient(link, ack_timeout_s=0.05)
+            assert client.max_retries == 9
+            seen: list[int] = []
+            parser = mavlink.MAVLink(None)
+
+            def listen() -> None:
+                deadline = time.monotonic() + 3.0
+                while time.monotonic() < deadline:
+                    try:
+                        data = vehicle.recv(65535)
+                    except TimeoutError:
+                        continue
+                    for msg in parser.parse_buffer(data) or []:
+                        if msg.get_type() == "COMMAND_LONG":
+                            seen.append(msg.confirmation)
+
+            listener = threading.Thread(target=listen)
+            listener.start()
+            result = client.command_long(400, 1.0, check=False)
+            listener.join()
+    finally:
+        vehicle.close()
+    assert result is CommandResult.TIMEOUT
+    assert seen == list(range(10))

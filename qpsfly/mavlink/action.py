@@ -84,12 +84,15 @@ class ActionClient:
     ack_timeout_s : float
         Wall seconds to wait for a COMMAND_ACK before re-sending (confirmation + 1).
     max_retries : int
-        Re-sends before giving up with TIMEOUT.
+        Re-sends before giving up with TIMEOUT. The default, 9 (10 sends, about 5 s
+        without an answer), is the budget of the mission transfers: over a link that loses
+        30 % of the datagrams each way a send is answered with probability 0.49, so 6 sends
+        (3 s) all fail about once in 57 commands, 10 sends once in 840.
     in_progress_timeout_s : float
         How long to keep waiting after an IN_PROGRESS ack.
     """
 
-    def __init__(self, link: MavlinkLink, *, ack_timeout_s: float = 0.5, max_retries: int = 5,
+    def __init__(self, link: MavlinkLink, *, ack_timeout_s: float = 0.5, max_retries: int = 9,
                  in_progress_timeout_s: float = 10.0) -> None:
         self.link = link
         self.ack_timeout_s = ack_timeout_s
