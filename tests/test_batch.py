@@ -92,6 +92,44 @@ def test_batch_keeps_every_pair_and_the_impossible_one_is_a_row(tmp_path):
     assert bt.read_pairs(toml) == bt.read_pairs(pairs)
 
 
+def test_a_map_tif_plans_the_rows_of_the_map_npz(tmp_path):
+    """The same LAS as a map.npz and as a map.tif (read tile by tile, in a corridor around
+    each pair, on Dask workers that open the file themselves): the same rows."""
+    mission_path = las_mission(tmp_path, name="hop")
+    mission = load_mission(mission_path)
+    pairs = _pairs_csv(tmp_path / "pairs.csv", mission)
+    code, _, err = run(["terrain", "build", tmp_path / "hop.las", "--mission", mission_path,
+                        "-o", tmp_path / "map.tif"])
+    assert code == 0, err
+    build_mission_map(mission).save(tmp_path / "map.npz")
+    rows = {}
+    for name, fly in (("map.npz", ()), ("map.tif", ("--fly",))):
+        out = tmp_path / name.replace(".", "-")
+        code, stdout, err = run(["batch", tmp_path / name, pairs, "--mission", mission_path,
+                                 "--workers", 2, "--chunk", 1, "--out", out, "-q", *fly])
+        assert code == 0, err
+        assert "1/2 pairs planned (2 now, 0 before)" in stdout
+        rows[name] = pq.read_table(out / "batch.parquet").to_pylist()
+    npz, tif = rows["map.npz"], rows["map.tif"]
+    assert [r["ok"] for r in tif] == [True, False]
+    assert tif[1]["error"] and "\n" not in tif[1]["error"]
+    for key in ("path_length_m", "duration_s", "n_waypoints", "expansions", "trajectory"):
+        assert tif[0][key] == npz[0][key], key
+    assert tif[0]["mission_hash"] != npz[0]["mission_hash"]  # a map of another kind
+    # flown, and checked against the map.tif's window around the plan: the verdict of
+    # `qpsfly check` against the whole map.tif
+    assert tif[0]["fly_status"] == "completed", tif[0]["check_failed"]
+    plan = tmp_path / "plan.json"
+    write_plan(run_planning(mission, elevation_map=build_mission_map(mission),
+                            workers=1).plan, plan)
+    code, report, _ = run(["check", tif[0]["log"], "--plan", plan, "--map",
+                           tmp_path / "map.tif", "--json"])
+    report = json.loads(report)
+    assert tif[0]["check_verdict"] == report["verdict"] in ("pass", "fail")
+    failed = [c["name"] for c in report["checks"] if c["status"] == "fail"]
+    assert tif[0]["check_failed"] == ("; ".join(failed) or None)
+
+
 def test_a_malformed_pairs_file_is_one_line_exit_2(tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("start_lat,start_lon,start_alt,goal_lat,goal_lon\n1,2,3,4,5\n")

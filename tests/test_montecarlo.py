@@ -268,3 +268,28 @@ def test_a_running_cluster_by_its_scheduler_address(hop, runs, tmp_path):
         assert "3 runs flown" in out
     here = rows_of(tmp_path / "o")
     assert_same_rows(here, rows_of(runs["one"])[:3])  # the same runs as on the local cluster
+
+
+def test_a_map_tif_measures_the_runs_as_the_map_npz(hop, tmp_path):
+    """--map map.tif (the same LAS): the runs are measured over its window around the plan,
+    with the rows of --map map.npz (clearance and AGL measured in both)."""
+    mission_path, plan_path, map_path = hop
+    las = mission_path.with_name("hop.las")
+    code, _, err = run(["terrain", "build", las, "--mission", mission_path,
+                        "-o", tmp_path / "map.tif"])
+    assert code == 0, err
+    rows = {}
+    for name, emap in (("npz", map_path), ("tif", tmp_path / "map.tif")):
+        code, _, err = run(["montecarlo", mission_path, "--runs", 6, "--plan", plan_path,
+                            "--map", emap, "--out", tmp_path / name, "-q", "--workers", 1,
+                            "--save-worst", 0, *SPREAD])
+        assert code == 0, err
+        rows[name] = rows_of(tmp_path / name)
+    skip = {"mission_hash", *mc.WALL_COLUMNS}
+    for a, b in zip(rows["npz"], rows["tif"], strict=True):
+        assert math.isfinite(a["min_clearance_m"]) and math.isfinite(a["max_altitude_agl_m"])
+        for key in a:
+            if key not in skip:
+                same = a[key] == b[key] or (isinstance(a[key], float) and math.isnan(a[key])
+                                            and math.isnan(b[key]))
+                assert same, key

@@ -146,7 +146,8 @@ class BatchSetup:
     Attributes
     ----------
     mission : qpsfly.mission.Mission
-    elevation_map : qpsfly.terrain.ElevationMap
+    elevation_map : qpsfly.terrain.ElevationMap or qpsfly.terrain.tiled.TiledMap
+        In memory (map.npz, or built from the mission's LIDAR), or a map.tif read lazily.
     pairs : tuple of Pair
     mission_hash : str
         Digest of the mission settings, the map and the pairs (16 hex digits).
@@ -173,15 +174,17 @@ class BatchSetup:
 
 def load_inputs(first: Path, settings: Path | None, map_path: Path | None, progress=None):
     """(mission, map, mission file or None) of ``qpsfly batch MAP_OR_MISSION``: a mission
-    TOML (its map built once unless ``map_path``) or a map.npz (with ``settings``, a
-    mission, or the defaults of every section around the map's origin)."""
+    TOML (its map built once unless ``map_path``; a mission whose terrain is one map.tif
+    reads it lazily) or a map.npz / map.tif (with ``settings``, a mission, or the defaults
+    of every section around the map's origin). A map.tif is read tile by tile, in a
+    corridor around each pair (:class:`qpsfly.terrain.tiled.TiledMap`)."""
     from qpsfly.mission import Mission, load_mission
-    from qpsfly.terrain import ElevationMap
+    from qpsfly.terrain.tiled import is_tiled_path
 
-    if Path(first).suffix.lower() == ".npz":
+    if Path(first).suffix.lower() == ".npz" or is_tiled_path(first):
         if map_path is not None:
             raise BatchError("give the map once: as MAP_OR_MISSION or as --map")
-        elevation_map = ElevationMap.load(first)
+        elevation_map = open_map(first)
         if settings is not None:
             return load_mission(settings), elevation_map, Path(settings)
         origin = (elevation_map.meta or {}).get("origin")
@@ -193,13 +196,45 @@ def load_inputs(first: Path, settings: Path | None, map_path: Path | None, progr
         return (Mission(name=Path(first).stem, origin=geo, start=geo, goal=geo), elevation_map,
                 None)
     if settings is not None:
-        raise BatchError("--mission goes with a map.npz; MAP_OR_MISSION is a mission already")
+        raise BatchError("--mission goes with a map.npz or map.tif; MAP_OR_MISSION is a "
+                         "mission already")
     mission = load_mission(first)
     if map_path is not None:
-        return mission, ElevationMap.load(map_path), Path(first)
+        return mission, open_map(map_path), Path(first)
+    files = mission.terrain.files
+    if len(files) == 1 and is_tiled_path(files[0]):
+        return mission, open_map(files[0]), Path(first)
     from qpsfly.terrain import build_mission_map
 
     return mission, build_mission_map(mission, progress=progress), Path(first)
+
+
+def open_map(path: Path):
+    """A map.npz in memory, or a map.tif opened for lazy reading."""
+    from qpsfly.terrain import ElevationMap
+    from qpsfly.terrain.tiled import TiledMap, is_tiled_path
+
+    return TiledMap.open(path) if is_tiled_path(path) else ElevationMap.load(path)
+
+
+def _hash_map(h, elevation_map) -> None:
+    """Feed what the plans depend on of a map into ``h``: the layers of a map.npz, the file
+    of a map.tif (M_E and M_E' follow from M and the mission's clearance)."""
+    import numpy as np
+
+    from qpsfly.terrain.tiled import TiledMap
+
+    if isinstance(elevation_map, TiledMap):
+        with open(elevation_map.path, "rb") as f:
+            while block := f.read(1 << 22):
+                h.update(block)
+        h.update(f"{elevation_map.i0},{elevation_map.j0},{elevation_map.resolution!r}"
+                 .encode())
+        return
+    for layer in ("elevation", "expanded"):
+        h.update(np.ascontiguousarray(getattr(elevation_map, layer), dtype="<f4").tobytes())
+    h.update(f"{elevation_map.i0},{elevation_map.j0},{elevation_map.resolution!r},"
+             f"{elevation_map.clearance!r}".encode())
 
 
 def build_setup(mission, elevation_map, pairs: Sequence[Pair], *, fly: bool = False,
@@ -213,16 +248,12 @@ def build_setup(mission, elevation_map, pairs: Sequence[Pair], *, fly: bool = Fa
         raise BatchError("--fly needs the mission file (MAP_OR_MISSION or --mission)")
     import json
 
-    import numpy as np
 
     doc = mission.to_dict()
     for k in ("source", "start", "goal", "name"):
         doc.pop(k, None)
     h = hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode())
-    for layer in ("elevation", "expanded"):
-        h.update(np.ascontiguousarray(getattr(elevation_map, layer), dtype="<f4").tobytes())
-    h.update(f"{elevation_map.i0},{elevation_map.j0},{elevation_map.resolution!r},"
-             f"{elevation_map.clearance!r}".encode())
+    _hash_map(h, elevation_map)
     h.update(json.dumps([[p.name, p.start.as_tuple(), p.goal.as_tuple()] for p in pairs])
              .encode())
     return BatchSetup(mission, elevation_map, tuple(pairs), h.hexdigest()[:16], fly=bool(fly),
@@ -296,7 +327,8 @@ def _fly_and_check(setup: BatchSetup, pair: Pair, plan) -> dict:
             vehicle.stop()
         out["fly_status"] = result.status.value
         report = check_log(open_log(log_path), plan=plan,
-                           terrain=TerrainBoxes.from_map(setup.elevation_map, "batch map"))
+                           terrain=TerrainBoxes.from_map(_map_around(setup, plan),
+                                                         "batch map"))
         out["check_verdict"] = report.verdict.value
         out["check_failed"] = "; ".join(r.name for r in report.failed_rows) or None
     except QpsflyError as exc:
@@ -307,6 +339,17 @@ def _fly_and_check(setup: BatchSetup, pair: Pair, plan) -> dict:
         out["check_failed"] = f"{log_path}: {exc.strerror or exc}"
     out["fly_wall_s"] = time.perf_counter() - t0
     return out
+
+
+def _map_around(setup: BatchSetup, plan):
+    """The batch's map for checking one flight: a map.tif's window around the plan."""
+    from qpsfly.terrain.tiled import TiledMap
+
+    emap = setup.elevation_map
+    if isinstance(emap, TiledMap):
+        return emap.layers(setup.mission.safety.clearance_m).crop_around(
+            plan.positions_enu, margin_m=setup.mission.terrain.margin_m)
+    return emap
 
 
 def plan_pairs(setup: BatchSetup, indices: Sequence[int]) -> list[dict]:

@@ -305,6 +305,11 @@ class TiledMap:
         """Open and check a map.tif (see the module docstring)."""
         return cls(path, cache_dir=cache_dir)
 
+    def __reduce__(self):
+        # pickled as its path: a Dask worker opens the file itself (a GDAL dataset does
+        # not cross processes, and the tile caches stay behind)
+        return (type(self), (self.path, self._cache_root))
+
     def close(self) -> None:
         self._ds.close()
 

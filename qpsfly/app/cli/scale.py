@@ -14,6 +14,10 @@ from pathlib import Path
 
 __all__ = ["register"]
 
+#: Of a map.tif, the runs' clearance is measured over the ground this far around the plan,
+#: metres (a flight further off than that has failed its tracking bound long before).
+MONTECARLO_MAP_MARGIN_M = 100.0
+
 
 def _add_cluster(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
@@ -49,8 +53,9 @@ def register(subparsers) -> None:
                    help="output folder (default ./montecarlo)")
     p.add_argument("--plan", type=Path, metavar="plan.json",
                    help="fly this plan of MISSION instead of planning it")
-    p.add_argument("--map", type=Path, metavar="MAP.npz",
-                   help="the mission's saved elevation map instead of building it")
+    p.add_argument("--map", type=Path, metavar="MAP",
+                   help="the mission's saved map.npz or map.tif instead of building its map "
+                   "(of a map.tif, the ground within 100 m of the plan is measured)")
     p.add_argument("--save-worst", type=int, default=3, metavar="K",
                    help="save the K runs with the largest normalised violation as MCAP logs "
                    "(default 3)")
@@ -98,14 +103,15 @@ def register(subparsers) -> None:
     )
     b.add_argument("mission", type=Path, metavar="MAP_OR_MISSION",
                    help="mission TOML (its map is built once, around its own start and goal "
-                   "with its [terrain] margin), or a map.npz (then --mission gives the "
-                   "settings)")
+                   "with its [terrain] margin), or a map.npz or map.tif (then --mission "
+                   "gives the settings; a map.tif is read tile by tile around each pair)")
     b.add_argument("pairs", type=Path, metavar="PAIRS", help="PAIRS.csv or PAIRS.toml")
     b.add_argument("--mission", dest="settings", type=Path, metavar="M.toml",
-                   help="with a map.npz: the mission whose settings (vehicle, safety, "
-                   "timing, limits) every pair uses")
-    b.add_argument("--map", type=Path, metavar="MAP.npz",
-                   help="with a mission: fly over this saved map instead of building one")
+                   help="with a map.npz or map.tif: the mission whose settings (vehicle, "
+                   "safety, timing, limits) every pair uses")
+    b.add_argument("--map", type=Path, metavar="MAP",
+                   help="with a mission: plan over this saved map.npz or map.tif instead of "
+                   "building one")
     b.add_argument("--out", type=Path, default=Path("batch"), metavar="DIR",
                    help="output folder (default ./batch)")
     b.add_argument("--fly", action="store_true",
@@ -211,12 +217,13 @@ def _same(a, b) -> bool:
 
 
 def _plan_and_map(mission, plan_path: Path | None, map_path: Path | None, progress):
-    """The plan (planned now unless given) and the mission's map (built unless given)."""
+    """The plan (planned now unless given) and the mission's map (built unless given; of a
+    map.tif, its window around the plan, in memory)."""
     elevation_map = None
     if map_path is not None:
-        from qpsfly.terrain import ElevationMap
+        from qpsfly.app.batch import open_map
 
-        elevation_map = ElevationMap.load(map_path)
+        elevation_map = open_map(map_path)
     if plan_path is not None:
         from qpsfly.formats.plan_json import read_plan
 
@@ -225,11 +232,16 @@ def _plan_and_map(mission, plan_path: Path | None, map_path: Path | None, progre
             from qpsfly.terrain import build_mission_map
 
             elevation_map = build_mission_map(mission, progress=progress)
-        return plan, elevation_map
-    from qpsfly.app.pipeline import run_planning
+    else:
+        from qpsfly.app.pipeline import run_planning
 
-    result = run_planning(mission, elevation_map=elevation_map, progress=progress, workers=1)
-    return result.plan, result.elevation_map
+        result = run_planning(mission, elevation_map=elevation_map, progress=progress,
+                              workers=1)
+        plan, elevation_map = result.plan, result.elevation_map
+    if hasattr(elevation_map, "layers"):  # a map.tif: the ground around the plan
+        elevation_map = elevation_map.layers(mission.safety.clearance_m).crop_around(
+            plan.positions_enu, margin_m=MONTECARLO_MAP_MARGIN_M)
+    return plan, elevation_map
 
 
 def _batch(args: argparse.Namespace) -> int:
