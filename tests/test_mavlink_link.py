@@ -311,3 +311,36 @@ def test_an_unanswered_command_is_sent_ten_times_with_rising_confirmation():
         vehicle.close()
     assert result is CommandResult.TIMEOUT
     assert seen == list(range(10))
+
+
+def test_the_link_lives_on_telemetry_while_heartbeats_are_lost():
+    """Heartbeats dropped, telemetry arriving: `qpsfly fly`'s link check holds; it gives up
+    once nothing at all comes from the vehicle."""
+    import socket
+    import time
+
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from qpsfly.app.fly import _check_link
+
+    port = free_udp_port()
+    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    mav = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
+    try:
+        with MavlinkLink(f"udpin:127.0.0.1:{port}") as link:
+            vehicle.sendto(mav.heartbeat_encode(2, 3, 0, 0, 3).pack(mav), ("127.0.0.1", port))
+            link.wait_vehicle(5.0)
+            deadline = time.monotonic() + 0.6
+            while time.monotonic() < deadline:  # ATTITUDE only, no heartbeat, for 0.6 s
+                vehicle.sendto(mav.attitude_encode(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0).pack(mav),
+                               ("127.0.0.1", port))
+                time.sleep(0.02)
+            time.sleep(0.05)
+            assert link.seconds_since_heartbeat() > 0.6
+            assert link.seconds_since_vehicle_message() < 0.3
+            _check_link(link, 0.3)  # alive: telemetry came
+            time.sleep(0.4)  # nothing at all now
+            with pytest.raises(LinkConnectionError, match="heartbeat lost"):
+                _check_link(link, 0.3)
+    finally:
+        vehicle.close()

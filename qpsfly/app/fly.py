@@ -420,8 +420,8 @@ def fly(
     rate_hz : float
         OFFBOARD setpoint rate in vehicle time.
     heartbeat_timeout_s : float
-        Wall seconds without the vehicle's HEARTBEAT (1 Hz of wall time) before the
-        flight is given up with :class:`LinkConnectionError`.
+        Wall seconds without the vehicle's HEARTBEAT (1 Hz of wall time) or any other
+        message of it before the flight is given up with :class:`LinkConnectionError`.
     """
     if isinstance(source, Plan):
         source = MissionSource(Path("<plan>"), tuple(plan_to_items(source)), source)
@@ -497,9 +497,13 @@ def _wait_telemetry(link: MavlinkLink, timeout_s: float) -> None:
 
 
 def _check_link(link: MavlinkLink, heartbeat_timeout_s: float) -> None:
-    if link.seconds_since_heartbeat() > heartbeat_timeout_s:
+    """The link is lost when neither a HEARTBEAT nor any other message of the vehicle came
+    for ``heartbeat_timeout_s`` (a lossy link can drop five heartbeats in a row while its
+    telemetry still arrives)."""
+    quiet = min(link.seconds_since_heartbeat(), link.seconds_since_vehicle_message())
+    if quiet > heartbeat_timeout_s:
         raise LinkConnectionError(
-            f"vehicle heartbeat lost ({link.seconds_since_heartbeat():.1f} s without one)")
+            f"vehicle heartbeat lost ({quiet:.1f} s without one or any other message)")
 
 
 def _arm(actions: ActionClient, timeout_s: float = 10.0) -> None:

@@ -164,6 +164,7 @@ class MavlinkLink:
         self._vehicle_time_ms: int | None = None
         self._vehicle_time_received = 0.0
         self._last_heartbeat_monotonic: float | None = None
+        self._last_message_monotonic: float | None = None
         self.messages_in = 0
         self.messages_out = 0
         self.bad_packets = 0
@@ -314,6 +315,16 @@ class MavlinkLink:
         last = self._last_heartbeat_monotonic
         return float("inf") if last is None else time.monotonic() - last
 
+    def seconds_since_vehicle_message(self) -> float:
+        """Wall seconds since the last message of any type from the vehicle (inf if none).
+
+        Over a lossy link the 1 Hz heartbeat can miss several seconds in a row while the
+        telemetry streams still arrive: the link is alive while either does (MAVProxy's
+        link-down rule).
+        """
+        last = self._last_message_monotonic
+        return float("inf") if last is None else time.monotonic() - last
+
     def wait_vehicle_time(self, after_ms: int, timeout_s: float) -> int | None:
         """Block until the vehicle clock exceeds ``after_ms``; returns it, or None on timeout."""
         deadline = time.monotonic() + timeout_s
@@ -363,8 +374,9 @@ class MavlinkLink:
             return
         self.messages_in += 1
         self._latest[mtype] = msg
+        self._last_message_monotonic = time.monotonic()
         if mtype == "HEARTBEAT" and msg.get_srcComponent() == self.target_component:
-            self._last_heartbeat_monotonic = time.monotonic()
+            self._last_heartbeat_monotonic = self._last_message_monotonic
         if mtype in _CLOCK_MESSAGES:
             t_ms = int(msg.time_boot_ms)
             with self._clock_cond:

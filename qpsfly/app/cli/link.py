@@ -68,8 +68,9 @@ def register(subparsers) -> None:
                     help="offboard setpoints per second of vehicle time (>= 20, default 50)")
     fl.add_argument("--no-progress", action="store_true", help="no progress bar")
     fl.add_argument("--heartbeat-timeout", type=float, default=DEFAULT_HEARTBEAT_TIMEOUT_S,
-                    metavar="S", help="wall seconds without a vehicle heartbeat before the "
-                    f"flight is given up (default {DEFAULT_HEARTBEAT_TIMEOUT_S:g})")
+                    metavar="S", help="wall seconds without a vehicle heartbeat or any other "
+                    "message from it before the flight is given up (default "
+                    f"{DEFAULT_HEARTBEAT_TIMEOUT_S:g})")
     _common(fl)
     fl.set_defaults(func=_cmd_fly)
 
