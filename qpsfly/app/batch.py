@@ -31,11 +31,15 @@ from qpsfly import __version__
 from qpsfly.errors import QpsflyError
 from qpsfly.frames import GeoPoint
 
-__all__ = ["COLUMNS", "BatchError", "BatchResult", "BatchSetup", "Pair", "build_setup",
-           "load_inputs", "plan_pairs", "read_pairs", "run_batch"]
+__all__ = ["COLUMNS", "WINDOW_MARGIN_M", "BatchError", "BatchResult", "BatchSetup", "Pair",
+           "build_setup", "load_inputs", "map_around", "open_map", "plan_pairs", "read_pairs",
+           "run_batch"]
 
 #: The origin may be at most this far from an endpoint, m (the mission file's rule).
 MAX_ORIGIN_DISTANCE_M = 50_000.0
+#: Of a map.tif, a flight is measured against the ground this far around its plan, metres
+#: (a flight further off than that broke its tracking bound long before).
+WINDOW_MARGIN_M = 100.0
 
 
 class BatchError(QpsflyError):
@@ -248,7 +252,6 @@ def build_setup(mission, elevation_map, pairs: Sequence[Pair], *, fly: bool = Fa
         raise BatchError("--fly needs the mission file (MAP_OR_MISSION or --mission)")
     import json
 
-
     doc = mission.to_dict()
     for k in ("source", "start", "goal", "name"):
         doc.pop(k, None)
@@ -327,8 +330,9 @@ def _fly_and_check(setup: BatchSetup, pair: Pair, plan) -> dict:
             vehicle.stop()
         out["fly_status"] = result.status.value
         report = check_log(open_log(log_path), plan=plan,
-                           terrain=TerrainBoxes.from_map(_map_around(setup, plan),
-                                                         "batch map"))
+                           terrain=TerrainBoxes.from_map(
+                               map_around(setup.elevation_map, setup.mission, plan),
+                               "batch map"))
         out["check_verdict"] = report.verdict.value
         out["check_failed"] = "; ".join(r.name for r in report.failed_rows) or None
     except QpsflyError as exc:
@@ -341,15 +345,15 @@ def _fly_and_check(setup: BatchSetup, pair: Pair, plan) -> dict:
     return out
 
 
-def _map_around(setup: BatchSetup, plan):
-    """The batch's map for checking one flight: a map.tif's window around the plan."""
+def map_around(elevation_map, mission, plan):
+    """The map a flight of ``plan`` is measured against: a map.tif's window within
+    WINDOW_MARGIN_M of the plan (in memory), any other map as it is."""
     from qpsfly.terrain.tiled import TiledMap
 
-    emap = setup.elevation_map
-    if isinstance(emap, TiledMap):
-        return emap.layers(setup.mission.safety.clearance_m).crop_around(
-            plan.positions_enu, margin_m=setup.mission.terrain.margin_m)
-    return emap
+    if isinstance(elevation_map, TiledMap):
+        return elevation_map.layers(mission.safety.clearance_m).crop_around(
+            plan.positions_enu, margin_m=WINDOW_MARGIN_M)
+    return elevation_map
 
 
 def plan_pairs(setup: BatchSetup, indices: Sequence[int]) -> list[dict]:

@@ -14,10 +14,6 @@ from pathlib import Path
 
 __all__ = ["register"]
 
-#: Of a map.tif, the runs' clearance is measured over the ground this far around the plan,
-#: metres (a flight further off than that has failed its tracking bound long before).
-MONTECARLO_MAP_MARGIN_M = 100.0
-
 
 def _add_cluster(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
@@ -238,10 +234,9 @@ def _plan_and_map(mission, plan_path: Path | None, map_path: Path | None, progre
         result = run_planning(mission, elevation_map=elevation_map, progress=progress,
                               workers=1)
         plan, elevation_map = result.plan, result.elevation_map
-    if hasattr(elevation_map, "layers"):  # a map.tif: the ground around the plan
-        elevation_map = elevation_map.layers(mission.safety.clearance_m).crop_around(
-            plan.positions_enu, margin_m=MONTECARLO_MAP_MARGIN_M)
-    return plan, elevation_map
+    from qpsfly.app.batch import map_around
+
+    return plan, map_around(elevation_map, mission, plan)
 
 
 def _batch(args: argparse.Namespace) -> int:
