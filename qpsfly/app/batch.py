@@ -32,7 +32,7 @@ from qpsfly.errors import QpsflyError
 from qpsfly.frames import GeoPoint
 
 __all__ = ["COLUMNS", "WINDOW_MARGIN_M", "BatchError", "BatchResult", "BatchSetup", "Pair",
-           "build_setup", "load_inputs", "map_around", "open_map", "plan_pairs", "read_pairs",
+           "build_setup", "load_inputs", "map_around", "plan_pairs", "read_pairs",
            "run_batch"]
 
 #: The origin may be at most this far from an endpoint, m (the mission file's rule).
@@ -183,12 +183,12 @@ def load_inputs(first: Path, settings: Path | None, map_path: Path | None, progr
     of every section around the map's origin). A map.tif is read tile by tile, in a
     corridor around each pair (:class:`qpsfly.terrain.tiled.TiledMap`)."""
     from qpsfly.mission import Mission, load_mission
-    from qpsfly.terrain.tiled import is_tiled_path
+    from qpsfly.terrain.tiled import is_tiled_path, load_map
 
     if Path(first).suffix.lower() == ".npz" or is_tiled_path(first):
         if map_path is not None:
             raise BatchError("give the map once: as MAP_OR_MISSION or as --map")
-        elevation_map = open_map(first)
+        elevation_map = load_map(first)
         if settings is not None:
             return load_mission(settings), elevation_map, Path(settings)
         origin = (elevation_map.meta or {}).get("origin")
@@ -204,21 +204,13 @@ def load_inputs(first: Path, settings: Path | None, map_path: Path | None, progr
                          "mission already")
     mission = load_mission(first)
     if map_path is not None:
-        return mission, open_map(map_path), Path(first)
+        return mission, load_map(map_path), Path(first)
     files = mission.terrain.files
     if len(files) == 1 and is_tiled_path(files[0]):
-        return mission, open_map(files[0]), Path(first)
+        return mission, load_map(files[0]), Path(first)
     from qpsfly.terrain import build_mission_map
 
     return mission, build_mission_map(mission, progress=progress), Path(first)
-
-
-def open_map(path: Path):
-    """A map.npz in memory, or a map.tif opened for lazy reading."""
-    from qpsfly.terrain import ElevationMap
-    from qpsfly.terrain.tiled import TiledMap, is_tiled_path
-
-    return TiledMap.open(path) if is_tiled_path(path) else ElevationMap.load(path)
 
 
 def _hash_map(h, elevation_map) -> None:

@@ -217,9 +217,9 @@ def _plan_and_map(mission, plan_path: Path | None, map_path: Path | None, progre
     map.tif, its window around the plan, in memory)."""
     elevation_map = None
     if map_path is not None:
-        from qpsfly.app.batch import open_map
+        from qpsfly.terrain.tiled import load_map
 
-        elevation_map = open_map(map_path)
+        elevation_map = load_map(map_path)
     if plan_path is not None:
         from qpsfly.formats.plan_json import read_plan
 
