@@ -500,7 +500,7 @@ def _check_link(link: MavlinkLink, heartbeat_timeout_s: float) -> None:
     """The link is lost when neither a HEARTBEAT nor any other message of the vehicle came
     for ``heartbeat_timeout_s`` (a lossy link can drop five heartbeats in a row while its
     telemetry still arrives)."""
-    quiet = min(link.seconds_since_heartbeat(), link.seconds_since_vehicle_message())
+    quiet = link.seconds_since_vehicle_message()  # a heartbeat is a message too
     if quiet > heartbeat_timeout_s:
         raise LinkConnectionError(
             f"vehicle heartbeat lost ({quiet:.1f} s without one or any other message)")
