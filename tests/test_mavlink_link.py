@@ -6,8 +6,12 @@ qpsfly.mavlink (MavlinkLink, MissionClient, ActionClient, fly).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+import socket
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -118,7 +122,10 @@ def test_takeoff_land_rtl(tmp_path):
 
 def test_auto_flight_reaches_goal_within_tracking_bound(tmp_path):
     plan = short_plan()
-    sitl, port, log_path = _vehicle(tmp_path, 23)
+    # paced at 20x: the ground measures its path deviation from LOCAL_POSITION_NED, capped
+    # at 50 Hz of wall time, and at --speedup max this 9.5 s flight takes ~10 ms of wall
+    # time, less than one report (then the deviation is NaN, not measured)
+    sitl, port, log_path = _vehicle(tmp_path, 23, speedup="20")
     with sitl, MavlinkLink(f"udpin:127.0.0.1:{port}") as link:
         link.wait_vehicle(20.0)
         result = fly(link, plan, mode=FlyMode.AUTO, timeout_s=60.0, progress=False)
@@ -268,47 +275,56 @@ def test_no_vehicle_is_a_one_line_link_error():
     assert "\n" not in str(info.value)
 
 
-def test_an_unanswered_command_is_sent_ten_times_with_rising_confirmation():
-    """A vehicle that hears every COMMAND_LONG and answers none: the client sends it 10
-    times (confirmation 0..9, about 5 s at the default 0.5 s), then says TIMEOUT."""
-    import socket
-    import threading
-    import time
-
+@contextlib.contextmanager
+def _raw_vehicle():
+    """A bare UDP socket posing as system 7 to a MavlinkLink on ``udpin``: the link, connected
+    by one HEARTBEAT, a ``send(message)`` to the link and the vehicle's socket."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
     port = free_udp_port()
-    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    vehicle.bind(("127.0.0.1", 0))
-    vehicle.settimeout(0.01)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(0.01)
     mav = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
-    heartbeat = mav.heartbeat_encode(2, 3, 0, 0, 3).pack(mav)
+
+    def send(message) -> None:
+        sock.sendto(message.pack(mav), ("127.0.0.1", port))
+
     try:
         with MavlinkLink(f"udpin:127.0.0.1:{port}") as link:
-            vehicle.sendto(heartbeat, ("127.0.0.1", port))
+            send(mavlink.MAVLink_heartbeat_message(2, 3, 0, 0, 3, 3))
             link.wait_vehicle(5.0)
-            client = ActionClient(link, ack_timeout_s=0.05)
-            assert client.max_retries == 9
-            seen: list[int] = []
-            parser = mavlink.MAVLink(None)
-
-            def listen() -> None:
-                deadline = time.monotonic() + 3.0
-                while time.monotonic() < deadline:
-                    try:
-                        data = vehicle.recv(65535)
-                    except TimeoutError:
-                        continue
-                    for msg in parser.parse_buffer(data) or []:
-                        if msg.get_type() == "COMMAND_LONG":
-                            seen.append(msg.confirmation)
-
-            listener = threading.Thread(target=listen)
-            listener.start()
-            result = client.command_long(400, 1.0, check=False)
-            listener.join()
+            yield link, send, sock
     finally:
-        vehicle.close()
+        sock.close()
+
+
+def test_an_unanswered_command_is_sent_ten_times_with_rising_confirmation():
+    """A vehicle that hears every COMMAND_LONG and answers none: the client sends it 10
+    times (confirmation 0..9, about 5 s at the default 0.5 s), then says TIMEOUT."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    with _raw_vehicle() as (link, _, vehicle):
+        client = ActionClient(link, ack_timeout_s=0.05)
+        assert client.max_retries == 9
+        seen: list[int] = []
+        parser = mavlink.MAVLink(None)
+
+        def listen() -> None:
+            deadline = time.monotonic() + 3.0
+            while time.monotonic() < deadline:
+                try:
+                    data = vehicle.recv(65535)
+                except TimeoutError:
+                    continue
+                for msg in parser.parse_buffer(data) or []:
+                    if msg.get_type() == "COMMAND_LONG":
+                        seen.append(msg.confirmation)
+
+        listener = threading.Thread(target=listen)
+        listener.start()
+        result = client.command_long(400, 1.0, check=False)
+        listener.join()
     assert result is CommandResult.TIMEOUT
     assert seen == list(range(10))
 
@@ -316,31 +332,19 @@ def test_an_unanswered_command_is_sent_ten_times_with_rising_confirmation():
 def test_the_link_lives_on_telemetry_while_heartbeats_are_lost():
     """Heartbeats dropped, telemetry arriving: `qpsfly fly`'s link check holds; it gives up
     once nothing at all comes from the vehicle."""
-    import socket
-    import time
-
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
     from qpsfly.app.fly import _check_link
 
-    port = free_udp_port()
-    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    mav = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
-    try:
-        with MavlinkLink(f"udpin:127.0.0.1:{port}") as link:
-            vehicle.sendto(mav.heartbeat_encode(2, 3, 0, 0, 3).pack(mav), ("127.0.0.1", port))
-            link.wait_vehicle(5.0)
-            deadline = time.monotonic() + 0.6
-            while time.monotonic() < deadline:  # ATTITUDE only, no heartbeat, for 0.6 s
-                vehicle.sendto(mav.attitude_encode(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0).pack(mav),
-                               ("127.0.0.1", port))
-                time.sleep(0.02)
-            time.sleep(0.05)
-            assert link.seconds_since_heartbeat() > 0.6
-            assert link.seconds_since_vehicle_message() < 0.3
-            _check_link(link, 0.3)  # alive: telemetry came
-            time.sleep(0.4)  # nothing at all now
-            with pytest.raises(LinkConnectionError, match="heartbeat lost"):
-                _check_link(link, 0.3)
-    finally:
-        vehicle.close()
+    with _raw_vehicle() as (link, send, _):
+        deadline = time.monotonic() + 0.6
+        while time.monotonic() < deadline:  # ATTITUDE only, no heartbeat, for 0.6 s
+            send(mavlink.MAVLink_attitude_message(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+            time.sleep(0.02)
+        time.sleep(0.05)
+        assert link.seconds_since_heartbeat() > 0.6
+        assert link.seconds_since_vehicle_message() < 0.3
+        _check_link(link, 0.3)  # alive: telemetry came
+        time.sleep(0.4)  # nothing at all now
+        with pytest.raises(LinkConnectionError, match="heartbeat lost"):
+            _check_link(link, 0.3)
