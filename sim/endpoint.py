@@ -100,6 +100,14 @@ class SignatureCheck:
         return True, link_id
 
 
+def _drop_partial_frame(parser: mavlink.MAVLink) -> None:
+    """Empty a pymavlink parser's buffer as a new parser has it (its ``__init__`` state)."""
+    parser.buf = bytearray()
+    parser.buf_index = 0
+    parser.expected_length = mavlink.HEADER_LEN_V1 + 2
+    parser.have_prefix_error = False
+
+
 class MavlinkEndpoint:
     """UDP socket + MAVLink 2 framing for one vehicle.
 
@@ -201,6 +209,11 @@ class MavlinkEndpoint:
                 self.bad_packets += 1
                 self._parsers.pop(addr, None)
                 continue
+            if parser.buf_len():
+                # UDP carries each frame in one datagram: bytes left over are a frame cut
+                # short, and kept they would swallow the start of the peer's next datagram
+                self.bad_packets += 1
+                _drop_partial_frame(parser)
             valid = [m for m in msgs if m.get_type() != "BAD_DATA"]
             self.bad_packets += len(msgs) - len(valid)
             if not valid:

@@ -95,3 +95,22 @@ def test_a_packet_replayed_from_another_port_is_not_signed():
         for s in socks:
             s.close()
         endpoint.close()
+
+
+def test_a_datagram_cut_short_does_not_swallow_the_next_one():
+    """A datagram ending in a truncated frame (0xFD and a header promising 200 bytes): UDP
+    carries each MAVLink frame in one datagram, so the next datagram starts afresh and its
+    command is received, the first time."""
+    endpoint = MavlinkEndpoint(1, 1, [], bind_host="127.0.0.1")
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+        frame = bytes(ARM.pack(mav))
+        truncated = bytes([0xFD, 200, 0, 0, 0, 255, 190, 76, 0, 0]) + bytes(20)
+        for data in (truncated, frame, frame[:7], frame):
+            gcs.sendto(data, endpoint.address)
+        got = _receive_all(endpoint, 2, timeout_s=2.0)
+    finally:
+        gcs.close()
+        endpoint.close()
+    assert [m.get_type() for m in got] == ["COMMAND_LONG", "COMMAND_LONG"]
