@@ -30,7 +30,10 @@ out, vehicle events, violations, ``/mission/plan`` at each mission start and
 ``/terrain/grid`` once when the mission has terrain. Time stamps are sim time. Blocks are
 handed to the log in batches (``_FLUSH_CHUNKS`` / ``_FLUSH_WALL_S``): FlightLog's cost is
 mostly per call, and at ``--speedup max`` logging one block at a time would cost more
-than simulating it. A write the OS refuses (disk full) stops the log by itself
+than simulating it. Where a process may be forked (Linux, a process of one thread: the
+``qpsfly sitl`` command) the log is a :class:`~qpsfly.telemetry.log_process.LogProcess`:
+the loop checks and hands over, a writer process encodes, compresses and writes, the same
+bytes. A write the OS refuses (disk full) stops the log by itself
 (:class:`~qpsfly.telemetry.FlightLog`); the loop says so once, on stderr and as a
 STATUSTEXT, and flies on (the file so far reads with ``qpsfly check --recover``).
 """
@@ -212,8 +215,12 @@ class SitlVehicle:
 
     def _open_log(self):
         from qpsfly.telemetry import FlightLog
+        from qpsfly.telemetry.log_process import LogProcess, can_fork_writer
 
-        log = FlightLog(self.config.log_path, metadata=self._metadata(), frame=self.frame)
+        # a writer process where one may be forked (the CLI); in process otherwise (a
+        # SITL run in a thread of a larger program)
+        log_class = LogProcess if can_fork_writer() else FlightLog
+        log = log_class(self.config.log_path, metadata=self._metadata(), frame=self.frame)
         if self.terrain_map is not None:
             log.terrain_grid(0, self.terrain_map)
         elif self.terrain_error:

@@ -50,11 +50,12 @@ def _metadata(seed: int = 7) -> dict:
 
 def fly(path: Path, waypoints=WAYPOINTS, times=TIMES, *, hold_s: float = 1.0,
         mutate=None, events: bool = True, terrain=None, chunk_size: int | None = None,
-        extra=None, metadata: dict | None = None) -> dict:
+        extra=None, metadata: dict | None = None, log_class=FlightLog) -> dict:
     """Fly the real dynamics along sigma_3 legs and log it; returns the raw arrays.
 
     ``mutate(arrays)`` may edit the sample arrays before they are logged (to make bad logs);
-    ``metadata`` replaces the log's metadata (default :func:`_metadata`).
+    ``metadata`` replaces the log's metadata (default :func:`_metadata`); ``log_class`` is
+    the writer (FlightLog, or the writer-process LogProcess).
     """
     params = QPSParams()
     sim = Simulator(params, limits=SafetyLimits(S_MAX, DELTA),
@@ -81,7 +82,7 @@ def fly(path: Path, waypoints=WAYPOINTS, times=TIMES, *, hold_s: float = 1.0,
         mutate(cat)
     kw = {} if chunk_size is None else {"chunk_size": chunk_size}
     meta = _metadata() if metadata is None else metadata
-    with FlightLog(path, metadata=meta, frame=FRAME, **kw) as log:
+    with log_class(path, metadata=meta, frame=FRAME, **kw) as log:
         if terrain is not None:
             log.terrain_grid(0, terrain)
         if events:
@@ -951,7 +952,9 @@ FULL_DISK_WRITER = textwrap.dedent("""
     import json, sys
     import numpy as np
     from qpsfly.telemetry import FlightLog
-    log = FlightLog(sys.argv[1], metadata={"limits": {"sample_period_s": "0.02"}},
+    from qpsfly.telemetry.log_process import LogProcess
+    log_class = LogProcess if sys.argv[2] == "LogProcess" else FlightLog
+    log = log_class(sys.argv[1], metadata={"limits": {"sample_period_s": "0.02"}},
                     chunk_size=8192)
     log.event(0, "mission_start")
     written = 0
@@ -984,10 +987,12 @@ def _file_size_limited(limit_bytes: int):
     return limit
 
 
-def test_a_full_disk_stops_the_log_and_keeps_it_recoverable(tmp_path):
+@pytest.mark.parametrize("log_class", ["FlightLog", "LogProcess"])
+def test_a_full_disk_stops_the_log_and_keeps_it_recoverable(tmp_path, log_class):
+    """In process, or in a writer process (which hears of the failure one batch later)."""
     path = tmp_path / "full.mcap"
     limit = 200_000
-    proc = subprocess.run([sys.executable, "-c", FULL_DISK_WRITER, str(path)],
+    proc = subprocess.run([sys.executable, "-c", FULL_DISK_WRITER, str(path), log_class],
                           preexec_fn=_file_size_limited(limit), capture_output=True, text=True,
                           timeout=120, check=False)
     assert proc.returncode == 0, proc.stderr  # no traceback: the writer degraded by itself

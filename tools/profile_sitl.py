@@ -11,7 +11,9 @@ call's time goes to the inner part) to one of:
 * ``vehicle logic``: ``Vehicle.step`` around it, ``handle``, ``poll``, ``may_advance``;
 * ``streams/encoding``: which stream is due, snapshots, message building, MAVLink packing;
 * ``socket I/O``: ``sendto``/``recvfrom`` and the endpoint's bookkeeping;
-* ``logging``: the loop's log batching and every ``FlightLog`` call;
+* ``logging``: the loop's log batching and every recording call of its log (checks,
+  encoding of the occasional topics, and the hand-over to the log writer process, whose
+  own CPU time is printed beside the parts);
 * ``idle wait``: ``select`` with a timeout (waiting for a packet or the next chunk);
 * ``loop``: everything else in ``SitlVehicle._loop``.
 
@@ -92,7 +94,8 @@ def _instrument(clock: _PartClock) -> None:
     import sim.loop
     import sim.vehicle
     from qpsfly.dynamics.simulate import Simulator
-    from qpsfly.telemetry.writer import FlightLog
+    from qpsfly.telemetry.log_process import LogProcess
+    from qpsfly.telemetry.writer import FlightLog, FlightRecorder
 
     _wrap(Simulator, "advance", "physics", clock)
     for name in ("step", "handle", "poll", "may_advance"):
@@ -109,8 +112,10 @@ def _instrument(clock: _PartClock) -> None:
         if hasattr(sim.loop.SitlVehicle, name):
             _wrap(sim.loop.SitlVehicle, name, "logging", clock)
     for name in ("samples", "block_extrema", "mavlink", "event", "violation", "plan", "text",
-                 "close"):
-        _wrap(FlightLog, name, "logging", clock)
+                 "scene_line", "fence", "terrain_grid"):
+        _wrap(FlightRecorder, name, "logging", clock)
+    for log_class in (FlightLog, LogProcess):
+        _wrap(log_class, "close", "logging", clock)
     real_select = select.select
 
     def timed_select(r, w, x, timeout=None):
@@ -200,8 +205,13 @@ def child(argv: list[str], out_json: Path, cprofile_out: Path | None) -> int:
     else:
         rc = main(argv)
     sim_s, wall_s = sims[-1]
+    # the log writer process (joined by now): its CPU time, spent beside the loop
+    import resource
+
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     out_json.write_text(json.dumps({"sim_s": sim_s, "wall_s": wall_s, "parts": clock.total,
-                                    "batches": batches, "kernel_s": kernel_s[0]}))
+                                    "batches": batches, "kernel_s": kernel_s[0],
+                                    "writer_cpu_s": usage.ru_utime + usage.ru_stime}))
     return rc
 
 
@@ -286,6 +296,9 @@ def main() -> int:
         per_sim = [r["parts"][part] / r["sim_s"] * 1e6 for r in runs]
         print(f"  {part:18s} {np.median(secs):8.3f} {100 * np.median(share):6.1f}%  "
               f"{np.median(per_sim):12.0f}")
+    writer = [r["writer_cpu_s"] / r["sim_s"] * 1e6 for r in runs]
+    print(f"  the log writer process beside the loop (CPU time, not in the parts above): "
+          f"{np.median(writer):.0f} us per sim s")
     print(f"  exit line of the last run: {runs[-1]['exit_line']}")
     print(f"  of physics, the compiled kernel (run_strides): {runs[-1]['kernel_s']:.3f} s, "
           f"{runs[-1]['kernel_s'] / runs[-1]['sim_s'] * 1e6:.0f} us per sim s")

@@ -98,8 +98,9 @@ from qpsfly.telemetry.records import (
 )
 from qpsfly.telemetry.schemas import SCHEMAS, TOPIC_SCHEMA, mavlink_schema, schema_bytes
 
-__all__ = ["DEFAULT_CHUNK_SIZE", "FlightLog", "LogError", "euler_to_quaternion",
-           "fence_payload", "scene_line_document", "terrain_grid_payload"]
+__all__ = ["DEFAULT_CHUNK_SIZE", "FlightLog", "FlightRecorder", "LogError",
+           "euler_to_quaternion", "fence_payload", "open_log_file", "scene_line_document",
+           "terrain_grid_payload"]
 
 DEFAULT_CHUNK_SIZE = 256 * 1024
 PROFILE = "qpsfly"
@@ -157,11 +158,220 @@ class _UnbufferedFile:
 
 
 
+def open_log_file(path: Path) -> _UnbufferedFile:
+    """Create (or truncate) a log file for writing; LogError naming it if that fails."""
+    try:
+        return _UnbufferedFile(path)
+    except OSError as exc:
+        raise LogError(f"{path}: cannot create log ({exc.strerror or exc})") from None
+
+
 _SCALARS = (int, float, np.integer, np.floating)
 _PLAN_VALIDATOR = Draft202012Validator(SCHEMAS[MissionPlanRecord.SCHEMA])
 
 
-class FlightLog:
+class FlightRecorder:
+    """The recording methods of a flight log: they check and encode; a subclass writes.
+
+    :class:`FlightLog` writes in this process; :class:`~qpsfly.telemetry.log_process.
+    LogProcess` hands what is encoded here to a FlightLog in a writer process. Either way
+    a bad argument raises :class:`~qpsfly.errors.LogError` in the caller at once, and the
+    file holds the same bytes for the same calls. Subclasses implement ``_write`` (one
+    encoded message), ``_has_channel``, ``_write_samples``, ``_write_extrema_row`` and
+    ``_write_extrema_block``; they set ``frame``.
+    """
+
+    frame: Any | None
+
+    def _write(self, topic: str, t: int, data: bytes,
+               schema: dict[str, Any] | None = None) -> None:
+        """Write one encoded message (``schema``: needed when the topic has no channel yet
+        and is not one of the declared topics)."""
+        raise NotImplementedError
+
+    def _has_channel(self, topic: str) -> bool:
+        raise NotImplementedError
+
+    def _write_samples(self, t: np.ndarray, pos: np.ndarray, vel: np.ndarray,
+                       eul: np.ndarray, omg: np.ndarray, thr: np.ndarray, ref: np.ndarray,
+                       rot: np.ndarray, cmd: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def _write_extrema_row(self, t: int, values: tuple[float, float, float]) -> None:
+        raise NotImplementedError
+
+    def _write_extrema_block(self, t: np.ndarray, vals: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def _one(self, topic: str, t_ns: Any, payload: dict[str, Any],
+             schema: dict[str, Any] | None = None) -> None:
+        t = _time_ns(t_ns)
+        self._write(topic, t, dumps({"timestamp": stamp(t), **payload}), schema)
+
+    # -- the per-sample topics ------------------------------------------------------------
+    def samples(
+        self,
+        t_ns: np.ndarray,
+        *,
+        position_m: np.ndarray,
+        velocity_m_s: np.ndarray,
+        euler_rad: np.ndarray,
+        omega_rad_s: np.ndarray,
+        thrust_n: np.ndarray,
+        reference: np.ndarray,
+        rotor_speed_rad_s: np.ndarray,
+        rotor_command_rad_s: np.ndarray,
+    ) -> None:
+        """Log n samples to the per-sample topics, interleaved in time order.
+
+        Parameters
+        ----------
+        t_ns : int array (n,)
+            Simulated time, ns. Floats are refused (no silent rounding).
+        position_m, velocity_m_s, euler_rad, omega_rad_s : (n, 3)
+            State, local ENU; ``omega_rad_s`` in body axes.
+        thrust_n : (n,)
+        reference : (n, 5, 3)
+            [position, velocity, acceleration, jerk, snap] of the reference.
+        rotor_speed_rad_s, rotor_command_rad_s : (n, 4)
+            Applied and commanded rotor speeds.
+        """
+        t = np.asarray(t_ns)
+        if t.dtype.kind not in "iu":
+            raise LogError(f"sample times must be integer ns, got dtype {t.dtype}")
+        t = t.astype(np.int64).reshape(-1)
+        n = t.size
+        if n == 0:
+            return
+        if t.min() < 0:
+            raise LogError("sample times must be >= 0 ns")
+
+        def arr(name: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
+            a = np.asarray(value, dtype=float)
+            if a.shape != (n, *shape):
+                raise LogError(f"samples: {name} has shape {a.shape}, expected {(n, *shape)}")
+            return a
+
+        pos = arr("position_m", position_m, (3,))
+        vel = arr("velocity_m_s", velocity_m_s, (3,))
+        eul = arr("euler_rad", euler_rad, (3,))
+        omg = arr("omega_rad_s", omega_rad_s, (3,))
+        thr = arr("thrust_n", np.reshape(thrust_n, (-1,)), ())
+        ref = arr("reference", reference, (5, 3))
+        rot = arr("rotor_speed_rad_s", rotor_speed_rad_s, (4,))
+        cmd = arr("rotor_command_rad_s", rotor_command_rad_s, (4,))
+        self._write_samples(t, pos, vel, eul, omg, thr, ref, rot, cmd)
+
+    def block_extrema(
+        self,
+        t_ns: Any,
+        *,
+        max_rotor_speed_rad_s: Any,
+        min_rotor_speed_rad_s: Any,
+        max_tracking_error_m: Any,
+    ) -> None:
+        """Extrema over every physics step of a block (/safety/extrema); scalars or (k,).
+
+        Queued, then written with the next ``samples()`` call (interleaved with its rows
+        when it has as many samples, as the SITL calls it), when 1024 are queued, or on
+        close.
+        """
+        values = (max_rotor_speed_rad_s, min_rotor_speed_rad_s, max_tracking_error_m)
+        if isinstance(t_ns, _SCALARS) and all(isinstance(v, _SCALARS) for v in values):
+            self._write_extrema_row(_time_ns(t_ns), tuple(map(float, values)))
+            return
+        t = np.atleast_1d(np.asarray(t_ns))
+        if t.dtype.kind not in "iu":
+            raise LogError(f"block_extrema times must be integer ns, got dtype {t.dtype}")
+        t = t.astype(np.int64).reshape(-1)
+        vals = np.stack(
+            [np.broadcast_to(np.asarray(v, dtype=float).reshape(-1), t.shape)
+             for v in (max_rotor_speed_rad_s, min_rotor_speed_rad_s, max_tracking_error_m)],
+            axis=1,
+        )
+        if t.size and t.min() < 0:
+            raise LogError("block_extrema times must be >= 0 ns")
+        self._write_extrema_block(t, vals)
+
+    # -- occasional topics ----------------------------------------------------------------
+    def mavlink(self, t_ns: Any, direction: str, msg: Any) -> None:
+        """A pymavlink message -> /mavlink/<in|out>/<NAME>, fields as ``msg.to_dict()``."""
+        if direction not in ("in", "out"):
+            raise LogError(f"mavlink direction must be 'in' or 'out', got {direction!r}")
+        t = _time_ns(t_ns)
+        topic = f"/mavlink/{direction}/{msg.get_type()}"
+        data = dumps(msg.to_dict())
+        self._write(topic, t, data, None if self._has_channel(topic) else mavlink_schema(msg))
+
+    def event(self, t_ns: Any, event: str, *, seq: int | None = None, mode: str = "",
+              text: str = "") -> None:
+        """A mission event (/mission/events); the checker reads ``mission_start``,
+        ``waypoint_reached`` (with ``seq``) and ``mission_complete``."""
+        if not isinstance(event, str) or not event:
+            raise LogError(f"event name must be a non-empty string, got {event!r}")
+        record = MissionEventRecord(event, None if seq is None else int(seq), str(mode),
+                                    str(text))
+        self._one(record.TOPIC, t_ns, dataclasses.asdict(record))
+
+    def fence(self, t_ns: Any, payload: Mapping[str, Any] | None) -> None:
+        """The fence enforced from ``t_ns`` on (/mission/fence; :func:`fence_payload`)."""
+        self._one(MissionFenceRecord.TOPIC, t_ns, fence_payload(payload))
+
+    def violation(self, t_ns: Any, kind: str, value: float, limit: float) -> None:
+        """A safety-bound violation seen by the monitor (/safety/violations)."""
+        record = SafetyViolationRecord(str(kind), float(value), float(limit))
+        self._one(record.TOPIC, t_ns, dataclasses.asdict(record))
+
+    def plan(self, t_ns: Any, plan: MissionPlanRecord | Mapping[str, Any]) -> None:
+        """The plan flown from this mission start (/mission/plan).
+
+        A :class:`~qpsfly.telemetry.records.MissionPlanRecord` (built by
+        :func:`~qpsfly.telemetry.records.mission_plan_record`), or its payload as a dict:
+        ``{"waypoints": [{"seq", "x", "y", "z", "t"}, ...], "leg_durations_s": [...],
+        "parameters": {...}, "mission_start_ns": int}``; ENU metres, ``t`` seconds after
+        mission start.
+        """
+        if isinstance(plan, MissionPlanRecord):
+            plan = plan.to_payload()
+        if not isinstance(plan, Mapping):
+            raise LogError(f"plan must be a dict, got {type(plan).__name__}")
+        payload = finite_or_none(dict(plan))
+        payload.setdefault("mission_start_ns", _time_ns(t_ns))
+        payload.setdefault("leg_durations_s", [])
+        payload.setdefault("parameters", {})
+        doc = {"timestamp": stamp(_time_ns(t_ns)), **payload}
+        errors = sorted(_PLAN_VALIDATOR.iter_errors(json.loads(dumps(doc))),
+                        key=lambda e: list(e.path))
+        if errors:
+            where = "/".join(str(p) for p in errors[0].path) or "plan"
+            raise LogError(f"plan message invalid at {where}: {errors[0].message}")
+        self._one(MissionPlanRecord.TOPIC, t_ns, payload)
+
+    def terrain_grid(self, t_ns: Any, elevation_map: Any) -> None:
+        """The DSM M of an ElevationMap as foxglove.Grid (/terrain/grid), float32 LE
+        (:func:`terrain_grid_payload`)."""
+        self._one("/terrain/grid", t_ns, terrain_grid_payload(elevation_map))
+
+    def scene_line(self, t_ns: Any, topic: str, entity_id: str, points_m: Any,
+                   rgba: tuple[float, float, float, float], thickness_px: float = 3.0) -> None:
+        """A polyline as foxglove.SceneUpdate (``/scene/planned_route``,
+        ``/scene/flown_path``; :func:`scene_line_document`)."""
+        t = _time_ns(t_ns)
+        doc = scene_line_document(t, entity_id, points_m, rgba, thickness_px)
+        # SceneUpdate has no top-level timestamp: the entity carries it
+        self._write(topic, t, dumps(doc))
+
+    def text(self, t_ns: Any, level: str, message: str) -> None:
+        """A log line (/log, foxglove.Log); level debug|info|warning|error|fatal."""
+        self._one(
+            "/log",
+            t_ns,
+            {"level": _LOG_LEVELS.get(str(level).lower(), 0), "message": str(message),
+             "name": "qpsfly", "file": "", "line": 0},
+        )
+
+
+class FlightLog(FlightRecorder):
     """Write one run's MCAP log. Use as a context manager; ``close()`` always finishes it.
 
     Parameters
@@ -177,6 +387,9 @@ class FlightLog:
         Needed for /vehicle/gps (ENU -> WGS84); without it that topic is not written.
     chunk_size : int
         Uncompressed bytes per chunk (the most a SIGKILL can lose).
+    file : optional
+        ``path`` already created by :func:`open_log_file` (a writer process is handed the
+        file its parent created); by default the log creates it.
     """
 
     def __init__(
@@ -186,6 +399,7 @@ class FlightLog:
         frame: Any | None = None,
         *,
         chunk_size: int = DEFAULT_CHUNK_SIZE,
+        file: _UnbufferedFile | None = None,
     ) -> None:
         self.path = Path(path)
         self.frame = frame
@@ -212,10 +426,7 @@ class FlightLog:
             "frame_id": "world = local ENU (x east, y north from the UTM origin, z AMSL)",
             "nonfinite": "null on custom topics; sample skipped on foxglove topics",
         }
-        try:
-            self._file = _UnbufferedFile(self.path)
-        except OSError as exc:
-            raise LogError(f"{self.path}: cannot create log ({exc.strerror or exc})") from None
+        self._file = file if file is not None else open_log_file(self.path)
         self._writer = BatchWriter(
             self._file,
             chunk_size=int(chunk_size),
@@ -320,69 +531,21 @@ class FlightLog:
         if len(self._singles):
             self._writer.add_messages(*self._singles.take())
 
-    def _one(self, topic: str, t_ns: Any, payload: dict[str, Any],
-             schema: dict[str, Any] | None = None) -> None:
-        t = _time_ns(t_ns)
+    def _write(self, topic: str, t: int, data: bytes,
+               schema: dict[str, Any] | None = None) -> None:
         with self._lock, self._stop_on_write_failure():
             if self._closed:
                 self.dropped_after_close += 1
                 return
-            data = dumps({"timestamp": stamp(t), **payload})
             self._add(self._channel(topic, schema), t, data)
 
-    # -- the per-sample topics ------------------------------------------------------------
-    def samples(
-        self,
-        t_ns: np.ndarray,
-        *,
-        position_m: np.ndarray,
-        velocity_m_s: np.ndarray,
-        euler_rad: np.ndarray,
-        omega_rad_s: np.ndarray,
-        thrust_n: np.ndarray,
-        reference: np.ndarray,
-        rotor_speed_rad_s: np.ndarray,
-        rotor_command_rad_s: np.ndarray,
-    ) -> None:
-        """Write n samples to the per-sample topics, interleaved in time order.
+    def _has_channel(self, topic: str) -> bool:
+        return topic in self._channels
 
-        Parameters
-        ----------
-        t_ns : int array (n,)
-            Simulated time, ns. Floats are refused (no silent rounding).
-        position_m, velocity_m_s, euler_rad, omega_rad_s : (n, 3)
-            State, local ENU; ``omega_rad_s`` in body axes.
-        thrust_n : (n,)
-        reference : (n, 5, 3)
-            [position, velocity, acceleration, jerk, snap] of the reference.
-        rotor_speed_rad_s, rotor_command_rad_s : (n, 4)
-            Applied and commanded rotor speeds.
-        """
-        t = np.asarray(t_ns)
-        if t.dtype.kind not in "iu":
-            raise LogError(f"sample times must be integer ns, got dtype {t.dtype}")
-        t = t.astype(np.int64).reshape(-1)
+    def _write_samples(self, t: np.ndarray, pos: np.ndarray, vel: np.ndarray,
+                       eul: np.ndarray, omg: np.ndarray, thr: np.ndarray, ref: np.ndarray,
+                       rot: np.ndarray, cmd: np.ndarray) -> None:
         n = t.size
-        if n == 0:
-            return
-        if t.min() < 0:
-            raise LogError("sample times must be >= 0 ns")
-
-        def arr(name: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
-            a = np.asarray(value, dtype=float)
-            if a.shape != (n, *shape):
-                raise LogError(f"samples: {name} has shape {a.shape}, expected {(n, *shape)}")
-            return a
-
-        pos = arr("position_m", position_m, (3,))
-        vel = arr("velocity_m_s", velocity_m_s, (3,))
-        eul = arr("euler_rad", euler_rad, (3,))
-        omg = arr("omega_rad_s", omega_rad_s, (3,))
-        thr = arr("thrust_n", np.reshape(thrust_n, (-1,)), ())
-        ref = arr("reference", reference, (5, 3))
-        rot = arr("rotor_speed_rad_s", rotor_speed_rad_s, (4,))
-        cmd = arr("rotor_command_rad_s", rotor_command_rad_s, (4,))
-
         # every value of a sample in one (n, columns) matrix, topic after topic (the
         # encoder's layout), then 3 columns for /safety/extrema; the blocks are views of it
         vals, topics = sample_values(pos, vel, eul, omg, thr, ref, rot, cmd, self.frame)
@@ -459,42 +622,16 @@ class FlightLog:
             self._writer.add_messages(ids, stamps, payloads)
             self.message_count += len(payloads)
 
-    def block_extrema(
-        self,
-        t_ns: Any,
-        *,
-        max_rotor_speed_rad_s: Any,
-        min_rotor_speed_rad_s: Any,
-        max_tracking_error_m: Any,
-    ) -> None:
-        """Extrema over every physics step of a block (/safety/extrema); scalars or (k,).
+    def _write_extrema_row(self, t: int, values: tuple[float, float, float]) -> None:
+        with self._lock, self._stop_on_write_failure():
+            if self._closed:
+                self.dropped_after_close += 1
+                return
+            self._extrema.add_row(t, *values)
+            if self._extrema.full:
+                self._flush_extrema()
 
-        Queued, then written with the next ``samples()`` call (interleaved with its rows
-        when it has as many samples, as the SITL calls it), when 1024 are queued, or on
-        close.
-        """
-        values = (max_rotor_speed_rad_s, min_rotor_speed_rad_s, max_tracking_error_m)
-        if isinstance(t_ns, _SCALARS) and all(isinstance(v, _SCALARS) for v in values):
-            t = _time_ns(t_ns)
-            with self._lock, self._stop_on_write_failure():
-                if self._closed:
-                    self.dropped_after_close += 1
-                    return
-                self._extrema.add_row(t, *map(float, values))
-                if self._extrema.full:
-                    self._flush_extrema()
-            return
-        t = np.atleast_1d(np.asarray(t_ns))
-        if t.dtype.kind not in "iu":
-            raise LogError(f"block_extrema times must be integer ns, got dtype {t.dtype}")
-        t = t.astype(np.int64).reshape(-1)
-        vals = np.stack(
-            [np.broadcast_to(np.asarray(v, dtype=float).reshape(-1), t.shape)
-             for v in (max_rotor_speed_rad_s, min_rotor_speed_rad_s, max_tracking_error_m)],
-            axis=1,
-        )
-        if t.size and t.min() < 0:
-            raise LogError("block_extrema times must be >= 0 ns")
+    def _write_extrema_block(self, t: np.ndarray, vals: np.ndarray) -> None:
         with self._lock, self._stop_on_write_failure():
             if self._closed:
                 self.dropped_after_close += t.size
@@ -526,94 +663,6 @@ class FlightLog:
             data = rows(EXTREMA_TOPIC.template, t, vals, nullable=True)
             self._writer.add_messages([cid] * t.size, t.tolist(), data)
         self.message_count += int(t.size)
-
-    # -- occasional topics ----------------------------------------------------------------
-    def mavlink(self, t_ns: Any, direction: str, msg: Any) -> None:
-        """A pymavlink message -> /mavlink/<in|out>/<NAME>, fields as ``msg.to_dict()``."""
-        if direction not in ("in", "out"):
-            raise LogError(f"mavlink direction must be 'in' or 'out', got {direction!r}")
-        t = _time_ns(t_ns)
-        name = msg.get_type()
-        topic = f"/mavlink/{direction}/{name}"
-        with self._lock, self._stop_on_write_failure():
-            if self._closed:
-                self.dropped_after_close += 1
-                return
-            cid = self._channels.get(topic)
-            if cid is None:
-                cid = self._channel(topic, mavlink_schema(msg))
-            self._add(cid, t, dumps(msg.to_dict()))
-
-    def event(self, t_ns: Any, event: str, *, seq: int | None = None, mode: str = "",
-              text: str = "") -> None:
-        """A mission event (/mission/events); the checker reads ``mission_start``,
-        ``waypoint_reached`` (with ``seq``) and ``mission_complete``."""
-        if not isinstance(event, str) or not event:
-            raise LogError(f"event name must be a non-empty string, got {event!r}")
-        record = MissionEventRecord(event, None if seq is None else int(seq), str(mode),
-                                    str(text))
-        self._one(record.TOPIC, t_ns, dataclasses.asdict(record))
-
-    def fence(self, t_ns: Any, payload: Mapping[str, Any] | None) -> None:
-        """The fence enforced from ``t_ns`` on (/mission/fence; :func:`fence_payload`)."""
-        self._one(MissionFenceRecord.TOPIC, t_ns, fence_payload(payload))
-
-    def violation(self, t_ns: Any, kind: str, value: float, limit: float) -> None:
-        """A safety-bound violation seen by the monitor (/safety/violations)."""
-        record = SafetyViolationRecord(str(kind), float(value), float(limit))
-        self._one(record.TOPIC, t_ns, dataclasses.asdict(record))
-
-    def plan(self, t_ns: Any, plan: MissionPlanRecord | Mapping[str, Any]) -> None:
-        """The plan flown from this mission start (/mission/plan).
-
-        A :class:`~qpsfly.telemetry.records.MissionPlanRecord` (built by
-        :func:`~qpsfly.telemetry.records.mission_plan_record`), or its payload as a dict:
-        ``{"waypoints": [{"seq", "x", "y", "z", "t"}, ...], "leg_durations_s": [...],
-        "parameters": {...}, "mission_start_ns": int}``; ENU metres, ``t`` seconds after
-        mission start.
-        """
-        if isinstance(plan, MissionPlanRecord):
-            plan = plan.to_payload()
-        if not isinstance(plan, Mapping):
-            raise LogError(f"plan must be a dict, got {type(plan).__name__}")
-        payload = finite_or_none(dict(plan))
-        payload.setdefault("mission_start_ns", _time_ns(t_ns))
-        payload.setdefault("leg_durations_s", [])
-        payload.setdefault("parameters", {})
-        doc = {"timestamp": stamp(_time_ns(t_ns)), **payload}
-        errors = sorted(_PLAN_VALIDATOR.iter_errors(json.loads(dumps(doc))),
-                        key=lambda e: list(e.path))
-        if errors:
-            where = "/".join(str(p) for p in errors[0].path) or "plan"
-            raise LogError(f"plan message invalid at {where}: {errors[0].message}")
-        self._one(MissionPlanRecord.TOPIC, t_ns, payload)
-
-    def terrain_grid(self, t_ns: Any, elevation_map: Any) -> None:
-        """The DSM M of an ElevationMap as foxglove.Grid (/terrain/grid), float32 LE
-        (:func:`terrain_grid_payload`)."""
-        self._one("/terrain/grid", t_ns, terrain_grid_payload(elevation_map))
-
-    def scene_line(self, t_ns: Any, topic: str, entity_id: str, points_m: Any,
-                   rgba: tuple[float, float, float, float], thickness_px: float = 3.0) -> None:
-        """A polyline as foxglove.SceneUpdate (``/scene/planned_route``,
-        ``/scene/flown_path``; :func:`scene_line_document`)."""
-        t = _time_ns(t_ns)
-        doc = scene_line_document(t, entity_id, points_m, rgba, thickness_px)
-        with self._lock, self._stop_on_write_failure():
-            if self._closed:
-                self.dropped_after_close += 1
-                return
-            # SceneUpdate has no top-level timestamp: the entity carries it
-            self._add(self._channel(topic), t, dumps(doc))
-
-    def text(self, t_ns: Any, level: str, message: str) -> None:
-        """A log line (/log, foxglove.Log); level debug|info|warning|error|fatal."""
-        self._one(
-            "/log",
-            t_ns,
-            {"level": _LOG_LEVELS.get(str(level).lower(), 0), "message": str(message),
-             "name": "qpsfly", "file": "", "line": 0},
-        )
 
 
 def scene_line_document(t_ns: int, entity_id: str, points_m: Any,
