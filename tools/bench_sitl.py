@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import os
 import re
+import resource
 import signal
 import socket
 import subprocess
@@ -137,15 +138,19 @@ def bench_mission(plan: Plan, with_log: bool, tmp: Path) -> dict | None:
                 ground_log = FlightLog(tmp / "ground.mcap", metadata={"run": {"bench": "sitl"}},
                                        frame=plan.frame)
             try:
-                wall0 = time.perf_counter()
+                wall0, cpu0 = time.perf_counter(), time.process_time()
                 result = fly(link, plan, mode=FlyMode.AUTO, timeout_s=600.0, log=ground_log,
                              progress=False)
-                wall = time.perf_counter() - wall0
+                wall, ground_cpu = time.perf_counter() - wall0, time.process_time() - cpu0
             finally:
                 if ground_log is not None:
                     ground_log.close()
     finally:
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         err = stop(proc)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    # the SITL's whole life (imports, start-up, the flight) and its log writer process
+    sitl_cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
     if result.status is not FlyStatus.COMPLETED:
         print(f"mission FAILED: {result.message}\n{err[-2000:]}")
         return None
@@ -166,6 +171,8 @@ def bench_mission(plan: Plan, with_log: bool, tmp: Path) -> dict | None:
           f"{result.max_path_deviation_m:.3f} m, waypoints reached "
           f"{len(result.reached_seqs)}/{result.n_waypoints}")
     print(f"  SITL exit line: {match.group(0) if match else '(none)'} -> {sitl:.0f}x")
+    print(f"  CPU time: the SITL process and its log writer {sitl_cpu:.2f} s (its whole "
+          f"life, imports included); this ground during the flight {ground_cpu:.2f} s")
     return {"sitl": sitl, "flight": result.vehicle_time_s / wall}
 
 

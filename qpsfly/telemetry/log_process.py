@@ -4,8 +4,8 @@ PX4's logger runs beside the flight code, which only hands it data; :class:`LogP
 that split for a Python process whose loop must not wait for its log. It has FlightLog's
 recording methods (:class:`~qpsfly.telemetry.writer.FlightRecorder`: the argument checks,
 the JSON of the occasional topics, the MAVLink schemas), so a bad argument raises
-:class:`~qpsfly.errors.LogError` in the caller at once. What they produce, and the
-per-sample arrays, go through a pipe to a forked child that holds a
+:class:`~qpsfly.errors.LogError` in the caller at once. What they produce, the
+per-sample arrays and the scene lines' points go through a pipe to a forked child that holds a
 :class:`~qpsfly.telemetry.writer.FlightLog`: the child encodes the samples, compresses the
 chunks and writes the file. For the same calls the file holds the same bytes as an
 in-process FlightLog's.
@@ -34,8 +34,8 @@ same way. The caller never raises because of the writer.
 
 Start-up
 --------
-``fork`` (the child inherits the loaded modules, the encoder kernel and the frame; it starts
-in milliseconds), so only on Linux and only from a process running one thread
+``fork`` (the child inherits the loaded modules and the frame, and loads the encoder kernel
+while the caller goes on; it starts in milliseconds), so only on Linux and only from a process running one thread
 (:func:`can_fork_writer`): a child forked from a threaded process may inherit a lock
 another thread held.
 """
@@ -47,6 +47,7 @@ import ctypes
 import multiprocessing
 import os
 import signal
+import socket
 import sys
 import threading
 import time
@@ -58,7 +59,6 @@ import numpy as np
 from qpsfly.errors import LogError
 from qpsfly.telemetry.batching import SINGLES_QUEUE_LIMIT
 from qpsfly.telemetry.encoding import SAMPLE_TOPICS
-from qpsfly.telemetry.fastjson import warm_up
 from qpsfly.telemetry.writer import (
     DEFAULT_CHUNK_SIZE,
     FlightLog,
@@ -69,11 +69,12 @@ from qpsfly.telemetry.writer import (
 __all__ = ["QUEUE_WALL_S", "LogProcess", "can_fork_writer"]
 
 QUEUE_WALL_S = 0.25  # the longest a queued call waits in the caller before it is sent
+SEND_BUFFER_BYTES = 4 << 20  # about 25 batches of 10 s of samples queued in the socket
 _CLOSE_TIMEOUT_S = 120.0  # the most close() waits for the child to finish the file
 _PR_SET_PDEATHSIG = 1  # prctl(2) option, <linux/prctl.h>
 
 # entries of a batch sent to the child: (kind, *arguments of the FlightLog write hook)
-_WRITE, _SAMPLES, _EXTREMA_ROW, _EXTREMA_BLOCK = range(4)
+_WRITE, _SAMPLES, _EXTREMA_ROW, _EXTREMA_BLOCK, _SCENE_LINE = range(5)
 
 
 def can_fork_writer() -> bool:
@@ -120,9 +121,9 @@ class LogProcess(FlightRecorder):
         self._pending: list[tuple[Any, ...]] = []
         self._pending_since = 0.0
         self._n_sample_topics = len(SAMPLE_TOPICS) + (frame is not None)
-        warm_up()  # load the encoder kernel here: the child inherits it
         context = multiprocessing.get_context("fork")
         self._conn, child_end = context.Pipe(duplex=True)
+        _grow_send_buffer(self._conn)
         for stream in (sys.stdout, sys.stderr):  # else the child flushes them a second time
             try:
                 stream.flush()
@@ -220,6 +221,11 @@ class LogProcess(FlightRecorder):
         with self._lock:
             self._queue((_EXTREMA_BLOCK, t, vals), count=int(t.size))
 
+    def _write_scene_line(self, topic: str, t: int, entity_id: str, points: np.ndarray,
+                          rgba: tuple[float, ...], thickness_px: float) -> None:
+        with self._lock:
+            self._queue((_SCENE_LINE, topic, t, entity_id, points, rgba, thickness_px))
+
     # -- the pipe -------------------------------------------------------------------------
     def _queue(self, entry: tuple[Any, ...], *, send: bool = False, count: int = 1) -> None:
         """Queue one write for the child (lock held); send the queue when it is due."""
@@ -315,7 +321,7 @@ def _serve(conn: Any, path: Path, file: Any, metadata: dict[str, Any] | None, fr
                 dropped += sum(_entry_messages(e, n_sample_topics) for e in entries)
             else:
                 hooks = (log._write, log._write_samples, log._write_extrema_row,
-                         log._write_extrema_block)
+                         log._write_extrema_block, log._write_scene_line)
                 for kind, *args in entries:
                     hooks[kind](*args)
                 if log.failure is not None and failure is None:
@@ -342,6 +348,20 @@ def _serve(conn: Any, path: Path, file: Any, metadata: dict[str, Any] | None, fr
             file.close()
         try:
             conn.send(("closed", count, dropped, *(failure or (None, None))))
+        except OSError:
+            pass
+
+
+def _grow_send_buffer(conn: Any) -> None:
+    """Let a few batches wait in the socket while the writer is busy, so the caller does
+    not block on a send (the kernel caps the size at ``net.core.wmem_max``)."""
+    try:
+        sock = socket.socket(fileno=os.dup(conn.fileno()))
+    except OSError:
+        return
+    with sock:
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
         except OSError:
             pass
 

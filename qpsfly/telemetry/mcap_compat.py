@@ -30,6 +30,7 @@ __all__ = ["MESSAGE_HEAD", "PRIVATE_ATTRIBUTES", "BatchWriter", "fast_zstd_compr
            "missing_private_api"]
 
 MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, seq, log, publish
+_INDEX_HEAD = struct.Struct("<BQHI")  # opcode, record length, channel, records length
 
 #: The private Writer attributes (name-mangled) and chunk-builder attributes used here.
 PRIVATE_ATTRIBUTES: tuple[str, ...] = (
@@ -96,17 +97,17 @@ class _PackedMessageIndex(MessageIndex):
         self.offsets.append(offsets)
 
     def write(self, stream: Any) -> None:
+        """The MessageIndex record mcap writes (start_record ... finish_record), in one
+        write: opcode, record length, channel id, records length, (time, offset) pairs."""
         self._records_to_block()
         n = sum(t.size for t in self.times)
         pairs = np.empty((n, 2), dtype="<u8")
         if n:
-            pairs[:, 0] = np.concatenate(self.times)
-            pairs[:, 1] = np.concatenate(self.offsets)
-        stream.start_record(Opcode.MESSAGE_INDEX)
-        stream.write2(self.channel_id)
-        stream.write4(n * 16)
-        stream.write(pairs.tobytes())
-        stream.finish_record()
+            pairs[:, 0] = np.concatenate(self.times) if len(self.times) > 1 else self.times[0]
+            pairs[:, 1] = (np.concatenate(self.offsets) if len(self.offsets) > 1
+                           else self.offsets[0])
+        stream.write(_INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + 16 * n, self.channel_id,
+                                      16 * n) + pairs.tobytes())
 
 
 def fast_zstd_compressor() -> zstandard.ZstdCompressor:

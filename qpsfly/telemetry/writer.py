@@ -177,8 +177,8 @@ class FlightRecorder:
     LogProcess` hands what is encoded here to a FlightLog in a writer process. Either way
     a bad argument raises :class:`~qpsfly.errors.LogError` in the caller at once, and the
     file holds the same bytes for the same calls. Subclasses implement ``_write`` (one
-    encoded message), ``_has_channel``, ``_write_samples``, ``_write_extrema_row`` and
-    ``_write_extrema_block``; they set ``frame``.
+    encoded message), ``_has_channel``, ``_write_samples``, ``_write_extrema_row``,
+    ``_write_extrema_block`` and ``_write_scene_line``; they set ``frame``.
     """
 
     frame: Any | None
@@ -201,6 +201,10 @@ class FlightRecorder:
         raise NotImplementedError
 
     def _write_extrema_block(self, t: np.ndarray, vals: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def _write_scene_line(self, topic: str, t: int, entity_id: str, points: np.ndarray,
+                          rgba: tuple[float, ...], thickness_px: float) -> None:
         raise NotImplementedError
 
     def _one(self, topic: str, t_ns: Any, payload: dict[str, Any],
@@ -357,9 +361,10 @@ class FlightRecorder:
         """A polyline as foxglove.SceneUpdate (``/scene/planned_route``,
         ``/scene/flown_path``; :func:`scene_line_document`)."""
         t = _time_ns(t_ns)
-        doc = scene_line_document(t, entity_id, points_m, rgba, thickness_px)
-        # SceneUpdate has no top-level timestamp: the entity carries it
-        self._write(topic, t, dumps(doc))
+        # a copy: a writer process sends it later
+        points = np.array(points_m, dtype=float).reshape(-1, 3)
+        self._write_scene_line(topic, t, str(entity_id), points,
+                               tuple(float(c) for c in rgba), float(thickness_px))
 
     def text(self, t_ns: Any, level: str, message: str) -> None:
         """A log line (/log, foxglove.Log); level debug|info|warning|error|fatal."""
@@ -641,6 +646,12 @@ class FlightLog(FlightRecorder):
             self._extrema.add_block(t, vals)
             if self._extrema.full:
                 self._flush_extrema()
+
+    def _write_scene_line(self, topic: str, t: int, entity_id: str, points: np.ndarray,
+                          rgba: tuple[float, ...], thickness_px: float) -> None:
+        # SceneUpdate has no top-level timestamp: the entity carries it
+        doc = scene_line_document(t, entity_id, points, rgba, thickness_px)
+        self._write(topic, t, dumps(doc))
 
     def _flush_extrema(self) -> None:
         if len(self._extrema):
