@@ -19,8 +19,9 @@ the first chunk boundary at or after the next time the logic could act. The sock
 polled between batches (a batch of 2 s of sim time takes 2-4 ms of wall time), and the
 streams, timed in sim time but capped at 50 Hz of wall time, are wall-capped at that speed
 anyway; so the log, the telemetry and the replies are those of chunk-by-chunk stepping.
-For ``_LINK_BUSY_S`` of wall time after a message arrives the loop goes chunk by chunk
-again, so a mission transfer runs at the ground's pace.
+For ``_LINK_BUSY_S`` of wall time after a message arrives a step takes at most
+``_LINK_BUSY_CHUNKS`` chunks (0.1 s of sim time, 0.1-0.2 ms of wall time), so a mission
+transfer runs at the ground's pace.
 
 Logging (``--log``)
 -------------------
@@ -76,9 +77,11 @@ _LOCKSTEP_POLL_S = 0.005
 # sim time: 2-4 ms of wall time between socket polls; each step call costs ~50 us of
 # Python around the kernel, 4x less per sim second than at 0.5 s)
 _MAX_BATCH_CHUNKS = 100
-# chunk by chunk (the socket polled after each) for this long after a message arrives: a
-# mission transfer or command exchange goes at the ground's pace, not one reply per batch
+# for this long after a message arrives, at most _LINK_BUSY_CHUNKS chunks per step (the
+# socket polled after each step, 0.1-0.2 ms of wall time apart): a mission transfer or
+# command exchange goes at the ground's pace, not one reply per 2 s batch
 _LINK_BUSY_S = 0.005
+_LINK_BUSY_CHUNKS = 5
 
 #: Line colours of the planned route (blue) and the flown path (orange), RGBA 0..1.
 PLANNED_RGBA = (0.2, 0.5, 1.0, 1.0)
@@ -498,8 +501,11 @@ class SitlVehicle:
             self._receive(wall)
             if end_s is not None and v.t_s >= end_s - 1e-9:
                 break
-            n_chunks = (self._batch_chunks(end_s)
-                        if cfg.max_speed and wall >= self._link_busy_until else 1)
+            n_chunks = 1
+            if cfg.max_speed:
+                n_chunks = self._batch_chunks(end_s)
+                if wall < self._link_busy_until:
+                    n_chunks = min(n_chunks, _LINK_BUSY_CHUNKS)
             due = cfg.max_speed or v.t_s + chunk_s <= sim0 + (wall - wall0) * cfg.speedup + 1e-9
             held = due and not v.may_advance(n_chunks * chunk_s, wall)
             if held and n_chunks > 1:

@@ -14,6 +14,7 @@ call's time goes to the inner part) to one of:
 * ``logging``: the loop's log batching and every recording call of its log (checks,
   encoding of the occasional topics, and the hand-over to the log writer process, whose
   own CPU time is printed beside the parts);
+* ``log hand-over``: pickling a batch and writing it to the writer process's socket;
 * ``idle wait``: ``select`` with a timeout (waiting for a packet or the next chunk);
 * ``loop``: everything else in ``SitlVehicle._loop``.
 
@@ -40,7 +41,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 PARTS = ("physics", "vehicle logic", "streams/encoding", "socket I/O", "logging",
-         "idle wait", "loop")
+         "log hand-over", "idle wait", "loop")
 
 
 # -- the SITL side (child process) ----------------------------------------------------------
@@ -116,6 +117,7 @@ def _instrument(clock: _PartClock) -> None:
         _wrap(FlightRecorder, name, "logging", clock)
     for log_class in (FlightLog, LogProcess):
         _wrap(log_class, "close", "logging", clock)
+    _wrap(LogProcess, "_send", "log hand-over", clock)
     real_select = select.select
 
     def timed_select(r, w, x, timeout=None):
