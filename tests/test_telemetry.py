@@ -680,6 +680,47 @@ def test_a_map_with_another_origin_is_placed_through_wgs84(good_log, tmp_path, c
     assert code == 2 and err.count("\n") == 1 and "meta has no origin" in err
 
 
+def test_report_draws_the_path_in_the_frame_of_a_map_with_another_origin(
+        good_log, tmp_path, monkeypatch, capsys):
+    """The 3D figure of ``qpsfly report --map`` over a map 200 m east of the log's origin:
+    the flight is drawn where the map has it (x near -200 m), not at raw local metres."""
+    from qpsfly import figures
+    from qpsfly.terrain import ElevationMap
+
+    path, _ = good_log
+    shifted = FRAME.to_geo([200.0, 0.0, 0.0])
+    frame = LocalFrame(GeoPoint(shifted.lat_deg, shifted.lon_deg, 0.0))
+    elev = np.full((80, 290), 740.0, dtype=np.float32)
+    meta = {"origin": [frame.origin.lat_deg, frame.origin.lon_deg, 0.0]}
+    map_file = ElevationMap.from_elevation(elev, -240, -30, 1.0, EPS + DELTA,
+                                           meta=meta).save(tmp_path / "shifted.npz")
+    drawn = {}
+    real = figures.path_over_terrain
+
+    def spy(path_m, out, **kwargs):
+        drawn.update(path=np.asarray(path_m), **kwargs)
+        return real(path_m, out, **kwargs)
+
+    monkeypatch.setattr(figures, "path_over_terrain", spy)
+    code, _, err = run_cli(capsys, "report", path, "--map", map_file, "--recover", "-o",
+                           tmp_path / "report")
+    assert code == 0, err
+    flown = open_log(path, recover=True).topic("/vehicle/state").field("position_m")
+    x = drawn["path"][:, 0]
+    assert -201.0 < float(x.min()) < -199.0  # the first waypoint, x = 0 in the log's frame
+    np.testing.assert_allclose(drawn["path"][:, 0] - flown[:, 0], -200.0, atol=0.5)
+    assert "in the map's frame" in drawn["title"]
+    assert (tmp_path / "report" / "path3d.png").stat().st_size > 10_000
+    # the log's own /terrain/grid (or a map with the log's origin) is drawn as it is
+    same = ElevationMap.from_elevation(elev, -40, -30, 1.0, EPS + DELTA,
+                                       meta={"origin": list(FRAME.origin.as_tuple())})
+    code, _, err = run_cli(capsys, "report", path, "--map", same.save(tmp_path / "same.npz"),
+                           "--recover", "-o", tmp_path / "report2")
+    assert code == 0, err
+    np.testing.assert_array_equal(drawn["path"], flown)
+    assert drawn["title"] == "Path over terrain"
+
+
 def test_check_finds_a_violation_between_samples(tmp_path):
     # the extrema blocks carry what the 50 Hz samples miss
     def spike(cat):

@@ -1,7 +1,8 @@
 """Flight report: the paper's figures plus tracking error, and planned vs flown arrivals.
 
 PNG files (matplotlib, Agg backend): ``path3d.png`` (3D path over the DSM, from ``--map`` or
-/terrain/grid), ``rotor_speeds.png`` (with the s_max line), ``position.png`` (flown and
+/terrain/grid; drawn in the map's frame, the samples re-expressed through WGS84 when the
+map's origin is not the log's), ``rotor_speeds.png`` (with the s_max line), ``position.png`` (flown and
 reference x, y, z), ``tracking_error.png`` (with the delta line), ``limits.png``
 (horizontal speed, vertical speed and tilt from /vehicle/state, the quantities of the
 check's limit rows, with each configured limit's line); ``summary.md`` and
@@ -108,9 +109,23 @@ def write_report(
     setpoint = log.get(SetpointStateRecord.TOPIC)
     track = log.get(TrackingErrorRecord.TOPIC)
     wp_pos = np.array([p.position_m for p in wps]) if wps else None
+    # the 3D path is drawn in the map's frame: a map with another origin than the log's
+    # gets the samples and waypoints re-expressed through WGS84, as qpsfly check does
+    path_m, path_wps, path_title = pos, wp_pos, "Path over terrain"
+    if terrain is not None:
+        placed, how = terrain.points_from_log(log, pos)
+        if placed is None:
+            terrain, path_title = None, f"Path ({how})"
+        elif how:
+            path_m = placed
+            path_title = (f"Path over terrain, in the map's frame (origin "
+                          f"{terrain.origin.lat_deg:.6f}, {terrain.origin.lon_deg:.6f})")
+            if wp_pos is not None:
+                path_wps = terrain.points_from_log(log, wp_pos)[0]
     try:
-        files.append(figures.path_over_terrain(pos, out / "path3d.png", waypoints_m=wp_pos,
-                                               elevation_map=terrain))
+        files.append(figures.path_over_terrain(path_m, out / "path3d.png",
+                                               waypoints_m=path_wps, elevation_map=terrain,
+                                               title=path_title))
         files.append(figures.rotor_speeds(
             rotors.t_s if rotors is not None else [], rotors.field(_ROTORS.speeds_rad_s)
             if rotors is not None and len(rotors) else np.empty((0, 4)),
