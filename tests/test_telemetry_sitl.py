@@ -331,6 +331,21 @@ def test_sitl_flight_with_too_short_legs_is_rejected(flights, capsys):
     assert "rotor_speed_high" in kinds
 
 
+def _children(pid: int) -> list[tuple[int, str]]:
+    """(pid, comm) of the live processes whose parent is ``pid`` (Linux /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+        except OSError:
+            continue
+        comm = text[text.index("(") + 1:text.rindex(")")]
+        fields = text[text.rindex(")") + 2:].split()
+        if int(fields[1]) == pid and fields[0] != "Z":
+            out.append((int(stat.parent.name), comm))
+    return out
+
+
 def test_sitl_killed_mid_flight_is_recovered(tmp_path, capsys):
     sitl = Sitl(tmp_path, 63, "killed.mcap")
     try:
@@ -342,9 +357,16 @@ def test_sitl_killed_mid_flight_is_recovered(tmp_path, capsys):
         # samples and chunks reach the file by wall time (batches of 0.25 s, chunks of
         # 256 kB): run long enough for some to be written, then kill without warning
         time.sleep(1.5)
+        writers = _children(sitl.proc.pid)
+        assert [name for _, name in writers] == ["qpsfly-log"]  # the log writer process
     finally:
         code = sitl.stop(signal.SIGKILL)
     assert code == -signal.SIGKILL
+    # the writer dies with the vehicle (it does not finish the file behind its back)
+    deadline = time.monotonic() + 10.0
+    while any(Path(f"/proc/{pid}").exists() for pid, _ in writers):
+        assert time.monotonic() < deadline, "the log writer outlived the SIGKILLed SITL"
+        time.sleep(0.05)
     with pytest.raises(LogError, match="--recover"):
         open_log(sitl.log_path)
     log = open_log(sitl.log_path, recover=True)

@@ -71,7 +71,7 @@ __all__ = ["QUEUE_WALL_S", "LogProcess", "can_fork_writer"]
 QUEUE_WALL_S = 0.25  # the longest a queued call waits in the caller before it is sent
 SEND_BUFFER_BYTES = 4 << 20  # about 25 batches of 10 s of samples queued in the socket
 _CLOSE_TIMEOUT_S = 120.0  # the most close() waits for the child to finish the file
-_PR_SET_PDEATHSIG = 1  # prctl(2) option, <linux/prctl.h>
+_PR_SET_PDEATHSIG, _PR_SET_NAME = 1, 15  # prctl(2) options, <linux/prctl.h>
 
 # entries of a batch sent to the child: (kind, *arguments of the FlightLog write hook)
 _WRITE, _SAMPLES, _EXTREMA_ROW, _EXTREMA_BLOCK, _SCENE_LINE = range(5)
@@ -367,10 +367,12 @@ def _grow_send_buffer(conn: Any) -> None:
 
 
 def _die_with_parent(parent_pid: int) -> None:
-    """Be killed with the parent (Linux), as an in-process log would be."""
+    """Be killed with the parent (Linux), as an in-process log would be; and be named
+    ``qpsfly-log`` in ``ps -o comm`` and ``top`` (the command line stays the parent's)."""
     try:
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+        libc.prctl(_PR_SET_NAME, b"qpsfly-log")
     except (OSError, AttributeError):
         return
     if os.getppid() != parent_pid:  # the parent died before prctl took effect
