@@ -136,6 +136,8 @@ def test_auto_flight_reaches_goal_within_tracking_bound(tmp_path):
     assert result.reached_seqs == nav_seqs
     assert result.goal_distance_m <= TRACKING_BOUND_M
     assert result.max_path_deviation_m <= TRACKING_BOUND_M
+    # measured along the way (9.5 s at 20x, reports at up to 50 Hz of wall time)
+    assert result.n_deviation_samples >= 10
     log = open_log(log_path)
     start = [e for e in log.events if e.event == "mission_start"]
     assert start, "vehicle logged no mission start"

@@ -168,7 +168,8 @@ def bench_mission(plan: Plan, with_log: bool, tmp: Path) -> dict | None:
           f"{result.vehicle_time_s / wall:.1f}x real time; planned duration / wall = "
           f"{plan.total_time_s / wall:.1f}x (target >= 20x){sizes}")
     print(f"  goal distance {result.goal_distance_m:.3f} m, max path deviation "
-          f"{result.max_path_deviation_m:.3f} m, waypoints reached "
+          f"{result.max_path_deviation_m:.3f} m over {result.n_deviation_samples} position "
+          f"reports (50 Hz of wall time at most), waypoints reached "
           f"{len(result.reached_seqs)}/{result.n_waypoints}")
     print(f"  SITL exit line: {match.group(0) if match else '(none)'} -> {sitl:.0f}x")
     print(f"  CPU time: the SITL process and its log writer {sitl_cpu:.2f} s (its whole "

@@ -119,6 +119,9 @@ class FlyResult:
     n_tracking_samples : int
     max_path_deviation_m : float
         Largest distance of a reported position from the planned polyline (NaN if none).
+    n_deviation_samples : int
+        Position reports it was measured over (at ``--speedup max`` the vehicle's streams
+        are capped at 50 Hz of wall time, so a fast flight yields only a few).
     goal_distance_m : float
         Distance from the last reported position to the goal (NaN if unknown).
     message : str
@@ -139,6 +142,7 @@ class FlyResult:
     goal_distance_m: float
     message: str
     status_texts: tuple[str, ...] = ()
+    n_deviation_samples: int = 0
 
     @property
     def exit_code(self) -> int:
@@ -478,6 +482,7 @@ def fly(
         max_tracking_error_m=tracking.result,
         n_tracking_samples=tracking.n,
         max_path_deviation_m=tracking.deviation,
+        n_deviation_samples=tracking.n_deviation,
         goal_distance_m=goal_distance,
         message=message,
         status_texts=tuple(texts),

@@ -199,8 +199,10 @@ def _cmd_fly(args) -> int:
     print(f"{result.status.value}: {result.message}; reached {len(result.reached_seqs)}/"
           f"{result.n_waypoints} waypoints in {result.vehicle_time_s:.1f} s vehicle time "
           f"({result.wall_s:.1f} s wall); goal distance {metres(result.goal_distance_m)}, "
-          f"max tracking error {metres(result.max_tracking_error_m)}, max path deviation "
-          f"{metres(result.max_path_deviation_m)}", file=sys.stderr)
+          f"max tracking error {metres(result.max_tracking_error_m)} "
+          f"({result.n_tracking_samples} samples), max path deviation "
+          f"{metres(result.max_path_deviation_m)} ({result.n_deviation_samples} samples)",
+          file=sys.stderr)
     return result.exit_code
 
 
