@@ -143,16 +143,6 @@ class LogProcess(FlightRecorder):
         atexit.register(self.close)
 
     # -- lifecycle ------------------------------------------------------------------------
-    def __enter__(self) -> LogProcess:  # noqa: PYI034
-        return self
-
-    def __exit__(self, *exc_info: object) -> None:
-        self.close()
-
-    @property
-    def closed(self) -> bool:
-        return self._closed
-
     def close(self) -> None:
         """Send what is queued, let the child write summary and footer, join it."""
         with self._lock:

@@ -182,6 +182,21 @@ class FlightRecorder:
     """
 
     frame: Any | None
+    _closed: bool
+
+    def __enter__(self) -> FlightRecorder:  # noqa: PYI034 - typing.Self needs Python 3.11
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    @property
+    def closed(self) -> bool:
+        """True once no more writes are taken: after ``close()``, or once the log stopped."""
+        return self._closed
+
+    def close(self) -> None:
+        raise NotImplementedError
 
     def _write(self, topic: str, t: int, data: bytes,
                schema: dict[str, Any] | None = None) -> None:
@@ -453,16 +468,6 @@ class FlightLog(FlightRecorder):
         atexit.register(self.close)
 
     # -- lifecycle ------------------------------------------------------------------------
-    def __enter__(self) -> FlightLog:  # noqa: PYI034
-        return self
-
-    def __exit__(self, *exc_info: object) -> None:
-        self.close()
-
-    @property
-    def closed(self) -> bool:
-        return self._closed
-
     def close(self) -> None:
         """Write summary and footer and close the file. Idempotent, thread-safe."""
         with self._lock, self._stop_on_write_failure():
