@@ -222,8 +222,16 @@ class SitlVehicle:
 
         # a writer process where one may be forked (the CLI); in process otherwise (a
         # SITL run in a thread of a larger program)
-        log_class = LogProcess if can_fork_writer() else FlightLog
-        log = log_class(self.config.log_path, metadata=self._metadata(), frame=self.frame)
+        path, metadata = self.config.log_path, self._metadata()
+        log = None
+        if can_fork_writer():
+            try:
+                log = LogProcess(path, metadata=metadata, frame=self.frame)
+            except OSError as exc:  # fork refused (memory, process limit): log in process
+                print(f"qpsfly sitl: warning: no log writer process ({exc}); logging in "
+                      "process", file=sys.stderr, flush=True)
+        if log is None:
+            log = FlightLog(path, metadata=metadata, frame=self.frame)
         if self.terrain_map is not None:
             log.terrain_grid(0, self.terrain_map)
         elif self.terrain_error:

@@ -114,3 +114,28 @@ def test_the_same_calls_inline_and_forked_count_the_same(tmp_path):
             _log_mavlink(log)
         counts.append(log.message_count)
     assert counts[0] == counts[1] == 6
+
+
+FORK_REFUSED = """
+import errno, sys
+import multiprocessing.popen_fork as popen_fork
+def refuse(self, process_obj):
+    raise OSError(errno.EAGAIN, "Resource temporarily unavailable")
+popen_fork.Popen._launch = refuse  # as fork(2) fails at a process limit
+from qpsfly.app.cli import main
+sys.exit(main(["sitl", "--speedup", "max", "--duration", "2", "--log", sys.argv[1],
+               "--home", "32.23,-110.95,750", "--out", "udp:127.0.0.1:9"]))
+"""
+
+
+def test_a_sitl_whose_fork_is_refused_logs_in_process(tmp_path):
+    import subprocess
+    import sys
+
+    path = tmp_path / "inline.mcap"
+    proc = subprocess.run([sys.executable, "-c", FORK_REFUSED, str(path)],
+                          capture_output=True, text=True, timeout=120, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert "warning: no log writer process" in proc.stderr and "Traceback" not in proc.stderr
+    log = open_log(path)  # complete: summary and footer written
+    assert len(log.topic("/vehicle/state")) >= 100  # 2 s of 20 ms samples

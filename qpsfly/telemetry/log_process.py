@@ -267,7 +267,7 @@ class LogProcess(FlightRecorder):
     def _writer_lost(self, what: str) -> None:
         self._closed = True
         if self.failure is None:
-            self._process.join(1.0)
+            self._process.join(0.2)  # for its exit code; the flight does not wait longer
             code = self._process.exitcode
             self.failure_reason = f"log writer process {what}"
             self.failure = (f"{self.path}: logging stopped, the log writer process {what} "
