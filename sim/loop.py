@@ -12,10 +12,12 @@ protocol replies and the 1 Hz HEARTBEAT stay on wall time whatever the speed-up.
 At ``--speedup max`` the loop's own cost per chunk (vehicle logic, polling, streams,
 logging) would exceed the physics, so while the vehicle's per-chunk logic provably has
 nothing to do (:meth:`SitlVehicle._quiet_horizon_s`: disarmed on the ground; hovering or
-flying an AUTO leg airborne before the leg's arrival time; never in GUIDED, landing,
-a failsafe or gusts) up to ``_MAX_BATCH_CHUNKS`` chunks run in one ``Vehicle.step``,
-still sampled and bounded chunk by chunk (``Simulator.extrema_per_stride``), ending at
-the first chunk boundary at or after the next time the logic could act. The socket is
+flying an AUTO leg airborne before the leg's arrival time; armed for an AUTO start on
+the ground until the chunk that lifts off, found after the batch; never in GUIDED,
+landing, a failsafe or gusts) up to ``_MAX_BATCH_CHUNKS`` chunks run in one
+``Vehicle.step``, still sampled and bounded chunk by chunk
+(``Simulator.extrema_per_stride``), ending at the first chunk boundary at or after the
+next time the logic could act. The socket is
 polled between batches (a batch of 2 s of sim time takes 2-4 ms of wall time), and the
 streams, timed in sim time but capped at 50 Hz of wall time, are wall-capped at that speed
 anyway; so the log, the telemetry and the replies are those of chunk-by-chunk stepping.
@@ -82,6 +84,9 @@ _MAX_BATCH_CHUNKS = 100
 # command exchange goes at the ground's pace, not one reply per 2 s batch
 _LINK_BUSY_S = 0.005
 _LINK_BUSY_CHUNKS = 5
+# armed on the ground at an AUTO start, a step stops at the chunk that lifts off by stepping
+# the batch again from its start (Vehicle.step): short batches waste less of it
+_LIFT_OFF_BATCH_CHUNKS = 25
 
 #: Line colours of the planned route (blue) and the flown path (orange), RGBA 0..1.
 PLANNED_RGBA = (0.2, 0.5, 1.0, 1.0)
@@ -449,8 +454,10 @@ class SitlVehicle:
         airborne and neither landing, taking off, in a failsafe nor in GUIDED -- in AUTO
         only until the next waypoint's arrival time (a waypoint counts as reached from
         then on) -- and, over terrain or in a fence, with the reference well clear of
-        them (``Vehicle.clear_until_s``; the batch is verified after). Gusts are held over
-        a step call, so a gusty vehicle is stepped chunk by chunk too.
+        them (``Vehicle.clear_until_s``; the batch is verified after). Armed in AUTO on
+        the ground, a batch of up to ``_LIFT_OFF_BATCH_CHUNKS`` runs and ``Vehicle.step``
+        cuts it at the chunk that lifts off. Gusts are held over a step call, so a gusty
+        vehicle is stepped chunk by chunk too.
         """
         v = self.vehicle
         if self._gusty:
@@ -459,15 +466,19 @@ class SitlVehicle:
             quiet = v.sim.on_ground and not v.ground.airborne
             return math.inf if quiet else -math.inf
         mode = v.mode
-        if (mode == Mode.GUIDED or not v.ground.airborne or v.touchdown.landing
-                or v.ground.takeoff_target_z is not None or v.commander.critical):
+        lifting_off = not v.ground.airborne and mode == Mode.AUTO
+        if (mode == Mode.GUIDED or not (v.ground.airborne or lifting_off)
+                or v.touchdown.landing or v.ground.takeoff_target_z is not None
+                or v.commander.critical):
             return -math.inf
         horizon = math.inf
+        if lifting_off:
+            horizon = v.t_s + _LIFT_OFF_BATCH_CHUNKS * self._chunk_ns * 1e-9 - 1e-9
         if mode == Mode.AUTO:
             active = v.active
             if active is None or active.next_index >= len(active.seqs):
                 return -math.inf
-            horizon = active.arrivals_s[active.next_index] - 1e-9
+            horizon = min(horizon, active.arrivals_s[active.next_index] - 1e-9)
         if v.site.terrain_map is not None or v.fence is not None:
             # a crash into the DSM and a fence breach are looked for after every chunk:
             # batched only where the reference is well clear of both (and the batch

@@ -305,11 +305,19 @@ class Vehicle:
         # else stepped again chunk by chunk, so no crash or breach goes unseen for a moment
         verify = ((self.site.terrain_map is not None or self.fence is not None)
                   and self.armed and n_steps > stride)
-        snapshot = self.sim.snapshot() if verify else None
+        # a batch armed on the ground (an AUTO start) ends at the chunk that lifts off, where
+        # chunk-by-chunk stepping would see the takeoff
+        lift_off = self.armed and not self.ground.airborne and n_steps > stride
+        snapshot = self.sim.snapshot() if verify or lift_off else None
         block = self.sim.advance(int(n_steps), record_stride=stride)
-        if snapshot is not None and not block.max_tracking_error_m <= BATCH_TRACKING_M:
+        if verify and not block.max_tracking_error_m <= BATCH_TRACKING_M:
             self.sim.restore(snapshot)
             block = self.sim.advance(stride, record_stride=stride)
+        elif lift_off:  # (a single chunk stepped again is what chunk by chunk steps)
+            chunks = self._chunks_to_lift_off(block, stride)
+            if chunks * stride < block.n_steps:
+                self.sim.restore(snapshot)
+                block = self.sim.advance(chunks * stride, record_stride=stride)
         self._last_block = block
         for violation in block.violations:
             self._on_violation(violation, wall_s)
@@ -344,6 +352,21 @@ class Vehicle:
             # (unless the ground turned LOCAL_POSITION_NED off)
             self.outbox.append(build_message("LOCAL_POSITION_NED", self.snapshot()))
         return block
+
+    def _chunks_to_lift_off(self, block, stride: int) -> int:
+        """Chunks of ``block`` up to the first whose end :class:`~sim.landing.GroundTracker`
+        takes for a takeoff (all of them if none is)."""
+        # samples are taken at the start of each stride: the end of chunk j is sample j + 1,
+        # the last chunk's end the final state
+        z = np.append(block.position_m[1:, 2], block.final_state.position_m[2])
+        n = math.ceil(block.n_steps / stride)
+        z = z[:n]
+        lifted = z - self.ground_alt_m > 0.1
+        contact_z = self.sim.ground_altitude_m
+        if contact_z is not None:
+            lifted &= z > contact_z  # the plant's contact puts the vehicle at exactly its z
+        first = np.flatnonzero(lifted)
+        return int(first[0]) + 1 if first.size else n
 
     def warm_up(self) -> None:
         """Compile (or load from numba's cache) the physics the loop steps, and leave the

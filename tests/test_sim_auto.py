@@ -467,3 +467,34 @@ def test_a_do_set_roi_item_turns_the_vehicle_toward_it_from_its_leg_on():
     # the mission is over: the vehicle keeps the heading it had
     v.step(1000, v.t_s)
     assert np.degrees(v.sim.state.euler_rad[2]) == pytest.approx(-90.0, abs=1.0)
+
+
+def _started_on_the_ground():
+    v = make_vehicle()
+    wire = Wire(v)
+    assert wire.upload(square_items(v, *SQUARE)) == mavlink.MAV_MISSION_ACCEPTED
+    assert v.arm().accepted
+    ack, _ = wire.command(mavlink.MAV_CMD_DO_SET_MODE, 1, mavlink.COPTER_MODE_AUTO)
+    assert ack.result == 0 and not v.ground.airborne
+    v.drain()
+    return v
+
+
+def test_a_batch_armed_on_the_ground_ends_at_the_chunk_that_lifts_off():
+    batched, single = _started_on_the_ground(), _started_on_the_ground()
+    blocks = []
+    while not batched.ground.airborne:
+        blocks.append(batched.step(25 * 20, batched.t_s, record_stride=20))
+    chunks = []
+    while not single.ground.airborne:
+        chunks.append(single.step(20, single.t_s, record_stride=20))
+    # cut short at the chunk that lifted off: the same time, state and samples as stepping
+    # chunk by chunk
+    assert blocks[-1].n_steps < 25 * 20 and all(b.n_steps == 500 for b in blocks[:-1])
+    assert batched.t_ns == single.t_ns and len(chunks) > 25
+    np.testing.assert_array_equal(batched.position_m, single.position_m)
+    np.testing.assert_array_equal(np.concatenate([b.position_m for b in blocks]),
+                                  np.concatenate([c.position_m for c in chunks]))
+    takeoffs = [[e.t_ns for e in v.drain()[1] if e.name == "takeoff"]
+                for v in (batched, single)]
+    assert takeoffs[0] == takeoffs[1] and len(takeoffs[0]) == 1
