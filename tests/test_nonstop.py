@@ -402,9 +402,14 @@ def test_a_non_stop_plan_file_without_integer_milliseconds_is_refused(non_stop_l
 
 @pytest.mark.slow
 def test_ridge_mission_repairs_a_curve_that_cuts_into_m_e(monkeypatch):
-    """Over the ridge of missions/bench_scene.laz the first curve cuts into M_E where the
-    descent starts: midpoints go in until the curve clears, and it still certifies."""
+    """Over the ridge of missions/bench_scene.laz, drag-free, the first curve cuts into M_E
+    where the descent starts: midpoints go in until the curve clears, and it still
+    certifies. (In the mission's drag the curve is timed for it and clears at once.)"""
+    import dataclasses
+
     mission = load_mission(ROOT / "missions" / "ridge.toml")
+    mission = dataclasses.replace(mission, environment=dataclasses.replace(
+        mission.environment, drag_n_s_m=0.0, drag_quadratic_n_s2_m2=0.0))
     emap = build_mission_map(mission)
     result = plan_mission_detailed(mission, emap, workers=1)
     ns = result.non_stop
@@ -424,3 +429,22 @@ def test_ridge_mission_repairs_a_curve_that_cuts_into_m_e(monkeypatch):
     with pytest.raises(PlanningError, match="still leaves the free space"):
         nonstop.time_non_stop(result.settings, result.grid, result.spatial.waypoints_m,
                               mission.frame)
+
+
+def test_the_allocation_flies_in_the_mission_drag_and_wind_per_unit_mass():
+    import dataclasses
+
+    from qpsfly.planning.nonstop import allocation_drag
+    from qpsfly.planning.temporal import TimingSettings
+
+    campus = load_mission(Path(__file__).resolve().parents[1] / "missions" / "ua_campus.toml")
+    settings = TimingSettings.from_mission(campus)
+    drag = allocation_drag(settings)
+    mass = settings.params.mass_kg
+    env = campus.environment
+    assert drag.linear_per_s == pytest.approx(env.drag_n_s_m / mass)
+    assert drag.quadratic_per_m == pytest.approx(env.drag_quadratic_n_s2_m2 / mass)
+    assert drag.wind_m_s == tuple(float(w) for w in env.wind_m_s)
+    still = dataclasses.replace(campus, environment=dataclasses.replace(
+        env, drag_n_s_m=0.0, drag_quadratic_n_s2_m2=0.0))
+    assert allocation_drag(TimingSettings.from_mission(still)) is None

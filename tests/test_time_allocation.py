@@ -6,10 +6,16 @@ import math
 import numpy as np
 import pytest
 
-from qpsfly.dynamics.limits import KinematicLimits, max_horizontal_accel, trajectory_extrema
+from qpsfly.dynamics.limits import (
+    AirDrag,
+    KinematicLimits,
+    max_horizontal_accel,
+    trajectory_extrema,
+)
 from qpsfly.dynamics.min_snap import min_snap_trajectory
-from qpsfly.dynamics.time_allocation import allocate_durations
+from qpsfly.dynamics.time_allocation import _tilt_need_in_drag, allocate_durations
 from qpsfly.errors import DynamicsError
+from qpsfly.planning.nonstop import subdivide
 
 LIMITS = KinematicLimits.defaults()
 A_MAX = max_horizontal_accel(LIMITS, None)
@@ -150,3 +156,72 @@ def test_bad_input(kwargs, message):
     args = {"waypoints_m": campus_like(), "limits": LIMITS, "a_max_m_s2": A_MAX} | kwargs
     with pytest.raises(DynamicsError, match=message):
         allocate_durations(**args)
+
+
+# the shipped missions' drag on the paper's 0.8 kg vehicle: c1 0.08 N s/m, c2 0.018 N s^2/m^2
+DRAG = AirDrag.of_plant(0.08, 0.018, 0.8)
+
+
+def _tilt_holds(a, v, need, drag, tan_max, g=9.81):
+    f = a + drag.scaled_accel(v, need)
+    return np.hypot(f[..., 0], f[..., 1]) <= tan_max * (g * need**2 + f[..., 2]) + 1e-12
+
+
+def test_tilt_need_in_drag_is_the_smallest_feasible_scale_in_calm_air_and_in_wind():
+    rng = np.random.default_rng(7)
+    v = rng.normal(size=(400, 3)) * [8.0, 8.0, 2.0]
+    a = rng.normal(size=(400, 3)) * 3.0
+    tan_max = math.tan(math.radians(35.0))
+    calm = _tilt_need_in_drag(v, a, tan_max, 9.81, DRAG)
+    assert np.all(_tilt_holds(a, v, calm, DRAG, tan_max))
+    moving = calm > 1e-3
+    assert moving.sum() > 300
+    # 1e-6 faster and the tilt breaks: the scale is the smallest (to float noise)
+    assert np.all(~_tilt_holds(a, v, calm * (1.0 - 1e-6), DRAG, tan_max)[moving])
+    # the bisection (the path taken in wind) agrees from above to its 0.04 %
+    barely = AirDrag(DRAG.linear_per_s, DRAG.quadratic_per_m, (1e-300, 0.0, 0.0))
+    bisected = _tilt_need_in_drag(v, a, tan_max, 9.81, barely)
+    np.testing.assert_allclose(bisected[moving], calm[moving], rtol=5e-4)
+    assert np.all(bisected[moving] >= calm[moving] * (1.0 - 1e-9))
+    windy = AirDrag(DRAG.linear_per_s, DRAG.quadratic_per_m, (4.0, -2.0, 0.0))
+    need = _tilt_need_in_drag(v, a, tan_max, 9.81, windy)
+    assert np.all(_tilt_holds(a, v, need, windy, tan_max))
+    assert np.all(~_tilt_holds(a, v, need * (1.0 - 1e-3), windy, tan_max)[need > 1e-2])
+    # without drag it is the drag-free closed form
+    still = AirDrag(0.0, 0.0)
+    free = np.sqrt(np.clip(np.hypot(a[:, 0], a[:, 1]) / tan_max - a[:, 2], 0.0, None) / 9.81)
+    np.testing.assert_allclose(_tilt_need_in_drag(v, a, tan_max, 9.81, still), free,
+                               rtol=1e-9, atol=1e-12)
+
+
+def _uniform_scale_in_drag(waypoints, durations_s, drag, tilt_max_deg):
+    """Smallest uniform stretch (to 1e-4) of ``durations_s`` whose drag tilt holds."""
+    lo, hi = 1.0, 4.0
+    while hi - lo > 1e-4:
+        mid = 0.5 * (lo + hi)
+        pp = min_snap_trajectory(waypoints, durations_s * mid)
+        if trajectory_extrema(pp, 0.01, drag=drag).tilt_deg <= tilt_max_deg:
+            hi = mid
+        else:
+            lo = mid
+    return hi
+
+
+def test_in_drag_the_tilt_holds_for_the_thrust_that_overcomes_it_and_beats_slowing_down():
+    # two 150 m legs at a right angle, in pieces of at most 13 m as the non-stop planner
+    # cuts them: the curve holds the speed limit along each leg
+    wp = subdivide(np.array([[0.0, 0.0, 750.0], [150.0, 0.0, 750.0], [150.0, 150.0, 750.0]]),
+                   13.0)
+    still = allocate_durations(wp, LIMITS, A_MAX)
+    pp = min_snap_trajectory(wp, still.durations_s)
+    # the drag-free allocation cannot be flown in this drag at 35 deg...
+    assert trajectory_extrema(pp, 0.01, drag=DRAG).tilt_deg > LIMITS.tilt_max_deg + 1.0
+    alloc = allocate_durations(wp, LIMITS, A_MAX, drag=DRAG)
+    # ... the drag-aware one can: its extrema are measured with the drag
+    ex = trajectory_extrema(min_snap_trajectory(wp, alloc.durations_s), 0.01, drag=DRAG)
+    assert ex == alloc.extrema
+    _assert_within(ex, LIMITS)
+    assert alloc.usage.tilt > 0.99
+    # and it is faster than the drag-free shape slowed down uniformly until it can
+    slowed = _uniform_scale_in_drag(wp, still.durations_s, DRAG, LIMITS.tilt_max_deg)
+    assert alloc.total_s < 0.97 * slowed * still.total_s

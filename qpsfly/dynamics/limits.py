@@ -6,7 +6,8 @@ left ``None`` is not configured and nothing checks it. :func:`trajectory_extrema
 the same four quantities on a :class:`~qpsfly.dynamics.trajectory.PiecewisePolynomial` by
 dense sampling, and :func:`max_horizontal_accel` is the horizontal acceleration the tilt
 limit and the thrust margin allow at hover lift (the ``a_max`` of the mission-time lower
-bound).
+bound). With an :class:`AirDrag` the tilt is that of the thrust the vehicle needs in the air
+(the reference's acceleration plus the drag it must overcome), as the plant flies it.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from qpsfly.dynamics.trajectory import PiecewisePolynomial
 from qpsfly.errors import DynamicsError
 
 __all__ = [
+    "AirDrag",
     "DEFAULT_CLIMB_RATE_MAX_M_S",
     "DEFAULT_DESCENT_RATE_MAX_M_S",
     "DEFAULT_HORIZONTAL_SPEED_MAX_M_S",
@@ -140,6 +142,55 @@ class TrajectoryExtrema:
     t_tilt_s: float
 
 
+@dataclass(frozen=True)
+class AirDrag:
+    """Body drag per unit mass on the air-relative velocity ``u = v - wind``.
+
+    The drag acceleration is ``-(linear + quadratic |u|) u``, as the plant applies it
+    (:mod:`qpsfly.dynamics.kernel`), so the thrust per unit mass a trajectory needs is
+    ``a + (linear + quadratic |u|) u + g e_U``.
+
+    Attributes
+    ----------
+    linear_per_s : float
+        c1 / m, 1/s, >= 0 (c1 in N s/m, m the total mass in kg).
+    quadratic_per_m : float
+        c2 / m, 1/m, >= 0 (c2 in N s^2/m^2).
+    wind_m_s : tuple of 3 floats
+        The air's ENU velocity, m/s.
+    """
+
+    linear_per_s: float
+    quadratic_per_m: float
+    wind_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self):
+        for name in ("linear_per_s", "quadratic_per_m"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float, np.floating)) and math.isfinite(v) and v >= 0.0):
+                raise DynamicsError(f"drag {name} must be finite and >= 0, got {v!r}")
+        wind = tuple(float(w) for w in self.wind_m_s)
+        if len(wind) != 3 or not all(math.isfinite(w) for w in wind):
+            raise DynamicsError(f"wind must be 3 finite ENU components, got {self.wind_m_s!r}")
+        object.__setattr__(self, "wind_m_s", wind)
+
+    @classmethod
+    def of_plant(cls, linear_n_s_m: float, quadratic_n_s2_m2: float, mass_kg: float,
+                 wind_m_s=(0.0, 0.0, 0.0)) -> AirDrag:
+        """From the plant's coefficients (N s/m, N s^2/m^2) and the total mass (kg)."""
+        return cls(float(linear_n_s_m) / mass_kg, float(quadratic_n_s2_m2) / mass_kg,
+                   tuple(wind_m_s))
+
+    def scaled_accel(self, v: np.ndarray, alpha) -> np.ndarray:
+        """``alpha^2`` times the drag the thrust must overcome on a trajectory slowed by
+        ``alpha`` (velocity ``v / alpha``), ``(..., 3)`` from ``v`` ``(..., 3)`` m/s and
+        ``alpha`` broadcastable to ``v.shape[:-1]``."""
+        alpha = np.asarray(alpha, dtype=float)[..., None]
+        u = v - alpha * np.asarray(self.wind_m_s)  # alpha * (air velocity of the slowed one)
+        return (self.linear_per_s * alpha + self.quadratic_per_m
+                * np.linalg.norm(u, axis=-1, keepdims=True)) * u
+
+
 def _check_sampling(dt_s: float, gravity: float) -> tuple[float, float]:
     dt = float(dt_s)
     g = float(gravity)
@@ -189,7 +240,8 @@ def sampled_velocity_acceleration(
 
 
 def trajectory_extrema(
-    trajectory: PiecewisePolynomial, dt_s: float = 0.01, gravity: float = GRAVITY_M_S2
+    trajectory: PiecewisePolynomial, dt_s: float = 0.01, gravity: float = GRAVITY_M_S2,
+    drag: AirDrag | None = None,
 ) -> TrajectoryExtrema:
     """Maximum horizontal speed, climb rate, descent rate and tilt, by dense sampling.
 
@@ -202,6 +254,8 @@ def trajectory_extrema(
         ``MIN_SAMPLES_PER_PIECE`` steps and both its ends.
     gravity : float
         m/s^2, for the thrust direction ``(a_E, a_N, g + a_U)``.
+    drag : AirDrag or None
+        With drag, the thrust direction is that of ``a + drag + g e_U``.
 
     Returns
     -------
@@ -211,6 +265,8 @@ def trajectory_extrema(
     if not np.isfinite(trajectory.t_end_s):
         raise DynamicsError("trajectory extrema need a trajectory with a finite end")
     t, v, a = sampled_velocity_acceleration(trajectory, dt)
+    if drag is not None:
+        a = a + drag.scaled_accel(v, 1.0)
     speed = np.hypot(v[:, 0], v[:, 1])
     tilt = np.degrees(np.arctan2(np.hypot(a[:, 0], a[:, 1]), g + a[:, 2]))
     i_s, i_c, i_d, i_t = (int(np.argmax(x)) for x in (speed, v[:, 2], -v[:, 2], tilt))

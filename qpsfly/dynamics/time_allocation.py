@@ -15,6 +15,9 @@ Time scaling is the key fact: with every duration times alpha the min-snap shape
 ``sqrt((|a_h| / tan(tilt_max) - a_U) / g)`` for the tilt (``|a_h| / (g alpha^2 + a_U)``
 falls with alpha), ``(|j| / j_max)^(1/3)`` for jerk. ``need(T)`` is scale-invariant
 (``need(c T) = need(T) / c``), so a shape T is worth ``max need(T) * sum(T)`` seconds.
+In drag (``drag``) the tilt needs the thrust that also overcomes the drag, which does not
+scale so: its need is bisected per sample (:func:`_tilt_need_in_drag`), ``worth`` and the
+stage-3 starting estimate become approximations, and the checks stay exact.
 
 Method, three stages:
 
@@ -46,11 +49,13 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from scipy.optimize import minimize
 
 from qpsfly.dynamics.limits import (
     GRAVITY_M_S2,
+    AirDrag,
     KinematicLimits,
     LimitUsage,
     TrajectoryExtrema,
@@ -127,9 +132,126 @@ class Allocation:
     certified: bool | None
 
 
+#: Bisection steps of the tilt need in drag and wind (log scale over a bracket of 2^10:
+#: 0.04 %).
+_DRAG_NEED_STEPS = 14
+#: Doublings of a sample's drag bracket before it counts as unflyable (need = inf).
+_DRAG_NEED_DOUBLINGS = 24
+
+
+def _tilt_need_in_drag(v: np.ndarray, a: np.ndarray, tan_max: float, gravity: float,
+                       drag: AirDrag) -> np.ndarray:
+    """Smallest time scale alpha (to 0.04 %, from above) at which the thrust of each sample
+    slowed by alpha, ``a / alpha^2 + drag(v / alpha) + g e_U``, is within the tilt limit.
+
+    Multiplied by alpha^2 the test is ``|f_h| <= tan_max (g alpha^2 + f_U)`` with ``f = a +
+    alpha^2 drag(v / alpha)`` (:meth:`AirDrag.scaled_accel`); feasible from the answer up
+    (slower flight needs less thrust, down to the hover in the wind). Drag breaks the time
+    scaling's invariance. In calm air ``f = A + alpha B`` (``A = a + quadratic |v| v``,
+    ``B = linear v``): the triangle inequality gives a feasible alpha in closed form, from
+    which safeguarded Newton steps on ``tan_max (g alpha^2 + f_U) - |f_h|`` come down to
+    the answer, never below it (compiled: it runs on every stage-2 evaluation). In wind alpha is bisected in log scale, from twice the
+    drag-free need doubled until feasible.
+    """
+    if not any(drag.wind_m_s):
+        return _tilt_need_calm(v, a, tan_max, gravity, drag)
+    start = _tilt_need_drag_free(a, tan_max, gravity)
+
+    def feasible(alpha):
+        f = a + drag.scaled_accel(v, alpha)
+        return np.hypot(f[..., 0], f[..., 1]) <= tan_max * (gravity * alpha * alpha + f[..., 2])
+
+    hi = np.maximum(2.0 * start, 1e-2)
+    for _ in range(_DRAG_NEED_DOUBLINGS):
+        bad = ~feasible(hi)
+        if not bad.any():
+            break
+        hi = np.where(bad, 2.0 * hi, hi)
+    else:
+        hi = np.where(feasible(hi), hi, np.inf)
+    lo = hi / 1024.0
+    finite = np.isfinite(hi)
+    for _ in range(_DRAG_NEED_STEPS):
+        mid = np.sqrt(lo * np.where(finite, hi, lo))
+        ok = feasible(mid)
+        hi = np.where(ok & finite, mid, hi)
+        lo = np.where(ok, lo, mid)
+    return hi
+
+
+def _tilt_need_drag_free(a: np.ndarray, tan_max: float, gravity: float) -> np.ndarray:
+    """The tilt's time scale without drag: ``sqrt((|a_h| / tan_max - a_U) / g)``."""
+    excess = np.hypot(a[..., 0], a[..., 1]) / tan_max - a[..., 2]
+    return np.sqrt(np.clip(excess, 0.0, None) / gravity)
+
+
+def _tilt_need_calm(v: np.ndarray, a: np.ndarray, tan_max: float, gravity: float,
+                    drag: AirDrag) -> np.ndarray:
+    """:func:`_tilt_need_in_drag` in calm air (see there), by :func:`_tilt_need_calm_kernel`."""
+    shape = v.shape[:-1]
+    out = np.empty(int(np.prod(shape)))
+    _tilt_need_calm_kernel(np.ascontiguousarray(v, dtype=float).reshape(-1, 3),
+                           np.ascontiguousarray(a, dtype=float).reshape(-1, 3),
+                           float(tan_max), float(gravity), float(drag.linear_per_s),
+                           float(drag.quadratic_per_m), out)
+    return out.reshape(shape)
+
+
+@numba.njit(cache=True)
+def _tilt_need_calm_kernel(v, a, tan_max, gravity, linear, quadratic, out):  # pragma: no cover
+    """Per sample (rows of ``v``, ``a``): alpha from the closed-form feasible bound, then
+    Newton steps on the margin ``m(alpha) = tan_max (g alpha^2 + f_U) - |f_h|`` (``f = A +
+    alpha B``) from above, each kept only if feasible, else the bracket [infeasible,
+    feasible] is halved; until a step or the bracket is below 1e-10 of alpha (at most 60
+    steps)."""
+    quad = tan_max * gravity
+    for i in range(v.shape[0]):
+        vx, vy, vz = v[i, 0], v[i, 1], v[i, 2]
+        v_h = math.sqrt(vx * vx + vy * vy)
+        q = quadratic * math.sqrt(vx * vx + vy * vy + vz * vz)
+        ax, ay, az = a[i, 0] + q * vx, a[i, 1] + q * vy, a[i, 2] + q * vz
+        bx, by, bz = linear * vx, linear * vy, linear * vz
+        if tan_max * az >= math.sqrt(ax * ax + ay * ay):
+            out[i] = 0.0  # feasible however fast (and so at every alpha)
+            continue
+        # |A_h + alpha B_h| <= |A_h| + alpha |B_h|: feasible from the larger root of
+        # tan g alpha^2 + (tan B_U - |B_h|) alpha + (tan A_U - |A_h|) (anywhere without one)
+        lin = tan_max * bz - linear * v_h
+        const = tan_max * az - math.sqrt(ax * ax + ay * ay)
+        disc = max(lin * lin - 4.0 * quad * const, 0.0)
+        alpha = max((math.sqrt(disc) - lin) / (2.0 * quad), 0.0)
+        below = 0.0
+        for _ in range(60):
+            if alpha <= 0.0:
+                break
+            fx, fy = ax + alpha * bx, ay + alpha * by
+            f_h = math.sqrt(fx * fx + fy * fy)
+            value = tan_max * (gravity * alpha * alpha + az + alpha * bz) - f_h
+            slope = tan_max * (2.0 * gravity * alpha + bz)
+            if f_h > 0.0:
+                slope -= (fx * bx + fy * by) / f_h
+            step = value / slope if slope > 0.0 else alpha
+            if step <= 1e-10 * alpha or alpha - below <= 1e-10 * alpha:
+                break  # at the root (value >= 0: alpha is feasible) or bracketed to it
+            trial = alpha - step
+            if not below < trial:
+                trial = 0.5 * (below + alpha)
+            fx, fy = ax + trial * bx, ay + trial * by
+            if tan_max * (gravity * trial * trial + az + trial * bz) >= math.sqrt(
+                    fx * fx + fy * fy):
+                alpha = trial  # never below the answer
+            else:
+                below = trial
+        out[i] = alpha
+
+
 def _need(v: np.ndarray, a: np.ndarray, j: np.ndarray | None, limits: KinematicLimits,
-          jerk_max: float | None, gravity: float) -> np.ndarray:
-    """Time scale each sample needs, ``(...,)`` from velocity / accel. / jerk ``(..., 3)``."""
+          jerk_max: float | None, gravity: float, drag: AirDrag | None = None) -> np.ndarray:
+    """Time scale each sample needs, ``(...,)`` from velocity / accel. / jerk ``(..., 3)``.
+
+    Without drag each need is exact and scale-invariant; the tilt need in ``drag`` is found
+    by :func:`_tilt_need_in_drag`.
+    """
     need = np.zeros(v.shape[:-1])
     if limits.horizontal_speed_max_m_s is not None:
         need = np.maximum(need, np.hypot(v[..., 0], v[..., 1]) / limits.horizontal_speed_max_m_s)
@@ -139,8 +261,8 @@ def _need(v: np.ndarray, a: np.ndarray, j: np.ndarray | None, limits: KinematicL
         need = np.maximum(need, -v[..., 2] / limits.descent_rate_max_m_s)
     if limits.tilt_max_deg is not None:
         tan_max = math.tan(math.radians(limits.tilt_max_deg))
-        excess = np.hypot(a[..., 0], a[..., 1]) / tan_max - a[..., 2]
-        need = np.maximum(need, np.sqrt(np.clip(excess, 0.0, None) / gravity))
+        need = np.maximum(need, _tilt_need_drag_free(a, tan_max, gravity) if drag is None
+                          else _tilt_need_in_drag(v, a, tan_max, gravity, drag))
     if jerk_max is not None and j is not None:
         need = np.maximum(need, np.cbrt(np.linalg.norm(j, axis=-1) / jerk_max))
     return need
@@ -160,9 +282,10 @@ def _normalised_vandermonde(n_samples: int) -> np.ndarray:
 class _Problem:
     """The waypoints, limits and sampling of one allocation, and its evaluation counter."""
 
-    def __init__(self, waypoints, limits, jerk_max, dt_s, gravity):
+    def __init__(self, waypoints, limits, jerk_max, dt_s, gravity, drag=None):
         self.waypoints = waypoints
         self.limits = limits
+        self.drag = drag
         self.jerk_max = jerk_max
         self.dt_s = dt_s
         self.gravity = gravity
@@ -182,20 +305,21 @@ class _Problem:
         j = None
         if self.jerk_max is not None:
             j = (b @ self.vander_t[2]).transpose(0, 2, 1) / t**3
-        return _need(v, a, j, self.limits, self.jerk_max, self.gravity).max(axis=1)
+        return _need(v, a, j, self.limits, self.jerk_max, self.gravity, self.drag).max(axis=1)
 
     def dense_need(self, durations_s: np.ndarray) -> float:
         """Max of ``need`` on the dense ``dt_s`` grid (the closed-form scale estimate)."""
         pp = min_snap_trajectory(self.waypoints, durations_s)
         _, v, a = sampled_velocity_acceleration(pp, self.dt_s)
         j = None if self.jerk_max is None else _jerk(pp, self.dt_s)
-        return float(np.max(_need(v, a, j, self.limits, self.jerk_max, self.gravity)))
+        return float(np.max(_need(v, a, j, self.limits, self.jerk_max, self.gravity,
+                                  self.drag)))
 
     def holds(self, durations_ms: np.ndarray) -> bool:
         """Every configured limit holds on the dense samples (the official measure)."""
         self.evaluations += 1
         pp = min_snap_trajectory(self.waypoints, durations_ms / 1000.0)
-        extrema = trajectory_extrema(pp, self.dt_s, self.gravity)
+        extrema = trajectory_extrema(pp, self.dt_s, self.gravity, self.drag)
         if limit_usage(extrema, self.limits).worst > 1.0:
             return False
         return self.jerk_max is None or float(
@@ -268,6 +392,7 @@ def allocate_durations(
     dt_s: float = 0.01,
     gravity: float = GRAVITY_M_S2,
     refine: bool = True,
+    drag: AirDrag | None = None,
 ) -> Allocation:
     """Whole-millisecond durations of the fastest limit-respecting min-snap trajectory found.
 
@@ -291,6 +416,10 @@ def allocate_durations(
         m/s^2.
     refine : bool
         Run stage 2 (False: the start shape, globally scaled).
+    drag : AirDrag or None
+        The air the vehicle flies in: the tilt limit then holds for the thrust that
+        overcomes it (every stage, and the returned ``extrema``); None: the reference's
+        own acceleration (the drag-free plant).
 
     Returns
     -------
@@ -319,7 +448,7 @@ def allocate_durations(
         raise DynamicsError(f"sample spacing must be finite and > 0 s, got {dt_s!r}")
     if not math.isfinite(g) or g <= 0.0:
         raise DynamicsError(f"gravity must be finite and > 0 m/s^2, got {gravity!r}")
-    problem = _Problem(wp, limits, jerk_max_m_s3, dt, g)
+    problem = _Problem(wp, limits, jerk_max_m_s3, dt, g, drag)
 
     # Stage 1: per-segment rest-to-rest times.
     delta = np.diff(wp, axis=0)
@@ -339,7 +468,7 @@ def allocate_durations(
 
     durations = ms / 1000.0
     durations.setflags(write=False)
-    extrema = trajectory_extrema(min_snap_trajectory(wp, durations), dt, g)
+    extrema = trajectory_extrema(min_snap_trajectory(wp, durations), dt, g, drag)
     total = float(np.sum(ms)) / 1000.0
     return Allocation(
         durations_s=durations,

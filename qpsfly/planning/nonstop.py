@@ -44,6 +44,7 @@ import numba
 import numpy as np
 
 from qpsfly.dynamics.limits import (
+    AirDrag,
     KinematicLimits,
     max_horizontal_accel,
     sample_times,
@@ -191,6 +192,15 @@ def allocation_limits(settings: TimingSettings) -> tuple[KinematicLimits, float]
     return limits, a_max
 
 
+def allocation_drag(settings: TimingSettings) -> AirDrag | None:
+    """The mission's drag and steady wind for the allocation's tilt, or None without drag."""
+    plant = settings.plant
+    if plant is None or (plant.linear_drag_n_s_m == 0.0 and plant.quadratic_drag_n_s2_m2 == 0.0):
+        return None
+    return AirDrag.of_plant(plant.linear_drag_n_s_m, plant.quadratic_drag_n_s2_m2,
+                            settings.params.mass_kg, plant.wind_m_s)
+
+
 def certify_trajectory(settings: TimingSettings, trajectory: PiecewisePolynomial,
                        *, record_stride: int | None = None):
     """test(T) of a whole curve: fly it from rest at its start to ``settle_s`` past its end.
@@ -302,7 +312,8 @@ def time_non_stop(settings: TimingSettings, grid: SearchGrid, waypoints_m, frame
         if progress is not None:
             progress(f"non-stop: {len(wp) - 1} segments, {inserted} midpoints inserted", 0.0)
         try:
-            alloc = allocate_durations(wp, limits, a_max, certify=certify)
+            alloc = allocate_durations(wp, limits, a_max, certify=certify,
+                                       drag=allocation_drag(settings))
         except DynamicsError as exc:
             raise PlanningError(f"non-stop timing: {exc}") from None
         traj = min_snap_trajectory(wp, alloc.durations_s)
