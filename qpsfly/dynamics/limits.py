@@ -21,12 +21,12 @@ from qpsfly.dynamics.trajectory import PiecewisePolynomial
 from qpsfly.errors import DynamicsError
 
 __all__ = [
-    "AirDrag",
     "DEFAULT_CLIMB_RATE_MAX_M_S",
     "DEFAULT_DESCENT_RATE_MAX_M_S",
     "DEFAULT_HORIZONTAL_SPEED_MAX_M_S",
     "DEFAULT_TILT_MAX_DEG",
     "GRAVITY_M_S2",
+    "AirDrag",
     "KinematicLimits",
     "LimitUsage",
     "TrajectoryExtrema",
