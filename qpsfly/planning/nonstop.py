@@ -10,11 +10,12 @@ identical polynomial with :func:`qpsfly.dynamics.min_snap.min_snap_trajectory`.
    its mean on a rest-to-rest segment); more pieces let the curve hold the speed limit
    along a long segment, which brought the campus curve from 1.60x to ~1.26x T_lb (20 m
    pieces). ``PIECE_M`` = 13 m comes from a scan of 10-30 m over the three benchmark
-   missions (``tools/bench_trajectory.py --piece-m``): the campus 1.24x T_lb without drag,
-   1.82x faster than full stop with it; the optimiser's local optimum is not monotone in
-   the piece length, so the scan, not a formula, sets it.
+   missions (``tools/bench_trajectory.py --piece-m``; the campus 1.24x T_lb without drag);
+   the optimiser's local optimum is not monotone in the piece length, so the scan, not a
+   formula, sets it.
 2. **Durations** from :func:`qpsfly.dynamics.time_allocation.allocate_durations` under the
-   mission's limits (tilt also capped by the thrust margin), whose final bisection honours
+   mission's limits (tilt also capped by the thrust margin; in the mission's drag and steady
+   wind, the tilt of the thrust that overcomes them), whose final bisection honours
    ``certify``: the *same* simulation as the full-stop ``test(T)``, run over the whole curve
    from rest at the start to ``settle_s`` after the goal (rotor bound, tracking bound and
    every configured kinematic limit on the flown state, in the mission's drag and wind).
