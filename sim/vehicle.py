@@ -338,8 +338,10 @@ class Vehicle:
             self._progress_route()
         self._check_fence()
         self._watchdogs(wall_s)
-        if self.touchdown.update(self.t_s, self.armed, float(np.linalg.norm(
-                self.reference_state()[1])), self._on_ground_now()):
+        # the reference's speed matters only to a landing (evaluating it costs a polynomial)
+        reference_speed = (float(np.linalg.norm(self.reference_state()[1]))
+                           if self.touchdown.landing and self.armed else math.inf)
+        if self.touchdown.update(self.t_s, self.armed, reference_speed, self._on_ground_now()):
             if self.ground.airborne:
                 self.ground.airborne = False
                 self._event("landed")
