@@ -17,10 +17,10 @@ the ground until the chunk that lifts off, found after the batch; never in GUIDE
 landing, a failsafe or gusts) up to ``_MAX_BATCH_CHUNKS`` chunks run in one
 ``Vehicle.step``, still sampled and bounded chunk by chunk
 (``Simulator.extrema_per_stride``), ending at the first chunk boundary at or after the
-next time the logic could act. The socket is
-polled between batches (a batch of 2 s of sim time takes 2-4 ms of wall time), and the
-streams, timed in sim time but capped at 50 Hz of wall time, are wall-capped at that speed
-anyway; so the log, the telemetry and the replies are those of chunk-by-chunk stepping.
+next time the logic could act. The socket is polled between batches (a batch of 2 s of
+sim time takes 2-4 ms of wall time), and the streams, timed in sim time but capped at
+50 Hz of wall time, are wall-capped at that speed anyway; so the log, the telemetry and
+the replies are those of chunk-by-chunk stepping.
 For ``_LINK_BUSY_S`` of wall time after a message arrives a step takes at most
 ``_LINK_BUSY_CHUNKS`` chunks (0.1 s of sim time, 0.1-0.2 ms of wall time), so a mission
 transfer runs at the ground's pace.

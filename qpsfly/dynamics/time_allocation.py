@@ -16,8 +16,8 @@ Time scaling is the key fact: with every duration times alpha the min-snap shape
 falls with alpha), ``(|j| / j_max)^(1/3)`` for jerk. ``need(T)`` is scale-invariant
 (``need(c T) = need(T) / c``), so a shape T is worth ``max need(T) * sum(T)`` seconds.
 In drag (``drag``) the tilt needs the thrust that also overcomes the drag, which does not
-scale so: its need is bisected per sample (:func:`_tilt_need_in_drag`), ``worth`` and the
-stage-3 starting estimate become approximations, and the checks stay exact.
+scale so: its need is found numerically per sample (:func:`_tilt_need_in_drag`), ``worth``
+and the stage-3 starting estimate become approximations, and the checks stay exact.
 
 Method, three stages:
 
@@ -150,8 +150,8 @@ def _tilt_need_in_drag(v: np.ndarray, a: np.ndarray, tan_max: float, gravity: fl
     scaling's invariance. In calm air ``f = A + alpha B`` (``A = a + quadratic |v| v``,
     ``B = linear v``): the triangle inequality gives a feasible alpha in closed form, from
     which safeguarded Newton steps on ``tan_max (g alpha^2 + f_U) - |f_h|`` come down to
-    the answer, never below it (compiled: it runs on every stage-2 evaluation). In wind alpha is bisected in log scale, from twice the
-    drag-free need doubled until feasible.
+    the answer, never below it (compiled: it runs on every stage-2 evaluation). In wind
+    alpha is bisected in log scale, from twice the drag-free need doubled until feasible.
     """
     if not any(drag.wind_m_s):
         return _tilt_need_calm(v, a, tan_max, gravity, drag)
@@ -198,7 +198,7 @@ def _tilt_need_calm(v: np.ndarray, a: np.ndarray, tan_max: float, gravity: float
 
 
 @numba.njit(cache=True)
-def _tilt_need_calm_kernel(v, a, tan_max, gravity, linear, quadratic, out):  # pragma: no cover
+def _tilt_need_calm_kernel(v, a, tan_max, gravity, linear, quadratic, out):
     """Per sample (rows of ``v``, ``a``): alpha from the closed-form feasible bound, then
     Newton steps on the margin ``m(alpha) = tan_max (g alpha^2 + f_U) - |f_h|`` (``f = A +
     alpha B``) from above, each kept only if feasible, else the bracket [infeasible,
