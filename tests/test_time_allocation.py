@@ -2,6 +2,7 @@
 
 import itertools
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -187,6 +188,16 @@ def test_tilt_need_in_drag_is_the_smallest_feasible_scale_in_calm_air_and_in_win
     need = _tilt_need_in_drag(v, a, tan_max, 9.81, windy)
     assert np.all(_tilt_holds(a, v, need, windy, tan_max))
     assert np.all(~_tilt_holds(a, v, need * (1.0 - 1e-3), windy, tan_max)[need > 1e-2])
+    # hovering in a wind it cannot hover in at this tilt: no scale is enough
+    gale = AirDrag(DRAG.linear_per_s, DRAG.quadratic_per_m, (30.0, 0.0, 0.0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        hover = np.zeros((4, 3))
+        assert np.all(np.isinf(_tilt_need_in_drag(hover, hover, tan_max, 9.81, gale)))
+        # and a duration SLSQP may try, a sample at 1e10 m/s, gets its (finite) scale
+        fast = _tilt_need_in_drag(v * 1e9, a * 1e9, tan_max, 9.81, windy)
+    assert np.all(np.isfinite(fast)) and np.all(_tilt_holds(a * 1e9, v * 1e9, fast, windy,
+                                                             tan_max))
     # without drag it is the drag-free closed form
     still = AirDrag(0.0, 0.0)
     free = np.sqrt(np.clip(np.hypot(a[:, 0], a[:, 1]) / tan_max - a[:, 2], 0.0, None) / 9.81)

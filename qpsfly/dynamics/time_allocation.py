@@ -135,8 +135,9 @@ class Allocation:
 #: Bisection steps of the tilt need in drag and wind (log scale over a bracket of 2^10:
 #: 0.04 %).
 _DRAG_NEED_STEPS = 14
-#: Doublings of a sample's drag bracket before it counts as unflyable (need = inf).
-_DRAG_NEED_DOUBLINGS = 24
+#: Doublings of a sample's drag bracket before it counts as unflyable (need = inf); SLSQP
+#: may try durations that put samples at 1e10 m/s.
+_DRAG_NEED_DOUBLINGS = 64
 
 
 def _tilt_need_in_drag(v: np.ndarray, a: np.ndarray, tan_max: float, gravity: float,
@@ -145,8 +146,10 @@ def _tilt_need_in_drag(v: np.ndarray, a: np.ndarray, tan_max: float, gravity: fl
     slowed by alpha, ``a / alpha^2 + drag(v / alpha) + g e_U``, is within the tilt limit.
 
     Multiplied by alpha^2 the test is ``|f_h| <= tan_max (g alpha^2 + f_U)`` with ``f = a +
-    alpha^2 drag(v / alpha)`` (:meth:`AirDrag.scaled_accel`); feasible from the answer up
-    (slower flight needs less thrust, down to the hover in the wind). Drag breaks the time
+    alpha^2 drag(v / alpha)`` (:meth:`AirDrag.scaled_accel`), taken to be feasible from the
+    answer up (slower flight needs less thrust, down to the hover in the wind; with a
+    tailwind near the wind's speed a slower vehicle meets more air, so there the answer is
+    only a shaping estimate: the dense check and the simulation stay exact). Drag breaks the time
     scaling's invariance. In calm air ``f = A + alpha B`` (``A = a + quadratic |v| v``,
     ``B = linear v``): the triangle inequality gives a feasible alpha in closed form, from
     which safeguarded Newton steps on ``tan_max (g alpha^2 + f_U) - |f_h|`` come down to
@@ -167,16 +170,15 @@ def _tilt_need_in_drag(v: np.ndarray, a: np.ndarray, tan_max: float, gravity: fl
         if not bad.any():
             break
         hi = np.where(bad, 2.0 * hi, hi)
-    else:
-        hi = np.where(feasible(hi), hi, np.inf)
+    flyable = feasible(hi)  # else not even hovering in the wind holds the tilt
+    hi = np.where(flyable, hi, 1.0)  # (a finite stand-in, never returned)
     lo = hi / 1024.0
-    finite = np.isfinite(hi)
     for _ in range(_DRAG_NEED_STEPS):
-        mid = np.sqrt(lo * np.where(finite, hi, lo))
+        mid = np.sqrt(lo * hi)
         ok = feasible(mid)
-        hi = np.where(ok & finite, mid, hi)
+        hi = np.where(ok, mid, hi)
         lo = np.where(ok, lo, mid)
-    return hi
+    return np.where(flyable, hi, np.inf)
 
 
 def _tilt_need_drag_free(a: np.ndarray, tan_max: float, gravity: float) -> np.ndarray:
@@ -211,11 +213,10 @@ def _tilt_need_calm_kernel(v, a, tan_max, gravity, linear, quadratic, out):
         q = quadratic * math.sqrt(vx * vx + vy * vy + vz * vz)
         ax, ay, az = a[i, 0] + q * vx, a[i, 1] + q * vy, a[i, 2] + q * vz
         bx, by, bz = linear * vx, linear * vy, linear * vz
-        if tan_max * az >= math.sqrt(ax * ax + ay * ay):
-            out[i] = 0.0  # feasible however fast (and so at every alpha)
-            continue
         # |A_h + alpha B_h| <= |A_h| + alpha |B_h|: feasible from the larger root of
-        # tan g alpha^2 + (tan B_U - |B_h|) alpha + (tan A_U - |A_h|) (anywhere without one)
+        # tan g alpha^2 + (tan B_U - |B_h|) alpha + (tan A_U - |A_h|) (anywhere without one);
+        # right of the margin's largest root it is convex wherever |f_h| > |B_h|^2 / (2 tan
+        # g) (a few cm/s^2), so Newton from there does not step over that root
         lin = tan_max * bz - linear * v_h
         const = tan_max * az - math.sqrt(ax * ax + ay * ay)
         disc = max(lin * lin - 4.0 * quad * const, 0.0)
