@@ -188,6 +188,16 @@ def test_tilt_need_in_drag_is_the_smallest_feasible_scale_in_calm_air_and_in_win
     need = _tilt_need_in_drag(v, a, tan_max, 9.81, windy)
     assert np.all(_tilt_holds(a, v, need, windy, tan_max))
     assert np.all(~_tilt_holds(a, v, need * (1.0 - 1e-3), windy, tan_max)[need > 1e-2])
+    # feasible however fast (alpha -> 0) but not at every scale: the answer is the largest
+    # root of the margin. Climbing hard at 15 m/s east, the margin is the quadratic
+    # 0.7 g alpha^2 - c1/m 15 alpha + (0.7 a_U - c2/m 15^2) (drag and thrust in one line)
+    t07 = 0.7
+    a_up = (DRAG.quadratic_per_m * 225.0 + 0.01) / t07
+    dip = _tilt_need_in_drag(np.array([[15.0, 0.0, 0.0]]), np.array([[0.0, 0.0, a_up]]), t07,
+                             9.81, DRAG)
+    q, lin = t07 * 9.81, -DRAG.linear_per_s * 15.0
+    root = (-lin + math.sqrt(lin * lin - 4.0 * q * 0.01)) / (2.0 * q)
+    assert dip[0] == pytest.approx(root, rel=1e-9) and root > 0.2
     # hovering in a wind it cannot hover in at this tilt: no scale is enough
     gale = AirDrag(DRAG.linear_per_s, DRAG.quadratic_per_m, (30.0, 0.0, 0.0))
     with warnings.catch_warnings():
