@@ -79,8 +79,10 @@ def test_a_start_above_the_terrain_flies_a_level_leg_and_descends_below_it(tmp_p
 
     log = tmp_path / "run.mcap"
     port = free_udp_port()
-    # paced: at --speedup max this flight once ended with a commanded rotor speed of -29 rad/s
-    # at its final stop (+26 in every other run), a wall-timing interaction not understood yet
+    # the commanded rotor minimum of this flight is +26 or -29 rad/s, by the float rounding of
+    # its start time: at the knot between the first two full-stop legs the step evaluates the
+    # end of leg 1 or the start of leg 2, whose snaps differ, and test(T) certifies each leg
+    # from rest, not from the end of the one before (pacing it does not remove that)
     with SitlProcess(port, 51, mission=mission, log_path=log, speedup="20") as sitl:
         sitl.wait_ready()
         r = _fly(tmp_path / "plan.json", sitl, 51)
