@@ -109,7 +109,8 @@ class Allocation:
     evaluations : int
         Min-snap solves with a limit check, all stages.
     extrema : TrajectoryExtrema
-        Of the returned trajectory.
+        Of the returned trajectory; with ``drag``, its tilt is that of the thrust that also
+        overcomes the drag.
     usage : LimitUsage
         Of the returned trajectory (every configured ratio <= 1).
     jerk_max_m_s3 : float or None
