@@ -25,12 +25,13 @@ from qpsfly.mission import load_mission
 from qpsfly.telemetry.check import CheckStatus
 from qpsfly.terrain import ElevationMap, build_mission_map
 
-#: A light wind in a little drag and a payload known to +-10 %: the hop's plan is timed at
-#: the rotor-speed bound, so some runs break it and some do not.
+#: A light wind in a little drag and a payload known to 6 % (one sigma, 0.05 kg of 0.8):
+#: the hop's plan is timed at the rotor-speed bound, so some runs break it and some do not
+#: (4 of the 20 seeds here).
 SPREAD = ["--drag-n-s-m", "0.005", "--drag-quadratic-n-s2-m2", "0", "--wind-std-m-s", "1.0",
-          "--payload-mass-std-kg", "0.03"]
+          "--payload-mass-std-kg", "0.05"]
 SPREAD_KW = {"drag_n_s_m": 0.005, "drag_quadratic_n_s2_m2": 0.0, "wind_std_m_s": 1.0,
-             "payload_mass_std_kg": 0.03}
+             "payload_mass_std_kg": 0.05}
 
 
 def run(argv) -> tuple[int, str, str]:
@@ -197,6 +198,20 @@ def test_wilson_interval_known_values():
     assert all(math.isnan(v) for v in mc.wilson_interval(0, 0))
     with pytest.raises(ValueError):
         mc.wilson_interval(3, 2)
+
+
+def test_a_summary_with_an_unbounded_break_writes_valid_json():
+    # a diverged run's margin is -inf: summary.json (no nan or inf in JSON) says "-inf"
+    cond = mc.CONDITIONS[0]
+    broke = mc.ConditionSummary(cond, mc.ConditionStatus.MEASURED, 1, 2, 0.5, 0.09, 0.91,
+                                -math.inf)
+    unmeasured = mc.ConditionSummary(cond, mc.ConditionStatus.NOT_CONFIGURED, 0, 0,
+                                     math.nan, math.nan, math.nan, math.nan)
+    doc = mc.MonteCarloSummary(2, (broke, unmeasured), broke).to_dict()
+    back = json.loads(json.dumps(doc, allow_nan=False))
+    assert back["conditions"][0]["worst_margin"] == "-inf" and back["any"]["fraction"] == 0.5
+    assert back["conditions"][1]["worst_margin"] is None
+    assert back["conditions"][1]["wilson_95"] == [None, None]
 
 
 def test_run_seeds_are_spawned_children_by_index():

@@ -23,7 +23,7 @@ from qpsfly.app.cli import main
 from qpsfly.formats.plan_json import read_plan
 from qpsfly.frames import LocalFrame, quantise_enu_for_wire
 from qpsfly.mission import load_mission
-from qpsfly.planning.temporal import TimingSettings, leg_test
+from qpsfly.planning.temporal import TimingSettings, certify_chain, leg_test
 
 REPO = Path(__file__).resolve().parents[1]
 # the paper's configuration (full stops, no drag, no limits): this test times each sigma_3
@@ -75,14 +75,18 @@ def test_campus_plan_end_to_end(tmp_path):
     assert "Latitude" in proc.stdout and "utm x" in proc.stdout and "t_n (s)" in proc.stdout
     assert sum(1 for line in proc.stdout.splitlines() if "°" in line) == plan.n_waypoints
 
-    # Every leg passes its own test when re-simulated, with the recorded maxima.
+    # Every leg passes its own test when re-simulated from rest, and the whole chain flown
+    # as one flight holds with the recorded maxima (each leg's span of that flight).
     settings = TimingSettings.from_mission(mission)
     for n, leg in enumerate(plan.legs):
         a, b = plan.positions_enu[n], plan.positions_enu[n + 1]
-        again = leg_test(settings, a, b, leg.duration_s)
-        assert again.valid, (n, again)
-        assert again.max_rotor_speed_rad_s == pytest.approx(leg.max_rotor_speed, rel=1e-9)
-        assert again.max_tracking_error_m == pytest.approx(leg.max_tracking_error, rel=1e-9)
+        assert leg_test(settings, a, b, leg.duration_s).valid, n
+    flown = certify_chain(settings, plan.positions_enu, [leg.duration_s for leg in plan.legs])
+    assert flown.stretches == (0,) * len(plan.legs) and flown.flights == 1
+    for leg, span in zip(plan.legs, flown.legs, strict=True):
+        assert span.valid
+        assert span.max_rotor_speed_rad_s == pytest.approx(leg.max_rotor_speed, rel=1e-9)
+        assert span.max_tracking_error_m == pytest.approx(leg.max_tracking_error, rel=1e-9)
         assert leg.max_rotor_speed <= mission.safety.rotor_speed_max_rad_s
         assert leg.max_tracking_error <= mission.safety.delta_m
 

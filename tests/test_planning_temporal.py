@@ -130,3 +130,81 @@ def test_microscopic_leg_terminates():
     timing = time_leg(s, A, b)
     assert timing.accepted.valid and timing.duration_s > 0
     assert len(timing.tests) < 20
+
+
+# Three legs each valid from rest (Algorithm 2's durations), found by a seeded search of
+# random chains: flown as one flight, the step at the knot into the third leg commands a
+# negative rotor speed (the chain's state there is not the rest test(T) starts from).
+CHAIN = np.array([[0.0, 0.0, 50.0], [-19.32, -9.45, 52.35], [-22.46, -17.17, 50.44],
+                  [-24.91, -7.2, 52.29]])
+CHAIN_DURATIONS = [quantise_duration(d) for d in (3.071, 2.167, 2.301)]
+
+
+def _fly_chain(s: TimingSettings, durations, t0_s: float = 0.0):
+    from qpsfly.dynamics import PiecewisePolynomial, simulate
+    from qpsfly.planning.temporal import safety_limits
+
+    knots = t0_s + np.concatenate([[0.0], np.cumsum(durations)])
+    traj = PiecewisePolynomial.from_waypoints(CHAIN, knots)
+    return simulate(s.params, traj, t_end_s=knots[-1] + s.settle_s, limits=safety_limits(s),
+                    record_stride=1)
+
+
+def test_a_chain_of_legs_valid_from_rest_that_fails_as_flown_is_stretched_until_it_holds():
+    from qpsfly.planning.temporal import certify_chain
+
+    s = settings()
+    assert all(leg_test(s, CHAIN[n], CHAIN[n + 1], d).valid
+               for n, d in enumerate(CHAIN_DURATIONS))
+    flown = _fly_chain(s, CHAIN_DURATIONS)
+    first = flown.violations[0]
+    assert first.kind == "rotor_speed_low" and first.time_s == pytest.approx(5.238, abs=1e-9)
+
+    cert = certify_chain(s, CHAIN, CHAIN_DURATIONS)
+    assert cert.stretches == (0, 0, 1) and cert.flights == 2
+    assert cert.durations_s[:2] == tuple(CHAIN_DURATIONS[:2])
+    assert cert.durations_s[2] == quantise_duration(CHAIN_DURATIONS[2] * (1 + s.delta_t))
+    again = _fly_chain(s, cert.durations_s)
+    assert again.ok and again.min_rotor_speed_rad_s >= 0.0
+    # per-leg spans of the same flight: the hold at the goal counts to the last leg
+    assert [t.valid for t in cert.legs] == [True, True, True]
+    assert min(t.min_rotor_speed_rad_s for t in cert.legs) == pytest.approx(
+        again.rotor_command_rad_s[:-1].min(), abs=1e-9)
+    assert max(t.max_tracking_error_m for t in cert.legs) <= s.tracking_error_max_m
+
+
+def test_a_chain_that_holds_as_flown_keeps_its_durations():
+    from qpsfly.planning.temporal import certify_chain
+
+    s = settings()
+    cert = certify_chain(s, CHAIN[:3], CHAIN_DURATIONS[:2])
+    assert cert.durations_s == tuple(CHAIN_DURATIONS[:2]) and cert.stretches == (0, 0)
+    assert cert.flights == 1
+    with pytest.raises(PlanningError, match="N - 1 durations"):
+        certify_chain(s, CHAIN, CHAIN_DURATIONS[:2])
+
+
+def test_a_leg_that_still_fails_at_twice_its_duration_is_a_planning_error(monkeypatch):
+    from qpsfly.planning import temporal
+
+    monkeypatch.setattr(temporal, "CHAIN_STRETCH_MAX", 1.04)  # no room for one stretch
+    with pytest.raises(PlanningError, match=r"leg 3 .* fails when flown after the leg before"):
+        temporal.certify_chain(settings(), CHAIN, CHAIN_DURATIONS)
+
+
+def test_a_step_at_a_knot_takes_the_next_leg_whatever_the_start_time():
+    # in float seconds 0.3 + 3.071 rounds above the step time 0.3 s + 3071 ms (and
+    # 0.44 + 5.238 above its step); on the ns clock the knots are exact, so the step there
+    # evaluates the next leg's start in every run, and the flight is the same
+    s = settings()
+    starts = (0.0, 0.3, 0.44)
+    runs = [_fly_chain(s, CHAIN_DURATIONS, t0) for t0 in starts]
+    for t0, r in zip(starts, runs, strict=True):
+        k = int(np.argmin(np.abs(r.t_s - (t0 + CHAIN_DURATIONS[0]))))
+        assert round((r.t_s[k] - t0) * 1000) == 3071
+        np.testing.assert_allclose(r.reference[k, 1:4], 0.0, atol=1e-9)  # at rest to the jerk
+        np.testing.assert_allclose(r.reference[k, 4], runs[0].reference[k, 4], rtol=1e-6)
+        assert np.dot(r.reference[k, 4], CHAIN[2] - CHAIN[1]) > 0.0  # leg 2 pushes off
+        assert r.violations and r.violations[0].time_s - t0 == pytest.approx(5.238, abs=1e-6)
+        assert r.min_rotor_speed_rad_s == pytest.approx(runs[0].min_rotor_speed_rad_s,
+                                                        abs=1e-6)

@@ -79,10 +79,10 @@ def test_a_start_above_the_terrain_flies_a_level_leg_and_descends_below_it(tmp_p
 
     log = tmp_path / "run.mcap"
     port = free_udp_port()
-    # the commanded rotor minimum of this flight is +26 or -29 rad/s, by the float rounding of
-    # its start time: at the knot between the first two full-stop legs the step evaluates the
-    # end of leg 1 or the start of leg 2, whose snaps differ, and test(T) certifies each leg
-    # from rest, not from the end of the one before (pacing it does not remove that)
+    # the flight does not depend on the sim time it starts at: the knots are on the ns clock
+    # (with float-second knots the step at the first knot took the end of leg 1 or the start
+    # of leg 2 by rounding, and one of the two commanded -29 rad/s), and the plan was flown
+    # as one chain before it was accepted
     with SitlProcess(port, 51, mission=mission, log_path=log, speedup="20") as sitl:
         sitl.wait_ready()
         r = _fly(tmp_path / "plan.json", sitl, 51)

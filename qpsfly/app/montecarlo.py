@@ -872,7 +872,9 @@ class ConditionSummary:
     fraction, low, high : float
         failures / runs and its Wilson 95 % interval (nan unless measured).
     worst_margin : float
-        The smallest normalised margin over the runs (nan unless measured).
+        The smallest normalised margin over the runs (nan unless measured; -inf when a run
+        broke the condition without bound: it did not complete, or its state went
+        non-finite). ``summary.json`` writes nan as null and -inf as the string "-inf".
     """
 
     condition: Condition
@@ -909,8 +911,11 @@ class MonteCarloSummary:
 
     def to_dict(self) -> dict:
         def one(s: ConditionSummary) -> dict:
-            def num(v: float) -> float | None:
-                return None if math.isnan(v) else v
+            def num(v: float) -> float | str | None:
+                # JSON has no nan or inf: null is "not measured", "-inf" an unbounded break
+                if math.isnan(v):
+                    return None
+                return v if math.isfinite(v) else ("-inf" if v < 0 else "inf")
             return {"condition": s.condition.name, "asserts": s.condition.label,
                     "status": s.status.value, "failures": s.failures, "runs": s.runs,
                     "fraction": num(s.fraction), "wilson_95": [num(s.low), num(s.high)],

@@ -293,7 +293,10 @@ class _Trajectory:
 
     def __init__(self, trajectory: PiecewisePolynomial):
         self.source = trajectory
-        self.breaks = np.ascontiguousarray(trajectory.breaks_s, dtype=float)
+        # Knots on the integer-ns clock: the kernel compares them with t_ns * 1e-9, so a
+        # step exactly at a knot always takes the next piece, whatever the float rounding
+        # of the knot's seconds (a plan started at any sim time flies the same steps).
+        self.breaks = np.rint(np.asarray(trajectory.breaks_s, dtype=float) * 1e9) * 1e-9
         self.dcoeffs = trajectory.derivative_coeffs()
         self.cursor = 0
 

@@ -14,7 +14,7 @@ import itertools
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -31,7 +31,7 @@ from qpsfly.planning.simplify import (
     min_time_indices,
     simplify_indices,
 )
-from qpsfly.planning.temporal import LegTiming, TimingSettings, time_legs
+from qpsfly.planning.temporal import LegTiming, TimingSettings, certify_chain, time_legs
 
 __all__ = [
     "MissionPlanning",
@@ -402,24 +402,29 @@ def plan_mission_detailed(
         return _plan_non_stop(mission, elevation_map, grid, spatial, settings, timings, t2,
                               progress, corridor)
     legs = time_legs(settings, spatial.waypoints_m, workers=workers, progress=on_leg)
+    # each leg was timed from rest; the vehicle flies it from the end of the one before
+    chain = certify_chain(settings, spatial.waypoints_m, [leg.duration_s for leg in legs])
+    legs = [leg if k == 0 else replace(leg, duration_s=chain.durations_s[n])
+            for n, (leg, k) in enumerate(zip(legs, chain.stretches, strict=True))]
     timings["temporal_s"] = time.perf_counter() - t2
 
-    durations = np.array([leg.duration_s for leg in legs])
+    durations = np.array(chain.durations_s)
     arrival = np.concatenate([[0.0], np.cumsum(durations)])
     plan_legs = tuple(
         Leg(
             duration_s=leg.duration_s,
             length_m=leg.length_m,
-            max_rotor_speed=leg.accepted.max_rotor_speed_rad_s,
-            max_tracking_error=leg.accepted.max_tracking_error_m,
-            min_rotor_speed=leg.accepted.min_rotor_speed_rad_s,
+            max_rotor_speed=flown.max_rotor_speed_rad_s,
+            max_tracking_error=flown.max_tracking_error_m,
+            min_rotor_speed=flown.min_rotor_speed_rad_s,
         )
-        for leg in legs
+        for leg, flown in zip(legs, chain.legs, strict=True)
     )
     parameters = _common_parameters(mission, grid, spatial, settings, corridor)
     parameters.update({
         "temporal": {
-            "algorithm": "bisection (Algorithm 2), test(T) = simulate one sigma_3 leg from rest",
+            "algorithm": "bisection (Algorithm 2), test(T) = simulate one sigma_3 leg from rest; "
+                         "then the chain flown as one flight, a failing leg stretched",
             "guess": settings.guess.value,
             "delta_t": settings.delta_t,
             "rate_hz": settings.rate_hz,
@@ -427,6 +432,7 @@ def plan_mission_detailed(
             "plant": _plant_dict(settings),
             "tests_per_leg": [len(leg.tests) for leg in legs],
             "lower_bounds_s": [leg.lower_bound_s for leg in legs],
+            "chain_stretches": list(chain.stretches),
         },
     })
     plan = Plan(

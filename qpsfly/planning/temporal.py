@@ -37,6 +37,8 @@ from qpsfly.dynamics import (
     PlantOptions,
     QPSParams,
     SafetyLimits,
+    Simulator,
+    VehicleState,
     simulate,
 )
 from qpsfly.dynamics.limits import KinematicLimits
@@ -44,10 +46,12 @@ from qpsfly.errors import PlanningError
 
 __all__ = [
     "SIGMA3_MAX_ACCEL",
+    "ChainCertificate",
     "Guess",
     "LegTest",
     "LegTiming",
     "TimingSettings",
+    "certify_chain",
     "leg_test",
     "safety_limits",
     "thrust_lower_bound_s",
@@ -408,6 +412,112 @@ def time_leg(
             t_min = t_mid
         t_mid = q(0.5 * (t_max + t_min))
     return LegTiming(t_max, t_min, length, best, tuple(tests))
+
+
+#: The most a chain certification stretches one leg, as a factor of its bisected duration.
+CHAIN_STRETCH_MAX = 2.0
+
+
+@dataclass(frozen=True)
+class ChainCertificate:
+    """A full-stop chain flown as the vehicle flies it (:func:`certify_chain`).
+
+    Attributes
+    ----------
+    durations_s : tuple of float
+        Leg durations that passed, seconds (whole :data:`DURATION_QUANTUM_S`); equal to
+        the input where no leg was stretched.
+    stretches : tuple of int
+        How many times each leg was stretched by ``1 + delta_t``.
+    legs : tuple of LegTest
+        Each leg's span of the chained flight (the hold at the goal counts to the last
+        leg): its maxima are those of the flight, not of the leg flown from rest.
+    flights : int
+        Chain simulations started (1 plus one per stretch).
+    """
+
+    durations_s: tuple[float, ...]
+    stretches: tuple[int, ...]
+    legs: tuple[LegTest, ...]
+    flights: int
+
+
+def certify_chain(settings: TimingSettings, positions_m, durations_s) -> ChainCertificate:
+    """Fly a full-stop chain of sigma_3 legs as one flight and stretch any leg that fails.
+
+    test(T) flies each leg from rest; the vehicle flies leg n from the state leg n - 1
+    ends in. At a knot the leg ends at rest only to the jerk: the snap jumps, and the
+    tracking residual of the leg before is not zero, so a leg certified at the margin from
+    rest can break it when entered from a real flight. This flies the chain from rest at
+    its first waypoint, every leg straight after the one before, the knots on the
+    simulator's integer-ns clock (the step at a knot takes the next leg, as in the
+    vehicle), then ``settle_s`` of hold at the goal, with test(T)'s limits. A leg whose
+    span breaks one is stretched by ``1 + delta_t`` and the flight resumes from that leg's
+    start, until every span holds.
+
+    Parameters
+    ----------
+    settings : TimingSettings
+    positions_m : array_like, shape (N, 3)
+        Waypoints, metres ENU.
+    durations_s : array_like, shape (N - 1,)
+        Leg durations, seconds (e.g. Algorithm 2's, :func:`time_legs`).
+
+    Returns
+    -------
+    ChainCertificate
+
+    Raises
+    ------
+    PlanningError
+        A leg still fails at :data:`CHAIN_STRETCH_MAX` times its duration.
+    """
+    pts = np.asarray(positions_m, float)
+    given = [quantise_duration(float(d)) for d in np.asarray(durations_s, float)]
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(given) != len(pts) - 1 or not given:
+        raise PlanningError("a chain needs N >= 2 waypoints (N, 3) and N - 1 durations")
+    durations = list(given)
+    stretches = [0] * len(durations)
+    sim = Simulator(settings.params, rate_hz=settings.rate_hz, law=settings.control_law,
+                    plant=settings.plant, limits=safety_limits(settings),
+                    initial_state=VehicleState.at_rest(pts[0], settings.params),
+                    armed=True, disturbance_observer_rad_s=settings.disturbance_observer_rad_s)
+    dt_ns = sim.dt_ns
+    flights = 1
+
+    def knots_ns() -> np.ndarray:
+        ms = np.rint(np.asarray(durations) / DURATION_QUANTUM_S).astype(np.int64)
+        return np.concatenate([[0], np.cumsum(ms)]) * round(DURATION_QUANTUM_S * 1e9)
+
+    def reference() -> PiecewisePolynomial:
+        return PiecewisePolynomial.from_waypoints(pts, knots_ns() * 1e-9)
+
+    sim.set_reference(reference())
+    tests: list[LegTest] = []
+    n = 0
+    while n < len(durations):
+        knots = knots_ns()
+        start = sim.snapshot()
+        last = n == len(durations) - 1
+        end_ns = knots[n + 1] + (round(settings.settle_s * 1e9) if last else 0)
+        res = sim.advance(-(-(end_ns - sim.t_ns) // dt_ns), record_stride=1 << 30)
+        if res.ok:
+            tests.append(LegTest.of(durations[n], res))
+            n += 1
+            continue
+        stretched = quantise_duration(durations[n] * (1.0 + settings.delta_t))
+        if stretched > CHAIN_STRETCH_MAX * given[n] + DURATION_QUANTUM_S:
+            raise PlanningError(
+                f"leg {n + 1} ({pts[n].round(2).tolist()} -> {pts[n + 1].round(2).tolist()}) "
+                f"fails when flown after the leg before it, even at {durations[n]:.3f} s "
+                f"({CHAIN_STRETCH_MAX:g} x its {given[n]:.3f} s from rest): "
+                f"{_first_violation(res)}")
+        durations[n] = stretched
+        stretches[n] += 1
+        flights += 1
+        sim.restore(start)
+        sim.set_reference(reference())
+    return ChainCertificate(tuple(durations), tuple(stretches), tuple(tests), flights)
 
 
 def _time_leg_job(job):
