@@ -204,6 +204,12 @@ def test_extrema_per_stride_equal_stepping_stride_by_stride():
                 for c in chunks + [tail]]
     np.testing.assert_array_equal(block.stride_extrema, expected)
     assert block.max_rotor_speed_rad_s == max(e[0] for e in expected)
+    parts = chunks + [tail]
+    assert block.min_rotor_speed_rad_s == min(e[1] for e in expected)
+    assert block.max_tracking_error_m == max(e[2] for e in expected)
+    for name in ("max_horizontal_speed_m_s", "max_climb_rate_m_s", "max_descent_rate_m_s",
+                 "max_tilt_deg"):
+        assert getattr(block, name) == max(getattr(c, name) for c in parts), name
     assert block.violations == tuple(v for c in chunks + [tail] for v in c.violations)
     assert len(block.violations) > 1
     assert one_by_one.advance(20).stride_extrema is None

@@ -134,6 +134,8 @@ N_VIOLATION_KINDS = 7
 EX_ROTOR_MAX, EX_ROTOR_MIN, EX_TRACKING = 0, 1, 2
 EX_HSPEED, EX_CLIMB, EX_DESCENT = 3, 4, 5
 EX_TILT_COS = 6  # the smallest cos(tilt) = b3 . e3 seen
+#: The extrema before any step (what a max or min starts from).
+EXTREMA_START = (-np.inf, np.inf, -np.inf, 0.0, -np.inf, -np.inf, np.inf)
 N_EXTREMA = 7
 
 
@@ -404,17 +406,21 @@ def run(
     stride,
     final_eval,
     rec,
-    viol,
-    extrema,
+    viol_rows,
+    ext_rows,
+    row_steps,
 ):
     """Run up to n_steps physics steps from t0_ns (state updated in place).
 
     Samples are recorded at the start of every stride-th step, and (final_eval) at the end
     point, which is evaluated (reference, controller, monitor) without a physics step.
+    The extrema and first violations of steps ``r * row_steps`` to ``(r + 1) * row_steps
+    - 1`` go to ``ext_rows[r]`` and ``viol_rows[r]`` (one row for a whole run when
+    ``row_steps`` exceeds it; per stride for the SITL, :func:`run_strides`).
 
     Returns
     -------
-    (code, steps_done, n_recorded)
+    (code, steps_done, n_recorded, rows_used)
     """
     dt = dt_ns * 1e-9
     m = prm[PRM_MASS]
@@ -444,7 +450,16 @@ def run(
     steps_done = 0
     code = CODE_COMPLETED
     last = n_steps if final_eval else n_steps - 1
+    row = 0
+    next_row_k = row_steps
+    extrema = ext_rows[0]
+    viol = viol_rows[0]
     for k in range(last + 1):
+        if k == next_row_k:
+            row += 1
+            next_row_k += row_steps
+            extrema = ext_rows[row]
+            viol = viol_rows[row]
         t_ns = t0_ns + k * dt_ns
         t = t_ns * 1e-9
         seg = eval_reference(t, breaks, dcoeffs, seg, ref)
@@ -647,7 +662,7 @@ def run(
             steps_done -= 1
             code = CODE_NONFINITE
             break
-    return code, steps_done, n_rec
+    return code, steps_done, n_rec, row + 1
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -691,27 +706,40 @@ def run_strides(
     rec,
     viol,
     ext,
+    per_stride,
+    total,
 ):
-    """:func:`run` stride by stride in one call: each stride's extrema in ``ext[j]`` and
-    its first violations in ``viol[j]`` (shape (n_strides, N_VIOLATION_KINDS, 3)); one
-    sample at the start of every stride (two for a stride that ends early).
+    """:func:`run` stride by stride: each stride's extrema in ``ext[j]`` and its first
+    violations in ``viol[j]`` (shape (n_strides, N_VIOLATION_KINDS, 3), zeros on entry);
+    one sample at the start of every stride (two for a stride that ends early, its stop
+    recorded too). One loop, not one call per stride (a call costs about a microsecond,
+    5 % of a stride), and the reductions done here, not in numpy calls: ``ext`` is
+    initialised here, ``per_stride[j]`` gets stride j's (max rotor, min rotor, max
+    tracking) with nan for a stride without an armed step, ``total`` the whole block's
+    extrema.
 
     Returns
     -------
-    (code, steps_done, n_recorded, strides_run)
+    (code, steps_done, n_recorded, strides_run, any_violation)
     """
-    n_strides = ext.shape[0]
-    n_rec = 0
-    done = 0
-    code = CODE_COMPLETED
-    j = 0
-    while j < n_strides:
-        n = min(stride, n_steps - done)
-        code, steps, k = run(state, prm, gains, breaks, dcoeffs, t0_ns + done * dt_ns, dt_ns,
-                             n, n, False, rec[n_rec:], viol[j], ext[j])
-        n_rec += k
-        done += steps
-        j += 1
-        if code != CODE_COMPLETED:
-            break
-    return code, done, n_rec, j
+    for r in range(ext.shape[0]):
+        for i in range(ext.shape[1]):
+            ext[r, i] = EXTREMA_START[i]
+    code, done, n_rec, j = run(state, prm, gains, breaks, dcoeffs, t0_ns, dt_ns, n_steps,
+                               stride, False, rec, viol, ext, stride)
+    for i in range(total.shape[0]):
+        total[i] = EXTREMA_START[i]
+    flagged = False
+    for r in range(j):
+        for i in range(total.shape[0]):
+            if i == EX_ROTOR_MIN or i == EX_TILT_COS:
+                total[i] = min(total[i], ext[r, i])
+            else:
+                total[i] = max(total[i], ext[r, i])
+        ran = math.isfinite(ext[r, EX_ROTOR_MAX])
+        for i in range(3):
+            per_stride[r, i] = ext[r, i] if ran else math.nan
+        for kind in range(viol.shape[1]):
+            if viol[r, kind, 0] != 0.0:
+                flagged = True
+    return code, done, n_rec, j, flagged

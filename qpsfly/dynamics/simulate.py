@@ -303,7 +303,7 @@ class _Trajectory:
 
 #: Initial extrema of a kernel run: max / min rotor speed, max tracking error, max horizontal
 #: speed, max climb, max descent, min cos(tilt).
-_EXTREMA_START = (-np.inf, np.inf, -np.inf, 0.0, -np.inf, -np.inf, np.inf)
+_EXTREMA_START = kn.EXTREMA_START
 
 
 def _violations(viol: np.ndarray, limits: SafetyLimits) -> list[Violation]:
@@ -373,9 +373,9 @@ def _run_block(
 ) -> SimResult:
     n_cap = n_steps // stride + 2
     rec = np.empty((n_cap, kn.REC_SIZE))
-    viol = np.zeros((kn.N_VIOLATION_KINDS, 3))
-    extrema = np.array(_EXTREMA_START)
-    code, steps_done, n_rec = kn.run(
+    viol = np.zeros((1, kn.N_VIOLATION_KINDS, 3))
+    extrema = np.array([_EXTREMA_START])
+    code, steps_done, n_rec, _ = kn.run(
         state,
         prm,
         gains,
@@ -389,8 +389,9 @@ def _run_block(
         rec,
         viol,
         extrema,
+        n_steps + 1,  # one row: the whole block
     )
-    return _result(rec, int(n_rec), code, _violations(viol, limits), extrema, state,
+    return _result(rec, int(n_rec), code, _violations(viol[0], limits), extrema[0], state,
                    steps_done)
 
 
@@ -405,8 +406,8 @@ def _run_strides(
     stride: int,
     limits: SafetyLimits,
 ) -> SimResult:
-    """The block of ``_run_block`` plus each stride's extrema, stride by stride in one
-    compiled call (:func:`qpsfly.dynamics.kernel.run_strides`).
+    """The block of ``_run_block`` plus each stride's extrema, in one compiled loop
+    (:func:`qpsfly.dynamics.kernel.run_strides`).
 
     Bit-identical to one call (the kernel's state carries everything from step to step);
     the violations are the first of each kind in every stride, as stepping stride by
@@ -416,20 +417,18 @@ def _run_strides(
     # one row per stride, two for the stride that ends early (its stop is recorded too)
     rec = np.empty((n_strides + 2, kn.REC_SIZE))
     ext = np.empty((n_strides, len(_EXTREMA_START)))
-    ext[:] = _EXTREMA_START
     viol = np.zeros((n_strides, kn.N_VIOLATION_KINDS, 3))
-    code, done, n_rec, j = kn.run_strides(state, prm, gains, traj.breaks, traj.dcoeffs, t0_ns,
-                                          dt_ns, n_steps, stride, rec, viol, ext)
+    per_stride = np.empty((n_strides, 3))
+    total = np.empty(len(_EXTREMA_START))
+    code, done, n_rec, j, flagged = kn.run_strides(
+        state, prm, gains, traj.breaks, traj.dcoeffs, t0_ns, dt_ns, n_steps, stride, rec,
+        viol, ext, per_stride, total)
     violations: list[Violation] = []
-    for flagged in np.flatnonzero(viol[:j, :, 0].any(axis=1)):
-        violations.extend(_violations(viol[flagged], limits))
-    ext = ext[:j]
-    total = np.concatenate([ext[:, [0, 2, 3, 4, 5]].max(axis=0), ext[:, [1, 6]].min(axis=0)])
-    total = total[[0, 5, 1, 2, 3, 4, 6]]  # back to the kernel's order
-    per_stride = ext[:, :3].copy()
-    per_stride[~np.isfinite(per_stride[:, 0])] = math.nan  # strides without an armed step
+    if flagged:
+        for row in np.flatnonzero(viol[:j, :, 0].any(axis=1)):
+            violations.extend(_violations(viol[row], limits))
     return _result(rec, n_rec, code, violations, total, state, done,
-                   stride_extrema=per_stride)
+                   stride_extrema=per_stride[:j])
 
 
 def _tilt_deg(cos_tilt: float) -> float:
