@@ -404,6 +404,10 @@ def plan_mission_detailed(
     legs = time_legs(settings, spatial.waypoints_m, workers=workers, progress=on_leg)
     # each leg was timed from rest; the vehicle flies it from the end of the one before
     chain = certify_chain(settings, spatial.waypoints_m, [leg.duration_s for leg in legs])
+    if progress is not None:
+        stretched = [n + 1 for n, k in enumerate(chain.stretches) if k]
+        verdict = f"legs {stretched} stretched" if stretched else "held"
+        progress(f"chain flown as one flight: {verdict}", 1.0)
     legs = [leg if k == 0 else replace(leg, duration_s=chain.durations_s[n])
             for n, (leg, k) in enumerate(zip(legs, chain.stretches, strict=True))]
     timings["temporal_s"] = time.perf_counter() - t2

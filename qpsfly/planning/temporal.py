@@ -220,13 +220,14 @@ class LegTiming:
     Attributes
     ----------
     duration_s : float
-        t_max, the accepted T_n (tested valid).
+        t_max, the accepted T_n (tested valid). The planner raises it where the chain
+        test (:func:`certify_chain`) stretched the leg.
     lower_bound_s : float
         t_min (tested invalid, or 0).
     length_m : float
         L_n.
     accepted : LegTest
-        The test of the accepted duration (its maxima go into the plan).
+        The test of t_max from rest (the plan's maxima are those of the chain flight).
     tests : tuple of LegTest
         Every test run, in order.
     """
