@@ -19,7 +19,8 @@ call's time goes to the inner part) to one of:
 * ``loop``: everything else in ``SitlVehicle._loop``.
 
 It prints the share of each part, the SITL's sim time / wall time of the whole loop, the
-compiled kernel's part of physics, the ``Simulator.advance`` calls by chunks per call
+wall time of ``SitlVehicle.run`` before and after the loop (warm-up, endpoint and log
+writer start; last samples and the log's close), the compiled kernel's part of physics, the ``Simulator.advance`` calls by chunks per call
 (how well the quiet stretches are batched), and (with ``--cprofile N``) the N functions
 with the most own time under cProfile, which inflates Python-heavy parts relative to the
 compiled kernel.
@@ -163,6 +164,36 @@ def child(argv: list[str], out_json: Path, cprofile_out: Path | None) -> int:
             sims.append((self.vehicle.t_s - s0, time.perf_counter() - t0))
 
     sim.loop.SitlVehicle._loop = timed_loop
+    # the whole run's wall time outside the loop: warm-up, endpoint and sinks before it,
+    # the last samples and the log's close after it
+    outside = {"warm_up": 0.0, "run_s": 0.0, "loop_start": 0.0, "loop_end": 0.0}
+    real_run, real_warm_up = sim.loop.SitlVehicle.run, sim.vehicle.Vehicle.warm_up
+
+    def timed_run(self, stop_event=None):
+        t0 = time.perf_counter()
+        try:
+            return real_run(self, stop_event)
+        finally:
+            outside["run_s"] = time.perf_counter() - t0
+            outside["loop_start"] -= t0
+            outside["loop_end"] = time.perf_counter() - outside["loop_end"]
+
+    def timed_warm_up(self):
+        t0 = time.perf_counter()
+        try:
+            return real_warm_up(self)
+        finally:
+            outside["warm_up"] = time.perf_counter() - t0
+
+    def marked_loop(self, stop):
+        outside["loop_start"] = time.perf_counter()
+        try:
+            return timed_loop(self, stop)
+        finally:
+            outside["loop_end"] = time.perf_counter()
+
+    sim.loop.SitlVehicle.run, sim.vehicle.Vehicle.warm_up = timed_run, timed_warm_up
+    sim.loop.SitlVehicle._loop = marked_loop
     # the compiled kernel's share of Simulator.advance
     from qpsfly.dynamics import kernel
 
@@ -213,6 +244,7 @@ def child(argv: list[str], out_json: Path, cprofile_out: Path | None) -> int:
     usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     out_json.write_text(json.dumps({"sim_s": sim_s, "wall_s": wall_s, "parts": clock.total,
                                     "batches": batches, "kernel_s": kernel_s[0],
+                                    "outside": outside,
                                     "writer_cpu_s": usage.ru_utime + usage.ru_stime}))
     return rc
 
@@ -302,6 +334,12 @@ def main() -> int:
     print(f"  the log writer process beside the loop (CPU time, not in the parts above): "
           f"{np.median(writer):.0f} us per sim s")
     print(f"  exit line of the last run: {runs[-1]['exit_line']}")
+    out = [r["outside"] for r in runs]
+    print(f"  outside the loop, of SitlVehicle.run's {1e3 * np.median([o['run_s'] for o in out]):.1f} "
+          f"ms: {1e3 * np.median([o['loop_start'] for o in out]):.1f} ms before it (the warm-up "
+          f"{1e3 * np.median([o['warm_up'] for o in out]):.1f} ms, the endpoint, the log writer's "
+          f"fork), {1e3 * np.median([o['loop_end'] for o in out]):.1f} ms after it (the last "
+          f"samples, the log's close)")
     print(f"  of physics, the compiled kernel (run_strides): {runs[-1]['kernel_s']:.3f} s, "
           f"{runs[-1]['kernel_s'] / runs[-1]['sim_s'] * 1e6:.0f} us per sim s")
     batches = runs[-1]["batches"]
