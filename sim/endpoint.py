@@ -2,7 +2,8 @@
 
 One non-blocking UDP socket (ephemeral port on ``bind_host``). Every packet goes to the
 configured outputs and to every address that has sent us a valid MAVLink message (so a
-ground station that replies from anywhere is heard back, like ArduPilot's SITL). Each
+ground station that replies from anywhere is heard back, like ArduPilot's SITL); the
+frames of one burst (the telemetry due at once) share datagrams of up to 1472 bytes. Each
 source address gets its own parser, so interleaved datagrams from two clients never mix
 in one parse buffer. Hostile input -- random bytes, truncated frames, bad CRCs -- is
 dropped by the parser (robust parsing) and never raises out of :meth:`receive`.
@@ -39,6 +40,9 @@ __all__ = ["MavlinkEndpoint", "SignatureCheck", "signing_timestamp"]
 
 _EPOCH_2015 = 1420070400.0
 _MAX_DATAGRAM = 65535
+#: The most bytes of frames one outgoing datagram carries: an Ethernet MTU of 1500 less
+#: the IPv4 (20) and UDP (8) headers, so a datagram is never fragmented on a real network.
+COALESCED_DATAGRAM_BYTES = 1472
 
 
 def signing_timestamp(unix_s: float | None = None) -> int:
@@ -154,7 +158,8 @@ class MavlinkEndpoint:
             self.mav.signing.timestamp = signing_timestamp()
             self.mav.signing.sign_outgoing = True
         self.packets_in = 0
-        self.packets_out = 0
+        self.packets_out = 0  # MAVLink frames sent
+        self.datagrams_out = 0  # datagrams built (each sent to every receiver it is for)
         self.bad_packets = 0
 
     @property
@@ -243,15 +248,42 @@ class MavlinkEndpoint:
     def send(self, msg) -> bytes:
         """Pack ``msg`` (seq, signature) and send it to every output and peer, or only to
         the address it is a reply for (:func:`sim.routing.reply_to`)."""
-        buf = msg.pack(self.mav)
-        self.mav.seq = (self.mav.seq + 1) % 256
-        dest = destination(msg)
+        return self.send_many([msg])[0]
+
+    def send_many(self, msgs) -> list[bytes]:
+        """:meth:`send` each of ``msgs``, in order; returns their frames.
+
+        Consecutive frames for the same destinations share a datagram of at most
+        :data:`COALESCED_DATAGRAM_BYTES`, as ArduPilot's UDP links send what their buffer
+        holds: a burst of telemetry is one ``sendto`` per receiver instead of one per
+        message. Every MAVLink parser reads a datagram as a byte stream of whole frames.
+        """
+        frames = []
+        group: list[bytes] = []
+        group_dest = None
+        size = 0
+        for msg in msgs:
+            buf = msg.pack(self.mav)
+            self.mav.seq = (self.mav.seq + 1) % 256
+            frames.append(buf)
+            dest = destination(msg)
+            if group and (dest != group_dest or size + len(buf) > COALESCED_DATAGRAM_BYTES):
+                self._sendto(b"".join(group), group_dest)
+                group, size = [], 0
+            group.append(buf)
+            group_dest = dest
+            size += len(buf)
+        if group:
+            self._sendto(b"".join(group), group_dest)
+        self.packets_out += len(frames)
+        return frames
+
+    def _sendto(self, datagram: bytes, dest) -> None:
         for addr in ([dest] if dest is not None else self._outputs + list(self._peers)):
             try:
-                self.sock.sendto(buf, addr)
+                self.sock.sendto(datagram, addr)
             except BlockingIOError:
                 pass  # loopback buffer full: UDP may drop, so may we
             except OSError:
                 pass  # nobody listening on that output yet
-        self.packets_out += 1
-        return buf
+        self.datagrams_out += 1

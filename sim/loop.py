@@ -383,10 +383,10 @@ class SitlVehicle:
 
     # -- I/O --------------------------------------------------------------------------------
     def _send(self, messages) -> None:
-        t_ns = self.vehicle.t_ns
-        for msg in messages:
-            self.endpoint.send(msg)
-            if self.log is not None:
+        self.endpoint.send_many(messages)
+        if self.log is not None:
+            t_ns = self.vehicle.t_ns
+            for msg in messages:
                 self.log.mavlink(t_ns, "out", msg)
 
     def _flush_outbox(self) -> None:

@@ -371,16 +371,14 @@ class Vehicle:
         return int(first[0]) + 1 if first.size else n
 
     def warm_up(self) -> None:
-        """Compile (or load from numba's cache) the physics the loop steps and the
-        reference evaluation a mode change uses, and leave the simulation exactly as it
-        was (loading the latter took 3-8 ms, the first AUTO command's reply waited)."""
+        """Compile (or load from numba's cache) the physics the loop steps, and leave the
+        simulation exactly as it was."""
         snapshot = self.sim.snapshot()
         per_stride = self.sim.extrema_per_stride
         self.sim.extrema_per_stride = True
         self.sim.advance(1)
         self.sim.extrema_per_stride = per_stride
         self.sim.restore(snapshot)
-        self.sim.reference_at(self.sim.t_s)
 
     def clear_until_s(self, end_s: float, chunk_s: float) -> float:
         """Sim time until which the reference keeps BATCH_CLEARANCE_M above the terrain

@@ -169,6 +169,27 @@ def test_reference_at_equals_the_trajectory_in_any_query_order():
         sim.reference_at(float("nan"))
 
 
+def test_reference_at_is_the_kernels_evaluation_bit_for_bit_at_knots_and_beyond_the_ends():
+    from qpsfly.dynamics import kernel as kn
+    from qpsfly.dynamics.simulate import _Trajectory
+
+    knots = np.array([0.3, 3.255, 5.2, 8.31])
+    route = PiecewisePolynomial.from_waypoints(
+        [START, START + [8.0, 4.0, 2.0], START + [3.0, 9.0, 1.0], START + [-4.0, 2.0, 6.0]],
+        knots)
+    sim = Simulator(PARAMS, initial_state=VehicleState.at_rest(START, PARAMS))
+    sim.set_reference(route)
+    kernel_traj, out = _Trajectory(route), np.empty((5, 3))
+    ns_knots = np.rint(knots * 1e9) * 1e-9
+    times = np.concatenate([np.random.default_rng(4).uniform(-1.0, 10.0, 300), knots,
+                            ns_knots, np.nextafter(ns_knots, -np.inf),
+                            np.nextafter(ns_knots, np.inf)])
+    for t in times:
+        kernel_traj.cursor = kn.eval_reference(float(t), kernel_traj.breaks,
+                                               kernel_traj.dcoeffs, kernel_traj.cursor, out)
+        np.testing.assert_array_equal(sim.reference_at(t), out, err_msg=f"t = {t!r}")
+
+
 def test_state_follows_every_advance_and_arming():
     sim = Simulator(PARAMS, initial_state=VehicleState.at_rest(START, PARAMS, hovering=False),
                     plant=PlantOptions(ground_altitude_m=START[2]))

@@ -114,3 +114,44 @@ def test_a_datagram_cut_short_does_not_swallow_the_next_one():
         gcs.close()
         endpoint.close()
     assert [m.get_type() for m in got] == ["COMMAND_LONG", "COMMAND_LONG"]
+
+
+def test_a_burst_shares_datagrams_in_order_split_by_destination_and_size():
+    from sim.endpoint import COALESCED_DATAGRAM_BYTES
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(2.0)
+    endpoint = MavlinkEndpoint(1, 1, [rx.getsockname()], bind_host="127.0.0.1")
+    try:
+        attitude = [mavlink.MAVLink_attitude_message(i, 0.1 * i, 0.0, 0.0, 0.0, 0.0, 0.0)
+                    for i in range(60)]
+        ack = reply_to(mavlink.MAVLink_command_ack_message(400, 0, 0, 0, 255, 190),
+                       rx.getsockname())
+        burst = [*attitude[:3], ack, *attitude[3:]]
+        frames = endpoint.send_many(burst)
+        assert len(frames) == len(burst) == endpoint.packets_out
+        datagrams = []
+        rx.settimeout(0.3)
+        try:
+            while True:
+                datagrams.append(rx.recv(65535))
+        except TimeoutError:
+            pass
+        # three broadcast frames, the reply alone (another destination), then the other 57
+        # frames in as few datagrams as fit the size
+        assert datagrams[0] == b"".join(frames[:3])
+        assert datagrams[1] == frames[3]
+        assert all(len(d) <= COALESCED_DATAGRAM_BYTES for d in datagrams)
+        rest = sum(len(f) for f in frames[4:])
+        assert len(datagrams) == 2 + -(-rest // (COALESCED_DATAGRAM_BYTES // len(frames[4])
+                                                  * len(frames[4])))
+        assert b"".join(datagrams) == b"".join(frames)
+        parsed = [m for d in datagrams for m in mavlink.MAVLink(None).parse_buffer(d)]
+        assert [m.get_type() for m in parsed] == [m.get_type() for m in burst]
+        assert [m.time_boot_ms for m in parsed if m.get_type() == "ATTITUDE"] == list(range(60))
+        # the sequence numbers run on across datagrams
+        assert [m.get_seq() for m in parsed] == list(range(len(burst)))
+    finally:
+        rx.close()
+        endpoint.close()

@@ -45,7 +45,12 @@ def test_the_writer_process_writes_the_bytes_flightlog_writes(tmp_path):
     log = open_log(tmp_path / "forked.mcap")
     assert len(log.topic("/vehicle/state")) > 500
     assert "/mavlink/out/HEARTBEAT" in log.topics and "/scene/flown_path" in log.topics
-    assert not multiprocessing.active_children()  # the writer was joined
+    # close() returned once the file was finished, without waiting for the writer's own
+    # exit; the writer does end and is reaped
+    deadline = time.monotonic() + 10.0
+    while multiprocessing.active_children() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert not multiprocessing.active_children()
 
 
 def test_bad_calls_raise_in_the_caller_and_the_log_goes_on(tmp_path):

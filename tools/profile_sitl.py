@@ -107,7 +107,7 @@ def _instrument(clock: _PartClock) -> None:
     sim.vehicle.build_message = _timed_function(sim.vehicle.build_message, "streams/encoding",
                                                 clock)
     _wrap(mavlink.MAVLink_message, "pack", "streams/encoding", clock)
-    for name in ("send", "receive"):
+    for name in ("send_many", "_sendto", "receive"):
         if hasattr(sim.endpoint.MavlinkEndpoint, name):
             _wrap(sim.endpoint.MavlinkEndpoint, name, "socket I/O", clock)
     for name in ("_log_block", "_flush_samples", "_log_events"):
@@ -238,9 +238,13 @@ def child(argv: list[str], out_json: Path, cprofile_out: Path | None) -> int:
     else:
         rc = main(argv)
     sim_s, wall_s = sims[-1]
-    # the log writer process (joined by now): its CPU time, spent beside the loop
+    # the log writer process (its exit is not waited for by the log's close: joined here):
+    # its CPU time, spent beside the loop
+    import multiprocessing
     import resource
 
+    for child in multiprocessing.active_children():
+        child.join()
     usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     out_json.write_text(json.dumps({"sim_s": sim_s, "wall_s": wall_s, "parts": clock.total,
                                     "batches": batches, "kernel_s": kernel_s[0],

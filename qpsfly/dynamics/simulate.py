@@ -289,7 +289,7 @@ class _Trajectory:
     (usually a little later) starts its search there.
     """
 
-    __slots__ = ("breaks", "cursor", "dcoeffs", "source")
+    __slots__ = ("_rows", "breaks", "cursor", "dcoeffs", "source")
 
     def __init__(self, trajectory: PiecewisePolynomial):
         self.source = trajectory
@@ -299,6 +299,16 @@ class _Trajectory:
         self.breaks = np.rint(np.asarray(trajectory.breaks_s, dtype=float) * 1e9) * 1e-9
         self.dcoeffs = trajectory.derivative_coeffs()
         self.cursor = 0
+        self._rows: dict[int, list[list[float]]] = {}
+
+    def horner_rows(self, seg: int) -> list[list[float]]:
+        """Piece ``seg``'s 15 polynomials (the 5 derivatives of x, y, z, row-major) as
+        Python floats, highest power first: the order of a Horner sum."""
+        rows = self._rows.get(seg)
+        if rows is None:
+            n_coeffs = self.dcoeffs.shape[3]
+            rows = self._rows[seg] = self.dcoeffs[seg].reshape(15, n_coeffs)[:, ::-1].tolist()
+        return rows
 
 
 #: Initial extrema of a kernel run: max / min rotor speed, max tracking error, max horizontal
@@ -659,16 +669,43 @@ class Simulator:
     def reference_at(self, t_s: float) -> np.ndarray:
         """The current reference (5, 3) at ``t_s`` (seconds).
 
-        The kernel's own evaluation (the same Horner sums as
-        ``PiecewisePolynomial.evaluate``, without its vectorised set-up, which the SITL
-        would pay in every chunk).
+        The kernel's rule (:func:`~qpsfly.dynamics.kernel.eval_reference`: the ns-snapped
+        knots, the piece searched from the last one used, the end held), and its Horner sums
+        in the same order, so the same bits as ``PiecewisePolynomial.evaluate``. In Python
+        floats (IEEE doubles, as in the kernel), not through the compiled kernel: loading
+        that from numba's cache took 10 ms of every SITL run's start; one evaluation here
+        costs ~10 us.
         """
         t = float(t_s)
         if not math.isfinite(t):
             raise DynamicsError("trajectory sample times must be finite")
         traj = self._traj
-        out = np.empty((5, 3))
-        traj.cursor = kn.eval_reference(t, traj.breaks, traj.dcoeffs, traj.cursor, out)
+        breaks, dcoeffs = traj.breaks, traj.dcoeffs
+        n_pieces = dcoeffs.shape[0]
+        hold = False
+        if t <= breaks[0]:
+            seg, tau, hold = 0, 0.0, t < breaks[0]
+        elif t >= breaks[n_pieces]:
+            seg = n_pieces - 1
+            tau = float(breaks[n_pieces] - breaks[n_pieces - 1])
+            hold = t > breaks[n_pieces]
+        else:
+            seg = traj.cursor
+            while seg < n_pieces - 1 and t >= breaks[seg + 1]:
+                seg += 1
+            while seg > 0 and t < breaks[seg]:
+                seg -= 1
+            tau = t - float(breaks[seg])
+        traj.cursor = seg
+        values = []
+        for row in traj.horner_rows(seg):
+            acc = 0.0
+            for c in row:
+                acc = acc * tau + c
+            values.append(acc)
+        out = np.array(values).reshape(5, 3)
+        if hold:
+            out[1:] = 0.0
         return out
 
     @property

@@ -14,8 +14,9 @@ Lifecycle
 ---------
 The constructor creates the file (a path it cannot create raises LogError, as FlightLog
 does), forks the child, which writes the header and metadata, and returns. :meth:`close`
-(idempotent; also run by ``with`` and at interpreter exit) sends what is queued, waits for
-the child to write the summary and footer, and joins it. The child ignores SIGINT and
+(idempotent; also run by ``with`` and at interpreter exit) sends what is queued and waits
+until the child has written the summary and footer and closed the file; the child's own
+exit is not waited for (it is reaped later, at the latest at interpreter exit). The child ignores SIGINT and
 SIGTERM (a Ctrl-C reaches the whole process group; the parent closes the log) and, on
 Linux, is killed with its parent (``PR_SET_PDEATHSIG``): after a SIGKILL of the parent the
 file is as FlightLog's after a SIGKILL, every finished chunk readable with ``qpsfly check
@@ -145,11 +146,13 @@ class LogProcess(FlightRecorder):
 
     # -- lifecycle ------------------------------------------------------------------------
     def close(self) -> None:
-        """Send what is queued, let the child write summary and footer, join it."""
+        """Send what is queued and wait until the child has written summary and footer and
+        closed the file."""
         with self._lock:
             if self._finished:
                 return
             self._finished = True
+            finished = False
             try:
                 batch, self._pending = [*self._pending, None], []
                 if not self._send(batch):
@@ -163,6 +166,7 @@ class LogProcess(FlightRecorder):
                         self.dropped_after_close += dropped
                         if failure is not None and self.failure is None:
                             self.failure, self.failure_reason = failure, reason
+                        finished = True
                         break
                     self._handle(reply)
                 else:
@@ -170,10 +174,16 @@ class LogProcess(FlightRecorder):
             finally:
                 self._closed = True
                 self._conn.close()
-                self._process.join(5.0)
-                if self._process.is_alive():
-                    self._process.kill()
-                    self._process.join()
+                if finished:
+                    # the file is complete and closed: the child's own exit (tearing down a
+                    # copy of this process, 6-11 ms) is not waited for; it is reaped by the
+                    # next process start or at exit, and joined now if already gone
+                    self._process.join(0)
+                else:
+                    self._process.join(5.0)
+                    if self._process.is_alive():
+                        self._process.kill()
+                        self._process.join()
                 atexit.unregister(self.close)
 
     finish = close
