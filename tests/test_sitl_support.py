@@ -49,6 +49,7 @@ class RawGcs:
         self.target_system = target_system
         self.vehicle_addr = None
         self.received: list = []
+        self._unread: list = []  # parsed from the last datagram, not yet looked at
         self.vehicle_ms: int | None = None  # newest time_boot_ms the vehicle reported
         self._hb_stop = threading.Event()
         self._hb_thread = None
@@ -71,7 +72,7 @@ class RawGcs:
         self.sock.sendto(data, self.vehicle_addr)
 
     def poll(self) -> list:
-        out = []
+        out, self._unread = self._unread, []
         while True:
             try:
                 data, addr = self.sock.recvfrom(65535)
@@ -93,12 +94,25 @@ class RawGcs:
             types = {types}
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            for m in self.poll_one_batch():
-                if m.get_type() in types and (cond is None or cond(m)):
-                    return m
+            if (m := self._first(self.poll_one_batch(), types, cond)) is not None:
+                return m
+        return None
+
+    def _first(self, batch: list, types, cond):
+        """The first message of ``batch`` of ``types`` satisfying ``cond``; the messages after
+        it stay unread for the next call (a datagram may carry several)."""
+        for i, m in enumerate(batch):
+            if m.get_type() in types and (cond is None or cond(m)):
+                self._unread = batch[i + 1:]
+                return m
         return None
 
     def poll_one_batch(self):
+        """The messages not looked at yet: those left of the last datagram, else the next
+        datagram's (empty after 50 ms without one)."""
+        if self._unread:
+            batch, self._unread = self._unread, []
+            return batch
         try:
             data, addr = self.sock.recvfrom(65535)
         except (TimeoutError, BlockingIOError):
@@ -133,9 +147,8 @@ class RawGcs:
         start_ms = self.vehicle_ms
         wall_end = time.monotonic() + wall_guard_s
         while time.monotonic() < wall_end:
-            for m in self.poll_one_batch():
-                if m.get_type() in types and (cond is None or cond(m)):
-                    return m
+            if (m := self._first(self.poll_one_batch(), types, cond)) is not None:
+                return m
             if start_ms is None:
                 start_ms = self.vehicle_ms
             elif self.vehicle_ms - start_ms > sim_s * 1000.0:

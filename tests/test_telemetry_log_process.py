@@ -17,8 +17,27 @@ from qpsfly.telemetry import FlightLog, LogError, open_log
 from qpsfly.telemetry.log_process import LogProcess
 
 
+def _log_packed_mavlink(log) -> None:
+    """Frames as the SITL logs them: packed (out) and parsed, one signed (in)."""
+    import hashlib
+
+    from pymavlink.dialects.v20 import ardupilotmega as mav
+
+    tx = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+    gcs = mav.MAVLink(None, srcSystem=255, srcComponent=190)
+    gcs.signing.secret_key = hashlib.sha256(b"key").digest()
+    gcs.signing.sign_outgoing, gcs.signing.timestamp = True, 1
+    out = mav.MAVLink_attitude_message(5, 0.1, -0.2, 0.3, 0.01, 0.02, 0.03)
+    out.pack(tx)
+    (arm,) = mav.MAVLink(None).parse_buffer(
+        mav.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(gcs))
+    log.mavlink(2_000_000, "out", out)
+    log.mavlink(3_000_000, "in", arm)
+
+
 def _extra(log) -> None:
     _log_mavlink(log)
+    _log_packed_mavlink(log)
     log.scene_line(6_000_000, "/scene/flown_path", "flown_path/0",
                    np.array([[0.0, 0.0, 750.0], [1.0, 2.0, 751.0]]), (1.0, 0.5, 0.1, 1.0))
     log.fence(7_000_000, {"circles": [], "polygons": [], "ceiling_m": 800.0})
@@ -45,6 +64,11 @@ def test_the_writer_process_writes_the_bytes_flightlog_writes(tmp_path):
     log = open_log(tmp_path / "forked.mcap")
     assert len(log.topic("/vehicle/state")) > 500
     assert "/mavlink/out/HEARTBEAT" in log.topics and "/scene/flown_path" in log.topics
+    # a packed message is logged as it went over the link: the float32 that was sent
+    (attitude,) = log.topic("/mavlink/out/ATTITUDE").messages
+    assert attitude["roll"] == float(np.float32(0.1)) != 0.1
+    (arm,) = log.topic("/mavlink/in/COMMAND_LONG").messages
+    assert (arm["command"], arm["param1"]) == (400, 1.0)
     # close() returned once the file was finished, without waiting for the writer's own
     # exit; the writer does end and is reaped
     deadline = time.monotonic() + 10.0
@@ -73,9 +97,10 @@ def test_bad_calls_raise_in_the_caller_and_the_log_goes_on(tmp_path):
 
 
 def test_a_path_that_cannot_be_created_fails_in_the_caller(tmp_path):
+    before = set(multiprocessing.active_children())  # writers of earlier logs, exiting
     with pytest.raises(LogError, match=r"no_such_dir/x.mcap: cannot create log"):
         LogProcess(tmp_path / "no_such_dir" / "x.mcap")
-    assert not multiprocessing.active_children()
+    assert set(multiprocessing.active_children()) <= before  # no writer was started
 
 
 def test_a_dead_writer_is_reported_and_the_caller_goes_on(tmp_path):

@@ -3,9 +3,10 @@
 PX4's logger runs beside the flight code, which only hands it data; :class:`LogProcess` is
 that split for a Python process whose loop must not wait for its log. It has FlightLog's
 recording methods (:class:`~qpsfly.telemetry.writer.FlightRecorder`: the argument checks,
-the JSON of the occasional topics, the MAVLink schemas), so a bad argument raises
+the JSON of the occasional topics), so a bad argument raises
 :class:`~qpsfly.errors.LogError` in the caller at once. What they produce, the
-per-sample arrays and the scene lines' points go through a pipe to a forked child that holds a
+per-sample arrays, the MAVLink frames (decoded to JSON in the child) and the scene lines'
+points go through a pipe to a forked child that holds a
 :class:`~qpsfly.telemetry.writer.FlightLog`: the child encodes the samples, compresses the
 chunks and writes the file. For the same calls the file holds the same bytes as an
 in-process FlightLog's.
@@ -76,7 +77,7 @@ _CLOSE_TIMEOUT_S = 120.0  # the most close() waits for the child to finish the f
 _PR_SET_PDEATHSIG, _PR_SET_NAME = 1, 15  # prctl(2) options, <linux/prctl.h>
 
 # entries of a batch sent to the child: (kind, *arguments of the FlightLog write hook)
-_WRITE, _SAMPLES, _EXTREMA_ROW, _EXTREMA_BLOCK, _SCENE_LINE = range(5)
+_WRITE, _SAMPLES, _EXTREMA_ROW, _EXTREMA_BLOCK, _SCENE_LINE, _MAVLINK_FRAME = range(6)
 
 
 def can_fork_writer() -> bool:
@@ -209,6 +210,11 @@ class LogProcess(FlightRecorder):
                 self._announced.add(topic)
             self._queue((_WRITE, topic, t, data, schema))
 
+    def _write_mavlink_frame(self, direction: str, t: int, packet: bytes) -> None:
+        # decoded and encoded to JSON in the child: the caller only queues the bytes
+        with self._lock:
+            self._queue((_MAVLINK_FRAME, direction, t, packet))
+
     def _write_samples(self, t: np.ndarray, *arrays: np.ndarray) -> None:
         with self._lock:
             entry = (_SAMPLES, t, *arrays)
@@ -324,7 +330,8 @@ def _serve(conn: Any, path: Path, file: Any, metadata: dict[str, Any] | None, fr
                 dropped += sum(_entry_messages(e, n_sample_topics) for e in entries)
             else:
                 hooks = (log._write, log._write_samples, log._write_extrema_row,
-                         log._write_extrema_block, log._write_scene_line)
+                         log._write_extrema_block, log._write_scene_line,
+                         log._write_mavlink_frame)
                 for kind, *args in entries:
                     hooks[kind](*args)
                 if log.failure is not None and failure is None:

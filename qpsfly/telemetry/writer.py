@@ -178,7 +178,8 @@ class FlightRecorder:
     a bad argument raises :class:`~qpsfly.errors.LogError` in the caller at once, and the
     file holds the same bytes for the same calls. Subclasses implement ``_write`` (one
     encoded message), ``_has_channel``, ``_write_samples``, ``_write_extrema_row``,
-    ``_write_extrema_block`` and ``_write_scene_line``; they set ``frame``.
+    ``_write_extrema_block`` and ``_write_scene_line``, and may replace
+    ``_write_mavlink_frame`` (a MAVLink frame, decoded here by default); they set ``frame``.
     """
 
     frame: Any | None
@@ -314,13 +315,42 @@ class FlightRecorder:
 
     # -- occasional topics ----------------------------------------------------------------
     def mavlink(self, t_ns: Any, direction: str, msg: Any) -> None:
-        """A pymavlink message -> /mavlink/<in|out>/<NAME>, fields as ``msg.to_dict()``."""
+        """A pymavlink message -> /mavlink/<in|out>/<NAME>, fields as ``to_dict()``.
+
+        A message that went over the link (packed or parsed: it has its frame) is logged
+        as its frame decodes, so a float field is the float32 that was sent; the decoding
+        is done where the file is written (:meth:`_write_mavlink_frame`). A message never
+        packed is logged as ``msg.to_dict()``.
+        """
         if direction not in ("in", "out"):
             raise LogError(f"mavlink direction must be 'in' or 'out', got {direction!r}")
         t = _time_ns(t_ns)
+        packet = _packet_of(msg)
+        if packet is not None:
+            self._write_mavlink_frame(direction, t, packet)
+            return
+        self._write_mavlink_message(direction, t, msg)
+
+    def _write_mavlink_frame(self, direction: str, t: int, packet: bytes) -> None:
+        """Log one MAVLink frame (whole, as on the wire) by its decoded fields."""
+        decoder = self.__dict__.get("_mavlink_decoder")
+        if decoder is None:
+            # ardupilotmega, MAVLink 2: reads MAVLink 1 frames and every common message too
+            from pymavlink.dialects.v20 import ardupilotmega
+
+            decoder = self.__dict__["_mavlink_decoder"] = ardupilotmega.MAVLink(None)
+        try:
+            msg = decoder.decode(bytearray(packet))
+        except Exception as exc:  # noqa: BLE001 - pymavlink raises MAVError, struct errors
+            # the frame was packed or parsed by pymavlink already: this is not traffic
+            raise LogError(f"/mavlink/{direction}: a frame that does not decode ({exc})") \
+                from None
+        self._write_mavlink_message(direction, t, msg)
+
+    def _write_mavlink_message(self, direction: str, t: int, msg: Any) -> None:
         topic = f"/mavlink/{direction}/{msg.get_type()}"
-        data = dumps(msg.to_dict())
-        self._write(topic, t, data, None if self._has_channel(topic) else mavlink_schema(msg))
+        self._write(topic, t, dumps(msg.to_dict()),
+                    None if self._has_channel(topic) else mavlink_schema(msg))
 
     def event(self, t_ns: Any, event: str, *, seq: int | None = None, mode: str = "",
               text: str = "") -> None:
@@ -747,6 +777,18 @@ def terrain_grid_payload(elevation_map: Any) -> dict[str, Any]:
         "fields": [{"name": "elevation", "offset": 0, "type": 7}],
         "data": base64.b64encode(elevation.tobytes()).decode("ascii"),
     }
+
+
+def _packet_of(msg: Any) -> bytes | None:
+    """The MAVLink frame ``msg`` was packed into or parsed from; None if it has none or its
+    message id is one the log's dialect does not know (then it is logged by ``to_dict()``)."""
+    try:
+        if msg.get_type().startswith("UNKNOWN"):
+            return None
+        packet = msg.get_msgbuf()
+    except (AttributeError, TypeError):  # never packed: pymavlink has no buffer for it
+        return None
+    return bytes(packet) if packet else None
 
 
 def _time_ns(t_ns: Any) -> int:
