@@ -144,6 +144,8 @@ def enu_to_ned(enu, z_ref: float = 0.0) -> np.ndarray:
     Use ``z_ref = 0`` for velocities and accelerations.
     """
     v = np.asarray(enu, dtype=float)
+    if v.shape == (3,):  # one vector (telemetry, several per message burst): no stack
+        return np.array([v[1], v[0], -(v[2] - z_ref)])
     return np.stack([v[..., 1], v[..., 0], -(v[..., 2] - z_ref)], axis=-1)
 
 
@@ -155,8 +157,9 @@ def ned_to_enu(ned, z_ref: float = 0.0) -> np.ndarray:
 
 def deg_to_e7(deg) -> np.ndarray | int:
     """Degrees -> MAVLink int32 degrees*1e7 (rounded to nearest)."""
-    a = np.rint(np.asarray(deg, dtype=float) * 1e7).astype(np.int64)
-    return int(a) if a.ndim == 0 else a
+    if np.ndim(deg) == 0:  # Python's round() rounds half to even, as np.rint does
+        return round(float(deg) * 1e7)
+    return np.rint(np.asarray(deg, dtype=float) * 1e7).astype(np.int64)
 
 
 def e7_to_deg(e7) -> np.ndarray | float:

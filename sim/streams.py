@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -209,6 +210,14 @@ class TelemetrySnapshot:
     target_velocity_ned: np.ndarray
     target_accel_ned: np.ndarray
 
+    @cached_property
+    def geo_e7(self) -> tuple[int, int, float]:
+        """Latitude and longitude (degrees * 1e7) and AMSL altitude (m) of the position;
+        computed once for the messages of a burst that report it."""
+        p = self.position_m
+        lat, lon, alt = self.frame.enu_to_geodetic(p[0], p[1], p[2])
+        return int(deg_to_e7(float(lat))), int(deg_to_e7(float(lon))), float(alt)
+
 
 #: SYS_STATUS sensor bits this vehicle reports as present and enabled.
 SENSORS_PRESENT = (
@@ -239,9 +248,7 @@ def _wrap_pi(a: float) -> float:
 
 
 def _geo(snap: TelemetrySnapshot) -> tuple[int, int, float]:
-    p = snap.position_m
-    lat, lon, alt = snap.frame.enu_to_geodetic(p[0], p[1], p[2])
-    return int(deg_to_e7(float(lat))), int(deg_to_e7(float(lon))), float(alt)
+    return snap.geo_e7
 
 
 def _i16(v: float) -> int:
@@ -322,8 +329,9 @@ def build_message(name: str, snap: TelemetrySnapshot):
             [0, 0, 0, 0],
         )
     if name == "SERVO_OUTPUT_RAW":
-        s = np.clip(np.asarray(snap.rotor_speed_rad_s) / snap.rotor_speed_max_rad_s, 0, 1)
-        pwm = [round(1000 + 1000 * x) for x in s] + [0] * 4
+        smax = snap.rotor_speed_max_rad_s
+        pwm = [round(1000 + 1000 * min(max(float(s) / smax, 0.0), 1.0))
+               for s in snap.rotor_speed_rad_s] + [0] * 4
         return mavlink.MAVLink_servo_output_raw_message(
             (snap.time_boot_ms * 1000) & 0xFFFFFFFF, 0, *pwm
         )

@@ -284,3 +284,35 @@ def test_a_region_of_interest_is_kept_in_view_along_a_leg():
     error = _wrap_deg(np.degrees(block.euler_rad[:, 2]) - bearing)
     assert np.abs(error).max() < 2.0
     assert np.ptp(bearing) > 85.0  # from 45 to 135 deg over the leg
+
+
+@pytest.mark.parametrize("case", ["at rest", "spinning down in the wind", "dropped"])
+def test_a_disarmed_vehicle_on_the_ground_steps_alike_in_one_call_and_step_by_step(case):
+    # one call may skip the steps of a disarmed vehicle resting at a fixed point (the
+    # kernel's shortcut); stepping one step per call never can: both must agree to the bit
+    def make():
+        plant = PlantOptions(motor_time_constant_s=0.03, linear_drag_n_s_m=0.3,
+                             wind_m_s=(3.0, -2.0, 0.5)) if case != "at rest" else None
+        start = START + ([0.0, 0.0, 1.5] if case == "dropped" else 0.0)
+        sim = Simulator(PARAMS, plant=plant, initial_state=VehicleState.at_rest(
+            start, PARAMS, hovering=case != "at rest"))
+        sim.set_ground_altitude(float(START[2]))
+        return sim
+
+    # 30 s: the rotors, spun down by the motor lag, stop changing after about 22 s
+    n_steps, stride = 30_000, 20
+    whole, stepped = make(), make()
+    block = whole.advance(n_steps, record_stride=stride)
+    singles = [stepped.advance(1, record_stride=stride) for _ in range(n_steps)]
+    assert block.n_steps == sum(r.n_steps for r in singles) == n_steps
+    assert whole.t_ns == stepped.t_ns
+    assert np.array_equal(whole.snapshot()[0], stepped.snapshot()[0])  # every state bit
+    every_step = {name: np.concatenate([getattr(r, name) for r in singles])
+                  for name in ("t_s", "position_m", "velocity_m_s", "euler_rad",
+                               "rotor_speed_rad_s", "thrust_n", "reference")}
+    sampled = slice(0, n_steps, stride)
+    for name, values in every_step.items():
+        np.testing.assert_array_equal(getattr(block, name), values[sampled], err_msg=name)
+    # the rotors stopped (down to a subnormal speed the lag no longer changes): the state
+    # reached a fixed point, where the shortcut skips
+    assert whole.rotor_speed_rad_s.max() < 1e-300 and whole.on_ground

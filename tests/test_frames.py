@@ -67,3 +67,19 @@ def test_e7_round_trip():
     assert deg_to_e7(32.2318344) == 322318344
     assert deg_to_e7(-110.9543101) == -1109543101
     assert e7_to_deg(322318344) == pytest.approx(32.2318344, abs=1e-12)
+
+
+def test_one_vector_and_one_angle_take_the_same_values_as_arrays():
+    # the telemetry's single-vector paths must give the bits the array paths give
+    rng = np.random.default_rng(11)
+    vectors = rng.normal(size=(200, 3)) * 1e3
+    batch = enu_to_ned(vectors, 753.0)
+    for v, expected in zip(vectors, batch):
+        out = enu_to_ned(v, 753.0)
+        assert out.shape == (3,) and np.array_equal(out, expected)
+    # every degree, and values exactly halfway between two e7 steps (both round to even)
+    degrees = np.concatenate([rng.uniform(-180.0, 180.0, 500), (np.arange(-20, 20) + 0.5) / 1e7])
+    as_array = deg_to_e7(degrees)
+    scalars = [deg_to_e7(float(d)) for d in degrees]
+    assert all(type(s) is int for s in scalars)
+    assert scalars == as_array.tolist()

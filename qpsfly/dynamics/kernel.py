@@ -12,6 +12,12 @@ faster (``tools/bench_dynamics.py``) with bit-identical results. The two entry p
 release the GIL (``nogil=True``): a SITL run in a thread beside its ground station (the
 pytest fixtures) lets the ground's thread run while the physics does.
 
+A vehicle waiting on the ground (disarmed, resting, its rotors stopped) is at a fixed point
+of the step: a step leaves every state variable unchanged to the bit. :func:`run` notices
+that and counts the steps up to the next one it must evaluate (a sample, a row of
+extrema, the end) instead of running them, with the same result; a SITL idling at
+``--speedup max`` before its ground station arms it costs one step per sample.
+
 Layouts (indices are the module constants below)
 -------------------------------------------------
 state (STATE_SIZE,): r (3), r' (3), euler (3), euler rates (3), p, p' (controller),
@@ -454,7 +460,11 @@ def run(
     next_row_k = row_steps
     extrema = ext_rows[0]
     viol = viol_rows[0]
-    for k in range(last + 1):
+    state_bits = state.view(np.int64)
+    previous_bits = previous.view(np.int64)
+    k = -1
+    while k < last:
+        k += 1
         if k == next_row_k:
             row += 1
             next_row_k += row_steps
@@ -662,6 +672,21 @@ def run(
             steps_done -= 1
             code = CODE_NONFINITE
             break
+        # Disarmed and resting, a step that left every state variable unchanged to the bit
+        # found a fixed point: with the rotor targets zero and the parameters constant over
+        # the call, every later step until an evaluated one (a sample, a row, the end) would
+        # leave it unchanged too, and a disarmed step records nothing else. Those steps are
+        # counted, not run: a vehicle waiting on the ground costs one step per sample.
+        if not armed and resting:
+            fixed = True
+            for i in range(STATE_SIZE):
+                if state_bits[i] != previous_bits[i]:
+                    fixed = False
+                    break
+            if fixed:
+                resume = min((k // stride + 1) * stride, next_row_k, n_steps)
+                steps_done += resume - k - 1
+                k = resume - 1
     return code, steps_done, n_rec, row + 1
 
 
