@@ -508,6 +508,28 @@ def test_random_fields_plan_properties(case):
     assert plain.length_m == pytest.approx(dijkstra_length(g2, si, gi), rel=1e-12, abs=1e-12)
 
 
+@pytest.mark.parametrize(("a", "b"), [
+    # found by the property test below: the segment ends on a cell corner, and v0 + dv t
+    # at its end rounds just past the row it touches there
+    ((11.593288323584641, -0.6952941331244753, 6.0), (12.5, 1.5, 5.0)),
+    ((2.0227243748925394, -1.017247167435029, 4.5), (5.5, 1.5, 2.5)),
+    ((4.734651319939612, -0.7742922696606178, 3.5), (3.5, 3.5, 6.5)),
+])
+def test_a_segment_ending_on_a_corner_sees_the_cell_it_touches_there(a, b):
+    nx, ny = 12, 10
+    disc = np.zeros((ny, nx), dtype=np.int32)
+    grid = SearchGrid.build(disc, 2, -1, 1.0, top_k=8)
+    assert connectable_index(grid, a, b)
+    # each of the four cells around the corner b (columns u -+ 0.5, rows v -+ 0.5), raised
+    # above the segment, blocks it
+    for ci, cj in itertools.product((b[0] - 0.5, b[0] + 0.5), (b[1] - 0.5, b[1] + 0.5)):
+        high = disc.copy()
+        high[round(cj) - (-1), round(ci) - 2] = 8  # row cj - j0, column ci - i0
+        high_grid = SearchGrid.build(high, 2, -1, 1.0, top_k=9)
+        assert not band_check_all_cells(high_grid, a, b)
+        assert not connectable_index(high_grid, a, b), (ci, cj)
+
+
 @settings(max_examples=60, deadline=None)
 @given(st.integers(0, 2**31 - 1))
 def test_connectable_equals_brute_force_over_all_cells(seed):

@@ -66,6 +66,7 @@ __all__ = [
 ]
 
 _EPS = 1e-12  # slack for entry/exit parameters of a cell only touched at one point
+_ROW_SLACK = 1e-9  # index units: far above the rounding of v0 + dv t on any map
 
 #: Arc length (m) before a chain point within which every point is a candidate predecessor.
 MIN_TIME_WINDOW_M = 200.0
@@ -137,7 +138,10 @@ def _segment_ok(discrete, ceiling, i0, j0, a, b, out_cells, want_cells):
                 continue
             ta = tb = 0.5 * (ta + tb)
         va, vb = v0 + dv * ta, v0 + dv * tb
-        vlo, vhi = min(va, vb), max(va, vb)
+        # the candidate rows widened by a rounding's worth: va and vb are computed, and a
+        # row touched in one point (a corner) may round out of the range; the clip below
+        # decides, as for a column
+        vlo, vhi = min(va, vb) - _ROW_SLACK, max(va, vb) + _ROW_SLACK
         for cj in range(math.ceil(vlo - 0.5), math.floor(vhi + 0.5) + 1):
             sa, sb = _clip(v0, dv, cj - 0.5, cj + 0.5)
             ra, rb = max(ta, sa), min(tb, sb)
