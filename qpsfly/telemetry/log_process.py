@@ -17,11 +17,11 @@ The constructor creates the file (a path it cannot create raises LogError, as Fl
 does), forks the child, which writes the header and metadata, and returns. :meth:`close`
 (idempotent; also run by ``with`` and at interpreter exit) sends what is queued and waits
 until the child has written the summary and footer and closed the file; the child's own
-exit is not waited for (it is reaped later, at the latest at interpreter exit). The child ignores SIGINT and
-SIGTERM (a Ctrl-C reaches the whole process group; the parent closes the log) and, on
-Linux, is killed with its parent (``PR_SET_PDEATHSIG``): after a SIGKILL of the parent the
-file is as FlightLog's after a SIGKILL, every finished chunk readable with ``qpsfly check
---recover``. The caller queues at most ``SINGLES_QUEUE_LIMIT`` calls or
+exit is not waited for (it is reaped later, at the latest at interpreter exit). The child
+ignores SIGINT and SIGTERM (a Ctrl-C reaches the whole process group; the parent closes
+the log) and, on Linux, is killed with its parent (``PR_SET_PDEATHSIG``): after a SIGKILL
+of the parent the file is as FlightLog's after a SIGKILL, every finished chunk readable
+with ``qpsfly check --recover``. The caller queues at most ``SINGLES_QUEUE_LIMIT`` calls or
 ``QUEUE_WALL_S`` of wall time before sending them (a ``samples()`` call sends at once), as
 FlightLog queues single messages.
 
