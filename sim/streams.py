@@ -247,10 +247,6 @@ def _wrap_pi(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
-def _geo(snap: TelemetrySnapshot) -> tuple[int, int, float]:
-    return snap.geo_e7
-
-
 def _i16(v: float) -> int:
     return int(max(-32768, min(32767, round(v))))
 
@@ -292,7 +288,7 @@ def build_message(name: str, snap: TelemetrySnapshot):
             float(vel[0]), float(vel[1]), float(vel[2]),
         )
     if name == "GLOBAL_POSITION_INT":
-        lat, lon, alt = _geo(snap)
+        lat, lon, alt = snap.geo_e7
         vel = enu_to_ned(snap.velocity_m_s)
         return mavlink.MAVLink_global_position_int_message(
             t_ms, lat, lon, round(alt * 1000),
@@ -301,7 +297,7 @@ def build_message(name: str, snap: TelemetrySnapshot):
             _heading_cdeg(float(snap.euler_rad[2])),
         )
     if name == "GPS_RAW_INT":
-        lat, lon, alt = _geo(snap)
+        lat, lon, alt = snap.geo_e7
         v = snap.velocity_m_s
         ground_speed = math.hypot(v[0], v[1])
         cog = round(math.degrees(math.atan2(v[0], v[1])) % 360.0 * 100) % 36000
