@@ -652,9 +652,11 @@ def _fly_auto(link, source, route, timeout_s, bridge, tracking, progress, heartb
                 if status is FlyStatus.COMPLETED:
                     break
                 # a mode change or disarm reported by a heartbeat may race the last
-                # MISSION_ITEM_REACHED: give the queue a moment before calling it a failure
+                # MISSION_ITEM_REACHED, or a lossy link may have lost it (and the frames
+                # that shared its datagram): wait for three of the 1 Hz MISSION_CURRENT
+                # reports before calling it a failure
                 if (disarmed or left_auto_at is not None) and grace_until is None:
-                    grace_until = time.monotonic() + 1.0
+                    grace_until = time.monotonic() + 3.0
                 if grace_until is not None and time.monotonic() > grace_until:
                     st = telemetry.status()
                     status = FlyStatus.FAILED
