@@ -186,7 +186,7 @@ def test_reference_at_is_the_kernels_evaluation_bit_for_bit_at_knots_and_beyond_
                             np.nextafter(ns_knots, np.inf)])
     for t in times:
         kernel_traj.cursor = kn.eval_reference(float(t), kernel_traj.breaks,
-                                               kernel_traj.dcoeffs, kernel_traj.cursor, out)
+                                               kernel_traj.hcoeffs, kernel_traj.cursor, out)
         np.testing.assert_array_equal(sim.reference_at(t), out, err_msg=f"t = {t!r}")
 
 

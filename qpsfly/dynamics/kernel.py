@@ -32,6 +32,8 @@ constant disturbance leaves no steady tracking error. Reset while disarmed or re
 the ground (thrust below the weight).
 prm (PRM_SIZE,): physical parameters, plant options, limits, law and thresholds, and the
     wind (ENU velocity of the air, m/s; the SITL updates it between blocks).
+hcoeffs (K, n_coeffs, 5, 3): the reference's K pieces, p and its first four derivatives,
+    highest power first (:func:`horner_coefficients`); breaks (K + 1,) their knots, s.
 rec (n, REC_SIZE): one row per recorded sample (columns REC_*; time as float ns).
 viol (N_VIOLATION_KINDS, 3): per kind [seen, time_ns, value] of the first violation.
 extrema (N_EXTREMA,): max commanded rotor speed, min commanded rotor speed, max tracking
@@ -146,9 +148,15 @@ N_EXTREMA = 7
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def eval_reference(t, breaks, dcoeffs, seg, out):
-    """Fill out (5, 3) with the reference at t; returns the piece index used (a cursor)."""
-    n_pieces = dcoeffs.shape[0]
+def eval_reference(t, breaks, hcoeffs, seg, out):
+    """Fill out (5, 3) with the reference at t; returns the piece index used (a cursor).
+
+    hcoeffs (K, n_coeffs, 5, 3): piece k's coefficient of tau^(n_coeffs - 1 - j) in
+    hcoeffs[k, j] for p and its first four derivatives (:func:`horner_coefficients`). The
+    fifteen Horner sums run side by side, one power at a time: each sum does the same
+    operations in the same order as on its own, and the fifteen do not wait on each other.
+    """
+    n_pieces = hcoeffs.shape[0]
     hold = False
     if t <= breaks[0]:
         seg = 0
@@ -164,18 +172,24 @@ def eval_reference(t, breaks, dcoeffs, seg, out):
         while seg > 0 and t < breaks[seg]:
             seg -= 1
         tau = t - breaks[seg]
-    n_coeffs = dcoeffs.shape[3]
     for d in range(5):
         for i in range(3):
-            acc = 0.0
-            for j in range(n_coeffs - 1, -1, -1):
-                acc = acc * tau + dcoeffs[seg, d, i, j]
-            out[d, i] = acc
+            out[d, i] = 0.0
+    for j in range(hcoeffs.shape[1]):
+        for d in range(5):
+            for i in range(3):
+                out[d, i] = out[d, i] * tau + hcoeffs[seg, j, d, i]
     if hold:
         for d in range(1, 5):
             for i in range(3):
                 out[d, i] = 0.0
     return seg
+
+
+def horner_coefficients(dcoeffs):
+    """(K, 5, 3, n_coeffs) coefficients, lowest power first (``derivative_coeffs``) -> the
+    (K, n_coeffs, 5, 3) layout of :func:`eval_reference`, highest power first, C-contiguous."""
+    return np.ascontiguousarray(np.moveaxis(dcoeffs[..., ::-1], 3, 1))
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -224,6 +238,15 @@ def yaw_reference(t, ref, prm, out):
 @njit(cache=True, inline="always", error_model="numpy")
 def derivative(y, target, prm, dy):
     """dy/dt of the body (12) and the rotor speeds (4) for rotor targets (4)."""
+    cf, sf = math.cos(y[ST_EUL]), math.sin(y[ST_EUL])
+    ct, st = math.cos(y[ST_EUL + 1]), math.sin(y[ST_EUL + 1])
+    cp, sp = math.cos(y[ST_EUL + 2]), math.sin(y[ST_EUL + 2])
+    _derivative(y, cf, sf, ct, st, cp, sp, target, prm, dy)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _derivative(y, cf, sf, ct, st, cp, sp, target, prm, dy):
+    """:func:`derivative` given the cosines and sines of y's Euler angles (phi, theta, psi)."""
     m = prm[PRM_MASS]
     b = prm[PRM_B]
     bl = b * prm[PRM_ARM]
@@ -237,11 +260,7 @@ def derivative(y, target, prm, dy):
     tau_phi = bl * (q3 - q1)
     tau_theta = bl * (q2 - q0)
     tau_psi = kq * (q1 + q3 - q0 - q2)
-    phi, theta, psi = y[ST_EUL], y[ST_EUL + 1], y[ST_EUL + 2]
     dphi, dtheta, dpsi = y[ST_RATE], y[ST_RATE + 1], y[ST_RATE + 2]
-    cf, sf = math.cos(phi), math.sin(phi)
-    ct, st = math.cos(theta), math.sin(theta)
-    cp, sp = math.cos(psi), math.sin(psi)
     b3x = cf * st * cp + sf * sp
     b3y = cf * st * sp - sf * cp
     b3z = cf * ct
@@ -294,15 +313,21 @@ def controller(state, ref, prm, gains, u, sq, work):
     work is a scratch array of >= 21 floats (no allocation per step); work[18:21] holds the
     yaw reference (psi_d, psi_d', psi_d''), see :func:`yaw_reference`.
     """
+    cf, sf = math.cos(state[ST_EUL]), math.sin(state[ST_EUL])
+    ct, st = math.cos(state[ST_EUL + 1]), math.sin(state[ST_EUL + 1])
+    cp, sp = math.cos(state[ST_EUL + 2]), math.sin(state[ST_EUL + 2])
+    _controller(state, cf, sf, ct, st, cp, sp, ref, prm, gains, u, sq, work)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _controller(state, cf, sf, ct, st, cp, sp, ref, prm, gains, u, sq, work):
+    """:func:`controller` given the cosines and sines of the state's Euler angles."""
     m = prm[PRM_MASS]
     g = prm[PRM_GRAVITY]
     p = state[ST_P]
     dp = state[ST_DP]
-    phi, theta, psi = state[ST_EUL], state[ST_EUL + 1], state[ST_EUL + 2]
+    psi = state[ST_EUL + 2]
     dphi, dtheta, dpsi = state[ST_RATE], state[ST_RATE + 1], state[ST_RATE + 2]
-    cf, sf = math.cos(phi), math.sin(phi)
-    ct, st = math.cos(theta), math.sin(theta)
-    cp, sp = math.cos(psi), math.sin(psi)
     b1 = (ct * cp, ct * sp, -st)
     b2 = (sf * st * cp - cf * sp, sf * st * sp + cf * cp, sf * ct)
     b3 = (cf * st * cp + sf * sp, cf * st * sp - sf * cp, cf * ct)
@@ -340,8 +365,12 @@ def controller(state, ref, prm, gains, u, sq, work):
     e[9] = ref[3, 0] - (dp * b3[0] + p * wb0) / m
     e[10] = ref[3, 1] - (dp * b3[1] + p * wb1) / m
     e[11] = ref[3, 2] - (dp * b3[2] + p * wb2) / m
-    # the heading error the short way round
-    e[12] = (work[18] - psi + math.pi) % (2.0 * math.pi) - math.pi
+    # the heading error the short way round; inside [0, 2 pi) the modulo is the identity
+    # (fmod is exact), so only a wrapped heading pays for the library call
+    shifted = work[18] - psi + math.pi
+    if not 0.0 <= shifted < 2.0 * math.pi:
+        shifted = shifted % (2.0 * math.pi)
+    e[12] = shifted - math.pi
     e[13] = work[19] - dpsi
     v = work[14:18]
     for r in range(4):
@@ -387,13 +416,12 @@ def controller(state, ref, prm, gains, u, sq, work):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def _model_acceleration(state, m, g, out):
-    """a_model = (p/m) b3 - g e3 (3,) of a kernel state: what the FL model predicts."""
+def _model_acceleration(state, cf, sf, ct, st, cp, sp, m, g, out):
+    """a_model = (p/m) b3 - g e3 (3,) of a kernel state: what the FL model predicts.
+
+    cf ... sp are the cosines and sines of the state's Euler angles (phi, theta, psi).
+    """
     pm = state[ST_P] / m
-    phi, theta, psi = state[ST_EUL], state[ST_EUL + 1], state[ST_EUL + 2]
-    cf, sf = math.cos(phi), math.sin(phi)
-    ct, st = math.cos(theta), math.sin(theta)
-    cp, sp = math.cos(psi), math.sin(psi)
     out[0] = pm * (cf * st * cp + sf * sp)
     out[1] = pm * (cf * st * sp - sf * cp)
     out[2] = pm * cf * ct - g
@@ -405,7 +433,7 @@ def run(
     prm,
     gains,
     breaks,
-    dcoeffs,
+    hcoeffs,
     t0_ns,
     dt_ns,
     n_steps,
@@ -462,6 +490,11 @@ def run(
     viol = viol_rows[0]
     state_bits = state.view(np.int64)
     previous_bits = previous.view(np.int64)
+    # cosines and sines of the current state's Euler angles (phi, theta, psi), computed
+    # once per state: the controller, RK4's first stage, the record and the observer share them
+    cf, sf = math.cos(state[ST_EUL]), math.sin(state[ST_EUL])
+    ct, st = math.cos(state[ST_EUL + 1]), math.sin(state[ST_EUL + 1])
+    cp, sp = math.cos(state[ST_EUL + 2]), math.sin(state[ST_EUL + 2])
     k = -1
     while k < last:
         k += 1
@@ -472,11 +505,9 @@ def run(
             viol = viol_rows[row]
         t_ns = t0_ns + k * dt_ns
         t = t_ns * 1e-9
-        seg = eval_reference(t, breaks, dcoeffs, seg, ref)
+        seg = eval_reference(t, breaks, hcoeffs, seg, ref)
         yaw_reference(t, ref, prm, work[18:21])
         armed = state[ST_ARMED] > 0.5
-        cf = math.cos(state[ST_EUL])
-        ct = math.cos(state[ST_EUL + 1])
         # Armed, tilting to or past 90 deg is the end of the controller (M singular); the
         # plant itself is only singular at |theta| = 90 deg.
         if abs(ct) < prm[PRM_COS_SINGULAR] or (
@@ -488,7 +519,7 @@ def run(
             if not state[ST_P] > prm[PRM_THRUST_SINGULAR]:
                 code = CODE_SINGULAR_THRUST
                 break
-            controller(state, ref, prm, gains, u, sq, work)
+            _controller(state, cf, sf, ct, st, cp, sp, ref, prm, gains, u, sq, work)
             for i in range(4):
                 cmd[i] = math.sqrt(sq[i]) if sq[i] >= 0.0 else -math.sqrt(-sq[i])
         else:
@@ -556,8 +587,6 @@ def run(
             rec[n_rec, REC_T_NS] = t_ns
             for i in range(12):
                 rec[n_rec, REC_BODY + i] = state[i]
-            sf = math.sin(state[ST_EUL])
-            st = math.sin(state[ST_EUL + 1])
             dphi, dtheta, dpsi = state[ST_RATE], state[ST_RATE + 1], state[ST_RATE + 2]
             rec[n_rec, REC_OMEGA] = dphi - st * dpsi
             rec[n_rec, REC_OMEGA + 1] = cf * dtheta + sf * ct * dpsi
@@ -582,8 +611,9 @@ def run(
         # ---- RK4 step of the body and the rotor speeds, rotor targets held
         for i in range(STATE_SIZE):
             previous[i] = state[i]
+        cf0, sf0, ct0, st0, cp0, sp0 = cf, sf, ct, st, cp, sp
         _pack(state, y0)
-        derivative(y0, target, prm, k1)
+        _derivative(y0, cf, sf, ct, st, cp, sp, target, prm, k1)
         for i in range(16):
             yt[i] = y0[i] + 0.5 * dt * k1[i]
         derivative(yt, target, prm, k2)
@@ -635,6 +665,10 @@ def run(
                 state[ST_ON_GROUND] = 1.0
         else:
             state[ST_ON_GROUND] = 0.0
+        # the trigonometry of the step's end state serves the observer and the next step
+        cf, sf = math.cos(state[ST_EUL]), math.sin(state[ST_EUL])
+        ct, st = math.cos(state[ST_EUL + 1]), math.sin(state[ST_EUL + 1])
+        cp, sp = math.cos(state[ST_EUL + 2]), math.sin(state[ST_EUL + 2])
         # ---- disturbance observer: the model's acceleration by the trapezoid rule over
         # the step (so that v_hat integrates it as accurately as RK4 integrates v and a
         # calm flight leaves d_hat near zero), the correction terms explicitly
@@ -645,8 +679,9 @@ def run(
             if armed and not resting:
                 # the step's start is the previous step's end: evaluate each state once
                 if not have_a_start:
-                    _model_acceleration(previous, m, prm[PRM_GRAVITY], a_start)
-                _model_acceleration(state, m, prm[PRM_GRAVITY], a_end)
+                    _model_acceleration(previous, cf0, sf0, ct0, st0, cp0, sp0, m,
+                                        prm[PRM_GRAVITY], a_start)
+                _model_acceleration(state, cf, sf, ct, st, cp, sp, m, prm[PRM_GRAVITY], a_end)
                 for i in range(3):
                     innovation = previous[ST_V + i] - previous[ST_DOB_V + i]
                     state[ST_DOB_V + i] = previous[ST_DOB_V + i] + dt * (
@@ -723,7 +758,7 @@ def run_strides(
     prm,
     gains,
     breaks,
-    dcoeffs,
+    hcoeffs,
     t0_ns,
     dt_ns,
     n_steps,
@@ -750,7 +785,7 @@ def run_strides(
     for r in range(ext.shape[0]):
         for i in range(ext.shape[1]):
             ext[r, i] = EXTREMA_START[i]
-    code, done, n_rec, j = run(state, prm, gains, breaks, dcoeffs, t0_ns, dt_ns, n_steps,
+    code, done, n_rec, j = run(state, prm, gains, breaks, hcoeffs, t0_ns, dt_ns, n_steps,
                                stride, False, rec, viol, ext, stride)
     for i in range(total.shape[0]):
         total[i] = EXTREMA_START[i]

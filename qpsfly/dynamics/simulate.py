@@ -289,7 +289,7 @@ class _Trajectory:
     (usually a little later) starts its search there.
     """
 
-    __slots__ = ("_rows", "breaks", "cursor", "dcoeffs", "source")
+    __slots__ = ("_rows", "breaks", "cursor", "dcoeffs", "hcoeffs", "source")
 
     def __init__(self, trajectory: PiecewisePolynomial):
         self.source = trajectory
@@ -298,6 +298,7 @@ class _Trajectory:
         # of the knot's seconds (a plan started at any sim time flies the same steps).
         self.breaks = np.rint(np.asarray(trajectory.breaks_s, dtype=float) * 1e9) * 1e-9
         self.dcoeffs = trajectory.derivative_coeffs()
+        self.hcoeffs = kn.horner_coefficients(self.dcoeffs)  # the kernel's layout
         self.cursor = 0
         self._rows: dict[int, list[list[float]]] = {}
 
@@ -390,7 +391,7 @@ def _run_block(
         prm,
         gains,
         traj.breaks,
-        traj.dcoeffs,
+        traj.hcoeffs,
         t0_ns,
         dt_ns,
         n_steps,
@@ -431,7 +432,7 @@ def _run_strides(
     per_stride = np.empty((n_strides, 3))
     total = np.empty(len(_EXTREMA_START))
     code, done, n_rec, j, flagged = kn.run_strides(
-        state, prm, gains, traj.breaks, traj.dcoeffs, t0_ns, dt_ns, n_steps, stride, rec,
+        state, prm, gains, traj.breaks, traj.hcoeffs, t0_ns, dt_ns, n_steps, stride, rec,
         viol, ext, per_stride, total)
     violations: list[Violation] = []
     if flagged:
