@@ -289,7 +289,7 @@ class _Trajectory:
     (usually a little later) starts its search there.
     """
 
-    __slots__ = ("_rows", "breaks", "cursor", "dcoeffs", "hcoeffs", "source")
+    __slots__ = ("_rows", "breaks", "cursor", "hcoeffs", "source")
 
     def __init__(self, trajectory: PiecewisePolynomial):
         self.source = trajectory
@@ -297,8 +297,7 @@ class _Trajectory:
         # step exactly at a knot always takes the next piece, whatever the float rounding
         # of the knot's seconds (a plan started at any sim time flies the same steps).
         self.breaks = np.rint(np.asarray(trajectory.breaks_s, dtype=float) * 1e9) * 1e-9
-        self.dcoeffs = trajectory.derivative_coeffs()
-        self.hcoeffs = kn.horner_coefficients(self.dcoeffs)  # the kernel's layout
+        self.hcoeffs = kn.horner_coefficients(trajectory.derivative_coeffs())
         self.cursor = 0
         self._rows: dict[int, list[list[float]]] = {}
 
@@ -307,8 +306,8 @@ class _Trajectory:
         Python floats, highest power first: the order of a Horner sum."""
         rows = self._rows.get(seg)
         if rows is None:
-            n_coeffs = self.dcoeffs.shape[3]
-            rows = self._rows[seg] = self.dcoeffs[seg].reshape(15, n_coeffs)[:, ::-1].tolist()
+            n_coeffs = self.hcoeffs.shape[1]
+            rows = self._rows[seg] = self.hcoeffs[seg].reshape(n_coeffs, 15).T.tolist()
         return rows
 
 
@@ -681,8 +680,8 @@ class Simulator:
         if not math.isfinite(t):
             raise DynamicsError("trajectory sample times must be finite")
         traj = self._traj
-        breaks, dcoeffs = traj.breaks, traj.dcoeffs
-        n_pieces = dcoeffs.shape[0]
+        breaks = traj.breaks
+        n_pieces = traj.hcoeffs.shape[0]
         hold = False
         if t <= breaks[0]:
             seg, tau, hold = 0, 0.0, t < breaks[0]
