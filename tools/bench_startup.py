@@ -9,6 +9,10 @@ Prints four figures, each against its target:
 * the first ``qpsfly plan`` after a fresh install (< 5 s): every run gets an empty numba
   cache (``NUMBA_CACHE_DIR``), so it pays the JIT compilation a new install pays.
 
+And, without a target, the whole life of a ``qpsfly sitl --speedup max --duration 1 --log``
+process (start-up, one second of sim time on the ground, the log's close, exit): what a
+test or a batch pays per SITL run on top of its flight.
+
 The map is built once (not timed) unless ``--map`` names one. Nothing here gates CI.
 
 Usage: python tools/bench_startup.py [--runs N] [--cold-runs N] [--map map.npz]
@@ -58,12 +62,14 @@ def plan_args(map_path: Path, out: Path) -> list[str]:
     return ["plan", str(MISSION), "--map", str(map_path), "-o", str(out), "-q"]
 
 
-def report(name: str, values: list[float], target_s: float) -> bool:
+def report(name: str, values: list[float], target_s: float | None) -> bool:
+    """Print the median against ``target_s``; True when met (None: no target, False)."""
     median = statistics.median(values)
-    ok = median < target_s
+    ok = target_s is not None and median < target_s
     runs = ", ".join(f"{v:.3f}" for v in values)
-    print(f"{name:<44} {median:7.3f} s   target < {target_s:g} s   "
-          f"{'OK' if ok else 'MISSED'}   (runs: {runs})", flush=True)
+    verdict = (f"target < {target_s:g} s   {'OK' if ok else 'MISSED'}" if target_s is not None
+               else "(no target)")
+    print(f"{name:<44} {median:7.3f} s   {verdict}   (runs: {runs})", flush=True)
     return ok
 
 
@@ -105,6 +111,12 @@ def main() -> int:
             shutil.rmtree(cache, ignore_errors=True)
         results.append(report("first qpsfly plan after install (no JIT cache)", cold_s,
                               TARGET_COLD_PLAN_S))
+
+        sitl_args = ["sitl", "--speedup", "max", "--duration", "1", "--log",
+                     str(tmp_dir / "sitl.mcap")]
+        timed_run(sitl_args)  # warms the numba cache of the SITL's kernels
+        sitl_s = [timed_run(sitl_args) for _ in range(args.runs)]
+        report("qpsfly sitl, 1 s at --speedup max, --log", sitl_s, None)
     print(f"{sum(results)}/{len(results)} targets met ({os.cpu_count()} CPUs, load "
           f"{os.getloadavg()[0]:.2f})")
     return 0

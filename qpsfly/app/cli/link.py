@@ -171,14 +171,17 @@ def _cmd_download(args) -> int:
 
 
 def _cmd_fly(args) -> int:
-    from qpsfly.app.fly import FlyMode, LogRecorder, fly, load_mission_source
-    from qpsfly.errors import LinkError
+    from qpsfly.app.cli.startup import start_up
 
-    if not (math.isfinite(args.heartbeat_timeout) and args.heartbeat_timeout > 0):
-        raise LinkError(f"--heartbeat-timeout {args.heartbeat_timeout:g}: must be > 0 s")
-    source = load_mission_source(args.mission)
-    mode = FlyMode(args.mode)
-    log = _open_log(args, source) if args.log else None
+    with start_up():
+        from qpsfly.app.fly import FlyMode, LogRecorder, fly, load_mission_source
+        from qpsfly.errors import LinkError
+
+        if not (math.isfinite(args.heartbeat_timeout) and args.heartbeat_timeout > 0):
+            raise LinkError(f"--heartbeat-timeout {args.heartbeat_timeout:g}: must be > 0 s")
+        source = load_mission_source(args.mission)
+        mode = FlyMode(args.mode)
+        log = _open_log(args, source) if args.log else None
     recorders: list[LogRecorder] = []
     try:
         link = _open_link(args, on_open=(lambda lk: recorders.append(LogRecorder(log, lk)))

@@ -32,23 +32,26 @@ def register(subparsers) -> None:
 def _plan(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from qpsfly.app.pipeline import run_planning
-    from qpsfly.app.progress import Progress
-    from qpsfly.errors import PlanningError, QpsflyError
-    from qpsfly.formats.plan_json import write_plan
-    from qpsfly.mission import load_mission
+    from qpsfly.app.cli.startup import start_up
 
-    mission = load_mission(args.mission)
-    if args.workers < 1:
-        raise PlanningError(f"--workers must be >= 1, got {args.workers}")
-    out = Path(args.output)
-    if not out.parent.exists():
-        raise PlanningError(f"{out}: folder {out.parent} does not exist")
-    elevation_map = None
-    if args.map:
-        from qpsfly.terrain.tiled import load_map
+    with start_up():
+        from qpsfly.app.pipeline import run_planning
+        from qpsfly.app.progress import Progress
+        from qpsfly.errors import PlanningError, QpsflyError
+        from qpsfly.formats.plan_json import write_plan
+        from qpsfly.mission import load_mission
 
-        elevation_map = load_map(args.map)  # checked against the mission below
+        mission = load_mission(args.mission)
+        if args.workers < 1:
+            raise PlanningError(f"--workers must be >= 1, got {args.workers}")
+        out = Path(args.output)
+        if not out.parent.exists():
+            raise PlanningError(f"{out}: folder {out.parent} does not exist")
+        elevation_map = None
+        if args.map:
+            from qpsfly.terrain.tiled import load_map
+
+            elevation_map = load_map(args.map)  # checked against the mission below
     progress = Progress(quiet=args.quiet)
     try:
         result = run_planning(

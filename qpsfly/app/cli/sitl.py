@@ -88,11 +88,14 @@ def _run(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from sim.loop import SitlVehicle, check_log_path
+    from qpsfly.app.cli.startup import start_up
 
-    config = config_from_args(args)
-    check_log_path(config.log_path)
-    vehicle = SitlVehicle(config)
+    with start_up():
+        from sim.loop import SitlVehicle, check_log_path
+
+        config = config_from_args(args)
+        check_log_path(config.log_path)
+        vehicle = SitlVehicle(config)
     stop = threading.Event()
 
     def on_signal(signum, frame):
