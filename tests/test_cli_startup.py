@@ -7,6 +7,7 @@ import weakref
 
 import pytest
 
+from qpsfly.app.cli import main, startup
 from qpsfly.app.cli.startup import start_up
 
 
@@ -32,7 +33,7 @@ def collector():
 def test_the_collector_is_off_inside_and_on_after_with_the_start_up_frozen(collector):
     gc.enable()
     frozen_before = gc.get_freeze_count()
-    with start_up():
+    with start_up(own_process=True):
         assert not gc.isenabled()
         made_inside = [_Node() for _ in range(100)]
     assert gc.isenabled()
@@ -50,13 +51,33 @@ def test_the_collector_is_off_inside_and_on_after_with_the_start_up_frozen(colle
 
 def test_a_collector_that_was_off_stays_off(collector):
     gc.disable()
-    with start_up():
+    with start_up(own_process=True):
         assert not gc.isenabled()
     assert not gc.isenabled()
 
 
+def test_in_a_caller_s_process_the_collector_is_left_as_it_is(collector, monkeypatch):
+    monkeypatch.setattr(startup, "_process_claimed", False)
+    gc.enable()
+    frozen_before = gc.get_freeze_count()
+    with start_up():  # no claim_process(): main() ran a caller's argv in process
+        assert gc.isenabled()
+    assert gc.get_freeze_count() == frozen_before
+
+
 def test_an_error_in_the_start_up_turns_the_collector_back_on(collector):
     gc.enable()
-    with pytest.raises(ValueError, match="bad mission"), start_up():
+    with pytest.raises(ValueError, match="bad mission"), start_up(own_process=True):
         raise ValueError("bad mission")
     assert gc.isenabled()
+
+
+def test_main_claims_the_process_only_for_its_own_arguments(monkeypatch):
+    monkeypatch.setattr(startup, "_process_claimed", False)
+    with pytest.raises(SystemExit):
+        main(["--version"])  # a caller's argv, in the caller's process
+    assert not startup._process_claimed
+    monkeypatch.setattr("sys.argv", ["qpsfly", "--version"])
+    with pytest.raises(SystemExit):
+        main()  # the console script's call
+    assert startup._process_claimed

@@ -68,6 +68,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run a command; ``argv`` None: this process's own arguments (``sys.argv[1:]``)."""
+    if argv is None:  # the console script or ``python -m qpsfly``: one command per process
+        from qpsfly.app.cli.startup import claim_process
+
+        claim_process()
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
