@@ -131,22 +131,27 @@ def load_plan_file(path: Path | None) -> Any:
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
-    from qpsfly.telemetry.check import CheckLimits, check_log
-    from qpsfly.telemetry.reader import open_log
+    from qpsfly.app.cli.startup import start_up
 
-    plan = load_plan_file(args.plan)
-    terrain = load_terrain(args.map_path)
-    log = open_log(args.log, recover=args.recover)
-    with _malformed_as_log_error(args.log):
-        limits = CheckLimits.from_log(
-            log, plan, rotor_speed_max_rad_s=args.s_max, tracking_error_max_m=args.delta,
-            epsilon_m=args.epsilon, max_altitude_agl_m=args.max_altitude_agl,
-            sample_period_s=args.sample_period, horizontal_speed_max_m_s=args.speed_max,
-            climb_rate_max_m_s=args.climb_max, descent_rate_max_m_s=args.descent_max,
-            tilt_max_deg=args.tilt_max, time_tolerance_s=args.time_tolerance,
-            time_tolerance_rel=args.time_tolerance_rel,
-        )
-        report = check_log(log, plan=plan, terrain=terrain, limits=limits)
+    # the whole check counts as start-up for the collector: what it decodes from the log
+    # (about 10^5 messages for a campus flight) lives until the verdict, in no cycles
+    with start_up():
+        from qpsfly.telemetry.check import CheckLimits, check_log
+        from qpsfly.telemetry.reader import open_log
+
+        plan = load_plan_file(args.plan)
+        terrain = load_terrain(args.map_path)
+        log = open_log(args.log, recover=args.recover)
+        with _malformed_as_log_error(args.log):
+            limits = CheckLimits.from_log(
+                log, plan, rotor_speed_max_rad_s=args.s_max, tracking_error_max_m=args.delta,
+                epsilon_m=args.epsilon, max_altitude_agl_m=args.max_altitude_agl,
+                sample_period_s=args.sample_period, horizontal_speed_max_m_s=args.speed_max,
+                climb_rate_max_m_s=args.climb_max, descent_rate_max_m_s=args.descent_max,
+                tilt_max_deg=args.tilt_max, time_tolerance_s=args.time_tolerance,
+                time_tolerance_rel=args.time_tolerance_rel,
+            )
+            report = check_log(log, plan=plan, terrain=terrain, limits=limits)
     if args.junit_xml is not None:
         from qpsfly.telemetry.junit import write_junit_xml
 
