@@ -236,11 +236,18 @@ def yaw_reference(t, ref, prm, out):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
+def _euler_trig(a):
+    """(cos phi, sin phi, cos theta, sin theta, cos psi, sin psi) of the Euler angles in
+    ``a[ST_EUL:ST_EUL + 3]`` (a state, or the 16-vector RK4 integrates)."""
+    phi, theta, psi = a[ST_EUL], a[ST_EUL + 1], a[ST_EUL + 2]
+    return (math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta), math.cos(psi),
+            math.sin(psi))
+
+
+@njit(cache=True, inline="always", error_model="numpy")
 def derivative(y, target, prm, dy):
     """dy/dt of the body (12) and the rotor speeds (4) for rotor targets (4)."""
-    cf, sf = math.cos(y[ST_EUL]), math.sin(y[ST_EUL])
-    ct, st = math.cos(y[ST_EUL + 1]), math.sin(y[ST_EUL + 1])
-    cp, sp = math.cos(y[ST_EUL + 2]), math.sin(y[ST_EUL + 2])
+    cf, sf, ct, st, cp, sp = _euler_trig(y)
     _derivative(y, cf, sf, ct, st, cp, sp, target, prm, dy)
 
 
@@ -313,9 +320,7 @@ def controller(state, ref, prm, gains, u, sq, work):
     work is a scratch array of >= 21 floats (no allocation per step); work[18:21] holds the
     yaw reference (psi_d, psi_d', psi_d''), see :func:`yaw_reference`.
     """
-    cf, sf = math.cos(state[ST_EUL]), math.sin(state[ST_EUL])
-    ct, st = math.cos(state[ST_EUL + 1]), math.sin(state[ST_EUL + 1])
-    cp, sp = math.cos(state[ST_EUL + 2]), math.sin(state[ST_EUL + 2])
+    cf, sf, ct, st, cp, sp = _euler_trig(state)
     _controller(state, cf, sf, ct, st, cp, sp, ref, prm, gains, u, sq, work)
 
 
@@ -492,9 +497,7 @@ def run(
     previous_bits = previous.view(np.int64)
     # cosines and sines of the current state's Euler angles (phi, theta, psi), computed
     # once per state: the controller, RK4's first stage, the record and the observer share them
-    cf, sf = math.cos(state[ST_EUL]), math.sin(state[ST_EUL])
-    ct, st = math.cos(state[ST_EUL + 1]), math.sin(state[ST_EUL + 1])
-    cp, sp = math.cos(state[ST_EUL + 2]), math.sin(state[ST_EUL + 2])
+    cf, sf, ct, st, cp, sp = _euler_trig(state)
     k = -1
     while k < last:
         k += 1
@@ -666,9 +669,7 @@ def run(
         else:
             state[ST_ON_GROUND] = 0.0
         # the trigonometry of the step's end state serves the observer and the next step
-        cf, sf = math.cos(state[ST_EUL]), math.sin(state[ST_EUL])
-        ct, st = math.cos(state[ST_EUL + 1]), math.sin(state[ST_EUL + 1])
-        cp, sp = math.cos(state[ST_EUL + 2]), math.sin(state[ST_EUL + 2])
+        cf, sf, ct, st, cp, sp = _euler_trig(state)
         # ---- disturbance observer: the model's acceleration by the trapezoid rule over
         # the step (so that v_hat integrates it as accurately as RK4 integrates v and a
         # calm flight leaves d_hat near zero), the correction terms explicitly
