@@ -134,7 +134,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
     from qpsfly.app.cli.startup import start_up
 
     # the whole check counts as start-up for the collector: what it decodes from the log
-    # (about 10^5 messages for a campus flight) lives until the verdict, in no cycles
+    # (about 10^5 messages for a campus flight) lives until the verdict
     with start_up():
         from qpsfly.telemetry.check import CheckLimits, check_log
         from qpsfly.telemetry.reader import open_log
